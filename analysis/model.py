@@ -1,0 +1,102 @@
+"""The paper's two linear models of the fixating system.
+
+Continuous (section 4.1):
+    G(s) = K_V K_C K_A e^(-T_V s) / ( s (T_A s + 1) + K_V K_C K_A e^(-T_V s) )
+Discrete, one field per sample (section 5.1):
+    G(z) = K / (z^3 - z^2 + K)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import brentq
+
+from protocol.messages import FixationModel
+
+FloatArray = npt.NDArray[np.float64]
+ComplexArray = npt.NDArray[np.complex128]
+
+
+def loop_gain(model: FixationModel) -> float:
+    """K_V K_C K_A, the continuous model's loop gain in 1/s."""
+    return model.K_V * model.K_C * model.K_A
+
+
+def closed_loop_response(model: FixationModel, freq_hz: npt.ArrayLike) -> ComplexArray:
+    """G(i 2 pi f) of the continuous model, the camera's response to the target."""
+    s = 2j * np.pi * np.asarray(freq_hz, dtype=np.float64)
+    k = loop_gain(model)
+    delayed = k * np.exp(-model.T_V_s * s)
+    return np.asarray(delayed / (s * (model.T_A_s * s + 1.0) + delayed), dtype=np.complex128)
+
+
+def gain_phase_deg(model: FixationModel, freq_hz: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """|G| and the phase of G in degrees (negative: the camera lags), unwrapped along freq_hz."""
+    g = closed_loop_response(model, freq_hz)
+    phase = np.unwrap(np.atleast_1d(np.angle(g)))
+    return np.abs(g), np.degrees(phase).reshape(np.shape(g))
+
+
+def low_frequency_delay_s(model: FixationModel) -> float:
+    """The delay with which the system tracks slow motions: -d(phase)/d(omega) as omega -> 0.
+
+    To first order G(s) = 1 - s / (K_V K_C K_A), so this is 1 / (K_V K_C K_A): 0.101 s with
+    the paper's constants (the paper quotes ~87 ms, close to the discrete model's T/K = 83 ms).
+    """
+    omega = 2 * np.pi * 1e-4
+    return float(-np.angle(closed_loop_response(model, omega / (2 * np.pi))) / omega)
+
+
+def resonance_hz(model: FixationModel, max_hz: float = 10.0) -> float:
+    """The frequency of the gain peak (the paper: about 2 Hz)."""
+    freq = np.linspace(0.01, max_hz, 20_000)
+    return float(freq[np.argmax(np.abs(closed_loop_response(model, freq)))])
+
+
+# --- the discrete model ------------------------------------------------------------------
+
+
+def field_period_s(model: FixationModel) -> float:
+    """T, the sampling period of the discrete model (one video field)."""
+    return 1.0 / model.field_rate_hz
+
+
+def discrete_poles(gain: float) -> ComplexArray:
+    """The roots of z^3 - z^2 + K."""
+    return np.asarray(np.roots([1.0, -1.0, 0.0, gain]), dtype=np.complex128)
+
+
+def discrete_discriminant(gain: float) -> float:
+    """Discriminant of z^3 - z^2 + K: > 0 three distinct real roots, < 0 a complex pair.
+
+    For a z^3 + b z^2 + c z + d it is 18abcd - 4b^3 d + b^2 c^2 - 4ac^3 - 27a^2 d^2.
+    """
+    a, b, c, d = 1.0, -1.0, 0.0, gain
+    return 18 * a * b * c * d - 4 * b**3 * d + b**2 * c**2 - 4 * a * c**3 - 27 * a**2 * d**2
+
+
+def critical_gain() -> float:
+    """The largest K with three real poles (critically damped): 4/27."""
+    return float(brentq(discrete_discriminant, 1e-3, 1.0, xtol=1e-15))
+
+
+def stability_gain() -> float:
+    """The largest K for which every pole lies inside the unit circle: (sqrt 5 - 1) / 2."""
+
+    def margin(gain: float) -> float:
+        return float(np.max(np.abs(discrete_poles(gain)))) - 1.0
+
+    return float(brentq(margin, critical_gain(), 1.0, xtol=1e-15))
+
+
+def discrete_response(model: FixationModel, freq_hz: npt.ArrayLike) -> ComplexArray:
+    """G(z) at z = exp(i 2 pi f T)."""
+    z = np.exp(2j * np.pi * np.asarray(freq_hz, dtype=np.float64) * field_period_s(model))
+    k = model.discrete_gain
+    return np.asarray(k / (z**3 - z**2 + k), dtype=np.complex128)
+
+
+def ramp_error_per_velocity_s(model: FixationModel) -> float:
+    """Steady-state visual error of the discrete model per unit target velocity: T / K."""
+    return field_period_s(model) / model.discrete_gain

@@ -1,0 +1,69 @@
+"""The configuration schema shared by every service, read from a TOML file.
+
+A file holds the common settings at the top level and a table per concern, for example:
+
+    connect = ["tcp/127.0.0.1:7447"]
+    prefix = "fixlab"
+    clock_offset_s = 0.25
+    clock_drift_ppm = 40.0
+
+    [model]
+    K_C = 0.2
+
+    [optics]
+    sensor_width_mm = 6.4
+
+Command-line flags override the file. Unknown keys are an error, so a typo never passes
+silently.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import msgspec
+
+from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, Keys
+from protocol.messages import FixationModel, Optics
+
+
+class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """What every service is configured with."""
+
+    connect: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,)
+    listen: tuple[str, ...] = ()
+    prefix: str = DEFAULT_PREFIX
+    clock_offset_s: float = 0.0
+    clock_drift_ppm: float = 0.0
+    model: FixationModel = msgspec.field(default_factory=FixationModel)
+    optics: Optics = msgspec.field(default_factory=Optics)
+
+    def __post_init__(self) -> None:
+        Keys(self.prefix)  # raises on a bad prefix
+        for name in ("clock_offset_s", "clock_drift_ppm"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number")
+        o = self.optics
+        if not 0 < o.focal_min_mm < o.focal_max_mm:
+            raise ValueError("optics: need 0 < focal_min_mm < focal_max_mm")
+        if min(o.sensor_width_mm, o.sensor_height_mm) <= 0 or min(o.width_px, o.height_px) <= 0:
+            raise ValueError("optics: sensor size and pixel grid must be positive")
+
+
+class ConfigError(ValueError):
+    """A configuration file that cannot be read or does not match the schema."""
+
+
+def load_config(path: Path | None) -> ServiceConfig:
+    """Read a TOML configuration file (None: all defaults)."""
+    if path is None:
+        return ServiceConfig()
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        return msgspec.convert(raw, ServiceConfig)
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {path}: {exc.strerror}") from exc
+    except (tomllib.TOMLDecodeError, msgspec.ValidationError, ValueError) as exc:
+        raise ConfigError(f"config {path}: {exc}") from exc

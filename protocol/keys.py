@@ -1,0 +1,125 @@
+"""The Zenoh key space: one table, every key built from the prefix.
+
+No key string is typed anywhere else in fixlab; the README's key table is checked
+against `KEY_TABLE` by the tests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final, Literal
+
+DEFAULT_PREFIX: Final = "fixlab"
+REPLAY_PREFIX: Final = "fixlab-replay"
+DEFAULT_ROUTER_ENDPOINT: Final = "tcp/127.0.0.1:7447"
+
+KeyKind = Literal["liveliness", "queryable", "pub"]
+
+
+@dataclass(frozen=True, slots=True)
+class KeySpec:
+    """One row of the key table: a key below the prefix, what kind it is, and what it carries."""
+
+    name: str
+    suffix: str
+    kind: KeyKind
+    what: str
+
+
+KEY_TABLE: Final[tuple[KeySpec, ...]] = (
+    KeySpec("alive", "alive/<service>", "liveliness",
+            "one token per running service (router, analysis, world, ...)"),
+    KeySpec("analysis_bounds", "analysis/bounds", "queryable",
+            "`focal_mm` + `freq_hz` or `velocity_dps`, optional `margin` -> BoundsReply JSON"),
+    KeySpec("analysis_zoom", "analysis/zoom", "queryable",
+            "`amplitude_deg` + `freq_hz`, or `velocity_dps`, optional `margin` -> ZoomReply JSON"),
+    KeySpec("analysis_model", "analysis/model", "queryable",
+            "the model in use and where it came from -> ModelReply JSON"),
+    KeySpec("recorder_sessions", "recorder/sessions", "queryable",
+            "JSON list of recorded sessions"),
+    KeySpec("world_truth", "world/truth", "pub",
+            "ground truth, for tests and validation only: TruthSample (world clock)"),
+    KeySpec("head_record", "head/record", "pub",
+            "the paper's 565 Hz data record: HeadRecord (head clock)"),
+    KeySpec("vision_error", "vision/error", "pub",
+            "visual error per field: VisionError (vision clock)"),
+    KeySpec("target_pose", "target/pose", "pub",
+            "the robot's independent 50 Hz log: TargetPose (robot clock)"),
+)
+
+
+_SUFFIX_BY_NAME: Final = {spec.name: spec.suffix for spec in KEY_TABLE}
+
+
+@dataclass(frozen=True, slots=True)
+class Keys:
+    """The concrete key expressions under one prefix (`fixlab` live, `fixlab-replay` for replays)."""
+
+    prefix: str = DEFAULT_PREFIX
+
+    def __post_init__(self) -> None:
+        if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/") or any(
+            c in self.prefix for c in "*$?#"
+        ):
+            raise ValueError(f"invalid key prefix {self.prefix!r}: a non-empty key without wildcards")
+
+    def _key(self, suffix: str) -> str:
+        return f"{self.prefix}/{suffix}"
+
+    def _named(self, name: str) -> str:
+        return self._key(_SUFFIX_BY_NAME[name])
+
+    def alive(self, service: str) -> str:
+        """The liveliness token of one service."""
+        if not service or "/" in service or "*" in service:
+            raise ValueError(f"invalid service name {service!r}")
+        return self._key(f"alive/{service}")
+
+    @property
+    def alive_all(self) -> str:
+        """Matches every service's liveliness token."""
+        return self._key("alive/*")
+
+    @property
+    def all(self) -> str:
+        """Matches every key of the lab (what the recorder subscribes to)."""
+        return self._key("**")
+
+    @property
+    def analysis_bounds(self) -> str:
+        return self._named("analysis_bounds")
+
+    @property
+    def analysis_zoom(self) -> str:
+        return self._named("analysis_zoom")
+
+    @property
+    def analysis_model(self) -> str:
+        return self._named("analysis_model")
+
+    @property
+    def recorder_sessions(self) -> str:
+        return self._named("recorder_sessions")
+
+    @property
+    def world_truth(self) -> str:
+        return self._named("world_truth")
+
+    @property
+    def head_record(self) -> str:
+        return self._named("head_record")
+
+    @property
+    def vision_error(self) -> str:
+        return self._named("vision_error")
+
+    @property
+    def target_pose(self) -> str:
+        return self._named("target_pose")
+
+    def service_of_alive_key(self, key: str) -> str:
+        """The service name in a liveliness key (`fixlab/alive/world` -> `world`)."""
+        head = self._key("alive/")
+        if not key.startswith(head):
+            raise ValueError(f"{key!r} is not a liveliness key under {self.prefix!r}")
+        return key[len(head):]

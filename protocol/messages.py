@@ -1,0 +1,167 @@
+"""Message types, each defined once, with units in field names.
+
+fixlab uses msgspec Structs: typed, validated on decode, fast, and a JSON Schema can be
+derived from each type (`protocol.codec.json_schema`), which the recorder embeds in MCAP.
+Every message carries its sender's clock stamp (`stamp_s`) and a per-channel sequence
+number (`seq`).
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import msgspec
+
+
+class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Base of every message: the sender's clock stamp and a per-channel sequence number."""
+
+    stamp_s: float
+    seq: int
+
+
+# --- streams (published) ---------------------------------------------------------------
+
+
+class TruthSample(Message, frozen=True, kw_only=True):
+    """Ground truth from the world, for tests and validation only (world clock)."""
+
+    target_deg: float
+    pan_deg: float
+
+
+class HeadRecord(Message, frozen=True, kw_only=True):
+    """The paper's 565 Hz data record, kept by the head controller on its own clock."""
+
+    pan_deg: float
+    visual_error_deg: float
+    visual_error_age_s: float
+    command_dps: float
+
+
+class VisionError(Message, frozen=True, kw_only=True):
+    """One visual error per camera field, stamped with the field's exposure time."""
+
+    visual_error_deg: float
+    score: float
+    lost: bool
+    exposure_s: float
+    processing_s: float
+
+
+class TargetPose(Message, frozen=True, kw_only=True):
+    """The target robot's independent 50 Hz log of the target angle (robot clock)."""
+
+    target_deg: float
+    radius_m: float
+
+
+# --- the model and the analysis replies ------------------------------------------------
+
+
+class FixationModel(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Parameters of the paper's closed-loop model (section 4.1) and discrete model (5.1).
+
+    The defaults are the paper's: K_V = 0.9, K_C = 0.2, T_A = 0.025 s, K_A = 55,
+    T_V = 50 ms, field rate 59.94 Hz, and the discrete model's loop gain K = 0.2
+    (the value the paper uses in sections 5.2-5.4).
+    """
+
+    K_V: float = 0.9
+    K_C: float = 0.2
+    K_A: float = 55.0
+    T_A_s: float = 0.025
+    T_V_s: float = 0.050
+    field_rate_hz: float = 59.94
+    discrete_gain: float = 0.2
+    source: str = "paper defaults (Cahn von Seelen & Bajcsy 1997, sections 4.1 and 5.1)"
+
+
+class Optics(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The camera's sensor and zoom lens. Not in the paper: a documented choice.
+
+    A 1/2-inch CCD (6.4 mm x 4.8 mm) read as 640 x 480 pixels (10 um square pixels), behind a
+    10:1 zoom lens of 12.5-125 mm, which covers the paper's 19.9-100.8 mm.
+    """
+
+    sensor_width_mm: float = 6.4
+    sensor_height_mm: float = 4.8
+    width_px: int = 640
+    height_px: int = 480
+    focal_min_mm: float = 12.5
+    focal_max_mm: float = 125.0
+
+
+class ModelReply(Message, frozen=True, kw_only=True):
+    """Answer of `analysis/model`: the model in use and the optics it is applied to."""
+
+    model: FixationModel
+    optics: Optics
+    low_frequency_delay_s: float
+    critical_gain: float
+    stability_gain: float
+
+
+class BoundsReply(Message, frozen=True, kw_only=True, omit_defaults=True):
+    """Answer of `analysis/bounds`: what is trackable at one focal length.
+
+    Sinusoid queries fill `freq_hz`, `gain`, `phase_deg`, `error_per_amplitude` and
+    `max_amplitude_deg`; constant-velocity queries fill `velocity_dps`, `max_velocity_dps`,
+    `predicted_error_deg` and `trackable`.
+    """
+
+    motion: str  # "sinusoid" or "ramp"
+    focal_mm: float
+    fov_deg: float
+    margin: float
+    limit_deg: float  # margin x half the field of view
+    model: FixationModel
+    freq_hz: float | None = None
+    gain: float | None = None
+    phase_deg: float | None = None
+    error_per_amplitude: float | None = None
+    max_amplitude_deg: float | None = None
+    velocity_dps: float | None = None
+    max_velocity_dps: float | None = None
+    predicted_error_deg: float | None = None
+    trackable: bool | None = None
+
+
+class ZoomReply(Message, frozen=True, kw_only=True, omit_defaults=True):
+    """Answer of `analysis/zoom`: the longest focal length that keeps a motion in view."""
+
+    motion: str  # "sinusoid" or "ramp"
+    focal_mm: float
+    fov_deg: float
+    margin: float
+    predicted_error_deg: float
+    limit_deg: float
+    lens_limited: bool  # True when the lens's longest focal length is the limit, not the motion
+    model: FixationModel
+    amplitude_deg: float | None = None
+    freq_hz: float | None = None
+    velocity_dps: float | None = None
+
+
+class ErrorReply(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
+    """Payload of a `reply_err`: what was wrong, and with which parameter."""
+
+    error: str
+    parameter: str | None = None
+    allowed: str | None = None
+
+
+# The message type carried on each published key of protocol.keys.KEY_TABLE.
+STREAM_TYPES: Final[dict[str, type[Message]]] = {
+    "world_truth": TruthSample,
+    "head_record": HeadRecord,
+    "vision_error": VisionError,
+    "target_pose": TargetPose,
+}
+
+# The reply type of each queryable (recorder/sessions arrives with the recorder).
+REPLY_TYPES: Final[dict[str, type[msgspec.Struct]]] = {
+    "analysis_bounds": BoundsReply,
+    "analysis_zoom": ZoomReply,
+    "analysis_model": ModelReply,
+}

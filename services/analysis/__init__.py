@@ -1,0 +1,60 @@
+"""The analysis service: answers bounds, zoom and model queries over Zenoh.
+
+Queryables `<prefix>/analysis/bounds`, `/zoom` and `/model` reply on their own keys with
+JSON (protocol.messages); bad parameters get `reply_err` with an ErrorReply that names the
+parameter and its allowed range. The model is the paper's (protocol.messages.FixationModel,
+overridable in the `[model]` table of the config file).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+
+import msgspec
+import zenoh
+
+from protocol.codec import encode
+from protocol.config import ServiceConfig
+from protocol.messages import ErrorReply
+from services.analysis.core import AnalysisCore, QueryError
+from services.runner import ServiceContext, run_service, service_main
+
+NAME = "analysis"
+
+Answer = Callable[..., msgspec.Struct]
+
+
+def main(config: ServiceConfig, log: logging.Logger) -> int:
+    """Serve the analysis queryables until SIGTERM/SIGINT."""
+    core = AnalysisCore(config.model, config.optics)
+
+    def setup(context: ServiceContext) -> None:
+        keys = context.keys
+        for key, answer in ((keys.analysis_bounds, core.bounds), (keys.analysis_zoom, core.zoom),
+                            (keys.analysis_model, core.model_info)):
+            context.declare_queryable(key, _answering(context, key, answer))
+        context.log.info("model: %s", config.model.source)
+
+    return run_service(NAME, config, setup, log=log)
+
+
+def _answering(context: ServiceContext, key: str, answer: Answer) -> Callable[[zenoh.Query], None]:
+    def handle(query: zenoh.Query) -> None:
+        params = dict(query.parameters)
+        stamp_s, seq = context.stamper.next(key)
+        try:
+            reply = answer(params, stamp_s=stamp_s, seq=seq)
+        except QueryError as exc:
+            context.bad_input[key] += 1
+            context.log.warning("refused %s: %s", query.selector, exc)
+            query.reply_err(encode(ErrorReply(error=str(exc), parameter=exc.parameter,
+                                              allowed=exc.allowed)))
+            return
+        query.reply(query.key_expr, encode(reply))
+
+    return handle
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    return service_main(NAME, argv, main, description=__doc__ or "")

@@ -1,0 +1,5 @@
+import sys
+
+from services.analysis import cli
+
+sys.exit(cli())

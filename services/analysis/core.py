@@ -1,0 +1,174 @@
+"""The analysis service's pure core: parse a query's parameters, answer from the model.
+
+No I/O and no clock: the runner passes the stamp in and sends what comes back.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from analysis.bounds import (
+    NotTrackable,
+    ramp_bound,
+    ramp_error_deg,
+    recommend_zoom,
+    sinusoid_bound,
+    sinusoid_error_deg,
+)
+from analysis.model import critical_gain, low_frequency_delay_s, stability_gain
+from analysis.optics import focal_range_text
+from protocol.messages import BoundsReply, FixationModel, ModelReply, Optics, ZoomReply
+
+# Accepted ranges of the query parameters. A sinusoid above the field rate's Nyquist frequency
+# cannot be seen by a 59.94 Hz vision system at all.
+MAX_AMPLITUDE_DEG = 90.0
+MAX_VELOCITY_DPS = 1000.0
+
+
+class QueryError(ValueError):
+    """A query parameter that is missing, malformed or out of range."""
+
+    def __init__(self, message: str, *, parameter: str | None = None,
+                 allowed: str | None = None) -> None:
+        super().__init__(message)
+        self.parameter = parameter
+        self.allowed = allowed
+
+
+@dataclass(frozen=True, slots=True)
+class _Range:
+    low: float
+    high: float
+    low_inclusive: bool = False
+    high_inclusive: bool = True
+
+    def contains(self, value: float) -> bool:
+        above = value >= self.low if self.low_inclusive else value > self.low
+        below = value <= self.high if self.high_inclusive else value < self.high
+        return above and below
+
+    def text(self) -> str:
+        left = "[" if self.low_inclusive else "("
+        right = "]" if self.high_inclusive else ")"
+        return f"{left}{self.low:g}, {self.high:g}{right}"
+
+
+class AnalysisCore:
+    """Answers bounds, zoom and model queries from one model and one lens."""
+
+    def __init__(self, model: FixationModel, optics: Optics) -> None:
+        self.model = model
+        self.optics = optics
+        nyquist = model.field_rate_hz / 2.0
+        self._ranges = {
+            "focal_mm": _Range(optics.focal_min_mm, optics.focal_max_mm, low_inclusive=True),
+            "freq_hz": _Range(0.0, nyquist, high_inclusive=False),
+            "velocity_dps": _Range(0.0, MAX_VELOCITY_DPS),
+            "amplitude_deg": _Range(0.0, MAX_AMPLITUDE_DEG),
+            "margin": _Range(0.0, 1.0),
+        }
+        self._units = {"focal_mm": "mm", "freq_hz": "Hz", "velocity_dps": "deg/s",
+                       "amplitude_deg": "deg", "margin": "x FOV/2"}
+
+    # --- parameters ---------------------------------------------------------------------
+
+    def _number(self, params: Mapping[str, str], name: str) -> float:
+        allowed = f"{self._ranges[name].text()} {self._units[name]}"
+        if name == "focal_mm":
+            allowed += " (the lens's range)"
+        raw = params.get(name)
+        if raw is None or raw.strip() == "":
+            raise QueryError(f"missing parameter {name}: give a number in {allowed}",
+                             parameter=name, allowed=allowed)
+        try:
+            value = float(raw)
+        except ValueError:
+            raise QueryError(f"parameter {name}={raw!r} is not a number; allowed {allowed}",
+                             parameter=name, allowed=allowed) from None
+        if not math.isfinite(value) or not self._ranges[name].contains(value):
+            raise QueryError(f"parameter {name}={raw} is out of range; allowed {allowed}",
+                             parameter=name, allowed=allowed)
+        return value
+
+    def _margin(self, params: Mapping[str, str]) -> float:
+        return self._number(params, "margin") if "margin" in params else 1.0
+
+    @staticmethod
+    def _only(params: Mapping[str, str], allowed: set[str]) -> None:
+        unknown = sorted(set(params) - allowed)
+        if unknown:
+            raise QueryError(
+                f"unknown parameter {unknown[0]}; this query takes {', '.join(sorted(allowed))}",
+                parameter=unknown[0], allowed=", ".join(sorted(allowed)))
+
+    @staticmethod
+    def _one_of(params: Mapping[str, str], first: str, second: str) -> str:
+        given = [name for name in (first, second) if name in params]
+        if len(given) != 1:
+            raise QueryError(
+                f"give exactly one of {first} (sinusoid) or {second} (constant velocity)",
+                parameter=first if not given else second, allowed=f"{first} | {second}")
+        return given[0]
+
+    # --- queries ------------------------------------------------------------------------
+
+    def bounds(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> BoundsReply:
+        """What is trackable at `focal_mm`: the largest amplitude at `freq_hz`, or the largest
+        constant velocity (and whether `velocity_dps` is within it)."""
+        self._only(params, {"focal_mm", "freq_hz", "velocity_dps", "margin"})
+        focal_mm = self._number(params, "focal_mm")
+        motion = self._one_of(params, "freq_hz", "velocity_dps")
+        margin = self._margin(params)
+        common = {"stamp_s": stamp_s, "seq": seq, "focal_mm": focal_mm, "margin": margin,
+                  "model": self.model}
+        if motion == "freq_hz":
+            freq_hz = self._number(params, "freq_hz")
+            s = sinusoid_bound(self.model, self.optics, focal_mm=focal_mm, freq_hz=freq_hz,
+                               margin=margin)
+            return BoundsReply(motion="sinusoid", fov_deg=s.fov_deg, limit_deg=s.limit_deg,
+                               freq_hz=freq_hz, gain=s.gain, phase_deg=s.phase_deg,
+                               error_per_amplitude=s.error_per_amplitude,
+                               max_amplitude_deg=s.max_amplitude_deg, **common)
+        velocity_dps = self._number(params, "velocity_dps")
+        r = ramp_bound(self.model, self.optics, focal_mm=focal_mm, margin=margin)
+        error = ramp_error_deg(self.model, velocity_dps)
+        return BoundsReply(motion="ramp", fov_deg=r.fov_deg, limit_deg=r.limit_deg,
+                           velocity_dps=velocity_dps, max_velocity_dps=r.max_velocity_dps,
+                           predicted_error_deg=error, trackable=error < r.limit_deg, **common)
+
+    def zoom(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> ZoomReply:
+        """The longest focal length that keeps the motion within margin x FOV/2."""
+        self._only(params, {"amplitude_deg", "freq_hz", "velocity_dps", "margin"})
+        motion = self._one_of(params, "freq_hz", "velocity_dps")
+        margin = self._margin(params)
+        amplitude_deg = freq_hz = velocity_dps = None
+        if motion == "freq_hz":
+            freq_hz = self._number(params, "freq_hz")
+            amplitude_deg = self._number(params, "amplitude_deg")
+            error = sinusoid_error_deg(self.model, freq_hz, amplitude_deg)
+        else:
+            if "amplitude_deg" in params:
+                raise QueryError("amplitude_deg goes with freq_hz, not with velocity_dps",
+                                 parameter="amplitude_deg", allowed="freq_hz + amplitude_deg")
+            velocity_dps = self._number(params, "velocity_dps")
+            error = ramp_error_deg(self.model, velocity_dps)
+        try:
+            choice = recommend_zoom(self.optics, predicted_error_deg=error, margin=margin)
+        except NotTrackable as exc:
+            raise QueryError(str(exc)) from None
+        return ZoomReply(stamp_s=stamp_s, seq=seq,
+                         motion="sinusoid" if freq_hz is not None else "ramp",
+                         focal_mm=choice.focal_mm, fov_deg=choice.fov_deg, margin=margin,
+                         predicted_error_deg=choice.predicted_error_deg,
+                         limit_deg=choice.limit_deg, lens_limited=choice.lens_limited,
+                         model=self.model, amplitude_deg=amplitude_deg, freq_hz=freq_hz,
+                         velocity_dps=velocity_dps)
+
+    def model_info(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> ModelReply:
+        """The model in use, where it came from, and the figures derived from it."""
+        self._only(params, set())
+        return ModelReply(stamp_s=stamp_s, seq=seq, model=self.model, optics=self.optics,
+                          low_frequency_delay_s=low_frequency_delay_s(self.model),
+                          critical_gain=critical_gain(), stability_gain=stability_gain())

@@ -1,0 +1,295 @@
+"""`fixlab up/down/status`: run the services compose.yaml lists as local processes.
+
+The plan (which processes, with which command and environment) is a pure function of the
+compose file; the supervisor starts, watches and stops the processes. State lives under
+$FIXLAB_HOME (default ~/.fixlab): `lab.json` (what was started), `logs/<service>.log` (each
+service's output) and one folder per named volume (`sessions/`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import psutil
+import yaml
+
+from protocol.keys import DEFAULT_ROUTER_ENDPOINT
+
+LOCAL_COMMAND_KEY = "x-fixlab-local"
+ALIVE_TIMEOUT_S = 15.0
+STOP_GRACE_S = 5.0
+_ENDPOINT = re.compile(r"\b(tcp|udp)/([A-Za-z0-9_.\-]+):(\d+)")
+
+
+class LabError(RuntimeError):
+    """Something about the lab a user must fix (a bad compose file, a busy port, ...)."""
+
+
+def fixlab_home() -> Path:
+    """Where the lab keeps its state, logs and volumes: $FIXLAB_HOME or ~/.fixlab."""
+    return Path(os.environ.get("FIXLAB_HOME", Path.home() / ".fixlab")).expanduser()
+
+
+def default_compose_file() -> Path:
+    """compose.yaml in the current folder, else the one beside this checkout's packages."""
+    here = Path.cwd() / "compose.yaml"
+    return here if here.exists() else Path(__file__).resolve().parents[1] / "compose.yaml"
+
+
+# --- the plan (pure) ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class LocalService:
+    """One compose service as a local process."""
+
+    name: str
+    argv: tuple[str, ...]
+    environment: dict[str, str]
+    log_path: str
+
+
+def load_compose(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise LabError(f"cannot read {path}: {exc.strerror}") from exc
+    except yaml.YAMLError as exc:
+        raise LabError(f"{path} is not valid YAML: {exc}") from exc
+    if not isinstance(data, dict) or not isinstance(data.get("services"), dict):
+        raise LabError(f"{path} has no `services` mapping")
+    return data
+
+
+def plan_local_services(
+    compose: Mapping[str, Any], *, home: Path, router_endpoint: str = DEFAULT_ROUTER_ENDPOINT,
+    python: str = sys.executable,
+) -> list[LocalService]:
+    """The local processes that stand for the compose services, in start order.
+
+    Rules, so that the command compose gives each service runs unchanged on this host:
+    - the command is `x-fixlab-local` + `command` when the service's image is not ours
+      (the router), else `command`; a leading `fixlab` runs this Python's fixlab;
+    - in endpoints, the host of any compose service and 0.0.0.0 become 127.0.0.1, and the
+      router's port becomes `router_endpoint`'s (so tests can use a free port);
+    - a named volume `NAME:/path` becomes the folder `home/NAME`, in arguments and values;
+    - the environment is this process's, with the service's `environment` laid over it.
+    """
+    services: Mapping[str, Any] = compose["services"]
+    router_host, router_port = _endpoint_host_port(router_endpoint)
+    compose_router_port = _router_port(services)
+    hosts = set(services) | {"0.0.0.0", "localhost", "127.0.0.1"}
+
+    def local_endpoint(match: re.Match[str]) -> str:
+        proto, host, port = match.groups()
+        if host not in hosts:
+            return match.group(0)
+        if port == compose_router_port:
+            return f"{proto}/{router_host}:{router_port}"
+        return f"{proto}/127.0.0.1:{port}"
+
+    planned = []
+    for name in _start_order(services):
+        spec = services[name] or {}
+        command = spec.get("command")
+        if isinstance(command, str):
+            command = command.split()
+        if not isinstance(command, list) or not command:
+            raise LabError(f"service {name}: a list `command` is needed to run it locally")
+        local = spec.get(LOCAL_COMMAND_KEY)
+        argv = [str(a) for a in (list(local) + command if local else command)]
+        if argv[0] != "fixlab":
+            raise LabError(f"service {name}: `fixlab up` runs fixlab commands only, not {argv[0]!r}")
+        volumes = _volume_folders(name, spec.get("volumes") or [], home)
+        argv = [_local_value(a, volumes, local_endpoint) for a in argv]
+        env = {str(k): _local_value(str(v), volumes, local_endpoint)
+               for k, v in _environment(spec.get("environment")).items()}
+        planned.append(LocalService(
+            name=name,
+            argv=(python, "-m", "services.cli", *argv[1:]),
+            environment=env,
+            log_path=str(home / "logs" / f"{name}.log"),
+        ))
+    return planned
+
+
+def _endpoint_host_port(endpoint: str) -> tuple[str, str]:
+    match = _ENDPOINT.fullmatch(endpoint)
+    if not match:
+        raise LabError(f"not a tcp/HOST:PORT endpoint: {endpoint!r}")
+    return match.group(2), match.group(3)
+
+
+def _router_port(services: Mapping[str, Any]) -> str:
+    """The port the compose router listens on (its `--listen`/`-l` argument)."""
+    spec = services.get("router") or {}
+    command = [str(a) for a in spec.get("command") or []]
+    for flag, value in zip(command, command[1:], strict=False):
+        if flag in ("--listen", "-l"):
+            return _endpoint_host_port(value)[1]
+    raise LabError("compose.yaml needs a `router` service with a `--listen tcp/HOST:PORT` command")
+
+
+def _start_order(services: Mapping[str, Any]) -> list[str]:
+    """Services after those they depend on (compose order otherwise)."""
+    order: list[str] = []
+
+    def visit(name: str, path: tuple[str, ...]) -> None:
+        if name in order:
+            return
+        if name in path:
+            raise LabError(f"depends_on cycle: {' -> '.join((*path, name))}")
+        if name not in services:
+            raise LabError(f"service {path[-1]} depends on unknown service {name}")
+        depends = (services[name] or {}).get("depends_on") or []
+        for dependency in depends:
+            visit(dependency, (*path, name))
+        order.append(name)
+
+    for name in services:
+        visit(name, ())
+    return order
+
+
+def _environment(raw: Any) -> dict[str, str]:
+    if raw is None:
+        return {}
+    if isinstance(raw, dict):
+        return {str(k): "" if v is None else str(v) for k, v in raw.items()}
+    return dict(item.split("=", 1) if "=" in item else (item, "") for item in raw)
+
+
+def _volume_folders(service: str, volumes: Iterable[Any], home: Path) -> dict[str, Path]:
+    """Container path -> local folder, for each named volume a service mounts."""
+    folders = {}
+    for volume in volumes:
+        if not isinstance(volume, str) or ":" not in volume:
+            raise LabError(f"service {service}: only `NAME:/path` volumes run locally ({volume!r})")
+        source, target = volume.split(":")[:2]
+        folders[target] = home / source if not source.startswith((".", "/")) else Path(source)
+    return folders
+
+
+def _local_value(value: str, volumes: Mapping[str, Path], endpoint: Any) -> str:
+    for target, folder in volumes.items():
+        if value == target or value.startswith(target + "/"):
+            value = str(folder) + value[len(target):]
+    return _ENDPOINT.sub(endpoint, value)
+
+
+# --- the state file ----------------------------------------------------------------------
+
+
+@dataclass
+class RunningService:
+    name: str
+    pid: int
+    create_time: float
+    argv: list[str]
+    log_path: str
+
+    def process(self) -> psutil.Process | None:
+        """The process if it is still the one we started (pids get reused)."""
+        try:
+            proc = psutil.Process(self.pid)
+            if abs(proc.create_time() - self.create_time) > 0.5 or proc.status() == "zombie":
+                return None
+            return proc
+        except psutil.Error:
+            return None
+
+
+@dataclass
+class LabState:
+    router_endpoint: str
+    prefix: str
+    compose_file: str
+    started_at: str
+    services: list[RunningService] = field(default_factory=list)
+
+    @staticmethod
+    def path(home: Path) -> Path:
+        return home / "lab.json"
+
+    @classmethod
+    def load(cls, home: Path) -> LabState | None:
+        try:
+            raw = json.loads(cls.path(home).read_text(encoding="utf-8"))
+            raw["services"] = [RunningService(**s) for s in raw["services"]]
+            return cls(**raw)
+        except FileNotFoundError:
+            return None
+        except (ValueError, KeyError, TypeError) as exc:
+            raise LabError(f"{cls.path(home)} is damaged ({exc}); remove it and retry") from exc
+
+    def save(self, home: Path) -> None:
+        home.mkdir(parents=True, exist_ok=True)
+        tmp = self.path(home).with_suffix(".tmp")
+        tmp.write_text(json.dumps(asdict(self), indent=2), encoding="utf-8")
+        tmp.replace(self.path(home))
+
+    def running(self) -> list[RunningService]:
+        return [s for s in self.services if s.process() is not None]
+
+
+# --- processes ---------------------------------------------------------------------------
+
+
+def start_process(service: LocalService) -> RunningService:
+    """Start one service in its own process group, its output appended to its log."""
+    Path(service.log_path).parent.mkdir(parents=True, exist_ok=True)
+    with open(service.log_path, "ab") as log:
+        log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} starting: "
+                  f"{' '.join(service.argv)}\n".encode())
+        log.flush()
+        proc = subprocess.Popen(
+            service.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            env={**os.environ, **service.environment}, start_new_session=True,
+        )
+    return RunningService(name=service.name, pid=proc.pid,
+                          create_time=psutil.Process(proc.pid).create_time(),
+                          argv=list(service.argv), log_path=service.log_path)
+
+
+def stop_processes(services: Iterable[RunningService], grace_s: float = STOP_GRACE_S
+                   ) -> dict[str, str]:
+    """Stop each in the order given: SIGTERM, then SIGKILL if it is still there after grace_s.
+
+    Returns how each one ended: "stopped" (exited on SIGTERM), "killed", or "gone" (it had
+    already exited).
+    """
+    outcome: dict[str, str] = {}
+    for service in services:
+        proc = service.process()
+        if proc is None:
+            outcome[service.name] = "gone"
+            continue
+        try:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=grace_s)
+            outcome[service.name] = "stopped"
+        except psutil.NoSuchProcess:
+            outcome[service.name] = "stopped"
+        except psutil.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=grace_s)
+            outcome[service.name] = "killed"
+    return outcome
+
+
+def tail(path: str, lines: int = 8) -> str:
+    try:
+        text = Path(path).read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return ""
+    return "\n".join(text.splitlines()[-lines:])

@@ -1,0 +1,5 @@
+import sys
+
+from services.router import cli
+
+sys.exit(cli())

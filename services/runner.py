@@ -1,0 +1,249 @@
+"""The runner every service shares, shaped like the zenoh-python examples.
+
+Each service module has `main(config)` (the runner) and parses arguments only under
+`__main__`/`fixlab service NAME`. The runner opens the one Zenoh session, declares the
+service's liveliness token `<prefix>/alive/<service>`, wraps callbacks so bad input is
+counted and logged but never fatal, and on SIGTERM/SIGINT undeclares everything, closes the
+session and returns 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import threading
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+import msgspec
+import zenoh
+
+from protocol.clock import ServiceClock, Stamper
+from protocol.codec import DecodeError, decode
+from protocol.config import ConfigError, ServiceConfig, load_config
+from protocol.keys import Keys
+
+T = TypeVar("T")
+Mode = Literal["client", "peer", "router"]
+
+# How long a service keeps trying to reach the router at start-up (compose may start it first).
+CONNECT_TIMEOUT_MS = 15_000
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags every service takes."""
+    parser.add_argument("--connect", "-e", action="append", metavar="ENDPOINT",
+                        help="Zenoh endpoint to connect to (repeatable); default tcp/127.0.0.1:7447")
+    parser.add_argument("--listen", "-l", action="append", metavar="ENDPOINT",
+                        help="Zenoh endpoint to listen on (repeatable)")
+    parser.add_argument("--config", "-c", type=Path, metavar="FILE",
+                        help="TOML configuration file (see protocol/config.py)")
+    parser.add_argument("--prefix", help="key prefix of the lab (default fixlab)")
+    parser.add_argument("--clock-offset-s", type=float, metavar="S",
+                        help="offset of this service's clock, in seconds")
+    parser.add_argument("--clock-drift-ppm", type=float, metavar="PPM",
+                        help="drift of this service's clock, in parts per million")
+    parser.add_argument("--log-level", default="INFO",
+                        choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+def config_from_args(args: argparse.Namespace) -> ServiceConfig:
+    """The configuration file (if any) with the command-line flags laid over it."""
+    config = load_config(args.config)
+    overrides: dict[str, Any] = {}
+    if args.connect:
+        overrides["connect"] = tuple(args.connect)
+    if args.listen:
+        overrides["listen"] = tuple(args.listen)
+    for name in ("prefix", "clock_offset_s", "clock_drift_ppm"):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
+    try:
+        return msgspec.structs.replace(config, **overrides)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def zenoh_config(config: ServiceConfig, mode: Mode = "client") -> zenoh.Config:
+    """A Zenoh configuration: the given endpoints, multicast scouting off, timestamps on."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if mode == "router":
+        conf.insert_json5("listen/endpoints", json.dumps(list(config.listen)))
+        conf.insert_json5("connect/endpoints", json.dumps([]))
+    else:
+        conf.insert_json5("connect/endpoints", json.dumps(list(config.connect)))
+        conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+        if config.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(config.listen)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    # Every sample gets an HLC timestamp, which the recorder keeps.
+    conf.insert_json5("timestamping/enabled", json.dumps({"router": True, "peer": True,
+                                                          "client": True}))
+    return conf
+
+
+@dataclass
+class ServiceContext:
+    """What a service's setup function gets: its session, keys, clock and a logger.
+
+    Everything declared through it is undeclared when the service stops.
+    """
+
+    name: str
+    session: zenoh.Session
+    config: ServiceConfig
+    keys: Keys
+    clock: ServiceClock
+    stamper: Stamper
+    log: logging.Logger
+    stop: threading.Event
+    bad_input: Counter[str] = field(default_factory=Counter)
+    _declared: list[Any] = field(default_factory=list)
+
+    def declare_queryable(
+        self, key: str, answer: Callable[[zenoh.Query], None]
+    ) -> None:
+        """A queryable whose handler errors are logged and answered, never fatal."""
+
+        def guarded(query: zenoh.Query) -> None:
+            try:
+                answer(query)
+            except Exception as exc:  # a service never dies of one bad query
+                self.bad_input[key] += 1
+                self.log.exception("query %s failed", query.selector)
+                query.reply_err(json.dumps({"error": f"internal error: {exc}"}))
+
+        self._declared.append(self.session.declare_queryable(key, guarded))
+
+    def declare_subscriber(
+        self, key: str, message_type: type[T], handle: Callable[[T, zenoh.Sample], None]
+    ) -> None:
+        """A subscriber that decodes each sample as `message_type`; malformed ones are
+        counted in `bad_input` and logged, never fatal."""
+
+        def guarded(sample: zenoh.Sample) -> None:
+            try:
+                message = decode(sample.payload.to_bytes(), message_type)
+            except DecodeError as exc:
+                self.bad_input[key] += 1
+                self.log.warning("malformed payload on %s (%d so far): %s",
+                                 sample.key_expr, self.bad_input[key], exc)
+                return
+            try:
+                handle(message, sample)
+            except Exception:
+                self.bad_input[key] += 1
+                self.log.exception("handling a sample on %s failed", sample.key_expr)
+
+        self._declared.append(self.session.declare_subscriber(key, guarded))
+
+    def declare_publisher(self, key: str) -> zenoh.Publisher:
+        """A reliable publisher that blocks rather than drops under load."""
+        publisher = self.session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self._declared.append(publisher)
+        return publisher
+
+    def undeclare_all(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with the session: nothing left to release
+                self.log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+
+
+def configure_logging(service: str, level: str = "INFO") -> logging.Logger:
+    logging.basicConfig(
+        level=level,
+        format=f"%(asctime)s {service} %(levelname)s %(message)s",
+    )
+    zenoh.init_log_from_env_or("error")
+    return logging.getLogger(f"fixlab.{service}")
+
+
+def run_service(
+    name: str,
+    config: ServiceConfig,
+    setup: Callable[[ServiceContext], None],
+    *,
+    mode: Mode = "client",
+    log: logging.Logger | None = None,
+    stop: threading.Event | None = None,
+) -> int:
+    """Open the session, declare the liveliness token, run `setup`, serve until told to stop.
+
+    `setup` declares the service's queryables, subscribers and publishers (through the
+    context) and may start threads that watch `context.stop`. Returns the exit code.
+    """
+    log = log or logging.getLogger(f"fixlab.{name}")
+    stop = stop or threading.Event()
+    _stop_on_signals(stop)
+    keys = Keys(config.prefix)
+    clock = ServiceClock(offset_s=config.clock_offset_s, drift_ppm=config.clock_drift_ppm)
+    try:
+        session = zenoh.open(zenoh_config(config, mode))
+    except zenoh.ZError as exc:
+        where = ", ".join(config.listen if mode == "router" else config.connect)
+        log.error("cannot open a Zenoh %s session on %s: %s", mode, where, exc)
+        return 1
+    context = ServiceContext(name=name, session=session, config=config, keys=keys, clock=clock,
+                             stamper=Stamper(clock), log=log, stop=stop)
+    token = None
+    try:
+        setup(context)
+        token = session.liveliness().declare_token(keys.alive(name))
+        log.info("%s up (%s mode, prefix %r, clock offset %g s, drift %g ppm)", name, mode,
+                 config.prefix, config.clock_offset_s, config.clock_drift_ppm)
+        stop.wait()
+        log.info("%s stopping", name)
+    finally:
+        if token is not None:
+            token.undeclare()
+        context.undeclare_all()
+        session.close()
+    log.info("%s stopped cleanly", name)
+    return 0
+
+
+def _stop_on_signals(stop: threading.Event) -> None:
+    if threading.current_thread() is not threading.main_thread():
+        return  # signal handlers can only be set from the main thread (e.g. in tests)
+
+    def handler(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def service_main(
+    name: str,
+    argv: Sequence[str] | None,
+    main: Callable[[ServiceConfig, logging.Logger], int],
+    *,
+    description: str,
+    extra_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+) -> int:
+    """Parse the common flags, configure logging, and call the service's `main`."""
+    parser = argparse.ArgumentParser(prog=f"fixlab service {name}", description=description)
+    add_common_arguments(parser)
+    if extra_arguments:
+        extra_arguments(parser)
+    args = parser.parse_args(argv)
+    log = configure_logging(name, args.log_level)
+    try:
+        config = config_from_args(args)
+    except ConfigError as exc:
+        log.error("%s", exc)
+        return 2
+    return main(config, log)
