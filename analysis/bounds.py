@@ -101,7 +101,9 @@ class ZoomChoice:
     lens_limited: bool
 
 
-def recommend_zoom(optics: Optics, *, predicted_error_deg: float, margin: float = 1.0) -> ZoomChoice:
+def recommend_zoom(
+    optics: Optics, *, predicted_error_deg: float, margin: float = 1.0
+) -> ZoomChoice:
     """The longest focal length of the lens whose margin x FOV/2 still holds the visual error.
 
     The visual error in degrees does not depend on the focal length (the model works in

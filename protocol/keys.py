@@ -53,7 +53,7 @@ _SUFFIX_BY_NAME: Final = {spec.name: spec.suffix for spec in KEY_TABLE}
 
 @dataclass(frozen=True, slots=True)
 class Keys:
-    """The concrete key expressions under one prefix (`fixlab` live, `fixlab-replay` for replays)."""
+    """The concrete key expressions under one prefix (`fixlab` live, `fixlab-replay` replays)."""
 
     prefix: str = DEFAULT_PREFIX
 
@@ -61,7 +61,7 @@ class Keys:
         if not self.prefix or self.prefix.startswith("/") or self.prefix.endswith("/") or any(
             c in self.prefix for c in "*$?#"
         ):
-            raise ValueError(f"invalid key prefix {self.prefix!r}: a non-empty key without wildcards")
+            raise ValueError(f"invalid key prefix {self.prefix!r}: need a key without wildcards")
 
     def _key(self, suffix: str) -> str:
         return f"{self.prefix}/{suffix}"

@@ -11,8 +11,9 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
+from types import ModuleType
 
 import msgspec
 
@@ -24,13 +25,12 @@ from services import lab
 from services.analysis.core import AnalysisCore, QueryError
 from services.client import AliveWatcher, NoRouter, alive_services, open_client, query
 
-SERVICES: dict[str, Callable[[Sequence[str] | None], int]] = {}
 
-
-def _service_entry_points() -> dict[str, Callable[[Sequence[str] | None], int]]:
+def service_modules() -> dict[str, ModuleType]:
+    """Every service `fixlab service NAME` can run: a module with `parser()` and `cli(argv)`."""
     from services import analysis, router
 
-    return {"router": router.cli, "analysis": analysis.cli}
+    return {"router": router, "analysis": analysis}
 
 
 # --- up / down / status -------------------------------------------------------------------
@@ -40,8 +40,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     home = lab.fixlab_home()
     state = lab.LabState.load(home)
     if state and state.running():
-        names = ", ".join(s.name for s in state.running())
-        print(f"the lab is already up ({names}; router {state.router_endpoint}). "
+        running = ", ".join(s.name for s in state.running())
+        print(f"the lab is already up ({running}; router {state.router_endpoint}). "
               "`fixlab status` shows it, `fixlab down` stops it.")
         return 0
     compose_file = Path(args.compose or lab.default_compose_file())
@@ -74,7 +74,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         for service in rest:
             state.services.append(lab.start_process(service))
             state.save(home)
-        names = [s.name for s in plan]
+        names = [service.name for service in plan]
         missing = set(names)
         while missing and time.monotonic() < deadline:
             missing = watcher.wait_for(names, min(0.2, max(0.0, deadline - time.monotonic())))
@@ -88,8 +88,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         return _abort_up(state, home, f"no liveliness token within {args.timeout_s:g} s",
                          sorted(missing))
     elapsed = time.monotonic() - t0
-    for service in state.services:
-        print(f"  {service.name:<16} alive  pid {service.pid:<8} log {service.log_path}")
+    for started in state.services:
+        print(f"  {started.name:<16} alive  pid {started.pid:<8} log {started.log_path}")
     print(f"lab up: {len(names)} services alive in {elapsed:.2f} s; router "
           f"{args.router_endpoint}, prefix {args.prefix!r}")
     return 0
@@ -303,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     service = sub.add_parser("service", help="run one service in the foreground",
                              add_help=False)
-    service.add_argument("name", choices=sorted(_service_entry_points()))
+    service.add_argument("name", choices=sorted(service_modules()))
     service.add_argument("service_args", nargs=argparse.REMAINDER)
     service.set_defaults(run=None)
     return parser
@@ -313,7 +313,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "service":
-        return _service_entry_points()[args.name](args.service_args)
+        service_code: int = service_modules()[args.name].cli(args.service_args)
+        return service_code
     try:
         code: int = args.run(args)
         return code

@@ -8,6 +8,8 @@ service's output) and one folder per named volume (`sessions/`).
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import json
 import os
 import re
@@ -109,7 +111,7 @@ def plan_local_services(
         local = spec.get(LOCAL_COMMAND_KEY)
         argv = [str(a) for a in (list(local) + command if local else command)]
         if argv[0] != "fixlab":
-            raise LabError(f"service {name}: `fixlab up` runs fixlab commands only, not {argv[0]!r}")
+            raise LabError(f"service {name}: `fixlab up` runs fixlab commands, not {argv[0]!r}")
         volumes = _volume_folders(name, spec.get("volumes") or [], home)
         argv = [_local_value(a, volumes, local_endpoint) for a in argv]
         env = {str(k): _local_value(str(v), volumes, local_endpoint)
@@ -134,7 +136,7 @@ def _router_port(services: Mapping[str, Any]) -> str:
     """The port the compose router listens on (its `--listen`/`-l` argument)."""
     spec = services.get("router") or {}
     command = [str(a) for a in spec.get("command") or []]
-    for flag, value in zip(command, command[1:], strict=False):
+    for flag, value in itertools.pairwise(command):
         if flag in ("--listen", "-l"):
             return _endpoint_host_port(value)[1]
     raise LabError("compose.yaml needs a `router` service with a `--listen tcp/HOST:PORT` command")
@@ -202,7 +204,9 @@ class RunningService:
         """The process if it is still the one we started (pids get reused)."""
         try:
             proc = psutil.Process(self.pid)
-            if abs(proc.create_time() - self.create_time) > 0.5 or proc.status() == "zombie":
+            if abs(proc.create_time() - self.create_time) > 0.5 or (
+                proc.status() == psutil.STATUS_ZOMBIE
+            ):
                 return None
             return proc
         except psutil.Error:
@@ -276,15 +280,31 @@ def stop_processes(services: Iterable[RunningService], grace_s: float = STOP_GRA
             continue
         try:
             proc.send_signal(signal.SIGTERM)
-            proc.wait(timeout=grace_s)
-            outcome[service.name] = "stopped"
         except psutil.NoSuchProcess:
+            outcome[service.name] = "gone"
+            continue
+        if _wait_exited(proc, grace_s):
             outcome[service.name] = "stopped"
-        except psutil.TimeoutExpired:
+            continue
+        with contextlib.suppress(psutil.NoSuchProcess):
             proc.kill()
-            proc.wait(timeout=grace_s)
-            outcome[service.name] = "killed"
+        _wait_exited(proc, grace_s)
+        outcome[service.name] = "killed"
     return outcome
+
+
+def _wait_exited(proc: psutil.Process, timeout_s: float) -> bool:
+    """Wait until the process has exited. A zombie counts as exited: the services are not our
+    children (`fixlab up` has returned), and whoever adopted them may reap them late."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if proc.status() == psutil.STATUS_ZOMBIE:
+                return True
+        except psutil.NoSuchProcess:
+            return True
+        time.sleep(0.01)
+    return False
 
 
 def tail(path: str, lines: int = 8) -> str:

@@ -37,8 +37,8 @@ CONNECT_TIMEOUT_MS = 15_000
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags every service takes."""
-    parser.add_argument("--connect", "-e", action="append", metavar="ENDPOINT",
-                        help="Zenoh endpoint to connect to (repeatable); default tcp/127.0.0.1:7447")
+    parser.add_argument("--connect", "-e", action="append", metavar="ENDPOINT", help=(
+                        "Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)"))
     parser.add_argument("--listen", "-l", action="append", metavar="ENDPOINT",
                         help="Zenoh endpoint to listen on (repeatable)")
     parser.add_argument("--config", "-c", type=Path, metavar="FILE",
@@ -226,20 +226,27 @@ def _stop_on_signals(stop: threading.Event) -> None:
     signal.signal(signal.SIGINT, handler)
 
 
-def service_main(
+def service_parser(
     name: str,
-    argv: Sequence[str] | None,
-    main: Callable[[ServiceConfig, logging.Logger], int],
-    *,
     description: str,
     extra_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
-) -> int:
-    """Parse the common flags, configure logging, and call the service's `main`."""
+) -> argparse.ArgumentParser:
+    """The argument parser of one service: the common flags and the service's own."""
     parser = argparse.ArgumentParser(prog=f"fixlab service {name}", description=description)
     add_common_arguments(parser)
     if extra_arguments:
         extra_arguments(parser)
+    return parser
+
+
+def service_main(
+    parser: argparse.ArgumentParser,
+    argv: Sequence[str] | None,
+    main: Callable[[ServiceConfig, logging.Logger], int],
+) -> int:
+    """Parse the flags, configure logging, and call the service's `main`."""
     args = parser.parse_args(argv)
+    name = parser.prog.rsplit(" ", 1)[-1]
     log = configure_logging(name, args.log_level)
     try:
         config = config_from_args(args)

@@ -8,8 +8,10 @@ overridable in the `[model]` table of the config file).
 
 from __future__ import annotations
 
+import argparse
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from typing import cast
 
 import msgspec
 import zenoh
@@ -18,7 +20,7 @@ from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import ErrorReply
 from services.analysis.core import AnalysisCore, QueryError
-from services.runner import ServiceContext, run_service, service_main
+from services.runner import ServiceContext, run_service, service_main, service_parser
 
 NAME = "analysis"
 
@@ -41,7 +43,8 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
 
 def _answering(context: ServiceContext, key: str, answer: Answer) -> Callable[[zenoh.Query], None]:
     def handle(query: zenoh.Query) -> None:
-        params = dict(query.parameters)
+        # (zenoh's stub types Parameters.__iter__ wrongly; it yields (name, value) pairs)
+        params = dict(cast(Iterable[tuple[str, str]], query.parameters))
         stamp_s, seq = context.stamper.next(key)
         try:
             reply = answer(params, stamp_s=stamp_s, seq=seq)
@@ -56,5 +59,9 @@ def _answering(context: ServiceContext, key: str, answer: Answer) -> Callable[[z
     return handle
 
 
+def parser() -> argparse.ArgumentParser:
+    return service_parser(NAME, __doc__ or "")
+
+
 def cli(argv: Sequence[str] | None = None) -> int:
-    return service_main(NAME, argv, main, description=__doc__ or "")
+    return service_main(parser(), argv, main)

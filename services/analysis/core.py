@@ -18,7 +18,6 @@ from analysis.bounds import (
     sinusoid_error_deg,
 )
 from analysis.model import critical_gain, low_frequency_delay_s, stability_gain
-from analysis.optics import focal_range_text
 from protocol.messages import BoundsReply, FixationModel, ModelReply, Optics, ZoomReply
 
 # Accepted ranges of the query parameters. A sinusoid above the field rate's Nyquist frequency
@@ -121,8 +120,6 @@ class AnalysisCore:
         focal_mm = self._number(params, "focal_mm")
         motion = self._one_of(params, "freq_hz", "velocity_dps")
         margin = self._margin(params)
-        common = {"stamp_s": stamp_s, "seq": seq, "focal_mm": focal_mm, "margin": margin,
-                  "model": self.model}
         if motion == "freq_hz":
             freq_hz = self._number(params, "freq_hz")
             s = sinusoid_bound(self.model, self.optics, focal_mm=focal_mm, freq_hz=freq_hz,
@@ -130,13 +127,16 @@ class AnalysisCore:
             return BoundsReply(motion="sinusoid", fov_deg=s.fov_deg, limit_deg=s.limit_deg,
                                freq_hz=freq_hz, gain=s.gain, phase_deg=s.phase_deg,
                                error_per_amplitude=s.error_per_amplitude,
-                               max_amplitude_deg=s.max_amplitude_deg, **common)
+                               max_amplitude_deg=s.max_amplitude_deg, stamp_s=stamp_s, seq=seq,
+                               focal_mm=focal_mm, margin=margin, model=self.model)
         velocity_dps = self._number(params, "velocity_dps")
         r = ramp_bound(self.model, self.optics, focal_mm=focal_mm, margin=margin)
         error = ramp_error_deg(self.model, velocity_dps)
         return BoundsReply(motion="ramp", fov_deg=r.fov_deg, limit_deg=r.limit_deg,
                            velocity_dps=velocity_dps, max_velocity_dps=r.max_velocity_dps,
-                           predicted_error_deg=error, trackable=error < r.limit_deg, **common)
+                           predicted_error_deg=error, trackable=error < r.limit_deg,
+                           stamp_s=stamp_s, seq=seq, focal_mm=focal_mm, margin=margin,
+                           model=self.model)
 
     def zoom(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> ZoomReply:
         """The longest focal length that keeps the motion within margin x FOV/2."""

@@ -15,7 +15,7 @@ import msgspec
 
 from protocol.config import ServiceConfig
 from protocol.keys import DEFAULT_ROUTER_ENDPOINT
-from services.runner import ServiceContext, run_service, service_main
+from services.runner import ServiceContext, run_service, service_main, service_parser
 
 NAME = "router"
 
@@ -37,5 +37,9 @@ def _zenohd_flags(parser: argparse.ArgumentParser) -> None:
                         help="accepted for zenohd compatibility; scouting is always off")
 
 
+def parser() -> argparse.ArgumentParser:
+    return service_parser(NAME, __doc__ or "", _zenohd_flags)
+
+
 def cli(argv: Sequence[str] | None = None) -> int:
-    return service_main(NAME, argv, main, description=__doc__ or "", extra_arguments=_zenohd_flags)
+    return service_main(parser(), argv, main)
