@@ -23,7 +23,7 @@ def error_per_amplitude(model: FixationModel, freq_hz: float) -> float:
 
 def sinusoid_error_deg(model: FixationModel, freq_hz: float, amplitude_deg: float) -> float:
     """E(w, A): the amplitude of the visual error for a sinusoidal target motion."""
-    return amplitude_deg * error_per_amplitude(model, freq_hz)
+    return abs(amplitude_deg) * error_per_amplitude(model, freq_hz)
 
 
 def ramp_error_deg(model: FixationModel, velocity_dps: float) -> float:

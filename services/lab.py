@@ -59,6 +59,7 @@ class LocalService:
     argv: tuple[str, ...]
     environment: dict[str, str]
     log_path: str
+    folders: tuple[str, ...] = ()  # local folders of the named volumes it mounts
 
 
 def load_compose(path: Path) -> dict[str, Any]:
@@ -121,6 +122,7 @@ def plan_local_services(
             argv=(python, "-m", "services.cli", *argv[1:]),
             environment=env,
             log_path=str(home / "logs" / f"{name}.log"),
+            folders=tuple(str(folder) for folder in volumes.values()),
         ))
     return planned
 
@@ -251,7 +253,8 @@ class LabState:
 
 def start_process(service: LocalService) -> RunningService:
     """Start one service in its own process group, its output appended to its log."""
-    Path(service.log_path).parent.mkdir(parents=True, exist_ok=True)
+    for folder in (Path(service.log_path).parent, *map(Path, service.folders)):
+        folder.mkdir(parents=True, exist_ok=True)
     with open(service.log_path, "ab") as log:
         log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} starting: "
                   f"{' '.join(service.argv)}\n".encode())

@@ -1,0 +1,97 @@
+"""Shared fixtures: free loopback ports, real service processes, a private FIXLAB_HOME."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import psutil
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+@pytest.fixture
+def endpoint() -> str:
+    """A router endpoint on a free loopback port."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def fixlab_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    home = tmp_path / "fixlab-home"
+    monkeypatch.setenv("FIXLAB_HOME", str(home))
+    return home
+
+
+class ServiceProcess:
+    """A fixlab service run as a real process (`python -m services.cli service NAME ...`)."""
+
+    def __init__(self, name: str, *args: str, log_dir: Path) -> None:
+        self.name = name
+        self.log_path = log_dir / f"{name}.log"
+        self._log = open(self.log_path, "wb")  # noqa: SIM115 (closed in stop())
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "service", name, *args],
+            stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True,
+        )
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        """SIGTERM, and the exit code (killed and failed if it did not exit in time)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            code = self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+            pytest.fail(f"{self.name} did not exit within {timeout_s} s of SIGTERM")
+        finally:
+            self._log.close()
+        return code
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+
+StartService = Callable[..., ServiceProcess]
+
+
+@pytest.fixture
+def start_service(tmp_path: Path) -> Iterator[StartService]:
+    """Start services as real processes; whatever a test leaves running is killed after it."""
+    started: list[ServiceProcess] = []
+
+    def start(name: str, *args: str) -> ServiceProcess:
+        service = ServiceProcess(name, *args, log_dir=tmp_path)
+        started.append(service)
+        return service
+
+    yield start
+    for service in reversed(started):
+        if service.proc.poll() is None:
+            os.killpg(service.proc.pid, signal.SIGKILL)
+            service.proc.wait()
+
+
+def fixlab_processes(endpoint: str) -> list[psutil.Process]:
+    """fixlab service processes still running on this machine for the lab at `endpoint`."""
+    port = endpoint.rsplit(":", 1)[1]
+    found = []
+    for proc in psutil.process_iter(["cmdline"]):
+        cmdline = proc.info["cmdline"] or []
+        if "services.cli" in cmdline and any(arg.endswith(f":{port}") for arg in cmdline):
+            found.append(proc)
+    return found

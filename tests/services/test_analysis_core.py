@@ -1,0 +1,75 @@
+import pytest
+
+from analysis.bounds import ramp_error_deg, sinusoid_error_deg
+from protocol.messages import FixationModel, Optics
+from services.analysis.core import AnalysisCore, QueryError
+
+CORE = AnalysisCore(FixationModel(), Optics())
+
+
+def test_bounds_sinusoid() -> None:
+    reply = CORE.bounds({"focal_mm": "24.5", "freq_hz": "1"}, stamp_s=1.0, seq=7)
+    assert (reply.stamp_s, reply.seq, reply.motion) == (1.0, 7, "sinusoid")
+    assert reply.fov_deg == pytest.approx(14.883, abs=1e-3)
+    assert reply.max_amplitude_deg is not None
+    error = sinusoid_error_deg(CORE.model, 1.0, reply.max_amplitude_deg)
+    assert error == pytest.approx(reply.fov_deg / 2)
+    assert reply.model.source.startswith("paper defaults")
+
+
+def test_bounds_ramp() -> None:
+    reply = CORE.bounds({"focal_mm": "39.8", "velocity_dps": "10", "margin": "0.5"},
+                        stamp_s=0.0, seq=0)
+    assert reply.motion == "ramp" and reply.margin == 0.5
+    assert reply.predicted_error_deg == pytest.approx(10 / 59.94 / 0.2)
+    assert reply.max_velocity_dps == pytest.approx(reply.limit_deg * 0.2 * 59.94)
+    assert reply.trackable is True
+
+
+def test_zoom_sinusoid_and_ramp() -> None:
+    sine = CORE.zoom({"amplitude_deg": "5", "freq_hz": "1"}, stamp_s=0.0, seq=0)
+    assert sine.predicted_error_deg == pytest.approx(sinusoid_error_deg(CORE.model, 1.0, 5.0))
+    assert sine.limit_deg == pytest.approx(sine.predicted_error_deg)
+    assert 12.5 <= sine.focal_mm < 125 and not sine.lens_limited
+    ramp = CORE.zoom({"velocity_dps": "10"}, stamp_s=0.0, seq=1)
+    assert ramp.predicted_error_deg == pytest.approx(ramp_error_deg(CORE.model, 10.0))
+    assert ramp.lens_limited and ramp.focal_mm == 125.0
+
+
+def test_model_info() -> None:
+    reply = CORE.model_info({}, stamp_s=0.0, seq=0)
+    assert reply.critical_gain == pytest.approx(4 / 27, abs=1e-9)
+    assert reply.stability_gain == pytest.approx(0.6180339887, abs=1e-9)
+
+
+@pytest.mark.parametrize("params, parameter, words", [
+    ({"freq_hz": "1"}, "focal_mm", "missing"),
+    ({"focal_mm": "abc", "freq_hz": "1"}, "focal_mm", "not a number"),
+    ({"focal_mm": "-24.5", "freq_hz": "1"}, "focal_mm", "[12.5, 125] mm"),
+    ({"focal_mm": "nan", "freq_hz": "1"}, "focal_mm", "out of range"),
+    ({"focal_mm": "inf", "freq_hz": "1"}, "focal_mm", "out of range"),
+    ({"focal_mm": "200", "freq_hz": "1"}, "focal_mm", "lens"),
+    ({"focal_mm": "24.5", "freq_hz": "0"}, "freq_hz", "(0, 29.97) Hz"),
+    ({"focal_mm": "24.5", "freq_hz": "40"}, "freq_hz", "out of range"),
+    ({"focal_mm": "24.5", "velocity_dps": "-3"}, "velocity_dps", "(0, 1000] deg/s"),
+    ({"focal_mm": "24.5", "freq_hz": "1", "margin": "1.5"}, "margin", "(0, 1]"),
+    ({"focal_mm": "24.5"}, "freq_hz", "exactly one"),
+    ({"focal_mm": "24.5", "freq_hz": "1", "velocity_dps": "2"}, "velocity_dps", "exactly one"),
+    ({"focal_mm": "24.5", "freq_hz": "1", "focal": "3"}, "focal", "unknown parameter"),
+])
+def test_bad_bounds_queries(params: dict[str, str], parameter: str, words: str) -> None:
+    with pytest.raises(QueryError) as caught:
+        CORE.bounds(params, stamp_s=0.0, seq=0)
+    assert caught.value.parameter == parameter
+    assert words in str(caught.value)
+
+
+@pytest.mark.parametrize("params, words", [
+    ({"freq_hz": "1"}, "missing parameter amplitude_deg"),
+    ({"velocity_dps": "5", "amplitude_deg": "1"}, "amplitude_deg goes with freq_hz"),
+    ({"amplitude_deg": "80", "freq_hz": "2"}, "no focal length in the lens range"),
+    ({"velocity_dps": "0"}, "out of range"),
+])
+def test_bad_zoom_queries(params: dict[str, str], words: str) -> None:
+    with pytest.raises(QueryError, match=words):
+        CORE.zoom(params, stamp_s=0.0, seq=0)
