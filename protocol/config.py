@@ -29,6 +29,37 @@ from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, Keys
 from protocol.messages import FixationModel, Optics
 
 
+class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The simulated world (`[world]`). The motor constants are the plant's own; the
+    analysis's `[model]` is what the analysis believes about it."""
+
+    renderer: str = "auto"  # "auto" (SAPIEN's where a Vulkan device exists), "projection", "sapien"
+    focal_mm: float = 24.5
+    field_rate_hz: float = 59.94
+    exposure_s: float = 0.0167  # light integration per field, clamped to the field period
+    noise_dn: float = 2.0  # sensor noise, standard deviation in grey levels
+    seed: int = 0
+    T_A_s: float = 0.025  # pan motor lag
+    K_A: float = 55.0  # pan motor gain, 1/s
+    pan_limit_deg: float = 90.0  # mechanical stops of the pan axis
+    max_pan_speed_dps: float = 300.0  # a pan command asking for more is refused
+    dead_man_s: float = 0.2  # no pan command for this long: the motor is commanded to stop
+    radius_m: float = 1.34  # where the target starts on its arc
+    nodal_offset_m: float = -0.1489  # lens nodal point along the optical axis from the pan axis
+
+    def __post_init__(self) -> None:
+        if self.renderer not in ("auto", "projection", "sapien"):
+            raise ValueError(f"world.renderer {self.renderer!r}: auto, projection or sapien")
+        positive = ("field_rate_hz", "exposure_s", "T_A_s", "K_A", "pan_limit_deg",
+                    "max_pan_speed_dps", "dead_man_s", "radius_m")
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"world.{name} must be a positive number, not {value!r}")
+        if not (math.isfinite(self.noise_dn) and self.noise_dn >= 0):
+            raise ValueError("world.noise_dn must be >= 0")
+
+
 class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """What every service is configured with."""
 
@@ -39,6 +70,7 @@ class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     clock_drift_ppm: float = 0.0
     model: FixationModel = msgspec.field(default_factory=FixationModel)
     optics: Optics = msgspec.field(default_factory=Optics)
+    world: WorldConfig = msgspec.field(default_factory=WorldConfig)
 
     def __post_init__(self) -> None:
         Keys(self.prefix)  # raises on a bad prefix

@@ -39,6 +39,18 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
             "JSON list of recorded sessions"),
     KeySpec("world_truth", "world/truth", "pub",
             "ground truth, for tests and validation only: TruthSample (world clock)"),
+    KeySpec("world_encoder", "world/encoder", "pub",
+            "the pan encoder at 565 Hz: EncoderSample (world clock)"),
+    KeySpec("world_field", "world/field", "pub",
+            "camera fields at 59.94 Hz: raw mono8 payload, CameraField JSON attachment"),
+    KeySpec("world_events", "world/events", "pub",
+            "refused commands, dead-man stops, dropped fields: WorldEvent"),
+    KeySpec("world_cmd_pan", "world/cmd/pan", "pub",
+            "pan command to the world (the world subscribes): PanCommand"),
+    KeySpec("world_cmd_zoom", "world/cmd/zoom", "pub",
+            "zoom command to the world: ZoomCommand"),
+    KeySpec("world_cmd_arc", "world/cmd/arc", "pub",
+            "target-arm arc setpoint to the world: ArcSetpoint"),
     KeySpec("head_record", "head/record", "pub",
             "the paper's 565 Hz data record: HeadRecord (head clock)"),
     KeySpec("vision_error", "vision/error", "pub",
@@ -104,6 +116,30 @@ class Keys:
     @property
     def world_truth(self) -> str:
         return self._named("world_truth")
+
+    @property
+    def world_encoder(self) -> str:
+        return self._named("world_encoder")
+
+    @property
+    def world_field(self) -> str:
+        return self._named("world_field")
+
+    @property
+    def world_events(self) -> str:
+        return self._named("world_events")
+
+    @property
+    def world_cmd_pan(self) -> str:
+        return self._named("world_cmd_pan")
+
+    @property
+    def world_cmd_zoom(self) -> str:
+        return self._named("world_cmd_zoom")
+
+    @property
+    def world_cmd_arc(self) -> str:
+        return self._named("world_cmd_arc")
 
     @property
     def head_record(self) -> str:

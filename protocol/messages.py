@@ -24,10 +24,12 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=T
 
 
 class TruthSample(Message, frozen=True, kw_only=True):
-    """Ground truth from the world, for tests and validation only (world clock)."""
+    """Ground truth from the world, for tests and validation only (world clock): the target
+    plate's true angle and radius about the pan axis, and the pan angle."""
 
     target_deg: float
     pan_deg: float
+    radius_m: float = 0.0
 
 
 class HeadRecord(Message, frozen=True, kw_only=True):
@@ -47,6 +49,54 @@ class VisionError(Message, frozen=True, kw_only=True):
     lost: bool
     exposure_s: float
     processing_s: float
+
+
+class EncoderSample(Message, frozen=True, kw_only=True):
+    """The pan axis encoder, read by the world at 565 Hz (world clock)."""
+
+    pan_deg: float
+
+
+class PanCommand(Message, frozen=True, kw_only=True):
+    """The head controller's command to the pan axis: a position increment in degrees
+    (K_C x visual error, the paper's control output), which the motor turns into an axis
+    velocity of K_A x increment_deg deg/s through its first-order lag."""
+
+    increment_deg: float
+
+
+class ZoomCommand(Message, frozen=True, kw_only=True):
+    """Set the lens's focal length."""
+
+    focal_mm: float
+
+
+class ArcSetpoint(Message, frozen=True, kw_only=True):
+    """Where the target arm should hold the target: an angle on an arc about the pan axis."""
+
+    arc_deg: float
+    radius_m: float
+
+
+class CameraField(Message, frozen=True, kw_only=True):
+    """Metadata of one camera field. On the wire the payload is the raw mono8 image
+    (height_px rows of width_px bytes) and this struct, as JSON, is the attachment.
+    `stamp_s` is the end of the exposure; all times are on the world's clock."""
+
+    exposure_start_s: float
+    exposure_end_s: float
+    width_px: int
+    height_px: int
+    focal_mm: float
+    renderer: str
+    sub_steps: int
+
+
+class WorldEvent(Message, frozen=True, kw_only=True):
+    """Something the world wants said: a refused command, a dead-man stop, a dropped field."""
+
+    kind: str  # "refused", "dead_man", "resumed", "field_dropped", "pan_stop"
+    detail: str
 
 
 class TargetPose(Message, frozen=True, kw_only=True):
@@ -154,6 +204,12 @@ class ErrorReply(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
 # The message type carried on each published key of protocol.keys.KEY_TABLE.
 STREAM_TYPES: Final[dict[str, type[Message]]] = {
     "world_truth": TruthSample,
+    "world_encoder": EncoderSample,
+    "world_field": CameraField,
+    "world_events": WorldEvent,
+    "world_cmd_pan": PanCommand,
+    "world_cmd_zoom": ZoomCommand,
+    "world_cmd_arc": ArcSetpoint,
     "head_record": HeadRecord,
     "vision_error": VisionError,
     "target_pose": TargetPose,

@@ -1,0 +1,243 @@
+<?xml version="1.0"?>
+<robot name="puma560_camera">
+  <link name="base">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <mass value="50" />
+      <inertia ixx="0.5" iyy="0.5" izz="0.5" ixy="0" ixz="0" iyz="0" />
+    </inertial>
+    <visual>
+      <origin xyz="0 0 0.336" rpy="0 0 0" />
+      <geometry>
+        <cylinder radius="0.1" length="0.672" />
+      </geometry>
+      <material name="base_color">
+        <color rgba="0.6 0.6 0.65 1" />
+      </material>
+    </visual>
+  </link>
+  <link name="link1">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <mass value="5" />
+      <inertia ixx="0.05" iyy="0.05" izz="0.05" ixy="0" ixz="0" iyz="0" />
+    </inertial>
+    <visual>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <geometry>
+        <box size="0.06 0.06 0.0500" />
+      </geometry>
+      <material name="link1_color">
+        <color rgba="0.6 0.6 0.65 1" />
+      </material>
+    </visual>
+  </link>
+  <joint name="j1" type="revolute">
+    <origin xyz="0 0 0.672" rpy="0 0 0" />
+    <parent link="base" />
+    <child link="link1" />
+    <axis xyz="0 0 1" />
+    <limit lower="-2.7925268" upper="2.7925268" effort="500" velocity="1.43116999" />
+  </joint>
+  <link name="link2">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <mass value="17.4" />
+      <inertia ixx="0.174" iyy="0.174" izz="0.174" ixy="0" ixz="0" iyz="0" />
+    </inertial>
+    <visual>
+      <origin xyz="0.2159 0 0" rpy="0 0 0" />
+      <geometry>
+        <box size="0.06 0.06 0.4318" />
+      </geometry>
+      <material name="link2_color">
+        <color rgba="0.6 0.6 0.65 1" />
+      </material>
+    </visual>
+  </link>
+  <joint name="j2" type="revolute">
+    <origin xyz="0 0 0" rpy="1.57079633 0 0" />
+    <parent link="link1" />
+    <child link="link2" />
+    <axis xyz="0 0 1" />
+    <limit lower="-0.785398163" upper="3.92699082" effort="500" velocity="1.29154365" />
+  </joint>
+  <link name="link3">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <mass value="4.8" />
+      <inertia ixx="0.048" iyy="0.048" izz="0.048" ixy="0" ixz="0" iyz="0" />
+    </inertial>
+    <visual>
+      <origin xyz="0.01015 0 0.075025" rpy="0 0 0" />
+      <geometry>
+        <box size="0.06 0.06 0.1500" />
+      </geometry>
+      <material name="link3_color">
+        <color rgba="0.6 0.6 0.65 1" />
+      </material>
+    </visual>
+  </link>
+  <joint name="j3" type="revolute">
+    <origin xyz="0.4318 0 0" rpy="0 0 0" />
+    <parent link="link2" />
+    <child link="link3" />
+    <axis xyz="0 0 1" />
+    <limit lower="-3.92699082" upper="0.785398163" effort="500" velocity="2.12930169" />
+  </joint>
+  <link name="link4">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <mass value="0.82" />
+      <inertia ixx="0.0082" iyy="0.0082" izz="0.0082" ixy="0" ixz="0" iyz="0" />
+    </inertial>
+    <visual>
+      <origin xyz="0 0 0.2159" rpy="0 0 0" />
+      <geometry>
+        <box size="0.06 0.06 0.4318" />
+      </geometry>
+      <material name="link4_color">
+        <color rgba="0.6 0.6 0.65 1" />
+      </material>
+    </visual>
+  </link>
+  <joint name="j4" type="revolute">
+    <origin xyz="0.0203 0 0.15005" rpy="-1.57079633 0 0" />
+    <parent link="link3" />
+    <child link="link4" />
+    <axis xyz="0 0 1" />
+    <limit lower="-1.91986218" upper="2.96705973" effort="500" velocity="3.97935069" />
+  </joint>
+  <link name="link5">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <mass value="0.34" />
+      <inertia ixx="0.0034" iyy="0.0034" izz="0.0034" ixy="0" ixz="0" iyz="0" />
+    </inertial>
+    <visual>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <geometry>
+        <box size="0.06 0.06 0.0500" />
+      </geometry>
+      <material name="link5_color">
+        <color rgba="0.6 0.6 0.65 1" />
+      </material>
+    </visual>
+  </link>
+  <joint name="j5" type="revolute">
+    <origin xyz="0 0 0.4318" rpy="1.57079633 0 0" />
+    <parent link="link4" />
+    <child link="link5" />
+    <axis xyz="0 0 1" />
+    <limit lower="-1.74532925" upper="1.74532925" effort="500" velocity="4.2062435" />
+  </joint>
+  <link name="link6">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <mass value="0.09" />
+      <inertia ixx="0.0009" iyy="0.0009" izz="0.0009" ixy="0" ixz="0" iyz="0" />
+    </inertial>
+    <visual>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <geometry>
+        <box size="0.06 0.06 0.0500" />
+      </geometry>
+      <material name="link6_color">
+        <color rgba="0.6 0.6 0.65 1" />
+      </material>
+    </visual>
+  </link>
+  <joint name="j6" type="revolute">
+    <origin xyz="0 0 0" rpy="-1.57079633 0 0" />
+    <parent link="link5" />
+    <child link="link6" />
+    <axis xyz="0 0 1" />
+    <limit lower="-4.64257581" upper="4.64257581" effort="500" velocity="3.97935069" />
+  </joint>
+  <link name="flange">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <mass value="0.05" />
+      <inertia ixx="0.0005" iyy="0.0005" izz="0.0005" ixy="0" ixz="0" iyz="0" />
+    </inertial>
+    <visual>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <geometry>
+        <cylinder radius="0.03" length="0.01" />
+      </geometry>
+      <material name="flange_color">
+        <color rgba="0.6 0.6 0.65 1" />
+      </material>
+    </visual>
+  </link>
+  <joint name="flange_fixed" type="fixed">
+    <origin xyz="0 0 0.0563" rpy="0 0 0" />
+    <parent link="link6" />
+    <child link="flange" />
+  </joint>
+  <link name="head_base">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <mass value="2" />
+      <inertia ixx="0.02" iyy="0.02" izz="0.02" ixy="0" ixz="0" iyz="0" />
+    </inertial>
+    <visual>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <geometry>
+        <box size="0.2 0.3 0.08" />
+      </geometry>
+      <material name="head_base_color">
+        <color rgba="0.2 0.2 0.2 1" />
+      </material>
+    </visual>
+  </link>
+  <joint name="head_mount" type="fixed">
+    <origin xyz="0 0 0.04" rpy="0 0 0" />
+    <parent link="flange" />
+    <child link="head_base" />
+  </joint>
+  <link name="pan_link">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <mass value="1" />
+      <inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0" />
+    </inertial>
+    <visual>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <geometry>
+        <cylinder radius="0.04" length="0.1" />
+      </geometry>
+      <material name="pan_link_color">
+        <color rgba="0.3 0.3 0.3 1" />
+      </material>
+    </visual>
+  </link>
+  <joint name="pan" type="revolute">
+    <origin xyz="0 0 0.1" rpy="0 0 0" />
+    <parent link="head_base" />
+    <child link="pan_link" />
+    <axis xyz="0 0 1" />
+    <limit lower="-1.57079633" upper="1.57079633" effort="500" velocity="6.28318531" />
+  </joint>
+  <link name="camera">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <mass value="0.5" />
+      <inertia ixx="0.005" iyy="0.005" izz="0.005" ixy="0" ixz="0" iyz="0" />
+    </inertial>
+    <visual>
+      <origin xyz="0 0 0" rpy="0 0 0" />
+      <geometry>
+        <box size="0.12 0.05 0.05" />
+      </geometry>
+      <material name="camera_color">
+        <color rgba="0.1 0.1 0.1 1" />
+      </material>
+    </visual>
+  </link>
+  <joint name="camera_fixed" type="fixed">
+    <origin xyz="-0.1489 0 0.1" rpy="0 0 0" />
+    <parent link="pan_link" />
+    <child link="camera" />
+  </joint>
+</robot>

@@ -1,0 +1,211 @@
+"""Camera fields: two renderers behind one interface, and the exposure that averages them.
+
+- `ProjectionRenderer` (ours, always available): the target's texture warped into the image
+  by the homography of the plate as the true camera sees it (OpenCV), over a uniform
+  background. The texture is pre-filtered (an image pyramid) to the scale it is seen at, so
+  that a short focal length does not alias it.
+- `SapienRenderer`: SAPIEN's own renderer, where a Vulkan device exists (it does not on
+  Debian 12's lavapipe, nor on this project's CI machines).
+
+`expose` renders the sub-steps of one exposure and averages them, so fast motion blurs as on
+a real CCD, then adds seeded sensor noise and quantizes to mono8.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import subprocess
+import sys
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from sim.camera import Intrinsics, project
+from sim.urdf import ASSETS
+
+FloatArray = npt.NDArray[np.float64]
+Image = npt.NDArray[np.float32]
+Mono8 = npt.NDArray[np.uint8]
+BACKGROUND_LEVEL = 120.0
+
+
+class Renderer(Protocol):
+    """Renders the scene as the camera at `camera_pose` sees it, in grey levels (0-255),
+    adding the image into `total` (so an exposure sums its sub-steps without copies)."""
+
+    name: str
+
+    def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
+                    k: Intrinsics) -> None:
+        ...
+
+
+def render(renderer: Renderer, camera_pose: FloatArray, target_pose: FloatArray,
+           k: Intrinsics) -> Image:
+    """One noiseless instant, as a float image."""
+    image = np.zeros((k.height_px, k.width_px), np.float32)
+    renderer.render_into(image, camera_pose, target_pose, k)
+    return image
+
+
+def load_texture() -> Mono8:
+    texture = cv2.imread(str(ASSETS / "target.png"), cv2.IMREAD_GRAYSCALE)
+    if texture is None:
+        raise FileNotFoundError(f"target texture missing: {ASSETS / 'target.png'}")
+    return np.asarray(texture, dtype=np.uint8)
+
+
+def plate_corners(target_pose: FloatArray, plate_size_m: float) -> FloatArray:
+    """World points of the plate's corners, in the texture's order: top-left, top-right,
+    bottom-right, bottom-left as the camera sees the plate (plate x right, y up)."""
+    half = plate_size_m / 2.0
+    local = np.array([[-half, half, 0.0], [half, half, 0.0], [half, -half, 0.0],
+                      [-half, -half, 0.0]])
+    return np.asarray(local @ target_pose[:3, :3].T + target_pose[:3, 3])
+
+
+class ProjectionRenderer:
+    """The target plate drawn by its exact projective warp (a plane's homography)."""
+
+    name = "projection"
+
+    def __init__(self, texture: Mono8, plate_size_m: float,
+                 background_level: float = BACKGROUND_LEVEL) -> None:
+        self.plate_size_m = plate_size_m
+        self.background_level = background_level
+        self._pyramid: list[Any] = [texture]
+        while min(self._pyramid[-1].shape) > 8:
+            self._pyramid.append(cv2.pyrDown(self._pyramid[-1]))
+        self._pyramid = [level.astype(np.float32) for level in self._pyramid]
+
+    def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
+                    k: Intrinsics) -> None:
+        total += self.background_level
+        corners = plate_corners(target_pose, self.plate_size_m)
+        in_camera = (corners - camera_pose[:3, 3]) @ camera_pose[:3, :3]
+        facing = float(np.dot(camera_pose[:3, 3] - target_pose[:3, 3], target_pose[:3, 2]))
+        if np.any(in_camera[:, 0] <= 1e-3) or facing <= 0:
+            return  # behind the camera, or seen from the back
+        dst = project(corners, camera_pose, k)
+        x0, y0 = np.floor(dst.min(axis=0)).astype(int) - 1
+        x1, y1 = np.ceil(dst.max(axis=0)).astype(int) + 2
+        x0, y0 = max(x0, 0), max(y0, 0)
+        x1, y1 = min(x1, k.width_px), min(y1, k.height_px)
+        if x1 <= x0 or y1 <= y0:
+            return  # outside the field of view
+        texture = self._level(dst)
+        n = texture.shape[0]
+        src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]],
+                       np.float32)
+        h = cv2.getPerspectiveTransform(src, (dst - [x0, y0]).astype(np.float32))
+        patch = np.full((y1 - y0, x1 - x0), self.background_level, np.float32)
+        cv2.warpPerspective(texture, h, (x1 - x0, y1 - y0), dst=patch,
+                            flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
+        total[y0:y1, x0:x1] += patch - self.background_level
+
+    def _level(self, dst: FloatArray) -> Image:
+        """The pyramid level whose texels are no smaller than the image's pixels."""
+        edge_px = float(np.max(np.linalg.norm(np.roll(dst, -1, axis=0) - dst, axis=1)))
+        level = 0
+        while (level + 1 < len(self._pyramid)
+               and self._pyramid[level].shape[0] > 1.5 * edge_px):
+            level += 1
+        return self._pyramid[level]
+
+
+@functools.cache
+def vulkan_device_available() -> bool:
+    """Whether SAPIEN can create a render system here. Probed in a child process: a failed
+    attempt can abort the process that made it."""
+    probe = "import sapien, sys; sapien.render.RenderSystem(); sys.exit(0)"
+    try:
+        done = subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
+
+
+class SapienRenderer:
+    """SAPIEN's renderer: a camera on the head and the textured plate in the scene."""
+
+    name = "sapien"
+
+    def __init__(self, scene: Any, plate_size_m: float, width_px: int, height_px: int,
+                 background_level: float = BACKGROUND_LEVEL) -> None:
+        import sapien
+
+        self._sapien = sapien
+        self._scene = scene
+        scene.set_ambient_light([1.0, 1.0, 1.0])
+        material = sapien.render.RenderMaterial(base_color=[1.0, 1.0, 1.0, 1.0])
+        material.base_color_texture = sapien.render.RenderTexture2D(
+            str(ASSETS / "target.png"), srgb=False)
+        half = plate_size_m / 2.0
+        # A plane primitive lies in its local y-z plane with its normal along +x.
+        body = sapien.render.RenderBodyComponent()
+        body.attach(sapien.render.RenderShapePlane([1.0, half, half], material))
+        self._plate = sapien.Entity()
+        self._plate.add_component(body)
+        scene.add_entity(self._plate)
+        grey = background_level / 255.0
+        backdrop = sapien.render.RenderBodyComponent()
+        backdrop.attach(sapien.render.RenderShapePlane(
+            [1.0, 50.0, 50.0], sapien.render.RenderMaterial(base_color=[grey, grey, grey, 1.0])))
+        self._backdrop = sapien.Entity()
+        self._backdrop.add_component(backdrop)
+        scene.add_entity(self._backdrop)
+        self._camera = sapien.render.RenderCameraComponent(width_px, height_px)
+        self._camera.near, self._camera.far = 0.05, 100.0
+        self._camera_entity = sapien.Entity()
+        self._camera_entity.add_component(self._camera)
+        scene.add_entity(self._camera_entity)
+        # Plate frame (x right, y up, z toward the camera) -> plane frame (normal +x).
+        self._plate_to_plane = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0],
+                                         [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]).T
+
+    def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
+                    k: Intrinsics) -> None:
+        pose = self._sapien.Pose
+        self._plate.set_pose(pose(target_pose @ self._plate_to_plane))
+        behind = np.eye(4)
+        behind[:3, :3] = camera_pose[:3, :3]
+        behind[:3, 3] = camera_pose[:3, 3] + camera_pose[:3, 0] * 20.0
+        self._backdrop.set_pose(pose(behind @ np.diag([-1.0, -1.0, 1.0, 1.0])))
+        self._camera_entity.set_pose(pose(camera_pose))
+        self._camera.set_focal_lengths(k.fx_px, k.fy_px)
+        self._camera.set_principal_point(k.cx_px, k.cy_px)
+        self._scene.update_render()
+        self._camera.take_picture()
+        rgba = np.asarray(self._camera.get_picture("Color"), dtype=np.float32)
+        total += rgba[..., :3] @ np.array([0.299 * 255, 0.587 * 255, 0.114 * 255], np.float32)
+
+
+def expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
+           k: Intrinsics, *, noise_dn: float, rng: np.random.Generator) -> Mono8:
+    """One field: the mean of the sub-step renders over the exposure, plus Gaussian sensor
+    noise of `noise_dn` grey levels (from `rng`, so a seed gives the same frames)."""
+    if not samples:
+        raise ValueError("an exposure needs at least one sub-step")
+    total = np.zeros((k.height_px, k.width_px), np.float32)
+    for camera_pose, target_pose in samples:
+        renderer.render_into(total, camera_pose, target_pose, k)
+    total /= len(samples)
+    if noise_dn > 0:
+        noise = rng.standard_normal(total.shape, dtype=np.float32)
+        noise *= noise_dn
+        total += noise
+    return np.asarray(np.clip(np.rint(total), 0, 255), dtype=np.uint8)
+
+
+def target_centre_px(target_pose: FloatArray, camera_pose: FloatArray, k: Intrinsics
+                     ) -> FloatArray:
+    """Where the pinhole model puts the plate's centre in the image."""
+    return project(target_pose[:3, 3], camera_pose, k)[0]
+
+
+def degrees_per_pixel(k: Intrinsics) -> float:
+    return math.degrees(1.0 / k.fx_px)

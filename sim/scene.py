@@ -1,0 +1,245 @@
+"""The apparatus in SAPIEN (paper, section 3 and figure 1).
+
+One Puma 560 holds the BiSight-like head still; the other moves the target plate on an arc
+about the head's pan axis, at a commanded radius (134 cm for sinusoids, 137 cm for ramps),
+with the plate facing the pan axis. Physics runs on SAPIEN's CPU PhysX; the pan axis
+follows the paper's actuation model (sim/motor.py), which sets the pan joint each step.
+
+World frame: z up; at pan 0 the camera looks along +x. Arc angles and pan angles are about
+the pan axis, counter-clockwise seen from above, 0 along +x.
+
+The lens's nodal point sits `nodal_offset_m` along the optical axis from the pan axis
+(negative: behind it). A target at radius R then appears at a visual angle
+K_V x (target - pan) for small errors, with K_V = R / (R - offset); the default, -0.1489 m,
+gives the paper's K_V = 0.9 at R = 1.34 m.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import sapien
+
+from sim.assets import DEFAULT_NODAL_OFFSET_M, PLATE_OFFSET_M, TARGET_PLATE_M
+from sim.puma560 import JOINT_LIMITS_DEG
+from sim.urdf import ASSETS, CAMERA_LINK, PAN_JOINT, TARGET_LINK
+
+FloatArray = npt.NDArray[np.float64]
+PHYSICS_RATE_HZ = 565.0
+
+
+class ReachError(ValueError):
+    """An arc point the target arm cannot reach within its joint limits."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SceneLayout:
+    """Where things stand. Not in the paper beyond the radii: documented choices."""
+
+    camera_arm_q_deg: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # flange up
+    # The target arm faces the head from beyond the arc, on a 0.45 m platform.
+    target_arm_reach_m: float = 0.58  # horizontal distance from its base axis to the arc
+    target_arm_platform_m: float = 0.45
+    nominal_radius_m: float = 1.355
+    nodal_offset_m: float = DEFAULT_NODAL_OFFSET_M
+    plate_size_m: float = TARGET_PLATE_M
+    plate_offset_m: float = PLATE_OFFSET_M
+    drive_stiffness: float = 2.0e4
+    drive_damping: float = 1.0e3
+    ik_tolerance_m: float = 1e-6
+
+
+@dataclass
+class _Arms:
+    camera: Any
+    target: Any
+    pinocchio: Any
+    target_link_index: int
+    pan_index: int
+    camera_link: Any
+    target_link: Any
+    camera_q: FloatArray = field(default_factory=lambda: np.zeros(7))
+
+
+def _load_urdf(loader: Any, path: Path, keep_visuals: bool) -> Any:
+    """Load a URDF; without a renderer SAPIEN refuses <visual> elements, so strip them."""
+    if keep_visuals:
+        return loader.load(str(path))
+    text = re.sub(r"<visual>.*?</visual>", "", path.read_text(encoding="utf-8"), flags=re.S)
+    with tempfile.NamedTemporaryFile("w", suffix=".urdf", delete=False) as stripped:
+        stripped.write(text)
+    try:
+        return loader.load(stripped.name)
+    finally:
+        Path(stripped.name).unlink()
+
+
+class FixationScene:
+    """The two arms, the head and the target in a SAPIEN scene, stepped at `rate_hz`."""
+
+    def __init__(self, layout: SceneLayout | None = None, *, rate_hz: float = PHYSICS_RATE_HZ,
+                 render_system: Any = None) -> None:
+        self.layout = layout or SceneLayout()
+        self.dt_s = 1.0 / rate_hz
+        systems = [sapien.physx.PhysxCpuSystem()]
+        if render_system is not None:
+            systems.append(render_system)
+        self.scene = sapien.Scene(systems)
+        self.scene.set_timestep(self.dt_s)
+        self.scene.physx_system.config.gravity = np.array([0.0, 0.0, -9.81])  # type: ignore[attr-defined]
+        loader = self.scene.create_urdf_loader()
+        loader.fix_root_link = True
+        keep = render_system is not None
+        camera = _load_urdf(loader, ASSETS / "puma560_camera.urdf", keep)
+        target = _load_urdf(loader, ASSETS / "puma560_target.urdf", keep)
+        self._arms = self._place(camera, target)
+        self.target_q = self._initial_target_q()
+        self._set_target_joints(self.target_q, hard=True)
+        self.pan_deg = 0.0
+        self.set_pan(0.0)
+
+    # --- layout ---------------------------------------------------------------------------
+
+    def _place(self, camera: Any, target: Any) -> _Arms:
+        lay = self.layout
+        camera.set_root_pose(sapien.Pose())
+        camera_q = np.zeros(camera.dof)
+        camera_q[:6] = np.radians(lay.camera_arm_q_deg)
+        pan_index = [j.name for j in camera.get_active_joints()].index(PAN_JOINT)
+        camera.set_qpos(camera_q)
+        pan_link = camera.get_active_joints()[pan_index].child_link
+        axis = pan_link.entity_pose.to_transformation_matrix()
+        if abs(axis[2, 2] - 1.0) > 1e-6:
+            raise ValueError("the camera arm's configuration does not hold the pan axis vertical")
+        self.pan_axis_m = axis[:3, 3].copy()
+        cam_link = camera.find_link_by_name(CAMERA_LINK)
+        self.camera_height_m = float(cam_link.entity_pose.p[2])
+        # The target arm: base beyond the arc on the +x side, facing back at the head.
+        base = np.eye(4)
+        base[:3, :3] = _rot_z(math.pi)
+        base[:3, 3] = [self.pan_axis_m[0] + lay.nominal_radius_m + lay.target_arm_reach_m,
+                       self.pan_axis_m[1], lay.target_arm_platform_m]
+        target.set_root_pose(sapien.Pose(base))
+        self._target_base = base
+        for joint in target.get_active_joints():
+            joint.set_drive_property(lay.drive_stiffness, lay.drive_damping, force_limit=1e4)
+        links = target.get_links()
+        index = [link.name for link in links].index(TARGET_LINK)
+        return _Arms(camera=camera, target=target, pinocchio=target.create_pinocchio_model(),
+                     target_link_index=index, pan_index=pan_index, camera_link=cam_link,
+                     target_link=links[index], camera_q=camera_q)
+
+    def _initial_target_q(self) -> FloatArray:
+        # A posture with the wrist bent well away from its singularity (joint 5 at -81 deg),
+        # found by a search over starting points: over +-20 deg of arc no joint moves more
+        # than ~4 deg per degree of arc (6 at the ends), inside every limit.
+        guess = np.radians([16.8, -19.6, 10.3, -17.0, -81.1, 92.7])
+        return self.solve_arc(0.0, self.layout.nominal_radius_m, initial_q=guess)
+
+    # --- the target arm ---------------------------------------------------------------------
+
+    def arc_pose(self, arc_deg: float, radius_m: float) -> FloatArray:
+        """The target plate's pose at an arc point: at the camera's height, facing the pan
+        axis, its texture upright as the camera sees it."""
+        a = math.radians(arc_deg)
+        toward_axis = -np.array([math.cos(a), math.sin(a), 0.0])
+        right = np.array([math.sin(a), -math.cos(a), 0.0])  # the camera's right
+        up = np.array([0.0, 0.0, 1.0])
+        pose = np.eye(4)
+        pose[:3, :3] = np.column_stack([right, up, toward_axis])
+        pose[:3, 3] = [self.pan_axis_m[0] + radius_m * math.cos(a),
+                       self.pan_axis_m[1] + radius_m * math.sin(a), self.camera_height_m]
+        return pose
+
+    def solve_arc(self, arc_deg: float, radius_m: float,
+                  initial_q: FloatArray | None = None) -> FloatArray:
+        """Joint angles that put the plate at the arc point (inverse kinematics, warm-started
+        from `initial_q` or the current target); ReachError if out of reach or limits."""
+        arms = self._arms
+        goal = np.linalg.inv(self._target_base) @ self.arc_pose(arc_deg, radius_m)
+        start = self.target_q if initial_q is None else initial_q
+        q, ok, _ = arms.pinocchio.compute_inverse_kinematics(
+            arms.target_link_index, sapien.Pose(goal), initial_qpos=start,
+            active_qmask=np.ones(6, dtype=np.int32), eps=self.layout.ik_tolerance_m,
+            max_iterations=200)
+        q = np.asarray(q, dtype=np.float64)
+        arms.pinocchio.compute_forward_kinematics(q)
+        reached = arms.pinocchio.get_link_pose(arms.target_link_index).to_transformation_matrix()
+        miss_m = float(np.linalg.norm(reached[:3, 3] - goal[:3, 3]))
+        where = f"arc point {arc_deg:g} deg at {radius_m:g} m"
+        if not ok or miss_m > 1e-4:
+            raise ReachError(f"{where} is out of the target arm's reach (misses by "
+                             f"{miss_m * 1000:.1f} mm)")
+        q_deg = np.degrees(q)
+        for i, (value, (lo, hi)) in enumerate(zip(q_deg, JOINT_LIMITS_DEG, strict=True), 1):
+            if not lo <= value <= hi:
+                raise ReachError(f"{where} needs joint {i} at {value:.1f} deg, outside its "
+                                 f"limits [{lo}, {hi}] deg")
+        return q
+
+    def _set_target_joints(self, q: FloatArray, *, hard: bool = False,
+                           qd: FloatArray | None = None) -> None:
+        arm = self._arms.target
+        if hard:
+            arm.set_qpos(q)
+            arm.set_qvel(np.zeros(6))
+        for i, joint in enumerate(arm.get_active_joints()):
+            joint.set_drive_target(float(q[i]))
+            joint.set_drive_velocity_target(0.0 if qd is None else float(qd[i]))
+        self.target_q = np.asarray(q, dtype=np.float64)
+
+    def drive_target_arm(self, q: FloatArray, qd: FloatArray | None = None) -> None:
+        """Set the target arm's joint drive targets (position and velocity feed-forward)."""
+        self._set_target_joints(q, qd=qd)
+
+    def place_target(self, q: FloatArray) -> None:
+        """Put the target arm at `q` at rest (for set-up and tests)."""
+        self._set_target_joints(q, hard=True)
+
+    # --- the head ---------------------------------------------------------------------------
+
+    def set_pan(self, pan_deg: float) -> None:
+        """Set the pan joint (the motor model, not PhysX, moves the axis)."""
+        arms = self._arms
+        arms.camera_q[arms.pan_index] = math.radians(pan_deg)
+        arms.camera.set_qpos(arms.camera_q)
+        arms.camera.set_qvel(np.zeros(arms.camera.dof))
+        self.pan_deg = pan_deg
+
+    # --- stepping and reading -----------------------------------------------------------------
+
+    def step(self) -> None:
+        target = self._arms.target
+        target.set_qf(target.compute_passive_force(gravity=True, coriolis_and_centrifugal=True))
+        self.scene.step()
+
+    def camera_pose(self) -> FloatArray:
+        """The camera frame at the lens's nodal point (x forward, y left, z up)."""
+        pan = self._arms.camera.get_active_joints()[self._arms.pan_index].child_link
+        pose = pan.entity_pose.to_transformation_matrix()
+        camera = self._arms.camera_link.entity_pose.to_transformation_matrix()
+        nodal = pose.copy()
+        nodal[:3, 3] = pose[:3, 3] + pose[:3, 0] * self.layout.nodal_offset_m
+        nodal[2, 3] = camera[2, 3]
+        return nodal
+
+    def target_pose(self) -> FloatArray:
+        """The target plate's centre and orientation (x right, y up, z toward the head)."""
+        return np.asarray(self._arms.target_link.entity_pose.to_transformation_matrix())
+
+    def target_arc(self) -> tuple[float, float]:
+        """The plate centre's true arc angle (deg) and radius (m) about the pan axis."""
+        p = self.target_pose()[:3, 3] - self.pan_axis_m
+        return math.degrees(math.atan2(p[1], p[0])), math.hypot(p[0], p[1])
+
+
+def _rot_z(angle_rad: float) -> FloatArray:
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

@@ -1,0 +1,182 @@
+"""The simulated world: the scene, the pan motor and the camera, stepped at 565 Hz.
+
+`SimWorld` is the core the world service runs (and the virtual-time runner will): it never
+reads a clock; its time is the count of physics steps. It implements protocol.backend.Backend.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from protocol.backend import CommandRefused, Field
+from protocol.config import WorldConfig
+from protocol.messages import Optics
+from sim.camera import Intrinsics, intrinsics
+from sim.motor import MotorParams, PanMotor
+from sim.render import ProjectionRenderer, Renderer, expose, load_texture
+from sim.scene import PHYSICS_RATE_HZ, FixationScene, ReachError, SceneLayout
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class Exposure:
+    """The poses (camera, target) at each physics step of one field's exposure."""
+
+    index: int
+    start_s: float
+    end_s: float
+    focal_mm: float
+    samples: list[tuple[FloatArray, FloatArray]]
+
+
+@dataclass(slots=True)
+class StepResult:
+    time_s: float
+    pan_deg: float
+    exposure: Exposure | None = None
+    events: list[tuple[str, str]] = field(default_factory=list)
+
+
+class SimWorld:
+    """Backend of the simulated lab. Commands are validated when given; `step` advances
+    the physics by one 1/565 s step."""
+
+    def __init__(self, settings: WorldConfig | None = None, optics: Optics | None = None, *,
+                 renderer_factory: Callable[[FixationScene], Renderer] | None = None,
+                 render_system: object = None) -> None:
+        self.settings = s = settings or WorldConfig()
+        self.optics = optics or Optics()
+        self.scene = FixationScene(SceneLayout(nodal_offset_m=s.nodal_offset_m),
+                                   rate_hz=PHYSICS_RATE_HZ, render_system=render_system)
+        self.dt_s = self.scene.dt_s
+        self.renderer: Renderer = (
+            renderer_factory(self.scene) if renderer_factory
+            else ProjectionRenderer(load_texture(), self.scene.layout.plate_size_m))
+        self.motor = PanMotor(MotorParams(T_A_s=s.T_A_s, K_A=s.K_A, pan_limit_deg=s.pan_limit_deg))
+        self.rng = np.random.default_rng(s.seed)
+        self.tick = 0
+        self.focal_mm = self._checked_focal(s.focal_mm)
+        self._k = intrinsics(self.optics, self.focal_mm)
+        self._increment_deg = 0.0
+        self._last_command_s = -math.inf
+        self._dead_man = True
+        self._field_period_s = 1.0 / s.field_rate_hz
+        self._exposure_s = min(s.exposure_s, self._field_period_s)
+        self._field_index = 0
+        self._samples: list[tuple[FloatArray, FloatArray]] = []
+        self._arc_q = self.scene.solve_arc(0.0, s.radius_m)
+        self.scene.place_target(self._arc_q)
+        self._arc_qd = np.zeros(6)
+        self._arc_set_s = 0.0
+        self._pending_field: Field | None = None
+
+    @property
+    def time_s(self) -> float:
+        return self.tick * self.dt_s
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self._k
+
+    # --- commands (Backend) ---------------------------------------------------------------
+
+    def set_pan_command(self, increment_deg: float) -> None:
+        limit = self.settings.max_pan_speed_dps / self.settings.K_A
+        if not math.isfinite(increment_deg) or abs(increment_deg) > limit:
+            raise CommandRefused(f"pan command {increment_deg!r} deg refused: need a finite "
+                                 f"increment within +-{limit:.4g} deg (+-"
+                                 f"{self.settings.max_pan_speed_dps:g} deg/s)")
+        self._increment_deg = increment_deg
+        self._last_command_s = self.time_s
+
+    def set_zoom(self, focal_mm: float) -> None:
+        self.focal_mm = self._checked_focal(focal_mm)
+        self._k = intrinsics(self.optics, self.focal_mm)
+
+    def set_target_arc(self, arc_deg: float, radius_m: float) -> None:
+        if not (math.isfinite(arc_deg) and math.isfinite(radius_m) and radius_m > 0):
+            raise CommandRefused(f"arc setpoint ({arc_deg!r} deg, {radius_m!r} m) refused: "
+                                 "need finite numbers and a positive radius")
+        try:
+            q = self.scene.solve_arc(arc_deg, radius_m, initial_q=self._arc_q)
+        except ReachError as exc:
+            raise CommandRefused(str(exc)) from None
+        since_s = self.time_s - self._arc_set_s
+        # Velocity feed-forward from consecutive setpoints of one stream.
+        self._arc_qd = (q - self._arc_q) / since_s if 0 < since_s < 0.1 else np.zeros(6)
+        self._arc_q = q
+        self._arc_set_s = self.time_s
+
+    def read_encoder(self) -> float:
+        return self.motor.pan_deg
+
+    def grab_field(self) -> Field | None:
+        field, self._pending_field = self._pending_field, None
+        return field
+
+    def _checked_focal(self, focal_mm: float) -> float:
+        o = self.optics
+        if not (math.isfinite(focal_mm) and o.focal_min_mm <= focal_mm <= o.focal_max_mm):
+            raise CommandRefused(f"zoom to {focal_mm!r} mm refused: the lens covers "
+                                 f"{o.focal_min_mm:g}-{o.focal_max_mm:g} mm")
+        return focal_mm
+
+    # --- stepping ---------------------------------------------------------------------------
+
+    def step(self, *, render_inline: bool = True) -> StepResult:
+        """Advance one physics step. An exposure that ends in this step is returned; with
+        `render_inline` it is also rendered now and kept for `grab_field`."""
+        s = self.settings
+        result = StepResult(time_s=0.0, pan_deg=0.0)
+        if not self._dead_man and self.time_s - self._last_command_s > s.dead_man_s:
+            self._dead_man = True
+            self._increment_deg = 0.0
+            result.events.append(("dead_man", f"no pan command for {s.dead_man_s * 1000:.0f} ms:"
+                                              " pan motor commanded to zero velocity"))
+        elif self._dead_man and self.time_s - self._last_command_s <= s.dead_man_s:
+            self._dead_man = False
+            result.events.append(("resumed", "pan commands arriving again"))
+        was_at_stop = self.motor.at_stop
+        self.motor.step(self._increment_deg, self.dt_s)
+        if self.motor.at_stop and not was_at_stop:
+            result.events.append(("pan_stop", f"pan axis at its stop ({self.motor.pan_deg:g} deg)"))
+        self.scene.set_pan(self.motor.pan_deg)
+        ahead_s = min(self.time_s - self._arc_set_s, 0.1)
+        self.scene.drive_target_arm(self._arc_q + self._arc_qd * ahead_s, self._arc_qd)
+        self.scene.step()
+        self.tick += 1
+        now = self.time_s
+        result.time_s, result.pan_deg = now, self.motor.pan_deg
+        start = self._field_index * self._field_period_s
+        if start <= now <= start + self._exposure_s:
+            self._samples.append((self.scene.camera_pose(), self.scene.target_pose()))
+        elif now > start + self._exposure_s:
+            if self._samples:
+                result.exposure = Exposure(self._field_index, start, start + self._exposure_s,
+                                           self.focal_mm, self._samples)
+                if render_inline:
+                    self._pending_field = self.render(result.exposure)
+            self._samples = []
+            self._field_index += 1
+        return result
+
+    def render(self, exposure: Exposure) -> Field:
+        """The field an exposure produced (thread-safe apart from the noise generator, which
+        only the one render thread uses)."""
+        k = intrinsics(self.optics, exposure.focal_mm)
+        image = expose(self.renderer, exposure.samples, k, noise_dn=self.settings.noise_dn,
+                       rng=self.rng)
+        return Field(image=image, exposure_start_s=exposure.start_s,
+                     exposure_end_s=exposure.end_s, focal_mm=exposure.focal_mm,
+                     sub_steps=len(exposure.samples))
+
+    def truth(self) -> tuple[float, float, float]:
+        """True target angle (deg), its radius (m), and the pan angle (deg)."""
+        arc_deg, radius_m = self.scene.target_arc()
+        return arc_deg, radius_m, self.motor.pan_deg
