@@ -28,9 +28,9 @@ from services.client import AliveWatcher, NoRouter, alive_services, open_client,
 
 def service_modules() -> dict[str, ModuleType]:
     """Every service `fixlab service NAME` can run: a module with `parser()` and `cli(argv)`."""
-    from services import analysis, router
+    from services import analysis, router, world
 
-    return {"router": router, "analysis": analysis}
+    return {"router": router, "analysis": analysis, "world": world}
 
 
 # --- up / down / status -------------------------------------------------------------------

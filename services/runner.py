@@ -105,6 +105,12 @@ class ServiceContext:
     stop: threading.Event
     bad_input: Counter[str] = field(default_factory=Counter)
     _declared: list[Any] = field(default_factory=list)
+    _at_stop: list[Callable[[], None]] = field(default_factory=list)
+
+    def at_stop(self, stop_work: Callable[[], None]) -> None:
+        """Run `stop_work` once the service is told to stop, before anything is undeclared
+        (to join threads that still publish)."""
+        self._at_stop.append(stop_work)
 
     def declare_queryable(
         self, key: str, answer: Callable[[zenoh.Query], None]
@@ -207,6 +213,12 @@ def run_service(
         stop.wait()
         log.info("%s stopping", name)
     finally:
+        stop.set()
+        for stop_work in reversed(context._at_stop):
+            try:
+                stop_work()
+            except Exception:
+                log.exception("stopping %s failed", name)
         if token is not None:
             token.undeclare()
         context.undeclare_all()

@@ -114,7 +114,7 @@ class ProjectionRenderer:
         while (level + 1 < len(self._pyramid)
                and self._pyramid[level].shape[0] > 1.5 * edge_px):
             level += 1
-        return self._pyramid[level]
+        return np.asarray(self._pyramid[level], dtype=np.float32)
 
 
 @functools.cache
@@ -204,7 +204,7 @@ def expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
 def target_centre_px(target_pose: FloatArray, camera_pose: FloatArray, k: Intrinsics
                      ) -> FloatArray:
     """Where the pinhole model puts the plate's centre in the image."""
-    return project(target_pose[:3, 3], camera_pose, k)[0]
+    return np.asarray(project(target_pose[:3, 3], camera_pose, k)[0])
 
 
 def degrees_per_pixel(k: Intrinsics) -> float:

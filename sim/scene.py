@@ -93,7 +93,6 @@ class FixationScene:
             systems.append(render_system)
         self.scene = sapien.Scene(systems)
         self.scene.set_timestep(self.dt_s)
-        self.scene.physx_system.config.gravity = np.array([0.0, 0.0, -9.81])  # type: ignore[attr-defined]
         loader = self.scene.create_urdf_loader()
         loader.fix_root_link = True
         keep = render_system is not None
@@ -228,7 +227,7 @@ class FixationScene:
         nodal = pose.copy()
         nodal[:3, 3] = pose[:3, 3] + pose[:3, 0] * self.layout.nodal_offset_m
         nodal[2, 3] = camera[2, 3]
-        return nodal
+        return np.asarray(nodal)
 
     def target_pose(self) -> FloatArray:
         """The target plate's centre and orientation (x right, y up, z toward the head)."""

@@ -56,7 +56,7 @@ def _link(robot: ET.Element, name: str, mass_kg: float, shape: tuple[str, dict[s
         visual = ET.SubElement(link, "visual")
         _origin(visual, shape_xyz, shape_rpy)
         geometry = ET.SubElement(visual, "geometry")
-        ET.SubElement(geometry, shape[0], **shape[1])
+        ET.SubElement(geometry, shape[0], attrib=shape[1])
         material = ET.SubElement(visual, "material", name=f"{name}_color")
         ET.SubElement(material, "color", rgba=color)
 

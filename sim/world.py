@@ -74,6 +74,7 @@ class SimWorld:
         self.scene.place_target(self._arc_q)
         self._arc_qd = np.zeros(6)
         self._arc_set_s = 0.0
+        self._arc_interval_s = math.inf
         self._pending_field: Field | None = None
 
     @property
@@ -109,7 +110,9 @@ class SimWorld:
             raise CommandRefused(str(exc)) from None
         since_s = self.time_s - self._arc_set_s
         # Velocity feed-forward from consecutive setpoints of one stream.
-        self._arc_qd = (q - self._arc_q) / since_s if 0 < since_s < 0.1 else np.zeros(6)
+        fresh = 0 < since_s < 0.1
+        self._arc_qd = (q - self._arc_q) / since_s if fresh else np.zeros(6)
+        self._arc_interval_s = since_s if fresh else math.inf
         self._arc_q = q
         self._arc_set_s = self.time_s
 
@@ -147,8 +150,10 @@ class SimWorld:
         if self.motor.at_stop and not was_at_stop:
             result.events.append(("pan_stop", f"pan axis at its stop ({self.motor.pan_deg:g} deg)"))
         self.scene.set_pan(self.motor.pan_deg)
-        ahead_s = min(self.time_s - self._arc_set_s, 0.1)
-        self.scene.drive_target_arm(self._arc_q + self._arc_qd * ahead_s, self._arc_qd)
+        # Hold the newest setpoint; feed its velocity forward while the stream is fresh.
+        age_s = self.time_s - self._arc_set_s
+        fresh = age_s <= 1.5 * self._arc_interval_s
+        self.scene.drive_target_arm(self._arc_q, self._arc_qd if fresh else None)
         self.scene.step()
         self.tick += 1
         now = self.time_s

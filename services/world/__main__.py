@@ -1,0 +1,5 @@
+import sys
+
+from services.world import cli
+
+sys.exit(cli())

@@ -1,0 +1,86 @@
+"""SimWorld as a Backend: commands, refusals, the dead-man stop, and field timing."""
+
+import math
+
+import pytest
+
+from protocol.backend import Backend, CommandRefused
+from protocol.config import WorldConfig
+from sim.world import SimWorld
+
+
+@pytest.fixture
+def world() -> SimWorld:
+    return SimWorld(WorldConfig(noise_dn=0.0))
+
+
+def run(world: SimWorld, seconds: float) -> list[tuple[str, str]]:
+    events = []
+    for _ in range(round(seconds / world.dt_s)):
+        events += world.step(render_inline=False).events
+    return events
+
+
+def test_it_is_a_backend(world: SimWorld) -> None:
+    assert isinstance(world, Backend)
+
+
+@pytest.mark.parametrize("command, words", [
+    (lambda w: w.set_pan_command(math.nan), "finite"),
+    (lambda w: w.set_pan_command(math.inf), "finite"),
+    (lambda w: w.set_pan_command(10.0), "300 deg/s"),
+    (lambda w: w.set_zoom(5.0), "12.5-125 mm"),
+    (lambda w: w.set_zoom(math.nan), "lens"),
+    (lambda w: w.set_target_arc(70.0, 1.34), "out of the target arm's reach"),
+    (lambda w: w.set_target_arc(0.0, -1.0), "positive radius"),
+])
+def test_bad_commands_are_refused_and_the_last_valid_one_held(world: SimWorld, command,  # type: ignore[no-untyped-def]
+                                                              words: str) -> None:
+    world.set_pan_command(0.01)
+    world.set_zoom(39.8)
+    world.set_target_arc(2.0, 1.34)
+    with pytest.raises(CommandRefused, match=words):
+        command(world)
+    assert world._increment_deg == 0.01 and world.focal_mm == 39.8
+    run(world, 1.0)
+    assert world.truth()[0] == pytest.approx(2.0, abs=0.01)
+
+
+def test_dead_man_stop_after_200_ms(world: SimWorld) -> None:
+    world.set_pan_command(0.02)  # 1.1 deg/s
+    events = run(world, 0.15)
+    moving = world.motor.velocity_dps
+    assert moving > 1.0 and ("dead_man", pytest.approx) not in events
+    events = run(world, 0.1)
+    assert [kind for kind, _ in events] == ["dead_man"]
+    run(world, 0.3)  # the motor lag runs down
+    assert abs(world.motor.velocity_dps) < 1e-3 * moving
+    world.set_pan_command(0.0)
+    assert [kind for kind, _ in run(world, 0.01)] == ["resumed"]
+
+
+def test_fields_at_59_94_hz_with_their_exposure(world: SimWorld) -> None:
+    exposures = []
+    for _ in range(round(2.0 / world.dt_s)):
+        result = world.step(render_inline=False)
+        if result.exposure is not None:
+            exposures.append(result.exposure)
+    assert len(exposures) == pytest.approx(2.0 * 59.94, abs=1)
+    for exposure in exposures:
+        # 16.7 ms, clamped to the field period (16.68 ms): the sensor integrates the whole field
+        assert exposure.end_s - exposure.start_s == pytest.approx(1 / 59.94)
+        assert 8 <= len(exposure.samples) <= 10  # the 565 Hz steps inside 16.7 ms
+    periods = [b.start_s - a.start_s for a, b in zip(exposures, exposures[1:], strict=False)]
+    assert periods == pytest.approx([1 / 59.94] * len(periods))
+
+
+def test_grab_field_hands_each_field_once(world: SimWorld) -> None:
+    fields = []
+    for _ in range(40):
+        world.step()
+        field = world.grab_field()
+        if field is not None:
+            fields.append(field)
+    assert len(fields) == 4  # 40 steps of 1/565 s hold 4 fields of 1/59.94 s
+    assert fields[0].image.shape == (480, 640) and fields[0].image.dtype.name == "uint8"
+    assert world.grab_field() is None
