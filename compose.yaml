@@ -28,5 +28,14 @@ services:
       - router
     restart: unless-stopped
 
+  world:
+    image: fixlab:latest
+    command: ["fixlab", "service", "world", "--connect", "tcp/router:7447"]
+    environment:
+      RUST_LOG: "warn"
+    depends_on:
+      - router
+    restart: unless-stopped
+
 volumes:
   sessions: {}

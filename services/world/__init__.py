@@ -52,11 +52,13 @@ class WorldStats:
     fields_dropped: int = 0
     slips: int = 0
     started_s: float = 0.0
+    stopped_s: float = 0.0
     # The last minute of physics step durations (for the benchmark's figures).
     step_s: deque[float] = field(default_factory=lambda: deque(maxlen=565 * 60))
 
-    def real_time_factor(self, now_s: float, dt_s: float) -> float:
-        wall = now_s - self.started_s
+    def real_time_factor(self, dt_s: float) -> float:
+        """Simulated time over the wall time the physics loop ran."""
+        wall = self.stopped_s - self.started_s
         return self.steps * dt_s / wall if wall > 0 else 0.0
 
 
@@ -188,6 +190,8 @@ class WorldRunner:
         except Exception:
             self.context.log.exception("physics loop failed; stopping the world")
             stop.set()
+        finally:
+            self.stats.stopped_s = time.monotonic()
 
     def _hand_over(self, exposure: Exposure) -> None:
         try:
@@ -245,7 +249,7 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
     for runner in runners:
         s = runner.stats
         log.info("world ran %d steps (real-time factor %.3f), %d fields (%d dropped), %d slips",
-                 s.steps, s.real_time_factor(time.monotonic(), world.dt_s), s.fields,
+                 s.steps, s.real_time_factor(world.dt_s), s.fields,
                  s.fields_dropped, s.slips)
     return code
 

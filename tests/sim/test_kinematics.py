@@ -28,7 +28,7 @@ def test_shipped_assets_are_what_the_generator_writes() -> None:
     assert (ASSETS / "puma560_camera.urdf").read_text() == camera_arm_urdf(
         DEFAULT_NODAL_OFFSET_M, PAN_LIMIT_DEG)
     shipped = cv2.imread(str(ASSETS / "target.png"), cv2.IMREAD_GRAYSCALE)
-    assert np.array_equal(shipped, make_texture())
+    assert shipped is not None and np.array_equal(shipped, make_texture())
 
 
 @pytest.fixture(scope="module")

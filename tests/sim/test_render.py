@@ -29,7 +29,7 @@ def world() -> SimWorld:
 def centroid_px(image: np.ndarray) -> np.ndarray:
     weight = np.abs(image.astype(np.float64) - BACKGROUND_LEVEL)
     rows, cols = np.indices(image.shape)
-    return np.array([(weight * cols).sum(), (weight * rows).sum()]) / weight.sum()
+    return np.array([(weight * cols).sum(), (weight * rows).sum()]) / float(weight.sum())
 
 
 @pytest.mark.parametrize("focal_mm", [19.9, 24.5, 60.6, 100.8])
@@ -95,7 +95,7 @@ def test_same_seed_same_frames() -> None:
         from protocol.config import WorldConfig
 
         w = SimWorld(WorldConfig(seed=seed))
-        out = []
+        out: list[bytes] = []
         while len(out) < 3:
             w.step()
             field = w.grab_field()

@@ -1,5 +1,6 @@
 """SimWorld as a Backend: commands, refusals, the dead-man stop, and field timing."""
 
+import itertools
 import math
 
 import pytest
@@ -50,7 +51,7 @@ def test_dead_man_stop_after_200_ms(world: SimWorld) -> None:
     world.set_pan_command(0.02)  # 1.1 deg/s
     events = run(world, 0.15)
     moving = world.motor.velocity_dps
-    assert moving > 1.0 and ("dead_man", pytest.approx) not in events
+    assert moving > 1.0 and "dead_man" not in [kind for kind, _ in events]
     events = run(world, 0.1)
     assert [kind for kind, _ in events] == ["dead_man"]
     run(world, 0.3)  # the motor lag runs down
@@ -70,7 +71,7 @@ def test_fields_at_59_94_hz_with_their_exposure(world: SimWorld) -> None:
         # 16.7 ms, clamped to the field period (16.68 ms): the sensor integrates the whole field
         assert exposure.end_s - exposure.start_s == pytest.approx(1 / 59.94)
         assert 8 <= len(exposure.samples) <= 10  # the 565 Hz steps inside 16.7 ms
-    periods = [b.start_s - a.start_s for a, b in zip(exposures, exposures[1:], strict=False)]
+    periods = [b.start_s - a.start_s for a, b in itertools.pairwise(exposures)]
     assert periods == pytest.approx([1 / 59.94] * len(periods))
 
 
