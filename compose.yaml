@@ -29,6 +29,7 @@ services:
     restart: unless-stopped
 
   world:
+    build: .
     image: fixlab:latest
     command: ["fixlab", "service", "world", "--connect", "tcp/router:7447"]
     environment:

@@ -7,6 +7,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import yaml
 
 from services.client import open_client
 from tests.conftest import REPO, StartService, fixlab_processes
@@ -31,7 +32,8 @@ def home(fixlab_home: Path, endpoint: str) -> Iterator[Path]:
 def test_up_status_query_down(home: Path, endpoint: str) -> None:
     up = fixlab("up", "--router-endpoint", endpoint, home=home)
     assert up.returncode == 0, up.stdout + up.stderr
-    assert "2 services alive" in up.stdout
+    services = list(yaml.safe_load((REPO / "compose.yaml").read_text())["services"])
+    assert f"{len(services)} services alive" in up.stdout
     assert (home / "logs" / "router.log").exists() and (home / "logs" / "analysis.log").exists()
     assert (home / "sessions").is_dir()  # the compose volume, as a local folder
 
@@ -40,7 +42,7 @@ def test_up_status_query_down(home: Path, endpoint: str) -> None:
 
     status = fixlab("status", home=home)
     assert status.returncode == 0, status.stdout
-    assert "2 of 2 services alive" in status.stdout
+    assert f"{len(services)} of {len(services)} services alive" in status.stdout
 
     bounds = fixlab("bounds", "--focal-mm", "24.5", "--freq-hz", "1", home=home)
     assert bounds.returncode == 0, bounds.stderr
@@ -53,7 +55,8 @@ def test_up_status_query_down(home: Path, endpoint: str) -> None:
 
     down = fixlab("down", home=home)
     assert down.returncode == 0, down.stderr
-    assert "analysis         stopped" in down.stdout and "router           stopped" in down.stdout
+    for name in services:
+        assert f"{name:<16} stopped" in down.stdout
     assert fixlab_processes(endpoint) == []
 
     gone = fixlab("status", "--connect", endpoint, home=home)

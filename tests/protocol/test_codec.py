@@ -56,5 +56,5 @@ def test_malformed_payloads_raise_decode_error(payload: bytes) -> None:
 
 def test_builtins_are_plain_json_values() -> None:
     data = to_builtins(EXAMPLES[0])
-    assert data == {"stamp_s": 1.5, "seq": 3, "target_deg": 2.0, "pan_deg": 1.9}
+    assert data == {"stamp_s": 1.5, "seq": 3, "target_deg": 2.0, "pan_deg": 1.9, "radius_m": 0.0}
     assert not any(isinstance(v, float) and math.isnan(v) for v in data.values())
