@@ -53,10 +53,20 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
             "target-arm arc setpoint to the world: ArcSetpoint"),
     KeySpec("head_record", "head/record", "pub",
             "the paper's 565 Hz data record: HeadRecord (head clock)"),
+    KeySpec("head_events", "head/events", "pub",
+            "the head stops or resumes commanding, and why: HeadEvent"),
+    KeySpec("head_zoom", "head/zoom", "queryable",
+            "`focal_mm`: set the zoom through the head (refused outside the lens)"),
     KeySpec("vision_error", "vision/error", "pub",
             "visual error per field: VisionError (vision clock)"),
     KeySpec("target_pose", "target/pose", "pub",
             "the robot's independent 50 Hz log: TargetPose (robot clock)"),
+    KeySpec("target_motion", "target/motion", "queryable",
+            "`kind=sinusoid;amplitude_deg;period_s[;cycles]` or `kind=ramp;velocity_dps"
+            "[;arc_deg]`, optional `radius_m` -> MotionPlan JSON, or an error"),
+    KeySpec("target_stop", "target/stop", "queryable", "abort the running motion"),
+    KeySpec("target_status", "target/status", "pub",
+            "a motion started, finished or was aborted: MotionStatus"),
 )
 
 
@@ -144,6 +154,26 @@ class Keys:
     @property
     def head_record(self) -> str:
         return self._named("head_record")
+
+    @property
+    def head_events(self) -> str:
+        return self._named("head_events")
+
+    @property
+    def head_zoom(self) -> str:
+        return self._named("head_zoom")
+
+    @property
+    def target_motion(self) -> str:
+        return self._named("target_motion")
+
+    @property
+    def target_stop(self) -> str:
+        return self._named("target_stop")
+
+    @property
+    def target_status(self) -> str:
+        return self._named("target_status")
 
     @property
     def vision_error(self) -> str:

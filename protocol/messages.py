@@ -33,22 +33,31 @@ class TruthSample(Message, frozen=True, kw_only=True):
 
 
 class HeadRecord(Message, frozen=True, kw_only=True):
-    """The paper's 565 Hz data record, kept by the head controller on its own clock."""
+    """The paper's 565 Hz data record, kept by the head controller on its own clock: the pan
+    angle read now, the latest visual error (and how long ago, on the head's clock, it
+    arrived), and the command sent (increment_deg, see PanCommand; 0 while holding)."""
 
     pan_deg: float
     visual_error_deg: float
     visual_error_age_s: float
-    command_dps: float
+    increment_deg: float
+    tracking: bool  # False while holding: no fresh visual error, or the target is lost
 
 
 class VisionError(Message, frozen=True, kw_only=True):
-    """One visual error per camera field, stamped with the field's exposure time."""
+    """One visual error per camera field (vision clock). `exposure_s` is when the field's
+    exposure began, as the vision server's frame grabber saw it; the error is published
+    when the configured pipeline latency has passed since then (`stamp_s`). Positive: the
+    target is left of centre, so the camera must pan positively."""
 
     visual_error_deg: float
     score: float
     lost: bool
     exposure_s: float
-    processing_s: float
+    processing_s: float  # measured time to find the target in this field
+    field_seq: int  # the world's sequence number of the field
+    focal_mm: float
+    u_px: float  # where the target's centre was found (column)
 
 
 class EncoderSample(Message, frozen=True, kw_only=True):
@@ -104,6 +113,36 @@ class TargetPose(Message, frozen=True, kw_only=True):
 
     target_deg: float
     radius_m: float
+
+
+class MotionPlan(Message, frozen=True, kw_only=True, omit_defaults=True):
+    """A motion the target robot accepted (the reply to `target/motion`)."""
+
+    kind: str  # "sinusoid" or "ramp"
+    radius_m: float
+    duration_s: float
+    peak_velocity_dps: float
+    peak_acceleration_dps2: float
+    amplitude_deg: float | None = None
+    period_s: float | None = None
+    cycles: int | None = None
+    velocity_dps: float | None = None
+    arc_deg: float | None = None
+
+
+class MotionStatus(Message, frozen=True, kw_only=True):
+    """The target robot says when a motion starts and ends (robot clock)."""
+
+    state: str  # "started", "finished", "aborted"
+    kind: str
+    detail: str
+
+
+class HeadEvent(Message, frozen=True, kw_only=True):
+    """The head controller says when it stops or resumes commanding, and why."""
+
+    kind: str  # "holding", "tracking", "zoom"
+    detail: str
 
 
 # --- the model and the analysis replies ------------------------------------------------
@@ -210,6 +249,8 @@ STREAM_TYPES: Final[dict[str, type[Message]]] = {
     "world_cmd_pan": PanCommand,
     "world_cmd_zoom": ZoomCommand,
     "world_cmd_arc": ArcSetpoint,
+    "head_events": HeadEvent,
+    "target_status": MotionStatus,
     "head_record": HeadRecord,
     "vision_error": VisionError,
     "target_pose": TargetPose,
@@ -217,6 +258,7 @@ STREAM_TYPES: Final[dict[str, type[Message]]] = {
 
 # The reply type of each queryable (recorder/sessions arrives with the recorder).
 REPLY_TYPES: Final[dict[str, type[msgspec.Struct]]] = {
+    "target_motion": MotionPlan,
     "analysis_bounds": BoundsReply,
     "analysis_zoom": ZoomReply,
     "analysis_model": ModelReply,

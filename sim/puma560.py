@@ -1,9 +1,14 @@
 """The Puma 560: standard Denavit-Hartenberg kinematics and the limits fixlab uses.
 
 Kinematics are the standard DH parameters of the Puma 560 (Corke, "A robotics toolbox for
-MATLAB", 1996; `mdl_puma560`). Joint ranges are that model's `qlim`. The paper gives no
-velocity or acceleration limits; fixlab uses the Unimate 560's rated joint speeds and an
-acceleration of 4x the speed per second (a documented choice, configurable where it is used).
+MATLAB", 1996; `mdl_puma560`). Joint ranges are that model's `qlim`.
+
+The paper gives no velocity, acceleration or jerk limits, only that its amplitudes were
+lowered at higher frequencies to stay within them. fixlab's are a documented choice, set so
+that the paper's own runs fit with margin in this layout (Table 1's 0.5 deg at 0.3 s needs
+219 deg/s^2 of arc, Table 2's fastest ramp 32 deg/s) and faster ones are refused: joint
+speeds 120/120/150/300/300/300 deg/s, accelerations 8x the speed per second, jerks 20x the
+acceleration per second.
 """
 
 from __future__ import annotations
@@ -41,8 +46,9 @@ FLANGE_OFFSET_M: Final = 0.0563
 
 JOINT_LIMITS_DEG: Final = ((-160, 160), (-45, 225), (-225, 45), (-110, 170), (-100, 100),
                            (-266, 266))
-JOINT_SPEED_LIMITS_DPS: Final = (82.0, 74.0, 122.0, 228.0, 241.0, 228.0)
-JOINT_ACCEL_LIMITS_DPS2: Final = tuple(4.0 * v for v in JOINT_SPEED_LIMITS_DPS)
+JOINT_SPEED_LIMITS_DPS: Final = (120.0, 120.0, 150.0, 300.0, 300.0, 300.0)
+JOINT_ACCEL_LIMITS_DPS2: Final = tuple(8.0 * v for v in JOINT_SPEED_LIMITS_DPS)
+JOINT_JERK_LIMITS_DPS3: Final = tuple(20.0 * a for a in JOINT_ACCEL_LIMITS_DPS2)
 
 
 def dh_transform(link: DHLink, theta_rad: float) -> FloatArray:

@@ -37,7 +37,7 @@
     <parent link="base" />
     <child link="link1" />
     <axis xyz="0 0 1" />
-    <limit lower="-2.7925268" upper="2.7925268" effort="500" velocity="1.43116999" />
+    <limit lower="-2.7925268" upper="2.7925268" effort="500" velocity="2.0943951" />
   </joint>
   <link name="link2">
     <inertial>
@@ -60,7 +60,7 @@
     <parent link="link1" />
     <child link="link2" />
     <axis xyz="0 0 1" />
-    <limit lower="-0.785398163" upper="3.92699082" effort="500" velocity="1.29154365" />
+    <limit lower="-0.785398163" upper="3.92699082" effort="500" velocity="2.0943951" />
   </joint>
   <link name="link3">
     <inertial>
@@ -83,7 +83,7 @@
     <parent link="link2" />
     <child link="link3" />
     <axis xyz="0 0 1" />
-    <limit lower="-3.92699082" upper="0.785398163" effort="500" velocity="2.12930169" />
+    <limit lower="-3.92699082" upper="0.785398163" effort="500" velocity="2.61799388" />
   </joint>
   <link name="link4">
     <inertial>
@@ -106,7 +106,7 @@
     <parent link="link3" />
     <child link="link4" />
     <axis xyz="0 0 1" />
-    <limit lower="-1.91986218" upper="2.96705973" effort="500" velocity="3.97935069" />
+    <limit lower="-1.91986218" upper="2.96705973" effort="500" velocity="5.23598776" />
   </joint>
   <link name="link5">
     <inertial>
@@ -129,7 +129,7 @@
     <parent link="link4" />
     <child link="link5" />
     <axis xyz="0 0 1" />
-    <limit lower="-1.74532925" upper="1.74532925" effort="500" velocity="4.2062435" />
+    <limit lower="-1.74532925" upper="1.74532925" effort="500" velocity="5.23598776" />
   </joint>
   <link name="link6">
     <inertial>
@@ -152,7 +152,7 @@
     <parent link="link5" />
     <child link="link6" />
     <axis xyz="0 0 1" />
-    <limit lower="-4.64257581" upper="4.64257581" effort="500" velocity="3.97935069" />
+    <limit lower="-4.64257581" upper="4.64257581" effort="500" velocity="5.23598776" />
   </joint>
   <link name="flange">
     <inertial>

@@ -19,9 +19,10 @@ from protocol.messages import (
 EXAMPLES: list[msgspec.Struct] = [
     TruthSample(stamp_s=1.5, seq=3, target_deg=2.0, pan_deg=1.9),
     HeadRecord(stamp_s=2.0, seq=4, pan_deg=0.5, visual_error_deg=-0.1, visual_error_age_s=0.05,
-               command_dps=-0.3),
+               increment_deg=-0.02, tracking=True),
     VisionError(stamp_s=2.5, seq=5, visual_error_deg=0.2, score=0.97, lost=False,
-                exposure_s=2.45, processing_s=0.0004),
+                exposure_s=2.45, processing_s=0.0004, field_seq=10, focal_mm=24.5,
+                u_px=312.5),
     TargetPose(stamp_s=3.0, seq=6, target_deg=4.0, radius_m=1.34),
     BoundsReply(stamp_s=1.0, seq=0, motion="sinusoid", focal_mm=24.5, fov_deg=14.9, margin=1.0,
                 limit_deg=7.45, model=FixationModel(), freq_hz=1.0, gain=1.1, phase_deg=-38.9,

@@ -1,0 +1,198 @@
+"""The target-robot service: moves the target on its arc for an experiment.
+
+`<prefix>/target/motion?kind=sinusoid;amplitude_deg=1;period_s=1[;cycles=4]` or
+`?kind=ramp;velocity_dps=10[;arc_deg=20]` (optional `radius_m`) checks the motion against the
+arm's limits and replies with its MotionPlan when it starts, or with an error saying why not
+(refused, or another motion is running). `<prefix>/target/stop` brakes a running motion to
+rest. While a motion runs, a 250 Hz control loop streams ruckig's arc setpoints to the world;
+at all times the robot logs its target pose at 50 Hz on its own clock (`target/pose`), and
+says when a motion starts and ends (`target/status`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import threading
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from typing import cast
+
+import zenoh
+
+from protocol.codec import encode
+from protocol.config import ServiceConfig
+from protocol.messages import ArcSetpoint, ErrorReply, MotionPlan, MotionStatus, TargetPose
+from services.runner import ServiceContext, run_service, service_main, service_parser
+from services.target_robot.core import (
+    CONTROL_RATE_HZ,
+    POSE_LOG_RATE_HZ,
+    SINUSOID_RADIUS_M,
+    ArmKinematics,
+    CheckedMotion,
+    MotionGenerator,
+    MotionRefused,
+    Setpoint,
+    brake,
+    check_motion,
+    parse_motion,
+)
+from sim.scene import FixationScene
+
+NAME = "target-robot"
+
+
+class TargetRobot:
+    """The control loop and the Zenoh I/O of the target robot."""
+
+    def __init__(self, context: ServiceContext) -> None:
+        self.context = context
+        self._scene = FixationScene()  # the robot's own kinematic model, for its IK
+        self._arms: dict[float, ArmKinematics] = {}
+        self._lock = threading.Lock()
+        self._motion: Iterator[Setpoint] | None = None
+        self._generator: MotionGenerator | None = None
+        self._checked: CheckedMotion | None = None
+        self._abort = False
+        self.position = Setpoint(0.0, 0.0, 0.0, "rest", SINUSOID_RADIUS_M)
+        keys = context.keys
+        self._setpoints = context.declare_publisher(keys.world_cmd_arc)
+        self._poses = context.declare_publisher(keys.target_pose)
+        self._status = context.declare_publisher(keys.target_status)
+        context.declare_queryable(keys.target_motion, self._on_motion)
+        context.declare_queryable(keys.target_stop, self._on_stop)
+        self._thread = threading.Thread(target=self._loop, name="control", daemon=True)
+
+    def arm(self, radius_m: float) -> ArmKinematics:
+        """The arm's joint rates per degree of arc at this radius (cached)."""
+        key = round(radius_m, 4)
+        if key not in self._arms:
+            self._arms[key] = ArmKinematics(
+                lambda arc, q0: self._scene.solve_arc(arc, radius_m, initial_q=q0), radius_m)
+        return self._arms[key]
+
+    def _on_motion(self, query: zenoh.Query) -> None:
+        params = dict(cast(Iterable[tuple[str, str]], query.parameters))
+        try:
+            with self._lock:
+                if self._motion is not None:
+                    raise MotionRefused("another motion is running; wait for it to end, or "
+                                        "stop it with target/stop")
+                spec = parse_motion(params)
+                start = self.position
+                checked = check_motion(spec, self.arm(spec.radius_m), start_deg=start.arc_deg,
+                                       start_radius_m=start.radius_m)
+                self._generator = MotionGenerator(spec, self.arm(spec.radius_m),
+                                                  start_deg=start.arc_deg,
+                                                  start_radius_m=start.radius_m)
+                self._motion = iter(self._generator)
+                self._checked = checked
+                self._abort = False
+        except (MotionRefused, ValueError) as exc:
+            self.context.log.warning("refused motion %s: %s", query.selector, exc)
+            query.reply_err(encode(ErrorReply(error=str(exc))))
+            return
+        s = checked.spec
+        sine = s.kind == "sinusoid"
+        stamp_s, seq = self.context.stamper.next(self.context.keys.target_motion)
+        plan = MotionPlan(stamp_s=stamp_s, seq=seq, kind=s.kind, radius_m=s.radius_m,
+                          duration_s=checked.duration_s,
+                          peak_velocity_dps=checked.peak_velocity_dps,
+                          peak_acceleration_dps2=checked.peak_acceleration_dps2,
+                          amplitude_deg=s.amplitude_deg if sine else None,
+                          period_s=s.period_s if sine else None,
+                          cycles=s.cycles if sine else None,
+                          velocity_dps=None if sine else s.velocity_dps,
+                          arc_deg=None if sine else s.arc_deg)
+        self.say("started", s.kind, f"{json.dumps(params)}; {checked.duration_s:.2f} s, the "
+                 f"experiment motion from {checked.motion_start_s:.2f} s to "
+                 f"{checked.motion_end_s:.2f} s")
+        query.reply(query.key_expr, encode(plan))
+
+    def _on_stop(self, query: zenoh.Query) -> None:
+        with self._lock:
+            running = self._motion is not None
+            self._abort = running
+        detail = "braking the running motion to rest" if running else "no motion was running"
+        query.reply(query.key_expr, json.dumps({"stopped": running, "detail": detail}))
+
+    def say(self, state: str, kind: str, detail: str) -> None:
+        self.context.log.info("motion %s (%s): %s", state, kind, detail)
+        stamp_s, seq = self.context.stamper.next(self.context.keys.target_status)
+        self._status.put(encode(MotionStatus(stamp_s=stamp_s, seq=seq, state=state, kind=kind,
+                                             detail=detail)))
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def join(self) -> None:
+        self._thread.join(5.0)
+
+    def _loop(self) -> None:
+        context, keys = self.context, self.context.keys
+        dt = 1.0 / CONTROL_RATE_HZ
+        log_every = round(CONTROL_RATE_HZ / POSE_LOG_RATE_HZ)
+        next_s = time.monotonic()
+        tick = 0
+        try:
+            while not context.stop.is_set():
+                self._control_step()
+                if tick % log_every == 0:
+                    stamp_s, seq = context.stamper.next(keys.target_pose)
+                    self._poses.put(encode(TargetPose(
+                        stamp_s=stamp_s, seq=seq, target_deg=self.position.arc_deg,
+                        radius_m=self.position.radius_m)))
+                tick += 1
+                next_s += dt
+                lag = next_s - time.monotonic()
+                if lag > 0:
+                    time.sleep(lag)
+                elif lag < -0.1:
+                    next_s = time.monotonic()
+        except Exception:
+            context.log.exception("control loop failed; stopping")
+            context.stop.set()
+
+    def _control_step(self) -> None:
+        with self._lock:
+            motion, generator = self._motion, self._generator
+            if motion is None or generator is None:
+                return
+            if self._abort:
+                self._abort = False
+                motion = self._motion = brake(self.position, generator)
+                self.say("aborting", generator.spec.kind, "stop requested")
+        point = next(motion, None)
+        if point is None:
+            with self._lock:
+                aborted = self.position.phase == "brake"
+                self._motion = self._generator = None
+            self.say("aborted" if aborted else "finished", generator.spec.kind,
+                     f"at {self.position.arc_deg:.3f} deg")
+            return
+        self.position = point
+        stamp_s, seq = self.context.stamper.next(self.context.keys.world_cmd_arc)
+        self._setpoints.put(encode(ArcSetpoint(stamp_s=stamp_s, seq=seq, arc_deg=point.arc_deg,
+                                               radius_m=point.radius_m)))
+
+
+def main(config: ServiceConfig, log: logging.Logger) -> int:
+    """Serve experiment requests until SIGTERM/SIGINT."""
+
+    def setup(context: ServiceContext) -> None:
+        robot = TargetRobot(context)
+        for radius in (1.34, 1.37):  # the paper's radii, ready before the first request
+            robot.arm(radius)
+        context.at_stop(robot.join)
+        robot.start()
+
+    return run_service(NAME, config, setup, log=log)
+
+
+def parser() -> argparse.ArgumentParser:
+    return service_parser(NAME, __doc__ or "")
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    return service_main(parser(), argv, main)

@@ -1,0 +1,5 @@
+import sys
+
+from services.target_robot import cli
+
+sys.exit(cli())

@@ -1,0 +1,298 @@
+"""The target robot's pure core: the paper's two motion classes as arc trajectories.
+
+Every control cycle ruckig (online, jerk-limited trajectory generation) moves the arc
+setpoint toward its target: for a sinusoid, the reference -A cos(w t) (position, velocity
+and acceleration, so it is followed without lag), which starts and ends at rest at -A; for
+a constant-velocity run, the far end of the arc at a velocity limit of v, and back. Around
+these the robot moves to the radius and the start, and back to 0. A motion is checked
+before it starts, by running the same generator dry and mapping the arc motion to the
+arm's joints through its kinematics: one that would exceed a joint's velocity or
+acceleration is refused with the figure and by how much, never clipped.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, replace
+
+import numpy as np
+import numpy.typing as npt
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+from sim.puma560 import JOINT_ACCEL_LIMITS_DPS2, JOINT_JERK_LIMITS_DPS3, JOINT_SPEED_LIMITS_DPS
+
+FloatArray = npt.NDArray[np.float64]
+CONTROL_RATE_HZ = 250.0
+POSE_LOG_RATE_HZ = 50.0
+SINUSOID_RADIUS_M = 1.34  # the paper's radii (sections 4 and 5.3)
+RAMP_RADIUS_M = 1.37
+# Moves that are not the experiment (to the start, and back to 0) use this share of the limits.
+POSITIONING_SHARE = 0.5
+SETTLE_S = 1.0  # rest at the start before the experiment motion, so the camera settles
+# The radius changes (1.34 m for sinusoids, 1.37 m for ramps) before the arc motion starts.
+RADIUS_LIMITS = (0.05, 0.2, 2.0)  # m/s, m/s^2, m/s^3
+
+
+class MotionRefused(ValueError):
+    """A motion request that is malformed, or that the arm cannot carry out."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MotionSpec:
+    kind: str  # "sinusoid" or "ramp"
+    radius_m: float
+    amplitude_deg: float = 0.0
+    period_s: float = 0.0
+    cycles: int = 4
+    velocity_dps: float = 0.0
+    arc_deg: float = 20.0
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    arc_deg: float
+    velocity_dps: float
+    acceleration_dps2: float
+    phase: str  # "to_radius", "to_start", "settle", "motion", "stop", "return", "brake"
+    radius_m: float = 0.0
+
+
+class ArmKinematics:
+    """How fast each joint turns per degree of arc, over the arc (from the arm's inverse
+    kinematics): dq_i/dtheta and d2q_i/dtheta2 on a grid."""
+
+    def __init__(self, solve: Callable[[float, FloatArray | None], FloatArray],
+                 radius_m: float, extent_deg: float = 20.0, step_deg: float = 0.5) -> None:
+        self.radius_m = radius_m
+        self.grid_deg = np.arange(-extent_deg, extent_deg + step_deg / 2, step_deg)
+        q = np.empty((len(self.grid_deg), 6))
+        middle = len(self.grid_deg) // 2
+        q[middle] = solve(0.0, None)
+        for direction in (1, -1):  # continue from the middle so the branch never flips
+            i = middle + direction
+            while 0 <= i < len(self.grid_deg):
+                q[i] = solve(float(self.grid_deg[i]), q[i - direction])
+                i += direction
+        q_deg = np.degrees(q)
+        self.dq = np.gradient(q_deg, self.grid_deg, axis=0)  # deg per deg
+        self.d2q = np.gradient(self.dq, self.grid_deg, axis=0)  # deg per deg^2
+
+    def joint_rates(self, arc_deg: FloatArray, vel: FloatArray, acc: FloatArray
+                    ) -> tuple[FloatArray, FloatArray]:
+        """Joint velocities and accelerations (deg/s, deg/s^2) along an arc trajectory."""
+        dq = np.column_stack([np.interp(arc_deg, self.grid_deg, self.dq[:, i]) for i in range(6)])
+        d2q = np.column_stack([np.interp(arc_deg, self.grid_deg, self.d2q[:, i])
+                               for i in range(6)])
+        return dq * vel[:, None], dq * acc[:, None] + d2q * (vel**2)[:, None]
+
+    def arc_limits(self, lo_deg: float, hi_deg: float) -> tuple[float, float, float]:
+        """Arc velocity, acceleration and jerk that no joint exceeds anywhere in [lo, hi]
+        (first-order: the joint rates per degree of arc at their worst there)."""
+        inside = (self.grid_deg >= lo_deg - 0.5) & (self.grid_deg <= hi_deg + 0.5)
+        worst = np.max(np.abs(self.dq[inside]), axis=0)
+        return (float(np.min(np.array(JOINT_SPEED_LIMITS_DPS) / worst)),
+                float(np.min(np.array(JOINT_ACCEL_LIMITS_DPS2) / worst)),
+                float(np.min(np.array(JOINT_JERK_LIMITS_DPS3) / worst)))
+
+
+def parse_motion(params: Mapping[str, str]) -> MotionSpec:
+    """A motion request from query parameters; MotionRefused names what is wrong."""
+
+    def number(name: str, low: float, high: float) -> float:
+        raw = params.get(name)
+        if raw is None:
+            raise MotionRefused(f"missing parameter {name}")
+        try:
+            value = float(raw)
+        except ValueError:
+            raise MotionRefused(f"parameter {name}={raw!r} is not a number") from None
+        if not (math.isfinite(value) and low < value <= high):
+            raise MotionRefused(f"parameter {name}={raw} is out of range ({low:g}, {high:g}]")
+        return value
+
+    kind = params.get("kind")
+    allowed = {"sinusoid": {"kind", "amplitude_deg", "period_s", "cycles", "radius_m"},
+               "ramp": {"kind", "velocity_dps", "arc_deg", "radius_m"}}
+    if kind not in allowed:
+        raise MotionRefused(f"kind={kind!r}: give kind=sinusoid or kind=ramp")
+    unknown = sorted(set(params) - allowed[kind])
+    if unknown:
+        raise MotionRefused(f"unknown parameter {unknown[0]} for a {kind}; it takes "
+                            f"{', '.join(sorted(allowed[kind]))}")
+    default_radius = SINUSOID_RADIUS_M if kind == "sinusoid" else RAMP_RADIUS_M
+    radius = number("radius_m", 0.0, 5.0) if "radius_m" in params else default_radius
+    if kind == "sinusoid":
+        cycles = number("cycles", 0, 100) if "cycles" in params else 4.0
+        if cycles != int(cycles):
+            raise MotionRefused(f"parameter cycles={params['cycles']} must be a whole number")
+        return MotionSpec(kind=kind, radius_m=radius,
+                          amplitude_deg=number("amplitude_deg", 0.0, 20.0),
+                          period_s=number("period_s", 0.0, 60.0), cycles=int(cycles))
+    return MotionSpec(kind=kind, radius_m=radius, velocity_dps=number("velocity_dps", 0.0, 200.0),
+                      arc_deg=number("arc_deg", 0.0, 40.0) if "arc_deg" in params else 20.0)
+
+
+class MotionGenerator:
+    """Yields one Setpoint per control cycle, from ruckig, until the motion has ended."""
+
+    def __init__(self, spec: MotionSpec, arm: ArmKinematics, *, dt_s: float = 1 / CONTROL_RATE_HZ,
+                 start_deg: float = 0.0, start_radius_m: float | None = None) -> None:
+        self.spec = spec
+        self.dt_s = dt_s
+        self.start_deg = start_deg
+        self.start_radius_m = spec.radius_m if start_radius_m is None else start_radius_m
+        if spec.kind == "sinusoid":
+            lo, hi = -spec.amplitude_deg, spec.amplitude_deg
+        else:
+            lo, hi = -spec.arc_deg / 2, spec.arc_deg / 2
+        lo, hi = min(lo, start_deg), max(hi, start_deg)
+        self.velocity_limit, self.acceleration_limit, self.jerk_limit = arm.arc_limits(lo, hi)
+
+    def otg(self, share: float) -> tuple[Ruckig, InputParameter, OutputParameter]:
+        """A one-axis ruckig generator with `share` of the arm's arc limits."""
+        otg, inp, out = Ruckig(1, self.dt_s), InputParameter(1), OutputParameter(1)
+        inp.max_velocity = [share * self.velocity_limit]
+        inp.max_acceleration = [share * self.acceleration_limit]
+        inp.max_jerk = [share * self.jerk_limit]
+        return otg, inp, out
+
+    def __iter__(self) -> Iterator[Setpoint]:
+        if abs(self.start_radius_m - self.spec.radius_m) > 1e-6:
+            yield from self._radius_points()
+        for point in self._arc_points():
+            yield replace(point, radius_m=self.spec.radius_m)
+
+    def _radius_points(self) -> Iterator[Setpoint]:
+        otg, inp, out = Ruckig(1, self.dt_s), InputParameter(1), OutputParameter(1)
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = ([x] for x in RADIUS_LIMITS)
+        inp.current_position, inp.current_velocity = [self.start_radius_m], [0.0]
+        inp.current_acceleration = [0.0]
+        inp.target_position, inp.target_velocity, inp.target_acceleration = (
+            [self.spec.radius_m], [0.0], [0.0])
+        while otg.update(inp, out) == Result.Working:
+            out.pass_to_input(inp)
+            yield Setpoint(self.start_deg, 0.0, 0.0, "to_radius", inp.current_position[0])
+
+    def _move(self, otg: Ruckig, inp: InputParameter, out: OutputParameter, target: float,
+              phase: str) -> Iterator[Setpoint]:
+        inp.target_position, inp.target_velocity, inp.target_acceleration = [target], [0.0], [0.0]
+        while True:
+            result = otg.update(inp, out)
+            out.pass_to_input(inp)
+            yield Setpoint(inp.current_position[0], inp.current_velocity[0],
+                           inp.current_acceleration[0], phase)
+            if result == Result.Finished:
+                return
+
+    def _arc_points(self) -> Iterator[Setpoint]:
+        s = self.spec
+        otg, inp, out = self.otg(POSITIONING_SHARE)
+        inp.current_position, inp.current_velocity, inp.current_acceleration = (
+            [self.start_deg], [0.0], [0.0])
+        begin = -s.amplitude_deg if s.kind == "sinusoid" else -s.arc_deg / 2
+        yield from self._move(otg, inp, out, begin, "to_start")
+        for _ in range(round(SETTLE_S / self.dt_s)):
+            yield Setpoint(begin, 0.0, 0.0, "settle")
+        motion_otg, motion_inp, motion_out = self.otg(1.0)
+        motion_inp.current_position = [begin]
+        motion_inp.current_velocity, motion_inp.current_acceleration = [0.0], [0.0]
+        if s.kind == "sinusoid":
+            yield from self._sinusoid(motion_otg, motion_inp, motion_out)
+        else:
+            motion_inp.max_velocity = [s.velocity_dps]
+            yield from self._move(motion_otg, motion_inp, motion_out, s.arc_deg / 2, "motion")
+            yield from self._move(motion_otg, motion_inp, motion_out, -s.arc_deg / 2, "motion")
+        inp.current_position = [motion_inp.current_position[0]]
+        inp.current_velocity, inp.current_acceleration = [0.0], [0.0]
+        yield from self._move(otg, inp, out, 0.0, "return")
+
+    def _sinusoid(self, otg: Ruckig, inp: InputParameter, out: OutputParameter
+                  ) -> Iterator[Setpoint]:
+        s = self.spec
+        w = 2 * math.pi / s.period_s
+        a = s.amplitude_deg
+        steps = round(s.cycles * s.period_s / self.dt_s)
+        for n in range(1, steps + 1):
+            t = n * self.dt_s
+            inp.target_position = [-a * math.cos(w * t)]
+            inp.target_velocity = [a * w * math.sin(w * t)]
+            inp.target_acceleration = [a * w * w * math.cos(w * t)]
+            otg.update(inp, out)
+            out.pass_to_input(inp)
+            yield Setpoint(inp.current_position[0], inp.current_velocity[0],
+                           inp.current_acceleration[0], "motion")
+        yield from self._move(otg, inp, out, -a, "stop")
+
+
+def brake(setpoint: Setpoint, generator: MotionGenerator) -> Iterator[Setpoint]:
+    """Bring an aborted motion to rest where it is, jerk-limited."""
+    otg, inp, out = generator.otg(1.0)
+    inp.current_position = [setpoint.arc_deg]
+    inp.current_velocity = [setpoint.velocity_dps]
+    inp.current_acceleration = [setpoint.acceleration_dps2]
+    inp.control_interface = ControlInterface.Velocity
+    inp.target_velocity, inp.target_acceleration = [0.0], [0.0]
+    while True:
+        result = otg.update(inp, out)
+        out.pass_to_input(inp)
+        yield Setpoint(inp.current_position[0], inp.current_velocity[0],
+                       inp.current_acceleration[0], "brake", setpoint.radius_m)
+        if result == Result.Finished:
+            return
+
+
+@dataclass(frozen=True, slots=True)
+class CheckedMotion:
+    spec: MotionSpec
+    duration_s: float
+    peak_velocity_dps: float
+    peak_acceleration_dps2: float
+    motion_start_s: float  # when the experiment motion (not the positioning) begins
+    motion_end_s: float
+
+
+def check_motion(spec: MotionSpec, arm: ArmKinematics, *, start_deg: float = 0.0,
+                 start_radius_m: float | None = None,
+                 dt_s: float = 1 / CONTROL_RATE_HZ) -> CheckedMotion:
+    """Run the generator dry; refuse what the arm cannot do, saying by how much."""
+    if spec.kind == "sinusoid":
+        w = 2 * math.pi / spec.period_s
+        needs = {"velocity": (spec.amplitude_deg * w, "deg/s"),
+                 "acceleration": (spec.amplitude_deg * w * w, "deg/s^2"),
+                 "jerk": (spec.amplitude_deg * w**3, "deg/s^3")}
+    else:
+        needs = {"velocity": (spec.velocity_dps, "deg/s")}
+    generator = MotionGenerator(spec, arm, dt_s=dt_s, start_deg=start_deg,
+                                start_radius_m=start_radius_m)
+    limits = {"velocity": generator.velocity_limit, "acceleration": generator.acceleration_limit,
+              "jerk": generator.jerk_limit}
+    span = (f"+-{spec.amplitude_deg:g} deg" if spec.kind == "sinusoid"
+            else f"a {spec.arc_deg:g} deg arc")
+    for what, (need, unit) in needs.items():
+        if need > limits[what]:
+            raise MotionRefused(
+                f"this {spec.kind} needs an arc {what} of {need:.3g} {unit}; the arm allows "
+                f"{limits[what]:.3g} {unit} over {span} at {spec.radius_m:g} m "
+                f"({100 * (need / limits[what] - 1):.0f} % too much): lower the "
+                f"{'amplitude or frequency' if spec.kind == 'sinusoid' else 'velocity'}")
+    points = list(generator)
+    arc = np.array([p.arc_deg for p in points])
+    vel = np.array([p.velocity_dps for p in points])
+    acc = np.array([p.acceleration_dps2 for p in points])
+    joint_vel, joint_acc = arm.joint_rates(arc, vel, acc)
+    for values, limit, what in ((joint_vel, JOINT_SPEED_LIMITS_DPS, "velocity"),
+                                (joint_acc, JOINT_ACCEL_LIMITS_DPS2, "acceleration")):
+        ratio = np.max(np.abs(values), axis=0) / np.array(limit)
+        worst = int(np.argmax(ratio))
+        if ratio[worst] > 1.0:
+            raise MotionRefused(
+                f"this {spec.kind} would drive joint {worst + 1} to a {what} of "
+                f"{np.max(np.abs(values[:, worst])):.0f} (limit {limit[worst]:g}), "
+                f"{100 * (ratio[worst] - 1):.0f} % too much")
+    phases = [p.phase for p in points]
+    first, last = phases.index("motion"), len(phases) - 1 - phases[::-1].index("motion")
+    return CheckedMotion(spec=spec, duration_s=len(points) * dt_s,
+                         peak_velocity_dps=float(np.max(np.abs(vel))),
+                         peak_acceleration_dps2=float(np.max(np.abs(acc))),
+                         motion_start_s=first * dt_s, motion_end_s=(last + 1) * dt_s)
