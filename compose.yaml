@@ -38,5 +38,35 @@ services:
       - router
     restart: unless-stopped
 
+  target-robot:
+    build: .
+    image: fixlab:latest
+    command: ["fixlab", "service", "target-robot", "--connect", "tcp/router:7447"]
+    environment:
+      RUST_LOG: "warn"
+    depends_on:
+      - router
+    restart: unless-stopped
+
+  vision:
+    build: .
+    image: fixlab:latest
+    command: ["fixlab", "service", "vision", "--connect", "tcp/router:7447"]
+    environment:
+      RUST_LOG: "warn"
+    depends_on:
+      - router
+    restart: unless-stopped
+
+  head-controller:
+    build: .
+    image: fixlab:latest
+    command: ["fixlab", "service", "head-controller", "--connect", "tcp/router:7447"]
+    environment:
+      RUST_LOG: "warn"
+    depends_on:
+      - router
+    restart: unless-stopped
+
 volumes:
   sessions: {}

@@ -60,6 +60,42 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
             raise ValueError("world.noise_dn must be >= 0")
 
 
+class VisionConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The vision server (`[vision]`)."""
+
+    latency_s: float = 0.050  # the paper's T_V, counted from the start of a field's exposure
+    score_threshold: float = 0.5  # NCC peak below this: the target is lost
+    search_margin_deg: float = 2.0  # the search window around the last position, each side
+    # How far the target is from the lens's nodal point, which sets the template's size: the
+    # sinusoid runs' 1.34 m radius plus the nodal point's 0.149 m behind the pan axis.
+    target_distance_m: float = 1.489
+    queue_fields: int = 3  # fields waiting for the matcher; beyond this the oldest is skipped
+
+    def __post_init__(self) -> None:
+        for name in ("latency_s", "search_margin_deg", "target_distance_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"vision.{name} must be a positive number, not {value!r}")
+        if not 0 < self.score_threshold < 1:
+            raise ValueError("vision.score_threshold must be in (0, 1)")
+        if self.queue_fields < 1:
+            raise ValueError("vision.queue_fields must be at least 1")
+
+
+class HeadConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The head controller (`[head]`)."""
+
+    K_C: float = 0.2  # the paper's proportional gain
+    rate_hz: float = 565.0
+    hold_after_s: float = 0.2  # no fresh visual error for this long: stop commanding
+
+    def __post_init__(self) -> None:
+        for name in ("K_C", "rate_hz", "hold_after_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"head.{name} must be a positive number, not {value!r}")
+
+
 class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """What every service is configured with."""
 
@@ -71,6 +107,8 @@ class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     model: FixationModel = msgspec.field(default_factory=FixationModel)
     optics: Optics = msgspec.field(default_factory=Optics)
     world: WorldConfig = msgspec.field(default_factory=WorldConfig)
+    vision: VisionConfig = msgspec.field(default_factory=VisionConfig)
+    head: HeadConfig = msgspec.field(default_factory=HeadConfig)
 
     def __post_init__(self) -> None:
         Keys(self.prefix)  # raises on a bad prefix

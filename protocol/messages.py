@@ -99,6 +99,7 @@ class CameraField(Message, frozen=True, kw_only=True):
     focal_mm: float
     renderer: str
     sub_steps: int
+    readout_s: float  # from the end of the exposure to the field's publication
 
 
 class WorldEvent(Message, frozen=True, kw_only=True):
@@ -121,6 +122,10 @@ class MotionPlan(Message, frozen=True, kw_only=True, omit_defaults=True):
     kind: str  # "sinusoid" or "ramp"
     radius_m: float
     duration_s: float
+    motion_start_s: float  # from the start: when the experiment motion begins (after moving
+    motion_end_s: float  # to the start and settling) and when it ends
+    # For a ramp, the stretches (from the start) where the target moves at constant velocity.
+    cruise_s: list[tuple[float, float]] = msgspec.field(default_factory=list)
     peak_velocity_dps: float
     peak_acceleration_dps2: float
     amplitude_deg: float | None = None

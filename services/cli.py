@@ -16,6 +16,7 @@ from pathlib import Path
 from types import ModuleType
 
 import msgspec
+import zenoh
 
 from protocol.codec import DecodeError, decode, to_builtins
 from protocol.config import ServiceConfig
@@ -28,9 +29,10 @@ from services.client import AliveWatcher, NoRouter, alive_services, open_client,
 
 def service_modules() -> dict[str, ModuleType]:
     """Every service `fixlab service NAME` can run: a module with `parser()` and `cli(argv)`."""
-    from services import analysis, router, world
+    from services import analysis, head, router, target_robot, vision, world
 
-    return {"router": router, "analysis": analysis, "world": world}
+    return {"router": router, "analysis": analysis, "world": world, "vision": vision,
+            "head-controller": head, "target-robot": target_robot}
 
 
 # --- up / down / status -------------------------------------------------------------------
@@ -40,10 +42,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     home = lab.fixlab_home()
     state = lab.LabState.load(home)
     if state and state.running():
-        running = ", ".join(s.name for s in state.running())
-        print(f"the lab is already up ({running}; router {state.router_endpoint}). "
-              "`fixlab status` shows it, `fixlab down` stops it.")
-        return 0
+        return _bring_back(state, home, args.timeout_s)
     compose_file = Path(args.compose or lab.default_compose_file())
     plan = lab.plan_local_services(lab.load_compose(compose_file), home=home,
                                    router_endpoint=args.router_endpoint)
@@ -54,57 +53,98 @@ def cmd_up(args: argparse.Namespace) -> int:
     else:
         raise lab.LabError(f"a Zenoh router already answers at {args.router_endpoint} (another "
                            "lab?): stop it, or give --router-endpoint another port")
-    keys = Keys(args.prefix)
     state = lab.LabState(router_endpoint=args.router_endpoint, prefix=args.prefix,
                          compose_file=str(compose_file),
                          started_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
     t0 = time.monotonic()
-    deadline = t0 + args.timeout_s
     print(f"starting {len(plan)} services from {compose_file} (logs in {home / 'logs'})")
     try:
-        router, rest = plan[0], plan[1:]
-        state.services.append(lab.start_process(router))
+        state.services.append(lab.start_process(plan[0]))  # the router, first
         state.save(home)
         session = open_client(args.router_endpoint, timeout_s=args.timeout_s)
     except NoRouter:
         return _abort_up(state, home, f"the router did not answer at {args.router_endpoint} "
-                         f"within {args.timeout_s:g} s", [plan[0].name])
+                         f"within {args.timeout_s:g} s", [plan[0].name], state.services)
     try:
-        watcher = AliveWatcher(session, keys)
-        for service in rest:
-            state.services.append(lab.start_process(service))
-            state.save(home)
-        names = [service.name for service in plan]
-        missing = set(names)
-        while missing and time.monotonic() < deadline:
-            missing = watcher.wait_for(names, min(0.2, max(0.0, deadline - time.monotonic())))
-            exited = [s for s in state.services if s.process() is None and s.name in missing]
-            if exited:
-                return _abort_up(state, home, "exited during start-up", [s.name for s in exited])
-        watcher.close()
+        failed = _start_and_wait(state, home, plan[1:], session, t0 + args.timeout_s,
+                                 wait_also=[plan[0].name])
     finally:
         session.close()
-    if missing:
-        return _abort_up(state, home, f"no liveliness token within {args.timeout_s:g} s",
-                         sorted(missing))
-    elapsed = time.monotonic() - t0
+    if failed:
+        return _abort_up(state, home, *failed, state.services)
     for started in state.services:
         print(f"  {started.name:<16} alive  pid {started.pid:<8} log {started.log_path}")
-    print(f"lab up: {len(names)} services alive in {elapsed:.2f} s; router "
+    print(f"lab up: {len(plan)} services alive in {time.monotonic() - t0:.2f} s; router "
           f"{args.router_endpoint}, prefix {args.prefix!r}")
     return 0
 
 
-def _abort_up(state: lab.LabState, home: Path, why: str, culprits: list[str]) -> int:
+def _bring_back(state: lab.LabState, home: Path, timeout_s: float) -> int:
+    """The lab is up: start only the services of its compose file that are not running."""
+    running = {s.name for s in state.running()}
+    plan = lab.plan_local_services(lab.load_compose(Path(state.compose_file)), home=home,
+                                   router_endpoint=state.router_endpoint)
+    missing = [s for s in plan if s.name not in running]
+    if not missing:
+        print(f"the lab is already up ({', '.join(sorted(running))}; router "
+              f"{state.router_endpoint}). `fixlab status` shows it, `fixlab down` stops it.")
+        return 0
+    if plan[0] in missing:
+        raise lab.LabError("the router of the running lab is gone: `fixlab down`, then "
+                           "`fixlab up`")
+    print(f"the lab is up; starting what is missing: {', '.join(s.name for s in missing)}")
+    state.services = [s for s in state.services if s.name in running]
+    before = list(state.services)
+    t0 = time.monotonic()
+    session = open_client(state.router_endpoint, timeout_s=timeout_s)
+    try:
+        failed = _start_and_wait(state, home, missing, session, t0 + timeout_s)
+    finally:
+        session.close()
+    if failed:
+        return _abort_up(state, home, *failed, [s for s in state.services if s not in before],
+                         keep_state=True)
+    print(f"back up in {time.monotonic() - t0:.2f} s: {', '.join(s.name for s in missing)}")
+    return 0
+
+
+def _start_and_wait(state: lab.LabState, home: Path, services: list[lab.LocalService],
+                    session: zenoh.Session, deadline: float, wait_also: Sequence[str] = ()
+                    ) -> tuple[str, list[str]] | None:
+    """Start services and wait for their liveliness tokens; (why, which) if some failed."""
+    watcher = AliveWatcher(session, Keys(state.prefix))
+    try:
+        for service in services:
+            state.services.append(lab.start_process(service))
+            state.save(home)
+        names = [*wait_also, *(service.name for service in services)]
+        missing = set(names)
+        while missing and time.monotonic() < deadline:
+            missing = watcher.wait_for(names, min(0.2, max(0.0, deadline - time.monotonic())))
+            exited = [s.name for s in state.services if s.process() is None and s.name in missing]
+            if exited:
+                return "exited during start-up", exited
+    finally:
+        watcher.close()
+    if missing:
+        return "no liveliness token within the time allowed", sorted(missing)
+    return None
+
+
+def _abort_up(state: lab.LabState, home: Path, why: str, culprits: list[str],
+              to_stop: Sequence[lab.RunningService], *, keep_state: bool = False) -> int:
     print(f"fixlab up failed: {', '.join(culprits)}: {why}", file=sys.stderr)
     for service in state.services:
         if service.name in culprits:
             print(f"--- last lines of {service.log_path}:\n{lab.tail(service.log_path)}",
                   file=sys.stderr)
-    outcome = lab.stop_processes(reversed(state.services))
-    lab.LabState.path(home).unlink(missing_ok=True)
-    print("stopped the rest: " + ", ".join(f"{n} {o}" for n, o in outcome.items()),
-          file=sys.stderr)
+    outcome = lab.stop_processes(list(reversed(to_stop)))
+    if keep_state:
+        state.services = [s for s in state.services if s not in to_stop]
+        state.save(home)
+    else:
+        lab.LabState.path(home).unlink(missing_ok=True)
+    print("stopped: " + ", ".join(f"{n} {o}" for n, o in outcome.items()), file=sys.stderr)
     return 1
 
 
@@ -244,6 +284,42 @@ def cmd_zoom(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- run ----------------------------------------------------------------------------------
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from services.experiment import RunError, report, run_experiment
+
+    endpoint, prefix = _endpoint_and_prefix(args)
+    if args.motion == "sinusoid":
+        params = {"kind": "sinusoid", "amplitude_deg": repr(args.amplitude_deg),
+                  "period_s": repr(args.period_s), "cycles": str(args.cycles)}
+    else:
+        params = {"kind": "ramp", "velocity_dps": repr(args.velocity_dps),
+                  "arc_deg": repr(args.arc_deg)}
+    if args.radius_m is not None:
+        params["radius_m"] = repr(args.radius_m)
+    try:
+        session = open_client(endpoint)
+    except NoRouter:
+        print(f"fixlab run: the lab is down (no router at {endpoint}); start it with "
+              "`fixlab up`", file=sys.stderr)
+        return 2
+    try:
+        result = run_experiment(session, Keys(prefix), params, focal_mm=args.focal_mm,
+                                progress=not args.quiet)
+    except RunError as exc:
+        print(f"fixlab run: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("fixlab run: aborted; the target robot was told to stop", file=sys.stderr)
+        return 130
+    finally:
+        session.close()
+    print(report(result))
+    return 0
+
+
 # --- the parser -------------------------------------------------------------------------
 
 
@@ -300,6 +376,25 @@ def build_parser() -> argparse.ArgumentParser:
     zmotion.add_argument("--velocity-dps", type=float, help="constant velocity")
     _query_flags(zoom)
     zoom.set_defaults(run=cmd_zoom)
+
+    run = sub.add_parser("run", help="run one experiment against the running lab")
+    motions = run.add_subparsers(dest="motion", required=True, metavar="MOTION")
+    sine = motions.add_parser("sinusoid", help="a sinusoidal target motion (section 4)")
+    sine.add_argument("--amplitude-deg", type=float, required=True)
+    sine.add_argument("--period-s", type=float, required=True)
+    sine.add_argument("--cycles", type=int, default=4)
+    sine.add_argument("--focal-mm", type=float, default=24.5,
+                      help="focal length (default 24.5 mm, the paper's)")
+    ramp = motions.add_parser("ramp", help="constant velocity through an arc and back (5.3)")
+    ramp.add_argument("--velocity-dps", type=float, required=True)
+    ramp.add_argument("--arc-deg", type=float, default=20.0)
+    ramp.add_argument("--focal-mm", type=float, default=24.5)
+    for motion_parser in (sine, ramp):
+        motion_parser.add_argument("--radius-m", type=float,
+                                   help="target radius (default 1.34 m sinusoid, 1.37 m ramp)")
+        motion_parser.add_argument("--quiet", action="store_true", help="no progress display")
+        _client_flags(motion_parser)
+    run.set_defaults(run=cmd_run)
 
     service = sub.add_parser("service", help="run one service in the foreground",
                              add_help=False)

@@ -108,11 +108,12 @@ class ProjectionRenderer:
         total[y0:y1, x0:x1] += patch - self.background_level
 
     def _level(self, dst: FloatArray) -> Image:
-        """The pyramid level whose texels are no smaller than the image's pixels."""
+        """The coarsest pyramid level that still has a texel for every image pixel (so the
+        bilinear warp minifies by less than 2, and never magnifies a coarse level)."""
         edge_px = float(np.max(np.linalg.norm(np.roll(dst, -1, axis=0) - dst, axis=1)))
         level = 0
         while (level + 1 < len(self._pyramid)
-               and self._pyramid[level].shape[0] > 1.5 * edge_px):
+               and self._pyramid[level + 1].shape[0] >= edge_px):
             level += 1
         return np.asarray(self._pyramid[level], dtype=np.float32)
 
@@ -184,20 +185,41 @@ class SapienRenderer:
         total += rgba[..., :3] @ np.array([0.299 * 255, 0.587 * 255, 0.114 * 255], np.float32)
 
 
+class SensorNoise:
+    """Gaussian read noise, drawn from a seeded bank: a few frames of unit normal noise,
+    larger than the image, of which each field takes a window at a random frame and offset.
+    Drawing 300,000 normals per field would cost 3 ms, a fifth of the field period."""
+
+    FRAMES = 8
+    PAD_PX = 64
+
+    def __init__(self, rng: np.random.Generator, height_px: int, width_px: int) -> None:
+        self.rng = rng
+        self.shape = (height_px, width_px)
+        self._bank = rng.standard_normal(
+            (self.FRAMES, height_px + self.PAD_PX, width_px + self.PAD_PX), dtype=np.float32)
+        self._scaled = np.empty(self.shape, np.float32)
+
+    def add_to(self, total: Image, noise_dn: float) -> None:
+        frame = int(self.rng.integers(self.FRAMES))
+        dy, dx = (int(v) for v in self.rng.integers(self.PAD_PX + 1, size=2))
+        h, w = self.shape
+        np.multiply(self._bank[frame, dy:dy + h, dx:dx + w], noise_dn, out=self._scaled)
+        total += self._scaled
+
+
 def expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
-           k: Intrinsics, *, noise_dn: float, rng: np.random.Generator) -> Mono8:
+           k: Intrinsics, *, noise_dn: float, noise: SensorNoise | None) -> Mono8:
     """One field: the mean of the sub-step renders over the exposure, plus Gaussian sensor
-    noise of `noise_dn` grey levels (from `rng`, so a seed gives the same frames)."""
+    noise of `noise_dn` grey levels (seeded, so a seed gives the same frames)."""
     if not samples:
         raise ValueError("an exposure needs at least one sub-step")
     total = np.zeros((k.height_px, k.width_px), np.float32)
     for camera_pose, target_pose in samples:
         renderer.render_into(total, camera_pose, target_pose, k)
     total /= len(samples)
-    if noise_dn > 0:
-        noise = rng.standard_normal(total.shape, dtype=np.float32)
-        noise *= noise_dn
-        total += noise
+    if noise_dn > 0 and noise is not None:
+        noise.add_to(total, noise_dn)
     return np.asarray(np.clip(np.rint(total), 0, 255), dtype=np.uint8)
 
 

@@ -18,7 +18,7 @@ from protocol.config import WorldConfig
 from protocol.messages import Optics
 from sim.camera import Intrinsics, intrinsics
 from sim.motor import MotorParams, PanMotor
-from sim.render import ProjectionRenderer, Renderer, expose, load_texture
+from sim.render import ProjectionRenderer, Renderer, SensorNoise, expose, load_texture
 from sim.scene import PHYSICS_RATE_HZ, FixationScene, ReachError, SceneLayout
 
 FloatArray = npt.NDArray[np.float64]
@@ -59,7 +59,8 @@ class SimWorld:
             renderer_factory(self.scene) if renderer_factory
             else ProjectionRenderer(load_texture(), self.scene.layout.plate_size_m))
         self.motor = PanMotor(MotorParams(T_A_s=s.T_A_s, K_A=s.K_A, pan_limit_deg=s.pan_limit_deg))
-        self.rng = np.random.default_rng(s.seed)
+        self.noise = SensorNoise(np.random.default_rng(s.seed), self.optics.height_px,
+                                 self.optics.width_px)
         self.tick = 0
         self.focal_mm = self._checked_focal(s.focal_mm)
         self._k = intrinsics(self.optics, self.focal_mm)
@@ -176,7 +177,7 @@ class SimWorld:
         only the one render thread uses)."""
         k = intrinsics(self.optics, exposure.focal_mm)
         image = expose(self.renderer, exposure.samples, k, noise_dn=self.settings.noise_dn,
-                       rng=self.rng)
+                       noise=self.noise)
         return Field(image=image, exposure_start_s=exposure.start_s,
                      exposure_end_s=exposure.end_s, focal_mm=exposure.focal_mm,
                      sub_steps=len(exposure.samples))

@@ -98,6 +98,8 @@ class TargetRobot:
         stamp_s, seq = self.context.stamper.next(self.context.keys.target_motion)
         plan = MotionPlan(stamp_s=stamp_s, seq=seq, kind=s.kind, radius_m=s.radius_m,
                           duration_s=checked.duration_s,
+                          motion_start_s=checked.motion_start_s,
+                          motion_end_s=checked.motion_end_s, cruise_s=checked.cruise_s,
                           peak_velocity_dps=checked.peak_velocity_dps,
                           peak_acceleration_dps2=checked.peak_acceleration_dps2,
                           amplitude_deg=s.amplitude_deg if sine else None,

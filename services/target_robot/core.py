@@ -250,6 +250,7 @@ class CheckedMotion:
     peak_acceleration_dps2: float
     motion_start_s: float  # when the experiment motion (not the positioning) begins
     motion_end_s: float
+    cruise_s: list[tuple[float, float]]  # constant-velocity stretches of a ramp
 
 
 def check_motion(spec: MotionSpec, arm: ArmKinematics, *, start_deg: float = 0.0,
@@ -292,7 +293,15 @@ def check_motion(spec: MotionSpec, arm: ArmKinematics, *, start_deg: float = 0.0
                 f"{100 * (ratio[worst] - 1):.0f} % too much")
     phases = [p.phase for p in points]
     first, last = phases.index("motion"), len(phases) - 1 - phases[::-1].index("motion")
+    cruise: list[tuple[float, float]] = []
+    if spec.kind == "ramp":
+        moving = np.array([p.phase == "motion" for p in points])
+        at_speed = moving & (np.abs(np.abs(vel) - spec.velocity_dps) < 1e-6 * spec.velocity_dps)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], at_speed.astype(int), [0]])))
+        cruise = [(float(b * dt_s), float(e * dt_s)) for b, e in zip(edges[::2], edges[1::2],
+                                                                     strict=True)]
     return CheckedMotion(spec=spec, duration_s=len(points) * dt_s,
                          peak_velocity_dps=float(np.max(np.abs(vel))),
                          peak_acceleration_dps2=float(np.max(np.abs(acc))),
-                         motion_start_s=first * dt_s, motion_end_s=(last + 1) * dt_s)
+                         motion_start_s=first * dt_s, motion_end_s=(last + 1) * dt_s,
+                         cruise_s=cruise)

@@ -217,12 +217,13 @@ class WorldRunner:
                     continue
                 frame = self.world.render(exposure)
                 _, seq = self.context.stamper.next(keys.world_field)
+                readout_s = self.context.clock.now_s() - self.stamp(frame.exposure_end_s)
                 meta = CameraField(
                     stamp_s=self.stamp(frame.exposure_end_s), seq=seq,
                     exposure_start_s=self.stamp(frame.exposure_start_s),
                     exposure_end_s=self.stamp(frame.exposure_end_s), width_px=width,
                     height_px=height, focal_mm=frame.focal_mm, renderer=self.world.renderer.name,
-                    sub_steps=frame.sub_steps)
+                    sub_steps=frame.sub_steps, readout_s=readout_s)
                 self._fields.put(frame.image.tobytes(), attachment=encode(meta))
                 self.stats.fields += 1
         except Exception:

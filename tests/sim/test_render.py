@@ -73,9 +73,8 @@ def test_a_moving_target_blurs_along_its_motion(world: SimWorld) -> None:
         world.scene.set_pan(-30.0 * 0.0167 * (i / (steps - 1) - 0.5))
         samples.append((world.scene.camera_pose(), target))
     world.scene.set_pan(0.0)
-    rng = np.random.default_rng(0)
-    still = expose(world.renderer, samples[steps // 2: steps // 2 + 1], k, noise_dn=0, rng=rng)
-    moving = expose(world.renderer, samples, k, noise_dn=0, rng=rng)
+    still = expose(world.renderer, samples[steps // 2: steps // 2 + 1], k, noise_dn=0, noise=None)
+    moving = expose(world.renderer, samples, k, noise_dn=0, noise=None)
 
     def extent_px(image: np.ndarray) -> int:
         columns = np.abs(image.astype(float) - BACKGROUND_LEVEL).max(axis=0) > 2

@@ -1,0 +1,125 @@
+"""What a single run showed: the camera's gain and phase against the target for a sinusoid,
+and the steady-state visual error for a constant-velocity run. Pure numerics."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class SineFit:
+    amplitude: float
+    phase_rad: float  # of amplitude * sin(w t + phase)
+    offset: float
+    residual_rms: float
+
+
+def fit_sinusoid(t_s: npt.ArrayLike, y: npt.ArrayLike, freq_hz: float) -> SineFit:
+    """Least-squares fit of a sinusoid of known frequency (plus an offset)."""
+    t = np.asarray(t_s, dtype=np.float64)
+    values = np.asarray(y, dtype=np.float64)
+    if len(t) < 4:
+        raise ValueError("a sinusoid fit needs at least 4 samples")
+    w = 2 * math.pi * freq_hz
+    basis = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])
+    (s, c, offset), *_ = np.linalg.lstsq(basis, values, rcond=None)
+    residual = values - basis @ np.array([s, c, offset])
+    return SineFit(amplitude=float(math.hypot(s, c)), phase_rad=float(math.atan2(c, s)),
+                   offset=float(offset), residual_rms=float(np.sqrt(np.mean(residual**2))))
+
+
+@dataclass(frozen=True, slots=True)
+class GainPhase:
+    gain: float
+    phase_deg: float  # negative: the camera lags
+    target_amplitude_deg: float
+
+
+def gain_phase(t_s: npt.ArrayLike, target_deg: npt.ArrayLike, camera_deg: npt.ArrayLike,
+               freq_hz: float) -> GainPhase:
+    """The camera's gain and phase against the target, both sampled at t_s."""
+    target = fit_sinusoid(t_s, target_deg, freq_hz)
+    camera = fit_sinusoid(t_s, camera_deg, freq_hz)
+    phase = math.degrees(camera.phase_rad - target.phase_rad)
+    phase = (phase + 180.0) % 360.0 - 180.0
+    return GainPhase(gain=camera.amplitude / target.amplitude, phase_deg=phase,
+                     target_amplitude_deg=target.amplitude)
+
+
+# The camera settles onto a ramp within a few of its low-frequency time constants
+# (1 / (K_V K_C K_A) = 0.1 s): the steady state is measured after this.
+RAMP_SETTLE_S = 0.3
+
+
+def steady_errors(t_s: npt.ArrayLike, error_deg: npt.ArrayLike,
+                  windows_s: list[tuple[float, float]], *, settle_s: float = RAMP_SETTLE_S
+                  ) -> list[float]:
+    """The mean visual error over each constant-velocity window, after `settle_s`."""
+    t = np.asarray(t_s, dtype=np.float64)
+    error = np.asarray(error_deg, dtype=np.float64)
+    means = []
+    for begin, end in windows_s:
+        inside = (t >= begin + settle_s) & (t <= end)
+        if inside.sum() >= 10:
+            means.append(float(np.mean(error[inside])))
+    return means
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RunSummary:
+    """What `fixlab run` reports at the end of a motion."""
+
+    kind: str
+    max_visual_error_deg: float
+    lost: bool
+    lost_at_s: float | None  # from the start of the experiment motion
+    gain: float | None = None
+    phase_deg: float | None = None
+    target_amplitude_deg: float | None = None
+    steady_errors_deg: tuple[float, ...] = ()  # per constant-velocity segment (forward, back)
+    steady_error_per_velocity_s: float | None = None  # mean |error| / v
+
+
+def summarize_run(*, kind: str, freq_hz: float | None, velocity_dps: float | None,
+                  truth_t_s: FloatArray, truth_target_deg: FloatArray, truth_pan_deg: FloatArray,
+                  record_t_s: FloatArray, record_pan_deg: FloatArray,
+                  record_error_deg: FloatArray, record_tracking: npt.NDArray[np.bool_],
+                  motion_window_truth_s: tuple[float, float],
+                  motion_window_record_s: tuple[float, float],
+                  cruise_windows_record_s: list[tuple[float, float]] | None = None
+                  ) -> RunSummary:
+    """Summarize a run from the world's ground truth (gain and phase, on the world clock)
+    and the head's record (visual errors and tracking, on the head clock). Each window is the
+    experiment motion (or, for a ramp, its constant-velocity stretches) on that series' own
+    clock."""
+    in_record = (record_t_s >= motion_window_record_s[0]) & (
+        record_t_s <= motion_window_record_s[1])
+    errors = record_error_deg[in_record]
+    max_error = float(np.max(np.abs(errors))) if errors.size else math.nan
+    holding = np.flatnonzero(~record_tracking[in_record])
+    lost_at = (float(record_t_s[in_record][holding[0]] - motion_window_record_s[0])
+               if holding.size else None)
+    if kind == "sinusoid":
+        assert freq_hz is not None
+        # Skip the first cycle: the steady state is what the frequency response describes.
+        start = motion_window_truth_s[0] + 1.0 / freq_hz
+        window = (truth_t_s >= start) & (truth_t_s <= motion_window_truth_s[1])
+        if window.sum() < 10:
+            raise ValueError("too few ground-truth samples in the motion to fit a sinusoid")
+        fit = gain_phase(truth_t_s[window], truth_target_deg[window], truth_pan_deg[window],
+                         freq_hz)
+        return RunSummary(kind=kind, max_visual_error_deg=max_error, lost=lost_at is not None,
+                          lost_at_s=lost_at, gain=fit.gain, phase_deg=fit.phase_deg,
+                          target_amplitude_deg=fit.target_amplitude_deg)
+    assert velocity_dps is not None
+    steady = tuple(steady_errors(record_t_s, record_error_deg, cruise_windows_record_s or []))
+    per_velocity = (float(np.mean(np.abs(steady))) / velocity_dps) if steady else None
+    return RunSummary(kind=kind, max_visual_error_deg=max_error, lost=lost_at is not None,
+                      lost_at_s=lost_at, steady_errors_deg=steady,
+                      steady_error_per_velocity_s=per_velocity)

@@ -1,0 +1,160 @@
+"""The head-controller service: closes the fixation loop at 565 Hz on its own clock.
+
+It subscribes to the pan encoder (`world/encoder`) and the visual error (`vision/error`),
+sends the pan command (`world/cmd/pan`) every cycle, and publishes the paper's data record
+(`head/record`: pan angle, latest visual error and its age, command) at the same rate,
+stamped on the head's clock; this record is what the analysis reconstructs the target from.
+`head/zoom?focal_mm=F` forwards a zoom to the world, refusing one outside the lens.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+
+import zenoh
+
+from protocol.codec import encode
+from protocol.config import ServiceConfig
+from protocol.messages import (
+    EncoderSample,
+    ErrorReply,
+    HeadEvent,
+    HeadRecord,
+    PanCommand,
+    VisionError,
+    ZoomCommand,
+)
+from services.head.core import HeadController
+from services.runner import ServiceContext, run_service, service_main, service_parser
+
+NAME = "head-controller"
+
+
+class HeadService:
+    def __init__(self, context: ServiceContext) -> None:
+        self.context = context
+        head = context.config.head
+        self.controller = HeadController(K_C=head.K_C, hold_after_s=head.hold_after_s)
+        self.period_s = 1.0 / head.rate_hz
+        self._lock = threading.Lock()
+        # Loop timing, for the shutdown log and the benchmark: the last minute of periods.
+        self.periods_s: deque[float] = deque(maxlen=round(head.rate_hz * 60))
+        self.missed = 0
+        keys = context.keys
+        self._command = context.declare_publisher(keys.world_cmd_pan)
+        self._record = context.declare_publisher(keys.head_record)
+        self._events = context.declare_publisher(keys.head_events)
+        self._zoom = context.declare_publisher(keys.world_cmd_zoom)
+        context.declare_subscriber(keys.world_encoder, EncoderSample, self._on_encoder)
+        context.declare_subscriber(keys.vision_error, VisionError, self._on_error)
+        context.declare_queryable(keys.head_zoom, self._on_zoom)
+        self._thread = threading.Thread(target=self._loop, name="control", daemon=True)
+
+    def _on_encoder(self, message: EncoderSample, _sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.controller.on_encoder(message.pan_deg)
+
+    def _on_error(self, message: VisionError, _sample: zenoh.Sample) -> None:
+        received_s = self.context.clock.now_s()
+        with self._lock:
+            self.controller.on_visual_error(message, received_s)
+
+    def _on_zoom(self, query: zenoh.Query) -> None:
+        optics = self.context.config.optics
+        raw = query.parameters.get("focal_mm")
+        try:
+            focal_mm = float(raw) if raw is not None else math.nan
+        except ValueError:
+            focal_mm = math.nan
+        if not (optics.focal_min_mm <= focal_mm <= optics.focal_max_mm):
+            allowed = f"[{optics.focal_min_mm:g}, {optics.focal_max_mm:g}] mm"
+            query.reply_err(encode(ErrorReply(
+                error=f"zoom refused: focal_mm={raw} is outside the lens's {allowed}",
+                parameter="focal_mm", allowed=allowed)))
+            self.context.log.warning("refused zoom to %s mm", raw)
+            return
+        stamp_s, seq = self.context.stamper.next(self.context.keys.world_cmd_zoom)
+        self._zoom.put(encode(ZoomCommand(stamp_s=stamp_s, seq=seq, focal_mm=focal_mm)))
+        self.event("zoom", f"focal length set to {focal_mm:g} mm")
+        query.reply(query.key_expr, json.dumps({"focal_mm": focal_mm}))
+
+    def event(self, kind: str, detail: str) -> None:
+        self.context.log.info("%s: %s", kind, detail)
+        stamp_s, seq = self.context.stamper.next(self.context.keys.head_events)
+        self._events.put(encode(HeadEvent(stamp_s=stamp_s, seq=seq, kind=kind, detail=detail)))
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def join(self) -> None:
+        self._thread.join(5.0)
+        if self.periods_s:
+            ms = sorted(p * 1e3 for p in self.periods_s)
+            self.context.log.info("control loop period: median %.3f ms, p99 %.3f ms, %d cycles "
+                                  "missed", ms[len(ms) // 2], ms[int(len(ms) * 0.99)],
+                                  self.missed)
+
+    def _loop(self) -> None:
+        context, keys, clock = self.context, self.context.keys, self.context.clock
+        stamper = context.stamper
+        next_s = time.monotonic()
+        last_s = None
+        try:
+            while not context.stop.is_set():
+                now_s = clock.now_s()
+                with self._lock:
+                    command = self.controller.step(now_s)
+                    pan_deg = self.controller.pan_deg
+                if command.event is not None:
+                    self.event(*command.event)
+                _, seq = stamper.next(keys.world_cmd_pan)
+                self._command.put(encode(PanCommand(stamp_s=now_s, seq=seq,
+                                                    increment_deg=command.increment_deg)))
+                _, seq = stamper.next(keys.head_record)
+                self._record.put(encode(HeadRecord(
+                    stamp_s=now_s, seq=seq, pan_deg=pan_deg,
+                    visual_error_deg=command.visual_error_deg,
+                    visual_error_age_s=command.visual_error_age_s,
+                    increment_deg=command.increment_deg, tracking=command.tracking)))
+                tick_s = time.monotonic()
+                if last_s is not None:
+                    self.periods_s.append(tick_s - last_s)
+                last_s = tick_s
+                next_s += self.period_s
+                lag = next_s - time.monotonic()
+                if lag > 0:
+                    time.sleep(lag)
+                elif lag < -self.period_s:  # a whole cycle late: count it, do not burst
+                    self.missed += int(-lag / self.period_s)
+                    next_s = time.monotonic()
+        except Exception:
+            context.log.exception("control loop failed; stopping")
+            context.stop.set()
+
+
+def main(config: ServiceConfig, log: logging.Logger) -> int:
+    """Control the head until SIGTERM/SIGINT."""
+
+    def setup(context: ServiceContext) -> None:
+        service = HeadService(context)
+        context.at_stop(service.join)
+        service.start()
+        log.info("K_C %.3g, %.0f Hz, holding after %.0f ms without a visual error",
+                 config.head.K_C, config.head.rate_hz, config.head.hold_after_s * 1e3)
+
+    return run_service(NAME, config, setup, log=log)
+
+
+def parser() -> argparse.ArgumentParser:
+    return service_parser(NAME, __doc__ or "")
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    return service_main(parser(), argv, main)

@@ -1,0 +1,5 @@
+import sys
+
+from services.head import cli
+
+sys.exit(cli())

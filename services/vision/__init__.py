@@ -1,0 +1,181 @@
+"""The vision server: finds the target in every camera field and publishes the visual error
+after the paper's pipeline delay.
+
+A field's arrival is stamped on the vision server's own clock; its exposure is taken to
+have begun one exposure time plus the world's stated readout before that (as a frame
+grabber knows a field's timing from the video signal). A matcher thread finds the target
+(services/vision/core.py) and measures how long that took; a publisher thread sends each
+visual error when `latency_s` (default 50 ms, the paper's T_V: integration, digitization,
+processing and transport) has passed since its field's exposure began, stamped on the
+vision clock. Fields that arrive while the matcher is behind wait in a short queue; beyond
+it the oldest is skipped and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import logging
+import queue
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import msgspec
+import numpy as np
+import zenoh
+
+from protocol.codec import DecodeError, decode, encode
+from protocol.config import ServiceConfig
+from protocol.messages import CameraField, VisionError
+from services.runner import ServiceContext, run_service, service_main, service_parser
+from services.vision.core import TargetTracker
+from sim.assets import TARGET_PLATE_M
+from sim.render import load_texture
+
+NAME = "vision"
+
+
+@dataclass(frozen=True, slots=True)
+class _Arrival:
+    meta: CameraField
+    pixels: bytes
+    arrived_s: float  # vision clock
+
+
+class VisionServer:
+    def __init__(self, context: ServiceContext, tracker: TargetTracker) -> None:
+        self.context = context
+        self.config = context.config.vision
+        self.tracker = tracker
+        self.skipped = 0
+        self.late = 0
+        self.processed = 0
+        self._fields: queue.Queue[_Arrival] = queue.Queue(maxsize=self.config.queue_fields)
+        self._due: list[tuple[float, int, VisionError]] = []
+        self._due_changed = threading.Condition()
+        self._publisher = context.declare_publisher(context.keys.vision_error)
+        self._subscriber = context.session.declare_subscriber(context.keys.world_field,
+                                                              self._on_field)
+        context.at_stop(self._subscriber.undeclare)
+        self._threads = [threading.Thread(target=self._match, name="match", daemon=True),
+                         threading.Thread(target=self._publish, name="publish", daemon=True)]
+
+    def _on_field(self, sample: zenoh.Sample) -> None:
+        arrived_s = self.context.clock.now_s()
+        key = self.context.keys.world_field
+        try:
+            if sample.attachment is None:
+                raise DecodeError("a camera field without its CameraField attachment")
+            meta = decode(sample.attachment.to_bytes(), CameraField)
+            pixels = sample.payload.to_bytes()
+            if len(pixels) != meta.width_px * meta.height_px:
+                raise DecodeError(f"{len(pixels)} bytes for a {meta.width_px}x{meta.height_px}"
+                                  " mono8 field")
+        except DecodeError as exc:
+            self.context.bad_input[key] += 1
+            self.context.log.warning("malformed field (%d so far): %s",
+                                     self.context.bad_input[key], exc)
+            return
+        arrival = _Arrival(meta, pixels, arrived_s)
+        try:
+            self._fields.put_nowait(arrival)
+        except queue.Full:
+            try:
+                self._fields.get_nowait()
+                self.skipped += 1
+            except queue.Empty:
+                pass
+            self._fields.put_nowait(arrival)
+
+    def start(self) -> None:
+        for thread in self._threads:
+            thread.start()
+
+    def join(self) -> None:
+        with self._due_changed:
+            self._due_changed.notify_all()
+        for thread in self._threads:
+            thread.join(5.0)
+        self.context.log.info("vision processed %d fields, skipped %d, published %d late",
+                              self.processed, self.skipped, self.late)
+
+    def _match(self) -> None:
+        stop, keys = self.context.stop, self.context.keys
+        try:
+            while not stop.is_set():
+                try:
+                    arrival = self._fields.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                meta = arrival.meta
+                image = np.frombuffer(arrival.pixels, np.uint8).reshape(meta.height_px,
+                                                                        meta.width_px)
+                t0 = time.perf_counter()
+                found = self.tracker.find(image, meta.focal_mm)
+                processing_s = time.perf_counter() - t0
+                self.processed += 1
+                exposure_s = arrival.arrived_s - meta.readout_s - (
+                    meta.exposure_end_s - meta.exposure_start_s)
+                due_s = exposure_s + self.config.latency_s
+                _, seq = self.context.stamper.next(keys.vision_error)
+                message = VisionError(
+                    stamp_s=due_s, seq=seq, visual_error_deg=found.visual_error_deg,
+                    score=found.score, lost=found.lost, exposure_s=exposure_s,
+                    processing_s=processing_s, field_seq=meta.seq, focal_mm=meta.focal_mm,
+                    u_px=found.u_px)
+                with self._due_changed:
+                    heapq.heappush(self._due, (due_s, seq, message))
+                    self._due_changed.notify()
+        except Exception:
+            self.context.log.exception("matcher failed; stopping")
+            stop.set()
+
+    def _publish(self) -> None:
+        stop, clock = self.context.stop, self.context.clock
+        try:
+            while not stop.is_set():
+                with self._due_changed:
+                    if not self._due:
+                        self._due_changed.wait(0.1)
+                        continue
+                    wait_s = self._due[0][0] - clock.now_s()
+                    if wait_s > 0:
+                        self._due_changed.wait(wait_s)
+                        continue
+                    due_s, _, message = heapq.heappop(self._due)
+                now_s = clock.now_s()
+                if now_s - due_s > 0.002:  # the matcher ran past the latency
+                    self.late += 1
+                    message = msgspec.structs.replace(message, stamp_s=now_s)
+                self._publisher.put(encode(message))
+        except Exception:
+            self.context.log.exception("publisher failed; stopping")
+            stop.set()
+
+
+def main(config: ServiceConfig, log: logging.Logger) -> int:
+    """Serve visual errors until SIGTERM/SIGINT."""
+    v = config.vision
+    tracker = TargetTracker(load_texture(), TARGET_PLATE_M, config.optics,
+                            target_distance_m=v.target_distance_m,
+                            score_threshold=v.score_threshold,
+                            search_margin_deg=v.search_margin_deg)
+
+    def setup(context: ServiceContext) -> None:
+        server = VisionServer(context, tracker)
+        context.at_stop(server.join)
+        server.start()
+        log.info("latency %.1f ms from the start of exposure; NCC threshold %.2f",
+                 v.latency_s * 1e3, v.score_threshold)
+
+    return run_service(NAME, config, setup, log=log)
+
+
+def parser() -> argparse.ArgumentParser:
+    return service_parser(NAME, __doc__ or "")
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    return service_main(parser(), argv, main)

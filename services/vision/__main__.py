@@ -1,0 +1,5 @@
+import sys
+
+from services.vision import cli
+
+sys.exit(cli())

@@ -1,0 +1,129 @@
+"""The vision server's pure core: find the target in a field by normalized
+cross-correlation, coarse to fine, and turn its position into a visual error in degrees.
+
+OpenCV does the matching (`matchTemplate` with TM_CCOEFF_NORMED, `pyrDown`); what is ours is
+the strategy: search a window around the last position (the whole field when lost) at a
+pyramid level where the template is about 16-32 pixels, refine at full resolution around the
+coarse peak, and fit a parabola through the peak and its neighbours for the sub-pixel
+position.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from protocol.messages import Optics
+from sim.camera import Intrinsics, intrinsics
+
+Mono8 = npt.NDArray[np.uint8]
+CvImage = npt.NDArray[Any]  # what OpenCV's stubs return
+COARSE_TEMPLATE_PX = 16  # the coarse search's template is at least this big
+REFINE_MARGIN_PX = 3  # extra full-resolution pixels searched around the coarse peak
+
+
+@dataclass(frozen=True, slots=True)
+class Detection:
+    u_px: float  # the target's centre, column
+    v_px: float  # and row
+    score: float  # NCC peak at full resolution
+    lost: bool
+    visual_error_deg: float  # positive: the target is left of centre
+
+
+def _subpixel(scores: CvImage, x: int, y: int) -> tuple[float, float]:
+    """Parabola through the peak and its two neighbours, along each axis."""
+
+    def offset(minus: float, centre: float, plus: float) -> float:
+        denominator = float(minus) - 2.0 * float(centre) + float(plus)
+        return 0.0 if denominator >= 0 else 0.5 * (float(minus) - float(plus)) / denominator
+
+    h, w = scores.shape
+    dx = offset(scores[y, x - 1], scores[y, x], scores[y, x + 1]) if 0 < x < w - 1 else 0.0
+    dy = offset(scores[y - 1, x], scores[y, x], scores[y + 1, x]) if 0 < y < h - 1 else 0.0
+    return x + dx, y + dy
+
+
+class TargetTracker:
+    """Finds one known planar target, field after field."""
+
+    def __init__(self, texture: Mono8, plate_size_m: float, optics: Optics, *,
+                 target_distance_m: float, score_threshold: float, search_margin_deg: float
+                 ) -> None:
+        self.texture = texture
+        self.plate_size_m = plate_size_m
+        self.optics = optics
+        self.target_distance_m = target_distance_m
+        self.score_threshold = score_threshold
+        self.search_margin_deg = search_margin_deg
+        self._templates: dict[float, tuple[CvImage, list[CvImage], int]] = {}
+        self.last: tuple[float, float] | None = None  # where the target was last found
+
+    def _template(self, focal_mm: float) -> tuple[CvImage, list[CvImage], int]:
+        """The template as the target appears at this focal length, and its pyramid."""
+        if focal_mm not in self._templates:
+            k = intrinsics(self.optics, focal_mm)
+            size = max(8, round(self.plate_size_m / self.target_distance_m * k.fx_px))
+            full = cv2.resize(self.texture, (size, size), interpolation=cv2.INTER_AREA)
+            levels = max(0, int(math.log2(size / COARSE_TEMPLATE_PX)))
+            pyramid = [full]
+            for _ in range(levels):
+                pyramid.append(cv2.pyrDown(pyramid[-1]))
+            self._templates[focal_mm] = (full, pyramid, levels)
+        return self._templates[focal_mm]
+
+    def find(self, image: Mono8, focal_mm: float) -> Detection:
+        k = intrinsics(self.optics, focal_mm)
+        template, pyramid, levels = self._template(focal_mm)
+        size = template.shape[0]
+        height, width = image.shape
+        # The region to search, in full-resolution pixels (top-left corners of the template).
+        if self.last is None:
+            x0, y0, x1, y1 = 0, 0, width - size, height - size
+        else:
+            margin = round(math.radians(self.search_margin_deg) * k.fx_px)
+            cu, cv = self.last
+            x0 = max(0, round(cu - (size - 1) / 2) - margin)
+            y0 = max(0, round(cv - (size - 1) / 2) - margin)
+            x1 = min(width - size, round(cu - (size - 1) / 2) + margin)
+            y1 = min(height - size, round(cv - (size - 1) / 2) + margin)
+        if x1 < x0 or y1 < y0:  # the template no longer fits in the field
+            return self._lost(k)
+        step = 2**levels
+        # Coarse: the search region (plus the template) at the coarse level.
+        rx0, ry0 = (x0 // step) * step, (y0 // step) * step
+        region = image[ry0:min(height, y1 + size + step), rx0:min(width, x1 + size + step)]
+        coarse: CvImage = region
+        for _ in range(levels):
+            coarse = cv2.pyrDown(coarse)
+        small = pyramid[levels]
+        if coarse.shape[0] < small.shape[0] or coarse.shape[1] < small.shape[1]:
+            return self._lost(k)
+        scores = cv2.matchTemplate(coarse, small, cv2.TM_CCOEFF_NORMED)
+        _, _, _, (cx, cy) = cv2.minMaxLoc(scores)
+        # Fine: full resolution around the coarse peak.
+        gx, gy = rx0 + cx * step, ry0 + cy * step
+        r = step + REFINE_MARGIN_PX
+        fx0, fy0 = max(0, gx - r), max(0, gy - r)
+        fx1, fy1 = min(width - size, gx + r), min(height - size, gy + r)
+        window = image[fy0:fy1 + size, fx0:fx1 + size]
+        fine = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED)
+        _, score, _, (bx, by) = cv2.minMaxLoc(fine)
+        sx, sy = _subpixel(fine, bx, by)
+        u = float(fx0 + sx + (size - 1) / 2.0)
+        v = float(fy0 + sy + (size - 1) / 2.0)
+        if score < self.score_threshold:
+            return self._lost(k, score)
+        self.last = (u, v)
+        return Detection(u_px=u, v_px=v, score=float(score), lost=False,
+                         visual_error_deg=k.horizontal_angle_deg(u))
+
+    def _lost(self, k: Intrinsics, score: float = 0.0) -> Detection:
+        self.last = None  # search the whole field next time
+        return Detection(u_px=k.cx_px, v_px=k.cy_px, score=float(score), lost=True,
+                         visual_error_deg=0.0)

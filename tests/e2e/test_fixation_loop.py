@@ -1,0 +1,152 @@
+"""The whole fixation loop, in real time, over a real router: `fixlab up`, then experiments.
+
+Tolerances, and why:
+- 1 deg / 1 s sinusoid: G(s) with the world's parameters (the paper's K_V, K_C, K_A, T_A
+  and T_V = 50 ms) predicts a gain of 1.097 and a lag of 38.9 deg. The simulated loop also
+  samples and holds the visual error at 59.94 Hz and adds the matcher's and transport's
+  delays, which the continuous G(s) ignores (issue 6 fits a model that includes them); runs
+  here give 1.11-1.12 and 39-40 deg. So: gain within 0.06, phase within 4 deg.
+- 10 deg/s ramp at 39.8 mm: the plant's steady-state visual error per unit velocity is
+  1 / (K_C K_A) = 0.091 s (the visual error carries K_V, which cancels), 9 % above the paper's
+  T/K = 0.083 s; within 12 % of T/K.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from analysis.model import closed_loop_response
+from protocol.keys import Keys
+from protocol.messages import FixationModel
+from services import lab
+from services.client import alive_services, open_client
+from services.experiment import RunError, run_experiment
+from tests.conftest import REPO, fixlab_processes, free_port
+
+pytestmark = pytest.mark.e2e
+KEYS = Keys()
+
+
+def fixlab(*args: str, home: Path, timeout_s: float = 90) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO,
+                          env={**os.environ, "FIXLAB_HOME": str(home)}, text=True,
+                          capture_output=True, timeout=timeout_s)
+
+
+@pytest.fixture(scope="module")
+def running_lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str]]:
+    home = tmp_path_factory.mktemp("lab")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    up = fixlab("up", "--router-endpoint", endpoint, home=home)
+    assert up.returncode == 0, up.stdout + up.stderr
+    yield home, endpoint
+    fixlab("down", home=home)
+    for proc in fixlab_processes(endpoint):
+        proc.kill()
+
+
+@pytest.fixture
+def session(running_lab: tuple[Path, str]) -> Iterator[zenoh.Session]:
+    client = open_client(running_lab[1])
+    yield client
+    client.close()
+
+
+def test_sinusoid_1deg_1s_follows_g_of_s(session: zenoh.Session) -> None:
+    result = run_experiment(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "1.0",
+                                            "period_s": "1.0", "cycles": "4"},
+                            focal_mm=24.5, progress=False)
+    s = result.summary
+    g = complex(closed_loop_response(FixationModel(), 1.0))
+    assert s.target_amplitude_deg == pytest.approx(1.0, abs=0.02)
+    assert s.gain == pytest.approx(abs(g), abs=0.06)
+    assert s.phase_deg == pytest.approx(-38.93, abs=4.0)
+    assert not s.lost and s.max_visual_error_deg < 1.0
+
+
+def test_ramp_10dps_at_39_8mm_has_the_steady_error_v_t_over_k(session: zenoh.Session) -> None:
+    result = run_experiment(session, KEYS, {"kind": "ramp", "velocity_dps": "10.0",
+                                            "arc_deg": "20.0"},
+                            focal_mm=39.8, progress=False)
+    s = result.summary
+    assert len(s.steady_errors_deg) == 2
+    forward, back = s.steady_errors_deg
+    assert forward > 0 > back  # the camera lags behind in both directions
+    assert s.steady_error_per_velocity_s == pytest.approx((1 / 59.94) / 0.2, rel=0.12)
+    assert not s.lost
+
+
+def test_a_motion_beyond_the_bound_loses_the_target(session: zenoh.Session) -> None:
+    # At 100.8 mm, FOV/2 = 1.82 deg; a 3 deg sinusoid at 1 Hz gives a visual error of
+    # 0.70 x 3 = 2.1 deg.
+    result = run_experiment(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "3.0",
+                                            "period_s": "1.0", "cycles": "3"},
+                            focal_mm=100.8, progress=False)
+    assert result.summary.lost
+
+
+def test_cli_run_prints_its_summary_and_refuses_what_the_arm_cannot(
+        running_lab: tuple[Path, str]) -> None:
+    home, _ = running_lab
+    run = fixlab("run", "sinusoid", "--amplitude-deg", "1", "--period-s", "1", "--cycles", "3",
+                 home=home)
+    assert run.returncode == 0, run.stderr
+    assert "camera gain against the target" in run.stdout
+    assert "target lost                      no" in run.stdout
+    assert "/ 4." in run.stderr or "/ 5." in run.stderr  # the progress display
+    refused = fixlab("run", "sinusoid", "--amplitude-deg", "0.5", "--period-s", "0.2", home=home)
+    assert refused.returncode == 2
+    assert "motion refused" in refused.stderr and "% too much" in refused.stderr
+    zoom = fixlab("run", "ramp", "--velocity-dps", "10", "--focal-mm", "300", home=home)
+    assert zoom.returncode == 2 and "outside the lens" in zoom.stderr
+
+
+def test_killing_vision_mid_run_fails_the_run_and_up_brings_it_back(
+        running_lab: tuple[Path, str], session: zenoh.Session) -> None:
+    home, _ = running_lab
+    state = lab.LabState.load(home)
+    assert state is not None
+    vision = next(s for s in state.services if s.name == "vision")
+
+    def kill_soon() -> None:
+        time.sleep(2.5)
+        os.kill(vision.pid, signal.SIGKILL)
+
+    killer = threading.Thread(target=kill_soon)
+    killer.start()
+    with pytest.raises(RunError, match="vision stopped") as failed:
+        run_experiment(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "1.0",
+                                       "period_s": "1.0", "cycles": "5"},
+                       focal_mm=24.5, progress=False)
+    killer.join()
+    assert failed.value.exit_code == 1
+    head_log = (home / "logs" / "head-controller.log").read_text()
+    deadline = time.monotonic() + 5
+    while "holding: no visual error for" not in head_log:
+        assert time.monotonic() < deadline, head_log[-2000:]
+        time.sleep(0.1)
+        head_log = (home / "logs" / "head-controller.log").read_text()
+    back = fixlab("up", home=home)
+    assert back.returncode == 0, back.stdout + back.stderr
+    assert "starting what is missing: vision" in back.stdout
+    assert "vision" in alive_services(session, KEYS)
+    # The target robot finished or braked its motion; the lab takes the next one.
+    deadline = time.monotonic() + 15
+    while True:
+        try:
+            result = run_experiment(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "1.0",
+                                                    "period_s": "1.0", "cycles": "2"},
+                                    focal_mm=24.5, progress=False)
+            break
+        except RunError as exc:
+            assert "another motion is running" in str(exc) and time.monotonic() < deadline
+            time.sleep(0.5)
+    assert not result.summary.lost
