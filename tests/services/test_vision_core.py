@@ -1,0 +1,77 @@
+"""The NCC tracker on rendered fields: accuracy against the pinhole model, the search
+window, losing and re-finding the target."""
+
+import numpy as np
+import pytest
+
+from protocol.config import WorldConfig
+from protocol.messages import Optics
+from services.vision.core import TargetTracker
+from sim.assets import TARGET_PLATE_M
+from sim.camera import intrinsics
+from sim.render import expose, load_texture, target_centre_px
+from sim.world import SimWorld
+
+OPTICS = Optics()
+
+
+@pytest.fixture(scope="module")
+def world() -> SimWorld:
+    return SimWorld(WorldConfig(noise_dn=2.0, seed=3))
+
+
+def tracker() -> TargetTracker:
+    return TargetTracker(load_texture(), TARGET_PLATE_M, OPTICS, target_distance_m=1.489,
+                         score_threshold=0.5, search_margin_deg=2.0)
+
+
+def field_at(world: SimWorld, pan_deg: float, focal_mm: float) -> np.ndarray:
+    world.scene.set_pan(pan_deg)
+    k = intrinsics(OPTICS, focal_mm)
+    image = expose(world.renderer, [(world.scene.camera_pose(), world.scene.target_pose())], k,
+                   noise_dn=2.0, noise=world.noise)
+    world.scene.set_pan(0.0)
+    return image
+
+
+@pytest.mark.parametrize("focal_mm", [19.9, 24.5, 39.8, 60.6, 80.5, 100.8])
+@pytest.mark.parametrize("pan_deg", [0.0, 0.35, -0.6])
+def test_finds_the_target_within_half_a_pixel(world: SimWorld, focal_mm: float,
+                                              pan_deg: float) -> None:
+    k = intrinsics(OPTICS, focal_mm)
+    image = field_at(world, pan_deg, focal_mm)
+    world.scene.set_pan(pan_deg)
+    true_u = target_centre_px(world.scene.target_pose(), world.scene.camera_pose(), k)[0]
+    world.scene.set_pan(0.0)
+    found = tracker().find(image, focal_mm)  # whole-field search
+    assert not found.lost and found.score > 0.9
+    assert found.u_px == pytest.approx(true_u, abs=0.5)
+    assert found.visual_error_deg == pytest.approx(k.horizontal_angle_deg(true_u), abs=0.5 * (
+        np.degrees(1 / k.fx_px)))
+
+
+def test_windowed_search_follows_and_agrees(world: SimWorld) -> None:
+    t = tracker()
+    whole = t.find(field_at(world, 0.0, 24.5), 24.5)
+    assert t.last is not None  # the next search is windowed
+    nearby = t.find(field_at(world, 0.2, 24.5), 24.5)
+    fresh = tracker().find(field_at(world, 0.2, 24.5), 24.5)
+    assert nearby.u_px == pytest.approx(fresh.u_px, abs=0.2)
+    # Panning positively turns the camera left: the target moves right in the image, and the
+    # visual error (the pan that would centre it) turns negative.
+    assert nearby.u_px > whole.u_px and nearby.visual_error_deg < 0
+
+
+def test_target_out_of_view_is_lost_then_found_again(world: SimWorld) -> None:
+    t = tracker()
+    assert not t.find(field_at(world, 0.0, 100.8), 100.8).lost
+    gone = t.find(field_at(world, 3.0, 100.8), 100.8)  # FOV/2 is 1.8 deg at 100.8 mm
+    assert gone.lost and gone.visual_error_deg == 0.0 and t.last is None
+    back = t.find(field_at(world, 0.1, 100.8), 100.8)
+    assert not back.lost
+
+
+def test_a_blank_field_is_lost() -> None:
+    blank = np.full((480, 640), 120, np.uint8)
+    blank += np.random.default_rng(0).integers(0, 3, blank.shape, dtype=np.uint8)
+    assert tracker().find(blank, 24.5).lost
