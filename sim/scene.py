@@ -65,6 +65,7 @@ class _Arms:
     pan_index: int
     camera_link: Any
     target_link: Any
+    pan_link: Any
     camera_q: FloatArray = field(default_factory=lambda: np.zeros(7))
 
 
@@ -133,7 +134,7 @@ class FixationScene:
         index = [link.name for link in links].index(TARGET_LINK)
         return _Arms(camera=camera, target=target, pinocchio=target.create_pinocchio_model(),
                      target_link_index=index, pan_index=pan_index, camera_link=cam_link,
-                     target_link=links[index], camera_q=camera_q)
+                     target_link=links[index], pan_link=pan_link, camera_q=camera_q)
 
     def _initial_target_q(self) -> FloatArray:
         # A posture with the wrist bent well away from its singularity (joint 5 at -81 deg),
@@ -221,8 +222,7 @@ class FixationScene:
 
     def camera_pose(self) -> FloatArray:
         """The camera frame at the lens's nodal point (x forward, y left, z up)."""
-        pan = self._arms.camera.get_active_joints()[self._arms.pan_index].child_link
-        pose = pan.entity_pose.to_transformation_matrix()
+        pose = self._arms.pan_link.entity_pose.to_transformation_matrix()
         camera = self._arms.camera_link.entity_pose.to_transformation_matrix()
         nodal = pose.copy()
         nodal[:3, 3] = pose[:3, 3] + pose[:3, 0] * self.layout.nodal_offset_m

@@ -1,0 +1,148 @@
+"""Benchmark the fixation loop: NCC time per field, the head loop's period jitter over 60 s
+with every service running, and the latency from a visual error's publication by the vision
+server to its first use in the head controller's record. Prints figures; asserts nothing.
+
+The latency compares the vision clock's publication stamp with the head clock's record
+stamp: this benchmark runs every service with clock offset 0 and drift 0, so both are this
+machine's monotonic clock.
+
+    .venv/bin/python bench/bench_loop.py [--seconds 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from protocol.codec import decode  # noqa: E402
+from protocol.keys import Keys  # noqa: E402
+from protocol.messages import HeadRecord, Optics, VisionError  # noqa: E402
+from services.client import open_client, query  # noqa: E402
+from services.vision.core import TargetTracker  # noqa: E402
+from sim.assets import TARGET_PLATE_M  # noqa: E402
+from sim.render import load_texture  # noqa: E402
+from sim.world import SimWorld  # noqa: E402
+
+
+def stats_ms(seconds: list[float] | np.ndarray) -> str:
+    ms = np.asarray(seconds) * 1e3
+    return f"median {np.median(ms):.3f} ms, p99 {np.percentile(ms, 99):.3f} ms"
+
+
+def bench_ncc() -> None:
+    world = SimWorld()
+    world.set_target_arc(0.0, 1.34)
+    for focal in (24.5, 100.8):
+        world.set_zoom(focal)
+        fields: list[np.ndarray] = []
+        while len(fields) < 200:
+            world.set_pan_command(0.02 * np.sin(len(fields) / 10))  # the target drifts
+            world.step()
+            field = world.grab_field()
+            if field is not None:
+                fields.append(field.image)
+        tracker = TargetTracker(load_texture(), TARGET_PLATE_M, Optics(),
+                                target_distance_m=1.489, score_threshold=0.5,
+                                search_margin_deg=2.0)
+        whole, windowed = [], []
+        for image in fields:
+            tracker.last = None
+            t0 = time.perf_counter()
+            tracker.find(image, focal)
+            whole.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            tracker.find(image, focal)
+            windowed.append(time.perf_counter() - t0)
+        print(f"NCC per 640x480 field at {focal:g} mm, 200 fields: whole field "
+              f"{stats_ms(whole)}; windowed (+-2 deg) {stats_ms(windowed)}")
+
+
+def bench_live(seconds: float) -> None:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+    keys = Keys()
+    with tempfile.TemporaryDirectory() as home:
+        env = {**os.environ, "FIXLAB_HOME": home}
+
+        def fixlab(*args: str) -> str:
+            return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO,
+                                  env=env, text=True, capture_output=True, check=True).stdout
+
+        fixlab("up", "--router-endpoint", endpoint)
+        try:
+            session = open_client(endpoint)
+            lock = threading.Lock()
+            records: list[tuple[float, float]] = []
+            published: dict[float, float] = {}
+
+            def on_record(sample: object) -> None:
+                m = decode(sample.payload.to_bytes(), HeadRecord)  # type: ignore[attr-defined]
+                with lock:
+                    records.append((m.stamp_s, m.visual_error_deg))
+
+            def on_error(sample: object) -> None:
+                m = decode(sample.payload.to_bytes(), VisionError)  # type: ignore[attr-defined]
+                with lock:
+                    published.setdefault(m.visual_error_deg, m.stamp_s)
+
+            subscribers = [session.declare_subscriber(keys.head_record, on_record),
+                           session.declare_subscriber(keys.vision_error, on_error)]
+            cycles = max(2, int(seconds / 5))
+            answers = query(session, keys.target_motion + "?kind=sinusoid;amplitude_deg=5;"
+                            f"period_s=5;cycles={cycles}", timeout_s=5)
+            assert answers and answers[0].ok, answers
+            time.sleep(seconds)
+            for subscriber in subscribers:
+                subscriber.undeclare()
+            session.close()
+        finally:
+            fixlab("down")
+        head_log = (Path(home) / "logs" / "head-controller.log").read_text()
+        world_log = (Path(home) / "logs" / "world.log").read_text()
+    stamps = np.array([s for s, _ in records])
+    periods = np.diff(stamps)
+    nominal = 1 / 565
+    missed = int(np.sum(np.maximum(np.round(periods / nominal) - 1, 0)))
+    print(f"head loop over {seconds:g} s, all services up and a 5 deg / 5 s sinusoid running: "
+          f"{len(stamps)} records; period p50 {np.median(periods) * 1e3:.3f} ms, p99 "
+          f"{np.percentile(periods, 99) * 1e3:.3f} ms, max {periods.max() * 1e3:.2f} ms; "
+          f"{missed} cycles missed ({100 * missed / (len(stamps) + missed):.2f} %)")
+    latencies = []
+    previous = None
+    for stamp, value in records:
+        if value != previous and value in published:
+            latencies.append(stamp - published[value])
+        previous = value
+    positive = [x for x in latencies if x >= 0]
+    print(f"visual error publication -> first head record using it, {len(positive)} errors: "
+          f"{stats_ms(positive)}")
+    print("head's own account: " + next((line.split("INFO ")[1] for line in head_log.splitlines()
+                                         if "control loop period" in line), "-"))
+    print("world's own account: " + next((line.split("INFO ")[1] for line in
+                                          world_log.splitlines() if "world ran" in line), "-"))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=60.0)
+    args = parser.parse_args()
+    bench_ncc()
+    bench_live(args.seconds)
+
+
+if __name__ == "__main__":
+    main()
