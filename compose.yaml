@@ -68,5 +68,18 @@ services:
       - router
     restart: unless-stopped
 
+  recorder:
+    build: .
+    image: fixlab:latest
+    command: ["fixlab", "service", "recorder", "--connect", "tcp/router:7447"]
+    environment:
+      RUST_LOG: "warn"
+      FIXLAB_SESSIONS_DIR: "/data/sessions"
+    volumes:
+      - sessions:/data/sessions
+    depends_on:
+      - router
+    restart: unless-stopped
+
 volumes:
   sessions: {}

@@ -36,7 +36,14 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
     KeySpec("analysis_model", "analysis/model", "queryable",
             "the model in use and where it came from -> ModelReply JSON"),
     KeySpec("recorder_sessions", "recorder/sessions", "queryable",
-            "JSON list of recorded sessions"),
+            "JSON list of recorded sessions (SessionInfo)"),
+    KeySpec("recorder_start", "recorder/start", "queryable",
+            "`name`, `experiment` (JSON), optional `frames` (0 none, 1 all, n every n-th): "
+            "start a session -> SessionInfo"),
+    KeySpec("recorder_stop", "recorder/stop", "queryable",
+            "`outcome` (completed, failed, aborted), optional `reason`: end it -> SessionInfo"),
+    KeySpec("config", "config/<service>", "queryable",
+            "each service's configuration (ServiceConfig JSON, and what it chose at start-up)"),
     KeySpec("world_truth", "world/truth", "pub",
             "ground truth, for tests and validation only: TruthSample (world clock)"),
     KeySpec("world_encoder", "world/encoder", "pub",
@@ -97,6 +104,14 @@ class Keys:
             raise ValueError(f"invalid service name {service!r}")
         return self._key(f"alive/{service}")
 
+    def config(self, service: str) -> str:
+        """The queryable with a service's configuration."""
+        return self._key(f"config/{service}")
+
+    @property
+    def config_all(self) -> str:
+        return self._key("config/*")
+
     @property
     def alive_all(self) -> str:
         """Matches every service's liveliness token."""
@@ -122,6 +137,28 @@ class Keys:
     @property
     def recorder_sessions(self) -> str:
         return self._named("recorder_sessions")
+
+    @property
+    def recorder_start(self) -> str:
+        return self._named("recorder_start")
+
+    @property
+    def recorder_stop(self) -> str:
+        return self._named("recorder_stop")
+
+    def with_prefix(self, key: str, prefix: str) -> str:
+        """The same key under another prefix (for replays)."""
+        head = self._key("")
+        if not key.startswith(head):
+            raise ValueError(f"{key!r} is not under {self.prefix!r}")
+        return f"{prefix}/{key[len(head):]}"
+
+    def name_of(self, key: str) -> str | None:
+        """The key table's name for a concrete key of this prefix (None if not in the table)."""
+        for spec in KEY_TABLE:
+            if "<" not in spec.suffix and self._key(spec.suffix) == key:
+                return spec.name
+        return None
 
     @property
     def world_truth(self) -> str:

@@ -135,12 +135,13 @@ class MotionPlan(Message, frozen=True, kw_only=True, omit_defaults=True):
     arc_deg: float | None = None
 
 
-class MotionStatus(Message, frozen=True, kw_only=True):
-    """The target robot says when a motion starts and ends (robot clock)."""
+class MotionStatus(Message, frozen=True, kw_only=True, omit_defaults=True):
+    """The target robot says when a motion starts (with its plan) and ends (robot clock)."""
 
-    state: str  # "started", "finished", "aborted"
+    state: str  # "started", "aborting", "finished", "aborted"
     kind: str
     detail: str
+    plan: MotionPlan | None = None
 
 
 class HeadEvent(Message, frozen=True, kw_only=True):
@@ -235,6 +236,35 @@ class ZoomReply(Message, frozen=True, kw_only=True, omit_defaults=True):
     amplitude_deg: float | None = None
     freq_hz: float | None = None
     velocity_dps: float | None = None
+
+
+class RecordEnvelope(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
+    """What the recorder keeps beside each recorded message (on the channel
+    `fixlab-recorder/envelope/<key>`, one envelope per message, in the same order): the
+    sender's stamp and sequence number, the recorder's receive time, Zenoh's HLC timestamp,
+    and the Zenoh attachment (base64), which camera fields carry their metadata in."""
+
+    received_s: float  # recorder clock
+    hlc: str | None = None
+    sender_stamp_s: float | None = None
+    sender_seq: int | None = None
+    attachment_b64: str | None = None
+
+
+class SessionInfo(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
+    """One recorded session, as the recorder lists it."""
+
+    name: str
+    path: str
+    experiment: dict[str, str]
+    started_at: str  # wall-clock ISO 8601, for people
+    state: str  # "recording", "completed", "failed", "aborted", "truncated", "unclosed"
+    duration_s: float = 0.0
+    reason: str = ""
+    message_counts: dict[str, int] = msgspec.field(default_factory=dict)
+    gaps: dict[str, int] = msgspec.field(default_factory=dict)
+    frames: int = 0  # 0 none, 1 every field, n every n-th
+    protocol_version: int = 1
 
 
 class ErrorReply(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):

@@ -29,10 +29,10 @@ from services.client import AliveWatcher, NoRouter, alive_services, open_client,
 
 def service_modules() -> dict[str, ModuleType]:
     """Every service `fixlab service NAME` can run: a module with `parser()` and `cli(argv)`."""
-    from services import analysis, head, router, target_robot, vision, world
+    from services import analysis, head, recorder, router, target_robot, vision, world
 
     return {"router": router, "analysis": analysis, "world": world, "vision": vision,
-            "head-controller": head, "target-robot": target_robot}
+            "head-controller": head, "target-robot": target_robot, "recorder": recorder}
 
 
 # --- up / down / status -------------------------------------------------------------------
@@ -305,9 +305,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"fixlab run: the lab is down (no router at {endpoint}); start it with "
               "`fixlab up`", file=sys.stderr)
         return 2
+    frames = 0 if args.frames in (None, "none") else 1 if args.frames == "all" else int(
+        args.frames)
     try:
         result = run_experiment(session, Keys(prefix), params, focal_mm=args.focal_mm,
-                                progress=not args.quiet)
+                                progress=not args.quiet, record=not args.no_record,
+                                frames=frames)
     except RunError as exc:
         print(f"fixlab run: {exc}", file=sys.stderr)
         return exc.exit_code
@@ -317,6 +320,105 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         session.close()
     print(report(result))
+    return 0
+
+
+# --- sessions ------------------------------------------------------------------------------
+
+
+def _session_path(name: str) -> Path:
+    from services.recorder.store import resolve, sessions_dir
+
+    return resolve(name, sessions_dir(lab.fixlab_home()))
+
+
+def cmd_sessions(args: argparse.Namespace) -> int:
+    from protocol.messages import SessionInfo
+    from services.recorder.store import list_sessions, sessions_dir
+
+    endpoint, prefix = _endpoint_and_prefix(args)
+    listed: list[SessionInfo] | None = None
+    where = ""
+    try:
+        session = open_client(endpoint)
+    except NoRouter:
+        session = None
+    if session is not None:
+        try:
+            answers = query(session, Keys(prefix).recorder_sessions, timeout_s=2.0)
+        finally:
+            session.close()
+        if answers and answers[0].ok is not None:
+            listed = msgspec.json.decode(answers[0].ok, type=list[SessionInfo])
+            where = "from the recorder"
+    if listed is None:
+        folder = sessions_dir(lab.fixlab_home())
+        listed = list_sessions(folder) if folder.is_dir() else []
+        where = f"from {folder} (no recorder answered)"
+    if args.json:
+        print(msgspec.json.format(msgspec.json.encode(listed)).decode())
+        return 0
+    for info in listed:
+        gaps = sum(info.gaps.values())
+        print(f"{info.name:<60} {info.state:<10} {info.duration_s:7.1f} s "
+              f"{sum(info.message_counts.values()):8d} msgs  "
+              + (f"GAPS {gaps}" if gaps else "no gaps"))
+    print(f"{len(listed)} sessions ({where})")
+    return 0
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from services.experiment import RunError, analyze_session, report
+    from services.recorder.store import SessionError
+
+    try:
+        result = analyze_session(_session_path(args.session))
+    except (SessionError, RunError, ValueError) as exc:
+        print(f"fixlab analyze: {exc}", file=sys.stderr)
+        return 1
+    print(report(result))
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from protocol.keys import REPLAY_PREFIX
+    from services.recorder.store import SessionError
+    from services.replay import replay
+
+    endpoint, prefix = _endpoint_and_prefix(args)
+    target = prefix if args.live else (args.to_prefix or REPLAY_PREFIX)
+    try:
+        path = _session_path(args.session)
+        session = open_client(endpoint)
+    except SessionError as exc:
+        print(f"fixlab replay: {exc}", file=sys.stderr)
+        return 1
+    except NoRouter:
+        print(f"fixlab replay: no router at {endpoint} (`fixlab up`)", file=sys.stderr)
+        return 1
+    try:
+        stats = replay(session, path, speed=args.speed, prefix=target, topics=args.topics or (),
+                       progress=not args.quiet)
+    except SessionError as exc:
+        print(f"fixlab replay: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        session.close()
+    print(f"replayed {stats.messages} messages of {path.name} under {stats.prefix!r}: "
+          f"{stats.recorded_span_s:.2f} s recorded in {stats.wall_s:.2f} s")
+    return 0
+
+
+def cmd_repair(args: argparse.Namespace) -> int:
+    from services.recorder.store import SessionError, repair
+
+    try:
+        path, info = repair(_session_path(args.session))
+    except SessionError as exc:
+        print(f"fixlab repair: {exc}", file=sys.stderr)
+        return 1
+    print(f"repaired {path}: {sum(info.message_counts.values())} messages kept, marked "
+          f"truncated ({info.reason})")
     return 0
 
 
@@ -392,9 +494,41 @@ def build_parser() -> argparse.ArgumentParser:
     for motion_parser in (sine, ramp):
         motion_parser.add_argument("--radius-m", type=float,
                                    help="target radius (default 1.34 m sinusoid, 1.37 m ramp)")
+        motion_parser.add_argument("--frames", default="none",
+                                   help="camera fields to record: none (default), all, or N "
+                                        "(every N-th)")
+        motion_parser.add_argument("--no-record", action="store_true",
+                                   help="do not record this run as a session")
         motion_parser.add_argument("--quiet", action="store_true", help="no progress display")
         _client_flags(motion_parser)
     run.set_defaults(run=cmd_run)
+
+    sessions = sub.add_parser("sessions", help="list the recorded sessions")
+    _client_flags(sessions)
+    sessions.add_argument("--json", action="store_true")
+    sessions.set_defaults(run=cmd_sessions)
+
+    analyze = sub.add_parser("analyze", help="summarize a recorded session offline")
+    analyze.add_argument("session", help="a session's name or its .mcap file")
+    analyze.set_defaults(run=cmd_analyze)
+
+    replay = sub.add_parser("replay", help="republish a session with its recorded timing")
+    replay.add_argument("session", help="a session's name or its .mcap file")
+    replay.add_argument("--speed", type=float, default=1.0,
+                        help="time scale (default 1; 0: as fast as possible)")
+    replay.add_argument("--topics", nargs="+", metavar="KEY",
+                        help="only these keys (below the prefix, e.g. head/record)")
+    target = replay.add_mutually_exclusive_group()
+    target.add_argument("--to-prefix", help="publish under this prefix (default fixlab-replay)")
+    target.add_argument("--live", action="store_true",
+                        help="publish under the live lab's prefix (careful: services act on it)")
+    replay.add_argument("--quiet", action="store_true")
+    _client_flags(replay)
+    replay.set_defaults(run=cmd_replay)
+
+    repair = sub.add_parser("repair", help="make a session whose recorder died readable")
+    repair.add_argument("session")
+    repair.set_defaults(run=cmd_repair)
 
     service = sub.add_parser("service", help="run one service in the foreground",
                              add_help=False)

@@ -10,13 +10,17 @@ agree.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import zenoh
 
@@ -34,10 +38,12 @@ from protocol.messages import (
     ModelReply,
     MotionPlan,
     MotionStatus,
+    SessionInfo,
     TruthSample,
     VisionError,
 )
 from services.client import AliveWatcher, query
+from services.recorder.store import SessionError, SessionFile, read_session
 
 LOOP_SERVICES = ("world", "target-robot", "vision", "head-controller")
 
@@ -59,7 +65,10 @@ class _Stream:
     values: list[tuple[Any, ...]] = field(default_factory=list)
 
     def add(self, stamp: float, *values: Any) -> None:
-        self.received.append(time.monotonic())
+        self.add_received(stamp, time.monotonic(), *values)
+
+    def add_received(self, stamp: float, received: float, *values: Any) -> None:
+        self.received.append(received)
         self.stamps.append(stamp)
         self.values.append(values)
 
@@ -142,6 +151,7 @@ class RunResult:
     model_source: str
     focal_mm: float
     fov_limit_deg: float
+    session: SessionInfo | None = None
 
 
 def _model(session: zenoh.Session, keys: Keys) -> tuple[FixationModel, str]:
@@ -160,11 +170,46 @@ def _error_text(payload: bytes | None) -> str:
         return payload.decode(errors="replace")
 
 
+def _start_recording(session: zenoh.Session, keys: Keys, params: dict[str, str],
+                     focal_mm: float, frames: int) -> str | None:
+    """Open a recorder session; None (and a warning) when no recorder runs."""
+    experiment = {**params, "focal_mm": repr(focal_mm)}
+    if params["kind"] == "sinusoid":
+        name = (f"sinusoid-{float(params['amplitude_deg']):g}deg-"
+                f"{float(params['period_s']):g}s-{focal_mm:g}mm")
+    else:
+        name = f"ramp-{float(params['velocity_dps']):g}dps-{focal_mm:g}mm"
+    answers = query(session, f"{keys.recorder_start}?name={name};frames={frames};"
+                    f"experiment={json.dumps(experiment, separators=(',', ':'))}",
+                    timeout_s=5.0)
+    if not answers:
+        print("fixlab run: no recorder answers: this run is not recorded", file=sys.stderr)
+        return None
+    if answers[0].ok is None:
+        raise RunError(f"the recorder refused: {_error_text(answers[0].error)}", 2)
+    return decode(answers[0].ok, SessionInfo).name
+
+
+def _stop_recording(session: zenoh.Session, keys: Keys, outcome: str, reason: str
+                    ) -> SessionInfo | None:
+    selector = f"{keys.recorder_stop}?outcome={outcome}"
+    if reason:
+        selector += ";reason=" + reason.replace(";", ",").replace("=", ":")
+    answers = query(session, selector, timeout_s=10.0)
+    if answers and answers[0].ok is not None:
+        return decode(answers[0].ok, SessionInfo)
+    return None
+
+
 def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *,
-                   focal_mm: float, progress: bool = True) -> RunResult:
-    """Run one motion and summarize it; RunError says why it could not start or failed."""
+                   focal_mm: float, progress: bool = True, record: bool = True,
+                   frames: int = 0) -> RunResult:
+    """Run one motion, recording it as a session when a recorder runs, and summarize it;
+    RunError says why it could not start or failed (the session is marked so too)."""
     watcher = AliveWatcher(session, keys)
     collector = _Collector(session, keys)
+    recording: str | None = None
+    outcome, reason = "failed", ""
     try:
         missing = watcher.wait_for(LOOP_SERVICES, 3.0)
         if missing:
@@ -180,6 +225,11 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
             if time.monotonic() > deadline:
                 raise RunError(f"the vision server never reported a {focal_mm:g} mm field", 1)
             time.sleep(0.02)
+        if record and "recorder" in watcher.alive:
+            recording = _start_recording(session, keys, params, focal_mm, frames)
+        elif record:
+            print("fixlab run: the recorder is not running: this run is not recorded",
+                  file=sys.stderr)
         selector = keys.target_motion + "?" + ";".join(f"{k}={v}" for k, v in params.items())
         answers = query(session, selector, timeout_s=5.0)
         if not answers or answers[0].ok is None:
@@ -188,10 +238,24 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
         started = time.monotonic()
         plan = decode(answers[0].ok, MotionPlan)
         _follow(plan, started, watcher, collector, session, keys, progress)
-        return _summarize(plan, started, collector, model, model_source, focal_mm)
+        with collector.lock:
+            result = summarize_streams(plan, started, collector.truth, collector.record,
+                                       model, model_source, focal_mm)
+        outcome = "completed"
+    except RunError as exc:
+        reason = str(exc)
+        raise
+    except KeyboardInterrupt:
+        outcome, reason = "aborted", "interrupted (Ctrl-C)"
+        raise
     finally:
         collector.close()
         watcher.close()
+        if recording is not None:
+            info = _stop_recording(session, keys, outcome, reason)
+            if outcome != "completed" and info is not None:
+                print(f"fixlab run: session {info.name} marked {info.state}", file=sys.stderr)
+    return dataclasses.replace(result, session=info if recording is not None else None)
 
 
 def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: _Collector,
@@ -231,15 +295,16 @@ def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: 
             print(file=sys.stderr)
 
 
-def _summarize(plan: MotionPlan, started: float, collector: _Collector, model: FixationModel,
-               model_source: str, focal_mm: float) -> RunResult:
-    with collector.lock:
-        truth, record = collector.truth, collector.record
-        if not truth.values or not record.values:
-            raise RunError("run failed: no ground truth or head record arrived", 1)
-        truth_t, target, truth_pan = (np.array(truth.stamps), *truth.columns())
-        record_t, pan, error, tracking = (np.array(record.stamps), *record.columns())
-        truth_offset, record_offset = truth.clock_offset_s(), record.clock_offset_s()
+def summarize_streams(plan: MotionPlan, started: float, truth: _Stream, record: _Stream,
+                      model: FixationModel, model_source: str, focal_mm: float) -> RunResult:
+    """The run's summary from the ground truth and the head's record. `started` is when the
+    motion began on the clock the streams' receive times are on (this client's live, the
+    recorder's offline)."""
+    if not truth.values or not record.values:
+        raise RunError("run failed: no ground truth or head record arrived", 1)
+    truth_t, target, truth_pan = (np.array(truth.stamps), *truth.columns())
+    record_t, pan, error, tracking = (np.array(record.stamps), *record.columns())
+    truth_offset, record_offset = truth.clock_offset_s(), record.clock_offset_s()
     window = (started + plan.motion_start_s, started + plan.motion_end_s)
     summary = summarize_run(
         kind=plan.kind, freq_hz=1.0 / plan.period_s if plan.period_s else None,
@@ -253,6 +318,42 @@ def _summarize(plan: MotionPlan, started: float, collector: _Collector, model: F
     optics = ServiceConfig().optics
     return RunResult(plan=plan, summary=summary, model=model, model_source=model_source,
                      focal_mm=focal_mm, fov_limit_deg=limit_deg(focal_mm, optics, 1.0))
+
+
+def analyze_session(path: Path) -> RunResult:
+    """What `fixlab run` printed, from a recorded session alone."""
+    recorded = read_session(path)
+    keys = Keys(_recorded_prefix(recorded))
+    starts = [(m, decode(m.payload, MotionStatus)) for m in recorded.on(keys.target_status)]
+    started = [(m, s) for m, s in starts if s.state == "started" and s.plan is not None]
+    if not started:
+        raise SessionError(f"{path}: no motion started in this session (no target/status "
+                           "'started' with its plan)")
+    message, status = started[0]
+    assert status.plan is not None
+    truth, record = _Stream(), _Stream()
+    for m in recorded.on(keys.world_truth):
+        t = decode(m.payload, TruthSample)
+        truth.add_received(t.stamp_s, m.envelope.received_s, t.target_deg, t.pan_deg)
+    for m in recorded.on(keys.head_record):
+        r = decode(m.payload, HeadRecord)
+        record.add_received(r.stamp_s, m.envelope.received_s, r.pan_deg, r.visual_error_deg,
+                            r.tracking)
+    focal_mm = float(recorded.experiment.get("focal_mm", "24.5"))
+    config = recorded.metadata.get("fixlab.config.analysis")
+    model, source = ServiceConfig().model, "the paper's model"
+    if config is not None:
+        model = msgspec.convert(json.loads(config["json"])["config"]["model"], FixationModel)
+        source = "the analysis service's model when the session was recorded"
+    return summarize_streams(status.plan, message.envelope.received_s, truth, record, model,
+                             source, focal_mm)
+
+
+def _recorded_prefix(recorded: SessionFile) -> str:
+    for m in recorded.messages:
+        if "/" in m.key:
+            return m.key.split("/", 1)[0]
+    raise SessionError(f"{recorded.path} holds no messages")
 
 
 def report(result: RunResult) -> str:
@@ -289,4 +390,9 @@ def report(result: RunResult) -> str:
         + (f"YES, {s.lost_at_s:.2f} s into the motion" if s.lost else "no"),
         f"  (predictions from {result.model_source})",
     ]
+    if result.session is not None:
+        info = result.session
+        gaps = sum(info.gaps.values())
+        lines.append(f"  recorded as session {info.name}: {sum(info.message_counts.values())} "
+                     "messages, " + (f"GAPS: {info.gaps}" if gaps else "no gaps"))
     return "\n".join(lines)

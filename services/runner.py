@@ -104,6 +104,9 @@ class ServiceContext:
     log: logging.Logger
     stop: threading.Event
     bad_input: Counter[str] = field(default_factory=Counter)
+    # What the service chose at start-up beyond its configuration (the world's renderer, ...):
+    # served with the configuration on <prefix>/config/<service>, and recorded per session.
+    details: dict[str, Any] = field(default_factory=dict)
     _declared: list[Any] = field(default_factory=list)
     _at_stop: list[Callable[[], None]] = field(default_factory=list)
 
@@ -206,6 +209,11 @@ def run_service(
                              stamper=Stamper(clock), log=log, stop=stop)
     token = None
     try:
+        # (replies on its own key: a query for config/* gets one reply per service)
+        context.declare_queryable(keys.config(name), lambda query: query.reply(
+            keys.config(name), json.dumps({"service": name, "mode": mode,
+                                        "config": msgspec.to_builtins(config),
+                                        "details": context.details})))
         setup(context)
         token = session.liveliness().declare_token(keys.alive(name))
         log.info("%s up (%s mode, prefix %r, clock offset %g s, drift %g ppm)", name, mode,

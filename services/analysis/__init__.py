@@ -54,7 +54,7 @@ def _answering(context: ServiceContext, key: str, answer: Answer) -> Callable[[z
             query.reply_err(encode(ErrorReply(error=str(exc), parameter=exc.parameter,
                                               allowed=exc.allowed)))
             return
-        query.reply(query.key_expr, encode(reply))
+        query.reply(key, encode(reply))
 
     return handle
 

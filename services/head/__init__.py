@@ -83,7 +83,7 @@ class HeadService:
         stamp_s, seq = self.context.stamper.next(self.context.keys.world_cmd_zoom)
         self._zoom.put(encode(ZoomCommand(stamp_s=stamp_s, seq=seq, focal_mm=focal_mm)))
         self.event("zoom", f"focal length set to {focal_mm:g} mm")
-        query.reply(query.key_expr, json.dumps({"focal_mm": focal_mm}))
+        query.reply(self.context.keys.head_zoom, json.dumps({"focal_mm": focal_mm}))
 
     def event(self, kind: str, detail: str) -> None:
         self.context.log.info("%s: %s", kind, detail)

@@ -109,21 +109,22 @@ class TargetRobot:
                           arc_deg=None if sine else s.arc_deg)
         self.say("started", s.kind, f"{json.dumps(params)}; {checked.duration_s:.2f} s, the "
                  f"experiment motion from {checked.motion_start_s:.2f} s to "
-                 f"{checked.motion_end_s:.2f} s")
-        query.reply(query.key_expr, encode(plan))
+                 f"{checked.motion_end_s:.2f} s", plan=plan)
+        query.reply(self.context.keys.target_motion, encode(plan))
 
     def _on_stop(self, query: zenoh.Query) -> None:
         with self._lock:
             running = self._motion is not None
             self._abort = running
         detail = "braking the running motion to rest" if running else "no motion was running"
-        query.reply(query.key_expr, json.dumps({"stopped": running, "detail": detail}))
+        query.reply(self.context.keys.target_stop,
+                    json.dumps({"stopped": running, "detail": detail}))
 
-    def say(self, state: str, kind: str, detail: str) -> None:
+    def say(self, state: str, kind: str, detail: str, plan: MotionPlan | None = None) -> None:
         self.context.log.info("motion %s (%s): %s", state, kind, detail)
         stamp_s, seq = self.context.stamper.next(self.context.keys.target_status)
         self._status.put(encode(MotionStatus(stamp_s=stamp_s, seq=seq, state=state, kind=kind,
-                                             detail=detail)))
+                                             detail=detail, plan=plan)))
 
     def start(self) -> None:
         self._thread.start()

@@ -244,6 +244,8 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
     runners: list[WorldRunner] = []
 
     def setup(context: ServiceContext) -> None:
+        context.details.update(renderer=world.renderer.name, physics_rate_hz=1 / world.dt_s,
+                               focal_mm=world.focal_mm)
         runner = WorldRunner(context, world)
         runners.append(runner)
         context.at_stop(runner.join)

@@ -1,0 +1,308 @@
+"""Sessions on disk: one MCAP file per session, and a JSON summary beside it.
+
+Each Zenoh key is an MCAP channel (its topic is the key) whose messages are the payloads
+byte for byte: JSON messages carry the JSON Schema of their protocol type (message encoding
+`json`, schema encoding `jsonschema`, which Foxglove reads); camera fields are raw mono8
+bytes (encoding `fixlab.mono8`). Beside every channel, `fixlab-recorder/envelope/<key>`
+holds one RecordEnvelope per message, in the same order and with the same log time: the
+sender's stamp and sequence number, the recorder's receive time, Zenoh's HLC timestamp and
+the attachment. MCAP log_time is the recorder's receive time, publish_time the sender's
+stamp (both ns on their own clocks), sequence the sender's sequence number.
+
+Metadata records: `fixlab.session` (name, experiment, start, frames, protocol version),
+`fixlab.config.<service>` (each service's configuration), `fixlab.outcome` (how it ended).
+The writer finishes a chunk at least every second, so a recorder killed mid-session leaves
+a file whose data up to the last chunk a stream reader can read; `repair` rewrites it whole.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import msgspec
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from protocol import PROTOCOL_VERSION
+from protocol.codec import encode, json_schema
+from protocol.keys import Keys
+from protocol.messages import REPLY_TYPES, STREAM_TYPES, RecordEnvelope, SessionInfo
+
+ENVELOPE_PREFIX = "fixlab-recorder/envelope/"
+FIELD_ENCODING = "fixlab.mono8"
+CHUNK_BYTES = 4 * 1024 * 1024
+PROFILE = "fixlab"
+
+
+class SessionError(ValueError):
+    """A session that does not exist, or a file that is not a readable fixlab session."""
+
+
+def sessions_dir(default_home: Path) -> Path:
+    """$FIXLAB_SESSIONS_DIR, else <FIXLAB_HOME>/sessions."""
+    return Path(os.environ.get("FIXLAB_SESSIONS_DIR", default_home / "sessions"))
+
+
+class SessionWriter:
+    """Writes one session. Never overwrites: the file is created exclusively."""
+
+    def __init__(self, path: Path, keys: Keys, info: SessionInfo) -> None:
+        self.path = path
+        self.keys = keys
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: IO[bytes] = open(path, "xb")  # noqa: SIM115 (closed in close())
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
+                              compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library="fixlab")
+        self._channels: dict[str, tuple[int, int]] = {}  # key -> (channel, envelope channel)
+        self._schemas: dict[str, int] = {}
+        self._writer.add_metadata("fixlab.session", {
+            "name": info.name, "experiment": json.dumps(info.experiment),
+            "started_at": info.started_at, "frames": str(info.frames),
+            "protocol_version": str(PROTOCOL_VERSION)})
+        envelope = json.dumps(json_schema(RecordEnvelope)).encode()
+        self._envelope_schema = self._writer.register_schema(
+            "fixlab.RecordEnvelope", "jsonschema", envelope)
+
+    def add_config(self, service: str, config: dict[str, Any]) -> None:
+        self._writer.add_metadata(f"fixlab.config.{service}",
+                                  {"json": json.dumps(config, sort_keys=True)})
+
+    def _schema(self, type_name: str, schema: dict[str, Any]) -> int:
+        if type_name not in self._schemas:
+            self._schemas[type_name] = self._writer.register_schema(
+                f"fixlab.{type_name}", "jsonschema", json.dumps(schema).encode())
+        return self._schemas[type_name]
+
+    def _channel(self, key: str, payload: bytes) -> tuple[int, int]:
+        if key not in self._channels:
+            name = self.keys.name_of(key)
+            kind = STREAM_TYPES.get(name or "") or REPLY_TYPES.get(name or "")
+            if key == self.keys.world_field:
+                schema_id, encoding = 0, FIELD_ENCODING
+            elif kind is not None:
+                schema_id = self._schema(kind.__name__, json_schema(kind))
+                encoding = "json"
+            else:  # a key the protocol does not know: kept as it came
+                schema_id = 0
+                encoding = "json" if payload[:1] in (b"{", b"[") else "application/octet-stream"
+            channel = self._writer.register_channel(key, encoding, schema_id)
+            envelope = self._writer.register_channel(ENVELOPE_PREFIX + key, "json",
+                                                     self._envelope_schema)
+            self._channels[key] = (channel, envelope)
+        return self._channels[key]
+
+    def write(self, key: str, payload: bytes, envelope: RecordEnvelope) -> None:
+        channel, envelope_channel = self._channel(key, payload)
+        log_ns = max(0, int(envelope.received_s * 1e9))
+        publish_ns = (max(0, int(envelope.sender_stamp_s * 1e9))
+                      if envelope.sender_stamp_s is not None else log_ns)
+        sequence = (envelope.sender_seq or 0) & 0xFFFFFFFF
+        self._writer.add_message(channel, log_ns, payload, publish_ns, sequence)
+        self._writer.add_message(envelope_channel, log_ns, encode(envelope), publish_ns, sequence)
+
+    def flush(self) -> None:
+        """Finish the chunk in progress and hand it to the OS (it survives a SIGKILL)."""
+        self._writer.flush()
+
+    def close(self, info: SessionInfo) -> None:
+        try:
+            self._writer.add_metadata("fixlab.outcome", {
+                "state": info.state, "reason": info.reason, "duration_s": repr(info.duration_s),
+                "message_counts": json.dumps(info.message_counts),
+                "gaps": json.dumps(info.gaps)})
+            self._writer.finish()
+        finally:
+            self._file.close()
+        write_summary(self.path, info)
+
+
+def summary_path(path: Path) -> Path:
+    return path.with_suffix(".json")
+
+
+def write_summary(path: Path, info: SessionInfo) -> None:
+    tmp = summary_path(path).with_suffix(".json.tmp")
+    tmp.write_bytes(msgspec.json.format(msgspec.json.encode(info)))
+    tmp.replace(summary_path(path))
+
+
+def list_sessions(folder: Path) -> list[SessionInfo]:
+    """Every session in a folder; one whose recorder died before closing it is `unclosed`."""
+    found = []
+    for mcap_path in sorted(folder.glob("*.mcap")):
+        summary = summary_path(mcap_path)
+        if summary.exists():
+            try:
+                found.append(msgspec.json.decode(summary.read_bytes(), type=SessionInfo))
+                continue
+            except msgspec.DecodeError:
+                pass
+        found.append(SessionInfo(name=mcap_path.stem, path=str(mcap_path), experiment={},
+                                 started_at="", state="unclosed",
+                                 reason="the recorder did not close it: `fixlab repair` it"))
+    return found
+
+
+def resolve(session: str, folder: Path) -> Path:
+    """A session's file from its name or a path; SessionError if there is none."""
+    candidates = [Path(session), folder / session, folder / f"{session}.mcap"]
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate
+    names = ", ".join(p.stem for p in sorted(folder.glob("*.mcap"))[-5:]) or "none"
+    raise SessionError(f"no session {session!r} (in {folder}; the newest: {names})")
+
+
+@dataclass(frozen=True, slots=True)
+class Recorded:
+    """One recorded message with its envelope."""
+
+    key: str
+    payload: bytes
+    log_time_ns: int
+    envelope: RecordEnvelope
+
+    @property
+    def attachment(self) -> bytes | None:
+        b64 = self.envelope.attachment_b64
+        return base64.b64decode(b64) if b64 is not None else None
+
+
+@dataclass
+class SessionFile:
+    """A session read back: its metadata and its messages in log-time order."""
+
+    path: Path
+    metadata: dict[str, dict[str, str]]
+    messages: list[Recorded]
+
+    @property
+    def experiment(self) -> dict[str, str]:
+        result: dict[str, str] = json.loads(self.metadata.get("fixlab.session", {}).get(
+            "experiment", "{}"))
+        return result
+
+    def on(self, key: str) -> list[Recorded]:
+        return [m for m in self.messages if m.key == key]
+
+
+def read_session(path: Path) -> SessionFile:
+    """Read a whole session (SessionError if it is not a readable fixlab session)."""
+    try:
+        with open(path, "rb") as stream:
+            reader = make_reader(stream)
+            header = reader.get_header()
+            if header.profile != PROFILE:
+                raise SessionError(f"{path} is an MCAP file but not a fixlab session "
+                                   f"(profile {header.profile!r})")
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            version = metadata.get("fixlab.session", {}).get("protocol_version")
+            if version != str(PROTOCOL_VERSION):
+                raise SessionError(f"{path} was recorded with protocol version {version}; this "
+                                   f"fixlab reads version {PROTOCOL_VERSION}")
+            return SessionFile(path, metadata, _pair(
+                (channel.topic, message) for _, channel, message in reader.iter_messages(
+                    log_time_order=False)))
+    except (McapError, OSError, ValueError, KeyError, AssertionError) as exc:
+        if isinstance(exc, SessionError):
+            raise
+        raise SessionError(f"cannot read {path}: {exc} (if the recorder died, try "
+                           "`fixlab repair`)") from exc
+
+
+def _pair(stream: Iterator[tuple[str, Message]]) -> list[Recorded]:
+    """Messages matched with their envelopes (written one after the other)."""
+    pending: dict[str, list[tuple[bytes, int]]] = {}
+    out = []
+    for topic, message in stream:
+        if topic.startswith(ENVELOPE_PREFIX):
+            key = topic[len(ENVELOPE_PREFIX):]
+            queue = pending.get(key)
+            if not queue:
+                continue  # its message was lost with a truncated chunk
+            payload, log_ns = queue.pop(0)
+            envelope = msgspec.json.decode(message.data, type=RecordEnvelope)
+            out.append(Recorded(key, payload, log_ns, envelope))
+        else:
+            pending.setdefault(topic, []).append((bytes(message.data), message.log_time))
+    out.sort(key=lambda m: m.log_time_ns)
+    return out
+
+
+def repair(path: Path) -> tuple[Path, SessionInfo]:
+    """Rewrite a session whose recorder died: everything a stream reader can still read, a
+    proper summary and index, and the outcome `truncated`. The original is kept beside it
+    as `<name>.mcap.truncated`."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    metadata: list[Metadata] = []
+    messages: list[Message] = []
+    try:
+        with open(path, "rb") as stream:
+            for record in StreamReader(stream, skip_magic=False).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Metadata):
+                    metadata.append(record)
+                elif isinstance(record, Message):
+                    messages.append(record)
+    except (McapError, OSError, ValueError, EOFError, AssertionError):
+        pass  # the file ends mid-record: keep what came before
+    except Exception as exc:  # zstd errors and the like, from a chunk cut in the middle
+        if not messages and not channels:
+            raise SessionError(f"{path} has nothing readable: {exc}") from exc
+    if "fixlab.session" not in {m.name for m in metadata}:
+        raise SessionError(f"{path} is not a fixlab session (no session metadata)")
+    original = path.with_suffix(".mcap.truncated")
+    if original.exists():
+        raise SessionError(f"{original} exists already: this session was repaired before")
+    path.rename(original)
+    session = next(m for m in metadata if m.name == "fixlab.session").metadata
+    counts: dict[str, int] = {}
+    with open(path, "xb") as out:
+        writer = Writer(out, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        writer.start(profile=PROFILE, library="fixlab repair")
+        schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data)
+                      for sid, s in schemas.items()}
+        channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding,
+                                                    schema_ids.get(c.schema_id, 0), c.metadata)
+                       for cid, c in channels.items()}
+        for m in metadata:
+            if m.name != "fixlab.outcome":
+                writer.add_metadata(m.name, dict(m.metadata))
+        for message in messages:
+            if message.channel_id not in channel_ids:
+                continue
+            writer.add_message(channel_ids[message.channel_id], message.log_time,
+                               bytes(message.data), message.publish_time, message.sequence)
+            topic = channels[message.channel_id].topic
+            if not topic.startswith(ENVELOPE_PREFIX):
+                counts[topic] = counts.get(topic, 0) + 1
+        times = [m.log_time for m in messages]
+        duration = (max(times) - min(times)) / 1e9 if times else 0.0
+        reason = (f"the recorder stopped without closing the session; repaired from "
+                  f"{original.name}: {len(messages)} records kept")
+        writer.add_metadata("fixlab.outcome", {"state": "truncated", "reason": reason,
+                                               "duration_s": repr(duration),
+                                               "message_counts": json.dumps(counts),
+                                               "gaps": "{}"})
+        writer.finish()
+    info = SessionInfo(name=session.get("name", path.stem), path=str(path),
+                       experiment=json.loads(session.get("experiment", "{}")),
+                       started_at=session.get("started_at", ""), state="truncated",
+                       duration_s=duration, reason=reason, message_counts=counts,
+                       frames=int(session.get("frames", "0")))
+    write_summary(path, info)
+    return path, info

@@ -1,0 +1,255 @@
+"""Recording sessions of real runs over a real router, reading them back with the mcap
+library alone, replaying them, and surviving a killed recorder and a full disk."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+
+from protocol.codec import decode
+from protocol.keys import REPLAY_PREFIX, Keys
+from protocol.messages import SessionInfo
+from services import lab
+from services.client import alive_services, open_client, query
+from services.experiment import run_experiment
+from services.recorder.store import ENVELOPE_PREFIX, FIELD_ENCODING
+from tests.conftest import REPO, StartService, fixlab_processes, free_port
+
+pytestmark = pytest.mark.e2e
+KEYS = Keys()
+
+
+def fixlab(*args: str, home: Path, timeout_s: float = 90) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO,
+                          env={**os.environ, "FIXLAB_HOME": str(home)}, text=True,
+                          capture_output=True, timeout=timeout_s)
+
+
+@pytest.fixture(scope="module")
+def running_lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str]]:
+    home = tmp_path_factory.mktemp("lab")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    up = fixlab("up", "--router-endpoint", endpoint, home=home)
+    assert up.returncode == 0, up.stdout + up.stderr
+    yield home, endpoint
+    fixlab("down", home=home)
+    for proc in fixlab_processes(endpoint):
+        proc.kill()
+
+
+@pytest.fixture(scope="module")
+def recorded_run(running_lab: tuple[Path, str]) -> tuple[SessionInfo, Path]:
+    _home, endpoint = running_lab
+    session = open_client(endpoint)
+    try:
+        result = run_experiment(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "1.0",
+                                                "period_s": "1.0", "cycles": "2"},
+                                focal_mm=24.5, progress=False, frames=10)
+    finally:
+        session.close()
+    assert result.session is not None
+    return result.session, Path(result.session.path)
+
+
+def test_a_run_is_recorded_losslessly(recorded_run: tuple[SessionInfo, Path],
+                                      running_lab: tuple[Path, str]) -> None:
+    info, path = recorded_run
+    assert info.state == "completed" and info.gaps == {}
+    assert path.parent == running_lab[0] / "sessions"
+    with open(path, "rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        sequences: dict[str, list[int]] = {}
+        for _, channel, message in reader.iter_messages():
+            if not channel.topic.startswith(ENVELOPE_PREFIX):
+                sequences.setdefault(channel.topic, []).append(message.sequence)
+        for channel in summary.channels.values():
+            if channel.topic.startswith(ENVELOPE_PREFIX):
+                continue
+            if channel.message_encoding == "json":
+                schema = summary.schemas[channel.schema_id]
+                assert schema.encoding == "jsonschema", channel.topic
+                json.loads(schema.data)
+            else:
+                assert channel.topic == KEYS.world_field
+                assert channel.message_encoding == FIELD_ENCODING
+        metadata = {m.name for m in reader.iter_metadata()}
+    for key in (KEYS.world_encoder, KEYS.world_truth, KEYS.head_record, KEYS.vision_error,
+                KEYS.target_pose, KEYS.world_cmd_pan, KEYS.world_cmd_arc):
+        seqs = sequences[key]
+        # Every message each publisher numbered between the first and the last is there.
+        assert len(seqs) == max(seqs) - min(seqs) + 1 == info.message_counts[key], key
+        assert seqs == sorted(seqs), key
+    fields = sequences[KEYS.world_field]
+    assert fields and all(seq % 10 == 0 for seq in fields)
+    services = ("world", "vision", "head-controller", "target-robot", "analysis", "recorder",
+                "router")
+    assert {f"fixlab.config.{s}" for s in services} <= metadata
+    assert {"fixlab.session", "fixlab.outcome"} <= metadata
+
+
+def test_sessions_are_listed_over_zenoh_and_analyzed_offline(
+        recorded_run: tuple[SessionInfo, Path], running_lab: tuple[Path, str]) -> None:
+    info, _ = recorded_run
+    home, endpoint = running_lab
+    session = open_client(endpoint)
+    try:
+        answers = query(session, KEYS.recorder_sessions)
+    finally:
+        session.close()
+    assert answers and answers[0].ok is not None
+    listed = {s.name: s for s in msgspec.json.decode(answers[0].ok, type=list[SessionInfo])}
+    assert listed[info.name].state == "completed"
+    analyzed = fixlab("analyze", info.name, home=home)
+    assert analyzed.returncode == 0, analyzed.stderr
+    assert "camera gain against the target" in analyzed.stdout
+    missing = fixlab("analyze", "no-such-session", home=home)
+    assert missing.returncode == 1 and "no session 'no-such-session'" in missing.stderr
+
+
+def test_replay_delivers_the_same_bytes_in_order_with_the_recorded_timing(
+        recorded_run: tuple[SessionInfo, Path], running_lab: tuple[Path, str]) -> None:
+    info, path = recorded_run
+    home, endpoint = running_lab
+    topics = ("target/pose", "head/record", "vision/error")
+    replay_keys = Keys(REPLAY_PREFIX)
+    got: dict[str, list[tuple[bytes, float]]] = {}
+    lock = threading.Lock()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        with lock:
+            got.setdefault(str(sample.key_expr), []).append(
+                (sample.payload.to_bytes(), time.monotonic()))
+
+    session = open_client(endpoint)
+    subscriber = session.declare_subscriber(f"{REPLAY_PREFIX}/**", on_sample)
+    try:
+        time.sleep(0.3)
+        replayed = fixlab("replay", info.name, "--topics", *topics, "--quiet", home=home)
+        assert replayed.returncode == 0, replayed.stderr
+        time.sleep(0.3)
+    finally:
+        subscriber.undeclare()
+        session.close()
+    from services.recorder.store import read_session
+
+    recorded = read_session(path)
+    for topic in topics:
+        sent = recorded.on(f"fixlab/{topic}")
+        arrived = got[f"{REPLAY_PREFIX}/{topic}"]
+        assert [m.payload for m in sent] == [payload for payload, _ in arrived], topic
+    assert not any(key.startswith("fixlab/") for key in got)  # the live lab saw nothing
+    poses = recorded.on(KEYS.target_pose)
+    recorded_t = np.array([m.log_time_ns for m in poses]) / 1e9
+    arrived_t = np.array([t for _, t in got[replay_keys.target_pose]])
+    span_recorded = recorded_t[-1] - recorded_t[0]
+    span_replayed = arrived_t[-1] - arrived_t[0]
+    assert span_replayed == pytest.approx(span_recorded, rel=0.05)
+    intervals = np.diff(arrived_t) - np.diff(recorded_t)
+    assert np.median(np.abs(intervals)) < 0.05 * np.median(np.diff(recorded_t))
+    fast = fixlab("replay", info.name, "--speed", "0", "--quiet", home=home)
+    assert fast.returncode == 0
+    assert "recorded in" in fast.stdout
+
+
+def test_a_sigkilled_recorder_leaves_a_file_repair_makes_readable(
+        running_lab: tuple[Path, str]) -> None:
+    home, endpoint = running_lab
+    session = open_client(endpoint)
+    try:
+        answers = query(session, KEYS.recorder_start + "?name=killed;experiment={}")
+        assert answers and answers[0].ok is not None
+        info = decode(answers[0].ok, SessionInfo)
+        time.sleep(2.5)
+        state = lab.LabState.load(home)
+        assert state is not None
+        recorder = next(s for s in state.services if s.name == "recorder")
+        os.kill(recorder.pid, signal.SIGKILL)
+        deadline = time.monotonic() + 5
+        while "recorder" in alive_services(session, KEYS):
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+    finally:
+        session.close()
+    path = Path(info.path)
+    encoder = 0
+    with open(path, "rb") as stream:
+        try:
+            for record in StreamReader(stream).records:
+                encoder += getattr(record, "channel_id", None) == 1
+        except Exception:  # the file ends where the recorder died
+            pass
+    assert encoder > 565  # more than the first second of the 565 Hz encoder is readable
+    listed = fixlab("sessions", "--connect", "tcp/127.0.0.1:1", home=home)  # read the folder
+    assert "unclosed" in listed.stdout
+    repaired = fixlab("repair", info.name, home=home)
+    assert repaired.returncode == 0, repaired.stderr
+    assert "marked truncated" in repaired.stdout
+    with open(path, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count > 2 * 565
+    back = fixlab("up", home=home)
+    assert back.returncode == 0 and "recorder" in back.stdout
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("mount") is None,
+                    reason="mounting a small tmpfs (a disk that fills up) needs root")
+def test_a_full_disk_fails_the_session_not_the_recorder(
+        tmp_path: Path, start_service: StartService) -> None:
+    disk = tmp_path / "small-disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)]
+                      ).returncode != 0:
+        pytest.skip("this sandbox does not allow mounting a tmpfs")
+    try:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        start_service("router", "--listen", endpoint)
+        os.environ["FIXLAB_SESSIONS_DIR"] = str(disk)
+        try:
+            recorder = start_service("recorder", "--connect", endpoint, "--prefix", "full")
+        finally:
+            del os.environ["FIXLAB_SESSIONS_DIR"]
+        keys = Keys("full")
+        session = open_client(endpoint, timeout_s=15)
+        try:
+            deadline = time.monotonic() + 20
+            while "recorder" not in alive_services(session, keys):
+                assert time.monotonic() < deadline, recorder.log()
+                time.sleep(0.1)
+            answers = query(session, keys.recorder_start + "?name=big;experiment={}")
+            assert answers and answers[0].ok is not None
+            rng = np.random.default_rng(0)
+            publisher = session.declare_publisher(
+                keys.target_pose, congestion_control=zenoh.CongestionControl.BLOCK)
+            for i in range(60):  # 60 x 64 kB of random hex (32 kB compressed) into 1 MB
+                noise = rng.integers(0, 256, 32_000, dtype=np.uint8).tobytes().hex().encode()
+                publisher.put(b'{"stamp_s": %d, "seq": %d, "x": "%s"}' % (i, i, noise))
+                time.sleep(0.02)
+            publisher.undeclare()
+            time.sleep(1.0)
+            answers = query(session, keys.recorder_stop + "?outcome=completed", timeout_s=10)
+            assert answers and answers[0].ok is not None, answers
+            info = decode(answers[0].ok, SessionInfo)
+            assert info.state == "failed" and "No space left" in info.reason, (info, recorder.log())
+            assert recorder.proc.poll() is None
+            assert query(session, keys.recorder_sessions)[0].ok is not None  # still serving
+        finally:
+            session.close()
+        assert recorder.stop() == 0
+    finally:
+        subprocess.run(["umount", "-l", str(disk)])
