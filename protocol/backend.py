@@ -34,8 +34,9 @@ class Backend(Protocol):
     def set_zoom(self, focal_mm: float) -> None:
         """Set the focal length."""
 
-    def set_target_arc(self, arc_deg: float, radius_m: float) -> None:
-        """Move the target to an arc point about the pan axis."""
+    def set_target_arc(self, arc_deg: float, radius_m: float, velocity_dps: float = 0.0
+                       ) -> None:
+        """Move the target to an arc point about the pan axis (moving at velocity_dps)."""
 
     def read_encoder(self) -> float:
         """The pan angle in degrees."""

@@ -81,10 +81,12 @@ class ZoomCommand(Message, frozen=True, kw_only=True):
 
 
 class ArcSetpoint(Message, frozen=True, kw_only=True):
-    """Where the target arm should hold the target: an angle on an arc about the pan axis."""
+    """Where the target arm should hold the target: an angle on an arc about the pan axis,
+    and how fast along it (so the arm's drives can feed the velocity forward)."""
 
     arc_deg: float
     radius_m: float
+    velocity_dps: float = 0.0
 
 
 class CameraField(Message, frozen=True, kw_only=True):

@@ -22,6 +22,7 @@ from sim.render import ProjectionRenderer, Renderer, SensorNoise, expose, load_t
 from sim.scene import PHYSICS_RATE_HZ, FixationScene, ReachError, SceneLayout
 
 FloatArray = npt.NDArray[np.float64]
+EXTRAPOLATE_S = 0.02  # 5 setpoints of a 250 Hz stream
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,8 +75,9 @@ class SimWorld:
         self._arc_q = self.scene.solve_arc(0.0, s.radius_m)
         self.scene.place_target(self._arc_q)
         self._arc_qd = np.zeros(6)
+        self._dq_per_deg = np.zeros(6)
+        self._arc_deg, self._arc_radius_m = 0.0, s.radius_m
         self._arc_set_s = 0.0
-        self._arc_interval_s = math.inf
         self._pending_field: Field | None = None
 
     @property
@@ -101,20 +103,24 @@ class SimWorld:
         self.focal_mm = self._checked_focal(focal_mm)
         self._k = intrinsics(self.optics, self.focal_mm)
 
-    def set_target_arc(self, arc_deg: float, radius_m: float) -> None:
-        if not (math.isfinite(arc_deg) and math.isfinite(radius_m) and radius_m > 0):
-            raise CommandRefused(f"arc setpoint ({arc_deg!r} deg, {radius_m!r} m) refused: "
-                                 "need finite numbers and a positive radius")
+    def set_target_arc(self, arc_deg: float, radius_m: float, velocity_dps: float = 0.0
+                       ) -> None:
+        if not all(math.isfinite(v) for v in (arc_deg, radius_m, velocity_dps)) or radius_m <= 0:
+            raise CommandRefused(f"arc setpoint ({arc_deg!r} deg, {radius_m!r} m, "
+                                 f"{velocity_dps!r} deg/s) refused: need finite numbers and a "
+                                 "positive radius")
         try:
             q = self.scene.solve_arc(arc_deg, radius_m, initial_q=self._arc_q)
         except ReachError as exc:
             raise CommandRefused(str(exc)) from None
-        since_s = self.time_s - self._arc_set_s
-        # Velocity feed-forward from consecutive setpoints of one stream.
-        fresh = 0 < since_s < 0.1
-        self._arc_qd = (q - self._arc_q) / since_s if fresh else np.zeros(6)
-        self._arc_interval_s = since_s if fresh else math.inf
-        self._arc_q = q
+        # Joint velocities to feed forward: the joints' rate per degree of arc (from this
+        # setpoint and the one before) times the arc velocity the robot asks for. Taken from
+        # the arc, not from when setpoints arrive, so a late or bunched stream does not upset it.
+        step_deg = arc_deg - self._arc_deg
+        if abs(step_deg) > 1e-9 and abs(radius_m - self._arc_radius_m) < 1e-9:
+            self._dq_per_deg = (q - self._arc_q) / step_deg
+        self._arc_qd = self._dq_per_deg * velocity_dps
+        self._arc_q, self._arc_deg, self._arc_radius_m = q, arc_deg, radius_m
         self._arc_set_s = self.time_s
 
     def read_encoder(self) -> float:
@@ -151,10 +157,12 @@ class SimWorld:
         if self.motor.at_stop and not was_at_stop:
             result.events.append(("pan_stop", f"pan axis at its stop ({self.motor.pan_deg:g} deg)"))
         self.scene.set_pan(self.motor.pan_deg)
-        # Hold the newest setpoint; feed its velocity forward while the stream is fresh.
-        age_s = self.time_s - self._arc_set_s
-        fresh = age_s <= 1.5 * self._arc_interval_s
-        self.scene.drive_target_arm(self._arc_q, self._arc_qd if fresh else None)
+        # Move on from the newest setpoint at its velocity until the next one comes (for at
+        # most EXTRAPOLATE_S: a stream that stops leaves the arm where it was sent).
+        ahead_s = min(self.time_s - self._arc_set_s, EXTRAPOLATE_S)
+        moving = self.time_s - self._arc_set_s <= EXTRAPOLATE_S
+        self.scene.drive_target_arm(self._arc_q + self._arc_qd * ahead_s,
+                                    self._arc_qd if moving else None)
         self.scene.step()
         self.tick += 1
         now = self.time_s

@@ -177,7 +177,8 @@ class TargetRobot:
         self.position = point
         stamp_s, seq = self.context.stamper.next(self.context.keys.world_cmd_arc)
         self._setpoints.put(encode(ArcSetpoint(stamp_s=stamp_s, seq=seq, arc_deg=point.arc_deg,
-                                               radius_m=point.radius_m)))
+                                               radius_m=point.radius_m,
+                                               velocity_dps=point.velocity_dps)))
 
 
 def main(config: ServiceConfig, log: logging.Logger) -> int:

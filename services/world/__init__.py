@@ -122,7 +122,8 @@ class WorldRunner:
         self._commands.put(lambda: self.world.set_zoom(message.focal_mm))
 
     def _on_arc(self, message: ArcSetpoint, _sample: zenoh.Sample) -> None:
-        self._commands.put(lambda: self.world.set_target_arc(message.arc_deg, message.radius_m))
+        self._commands.put(lambda: self.world.set_target_arc(message.arc_deg, message.radius_m,
+                                                             message.velocity_dps))
 
     def start(self) -> None:
         for thread in self._threads:

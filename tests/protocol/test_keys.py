@@ -9,10 +9,13 @@ from tests.conftest import REPO
 def test_every_key_is_built_from_the_prefix() -> None:
     keys = Keys("lab7")
     for spec in KEY_TABLE:
-        if spec.kind == "liveliness":
+        if "<" in spec.suffix:  # one key per service
             continue
         assert getattr(keys, spec.name) == f"lab7/{spec.suffix}"
+        assert keys.name_of(f"lab7/{spec.suffix}") == spec.name
     assert keys.alive("analysis") == "lab7/alive/analysis"
+    assert keys.config("world") == "lab7/config/world"
+    assert keys.with_prefix("lab7/head/record", "fixlab-replay") == "fixlab-replay/head/record"
     assert keys.service_of_alive_key("lab7/alive/world") == "world"
     assert keys.all == "lab7/**"
 
