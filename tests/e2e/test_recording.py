@@ -94,6 +94,12 @@ def test_a_run_is_recorded_losslessly(recorded_run: tuple[SessionInfo, Path],
         # Every message each publisher numbered between the first and the last is there.
         assert len(seqs) == max(seqs) - min(seqs) + 1 == info.message_counts[key], key
         assert seqs == sorted(seqs), key
+    from services.recorder.store import read_session
+
+    recorded = read_session(path)
+    truth = recorded.on(KEYS.world_truth)
+    assert all(m.envelope.hlc for m in truth)  # Zenoh's HLC timestamp, from the router
+    assert all(m.envelope.sender_seq is not None for m in truth)
     fields = sequences[KEYS.world_field]
     assert fields and all(seq % 10 == 0 for seq in fields)
     services = ("world", "vision", "head-controller", "target-robot", "analysis", "recorder",
