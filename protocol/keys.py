@@ -48,8 +48,11 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
             "ground truth, for tests and validation only: TruthSample (world clock)"),
     KeySpec("world_encoder", "world/encoder", "pub",
             "the pan encoder at 565 Hz: EncoderSample (world clock)"),
-    KeySpec("world_field", "world/field", "pub",
-            "camera fields at 59.94 Hz: raw mono8 payload, CameraField JSON attachment"),
+    # `@field` is a verbatim chunk: wildcards do not match it, so a subscriber to `fixlab/**`
+    # does not pull 18 MB/s of pixels it did not ask for by name.
+    KeySpec("world_field", "world/@field", "pub",
+            "camera fields at 59.94 Hz: raw mono8 payload, CameraField JSON attachment "
+            "(a verbatim `@` chunk: `**` does not match it)"),
     KeySpec("world_events", "world/events", "pub",
             "refused commands, dead-man stops, dropped fields: WorldEvent"),
     KeySpec("world_cmd_pan", "world/cmd/pan", "pub",

@@ -43,7 +43,7 @@ from protocol.messages import (
     VisionError,
 )
 from services.client import AliveWatcher, query
-from services.recorder.store import SessionError, SessionFile, read_session
+from services.recorder.store import SessionError, SessionFile, read_session, summary_path
 
 LOOP_SERVICES = ("world", "target-robot", "vision", "head-controller")
 
@@ -345,8 +345,13 @@ def analyze_session(path: Path) -> RunResult:
     if config is not None:
         model = msgspec.convert(json.loads(config["json"])["config"]["model"], FixationModel)
         source = "the analysis service's model when the session was recorded"
-    return summarize_streams(status.plan, message.envelope.received_s, truth, record, model,
-                             source, focal_mm)
+    result = summarize_streams(status.plan, message.envelope.received_s, truth, record, model,
+                               source, focal_mm)
+    summary = summary_path(path)
+    if summary.exists():
+        result = dataclasses.replace(result, session=msgspec.json.decode(
+            summary.read_bytes(), type=SessionInfo))
+    return result
 
 
 def _recorded_prefix(recorded: SessionFile) -> str:
@@ -393,6 +398,7 @@ def report(result: RunResult) -> str:
     if result.session is not None:
         info = result.session
         gaps = sum(info.gaps.values())
-        lines.append(f"  recorded as session {info.name}: {sum(info.message_counts.values())} "
-                     "messages, " + (f"GAPS: {info.gaps}" if gaps else "no gaps"))
+        lines.append(f"  session {info.name} ({info.state}): "
+                     f"{sum(info.message_counts.values())} messages, "
+                     + (f"GAPS: {info.gaps}" if gaps else "no gaps"))
     return "\n".join(lines)

@@ -103,7 +103,6 @@ class FixationScene:
         self.target_q = self._initial_target_q()
         self._set_target_joints(self.target_q, hard=True)
         self.pan_deg = 0.0
-        self.set_pan(0.0)
 
     # --- layout ---------------------------------------------------------------------------
 
@@ -119,6 +118,7 @@ class FixationScene:
         if abs(axis[2, 2] - 1.0) > 1e-6:
             raise ValueError("the camera arm's configuration does not hold the pan axis vertical")
         self.pan_axis_m = axis[:3, 3].copy()
+        self._pan_zero = np.asarray(axis, dtype=np.float64)
         cam_link = camera.find_link_by_name(CAMERA_LINK)
         self.camera_height_m = float(cam_link.entity_pose.p[2])
         # The target arm: base beyond the arc on the +x side, facing back at the head.
@@ -206,12 +206,17 @@ class FixationScene:
     # --- the head ---------------------------------------------------------------------------
 
     def set_pan(self, pan_deg: float) -> None:
-        """Set the pan joint (the motor model, not PhysX, moves the axis)."""
+        """Set the pan angle (the motor model, not PhysX, moves the axis). The camera's pose
+        follows from it directly; `sync_head` also turns the head's links in PhysX, which
+        only SAPIEN's renderer shows (setting an articulation's joints each step is costly)."""
+        self.pan_deg = pan_deg
+
+    def sync_head(self) -> None:
+        """Turn the head's pan joint in PhysX to the pan angle."""
         arms = self._arms
-        arms.camera_q[arms.pan_index] = math.radians(pan_deg)
+        arms.camera_q[arms.pan_index] = math.radians(self.pan_deg)
         arms.camera.set_qpos(arms.camera_q)
         arms.camera.set_qvel(np.zeros(arms.camera.dof))
-        self.pan_deg = pan_deg
 
     # --- stepping and reading -----------------------------------------------------------------
 
@@ -221,13 +226,13 @@ class FixationScene:
         self.scene.step()
 
     def camera_pose(self) -> FloatArray:
-        """The camera frame at the lens's nodal point (x forward, y left, z up)."""
-        pose = self._arms.pan_link.entity_pose.to_transformation_matrix()
-        camera = self._arms.camera_link.entity_pose.to_transformation_matrix()
-        nodal = pose.copy()
-        nodal[:3, 3] = pose[:3, 3] + pose[:3, 0] * self.layout.nodal_offset_m
-        nodal[2, 3] = camera[2, 3]
-        return np.asarray(nodal)
+        """The camera frame at the lens's nodal point (x forward, y left, z up): the pan link
+        at pan 0, turned by the pan angle about its (vertical) z axis."""
+        pose = self._pan_zero.copy()
+        pose[:3, :3] = self._pan_zero[:3, :3] @ _rot_z(math.radians(self.pan_deg))
+        pose[:3, 3] = self._pan_zero[:3, 3] + pose[:3, 0] * self.layout.nodal_offset_m
+        pose[2, 3] = self.camera_height_m
+        return pose
 
     def target_pose(self) -> FloatArray:
         """The target plate's centre and orientation (x right, y up, z toward the head)."""

@@ -55,6 +55,7 @@ class SimWorld:
         self.optics = optics or Optics()
         self.scene = FixationScene(SceneLayout(nodal_offset_m=s.nodal_offset_m),
                                    rate_hz=PHYSICS_RATE_HZ, render_system=render_system)
+        self._render_system = render_system
         self.dt_s = self.scene.dt_s
         self.renderer: Renderer = (
             renderer_factory(self.scene) if renderer_factory
@@ -157,6 +158,8 @@ class SimWorld:
         if self.motor.at_stop and not was_at_stop:
             result.events.append(("pan_stop", f"pan axis at its stop ({self.motor.pan_deg:g} deg)"))
         self.scene.set_pan(self.motor.pan_deg)
+        if self._render_system is not None:
+            self.scene.sync_head()
         # Move on from the newest setpoint at its velocity until the next one comes (for at
         # most EXTRAPOLATE_S: a stream that stops leaves the arm where it was sent).
         ahead_s = min(self.time_s - self._arc_set_s, EXTRAPOLATE_S)

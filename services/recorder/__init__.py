@@ -3,9 +3,9 @@
 `<prefix>/recorder/start?name=N;experiment=JSON[;frames=n]` opens a session (and records
 every service's configuration, asked on `<prefix>/config/*`); `<prefix>/recorder/stop?
 outcome=completed|failed|aborted[;reason=...]` closes it; `<prefix>/recorder/sessions`
-lists them. While a session is open, a subscriber on `<prefix>/**` hands every sample (its
-payload, attachment, Zenoh HLC timestamp and receive time) to a writer thread
-(services/recorder/store.py). Gaps in the senders' sequence numbers are counted per channel.
+lists them. While a session is open, a subscriber on `<prefix>/**` (and one on the camera
+fields, when the session asks for them) hands every sample (its payload, attachment, Zenoh
+HLC timestamp and receive time) to a writer thread (services/recorder/store.py). Gaps
 A write that fails (the disk is full) ends the session as failed, with the reason; the
 recorder goes on serving.
 """
@@ -71,7 +71,9 @@ class Recorder:
         context.declare_queryable(keys.recorder_start, self._on_start)
         context.declare_queryable(keys.recorder_stop, self._on_stop)
         context.declare_queryable(keys.recorder_sessions, self._on_sessions)
-        self._subscriber = context.session.declare_subscriber(keys.all, self._on_sample)
+        # Subscribed only while a session records (nothing flows to an idle recorder); camera
+        # fields, on a key `**` does not match, only when the session asks for them.
+        self._subscribers: list[zenoh.Subscriber[None]] = []
         context.at_stop(self._shutdown)
 
     # --- samples ------------------------------------------------------------------------
@@ -185,6 +187,11 @@ class Recorder:
                                               name="writer", daemon=True)
             session.thread.start()
             self._session = session
+            zs = self.context.session
+            self._subscribers = [zs.declare_subscriber(self.context.keys.all, self._on_sample)]
+            if frames:
+                self._subscribers.append(zs.declare_subscriber(self.context.keys.world_field,
+                                                               self._on_sample))
         self.context.log.info("session %s started (%s)", name, path)
         query.reply(self.context.keys.recorder_start, encode(info))
 
@@ -213,8 +220,11 @@ class Recorder:
     def close(self, outcome: str, reason: str) -> SessionInfo | None:
         with self._lock:
             session, self._session = self._session, None
+            subscribers, self._subscribers = self._subscribers, []
         if session is None:
             return None
+        for subscriber in subscribers:
+            subscriber.undeclare()
         session.samples.put(None)
         if session.thread is not None:
             session.thread.join()
@@ -246,7 +256,6 @@ class Recorder:
     def _shutdown(self) -> None:
         if self._session is not None:
             self.close("aborted", "the recorder was stopped")
-        self._subscriber.undeclare()
 
 
 def main(config: ServiceConfig, log: logging.Logger) -> int:

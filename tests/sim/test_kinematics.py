@@ -77,3 +77,17 @@ def test_unreachable_arc_points_are_errors(scene: FixationScene, arc_deg: float,
                                            radius_m: float) -> None:
     with pytest.raises(ReachError, match="arc point"):
         scene.solve_arc(arc_deg, radius_m)
+
+
+def test_camera_pose_follows_the_pan_joint_in_physx(scene: FixationScene) -> None:
+    # The camera pose comes from the pan angle directly; it must be where PhysX's head puts it.
+    for pan_deg in (0.0, 12.5, -33.0):
+        scene.set_pan(pan_deg)
+        scene.sync_head()
+        link = scene._arms.pan_link.entity_pose.to_transformation_matrix()
+        pose = scene.camera_pose()
+        assert_allclose(pose[:3, :3], link[:3, :3], atol=1e-6)
+        assert_allclose(pose[:3, 3], link[:3, 3] + link[:3, 0] * scene.layout.nodal_offset_m
+                        + [0, 0, scene.camera_height_m - link[2, 3]], atol=1e-6)
+    scene.set_pan(0.0)
+    scene.sync_head()
