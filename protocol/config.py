@@ -69,7 +69,7 @@ class VisionConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fie
     # How far the target is from the lens's nodal point, which sets the template's size: the
     # sinusoid runs' 1.34 m radius plus the nodal point's 0.149 m behind the pan axis.
     target_distance_m: float = 1.489
-    queue_fields: int = 3  # fields waiting for the matcher; beyond this the oldest is skipped
+    queue_fields: int = 1  # fields waiting for the matcher; beyond this the oldest is skipped
 
     def __post_init__(self) -> None:
         for name in ("latency_s", "search_margin_deg", "target_distance_m"):

@@ -3,8 +3,8 @@
 A physics thread steps the world at 565 Hz locked to the monotonic clock and publishes the
 pan encoder and the ground truth every step; a render thread turns each finished exposure
 into a camera field and publishes it (raw mono8 payload, CameraField JSON attachment). A
-slow render never stalls physics: the queue between them holds four exposures, and an
-exposure the render thread could not take in time is dropped and reported. Commands (pan,
+slow render never stalls physics: the render thread takes the newest exposure, and an
+exposure it could not take in time is dropped and reported. Commands (pan,
 zoom, arc setpoints) arrive on subscribers and are applied at the next physics step; a bad
 one is refused with a logged WorldEvent and the last valid one is held.
 """
@@ -41,7 +41,7 @@ from sim.world import Exposure, SimWorld
 NAME = "world"
 # The loop gives up catching up (and counts a slip) when it falls this far behind.
 MAX_LAG_S = 0.05
-RENDER_QUEUE_FIELDS = 4
+RENDER_QUEUE_FIELDS = 1
 
 
 @dataclass
@@ -98,9 +98,8 @@ class WorldRunner:
         self.world = world
         self.stats = WorldStats()
         self._commands: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
-        # Slack for a render thread starved of the CPU for a few fields (2 cores, six services).
-        # A field rendered late still says how late (its readout time), so the vision server
-        # keeps the pipeline delay right; past four fields, the oldest is dropped.
+        # The newest exposure wins: a render thread starved of the CPU drops a field rather
+        # than fall behind (a backlog would add its length to the loop's delay for good).
         self._exposures: queue.Queue[Exposure] = queue.Queue(maxsize=RENDER_QUEUE_FIELDS)
         keys = context.keys
         self._encoder = context.declare_publisher(keys.world_encoder)

@@ -5,9 +5,9 @@ Tolerances, and why:
   and T_V = 50 ms) predicts a gain of 1.097 and a lag of 38.9 deg. The simulated loop also
   samples and holds the visual error at 59.94 Hz and adds the matcher's and transport's
   delays, which the continuous G(s) ignores (issue 6 fits a model that includes them), and on
-  this 2-core machine, with seven services sharing it, the pipeline runs a few ms past its
-  nominal delay and drops a few percent of fields, more so when the machine is busier: runs
-  give gains of 1.11-1.23 and lags of 39-42 deg. So: gain within 0.13, phase within 5 deg.
+  this 2-core machine, with seven services sharing it, a few percent of fields are dropped
+  and a few visual errors published late: runs give gains of 1.11-1.13 and lags of
+  39-40 deg. So: gain within 0.08, phase within 4 deg.
 - 10 deg/s ramp at 39.8 mm: the plant's steady-state visual error per unit velocity is
   1 / (K_C K_A) = 0.091 s (the visual error carries K_V, which cancels), 9 % above the paper's
   T/K = 0.083 s; within 12 % of T/K.
@@ -68,9 +68,9 @@ def test_sinusoid_1deg_1s_follows_g_of_s(session: zenoh.Session) -> None:
                             focal_mm=24.5, progress=False, record=False)
     s = result.summary
     g = complex(closed_loop_response(FixationModel(), 1.0))
-    assert s.target_amplitude_deg == pytest.approx(1.0, abs=0.04)
-    assert s.gain == pytest.approx(abs(g), abs=0.13)
-    assert s.phase_deg == pytest.approx(-38.93, abs=5.0)
+    assert s.target_amplitude_deg == pytest.approx(1.0, abs=0.03)
+    assert s.gain == pytest.approx(abs(g), abs=0.08)
+    assert s.phase_deg == pytest.approx(-38.93, abs=4.0)
     assert not s.lost and s.max_visual_error_deg < 1.0
 
 

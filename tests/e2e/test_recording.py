@@ -180,7 +180,7 @@ def test_a_sigkilled_recorder_leaves_a_file_repair_makes_readable(
         answers = query(session, KEYS.recorder_start + "?name=killed;experiment={}")
         assert answers and answers[0].ok is not None
         info = decode(answers[0].ok, SessionInfo)
-        time.sleep(2.5)
+        time.sleep(3.0)
         state = lab.LabState.load(home)
         assert state is not None
         recorder = next(s for s in state.services if s.name == "recorder")
@@ -199,7 +199,9 @@ def test_a_sigkilled_recorder_leaves_a_file_repair_makes_readable(
                 encoder += getattr(record, "channel_id", None) == 1
         except Exception:  # the file ends where the recorder died
             pass
-    assert encoder > 565  # more than the first second of the 565 Hz encoder is readable
+    # Of 3 s recorded, what was flushed (every 0.5 s) is readable: more than the first second
+    # of the 565 Hz encoder, even with the writer running behind on a busy machine.
+    assert encoder > 565
     listed = fixlab("sessions", "--connect", "tcp/127.0.0.1:1", home=home)  # read the folder
     assert "unclosed" in listed.stdout
     repaired = fixlab("repair", info.name, home=home)
