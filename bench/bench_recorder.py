@@ -146,13 +146,16 @@ def main() -> None:
                 if arrived[0] == total:
                     done.set()
 
-            subscriber = session.declare_subscriber("bench-replay/**", count)
+            # (camera fields are on a verbatim key that `**` does not match: asked by name)
+            subscribers = [session.declare_subscriber("bench-replay/**", count),
+                           session.declare_subscriber(Keys("bench-replay").world_field, count)]
             time.sleep(0.5)
             t0 = time.monotonic()
             stats = replay(session, newest, speed=0.0, prefix="bench-replay")
             done.wait(60)
             wall = time.monotonic() - t0
-            subscriber.undeclare()
+            for subscriber in subscribers:
+                subscriber.undeclare()
             session.close()
             print(f"replay at --speed 0 to a subscriber: {arrived[0]} of {stats.messages} "
                   f"messages ({stats.recorded_span_s:.1f} s recorded, with camera fields) in "
