@@ -45,7 +45,7 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
     KeySpec("config", "config/<service>", "queryable",
             "each service's configuration (ServiceConfig JSON, and what it chose at start-up)"),
     KeySpec("world_truth", "world/truth", "pub",
-            "ground truth, for tests and validation only: TruthSample (world clock)"),
+            "ground truth at 113 Hz, for tests and validation only: TruthSample (world clock)"),
     KeySpec("world_encoder", "world/encoder", "pub",
             "the pan encoder at 565 Hz: EncoderSample (world clock)"),
     # `@field` is a verbatim chunk: wildcards do not match it, so a subscriber to `fixlab/**`

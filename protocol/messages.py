@@ -242,7 +242,7 @@ class ZoomReply(Message, frozen=True, kw_only=True, omit_defaults=True):
 
 class RecordEnvelope(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
     """What the recorder keeps beside each recorded message (on the channel
-    `fixlab-recorder/envelope/<key>`, one envelope per message, in the same order): the
+    `fixlab-recorder/envelope/<key>`, in EnvelopeBatch records, in the same order): the
     sender's stamp and sequence number, the recorder's receive time, Zenoh's HLC timestamp,
     and the Zenoh attachment (base64), which camera fields carry their metadata in."""
 
@@ -251,6 +251,13 @@ class RecordEnvelope(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=Tr
     sender_stamp_s: float | None = None
     sender_seq: int | None = None
     attachment_b64: str | None = None
+
+
+class EnvelopeBatch(msgspec.Struct, frozen=True, kw_only=True):
+    """The envelopes of a channel's messages since the previous batch, in their order (the
+    recorder writes one batch per channel each time it hands a chunk to the disk)."""
+
+    envelopes: list[RecordEnvelope]
 
 
 class SessionInfo(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):

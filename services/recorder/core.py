@@ -16,6 +16,8 @@ import msgspec
 
 from protocol.keys import Keys
 
+MAX_TRACKED_GAP = 10_000  # longer gaps are counted, but not waited for
+
 
 class _Stamped(msgspec.Struct):
     """The two fields every fixlab message has, read without decoding the rest."""
@@ -43,16 +45,23 @@ class SessionBook:
     gaps: Counter[str] = field(default_factory=Counter)
     frames_skipped: int = 0
     _last_seq: dict[str, int] = field(default_factory=dict)
+    _missing: dict[str, set[int]] = field(default_factory=dict)
 
     def is_field(self, key: str) -> bool:
         return key == self.keys.world_field
 
     def admit(self, key: str, seq: int | None) -> bool:
-        """Whether to record this message; counts it and any gap before it either way."""
+        """Whether to record this message; counts it, and the gaps in the sender's sequence
+        (a message that arrives late, out of order, fills its gap again)."""
         if seq is not None:
             last = self._last_seq.get(key)
+            missing = self._missing.setdefault(key, set())
             if last is not None and seq > last + 1:
+                missing.update(range(last + 1, min(seq, last + 1 + MAX_TRACKED_GAP)))
                 self.gaps[key] += seq - last - 1
+            elif seq in missing:
+                missing.discard(seq)
+                self.gaps[key] -= 1
             if last is None or seq > last:
                 self._last_seq[key] = seq
         if self.is_field(key) and not (self.frames and seq is not None and

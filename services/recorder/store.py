@@ -4,7 +4,9 @@ Each Zenoh key is an MCAP channel (its topic is the key) whose messages are the 
 byte for byte: JSON messages carry the JSON Schema of their protocol type (message encoding
 `json`, schema encoding `jsonschema`, which Foxglove reads); camera fields are raw mono8
 bytes (encoding `fixlab.mono8`). Beside every channel, `fixlab-recorder/envelope/<key>`
-holds one RecordEnvelope per message, in the same order and with the same log time: the
+holds a RecordEnvelope per message, in the same order, batched (EnvelopeBatch: one record
+per channel each time a chunk goes to disk, so recording costs one MCAP record per message,
+not two): the
 sender's stamp and sequence number, the recorder's receive time, Zenoh's HLC timestamp and
 the attachment. MCAP log_time is the recorder's receive time, publish_time the sender's
 stamp (both ns on their own clocks), sequence the sender's sequence number.
@@ -18,6 +20,7 @@ a file whose data up to the last chunk a stream reader can read; `repair` rewrit
 from __future__ import annotations
 
 import base64
+import collections
 import json
 import os
 from collections.abc import Iterator
@@ -35,11 +38,18 @@ from mcap.writer import CompressionType, Writer
 from protocol import PROTOCOL_VERSION
 from protocol.codec import encode, json_schema
 from protocol.keys import Keys
-from protocol.messages import REPLY_TYPES, STREAM_TYPES, RecordEnvelope, SessionInfo
+from protocol.messages import (
+    REPLY_TYPES,
+    STREAM_TYPES,
+    EnvelopeBatch,
+    RecordEnvelope,
+    SessionInfo,
+)
 
 ENVELOPE_PREFIX = "fixlab-recorder/envelope/"
 FIELD_ENCODING = "fixlab.mono8"
 CHUNK_BYTES = 4 * 1024 * 1024
+MAX_BATCH = 2000  # envelopes held before a batch is written anyway
 PROFILE = "fixlab"
 
 
@@ -69,9 +79,10 @@ class SessionWriter:
             "name": info.name, "experiment": json.dumps(info.experiment),
             "started_at": info.started_at, "frames": str(info.frames),
             "protocol_version": str(PROTOCOL_VERSION)})
-        envelope = json.dumps(json_schema(RecordEnvelope)).encode()
+        envelope = json.dumps(json_schema(EnvelopeBatch)).encode()
         self._envelope_schema = self._writer.register_schema(
-            "fixlab.RecordEnvelope", "jsonschema", envelope)
+            "fixlab.EnvelopeBatch", "jsonschema", envelope)
+        self._pending: dict[str, list[tuple[int, int, int, RecordEnvelope]]] = {}
 
     def add_config(self, service: str, config: dict[str, Any]) -> None:
         self._writer.add_metadata(f"fixlab.config.{service}",
@@ -102,20 +113,36 @@ class SessionWriter:
         return self._channels[key]
 
     def write(self, key: str, payload: bytes, envelope: RecordEnvelope) -> None:
-        channel, envelope_channel = self._channel(key, payload)
+        channel, _ = self._channel(key, payload)
         log_ns = max(0, int(envelope.received_s * 1e9))
         publish_ns = (max(0, int(envelope.sender_stamp_s * 1e9))
                       if envelope.sender_stamp_s is not None else log_ns)
         sequence = (envelope.sender_seq or 0) & 0xFFFFFFFF
         self._writer.add_message(channel, log_ns, payload, publish_ns, sequence)
-        self._writer.add_message(envelope_channel, log_ns, encode(envelope), publish_ns, sequence)
+        pending = self._pending.setdefault(key, [])
+        pending.append((log_ns, publish_ns, sequence, envelope))
+        if len(pending) >= MAX_BATCH:
+            self._write_envelopes(key)
+
+    def _write_envelopes(self, key: str) -> None:
+        pending = self._pending.pop(key, [])
+        if pending:
+            log_ns, publish_ns, sequence, _ = pending[0]
+            batch = EnvelopeBatch(envelopes=[envelope for *_, envelope in pending])
+            self._writer.add_message(self._channels[key][1], log_ns, encode(batch), publish_ns,
+                                     sequence)
 
     def flush(self) -> None:
-        """Finish the chunk in progress and hand it to the OS (it survives a SIGKILL)."""
+        """Finish the chunk in progress, envelopes included, and hand it to the OS (it
+        survives a SIGKILL of the recorder)."""
+        for key in list(self._pending):
+            self._write_envelopes(key)
         self._writer.flush()
 
     def close(self, info: SessionInfo) -> None:
         try:
+            for key in list(self._pending):
+                self._write_envelopes(key)
             self._writer.add_metadata("fixlab.outcome", {
                 "state": info.state, "reason": info.reason, "duration_s": repr(info.duration_s),
                 "message_counts": json.dumps(info.message_counts),
@@ -221,20 +248,22 @@ def read_session(path: Path) -> SessionFile:
 
 
 def _pair(stream: Iterator[tuple[str, Message]]) -> list[Recorded]:
-    """Messages matched with their envelopes (written one after the other)."""
-    pending: dict[str, list[tuple[bytes, int]]] = {}
+    """Messages matched with their envelopes (a batch follows the messages it describes)."""
+    pending: dict[str, collections.deque[tuple[bytes, int]]] = {}
     out = []
     for topic, message in stream:
         if topic.startswith(ENVELOPE_PREFIX):
             key = topic[len(ENVELOPE_PREFIX):]
-            queue = pending.get(key)
-            if not queue:
-                continue  # its message was lost with a truncated chunk
-            payload, log_ns = queue.pop(0)
-            envelope = msgspec.json.decode(message.data, type=RecordEnvelope)
-            out.append(Recorded(key, payload, log_ns, envelope))
+            queue = pending.get(key, collections.deque())
+            batch = msgspec.json.decode(message.data, type=EnvelopeBatch)
+            for envelope in batch.envelopes:
+                if not queue:
+                    break  # its message was lost with a truncated chunk
+                payload, log_ns = queue.popleft()
+                out.append(Recorded(key, payload, log_ns, envelope))
         else:
-            pending.setdefault(topic, []).append((bytes(message.data), message.log_time))
+            pending.setdefault(topic, collections.deque()).append(
+                (bytes(message.data), message.log_time))
     out.sort(key=lambda m: m.log_time_ns)
     return out
 

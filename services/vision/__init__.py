@@ -102,7 +102,7 @@ class VisionServer:
                               self.processed, self.skipped, self.late)
 
     def _match(self) -> None:
-        stop, keys = self.context.stop, self.context.keys
+        stop = self.context.stop
         try:
             while not stop.is_set():
                 try:
@@ -119,14 +119,13 @@ class VisionServer:
                 exposure_s = arrival.arrived_s - meta.readout_s - (
                     meta.exposure_end_s - meta.exposure_start_s)
                 due_s = exposure_s + self.config.latency_s
-                _, seq = self.context.stamper.next(keys.vision_error)
-                message = VisionError(
-                    stamp_s=due_s, seq=seq, visual_error_deg=found.visual_error_deg,
+                message = VisionError(  # stamped and numbered when published
+                    stamp_s=due_s, seq=-1, visual_error_deg=found.visual_error_deg,
                     score=found.score, lost=found.lost, exposure_s=exposure_s,
                     processing_s=processing_s, field_seq=meta.seq, focal_mm=meta.focal_mm,
                     u_px=found.u_px)
                 with self._due_changed:
-                    heapq.heappush(self._due, (due_s, seq, message))
+                    heapq.heappush(self._due, (due_s, meta.seq, message))
                     self._due_changed.notify()
         except Exception:
             self.context.log.exception("matcher failed; stopping")
@@ -148,8 +147,10 @@ class VisionServer:
                 now_s = clock.now_s()
                 if now_s - due_s > 0.002:  # the matcher ran past the latency
                     self.late += 1
-                    message = msgspec.structs.replace(message, stamp_s=now_s)
-                self._publisher.put(encode(message))
+                # Numbered in publication order, so a receiver's gap count means loss.
+                _, seq = self.context.stamper.next(self.context.keys.vision_error)
+                self._publisher.put(encode(msgspec.structs.replace(
+                    message, seq=seq, stamp_s=max(now_s, due_s))))
         except Exception:
             self.context.log.exception("publisher failed; stopping")
             stop.set()

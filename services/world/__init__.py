@@ -1,10 +1,10 @@
 """The world service: the simulated apparatus (sim.world.SimWorld) over Zenoh, in real time.
 
 A physics thread steps the world at 565 Hz locked to the monotonic clock and publishes the
-pan encoder and the ground truth every step; a render thread turns each finished exposure
-into a camera field and publishes it (raw mono8 payload, CameraField JSON attachment). A
-slow render never stalls physics: the render thread takes the newest exposure, and an
-exposure it could not take in time is dropped and reported. Commands (pan,
+pan encoder every step and the ground truth every 5th (113 Hz); a render thread turns each
+finished exposure into a camera field and publishes it (raw mono8 payload, CameraField JSON
+attachment). A slow render never stalls physics: the render thread takes the newest
+exposure, and an exposure it could not take in time is dropped and reported. Commands (pan,
 zoom, arc setpoints) arrive on subscribers and are applied at the next physics step; a bad
 one is refused with a logged WorldEvent and the last valid one is held.
 """
@@ -41,6 +41,9 @@ from sim.world import Exposure, SimWorld
 NAME = "world"
 # The loop gives up catching up (and counts a slip) when it falls this far behind.
 MAX_LAG_S = 0.05
+# Ground truth every 5th step (113 Hz): enough to validate against, and a fifth of the load
+# it would put on the router, the recorder and every listener at 565 Hz.
+TRUTH_EVERY = 5
 RENDER_QUEUE_FIELDS = 1
 
 
@@ -174,10 +177,12 @@ class WorldRunner:
                 _, seq = stamper.next(keys.world_encoder)
                 self._encoder.put(encode(EncoderSample(stamp_s=stamp, seq=seq,
                                                        pan_deg=result.pan_deg)))
-                target_deg, radius_m, pan_deg = world.truth()
-                _, seq = stamper.next(keys.world_truth)
-                self._truth.put(encode(TruthSample(stamp_s=stamp, seq=seq, target_deg=target_deg,
-                                                   pan_deg=pan_deg, radius_m=radius_m)))
+                if world.tick % TRUTH_EVERY == 0:
+                    target_deg, radius_m, pan_deg = world.truth()
+                    _, seq = stamper.next(keys.world_truth)
+                    self._truth.put(encode(TruthSample(
+                        stamp_s=stamp, seq=seq, target_deg=target_deg, pan_deg=pan_deg,
+                        radius_m=radius_m)))
                 for kind, detail in result.events:
                     self.event(kind, detail)
                 if result.exposure is not None:

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 from mcap.reader import make_reader
+from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
 from protocol.codec import decode
@@ -193,10 +194,14 @@ def test_a_sigkilled_recorder_leaves_a_file_repair_makes_readable(
         session.close()
     path = Path(info.path)
     encoder = 0
+    topics: dict[int, str] = {}
     with open(path, "rb") as stream:
         try:
             for record in StreamReader(stream).records:
-                encoder += getattr(record, "channel_id", None) == 1
+                if isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Message):
+                    encoder += topics.get(record.channel_id) == KEYS.world_encoder
         except Exception:  # the file ends where the recorder died
             pass
     # Of 3 s recorded, what was flushed (every 0.5 s) is readable: more than the first second

@@ -90,7 +90,7 @@ def test_world_service(start_service: StartService, endpoint: str) -> None:
         # Loose bounds: this checks the service publishes at its rates, not this machine's
         # timing (bench/bench_world.py measures that).
         assert counts["encoder"] == pytest.approx(2 * 565, rel=0.2)
-        assert counts["truth"] == counts["encoder"] or abs(counts["truth"] - counts["encoder"]) < 20
+        assert counts["truth"] == pytest.approx(counts["encoder"] / 5, rel=0.1)  # 113 Hz
         assert counts["field"] == pytest.approx(2 * 59.94, rel=0.2)
         assert listener.field is not None and listener.encoder is not None
         meta, pixels = listener.field

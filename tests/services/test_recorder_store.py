@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
 from protocol.codec import encode
@@ -48,6 +49,8 @@ def test_gaps_and_frames() -> None:
     for seq in (0, 1, 2, 5, 6):
         assert book.admit(KEYS.head_record, seq)
     assert book.gaps[KEYS.head_record] == 2 and book.counts[KEYS.head_record] == 5
+    assert book.admit(KEYS.head_record, 3)  # late, out of order: its gap is filled
+    assert book.gaps[KEYS.head_record] == 1
     kept = [seq for seq in range(10) if book.admit(KEYS.world_field, seq)]
     assert kept == [0, 3, 6, 9] and book.frames_skipped == 6
     assert book.gaps[KEYS.world_field] == 0  # skipped by choice is not lost
@@ -170,7 +173,10 @@ def test_a_killed_writer_leaves_flushed_chunks_and_repair_closes_the_file(
         except Exception:  # the file ends mid-stream: that is what a crash leaves
             pass
     # The 200 flushed poses (and their envelopes) are there; the rest died with the process.
-    assert sum(type(r).__name__ == "Message" for r in records) == 400
+    topics = {r.id: r.topic for r in records if isinstance(r, Channel)}
+    on = [topics[r.channel_id] for r in records if isinstance(r, Message)]
+    assert on.count(KEYS.target_pose) == 200
+    assert on.count(ENVELOPE_PREFIX + KEYS.target_pose) == 1  # one batch of 200 envelopes
     with pytest.raises(SessionError):
         read_session(path)  # not a closed MCAP file
     repaired, repaired_info = repair(path)
