@@ -86,6 +86,26 @@ def start_service(tmp_path: Path) -> Iterator[StartService]:
             service.proc.wait()
 
 
+def fixlab(*args: str, home: Path, timeout_s: float = 90) -> subprocess.CompletedProcess[str]:
+    """The `fixlab` command, as a user runs it, with its own FIXLAB_HOME."""
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO,
+                          env={**os.environ, "FIXLAB_HOME": str(home)}, text=True,
+                          capture_output=True, timeout=timeout_s)
+
+
+@pytest.fixture(scope="module")
+def running_lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str]]:
+    """The whole lab (`fixlab up` on a free port), shared by one test module: (home, endpoint)."""
+    home = tmp_path_factory.mktemp("lab")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    up = fixlab("up", "--router-endpoint", endpoint, home=home)
+    assert up.returncode == 0, up.stdout + up.stderr
+    yield home, endpoint
+    fixlab("down", home=home)
+    for proc in fixlab_processes(endpoint):
+        proc.kill()
+
+
 def fixlab_processes(endpoint: str) -> list[psutil.Process]:
     """fixlab service processes still running on this machine for the lab at `endpoint`."""
     port = endpoint.rsplit(":", 1)[1]

@@ -1,8 +1,5 @@
 """`fixlab up / status / bounds / zoom / down` as a user runs them, on a free loopback port."""
 
-import os
-import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -10,15 +7,9 @@ import pytest
 import yaml
 
 from services.client import open_client
-from tests.conftest import REPO, StartService, fixlab_processes
+from tests.conftest import REPO, StartService, fixlab, fixlab_processes
 
 pytestmark = pytest.mark.e2e
-
-
-def fixlab(*args: str, home: Path, timeout_s: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO,
-                          env={**os.environ, "FIXLAB_HOME": str(home)}, text=True,
-                          capture_output=True, timeout=timeout_s)
 
 
 @pytest.fixture

@@ -6,10 +6,8 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import msgspec
@@ -27,28 +25,10 @@ from services import lab
 from services.client import alive_services, open_client, query
 from services.experiment import run_experiment
 from services.recorder.store import ENVELOPE_PREFIX, FIELD_ENCODING
-from tests.conftest import REPO, StartService, fixlab_processes, free_port
+from tests.conftest import StartService, fixlab, free_port
 
 pytestmark = pytest.mark.e2e
 KEYS = Keys()
-
-
-def fixlab(*args: str, home: Path, timeout_s: float = 90) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO,
-                          env={**os.environ, "FIXLAB_HOME": str(home)}, text=True,
-                          capture_output=True, timeout=timeout_s)
-
-
-@pytest.fixture(scope="module")
-def running_lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str]]:
-    home = tmp_path_factory.mktemp("lab")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    up = fixlab("up", "--router-endpoint", endpoint, home=home)
-    assert up.returncode == 0, up.stdout + up.stderr
-    yield home, endpoint
-    fixlab("down", home=home)
-    for proc in fixlab_processes(endpoint):
-        proc.kill()
 
 
 @pytest.fixture(scope="module")
