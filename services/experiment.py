@@ -85,9 +85,7 @@ class _Collector:
         self.lock = threading.Lock()
         self.truth = _Stream()
         self.record = _Stream()
-        self.vision_lost = 0
-        self.vision_count = 0
-        self.focal_seen: float | None = None
+        self.focal_seen: float | None = None  # the focal length of the newest visual error
         self.status: list[MotionStatus] = []
         self.head_events: list[HeadEvent] = []
         self.malformed = 0
@@ -122,8 +120,6 @@ class _Collector:
         m = self._decode(sample, VisionError)
         if m is not None:
             with self.lock:
-                self.vision_count += 1
-                self.vision_lost += m.lost
                 self.focal_seen = m.focal_mm
 
     def _on_status(self, sample: zenoh.Sample) -> None:

@@ -14,7 +14,6 @@ a real CCD, then adds seeded sensor noise and quantizes to mono8.
 from __future__ import annotations
 
 import functools
-import math
 import subprocess
 import sys
 from collections.abc import Sequence
@@ -228,6 +227,3 @@ def target_centre_px(target_pose: FloatArray, camera_pose: FloatArray, k: Intrin
     """Where the pinhole model puts the plate's centre in the image."""
     return np.asarray(project(target_pose[:3, 3], camera_pose, k)[0])
 
-
-def degrees_per_pixel(k: Intrinsics) -> float:
-    return math.degrees(1.0 / k.fx_px)
