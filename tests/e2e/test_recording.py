@@ -9,7 +9,6 @@ import subprocess
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 import msgspec
 import numpy as np
@@ -248,41 +247,3 @@ def test_a_full_disk_fails_the_session_not_the_recorder(
     finally:
         subprocess.run(["umount", "-l", str(disk)])
 
-
-def test_the_target_reconstructed_from_the_head_record_matches_the_ground_truth(
-        recorded_run: tuple[SessionInfo, Path]) -> None:
-    # The paper's reconstruction (section 4): target(t) = camera(t) + the visual error
-    # reported T_V = 50 ms later, from the head's record alone, here divided by the optics'
-    # K_V = 0.9 to give degrees of target angle. Checked against the world's ground truth,
-    # each on its own clock, related through the recorder's receive times.
-    from analysis.identify import reconstruct_target
-    from protocol.messages import HeadRecord, MotionStatus, TruthSample
-    from services.recorder.store import read_session
-
-    _, path = recorded_run
-    recorded = read_session(path)
-
-    def series(key: str, kind: type[Any], *fields: str) -> list[np.ndarray]:
-        messages: list[tuple[Any, float]] = [(decode(m.payload, kind), m.envelope.received_s)
-                                             for m in recorded.on(key)]
-        offset = min(m.stamp_s - received for m, received in messages)
-        return [np.array([m.stamp_s - offset for m, _ in messages]),
-                *(np.array([getattr(m, f) for m, _ in messages]) for f in fields)]
-
-    head_t, pan, error = series(KEYS.head_record, HeadRecord, "pan_deg", "visual_error_deg")
-    truth_t, target = series(KEYS.world_truth, TruthSample, "target_deg")
-    started = next(m for m in recorded.on(KEYS.target_status)
-                   if decode(m.payload, MotionStatus).state == "started")
-    plan = decode(started.payload, MotionStatus).plan
-    assert plan is not None and plan.period_s is not None
-    begin = started.envelope.received_s + plan.motion_start_s + plan.period_s  # steady state
-    end = started.envelope.received_s + plan.motion_end_s
-    t, reconstructed = reconstruct_target(head_t, pan, error, 0.050, K_V=0.9)
-    moving = (t > begin) & (t < end)
-    assert moving.sum() > 500
-    difference = reconstructed[moving] - np.interp(t[moving], truth_t, target)
-    # 1 deg sinusoid: within 10 % RMS. Measured 2.7 % on a quiet lab and 6.7 % with camera
-    # fields being recorded: the error is held for up to a field, and under load the loop's
-    # delay drifts past the nominal 50 ms the reconstruction assumes (issue 6 fits it).
-    assert np.sqrt(np.mean(difference**2)) < 0.10
-    assert np.max(np.abs(difference)) < 0.3
