@@ -18,13 +18,20 @@ from types import ModuleType
 import msgspec
 import zenoh
 
-from protocol.codec import DecodeError, decode, to_builtins
+from protocol.codec import decode, to_builtins
 from protocol.config import ServiceConfig
 from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, Keys
-from protocol.messages import BoundsReply, ErrorReply, ZoomReply
+from protocol.messages import BoundsReply, ZoomReply
 from services import lab
 from services.analysis.core import AnalysisCore, QueryError
-from services.client import AliveWatcher, NoRouter, alive_services, open_client, query
+from services.client import (
+    AliveWatcher,
+    NoRouter,
+    alive_services,
+    error_text,
+    open_client,
+    query,
+)
 
 
 def service_modules() -> dict[str, ModuleType]:
@@ -215,20 +222,14 @@ def _ask(args: argparse.Namespace, what: str, params: dict[str, str],
                 session.close()
             for answer in answers:
                 if answer.error is not None:
-                    raise QueryError(_error_text(answer.error))
+                    raise QueryError(error_text(answer.error))
                 assert answer.ok is not None
                 return decode(answer.ok, reply_type), f"from the running lab at {endpoint}"
-    core = AnalysisCore(ServiceConfig().model, ServiceConfig().optics)
+    defaults = ServiceConfig()
+    core = AnalysisCore(defaults.model, defaults.optics)
     answer_locally = core.bounds if what == "bounds" else core.zoom
     reason = "--local" if args.local else f"no analysis service answered at {endpoint}"
     return answer_locally(params, stamp_s=time.monotonic(), seq=0), f"computed locally ({reason})"
-
-
-def _error_text(payload: bytes) -> str:
-    try:
-        return decode(payload, ErrorReply).error
-    except DecodeError:
-        return payload.decode(errors="replace")
 
 
 def _params(args: argparse.Namespace, names: Sequence[str]) -> dict[str, str]:

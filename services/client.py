@@ -10,7 +10,9 @@ from dataclasses import dataclass
 
 import zenoh
 
+from protocol.codec import DecodeError, decode
 from protocol.keys import Keys
+from protocol.messages import ErrorReply
 
 
 class NoRouter(ConnectionError):
@@ -46,6 +48,16 @@ class Answer:
     key: str | None
     ok: bytes | None
     error: bytes | None
+
+
+def error_text(payload: bytes | None) -> str:
+    """What a `reply_err` said: its ErrorReply's message, or its raw text."""
+    if payload is None:
+        return "no answer"
+    try:
+        return decode(payload, ErrorReply).error
+    except DecodeError:
+        return payload.decode(errors="replace")
 
 
 def query(session: zenoh.Session, selector: str, *, timeout_s: float = 2.0) -> list[Answer]:

@@ -31,7 +31,6 @@ from protocol.codec import DecodeError, decode
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import (
-    ErrorReply,
     FixationModel,
     HeadEvent,
     HeadRecord,
@@ -42,7 +41,7 @@ from protocol.messages import (
     TruthSample,
     VisionError,
 )
-from services.client import AliveWatcher, query
+from services.client import AliveWatcher, error_text, query
 from services.recorder.store import SessionError, SessionFile, read_session, summary_path
 
 LOOP_SERVICES = ("world", "target-robot", "vision", "head-controller")
@@ -157,15 +156,6 @@ def _model(session: zenoh.Session, keys: Keys) -> tuple[FixationModel, str]:
     return ServiceConfig().model, "the paper's model (no analysis service answered)"
 
 
-def _error_text(payload: bytes | None) -> str:
-    if payload is None:
-        return "no answer"
-    try:
-        return decode(payload, ErrorReply).error
-    except DecodeError:
-        return payload.decode(errors="replace")
-
-
 def _start_recording(session: zenoh.Session, keys: Keys, params: dict[str, str],
                      focal_mm: float, frames: int) -> str | None:
     """Open a recorder session; None (and a warning) when no recorder runs."""
@@ -182,7 +172,7 @@ def _start_recording(session: zenoh.Session, keys: Keys, params: dict[str, str],
         print("fixlab run: no recorder answers: this run is not recorded", file=sys.stderr)
         return None
     if answers[0].ok is None:
-        raise RunError(f"the recorder refused: {_error_text(answers[0].error)}", 2)
+        raise RunError(f"the recorder refused: {error_text(answers[0].error)}", 2)
     return decode(answers[0].ok, SessionInfo).name
 
 
@@ -214,7 +204,7 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
         model, model_source = _model(session, keys)
         answers = query(session, f"{keys.head_zoom}?focal_mm={focal_mm!r}", timeout_s=2.0)
         if not answers or answers[0].ok is None:
-            raise RunError(f"zoom refused: {_error_text(answers[0].error if answers else None)}",
+            raise RunError(f"zoom refused: {error_text(answers[0].error if answers else None)}",
                            2)
         deadline = time.monotonic() + 3.0
         while collector.focal_seen != focal_mm:  # wait until the fields have the new zoom
@@ -230,7 +220,7 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
         answers = query(session, selector, timeout_s=5.0)
         if not answers or answers[0].ok is None:
             raise RunError(f"motion refused: "
-                           f"{_error_text(answers[0].error if answers else None)}", 2)
+                           f"{error_text(answers[0].error if answers else None)}", 2)
         started = time.monotonic()
         plan = decode(answers[0].ok, MotionPlan)
         _follow(plan, started, watcher, collector, session, keys, progress)

@@ -15,10 +15,10 @@ import logging
 import signal
 import threading
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal, TypeVar, cast
 
 import msgspec
 import zenoh
@@ -169,6 +169,12 @@ class ServiceContext:
             except Exception:  # already gone with the session: nothing left to release
                 self.log.debug("undeclare failed", exc_info=True)
         self._declared.clear()
+
+
+def query_params(query: zenoh.Query) -> dict[str, str]:
+    """A query's parameters as a dict (zenoh's stub types Parameters.__iter__ wrongly: it
+    yields (name, value) pairs)."""
+    return dict(cast(Iterable[tuple[str, str]], query.parameters))
 
 
 def configure_logging(service: str, level: str = "INFO") -> logging.Logger:

@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
-from collections.abc import Callable, Iterable, Sequence
-from typing import cast
+from collections.abc import Callable, Sequence
 
 import msgspec
 import zenoh
@@ -20,7 +19,13 @@ from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import ErrorReply
 from services.analysis.core import AnalysisCore, QueryError
-from services.runner import ServiceContext, run_service, service_main, service_parser
+from services.runner import (
+    ServiceContext,
+    query_params,
+    run_service,
+    service_main,
+    service_parser,
+)
 
 NAME = "analysis"
 
@@ -43,8 +48,7 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
 
 def _answering(context: ServiceContext, key: str, answer: Answer) -> Callable[[zenoh.Query], None]:
     def handle(query: zenoh.Query) -> None:
-        # (zenoh's stub types Parameters.__iter__ wrongly; it yields (name, value) pairs)
-        params = dict(cast(Iterable[tuple[str, str]], query.parameters))
+        params = query_params(query)
         stamp_s, seq = context.stamper.next(key)
         try:
             reply = answer(params, stamp_s=stamp_s, seq=seq)

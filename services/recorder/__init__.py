@@ -19,10 +19,9 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
 
 import msgspec
 import zenoh
@@ -33,7 +32,13 @@ from protocol.messages import ErrorReply, RecordEnvelope, SessionInfo
 from services.lab import fixlab_home
 from services.recorder.core import SessionBook, sender_stamp, session_name
 from services.recorder.store import SessionWriter, list_sessions, sessions_dir
-from services.runner import ServiceContext, run_service, service_main, service_parser
+from services.runner import (
+    ServiceContext,
+    query_params,
+    run_service,
+    service_main,
+    service_parser,
+)
 
 NAME = "recorder"
 FLUSH_EVERY_S = 0.5  # a SIGKILL loses at most this much (and the chunk in progress)
@@ -93,39 +98,40 @@ class Recorder:
             session.book.gaps[item.key] += 1  # lost here: it counts as a gap
 
     def _write(self, session: _Session) -> None:
+        """The writer thread: record samples until the end-of-session marker, handing a
+        chunk to the OS every FLUSH_EVERY_S."""
         last_flush = time.monotonic()
-        writer, book = session.writer, session.book
         while True:
             try:
                 item = session.samples.get(timeout=0.1)
             except queue.Empty:
-                item = None
-                if self._session is session:
-                    if time.monotonic() - last_flush > FLUSH_EVERY_S:
-                        self._flush(session)
-                        last_flush = time.monotonic()
-                    continue
-            if item is None:
-                return
-            if session.failure is not None:
-                continue  # drain after a failure
-            if book.is_field(item.key):
-                stamp, seq = sender_stamp(item.attachment or b"")
+                if self._session is not session:
+                    return  # closed, and everything before its end is written
             else:
-                stamp, seq = sender_stamp(item.payload)
-            if not book.admit(item.key, seq):
-                continue
-            envelope = RecordEnvelope(
-                received_s=item.received_s, hlc=item.hlc, sender_stamp_s=stamp, sender_seq=seq,
-                attachment_b64=(base64.b64encode(item.attachment).decode()
-                                if item.attachment is not None else None))
-            try:
-                writer.write(item.key, item.payload, envelope)
-            except OSError as exc:
-                self._fail(session, f"writing {writer.path} failed: {exc.strerror or exc}")
+                if item is None:
+                    return
+                self._record(session, item)
             if time.monotonic() - last_flush > FLUSH_EVERY_S:
                 self._flush(session)
                 last_flush = time.monotonic()
+
+    def _record(self, session: _Session, item: _Sample) -> None:
+        if session.failure is not None:
+            return  # drain after a failure
+        book, writer = session.book, session.writer
+        # A camera field's stamp and sequence number are in its attachment.
+        stamped = (item.attachment or b"") if book.is_field(item.key) else item.payload
+        stamp, seq = sender_stamp(stamped)
+        if not book.admit(item.key, seq):
+            return
+        envelope = RecordEnvelope(
+            received_s=item.received_s, hlc=item.hlc, sender_stamp_s=stamp, sender_seq=seq,
+            attachment_b64=(base64.b64encode(item.attachment).decode()
+                            if item.attachment is not None else None))
+        try:
+            writer.write(item.key, item.payload, envelope)
+        except OSError as exc:
+            self._fail(session, f"writing {writer.path} failed: {exc.strerror or exc}")
 
     def _flush(self, session: _Session) -> None:
         try:
@@ -145,7 +151,7 @@ class Recorder:
         query.reply_err(encode(ErrorReply(error=message)))
 
     def _on_start(self, query: zenoh.Query) -> None:
-        params = dict(cast(Iterable[tuple[str, str]], query.parameters))
+        params = query_params(query)
         try:
             experiment = json.loads(params.get("experiment", "{}"))
             frames = int(params.get("frames", "0"))

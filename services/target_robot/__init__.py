@@ -16,15 +16,20 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
-from typing import cast
+from collections.abc import Iterator, Sequence
 
 import zenoh
 
 from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import ArcSetpoint, ErrorReply, MotionPlan, MotionStatus, TargetPose
-from services.runner import ServiceContext, run_service, service_main, service_parser
+from services.runner import (
+    ServiceContext,
+    query_params,
+    run_service,
+    service_main,
+    service_parser,
+)
 from services.target_robot.core import (
     CONTROL_RATE_HZ,
     POSE_LOG_RATE_HZ,
@@ -73,7 +78,7 @@ class TargetRobot:
         return self._arms[key]
 
     def _on_motion(self, query: zenoh.Query) -> None:
-        params = dict(cast(Iterable[tuple[str, str]], query.parameters))
+        params = query_params(query)
         try:
             with self._lock:
                 if self._motion is not None:
