@@ -217,9 +217,8 @@ def run_service(
     try:
         # (replies on its own key: a query for config/* gets one reply per service)
         context.declare_queryable(keys.config(name), lambda query: query.reply(
-            keys.config(name), json.dumps({"service": name, "mode": mode,
-                                        "config": msgspec.to_builtins(config),
-                                        "details": context.details})))
+            keys.config(name), json.dumps(config_record(name, mode, config,
+                                                        context.details))))
         setup(context)
         token = session.liveliness().declare_token(keys.alive(name))
         log.info("%s up (%s mode, prefix %r, clock offset %g s, drift %g ppm)", name, mode,
@@ -239,6 +238,13 @@ def run_service(
         session.close()
     log.info("%s stopped cleanly", name)
     return 0
+
+
+def config_record(name: str, mode: str, config: ServiceConfig, details: dict[str, Any]
+                  ) -> dict[str, Any]:
+    """What `config/<service>` answers, and what a session records of each service."""
+    return {"service": name, "mode": mode, "config": msgspec.to_builtins(config),
+            "details": details}
 
 
 def _stop_on_signals(stop: threading.Event) -> None:

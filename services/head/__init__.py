@@ -26,12 +26,11 @@ from protocol.messages import (
     EncoderSample,
     ErrorReply,
     HeadEvent,
-    HeadRecord,
     PanCommand,
     VisionError,
     ZoomCommand,
 )
-from services.head.core import HeadController
+from services.head.core import HeadController, head_record
 from services.runner import ServiceContext, run_service, service_main, service_parser
 
 NAME = "head-controller"
@@ -118,11 +117,7 @@ class HeadService:
                 self._command.put(encode(PanCommand(stamp_s=now_s, seq=seq,
                                                     increment_deg=command.increment_deg)))
                 _, seq = stamper.next(keys.head_record)
-                self._record.put(encode(HeadRecord(
-                    stamp_s=now_s, seq=seq, pan_deg=pan_deg,
-                    visual_error_deg=command.visual_error_deg,
-                    visual_error_age_s=command.visual_error_age_s,
-                    increment_deg=command.increment_deg, tracking=command.tracking)))
+                self._record.put(encode(head_record(command, pan_deg, now_s, seq)))
                 tick_s = time.monotonic()
                 if last_s is not None:
                     self.periods_s.append(tick_s - last_s)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from protocol.messages import VisionError
+from protocol.messages import HeadRecord, VisionError
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,3 +60,11 @@ class HeadController:
         return Command(increment_deg=self.K_C * value if tracking else 0.0, tracking=tracking,
                        visual_error_deg=value, visual_error_age_s=age_s if error else 0.0,
                        event=event)
+
+
+def head_record(command: Command, pan_deg: float, stamp_s: float, seq: int) -> HeadRecord:
+    """The paper's data record of one cycle."""
+    return HeadRecord(stamp_s=stamp_s, seq=seq, pan_deg=pan_deg,
+                      visual_error_deg=command.visual_error_deg,
+                      visual_error_age_s=command.visual_error_age_s,
+                      increment_deg=command.increment_deg, tracking=command.tracking)

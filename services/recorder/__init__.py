@@ -13,7 +13,6 @@ recorder goes on serving.
 from __future__ import annotations
 
 import argparse
-import base64
 import json
 import logging
 import queue
@@ -28,9 +27,9 @@ import zenoh
 
 from protocol.codec import encode
 from protocol.config import ServiceConfig
-from protocol.messages import ErrorReply, RecordEnvelope, SessionInfo
+from protocol.messages import ErrorReply, SessionInfo
 from services.lab import fixlab_home
-from services.recorder.core import SessionBook, sender_stamp, session_name
+from services.recorder.core import SessionBook, session_name
 from services.recorder.store import SessionWriter, list_sessions, sessions_dir
 from services.runner import (
     ServiceContext,
@@ -118,18 +117,10 @@ class Recorder:
     def _record(self, session: _Session, item: _Sample) -> None:
         if session.failure is not None:
             return  # drain after a failure
-        book, writer = session.book, session.writer
-        # A camera field's stamp and sequence number are in its attachment.
-        stamped = (item.attachment or b"") if book.is_field(item.key) else item.payload
-        stamp, seq = sender_stamp(stamped)
-        if not book.admit(item.key, seq):
-            return
-        envelope = RecordEnvelope(
-            received_s=item.received_s, hlc=item.hlc, sender_stamp_s=stamp, sender_seq=seq,
-            attachment_b64=(base64.b64encode(item.attachment).decode()
-                            if item.attachment is not None else None))
+        writer = session.writer
         try:
-            writer.write(item.key, item.payload, envelope)
+            writer.record(session.book, item.key, item.payload, item.attachment,
+                          item.received_s, item.hlc)
         except OSError as exc:
             self._fail(session, f"writing {writer.path} failed: {exc.strerror or exc}")
 

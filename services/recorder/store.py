@@ -45,6 +45,7 @@ from protocol.messages import (
     RecordEnvelope,
     SessionInfo,
 )
+from services.recorder.core import SessionBook, sender_stamp
 
 ENVELOPE_PREFIX = "fixlab-recorder/envelope/"
 FIELD_ENCODING = "fixlab.mono8"
@@ -123,6 +124,18 @@ class SessionWriter:
         pending.append((log_ns, publish_ns, sequence, envelope))
         if len(pending) >= MAX_BATCH:
             self._write_envelopes(key)
+
+    def record(self, book: SessionBook, key: str, payload: bytes, attachment: bytes | None,
+               received_s: float, hlc: str | None) -> None:
+        """Record one message as it arrived, if the session keeps it (see SessionBook)."""
+        # A camera field's stamp and sequence number are in its attachment.
+        stamp, seq = sender_stamp((attachment or b"") if book.is_field(key) else payload)
+        if not book.admit(key, seq):
+            return
+        self.write(key, payload, RecordEnvelope(
+            received_s=received_s, hlc=hlc, sender_stamp_s=stamp, sender_seq=seq,
+            attachment_b64=(base64.b64encode(attachment).decode()
+                            if attachment is not None else None)))
 
     def _write_envelopes(self, key: str) -> None:
         pending = self._pending.pop(key, [])

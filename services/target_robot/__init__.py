@@ -16,7 +16,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 
 import zenoh
 
@@ -33,15 +33,11 @@ from services.runner import (
 from services.target_robot.core import (
     CONTROL_RATE_HZ,
     POSE_LOG_RATE_HZ,
+    RAMP_RADIUS_M,
     SINUSOID_RADIUS_M,
-    ArmKinematics,
-    CheckedMotion,
-    MotionGenerator,
     MotionRefused,
-    Setpoint,
-    brake,
-    check_motion,
-    parse_motion,
+    RobotCore,
+    motion_plan,
 )
 from sim.scene import FixationScene
 
@@ -49,18 +45,14 @@ NAME = "target-robot"
 
 
 class TargetRobot:
-    """The control loop and the Zenoh I/O of the target robot."""
+    """The control loop and the Zenoh I/O around the robot's core."""
 
     def __init__(self, context: ServiceContext) -> None:
         self.context = context
-        self._scene = FixationScene()  # the robot's own kinematic model, for its IK
-        self._arms: dict[float, ArmKinematics] = {}
+        scene = FixationScene()  # the robot's own kinematic model, for its IK
+        self.core = RobotCore(lambda arc, radius, q0: scene.solve_arc(arc, radius,
+                                                                      initial_q=q0))
         self._lock = threading.Lock()
-        self._motion: Iterator[Setpoint] | None = None
-        self._generator: MotionGenerator | None = None
-        self._checked: CheckedMotion | None = None
-        self._abort = False
-        self.position = Setpoint(0.0, 0.0, 0.0, "rest", SINUSOID_RADIUS_M)
         keys = context.keys
         self._setpoints = context.declare_publisher(keys.world_cmd_arc)
         self._poses = context.declare_publisher(keys.target_pose)
@@ -69,58 +61,25 @@ class TargetRobot:
         context.declare_queryable(keys.target_stop, self._on_stop)
         self._thread = threading.Thread(target=self._loop, name="control", daemon=True)
 
-    def arm(self, radius_m: float) -> ArmKinematics:
-        """The arm's joint rates per degree of arc at this radius (cached)."""
-        key = round(radius_m, 4)
-        if key not in self._arms:
-            self._arms[key] = ArmKinematics(
-                lambda arc, q0: self._scene.solve_arc(arc, radius_m, initial_q=q0), radius_m)
-        return self._arms[key]
-
     def _on_motion(self, query: zenoh.Query) -> None:
         params = query_params(query)
         try:
             with self._lock:
-                if self._motion is not None:
-                    raise MotionRefused("another motion is running; wait for it to end, or "
-                                        "stop it with target/stop")
-                spec = parse_motion(params)
-                start = self.position
-                checked = check_motion(spec, self.arm(spec.radius_m), start_deg=start.arc_deg,
-                                       start_radius_m=start.radius_m)
-                self._generator = MotionGenerator(spec, self.arm(spec.radius_m),
-                                                  start_deg=start.arc_deg,
-                                                  start_radius_m=start.radius_m)
-                self._motion = iter(self._generator)
-                self._checked = checked
-                self._abort = False
+                checked = self.core.start(params)
         except (MotionRefused, ValueError) as exc:
             self.context.log.warning("refused motion %s: %s", query.selector, exc)
             query.reply_err(encode(ErrorReply(error=str(exc))))
             return
-        s = checked.spec
-        sine = s.kind == "sinusoid"
         stamp_s, seq = self.context.stamper.next(self.context.keys.target_motion)
-        plan = MotionPlan(stamp_s=stamp_s, seq=seq, kind=s.kind, radius_m=s.radius_m,
-                          duration_s=checked.duration_s,
-                          motion_start_s=checked.motion_start_s,
-                          motion_end_s=checked.motion_end_s, cruise_s=checked.cruise_s,
-                          peak_velocity_dps=checked.peak_velocity_dps,
-                          peak_acceleration_dps2=checked.peak_acceleration_dps2,
-                          amplitude_deg=s.amplitude_deg if sine else None,
-                          period_s=s.period_s if sine else None,
-                          cycles=s.cycles if sine else None,
-                          velocity_dps=None if sine else s.velocity_dps,
-                          arc_deg=None if sine else s.arc_deg)
-        self.say("started", s.kind, f"{json.dumps(params)}; {checked.duration_s:.2f} s, the "
+        plan = motion_plan(checked, stamp_s, seq)
+        self.say("started", plan.kind, f"{json.dumps(params)}; {checked.duration_s:.2f} s, the "
                  f"experiment motion from {checked.motion_start_s:.2f} s to "
                  f"{checked.motion_end_s:.2f} s", plan=plan)
         query.reply(self.context.keys.target_motion, encode(plan))
 
     def _on_stop(self, query: zenoh.Query) -> None:
         with self._lock:
-            running = self._motion is not None
-            self._abort = running
+            running = self.core.request_stop()
         detail = "braking the running motion to rest" if running else "no motion was running"
         query.reply(self.context.keys.target_stop,
                     json.dumps({"stopped": running, "detail": detail}))
@@ -145,12 +104,21 @@ class TargetRobot:
         tick = 0
         try:
             while not context.stop.is_set():
-                self._control_step()
+                with self._lock:
+                    point, said = self.core.step()
+                    position = self.core.position
+                for state, kind, detail in said:
+                    self.say(state, kind, detail)
+                if point is not None:
+                    stamp_s, seq = context.stamper.next(keys.world_cmd_arc)
+                    self._setpoints.put(encode(ArcSetpoint(
+                        stamp_s=stamp_s, seq=seq, arc_deg=point.arc_deg,
+                        radius_m=point.radius_m, velocity_dps=point.velocity_dps)))
                 if tick % log_every == 0:
                     stamp_s, seq = context.stamper.next(keys.target_pose)
                     self._poses.put(encode(TargetPose(
-                        stamp_s=stamp_s, seq=seq, target_deg=self.position.arc_deg,
-                        radius_m=self.position.radius_m)))
+                        stamp_s=stamp_s, seq=seq, target_deg=position.arc_deg,
+                        radius_m=position.radius_m)))
                 tick += 1
                 next_s += dt
                 lag = next_s - time.monotonic()
@@ -162,37 +130,14 @@ class TargetRobot:
             context.log.exception("control loop failed; stopping")
             context.stop.set()
 
-    def _control_step(self) -> None:
-        with self._lock:
-            motion, generator = self._motion, self._generator
-            if motion is None or generator is None:
-                return
-            if self._abort:
-                self._abort = False
-                motion = self._motion = brake(self.position, generator)
-                self.say("aborting", generator.spec.kind, "stop requested")
-        point = next(motion, None)
-        if point is None:
-            with self._lock:
-                aborted = self.position.phase == "brake"
-                self._motion = self._generator = None
-            self.say("aborted" if aborted else "finished", generator.spec.kind,
-                     f"at {self.position.arc_deg:.3f} deg")
-            return
-        self.position = point
-        stamp_s, seq = self.context.stamper.next(self.context.keys.world_cmd_arc)
-        self._setpoints.put(encode(ArcSetpoint(stamp_s=stamp_s, seq=seq, arc_deg=point.arc_deg,
-                                               radius_m=point.radius_m,
-                                               velocity_dps=point.velocity_dps)))
-
 
 def main(config: ServiceConfig, log: logging.Logger) -> int:
     """Serve experiment requests until SIGTERM/SIGINT."""
 
     def setup(context: ServiceContext) -> None:
         robot = TargetRobot(context)
-        for radius in (1.34, 1.37):  # the paper's radii, ready before the first request
-            robot.arm(radius)
+        for radius in (SINUSOID_RADIUS_M, RAMP_RADIUS_M):  # ready before the first request
+            robot.core.arm(radius)
         context.at_stop(robot.join)
         robot.start()
 

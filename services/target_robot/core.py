@@ -20,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
 
+from protocol.messages import MotionPlan
 from sim.puma560 import JOINT_ACCEL_LIMITS_DPS2, JOINT_JERK_LIMITS_DPS3, JOINT_SPEED_LIMITS_DPS
 
 FloatArray = npt.NDArray[np.float64]
@@ -305,3 +306,85 @@ def check_motion(spec: MotionSpec, arm: ArmKinematics, *, start_deg: float = 0.0
                          peak_acceleration_dps2=float(np.max(np.abs(acc))),
                          motion_start_s=first * dt_s, motion_end_s=(last + 1) * dt_s,
                          cruise_s=cruise)
+
+
+def motion_plan(checked: CheckedMotion, stamp_s: float, seq: int) -> MotionPlan:
+    """The plan the robot announces (and replies with) when a motion starts."""
+    s = checked.spec
+    sine = s.kind == "sinusoid"
+    return MotionPlan(stamp_s=stamp_s, seq=seq, kind=s.kind, radius_m=s.radius_m,
+                      duration_s=checked.duration_s, motion_start_s=checked.motion_start_s,
+                      motion_end_s=checked.motion_end_s, cruise_s=checked.cruise_s,
+                      peak_velocity_dps=checked.peak_velocity_dps,
+                      peak_acceleration_dps2=checked.peak_acceleration_dps2,
+                      amplitude_deg=s.amplitude_deg if sine else None,
+                      period_s=s.period_s if sine else None, cycles=s.cycles if sine else None,
+                      velocity_dps=None if sine else s.velocity_dps,
+                      arc_deg=None if sine else s.arc_deg)
+
+
+class RobotCore:
+    """The target robot's state: where the target is, and the motion in progress. The
+    service calls `start` on a request and `step` once per control cycle (250 Hz);
+    `step` returns the setpoint to send (None at rest) and the status changes to announce
+    as (state, kind, detail)."""
+
+    def __init__(self, solve: Callable[[float, float, FloatArray | None], FloatArray]) -> None:
+        self._solve = solve  # (arc_deg, radius_m, initial_q) -> joint angles, the arm's IK
+        self._arms: dict[float, ArmKinematics] = {}
+        self._motion: Iterator[Setpoint] | None = None
+        self._generator: MotionGenerator | None = None
+        self._abort = False
+        self.position = Setpoint(0.0, 0.0, 0.0, "rest", SINUSOID_RADIUS_M)
+
+    @property
+    def running(self) -> bool:
+        return self._motion is not None
+
+    def arm(self, radius_m: float) -> ArmKinematics:
+        """The arm's joint rates per degree of arc at this radius (cached)."""
+        key = round(radius_m, 4)
+        if key not in self._arms:
+            self._arms[key] = ArmKinematics(lambda arc, q0: self._solve(arc, radius_m, q0),
+                                            radius_m)
+        return self._arms[key]
+
+    def start(self, params: Mapping[str, str]) -> CheckedMotion:
+        """Check a requested motion and begin it; MotionRefused says why not."""
+        if self._motion is not None:
+            raise MotionRefused("another motion is running; wait for it to end, or stop it "
+                                "with target/stop")
+        spec = parse_motion(params)
+        start = self.position
+        arm = self.arm(spec.radius_m)
+        checked = check_motion(spec, arm, start_deg=start.arc_deg, start_radius_m=start.radius_m)
+        self._generator = MotionGenerator(spec, arm, start_deg=start.arc_deg,
+                                          start_radius_m=start.radius_m)
+        self._motion = iter(self._generator)
+        self._abort = False
+        return checked
+
+    def request_stop(self) -> bool:
+        """Brake the running motion at the next step; False when none runs."""
+        self._abort = self._motion is not None
+        return self._abort
+
+    def step(self) -> tuple[Setpoint | None, list[tuple[str, str, str]]]:
+        motion, generator = self._motion, self._generator
+        if motion is None or generator is None:
+            return None, []
+        kind = generator.spec.kind
+        said: list[tuple[str, str, str]] = []
+        if self._abort:
+            self._abort = False
+            motion = self._motion = brake(self.position, generator)
+            said.append(("aborting", kind, "stop requested"))
+        point = next(motion, None)
+        if point is None:
+            aborted = self.position.phase == "brake"
+            self._motion = self._generator = None
+            said.append(("aborted" if aborted else "finished", kind,
+                         f"at {self.position.arc_deg:.3f} deg"))
+            return None, said
+        self.position = point
+        return point, said

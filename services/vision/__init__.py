@@ -30,7 +30,7 @@ from protocol.codec import DecodeError, decode, encode
 from protocol.config import ServiceConfig
 from protocol.messages import CameraField, VisionError
 from services.runner import ServiceContext, run_service, service_main, service_parser
-from services.vision.core import TargetTracker
+from services.vision.core import TargetTracker, visual_error
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
 
@@ -116,16 +116,10 @@ class VisionServer:
                 found = self.tracker.find(image, meta.focal_mm)
                 processing_s = time.perf_counter() - t0
                 self.processed += 1
-                exposure_s = arrival.arrived_s - meta.readout_s - (
-                    meta.exposure_end_s - meta.exposure_start_s)
-                due_s = exposure_s + self.config.latency_s
-                message = VisionError(  # stamped and numbered when published
-                    stamp_s=due_s, seq=-1, visual_error_deg=found.visual_error_deg,
-                    score=found.score, lost=found.lost, exposure_s=exposure_s,
-                    processing_s=processing_s, field_seq=meta.seq, focal_mm=meta.focal_mm,
-                    u_px=found.u_px)
+                message = visual_error(found, meta, arrival.arrived_s, processing_s,
+                                       self.config.latency_s)
                 with self._due_changed:
-                    heapq.heappush(self._due, (due_s, meta.seq, message))
+                    heapq.heappush(self._due, (message.stamp_s, meta.seq, message))
                     self._due_changed.notify()
         except Exception:
             self.context.log.exception("matcher failed; stopping")

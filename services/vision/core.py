@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from protocol.messages import Optics
+from protocol.messages import CameraField, Optics, VisionError
 from sim.camera import Intrinsics, intrinsics
 
 Mono8 = npt.NDArray[np.uint8]
@@ -127,3 +127,16 @@ class TargetTracker:
         self.last = None  # search the whole field next time
         return Detection(u_px=k.cx_px, v_px=k.cy_px, score=float(score), lost=True,
                          visual_error_deg=0.0)
+
+
+def visual_error(found: Detection, meta: CameraField, arrived_s: float, processing_s: float,
+                 latency_s: float) -> VisionError:
+    """The message for one field, due for publication `latency_s` after its exposure began
+    (its stamp is that due time; its seq is set when it is published). The exposure began,
+    on the vision clock, one exposure time plus the world's stated readout before the
+    field arrived (as a frame grabber knows a field's timing from the video signal)."""
+    exposure_s = arrived_s - meta.readout_s - (meta.exposure_end_s - meta.exposure_start_s)
+    return VisionError(stamp_s=exposure_s + latency_s, seq=-1,
+                       visual_error_deg=found.visual_error_deg, score=found.score,
+                       lost=found.lost, exposure_s=exposure_s, processing_s=processing_s,
+                       field_seq=meta.seq, focal_mm=meta.focal_mm, u_px=found.u_px)

@@ -27,23 +27,19 @@ from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import (
     ArcSetpoint,
-    CameraField,
     EncoderSample,
     PanCommand,
-    TruthSample,
     WorldEvent,
     ZoomCommand,
 )
 from services.runner import ServiceContext, run_service, service_main, service_parser
+from services.world.core import TRUTH_EVERY, field_meta, truth_sample
 from sim.render import SapienRenderer, vulkan_device_available
 from sim.world import Exposure, SimWorld
 
 NAME = "world"
 # The loop gives up catching up (and counts a slip) when it falls this far behind.
 MAX_LAG_S = 0.05
-# Ground truth every 5th step (113 Hz): enough to validate against, and a fifth of the load
-# it would put on the router, the recorder and every listener at 565 Hz.
-TRUTH_EVERY = 5
 RENDER_QUEUE_FIELDS = 1
 
 
@@ -178,11 +174,8 @@ class WorldRunner:
                 self._encoder.put(encode(EncoderSample(stamp_s=stamp, seq=seq,
                                                        pan_deg=result.pan_deg)))
                 if world.tick % TRUTH_EVERY == 0:
-                    target_deg, radius_m, pan_deg = world.truth()
                     _, seq = stamper.next(keys.world_truth)
-                    self._truth.put(encode(TruthSample(
-                        stamp_s=stamp, seq=seq, target_deg=target_deg, pan_deg=pan_deg,
-                        radius_m=radius_m)))
+                    self._truth.put(encode(truth_sample(world, stamp, seq)))
                 for kind, detail in result.events:
                     self.event(kind, detail)
                 if result.exposure is not None:
@@ -216,7 +209,6 @@ class WorldRunner:
 
     def _render(self) -> None:
         keys, stop = self.context.keys, self.context.stop
-        width, height = self.world.optics.width_px, self.world.optics.height_px
         try:
             while not stop.is_set():
                 try:
@@ -226,12 +218,7 @@ class WorldRunner:
                 frame = self.world.render(exposure)
                 _, seq = self.context.stamper.next(keys.world_field)
                 readout_s = self.context.clock.now_s() - self.stamp(frame.exposure_end_s)
-                meta = CameraField(
-                    stamp_s=self.stamp(frame.exposure_end_s), seq=seq,
-                    exposure_start_s=self.stamp(frame.exposure_start_s),
-                    exposure_end_s=self.stamp(frame.exposure_end_s), width_px=width,
-                    height_px=height, focal_mm=frame.focal_mm, renderer=self.world.renderer.name,
-                    sub_steps=frame.sub_steps, readout_s=readout_s)
+                meta = field_meta(self.world, frame, self.stamp, seq, readout_s)
                 self._fields.put(frame.image.tobytes(), attachment=encode(meta))
                 self.stats.fields += 1
         except Exception:
