@@ -10,15 +10,22 @@ as well).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import msgspec
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import least_squares
+from scipy.optimize import least_squares, minimize_scalar
 
-from analysis.model import closed_loop_response
+from analysis.model import (
+    SampledLoop,
+    closed_loop_response,
+    reconstructed_response,
+    sampled_closed_loop_response,
+)
+from analysis.summary import RAMP_SETTLE_S, fit_sinusoid, gain_phase, steady_errors
 from protocol.messages import FixationModel
 
 FloatArray = npt.NDArray[np.float64]
@@ -41,45 +48,64 @@ def reconstruct_target(t_s: npt.ArrayLike, pan_deg: npt.ArrayLike, error_deg: np
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ModelFit:
-    """Estimates of the actuation constants (and T_V when asked), with one-sigma
-    uncertainties from the fit's Jacobian, and the residual."""
+    """Estimates of the actuation constants (and a delay, when asked), with one-sigma
+    uncertainties from the fit's Jacobian, and the residual. `form` is "paper" (the
+    continuous G(s), delay T_V) or "sampled" (with the field-rate sampling and hold, delay
+    the loop's extra delay)."""
 
+    form: str
     model: FixationModel
+    loop: SampledLoop | None
     T_A_s: float
     K_A: float
-    T_V_s: float
+    delay_s: float  # T_V (paper) or the extra delay (sampled)
     sigma_T_A_s: float
     sigma_K_A: float
-    sigma_T_V_s: float | None
+    sigma_delay_s: float | None  # None: the delay was held fixed
     residual_rms: float  # of |G_measured - G_model|
     converged: bool
     message: str
 
+    def response(self, freq_hz: npt.ArrayLike) -> npt.NDArray[np.complex128]:
+        """The fitted model's closed-loop response (the camera against the true target)."""
+        if self.loop is None:
+            return closed_loop_response(self.model, freq_hz)
+        return sampled_closed_loop_response(self.model, self.loop, freq_hz)
+
 
 def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.ArrayLike,
-               known: FixationModel, *, fit_T_V: bool = False) -> ModelFit:
-    """Fit G(s) to a measured frequency response (complex residuals, scipy least_squares),
-    starting from `known`'s T_A and K_A."""
+               known: FixationModel, *, fit_T_V: bool = False,
+               loop: SampledLoop | None = None, fit_delay: bool = False) -> ModelFit:
+    """Fit a model to a measured frequency response (complex residuals, scipy
+    least_squares), starting from `known`'s T_A and K_A. Without `loop`, the paper's G(s)
+    (and T_V with fit_T_V); with it, the sampled-data model as the paper's reconstruction
+    measures it (reconstructed_response, T_V = known.T_V_s), and its extra delay with
+    fit_delay."""
     f = np.asarray(freq_hz, dtype=np.float64)
     measured = np.asarray(gain, dtype=np.float64) * np.exp(
         1j * np.radians(np.asarray(phase_deg, dtype=np.float64)))
-    if len(f) < (3 if fit_T_V else 2):
-        raise ValueError(f"a fit of {'3' if fit_T_V else '2'} parameters needs more "
+    third = fit_T_V if loop is None else fit_delay
+    if len(f) < (3 if third else 2):
+        raise ValueError(f"a fit of {'3' if third else '2'} parameters needs more "
                          f"frequencies than the {len(f)} given")
 
-    def model_for(p: FloatArray) -> FixationModel:
-        fields = {"T_A_s": float(p[0]), "K_A": float(p[1])}
-        if fit_T_V:
-            fields["T_V_s"] = float(p[2])
-        return msgspec.structs.replace(known, **fields)
+    def split(p: FloatArray) -> tuple[FixationModel, SampledLoop | None]:
+        model = msgspec.structs.replace(known, T_A_s=float(p[0]), K_A=float(p[1]))
+        if loop is None:
+            return (msgspec.structs.replace(model, T_V_s=float(p[2])) if third else model), None
+        return model, (dataclasses.replace(loop, extra_delay_s=float(p[2])) if third else loop)
 
     def residual(p: FloatArray) -> FloatArray:
-        diff = closed_loop_response(model_for(p), f) - measured
+        model, sampled = split(p)
+        g = (closed_loop_response(model, f) if sampled is None
+             else reconstructed_response(model, sampled, f, known.T_V_s))
+        diff = g - measured
         return np.concatenate([diff.real, diff.imag])
 
-    start = [known.T_A_s, known.K_A] + ([known.T_V_s] if fit_T_V else [])
-    bounds = ([1e-4, 1.0] + ([0.0] if fit_T_V else []),
-              [1.0, 1000.0] + ([0.5] if fit_T_V else []))
+    delay0 = known.T_V_s if loop is None else loop.extra_delay_s
+    start = [known.T_A_s, known.K_A] + ([delay0] if third else [])
+    bounds = ([1e-4, 1.0] + ([-0.02 if loop else 0.0] if third else []),
+              [1.0, 1000.0] + ([0.5] if third else []))
     result = least_squares(residual, start, bounds=bounds, x_scale="jac")
     dof = max(1, 2 * len(f) - len(start))
     rss = float(np.sum(result.fun**2))
@@ -88,9 +114,259 @@ def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.Array
         sigma = np.sqrt(np.maximum(np.diag(covariance), 0.0))
     except np.linalg.LinAlgError:
         sigma = np.full(len(start), math.inf)
-    fitted = model_for(result.x)
-    return ModelFit(model=fitted, T_A_s=fitted.T_A_s, K_A=fitted.K_A, T_V_s=fitted.T_V_s,
+    model, sampled = split(result.x)
+    at_bound = any(math.isclose(x, b, rel_tol=1e-6) for x, lo, hi in
+                   zip(result.x, *bounds, strict=True) for b in (lo, hi))
+    converged = bool(result.success) and bool(np.all(np.isfinite(sigma))) and not at_bound
+    message = str(result.message) + (" (a parameter ended at its bound)" if at_bound else "")
+    return ModelFit(form="paper" if loop is None else "sampled", model=model, loop=sampled,
+                    T_A_s=model.T_A_s, K_A=model.K_A,
+                    delay_s=(model.T_V_s if sampled is None else sampled.extra_delay_s),
                     sigma_T_A_s=float(sigma[0]), sigma_K_A=float(sigma[1]),
-                    sigma_T_V_s=float(sigma[2]) if fit_T_V else None,
-                    residual_rms=math.sqrt(rss / (2 * len(f))),
-                    converged=bool(result.success), message=str(result.message))
+                    sigma_delay_s=float(sigma[2]) if third else None,
+                    residual_rms=math.sqrt(rss / (2 * len(f))), converged=converged,
+                    message=message)
+
+
+# --- one run's measurement --------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SinusoidPoint:
+    """One sinusoid run's point of the frequency response, measured the paper's way, with
+    an approximate one-sigma uncertainty (from the fits' residuals, counting one independent
+    sample per video field) and, where ground truth was recorded, the same against it."""
+
+    session: str
+    freq_hz: float
+    amplitude_deg: float
+    focal_mm: float
+    gain: float
+    phase_deg: float
+    sigma_gain: float
+    sigma_phase_deg: float
+    cycles: float  # cycles used (the start transient is skipped)
+    reconstruction_rms_deg: float | None = None  # reconstructed target - true target
+    truth_gain: float | None = None
+    truth_phase_deg: float | None = None
+    problems: tuple[str, ...] = ()  # why it is left out of the fits (empty: used)
+
+
+MIN_CYCLES = 2.0  # after the skipped start
+# The start transient rings at the loop's ~2 Hz resonance for about a second: the fit
+# starts after the first cycle or this, whichever is later.
+SKIP_AT_LEAST_S = 1.0
+
+
+def _sigma_relative(fit_residual_rms: float, amplitude: float, fields: float) -> float:
+    return fit_residual_rms / amplitude * math.sqrt(2.0 / max(fields, 1.0))
+
+
+def measure_sinusoid(session: str, t_s: FloatArray, pan_deg: FloatArray, error_deg: FloatArray,
+                     tracking: npt.NDArray[np.bool_], window_s: tuple[float, float], *,
+                     freq_hz: float, amplitude_deg: float, T_V_s: float, K_V: float,
+                     focal_mm: float = 24.5,
+                     field_rate_hz: float = 59.94, gaps: int = 0,
+                     truth: tuple[FloatArray, FloatArray, FloatArray, tuple[float, float]]
+                     | None = None) -> SinusoidPoint:
+    """Gain and phase of one run from the head's record alone: the camera (pan) against
+    the target reconstructed as pan(t) + error(t + T_V) / K_V, both fitted with a sinusoid
+    of the known frequency over the motion window (on the record's clock) without its
+    start (the first cycle, or SKIP_AT_LEAST_S). `truth` = (t, target, pan, window) on
+    the world's clock, to compare."""
+    problems = []
+    skip_s = max(1.0 / freq_hz, SKIP_AT_LEAST_S)
+    begin, end = window_s[0] + skip_s, window_s[1]
+    cycles = (end - begin) * freq_hz
+    inside = (t_s >= window_s[0]) & (t_s <= end)
+    if gaps:
+        problems.append(f"{gaps} messages of the head record missing")
+    if not np.all(tracking[inside]):
+        lost_at = float(t_s[inside][np.flatnonzero(~tracking[inside])[0]] - window_s[0])
+        problems.append(f"the target was lost {lost_at:.2f} s into the motion")
+    if cycles < MIN_CYCLES:
+        problems.append(f"only {cycles:.1f} cycles after the start (need {MIN_CYCLES:g})")
+    t_rec, target = reconstruct_target(t_s, pan_deg, error_deg, T_V_s, K_V)
+    pan_at = np.interp(t_rec, t_s, pan_deg)
+    use = (t_rec >= begin) & (t_rec <= end)
+    if use.sum() < 20:
+        return SinusoidPoint(session=session, freq_hz=freq_hz, amplitude_deg=amplitude_deg,
+                             focal_mm=focal_mm, gain=math.nan, phase_deg=math.nan,
+                             sigma_gain=math.nan, sigma_phase_deg=math.nan, cycles=cycles,
+                             problems=(*problems, "too few record samples in the motion"))
+    measured = gain_phase(t_rec[use], target[use], pan_at[use], freq_hz)
+    target_fit = fit_sinusoid(t_rec[use], target[use], freq_hz)
+    camera_fit = fit_sinusoid(t_rec[use], pan_at[use], freq_hz)
+    fields = (end - begin) * field_rate_hz
+    relative = math.hypot(_sigma_relative(target_fit.residual_rms, target_fit.amplitude, fields),
+                          _sigma_relative(camera_fit.residual_rms, camera_fit.amplitude, fields))
+    truth_gain = truth_phase = rms = None
+    if truth is not None:
+        tt, true_target, true_pan, truth_window = truth
+        on = (tt >= truth_window[0] + skip_s) & (tt <= truth_window[1])
+        if on.sum() >= 10:
+            true = gain_phase(tt[on], true_target[on], true_pan[on], freq_hz)
+            truth_gain, truth_phase = true.gain, true.phase_deg
+            # The reconstruction against the truth, aligned by the pan angle they share
+            # (the clocks differ): the shift that best matches the record's pan to the truth's.
+            shift = _clock_shift(t_rec[use], pan_at[use], tt, true_pan,
+                                 guess=truth_window[0] - window_s[0])
+            true_at = np.interp(t_rec[use] + shift, tt, true_target)
+            rms = float(np.sqrt(np.mean((target[use] - true_at) ** 2)))
+    return SinusoidPoint(session=session, freq_hz=freq_hz, amplitude_deg=amplitude_deg,
+                         focal_mm=focal_mm, gain=measured.gain, phase_deg=measured.phase_deg,
+                         sigma_gain=measured.gain * relative,
+                         sigma_phase_deg=math.degrees(relative), cycles=cycles,
+                         reconstruction_rms_deg=rms, truth_gain=truth_gain,
+                         truth_phase_deg=truth_phase, problems=tuple(problems))
+
+
+def _clock_shift(t_a: FloatArray, y_a: FloatArray, t_b: FloatArray, y_b: FloatArray, *,
+                 guess: float) -> float:
+    """The offset d, near `guess`, for which y_b(t + d) best matches y_a(t)."""
+
+    def cost(d: float) -> float:
+        return float(np.mean((np.interp(t_a + d, t_b, y_b) - y_a) ** 2))
+
+    grid = guess + np.linspace(-0.2, 0.2, 201)
+    best = float(grid[np.argmin([cost(d) for d in grid])])
+    found = minimize_scalar(cost, bounds=(best - 0.01, best + 0.01), method="bounded")
+    return float(found.x)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RampPoint:
+    """One constant-velocity run: the steady-state visual error of each constant-velocity
+    stretch (forward, then back), from the head's record."""
+
+    session: str
+    focal_mm: float
+    velocity_dps: float
+    steady_errors_deg: tuple[float, ...]  # signed, one per stretch
+    problems: tuple[str, ...] = ()
+
+
+def measure_ramp(session: str, t_s: FloatArray, error_deg: FloatArray,
+                 tracking: npt.NDArray[np.bool_], window_s: tuple[float, float],
+                 cruise_s: list[tuple[float, float]], *, focal_mm: float, velocity_dps: float,
+                 gaps: int = 0) -> RampPoint:
+    """The steady errors of a ramp run; `cruise_s` are the constant-velocity stretches on
+    the record's clock."""
+    problems = []
+    if gaps:
+        problems.append(f"{gaps} messages of the head record missing")
+    inside = (t_s >= window_s[0]) & (t_s <= window_s[1])
+    if not np.all(tracking[inside]):
+        lost_at = float(t_s[inside][np.flatnonzero(~tracking[inside])[0]] - window_s[0])
+        problems.append(f"the target was lost {lost_at:.2f} s into the motion")
+    steady = steady_errors(t_s, error_deg, cruise_s)
+    if len(steady) < len(cruise_s) or not steady:
+        problems.append("a constant-velocity stretch too short for a steady state (> "
+                        f"{RAMP_SETTLE_S:g} s of settling needed)")
+    return RampPoint(session=session, focal_mm=focal_mm, velocity_dps=velocity_dps,
+                     steady_errors_deg=tuple(steady), problems=tuple(problems))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RampSlope:
+    """The least-squares line of steady-state error against signed target velocity, for
+    one focal length (forward runs give one sign, backward the other)."""
+
+    focal_mm: float
+    slope_s: float
+    sigma_slope_s: float
+    intercept_deg: float
+    points: int
+
+    def relative_to(self, expected_s: float) -> float:
+        return self.slope_s / expected_s - 1.0
+
+
+def fit_ramp_slopes(points: list[RampPoint]) -> dict[float, RampSlope]:
+    """One slope per focal length, from the usable runs (at least 2 velocities each)."""
+    by_focal: dict[float, list[tuple[float, float]]] = {}
+    for p in points:
+        if p.problems:
+            continue
+        # The stretches alternate: forward (+v) first, then back (-v).
+        for i, error in enumerate(p.steady_errors_deg):
+            velocity = p.velocity_dps if i % 2 == 0 else -p.velocity_dps
+            by_focal.setdefault(p.focal_mm, []).append((velocity, error))
+    slopes = {}
+    for focal, pairs in sorted(by_focal.items()):
+        v = np.array([a for a, _ in pairs])
+        e = np.array([b for _, b in pairs])
+        if len(set(np.abs(v))) < 2:
+            continue
+        basis = np.column_stack([v, np.ones_like(v)])
+        (slope, intercept), *_ = np.linalg.lstsq(basis, e, rcond=None)
+        dof = max(1, len(v) - 2)
+        residual = e - basis @ np.array([slope, intercept])
+        covariance = np.linalg.inv(basis.T @ basis) * float(residual @ residual) / dof
+        slopes[focal] = RampSlope(focal_mm=focal, slope_s=float(slope),
+                                  sigma_slope_s=float(math.sqrt(max(covariance[0, 0], 0.0))),
+                                  intercept_deg=float(intercept), points=len(v))
+    return slopes
+
+
+# --- a campaign's identification -----------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Identification:
+    """Everything identified from a set of runs, with what was left out and why."""
+
+    known: FixationModel  # K_V, K_C, T_V and the field rate the fits hold fixed
+    loop: SampledLoop
+    sinusoids: list[SinusoidPoint]
+    ramps: list[RampPoint]
+    paper_fit: ModelFit | None  # the paper's G(s), T_V fixed
+    sampled_fit: ModelFit | None  # with the field-rate sampling and hold
+    ramp_slopes: dict[float, RampSlope]
+    warnings: list[str]
+    plant: dict[str, float] | None = None  # the simulated plant's true constants, if known
+
+    def used_sinusoids(self) -> list[SinusoidPoint]:
+        return [p for p in self.sinusoids if not p.problems]
+
+    def model(self, source: str) -> FixationModel:
+        """The identified model in the paper's form (what bounds and zoom use)."""
+        fit = self.paper_fit
+        if fit is None or not fit.converged:
+            raise ValueError("no converged fit of G(s): nothing identified")
+        return msgspec.structs.replace(fit.model, source=source)
+
+    def ramp_slope_expected_s(self) -> float:
+        """T/K of the discrete model with K the identified loop's own gain per field,
+        T K_C K_A (the axis moving K_A x increment per second): 1 / (K_C K_A)."""
+        k_a = self.paper_fit.K_A if self.paper_fit is not None else self.known.K_A
+        return 1.0 / (self.known.K_C * k_a)
+
+
+def identify(sinusoids: list[SinusoidPoint], ramps: list[RampPoint], known: FixationModel,
+             loop: SampledLoop, *, plant: dict[str, float] | None = None) -> Identification:
+    """Fit both models to the usable sinusoid runs and a slope per focal length to the
+    ramps. Runs with problems are left out, each with a warning naming its session."""
+    runs: list[SinusoidPoint | RampPoint] = [*sinusoids, *ramps]
+    warnings = [f"{p.session}: left out ({'; '.join(p.problems)})" for p in runs if p.problems]
+    used = [p for p in sinusoids if not p.problems]
+    paper = sampled = None
+    if len({round(p.freq_hz, 6) for p in used}) >= 3:
+        f = [p.freq_hz for p in used]
+        g = [p.gain for p in used]
+        ph = [p.phase_deg for p in used]
+        paper = fit_g_of_s(f, g, ph, known)
+        sampled = fit_g_of_s(f, g, ph, known, loop=loop)
+        for fit in (paper, sampled):
+            if not fit.converged:
+                warnings.append(f"the {fit.form}-form fit did not converge ({fit.message}): "
+                                "its numbers are not estimates")
+    elif sinusoids:
+        warnings.append(f"only {len(used)} usable sinusoid runs at distinct frequencies: "
+                        "need 3 for a fit of G(s)")
+    slopes = fit_ramp_slopes(ramps)
+    for focal in sorted({p.focal_mm for p in ramps if not p.problems} - set(slopes)):
+        warnings.append(f"{focal:g} mm: fewer than 2 usable velocities, no slope")
+    return Identification(known=known, loop=loop, sinusoids=sinusoids, ramps=ramps,
+                          paper_fit=paper, sampled_fit=sampled, ramp_slopes=slopes,
+                          warnings=warnings, plant=plant)

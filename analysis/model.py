@@ -8,6 +8,8 @@ Discrete, one field per sample (section 5.1):
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import numpy.typing as npt
 from scipy.optimize import brentq
@@ -100,3 +102,61 @@ def discrete_response(model: FixationModel, freq_hz: npt.ArrayLike) -> ComplexAr
 def ramp_error_per_velocity_s(model: FixationModel) -> float:
     """Steady-state visual error of the discrete model per unit target velocity: T / K."""
     return field_period_s(model) / model.discrete_gain
+
+
+# --- the sampled-data model ----------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SampledLoop:
+    """How the visual error really reaches the controller, which the paper's continuous G(s)
+    leaves out (its fit absorbed it): the error is measured once per field, as the mean over
+    the field's exposure, published `latency_s` after the exposure began, held until the
+    next field, and used by a controller that runs at `control_rate_hz`, `extra_delay_s`
+    (transport) later."""
+
+    field_rate_hz: float = 59.94
+    exposure_s: float = 1 / 59.94
+    latency_s: float = 0.050
+    extra_delay_s: float = 0.0
+    control_rate_hz: float = 565.0
+
+
+def _hold(s: ComplexArray, period_s: float) -> ComplexArray:
+    """A zero-order hold's fundamental response (unit DC gain): (1 - e^(-sT)) / (sT)."""
+    return np.asarray((1.0 - np.exp(-s * period_s)) / (s * period_s), dtype=np.complex128)
+
+
+def _sampled_terms(model: FixationModel, loop: SampledLoop, freq_hz: npt.ArrayLike
+                   ) -> tuple[ComplexArray, ComplexArray, ComplexArray]:
+    """(s, the vision path from the true angular error to the error the controller holds,
+    the closed loop's response)."""
+    s = np.asarray(2j * np.pi * np.asarray(freq_hz, dtype=np.float64), dtype=np.complex128)
+    field_s = 1.0 / loop.field_rate_hz
+    exposure_s = min(loop.exposure_s, field_s)
+    # The exposure's mean is a box filter; its value is held from `latency` after the
+    # exposure began (latency - exposure after the box's end) for one field.
+    vision: ComplexArray = (model.K_V * _hold(s, exposure_s)
+                            * np.exp(-s * (loop.latency_s - exposure_s)) * _hold(s, field_s)
+                            * np.exp(-s * loop.extra_delay_s))
+    plant = (model.K_C * model.K_A * _hold(s, 1.0 / loop.control_rate_hz)
+             / (s * (model.T_A_s * s + 1.0)))
+    open_loop = vision * plant
+    return s, vision, np.asarray(open_loop / (1.0 + open_loop), dtype=np.complex128)
+
+
+def sampled_closed_loop_response(model: FixationModel, loop: SampledLoop,
+                                 freq_hz: npt.ArrayLike) -> ComplexArray:
+    """The camera's response to the target with the field-rate sampling and hold (the
+    fundamental of each: aliased components are filtered by the motor, < 0.5 %)."""
+    return _sampled_terms(model, loop, freq_hz)[2]
+
+
+def reconstructed_response(model: FixationModel, loop: SampledLoop, freq_hz: npt.ArrayLike,
+                           T_V_s: float) -> ComplexArray:
+    """What the paper's method measures on such a system: the camera against the target
+    reconstructed as pan(t) + error(t + T_V) / K_V from the controller's record, whose
+    error is the held one (so the reconstruction is exact only on average)."""
+    s, vision, g = _sampled_terms(model, loop, freq_hz)
+    reconstructed = g + np.exp(s * T_V_s) * vision * (1.0 - g) / model.K_V
+    return np.asarray(g / reconstructed, dtype=np.complex128)

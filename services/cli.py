@@ -370,14 +370,90 @@ def cmd_sessions(args: argparse.Namespace) -> int:
 
 def cmd_analyze(args: argparse.Namespace) -> int:
     from services.experiment import RunError, analyze_session, report
+    from services.identification import identify_sessions, summary_table, write_results
     from services.recorder.store import SessionError
 
     try:
-        result = analyze_session(_session_path(args.session))
+        if args.campaign is None and len(args.sessions) == 1 and args.out is None:
+            print(report(analyze_session(_session_path(args.sessions[0]))))
+            return 0
+        if args.campaign is not None:
+            paths = sorted((Path(args.campaign) / "sessions").glob("*.mcap")) or sorted(
+                Path(args.campaign).glob("*.mcap"))
+            out = Path(args.out) if args.out else Path(args.campaign) / "report"
+        elif args.sessions:
+            paths = [_session_path(name) for name in args.sessions]
+            out = Path(args.out) if args.out else Path("fixlab-analysis")
+        else:
+            print("fixlab analyze: give sessions or --campaign DIR", file=sys.stderr)
+            return 2
+        ident = identify_sessions(paths)
+        written = write_results(ident, out)
     except (SessionError, RunError, ValueError) as exc:
         print(f"fixlab analyze: {exc}", file=sys.stderr)
         return 1
-    print(report(result))
+    print(summary_table(ident))
+    print(f"wrote {len(written)} files to {out}: " + ", ".join(p.name for p in written))
+    return 0
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from services.campaign import Campaign, carry_out, live_executor, virtual_executor, write_report
+    from services.plans import PlanError, plan_named
+    from services.recorder.store import SessionError
+
+    try:
+        steps = plan_named(args.plan)
+    except PlanError as exc:
+        print(f"fixlab campaign: {exc}", file=sys.stderr)
+        return 2
+    stem = Path(args.plan).stem if args.plan.endswith(".toml") else args.plan
+    out = Path(args.out) if args.out else lab.fixlab_home() / "campaigns" / (
+        f"{stem}-{'virtual' if args.virtual else 'live'}")
+    try:
+        campaign = Campaign.open(out, args.plan, steps, "virtual" if args.virtual else "live")
+    except ValueError as exc:
+        print(f"fixlab campaign: {exc}", file=sys.stderr)
+        return 2
+    print(f"fixlab campaign: {args.plan}, {len(steps)} runs ({len(campaign.pending())} to do),"
+          f" {'virtual time' if args.virtual else 'real time'}, in {out}", file=sys.stderr)
+    session = None
+    try:
+        if args.virtual:
+            execute, virtual_lab = virtual_executor(args.seed)
+        else:
+            endpoint, prefix = _endpoint_and_prefix(args)
+            try:
+                session = open_client(endpoint)
+            except NoRouter:
+                print(f"fixlab campaign: the lab is down (no router at {endpoint}); start it "
+                      "with `fixlab up`, or add --virtual", file=sys.stderr)
+                return 2
+            execute = live_executor(session, Keys(prefix), progress=not args.quiet)
+        t0 = time.monotonic()
+        carry_out(campaign, execute, progress=not args.quiet)
+        if args.virtual:
+            t = virtual_lab.timings
+            campaign.timings = {"wall_s": time.monotonic() - t0, "lab_s": t.lab_s,
+                                "physics_s": t.physics_s, "render_s": t.render_s,
+                                "ncc_s": t.ncc_s, "recording_s": t.recording_s,
+                                "scheduling_s": t.scheduling_s(), "events": t.events}
+            campaign.save()
+        page, summary = write_report(campaign)
+    except KeyboardInterrupt:
+        print(f"fixlab campaign: interrupted; finished sessions are kept in {out}; run the "
+              "same command again to resume", file=sys.stderr)
+        return 130
+    except (RuntimeError, SessionError, ValueError) as exc:
+        print(f"fixlab campaign: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if session is not None:
+            session.close()
+    print(summary)
+    failed = [r for r in campaign.runs if r.state != "completed"]
+    print(f"report: {page}" + (f"  ({len(failed)} runs not completed: "
+                               + ", ".join(r.name for r in failed) + ")" if failed else ""))
     return 0
 
 
@@ -509,9 +585,24 @@ def build_parser() -> argparse.ArgumentParser:
     sessions.add_argument("--json", action="store_true")
     sessions.set_defaults(run=cmd_sessions)
 
-    analyze = sub.add_parser("analyze", help="summarize a recorded session offline")
-    analyze.add_argument("session", help="a session's name or its .mcap file")
+    analyze = sub.add_parser("analyze", help="summarize a session, or identify the system "
+                             "from several (figures 4, 5, 7 and results.json)")
+    analyze.add_argument("sessions", nargs="*", help="session names or .mcap files")
+    analyze.add_argument("--campaign", metavar="DIR", help="every session of a campaign folder")
+    analyze.add_argument("--out", metavar="DIR", help="where to write the results and figures")
     analyze.set_defaults(run=cmd_analyze)
+
+    campaign = sub.add_parser("campaign", help="run the paper's tables (or a TOML plan) and "
+                              "write the report")
+    campaign.add_argument("plan", help="table1, table2, all, or a plan .toml file")
+    campaign.add_argument("--virtual", action="store_true",
+                          help="in virtual time, in this process (no lab needed)")
+    campaign.add_argument("--out", metavar="DIR", help="the campaign folder (default: "
+                          "$FIXLAB_HOME/campaigns/<plan>-<live|virtual>; resumes if it exists)")
+    campaign.add_argument("--seed", type=int, default=0, help="the virtual world's seed")
+    campaign.add_argument("--quiet", action="store_true", help="no progress display")
+    _client_flags(campaign)
+    campaign.set_defaults(run=cmd_campaign)
 
     replay = sub.add_parser("replay", help="republish a session with its recorded timing")
     replay.add_argument("session", help="a session's name or its .mcap file")

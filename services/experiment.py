@@ -306,8 +306,33 @@ def summarize_streams(plan: MotionPlan, started: float, truth: _Stream, record: 
                      focal_mm=focal_mm, fov_limit_deg=limit_deg(focal_mm, optics, 1.0))
 
 
-def analyze_session(path: Path) -> RunResult:
-    """What `fixlab run` printed, from a recorded session alone."""
+@dataclass(frozen=True)
+class SessionStreams:
+    """What a recorded session holds of one run: its plan, when it started (recorder
+    clock), the ground truth and the head's record (stamps on their senders' clocks, with
+    the recorder's receive times), and the focal length."""
+
+    recorded: SessionFile
+    plan: MotionPlan
+    started_s: float
+    truth: _Stream
+    record: _Stream
+    focal_mm: float
+
+    def windows(self) -> tuple[tuple[float, float], tuple[float, float],
+                               list[tuple[float, float]]]:
+        """The experiment motion on the record's clock and on the truth's, and a ramp's
+        constant-velocity stretches on the record's clock."""
+        record_offset = self.record.clock_offset_s()
+        truth_offset = self.truth.clock_offset_s() if self.truth.values else 0.0
+        start, p = self.started_s, self.plan
+        return ((start + p.motion_start_s + record_offset, start + p.motion_end_s + record_offset),
+                (start + p.motion_start_s + truth_offset, start + p.motion_end_s + truth_offset),
+                [(start + a + record_offset, start + b + record_offset) for a, b in p.cruise_s])
+
+
+def session_streams(path: Path) -> SessionStreams:
+    """Read one run's streams from its session (SessionError when it holds no run)."""
     recorded = read_session(path)
     keys = Keys(_recorded_prefix(recorded))
     starts = [(m, decode(m.payload, MotionStatus)) for m in recorded.on(keys.target_status)]
@@ -325,14 +350,30 @@ def analyze_session(path: Path) -> RunResult:
         r = decode(m.payload, HeadRecord)
         record.add_received(r.stamp_s, m.envelope.received_s, r.pan_deg, r.visual_error_deg,
                             r.tracking)
+    if not record.values:
+        raise SessionError(f"{path}: no head record in this session")
     focal_mm = float(recorded.experiment.get("focal_mm", "24.5"))
-    config = recorded.metadata.get("fixlab.config.analysis")
+    return SessionStreams(recorded, status.plan, message.envelope.received_s, truth, record,
+                          focal_mm)
+
+
+def recorded_config(recorded: SessionFile, service: str) -> ServiceConfig | None:
+    """A service's configuration as the session recorded it."""
+    entry = recorded.metadata.get(f"fixlab.config.{service}")
+    if entry is None:
+        return None
+    return msgspec.convert(json.loads(entry["json"])["config"], ServiceConfig)
+
+
+def analyze_session(path: Path) -> RunResult:
+    """What `fixlab run` printed, from a recorded session alone."""
+    streams = session_streams(path)
+    config = recorded_config(streams.recorded, "analysis")
     model, source = ServiceConfig().model, "the paper's model"
     if config is not None:
-        model = msgspec.convert(json.loads(config["json"])["config"]["model"], FixationModel)
-        source = "the analysis service's model when the session was recorded"
-    result = summarize_streams(status.plan, message.envelope.received_s, truth, record, model,
-                               source, focal_mm)
+        model, source = config.model, "the analysis service's model when the session was recorded"
+    result = summarize_streams(streams.plan, streams.started_s, streams.truth, streams.record,
+                               model, source, streams.focal_mm)
     summary = summary_path(path)
     if summary.exists():
         result = dataclasses.replace(result, session=msgspec.json.decode(

@@ -56,7 +56,7 @@ def test_fit_recovers_known_constants(fit_T_V: bool) -> None:
     assert fit.K_A == pytest.approx(48.0, rel=0.05)
     assert fit.sigma_T_A_s < 0.05 * fit.T_A_s and fit.sigma_K_A < 0.05 * fit.K_A
     if fit_T_V:
-        assert fit.T_V_s == pytest.approx(0.054, rel=0.05)
+        assert fit.delay_s == pytest.approx(0.054, rel=0.05)
     assert fit.residual_rms < 0.03
 
 

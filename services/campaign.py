@@ -1,0 +1,243 @@
+"""`fixlab campaign`: carry out a plan (services.plans), one recorded session per run, in
+real time against the running lab or in virtual time (services.virtual), then identify
+the system from the sessions and write the report.
+
+The campaign's folder holds `sessions/` (one MCAP per run), `campaign.json` (the plan and
+each run's outcome, rewritten after every run, so an interrupted campaign resumes where it
+stopped) and `report/` (results.json, the figures, report.html).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from services.plans import RunStep
+
+CAMPAIGN_FILE = "campaign.json"
+
+
+@dataclass
+class RunRecord:
+    index: int
+    name: str
+    params: dict[str, str]
+    focal_mm: float
+    state: str = "pending"  # "completed", "failed", "refused", "aborted"
+    session: str | None = None
+    reason: str = ""
+    wall_s: float = 0.0
+
+
+@dataclass
+class Campaign:
+    """A plan's runs and how far it got, kept in `folder/campaign.json`."""
+
+    folder: Path
+    plan: str
+    runs: list[RunRecord]
+    runner: str
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def sessions_dir(self) -> Path:
+        return self.folder / "sessions"
+
+    @property
+    def report_dir(self) -> Path:
+        return self.folder / "report"
+
+    def save(self) -> None:
+        path = self.folder / CAMPAIGN_FILE
+        temporary = path.with_suffix(".tmp")
+        temporary.write_text(json.dumps({
+            "plan": self.plan, "runner": self.runner, "timings": self.timings,
+            "runs": [r.__dict__ for r in self.runs]}, indent=2), encoding="utf-8")
+        os.replace(temporary, path)  # never a half-written campaign file
+
+    @classmethod
+    def open(cls, folder: Path, plan: str, steps: Sequence[RunStep], runner: str) -> Campaign:
+        """A new campaign, or the one in `folder` if it has the same runs (to resume)."""
+        folder.mkdir(parents=True, exist_ok=True)
+        runs = [RunRecord(i, s.name, s.params, s.focal_mm) for i, s in enumerate(steps)]
+        path = folder / CAMPAIGN_FILE
+        if path.exists():
+            saved = json.loads(path.read_text(encoding="utf-8"))
+            old = [RunRecord(**r) for r in saved["runs"]]
+            if [(r.name, r.params, r.focal_mm) for r in old] != [
+                    (r.name, r.params, r.focal_mm) for r in runs]:
+                raise ValueError(f"{folder} holds another campaign ({saved['plan']}, "
+                                 f"{len(old)} runs): give another --out folder")
+            runs = old
+        campaign = cls(folder, plan, runs, runner)
+        campaign.save()
+        return campaign
+
+    def pending(self) -> list[RunRecord]:
+        return [r for r in self.runs if r.state != "completed" and r.state != "refused"]
+
+
+ExecuteRun = Callable[[RunRecord, Path], tuple[str, str | None, str]]  # -> state, session, why
+
+
+def carry_out(campaign: Campaign, execute: ExecuteRun, *, progress: bool = True) -> None:
+    """Run every run not yet completed, saving the campaign after each; Ctrl-C stops
+    after marking the run in progress aborted (its session is closed as such)."""
+    todo = campaign.pending()
+    done_before = len(campaign.runs) - len(todo)
+    started = time.monotonic()
+    for n, run in enumerate(todo, start=1):
+        if progress:
+            elapsed = time.monotonic() - started
+            eta = f", ETA {elapsed / (n - 1) * (len(todo) - n + 1) / 60:.1f} min" if n > 1 else ""
+            print(f"[run {done_before + n} of {len(campaign.runs)}{eta}] {run.name}",
+                  file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        try:
+            run.state, run.session, run.reason = execute(run, campaign.sessions_dir)
+        except KeyboardInterrupt:
+            run.state, run.reason = "aborted", "interrupted (Ctrl-C)"
+            campaign.save()
+            raise
+        finally:
+            run.wall_s = time.monotonic() - t0
+        if run.state != "completed" and progress:
+            print(f"   {run.state}: {run.reason}", file=sys.stderr, flush=True)
+        campaign.save()
+
+
+def report_html(results: dict[str, Any], figures: list[str], campaign: Campaign) -> str:
+    """The report page: the figures beside a table of the identified and the paper's
+    numbers, and every run's outcome."""
+    fit = results.get("fit") or {}
+    sampled = results.get("fit_sampled") or {}
+    paper = results["paper"]
+    plant = results.get("plant") or {}
+
+    def number(value: Any, digits: int = 4) -> str:
+        return f"{value:.{digits}g}" if isinstance(value, int | float) else "-"
+
+    rows = [
+        ("T_A (s)", fit.get("T_A_s"), sampled.get("T_A_s"), paper["T_A_s"], plant.get("T_A_s")),
+        ("K_A (1/s)", fit.get("K_A"), sampled.get("K_A"), paper["K_A"], plant.get("K_A")),
+        ("gain at 1 Hz", fit.get("gain_at_1hz"), sampled.get("gain_at_1hz"),
+         paper["gain_at_1hz"], None),
+        ("phase at 1 Hz (deg)", fit.get("phase_at_1hz_deg"), sampled.get("phase_at_1hz_deg"),
+         paper["phase_at_1hz_deg"], None),
+        ("resonance (Hz)", fit.get("resonance_hz"), sampled.get("resonance_hz"),
+         paper["resonance_hz"], None),
+        ("critical gain (4/27)", results["discrete"]["critical_gain"], None, 4 / 27, None),
+        ("stability gain", results["discrete"]["stability_gain"], None, 0.618, None),
+    ]
+    for focal, slope in results["ramp"]["slope_s"].items():
+        rows.append((f"ramp slope at {focal} mm (s)", slope, None, paper["ramp_slope_s"],
+                     results["ramp"]["expected_slope_s"]))
+    table = "\n".join(
+        f"<tr><td>{name}</td><td>{number(a)}</td><td>{number(b)}</td><td>{number(c)}</td>"
+        f"<td>{number(d)}</td></tr>" for name, a, b, c, d in rows)
+    run_rows = "\n".join(
+        f"<tr><td>{r.index + 1}</td><td>{r.name}</td><td>{r.state}</td><td>{r.reason}</td>"
+        f"<td>{r.session or ''}</td></tr>" for r in campaign.runs)
+    warnings = "".join(f"<li>{w}</li>" for w in results.get("warnings", []))
+    images = "\n".join(f'<figure><img src="{f}" alt="{f}"><figcaption>{f}</figcaption></figure>'
+                       for f in figures)
+    return f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>fixlab campaign {campaign.plan}</title>
+<style>body{{font-family:sans-serif;max-width:60em;margin:auto}}
+table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:2px 8px}}
+img{{max-width:100%}}</style></head><body>
+<h1>fixlab campaign: {campaign.plan} ({campaign.runner})</h1>
+<p>{sum(r.state == "completed" for r in campaign.runs)} of {len(campaign.runs)} runs completed.
+Numbers: <a href="results.json">results.json</a>.</p>
+<h2>Identified against the paper</h2>
+<table><tr><th></th><th>fit, paper's G(s) (T_V = 50 ms)</th><th>fit with the field-rate
+hold</th><th>paper</th><th>simulated plant / expected</th></tr>
+{table}</table>
+<h2>Warnings</h2><ul>{warnings or "<li>none</li>"}</ul>
+<h2>Figures</h2>{images}
+<h2>Runs</h2><table><tr><th>#</th><th>run</th><th>outcome</th><th>why</th><th>session</th></tr>
+{run_rows}</table></body></html>
+"""
+
+
+def write_report(campaign: Campaign) -> tuple[Path, str]:
+    """Identify from the campaign's completed sessions and write report/; returns the
+    report page and the printed summary."""
+    from services.identification import (
+        identify_sessions,
+        results_json,
+        summary_table,
+        write_results,
+    )
+
+    paths = [Path(r.session) for r in campaign.runs if r.state == "completed" and r.session]
+    ident = identify_sessions(paths)
+    written = write_results(ident, campaign.report_dir)
+    results = results_json(ident)
+    results["campaign"] = {"plan": campaign.plan, "runner": campaign.runner,
+                           "timings": campaign.timings,
+                           "failed_runs": [r.name for r in campaign.runs
+                                           if r.state not in ("completed",)]}
+    (campaign.report_dir / "results.json").write_text(json.dumps(results, indent=2),
+                                                       encoding="utf-8")
+    figures = [p.name for p in written if p.suffix == ".png"]
+    page = campaign.report_dir / "report.html"
+    page.write_text(report_html(results, figures, campaign), encoding="utf-8")
+    return page, summary_table(ident)
+
+
+def virtual_executor(seed: int = 0) -> tuple[ExecuteRun, Any]:
+    """Runs on one VirtualLab (built once, kept across runs like the real lab)."""
+    import msgspec
+
+    from protocol.config import ServiceConfig
+    from services.target_robot.core import MotionRefused
+    from services.virtual import VirtualLab
+
+    base = ServiceConfig()
+    lab = VirtualLab(msgspec.structs.replace(
+        base, world=msgspec.structs.replace(base.world, seed=seed)))
+    lab.advance(1.0)  # the loop locks on
+
+    def execute(run: RunRecord, folder: Path) -> tuple[str, str | None, str]:
+        try:
+            done = lab.run(run.params, focal_mm=run.focal_mm, folder=folder, name=run.name)
+        except MotionRefused as exc:
+            return "refused", None, str(exc)
+        return done.outcome, done.session.path if done.session else None, done.reason
+
+    return execute, lab
+
+
+def live_executor(session: Any, keys: Any, *, wait_s: float = 60.0, progress: bool = True
+                  ) -> ExecuteRun:
+    """Runs against the running lab over Zenoh. A run that fails because a service died
+    is marked failed; the campaign then waits up to `wait_s` for the lab to be whole."""
+    from services.client import AliveWatcher
+    from services.experiment import LOOP_SERVICES, RunError, run_experiment
+
+    def execute(run: RunRecord, folder: Path) -> tuple[str, str | None, str]:
+        try:
+            result = run_experiment(session, keys, run.params, focal_mm=run.focal_mm,
+                                    progress=progress, record=True)
+        except RunError as exc:
+            state = "refused" if exc.exit_code == 2 and "refused" in str(exc) else "failed"
+            watcher = AliveWatcher(session, keys)
+            try:
+                missing = watcher.wait_for(LOOP_SERVICES, wait_s)
+            finally:
+                watcher.close()
+            if missing:
+                raise RuntimeError(f"{run.name} failed ({exc}) and {', '.join(sorted(missing))}"
+                                   f" did not come back within {wait_s:g} s") from exc
+            return state, None, str(exc)
+        info = result.session
+        return "completed", info.path if info else None, "" if info else "not recorded"
+
+    return execute

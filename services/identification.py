@@ -1,0 +1,260 @@
+"""Identification from recorded sessions: each session measured from the head's record
+(analysis.identify), the models fitted, and the results written as JSON and figures.
+`fixlab analyze SESSION... | --campaign DIR` and the campaigns' reports use this."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from analysis.identify import (
+    Identification,
+    ModelFit,
+    RampPoint,
+    SinusoidPoint,
+    identify,
+    measure_ramp,
+    measure_sinusoid,
+)
+from analysis.model import (
+    SampledLoop,
+    critical_gain,
+    discrete_poles,
+    low_frequency_delay_s,
+    ramp_error_per_velocity_s,
+    stability_gain,
+)
+from protocol.config import ServiceConfig
+from protocol.keys import Keys
+from services.experiment import recorded_config, session_streams
+from services.recorder.store import SessionError
+
+# Where the loop's extra delay (transport, a controller cycle) is not recorded, assume this.
+DEFAULT_EXTRA_DELAY_S = 0.0005
+
+
+def measure_session(path: Path) -> SinusoidPoint | RampPoint:
+    """One session's point, from its head record (SessionError: not a readable run)."""
+    streams = session_streams(path)
+    plan, recorded = streams.plan, streams.recorded
+    keys = Keys(recorded.messages[0].key.split("/", 1)[0])
+    gaps = _recorded_gaps(recorded.metadata, keys.head_record)
+    record_window, truth_window, cruise = streams.windows()
+    t = np.array(streams.record.stamps)
+    pan, error, tracking = streams.record.columns()
+    state = recorded.metadata.get("fixlab.outcome", {}).get("state", "unclosed")
+    name = path.stem
+    config = recorded_config(recorded, "analysis") or ServiceConfig()
+    if plan.kind == "sinusoid":
+        assert plan.period_s is not None and plan.amplitude_deg is not None
+        truth = None
+        if streams.truth.values:
+            tt = np.array(streams.truth.stamps)
+            target, true_pan = streams.truth.columns()
+            truth = (tt, target, true_pan, truth_window)
+        point: SinusoidPoint | RampPoint = measure_sinusoid(
+            name, t, pan, error, tracking.astype(bool), record_window,
+            freq_hz=1.0 / plan.period_s, amplitude_deg=plan.amplitude_deg,
+            focal_mm=streams.focal_mm,
+            T_V_s=config.model.T_V_s, K_V=config.model.K_V, gaps=gaps, truth=truth)
+    else:
+        assert plan.velocity_dps is not None
+        point = measure_ramp(name, t, error, tracking.astype(bool), record_window, cruise,
+                             focal_mm=streams.focal_mm, velocity_dps=plan.velocity_dps, gaps=gaps)
+    if state != "completed":
+        point = _with_problem(point, f"the session is {state}")
+    return point
+
+
+def _with_problem(point: SinusoidPoint | RampPoint, problem: str
+                  ) -> SinusoidPoint | RampPoint:
+    return dataclasses.replace(point, problems=(*point.problems, problem))
+
+
+def _recorded_gaps(metadata: dict[str, dict[str, str]], key: str) -> int:
+    gaps = json.loads(metadata.get("fixlab.outcome", {}).get("gaps", "{}"))
+    return int(gaps.get(key, 0))
+
+
+def identify_sessions(paths: Sequence[Path]) -> Identification:
+    """Measure every session and fit; a session that is not a run is a warning."""
+    if not paths:
+        raise SessionError("no sessions given")
+    sinusoids: list[SinusoidPoint] = []
+    ramps: list[RampPoint] = []
+    unreadable = []
+    config: ServiceConfig | None = None
+    world: ServiceConfig | None = None
+    for path in sorted(paths):
+        try:
+            point = measure_session(path)
+        except SessionError as exc:
+            unreadable.append(f"{path.name}: not used ({exc})")
+            continue
+        if config is None:
+            recorded = session_streams(path).recorded
+            config = recorded_config(recorded, "analysis")
+            world = recorded_config(recorded, "world")
+        (sinusoids if isinstance(point, SinusoidPoint) else ramps).append(point)  # type: ignore[arg-type]
+    if not sinusoids and not ramps:
+        raise SessionError("none of the sessions holds a run: " + "; ".join(unreadable))
+    config = config or ServiceConfig()
+    known = config.model
+    loop = SampledLoop(field_rate_hz=(world or config).world.field_rate_hz,
+                       exposure_s=(world or config).world.exposure_s,
+                       latency_s=config.vision.latency_s, extra_delay_s=DEFAULT_EXTRA_DELAY_S,
+                       control_rate_hz=config.head.rate_hz)
+    focals = {round(p.focal_mm, 3) for p in ramps}
+    sine_focals = sorted({round(p.focal_mm, 3) for p in sinusoids})
+    if len(sine_focals) > 1:
+        raise SessionError("the sinusoid sessions mix focal lengths ("
+                           + ", ".join(f"{f:g} mm" for f in sine_focals)
+                           + "): a frequency response is measured at one; analyze them apart")
+    plant = None
+    if world is not None:
+        plant = {"T_A_s": world.world.T_A_s, "K_A": world.world.K_A}
+    result = identify(sinusoids, ramps, known, loop, plant=plant)
+    result.warnings.extend(unreadable)
+    if ramps and len(focals) == 1:
+        result.warnings.append(f"all ramps at one focal length ({focals.pop():g} mm)")
+    return result
+
+
+# --- results ---------------------------------------------------------------------------------
+
+
+def _fit_json(fit: ModelFit | None) -> dict[str, Any] | None:
+    if fit is None:
+        return None
+    at_1hz = complex(fit.response(1.0))
+    freq = np.linspace(0.05, 10.0, 4000)
+    return {
+        "form": fit.form, "converged": fit.converged, "message": fit.message,
+        "T_A_s": fit.T_A_s, "sigma_T_A_s": fit.sigma_T_A_s,
+        "K_A": fit.K_A, "sigma_K_A": fit.sigma_K_A,
+        "delay_s": fit.delay_s, "sigma_delay_s": fit.sigma_delay_s,
+        "residual_rms": fit.residual_rms,
+        "gain_at_1hz": abs(at_1hz),
+        "phase_at_1hz_deg": math.degrees(math.atan2(at_1hz.imag, at_1hz.real)),
+        "resonance_hz": float(freq[np.argmax(np.abs(fit.response(freq)))]),
+        "low_frequency_delay_s": (low_frequency_delay_s(fit.model) if fit.form == "paper"
+                                  else None),
+    }
+
+
+def results_json(ident: Identification) -> dict[str, Any]:
+    """Every number of an identification, as DESIGN.md's results.json."""
+    known = ident.known
+    expected = ident.ramp_slope_expected_s()
+    paper_ramp = ramp_error_per_velocity_s(known)
+    gains = np.linspace(0.01, 0.7, 70)
+    return {
+        "fit": _fit_json(ident.paper_fit),
+        "fit_sampled": _fit_json(ident.sampled_fit),
+        "plant": ident.plant,
+        "known": {"K_V": known.K_V, "K_C": known.K_C, "T_V_s": known.T_V_s,
+                  "field_rate_hz": known.field_rate_hz},
+        "loop": {"field_rate_hz": ident.loop.field_rate_hz, "exposure_s": ident.loop.exposure_s,
+                 "latency_s": ident.loop.latency_s, "extra_delay_s": ident.loop.extra_delay_s,
+                 "control_rate_hz": ident.loop.control_rate_hz},
+        "paper": {"T_A_s": 0.025, "K_A": 55.0, "gain_at_1hz": 1.15, "phase_at_1hz_deg": -37.0,
+                  "resonance_hz": 2.0, "ramp_slope_s": paper_ramp},
+        "discrete": {
+            "critical_gain": critical_gain(), "stability_gain": stability_gain(),
+            "ramp_error_per_velocity_s": paper_ramp,
+            "poles": [{"K": float(k), "poles": [[p.real, p.imag] for p in discrete_poles(k)]}
+                      for k in gains],
+        },
+        "ramp": {
+            "slope_s": {f"{f:g}": s.slope_s for f, s in ident.ramp_slopes.items()},
+            "sigma_slope_s": {f"{f:g}": s.sigma_slope_s for f, s in ident.ramp_slopes.items()},
+            "expected_slope_s": expected,
+            "expected_from": "1/(K_C K_A) with the fitted K_A: T/K for K = T K_C K_A",
+            "paper_slope_s": paper_ramp,
+        },
+        "sinusoids": [_point_json(p) for p in ident.sinusoids],
+        "ramps": [{"session": p.session, "focal_mm": p.focal_mm, "velocity_dps": p.velocity_dps,
+                   "steady_errors_deg": list(p.steady_errors_deg), "problems": list(p.problems)}
+                  for p in ident.ramps],
+        "warnings": ident.warnings,
+    }
+
+
+def _point_json(p: SinusoidPoint) -> dict[str, Any]:
+    return {"session": p.session, "freq_hz": p.freq_hz, "amplitude_deg": p.amplitude_deg,
+            "gain": p.gain, "phase_deg": p.phase_deg, "sigma_gain": p.sigma_gain,
+            "sigma_phase_deg": p.sigma_phase_deg, "cycles": p.cycles,
+            "reconstruction_rms_deg": p.reconstruction_rms_deg, "truth_gain": p.truth_gain,
+            "truth_phase_deg": p.truth_phase_deg, "problems": list(p.problems)}
+
+
+def summary_table(ident: Identification) -> str:
+    """The identification as a user reads it."""
+    lines = []
+    used = ident.used_sinusoids()
+    if ident.sinusoids:
+        lines.append(f"sinusoid runs: {len(used)} of {len(ident.sinusoids)} used")
+        lines.append("   freq Hz   ampl deg    gain   +-      phase deg  +-     (truth: gain, "
+                     "phase; reconstruction rms)")
+        for p in sorted(ident.sinusoids, key=lambda q: q.freq_hz):
+            truth = (f"{p.truth_gain:.3f}, {p.truth_phase_deg:7.1f}; "
+                     f"{p.reconstruction_rms_deg:.4f} deg"
+                     if p.truth_gain is not None and p.truth_phase_deg is not None
+                     and p.reconstruction_rms_deg is not None else "-")
+            flag = "" if not p.problems else "  LEFT OUT"
+            lines.append(f"   {p.freq_hz:7.3f}   {p.amplitude_deg:8.2f}  {p.gain:6.3f} "
+                         f"{p.sigma_gain:6.3f}  {p.phase_deg:9.1f} {p.sigma_phase_deg:5.1f}"
+                         f"     ({truth}){flag}")
+    for fit, title in ((ident.paper_fit, "paper's G(s), T_V fixed"),
+                       (ident.sampled_fit, "with the field-rate sampling and hold")):
+        if fit is None:
+            continue
+        g = complex(fit.response(1.0))
+        lines.append(f"fit ({title}): T_A = {fit.T_A_s:.4f} +- {fit.sigma_T_A_s:.4f} s, "
+                     f"K_A = {fit.K_A:.2f} +- {fit.sigma_K_A:.2f} 1/s, residual "
+                     f"{fit.residual_rms:.4f}{'' if fit.converged else '  (NOT CONVERGED)'}")
+        lines.append(f"   at 1 Hz: gain {abs(g):.3f}, phase "
+                     f"{math.degrees(math.atan2(g.imag, g.real)):.1f} deg")
+    if ident.plant is not None:
+        lines.append(f"the simulated plant's true constants: T_A = {ident.plant['T_A_s']:.4f} s,"
+                     f" K_A = {ident.plant['K_A']:.2f} 1/s")
+    lines.append(f"paper: T_A = 0.025 s, K_A = 55; discrete model: critical gain "
+                 f"{critical_gain():.4f} (4/27), stable up to {stability_gain():.4f}")
+    if ident.ramp_slopes:
+        expected = ident.ramp_slope_expected_s()
+        lines.append(f"ramp slopes (expected 1/(K_C K_A) = {expected:.4f} s; the paper's T/K = "
+                     f"{ramp_error_per_velocity_s(ident.known):.4f} s):")
+        for focal, slope in ident.ramp_slopes.items():
+            lines.append(f"   {focal:6.1f} mm  {slope.slope_s:.4f} +- {slope.sigma_slope_s:.4f} s"
+                         f"  ({100 * slope.relative_to(expected):+.1f} %, {slope.points} points)")
+    lines += [f"warning: {w}" for w in ident.warnings]
+    return "\n".join(lines)
+
+
+def write_results(ident: Identification, folder: Path, *, focal_mm: float = 24.5) -> list[Path]:
+    """results.json and the figures (PNG and SVG) in `folder`."""
+    from analysis import figures  # matplotlib only here
+
+    folder.mkdir(parents=True, exist_ok=True)
+    written = [folder / "results.json"]
+    written[0].write_text(json.dumps(results_json(ident), indent=2), encoding="utf-8")
+    if ident.paper_fit is not None and ident.paper_fit.converged:
+        model = ident.paper_fit.model
+        (folder / "model.json").write_text(json.dumps(
+            {"model": {k: getattr(model, k) for k in
+                       ("K_V", "K_C", "K_A", "T_A_s", "T_V_s", "field_rate_hz", "discrete_gain")}},
+            indent=2), encoding="utf-8")
+        written.append(folder / "model.json")
+    if ident.sinusoids:
+        written += figures.figure4(ident, folder / "figure4")
+        written += figures.figure5(ident, folder / "figure5", focal_mm=focal_mm)
+    if ident.ramps:
+        written += figures.figure7(ident, folder / "figure7")
+    return written
+

@@ -1,0 +1,171 @@
+"""Experiment plans as data: a plan is a sequence of runs (each: zoom, record, motion,
+follow, stop), built from the paper's tables or from a user's TOML file, and carried out by
+either runner (services.campaign).
+
+A TOML plan is a list of `[[run]]` tables. Any value may be a list; a table stands for
+every combination of its lists, repeated `repeat` times:
+
+    [[run]]
+    kind = "sinusoid"
+    amplitude_deg = 1.0
+    period_s = [1.0, 0.8]
+    focal_mm = 24.5
+    cycles = 8            # optional (default: enough for 8 s of motion, at least 3)
+
+    [[run]]
+    kind = "ramp"
+    velocity_dps = [2, 4, 6]
+    focal_mm = [19.9, 39.8]
+    arc_deg = 20          # optional
+    repeat = 2
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tomllib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+SINUSOID_FOCAL_MM = 24.5  # the paper's sinusoid runs (section 4)
+TABLE1: tuple[tuple[float, tuple[float, ...]], ...] = (  # amplitude (deg), periods (s)
+    (5.0, (10.0, 9.0, 8.0, 7.0, 6.0, 5.0)),
+    (2.5, (4.0, 3.0, 2.0)),
+    (1.0, (1.0, 0.9, 0.8, 0.7, 0.6)),
+    (0.5, (0.5, 0.4, 0.3)),
+)
+TABLE2: tuple[tuple[float, tuple[float, ...]], ...] = (  # focal length (mm), velocities (deg/s)
+    (19.9, (2, 4, 5, 6, 8, 10, 14, 16, 18, 22, 26, 30, 32)),
+    (39.8, (2, 4, 5, 6, 8, 10, 12, 14, 16)),
+    (60.6, (2, 4, 5, 6, 8, 10)),
+    (80.5, (2, 3, 4, 5, 6, 7, 8)),
+    (100.8, (1, 2, 3, 4, 5)),
+)
+# A sinusoid run lasts at least this long: the fit skips the start transient (about 1 s)
+# and needs a few cycles after it.
+SINUSOID_MOTION_S = 8.0
+
+
+class PlanError(ValueError):
+    """A plan file that cannot be read, or a run in it that makes no sense."""
+
+
+@dataclass(frozen=True, slots=True)
+class RunStep:
+    """One run of a plan: the target robot's motion parameters and the focal length."""
+
+    name: str
+    params: dict[str, str]
+    focal_mm: float
+
+    @property
+    def kind(self) -> str:
+        return self.params["kind"]
+
+
+def sinusoid_cycles(period_s: float) -> int:
+    return max(3, math.ceil(SINUSOID_MOTION_S / period_s))
+
+
+def sinusoid(amplitude_deg: float, period_s: float, *, focal_mm: float = SINUSOID_FOCAL_MM,
+             cycles: int | None = None, suffix: str = "") -> RunStep:
+    cycles = cycles or sinusoid_cycles(period_s)
+    return RunStep(f"sinusoid-{amplitude_deg:g}deg-{period_s:g}s-{focal_mm:g}mm{suffix}",
+                   {"kind": "sinusoid", "amplitude_deg": repr(float(amplitude_deg)),
+                    "period_s": repr(float(period_s)), "cycles": str(cycles)}, focal_mm)
+
+
+def ramp(velocity_dps: float, focal_mm: float, *, arc_deg: float = 20.0, suffix: str = ""
+         ) -> RunStep:
+    return RunStep(f"ramp-{velocity_dps:g}dps-{focal_mm:g}mm{suffix}",
+                   {"kind": "ramp", "velocity_dps": repr(float(velocity_dps)),
+                    "arc_deg": repr(float(arc_deg))}, focal_mm)
+
+
+def table1() -> Iterator[RunStep]:
+    """The paper's Table 1: sinusoids at 24.5 mm."""
+    for amplitude, periods in TABLE1:
+        for period in periods:
+            yield sinusoid(amplitude, period)
+
+
+def table2() -> Iterator[RunStep]:
+    """The paper's Table 2: 20 deg ramps forward and back at five focal lengths."""
+    for focal, velocities in TABLE2:
+        for velocity in velocities:
+            yield ramp(velocity, focal)
+
+
+_KEYS = {"sinusoid": {"kind", "amplitude_deg", "period_s", "focal_mm", "cycles", "repeat"},
+         "ramp": {"kind", "velocity_dps", "focal_mm", "arc_deg", "repeat"}}
+
+
+def _expand(table: dict[str, Any], where: str) -> Iterator[RunStep]:
+    kind = table.get("kind")
+    if kind not in _KEYS:
+        raise PlanError(f"{where}: kind must be \"sinusoid\" or \"ramp\", not {kind!r}")
+    unknown = sorted(set(table) - _KEYS[kind])
+    if unknown:
+        raise PlanError(f"{where}: unknown key {unknown[0]!r} for a {kind} (it takes "
+                        f"{', '.join(sorted(_KEYS[kind]))})")
+    needed = ("amplitude_deg", "period_s") if kind == "sinusoid" else ("velocity_dps",)
+    for name in needed:
+        if name not in table:
+            raise PlanError(f"{where}: a {kind} needs {name}")
+    repeat = table.get("repeat", 1)
+    if not isinstance(repeat, int) or repeat < 1:
+        raise PlanError(f"{where}: repeat must be a whole number >= 1")
+    names = sorted(set(table) - {"kind", "repeat"})
+    lists = []
+    for name in names:
+        value = table[name]
+        choices = value if isinstance(value, list) else [value]
+        for v in choices:
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+                    or v <= 0:
+                raise PlanError(f"{where}: {name} must be positive numbers, not {v!r}")
+        lists.append(choices)
+    for combination in itertools.product(*lists):
+        values: dict[str, Any] = dict(zip(names, combination, strict=True))
+        for n in range(repeat):
+            suffix = f"-r{n + 1}" if repeat > 1 else ""
+            if kind == "sinusoid":
+                cycles = values.get("cycles")
+                yield sinusoid(values["amplitude_deg"], values["period_s"],
+                               focal_mm=values.get("focal_mm", SINUSOID_FOCAL_MM),
+                               cycles=int(cycles) if cycles else None, suffix=suffix)
+            else:
+                yield ramp(values["velocity_dps"], values.get("focal_mm", SINUSOID_FOCAL_MM),
+                           arc_deg=values.get("arc_deg", 20.0), suffix=suffix)
+
+
+def from_toml(path: Path) -> list[RunStep]:
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise PlanError(f"cannot read plan {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise PlanError(f"plan {path}: {exc}") from exc
+    tables = raw.get("run")
+    if not isinstance(tables, list) or not tables or set(raw) - {"run"}:
+        raise PlanError(f"plan {path}: expected one or more [[run]] tables and nothing else")
+    steps = [step for i, table in enumerate(tables)
+             for step in _expand(table, f"{path}, run {i + 1}")]
+    return steps
+
+
+def plan_named(name: str) -> list[RunStep]:
+    """table1, table2, all (both), or a TOML plan file."""
+    if name == "table1":
+        return list(table1())
+    if name == "table2":
+        return list(table2())
+    if name == "all":
+        return [*table1(), *table2()]
+    path = Path(name)
+    if path.suffix == ".toml" or path.exists():
+        return from_toml(path)
+    raise PlanError(f"no plan {name!r}: give table1, table2, all, or a .toml plan file")
