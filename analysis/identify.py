@@ -330,11 +330,18 @@ class Identification:
         return [p for p in self.sinusoids if not p.problems]
 
     def model(self, source: str) -> FixationModel:
-        """The identified model in the paper's form (what bounds and zoom use)."""
+        """The identified model in the paper's form (what bounds and zoom use). Its
+        discrete gain K is T over the mean ramp slope where ramps were run, else the
+        identified loop's own T K_C K_A."""
         fit = self.paper_fit
         if fit is None or not fit.converged:
             raise ValueError("no converged fit of G(s): nothing identified")
-        return msgspec.structs.replace(fit.model, source=source)
+        field_s = 1.0 / self.known.field_rate_hz
+        if self.ramp_slopes:
+            slope = float(np.mean([s.slope_s for s in self.ramp_slopes.values()]))
+        else:
+            slope = 1.0 / (self.known.K_C * fit.K_A)
+        return msgspec.structs.replace(fit.model, source=source, discrete_gain=field_s / slope)
 
     def ramp_slope_expected_s(self) -> float:
         """T/K of the discrete model with K the identified loop's own gain per field,

@@ -35,6 +35,9 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
             "`amplitude_deg` + `freq_hz`, or `velocity_dps`, optional `margin` -> ZoomReply JSON"),
     KeySpec("analysis_model", "analysis/model", "queryable",
             "the model in use and where it came from -> ModelReply JSON"),
+    KeySpec("analysis_load", "analysis/load", "queryable",
+            "`path` (an identified model.json, or the folder holding it), or `paper=1`: use "
+            "that model from now on -> ModelReply JSON"),
     KeySpec("recorder_sessions", "recorder/sessions", "queryable",
             "JSON list of recorded sessions (SessionInfo)"),
     KeySpec("recorder_start", "recorder/start", "queryable",
@@ -136,6 +139,10 @@ class Keys:
     @property
     def analysis_model(self) -> str:
         return self._named("analysis_model")
+
+    @property
+    def analysis_load(self) -> str:
+        return self._named("analysis_load")
 
     @property
     def recorder_sessions(self) -> str:

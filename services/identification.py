@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from analysis.identify import (
@@ -32,6 +33,7 @@ from analysis.model import (
 )
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
+from services.analysis.core import IdentifiedModel
 from services.experiment import recorded_config, session_streams
 from services.recorder.store import SessionError
 
@@ -245,11 +247,12 @@ def write_results(ident: Identification, folder: Path, *, focal_mm: float = 24.5
     written = [folder / "results.json"]
     written[0].write_text(json.dumps(results_json(ident), indent=2), encoding="utf-8")
     if ident.paper_fit is not None and ident.paper_fit.converged:
-        model = ident.paper_fit.model
-        (folder / "model.json").write_text(json.dumps(
-            {"model": {k: getattr(model, k) for k in
-                       ("K_V", "K_C", "K_A", "T_A_s", "T_V_s", "field_rate_hz", "discrete_gain")}},
-            indent=2), encoding="utf-8")
+        used = len(ident.used_sinusoids())
+        model = ident.model(f"identified from {used} sinusoid and {len(ident.ramps)} ramp "
+                            f"sessions ({folder.resolve()}), paper's G(s) form, T_V = "
+                            f"{ident.known.T_V_s * 1e3:g} ms")
+        (folder / "model.json").write_bytes(msgspec.json.format(
+            msgspec.json.encode(IdentifiedModel(model=model))))
         written.append(folder / "model.json")
     if ident.sinusoids:
         written += figures.figure4(ident, folder / "figure4")

@@ -3,14 +3,17 @@
 Queryables `<prefix>/analysis/bounds`, `/zoom` and `/model` reply on their own keys with
 JSON (protocol.messages); bad parameters get `reply_err` with an ErrorReply that names the
 parameter and its allowed range. The model is the paper's (protocol.messages.FixationModel,
-overridable in the `[model]` table of the config file).
+overridable in the `[model]` table of the config file) until `analysis/load?path=...` loads
+one identified from sessions (a model.json from `fixlab analyze` or `fixlab campaign`);
+`analysis/load?paper=1` goes back. Bounds and zoom answers name the model they used.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 
 import msgspec
 import zenoh
@@ -18,7 +21,7 @@ import zenoh
 from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import ErrorReply
-from services.analysis.core import AnalysisCore, QueryError
+from services.analysis.core import AnalysisCore, QueryError, parse_model_file
 from services.runner import (
     ServiceContext,
     query_params,
@@ -36,10 +39,29 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
     """Serve the analysis queryables until SIGTERM/SIGINT."""
     core = AnalysisCore(config.model, config.optics)
 
+    def load(params: Mapping[str, str], *, stamp_s: float, seq: int) -> msgspec.Struct:
+        if params.get("paper") == "1":
+            core.model = config.model
+        elif "path" in params:
+            path = Path(params["path"])
+            path = path / "model.json" if path.is_dir() else path
+            try:
+                raw = path.read_bytes()
+            except OSError as exc:
+                raise QueryError(f"cannot read {path}: {exc.strerror}", parameter="path",
+                                 allowed="a model.json written by `fixlab analyze` or "
+                                         "`fixlab campaign`, or its folder") from None
+            core.model = parse_model_file(raw, str(path))
+        else:
+            raise QueryError("give path=<model.json or its folder>, or paper=1",
+                             parameter="path")
+        log.info("model now: %s", core.model.source)
+        return core.model_info({}, stamp_s=stamp_s, seq=seq)
+
     def setup(context: ServiceContext) -> None:
         keys = context.keys
         for key, answer in ((keys.analysis_bounds, core.bounds), (keys.analysis_zoom, core.zoom),
-                            (keys.analysis_model, core.model_info)):
+                            (keys.analysis_model, core.model_info), (keys.analysis_load, load)):
             context.declare_queryable(key, _answering(context, key, answer))
         context.log.info("model: %s", config.model.source)
 

@@ -9,6 +9,8 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+import msgspec
+
 from analysis.bounds import (
     NotTrackable,
     ramp_bound,
@@ -52,6 +54,21 @@ class _Range:
         left = "[" if self.low_inclusive else "("
         right = "]" if self.high_inclusive else ")"
         return f"{left}{self.low:g}, {self.high:g}{right}"
+
+
+class IdentifiedModel(msgspec.Struct, frozen=True, kw_only=True):
+    """The file an identification writes (model.json) and `analysis/load` reads."""
+
+    model: FixationModel
+
+
+def parse_model_file(raw: bytes, where: str) -> FixationModel:
+    """The model in a model.json; QueryError says what is wrong with it."""
+    try:
+        return msgspec.json.decode(raw, type=IdentifiedModel).model
+    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+        raise QueryError(f"{where} is not an identified model.json: {exc}",
+                         parameter="path") from None
 
 
 class AnalysisCore:
