@@ -10,7 +10,6 @@ as well).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -48,20 +47,19 @@ def reconstruct_target(t_s: npt.ArrayLike, pan_deg: npt.ArrayLike, error_deg: np
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ModelFit:
-    """Estimates of the actuation constants (and a delay, when asked), with one-sigma
+    """Estimates of the actuation constants (and T_V, when asked), with one-sigma
     uncertainties from the fit's Jacobian, and the residual. `form` is "paper" (the
-    continuous G(s), delay T_V) or "sampled" (with the field-rate sampling and hold, delay
-    the loop's extra delay)."""
+    continuous G(s)) or "sampled" (with the loop's sampling, holds and delays)."""
 
     form: str
     model: FixationModel
     loop: SampledLoop | None
     T_A_s: float
     K_A: float
-    delay_s: float  # T_V (paper) or the extra delay (sampled)
+    delay_s: float  # T_V
     sigma_T_A_s: float
     sigma_K_A: float
-    sigma_delay_s: float | None  # None: the delay was held fixed
+    sigma_delay_s: float | None  # None: T_V was held fixed
     residual_rms: float  # of |G_measured - G_model|
     converged: bool
     message: str
@@ -73,18 +71,22 @@ class ModelFit:
         return sampled_closed_loop_response(self.model, self.loop, freq_hz)
 
 
+# A fit whose model misses the measured response by more than this (of |G| ~ 1), on
+# average, does not describe it: it is reported as not converged.
+MAX_RESIDUAL = 0.1
+
+
 def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.ArrayLike,
                known: FixationModel, *, fit_T_V: bool = False,
-               loop: SampledLoop | None = None, fit_delay: bool = False) -> ModelFit:
+               loop: SampledLoop | None = None) -> ModelFit:
     """Fit a model to a measured frequency response (complex residuals, scipy
     least_squares), starting from `known`'s T_A and K_A. Without `loop`, the paper's G(s)
     (and T_V with fit_T_V); with it, the sampled-data model as the paper's reconstruction
-    measures it (reconstructed_response, T_V = known.T_V_s), and its extra delay with
-    fit_delay."""
+    measures it (reconstructed_response, T_V = known.T_V_s), the loop's timing known."""
     f = np.asarray(freq_hz, dtype=np.float64)
     measured = np.asarray(gain, dtype=np.float64) * np.exp(
         1j * np.radians(np.asarray(phase_deg, dtype=np.float64)))
-    third = fit_T_V if loop is None else fit_delay
+    third = fit_T_V and loop is None
     if len(f) < (3 if third else 2):
         raise ValueError(f"a fit of {'3' if third else '2'} parameters needs more "
                          f"frequencies than the {len(f)} given")
@@ -93,7 +95,7 @@ def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.Array
         model = msgspec.structs.replace(known, T_A_s=float(p[0]), K_A=float(p[1]))
         if loop is None:
             return (msgspec.structs.replace(model, T_V_s=float(p[2])) if third else model), None
-        return model, (dataclasses.replace(loop, extra_delay_s=float(p[2])) if third else loop)
+        return model, loop
 
     def residual(p: FloatArray) -> FloatArray:
         model, sampled = split(p)
@@ -102,10 +104,8 @@ def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.Array
         diff = g - measured
         return np.concatenate([diff.real, diff.imag])
 
-    delay0 = known.T_V_s if loop is None else loop.extra_delay_s
-    start = [known.T_A_s, known.K_A] + ([delay0] if third else [])
-    bounds = ([1e-4, 1.0] + ([-0.02 if loop else 0.0] if third else []),
-              [1.0, 1000.0] + ([0.5] if third else []))
+    start = [known.T_A_s, known.K_A] + ([known.T_V_s] if third else [])
+    bounds = ([1e-4, 1.0] + ([0.0] if third else []), [1.0, 1000.0] + ([0.5] if third else []))
     result = least_squares(residual, start, bounds=bounds, x_scale="jac")
     dof = max(1, 2 * len(f) - len(start))
     rss = float(np.sum(result.fun**2))
@@ -117,14 +117,19 @@ def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.Array
     model, sampled = split(result.x)
     at_bound = any(math.isclose(x, b, rel_tol=1e-6) for x, lo, hi in
                    zip(result.x, *bounds, strict=True) for b in (lo, hi))
-    converged = bool(result.success) and bool(np.all(np.isfinite(sigma))) and not at_bound
-    message = str(result.message) + (" (a parameter ended at its bound)" if at_bound else "")
+    residual_rms = math.sqrt(rss / (2 * len(f)))
+    describes = residual_rms < MAX_RESIDUAL
+    converged = (bool(result.success) and bool(np.all(np.isfinite(sigma))) and not at_bound
+                 and describes)
+    message = str(result.message) + (" (a parameter ended at its bound)" if at_bound else "") \
+        + ("" if describes else f" (residual {residual_rms:.3f}: the model does not describe "
+                                "the data)")
     return ModelFit(form="paper" if loop is None else "sampled", model=model, loop=sampled,
                     T_A_s=model.T_A_s, K_A=model.K_A,
-                    delay_s=(model.T_V_s if sampled is None else sampled.extra_delay_s),
+                    delay_s=model.T_V_s,
                     sigma_T_A_s=float(sigma[0]), sigma_K_A=float(sigma[1]),
                     sigma_delay_s=float(sigma[2]) if third else None,
-                    residual_rms=math.sqrt(rss / (2 * len(f))), converged=converged,
+                    residual_rms=residual_rms, converged=converged,
                     message=message)
 
 

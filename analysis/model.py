@@ -9,6 +9,7 @@ Discrete, one field per sample (section 5.1):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -109,17 +110,19 @@ def ramp_error_per_velocity_s(model: FixationModel) -> float:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SampledLoop:
-    """How the visual error really reaches the controller, which the paper's continuous G(s)
-    leaves out (its fit absorbed it): the error is measured once per field, as the mean over
-    the field's exposure, published `latency_s` after the exposure began, held until the
-    next field, and used by a controller that runs at `control_rate_hz`, `extra_delay_s`
-    (transport) later."""
+    """How the lab really closes the loop, which the paper's continuous G(s) leaves out
+    (its fit absorbed it). Vision path: the error is measured once per field as the mean
+    over the exposure, published `latency_s` after the exposure began, held until the next
+    field and carried to the controller (`vision_transport_s`). Plant path: the controller
+    holds its command for one cycle (`control_rate_hz`); the command reaches the motor and
+    the encoder reading the controller (`plant_delay_s`, both transports together)."""
 
     field_rate_hz: float = 59.94
     exposure_s: float = 1 / 59.94
     latency_s: float = 0.050
-    extra_delay_s: float = 0.0
+    vision_transport_s: float = 0.00025
     control_rate_hz: float = 565.0
+    plant_delay_s: float = 0.0005
 
 
 def _hold(s: ComplexArray, period_s: float) -> ComplexArray:
@@ -127,10 +130,10 @@ def _hold(s: ComplexArray, period_s: float) -> ComplexArray:
     return np.asarray((1.0 - np.exp(-s * period_s)) / (s * period_s), dtype=np.complex128)
 
 
-def _sampled_terms(model: FixationModel, loop: SampledLoop, freq_hz: npt.ArrayLike
-                   ) -> tuple[ComplexArray, ComplexArray, ComplexArray]:
-    """(s, the vision path from the true angular error to the error the controller holds,
-    the closed loop's response)."""
+def _paths(model: FixationModel, loop: SampledLoop, freq_hz: npt.ArrayLike
+           ) -> tuple[ComplexArray, ComplexArray, ComplexArray]:
+    """(s, vision path: true angular error -> the error the controller holds, plant path:
+    that error -> the pan angle as the controller reads it)."""
     s = np.asarray(2j * np.pi * np.asarray(freq_hz, dtype=np.float64), dtype=np.complex128)
     field_s = 1.0 / loop.field_rate_hz
     exposure_s = min(loop.exposure_s, field_s)
@@ -138,25 +141,69 @@ def _sampled_terms(model: FixationModel, loop: SampledLoop, freq_hz: npt.ArrayLi
     # exposure began (latency - exposure after the box's end) for one field.
     vision: ComplexArray = (model.K_V * _hold(s, exposure_s)
                             * np.exp(-s * (loop.latency_s - exposure_s)) * _hold(s, field_s)
-                            * np.exp(-s * loop.extra_delay_s))
-    plant = (model.K_C * model.K_A * _hold(s, 1.0 / loop.control_rate_hz)
-             / (s * (model.T_A_s * s + 1.0)))
-    open_loop = vision * plant
-    return s, vision, np.asarray(open_loop / (1.0 + open_loop), dtype=np.complex128)
+                            * np.exp(-s * loop.vision_transport_s))
+    plant: ComplexArray = (model.K_C * model.K_A * _hold(s, 1.0 / loop.control_rate_hz)
+                           * np.exp(-s * loop.plant_delay_s) / (s * (model.T_A_s * s + 1.0)))
+    return s, vision, plant
 
 
 def sampled_closed_loop_response(model: FixationModel, loop: SampledLoop,
                                  freq_hz: npt.ArrayLike) -> ComplexArray:
-    """The camera's response to the target with the field-rate sampling and hold (the
-    fundamental of each: aliased components are filtered by the motor, < 0.5 %)."""
-    return _sampled_terms(model, loop, freq_hz)[2]
+    """The camera's response to the true target with the field-rate sampling and hold (the
+    fundamental of each: the aliased components are filtered by the motor, < 0.5 %)."""
+    _, vision, plant = _paths(model, loop, freq_hz)
+    return np.asarray(vision * plant / (1.0 + vision * plant), dtype=np.complex128)
 
 
 def reconstructed_response(model: FixationModel, loop: SampledLoop, freq_hz: npt.ArrayLike,
                            T_V_s: float) -> ComplexArray:
-    """What the paper's method measures on such a system: the camera against the target
-    reconstructed as pan(t) + error(t + T_V) / K_V from the controller's record, whose
-    error is the held one (so the reconstruction is exact only on average)."""
-    s, vision, g = _sampled_terms(model, loop, freq_hz)
-    reconstructed = g + np.exp(s * T_V_s) * vision * (1.0 - g) / model.K_V
-    return np.asarray(g / reconstructed, dtype=np.complex128)
+    """What the paper's method measures on such a system: the pan angle against the target
+    reconstructed from the controller's record as pan(t) + error(t + T_V) / K_V.
+
+    Both come from the record, and the pan is the plant's response to the recorded error
+    (pan = P e), so the vision path cancels exactly:
+        G_measured = K_V P e^(-T_V s) / (1 + K_V P e^(-T_V s))
+    the paper's G(s) form with the true plant P and the assumed T_V, whatever the field
+    rate, hold and real vision delay are. What biases a fit of the paper's G(s) to such data
+    is the plant path's own sampling and delay, which P here includes."""
+    s, _, plant = _paths(model, loop, freq_hz)
+    seen = model.K_V * plant * np.exp(-s * T_V_s)
+    return np.asarray(seen / (1.0 + seen), dtype=np.complex128)
+
+
+# --- export ----------------------------------------------------------------------------------
+
+PADE_ORDER = 6  # e^(-T_V s) as a (6, 6) Pade approximant: within 1e-6 of G up to 5 Hz
+
+
+def pade_delay(delay_s: float, order: int = PADE_ORDER) -> tuple[FloatArray, FloatArray]:
+    """Numerator and denominator (highest power first) of the (order, order) Pade
+    approximant of e^(-delay s): N(s) = sum (-1)^k c_k (T s)^k, D(s) = sum c_k (T s)^k,
+    c_k = (2n - k)! n! / ((2n)! k! (n - k)!)."""
+    from math import factorial
+
+    n = order
+    c = np.array([factorial(2 * n - k) * factorial(n) / (factorial(2 * n) * factorial(k)
+                                                        * factorial(n - k))
+                  * delay_s**k for k in range(n + 1)])
+    signs = np.array([(-1.0) ** k for k in range(n + 1)])
+    return np.asarray((c * signs)[::-1]), np.asarray(c[::-1])
+
+
+def transfer_function_coefficients(model: FixationModel, pade_order: int = PADE_ORDER
+                                   ) -> tuple[FloatArray, FloatArray]:
+    """G(s) as a rational function, the delay replaced by its Pade approximant:
+    G = K N / (s (T_A s + 1) D + K N), K = K_V K_C K_A. (num, den), highest power first:
+    what scipy.signal.TransferFunction and control.tf take."""
+    n, d = pade_delay(model.T_V_s, pade_order)
+    k = loop_gain(model)
+    num = k * n
+    den = np.polyadd(np.polymul([model.T_A_s, 1.0, 0.0], d), num)
+    return np.asarray(num), np.asarray(den)
+
+
+def transfer_function(model: FixationModel, pade_order: int = PADE_ORDER) -> Any:
+    """G(s) as a scipy.signal.TransferFunction (see transfer_function_coefficients)."""
+    from scipy.signal import TransferFunction
+
+    return TransferFunction(*transfer_function_coefficients(model, pade_order))

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.plans import RunStep
+from services.plans import RunStep, estimated_lab_s
 
 CAMPAIGN_FILE = "campaign.json"
 
@@ -43,7 +43,11 @@ class Campaign:
     plan: str
     runs: list[RunRecord]
     runner: str
-    timings: dict[str, float] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)  # summed over every sitting
+
+    def add_timings(self, timings: dict[str, float]) -> None:
+        for name, value in timings.items():
+            self.timings[name] = self.timings.get(name, 0.0) + value
 
     @property
     def sessions_dir(self) -> Path:
@@ -75,7 +79,10 @@ class Campaign:
                 raise ValueError(f"{folder} holds another campaign ({saved['plan']}, "
                                  f"{len(old)} runs): give another --out folder")
             runs = old
-        campaign = cls(folder, plan, runs, runner)
+            timings = saved.get("timings", {})
+        else:
+            timings = {}
+        campaign = cls(folder, plan, runs, runner, timings)
         campaign.save()
         return campaign
 
@@ -92,10 +99,14 @@ def carry_out(campaign: Campaign, execute: ExecuteRun, *, progress: bool = True)
     todo = campaign.pending()
     done_before = len(campaign.runs) - len(todo)
     started = time.monotonic()
+    lab_done_s = 0.0  # estimated lab time of the runs done so far, for the ETA
     for n, run in enumerate(todo, start=1):
         if progress:
-            elapsed = time.monotonic() - started
-            eta = f", ETA {elapsed / (n - 1) * (len(todo) - n + 1) / 60:.1f} min" if n > 1 else ""
+            eta = ""
+            if lab_done_s > 0:
+                left_s = sum(estimated_lab_s(r.params) for r in todo[n - 1:])
+                rate = (time.monotonic() - started) / lab_done_s
+                eta = f", ETA {left_s * rate / 60:.1f} min"
             print(f"[run {done_before + n} of {len(campaign.runs)}{eta}] {run.name}",
                   file=sys.stderr, flush=True)
         t0 = time.monotonic()
@@ -107,6 +118,7 @@ def carry_out(campaign: Campaign, execute: ExecuteRun, *, progress: bool = True)
             raise
         finally:
             run.wall_s = time.monotonic() - t0
+            lab_done_s += estimated_lab_s(run.params)
         if run.state != "completed" and progress:
             print(f"   {run.state}: {run.reason}", file=sys.stderr, flush=True)
         campaign.save()

@@ -22,6 +22,7 @@ from protocol.codec import decode, to_builtins
 from protocol.config import ServiceConfig
 from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, Keys
 from protocol.messages import BoundsReply, ZoomReply
+from services import campaign as campaigns
 from services import lab
 from services.analysis.core import AnalysisCore, QueryError
 from services.client import (
@@ -397,8 +398,39 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def _carry_out_campaign(campaign: campaigns.Campaign, args: argparse.Namespace) -> int:
+    """Run what is left of a campaign (virtual or live); 2 when the lab is down."""
+    from services.campaign import carry_out, live_executor, virtual_executor
+
+    t0 = time.monotonic()
+    if args.virtual:
+        execute, virtual_lab = virtual_executor(args.seed)
+        carry_out(campaign, execute, progress=not args.quiet)
+        t = virtual_lab.timings
+        campaign.add_timings({"wall_s": time.monotonic() - t0, "lab_s": t.lab_s,
+                              "physics_s": t.physics_s, "render_s": t.render_s,
+                              "ncc_s": t.ncc_s, "recording_s": t.recording_s,
+                              "scheduling_s": t.scheduling_s(), "events": t.events})
+    else:
+        endpoint, prefix = _endpoint_and_prefix(args)
+        try:
+            session = open_client(endpoint)
+        except NoRouter:
+            print(f"fixlab campaign: the lab is down (no router at {endpoint}); start it "
+                  "with `fixlab up`, or add --virtual", file=sys.stderr)
+            return 2
+        try:
+            carry_out(campaign, live_executor(session, Keys(prefix), progress=not args.quiet),
+                      progress=not args.quiet)
+        finally:
+            session.close()
+        campaign.add_timings({"wall_s": time.monotonic() - t0})
+    campaign.save()
+    return 0
+
+
 def cmd_campaign(args: argparse.Namespace) -> int:
-    from services.campaign import Campaign, carry_out, live_executor, virtual_executor, write_report
+    from services.campaign import Campaign, write_report
     from services.plans import PlanError, plan_named
     from services.recorder.store import SessionError
 
@@ -417,28 +449,9 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         return 2
     print(f"fixlab campaign: {args.plan}, {len(steps)} runs ({len(campaign.pending())} to do),"
           f" {'virtual time' if args.virtual else 'real time'}, in {out}", file=sys.stderr)
-    session = None
     try:
-        if args.virtual:
-            execute, virtual_lab = virtual_executor(args.seed)
-        else:
-            endpoint, prefix = _endpoint_and_prefix(args)
-            try:
-                session = open_client(endpoint)
-            except NoRouter:
-                print(f"fixlab campaign: the lab is down (no router at {endpoint}); start it "
-                      "with `fixlab up`, or add --virtual", file=sys.stderr)
-                return 2
-            execute = live_executor(session, Keys(prefix), progress=not args.quiet)
-        t0 = time.monotonic()
-        carry_out(campaign, execute, progress=not args.quiet)
-        if args.virtual:
-            t = virtual_lab.timings
-            campaign.timings = {"wall_s": time.monotonic() - t0, "lab_s": t.lab_s,
-                                "physics_s": t.physics_s, "render_s": t.render_s,
-                                "ncc_s": t.ncc_s, "recording_s": t.recording_s,
-                                "scheduling_s": t.scheduling_s(), "events": t.events}
-            campaign.save()
+        if campaign.pending() and _carry_out_campaign(campaign, args) == 2:
+            return 2
         page, summary = write_report(campaign)
     except KeyboardInterrupt:
         print(f"fixlab campaign: interrupted; finished sessions are kept in {out}; run the "
@@ -447,9 +460,6 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     except (RuntimeError, SessionError, ValueError) as exc:
         print(f"fixlab campaign: {exc}", file=sys.stderr)
         return 1
-    finally:
-        if session is not None:
-            session.close()
     print(summary)
     failed = [r for r in campaign.runs if r.state != "completed"]
     print(f"report: {page}" + (f"  ({len(failed)} runs not completed: "

@@ -37,8 +37,9 @@ from services.analysis.core import IdentifiedModel
 from services.experiment import recorded_config, session_streams
 from services.recorder.store import SessionError
 
-# Where the loop's extra delay (transport, a controller cycle) is not recorded, assume this.
-DEFAULT_EXTRA_DELAY_S = 0.0005
+# One hop through the router on loopback (FIELD-NOTES: 0.33-0.42 ms round trip), where the
+# session does not say (the virtual runner records its own).
+DEFAULT_TRANSPORT_S = 0.00025
 
 
 def measure_session(path: Path) -> SinusoidPoint | RampPoint:
@@ -84,6 +85,17 @@ def _recorded_gaps(metadata: dict[str, dict[str, str]], key: str) -> int:
     return int(gaps.get(key, 0))
 
 
+def _recorded_timing(metadata: dict[str, dict[str, str]]) -> tuple[float, float]:
+    """(transport, plant-path delay) of the loop a session ran in. A virtual session
+    records them; for the live lab, one hop each way through the router, and the plant
+    path's two hops (command out, encoder back) at random phases of the two loops."""
+    entry = metadata.get("fixlab.config.world")
+    timing = json.loads(entry["json"]).get("details", {}).get("timing", {}) if entry else {}
+    transport = timing.get("transport_s", DEFAULT_TRANSPORT_S)
+    plant = timing.get("plant_delay_s", 2 * DEFAULT_TRANSPORT_S)
+    return float(transport), float(plant)
+
+
 def identify_sessions(paths: Sequence[Path]) -> Identification:
     """Measure every session and fit; a session that is not a run is a warning."""
     if not paths:
@@ -93,6 +105,7 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
     unreadable = []
     config: ServiceConfig | None = None
     world: ServiceConfig | None = None
+    transport, plant_delay = DEFAULT_TRANSPORT_S, 2 * DEFAULT_TRANSPORT_S
     for path in sorted(paths):
         try:
             point = measure_session(path)
@@ -103,6 +116,7 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
             recorded = session_streams(path).recorded
             config = recorded_config(recorded, "analysis")
             world = recorded_config(recorded, "world")
+            transport, plant_delay = _recorded_timing(recorded.metadata)
         (sinusoids if isinstance(point, SinusoidPoint) else ramps).append(point)  # type: ignore[arg-type]
     if not sinusoids and not ramps:
         raise SessionError("none of the sessions holds a run: " + "; ".join(unreadable))
@@ -110,8 +124,8 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
     known = config.model
     loop = SampledLoop(field_rate_hz=(world or config).world.field_rate_hz,
                        exposure_s=(world or config).world.exposure_s,
-                       latency_s=config.vision.latency_s, extra_delay_s=DEFAULT_EXTRA_DELAY_S,
-                       control_rate_hz=config.head.rate_hz)
+                       latency_s=config.vision.latency_s, vision_transport_s=transport,
+                       control_rate_hz=config.head.rate_hz, plant_delay_s=plant_delay)
     focals = {round(p.focal_mm, 3) for p in ramps}
     sine_focals = sorted({round(p.focal_mm, 3) for p in sinusoids})
     if len(sine_focals) > 1:
@@ -163,8 +177,10 @@ def results_json(ident: Identification) -> dict[str, Any]:
         "known": {"K_V": known.K_V, "K_C": known.K_C, "T_V_s": known.T_V_s,
                   "field_rate_hz": known.field_rate_hz},
         "loop": {"field_rate_hz": ident.loop.field_rate_hz, "exposure_s": ident.loop.exposure_s,
-                 "latency_s": ident.loop.latency_s, "extra_delay_s": ident.loop.extra_delay_s,
-                 "control_rate_hz": ident.loop.control_rate_hz},
+                 "latency_s": ident.loop.latency_s,
+                 "vision_transport_s": ident.loop.vision_transport_s,
+                 "control_rate_hz": ident.loop.control_rate_hz,
+                 "plant_delay_s": ident.loop.plant_delay_s},
         "paper": {"T_A_s": 0.025, "K_A": 55.0, "gain_at_1hz": 1.15, "phase_at_1hz_deg": -37.0,
                   "resonance_hz": 2.0, "ramp_slope_s": paper_ramp},
         "discrete": {

@@ -85,6 +85,14 @@ def ramp(velocity_dps: float, focal_mm: float, *, arc_deg: float = 20.0, suffix:
                     "arc_deg": repr(float(arc_deg))}, focal_mm)
 
 
+def estimated_lab_s(params: dict[str, str]) -> float:
+    """About how long a run takes in the lab: the motion, plus positioning and settling
+    (for a progress display's ETA)."""
+    if params["kind"] == "sinusoid":
+        return float(params.get("cycles", "4")) * float(params["period_s"]) + 4.0
+    return 2.0 * float(params.get("arc_deg", "20")) / float(params["velocity_dps"]) + 5.0
+
+
 def table1() -> Iterator[RunStep]:
     """The paper's Table 1: sinusoids at 24.5 mm."""
     for amplitude, periods in TABLE1:

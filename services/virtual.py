@@ -83,6 +83,22 @@ class VirtualTiming:
     head_phase_s: float = 0.0009
     robot_phase_s: float = 0.0013
 
+    def __post_init__(self) -> None:
+        step_s = 1.0 / 565.0
+        if not self.transport_s <= self.head_phase_s < step_s - self.transport_s:
+            raise ValueError("virtual timing: the head's cycles must fall between the world's "
+                             "steps with a transport delay to spare on each side")
+
+    @property
+    def plant_delay_s(self) -> float:
+        """The delay from the head's record to the motion, besides the controller's hold:
+        the pan it records is head_phase old (the encoder of the step before), and its
+        command reaches the world within that same step, which the world applies from the
+        step's start (head_phase before the command was sent). So none: the two cancel."""
+        encoder_age_s = self.head_phase_s
+        command_applied_s = -self.head_phase_s
+        return encoder_age_s + command_applied_s
+
 
 # Each service stands for its own workstation: clocks that disagree, as in the paper's lab.
 CLOCKS: Mapping[str, tuple[float, float]] = {  # service -> (offset_s, drift_ppm)
@@ -190,6 +206,8 @@ class VirtualRun:
     outcome: str
     reason: str
     timings: Timings = field(default_factory=Timings)
+    lost: bool = False  # the head stopped tracking during the motion
+    max_visual_error_deg: float = 0.0  # the largest the head recorded during the motion
 
 
 class VirtualLab:
@@ -213,6 +231,8 @@ class VirtualLab:
         self.head_events: list[HeadEvent] = []
         self.statuses: list[MotionStatus] = []
         self._recording: _Recording | None = None
+        self.motion_max_error_deg = 0.0
+        self.motion_lost = False
         self.bus.taps.append(self._record)
         self._build_world()
         self._build_vision()
@@ -340,6 +360,10 @@ class VirtualLab:
         def cycle() -> None:
             now_s = clock.now_s()
             command = controller.step(now_s)
+            if self.robot.running:
+                self.motion_max_error_deg = max(self.motion_max_error_deg,
+                                                abs(command.visual_error_deg))
+                self.motion_lost |= not command.tracking
             if command.event is not None:
                 self.head_event(*command.event)
             _, seq = self._stamp("head-controller", keys.world_cmd_pan)
@@ -431,8 +455,8 @@ class VirtualLab:
             offset, drift = self.clocks[service].offset_s, self.clocks[service].drift_ppm
             config = msgspec.structs.replace(self.config, clock_offset_s=offset,
                                              clock_drift_ppm=drift)
-            details: dict[str, Any] = {"runner": "virtual",
-                                       "timing": dataclasses.asdict(self.timing)}
+            details: dict[str, Any] = {"runner": "virtual", "timing": {
+                **dataclasses.asdict(self.timing), "plant_delay_s": self.timing.plant_delay_s}}
             if service == "world":
                 details.update(renderer=self.world.renderer.name,
                                physics_rate_hz=1 / self.world.dt_s,
@@ -497,6 +521,7 @@ class VirtualLab:
             experiment = {**dict(params), "focal_mm": repr(focal_mm)}
             recording = self._start_recording(folder, name, experiment, frames)
         outcome, reason = "failed", ""
+        self.motion_max_error_deg, self.motion_lost = 0.0, False
         try:
             checked = self.robot.start(params)
             stamp, seq = self._stamp("target-robot", self.keys.target_motion)
@@ -525,5 +550,6 @@ class VirtualLab:
         spent = Timings()
         spent.add(self.timings)
         spent.add(before, -1)
-        return VirtualRun(session=info, outcome=outcome, reason=reason, timings=spent)
+        return VirtualRun(session=info, outcome=outcome, reason=reason, timings=spent,
+                          lost=self.motion_lost, max_visual_error_deg=self.motion_max_error_deg)
 

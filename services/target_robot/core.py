@@ -30,6 +30,12 @@ SINUSOID_RADIUS_M = 1.34  # the paper's radii (sections 4 and 5.3)
 RAMP_RADIUS_M = 1.37
 # Moves that are not the experiment (to the start, and back to 0) use this share of the limits.
 POSITIONING_SHARE = 0.5
+# ... and no faster than this: slow enough for the camera to keep the whole target plate in
+# the field at the longest focal length of the paper's runs. At 100.8 mm the plate fills
+# 265 of the 640 pixels, so the matcher loses it beyond 1.06 deg of visual error; 4 deg/s
+# leaves 0.37 deg of steady error (v T / K) and room for the start's overshoot.
+POSITIONING_MAX_DPS = 4.0
+POSITIONING_MAX_DPS2 = 20.0
 SETTLE_S = 1.0  # rest at the start before the experiment motion, so the camera settles
 # The radius changes (1.34 m for sinusoids, 1.37 m for ramps) before the arc motion starts.
 RADIUS_LIMITS = (0.05, 0.2, 2.0)  # m/s, m/s^2, m/s^3
@@ -189,6 +195,8 @@ class MotionGenerator:
     def _arc_points(self) -> Iterator[Setpoint]:
         s = self.spec
         otg, inp, out = self.otg(POSITIONING_SHARE)
+        inp.max_velocity = [min(inp.max_velocity[0], POSITIONING_MAX_DPS)]
+        inp.max_acceleration = [min(inp.max_acceleration[0], POSITIONING_MAX_DPS2)]
         inp.current_position, inp.current_velocity, inp.current_acceleration = (
             [self.start_deg], [0.0], [0.0])
         begin = -s.amplitude_deg if s.kind == "sinusoid" else -s.arc_deg / 2

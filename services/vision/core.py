@@ -81,13 +81,35 @@ class TargetTracker:
         k = intrinsics(self.optics, focal_mm)
         template, pyramid, levels = self._template(focal_mm)
         size = template.shape[0]
+        # A target partly out of the field is still found: the field is extended by half a
+        # template on every side with the background's level (its border's median), so the
+        # template fits as long as the target's centre is in the field.
+        pad = size // 2
+        background = int(np.median(np.concatenate([image[0], image[-1]])))
+        padded = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_CONSTANT,
+                                    value=background)
+        detection = self._find(padded, k, template, pyramid, levels)
+        if detection.lost:
+            return detection
+        u, v = detection.u_px - pad, detection.v_px - pad
+        if not (0.0 <= u < k.width_px and 0.0 <= v < k.height_px):
+            return self._lost(k, detection.score)
+        self.last = (u, v)
+        return Detection(u_px=u, v_px=v, score=detection.score, lost=False,
+                         visual_error_deg=k.horizontal_angle_deg(u))
+
+    def _find(self, image: CvImage, k: Intrinsics, template: CvImage, pyramid: list[CvImage],
+              levels: int) -> Detection:
+        """The match in a padded field (coordinates in it, not yet the camera's)."""
+        size = template.shape[0]
         height, width = image.shape
+        pad = size // 2
         # The region to search, in full-resolution pixels (top-left corners of the template).
         if self.last is None:
             x0, y0, x1, y1 = 0, 0, width - size, height - size
         else:
             margin = round(math.radians(self.search_margin_deg) * k.fx_px)
-            cu, cv = self.last
+            cu, cv = self.last[0] + pad, self.last[1] + pad
             x0 = max(0, round(cu - (size - 1) / 2) - margin)
             y0 = max(0, round(cv - (size - 1) / 2) - margin)
             x1 = min(width - size, round(cu - (size - 1) / 2) + margin)
@@ -119,9 +141,7 @@ class TargetTracker:
         v = float(fy0 + sy + (size - 1) / 2.0)
         if score < self.score_threshold:
             return self._lost(k, score)
-        self.last = (u, v)
-        return Detection(u_px=u, v_px=v, score=float(score), lost=False,
-                         visual_error_deg=k.horizontal_angle_deg(u))
+        return Detection(u_px=u, v_px=v, score=float(score), lost=False, visual_error_deg=0.0)
 
     def _lost(self, k: Intrinsics, score: float = 0.0) -> Detection:
         self.last = None  # search the whole field next time

@@ -71,6 +71,25 @@ def test_target_out_of_view_is_lost_then_found_again(world: SimWorld) -> None:
     assert not back.lost
 
 
+@pytest.mark.parametrize("focal_mm", [24.5, 100.8])
+def test_a_target_half_out_of_the_field_is_still_found(world: SimWorld, focal_mm: float
+                                                       ) -> None:
+    k = intrinsics(OPTICS, focal_mm)
+    half_fov_deg = float(np.degrees(np.arctan(k.cx_px / k.fx_px)))
+    edge_pan_deg = (half_fov_deg - 0.1) / 0.9  # the image moves K_V = 0.9 deg per pan deg
+    for pan_deg in (edge_pan_deg, -edge_pan_deg):  # near each edge
+        image = field_at(world, pan_deg, focal_mm)
+        world.scene.set_pan(pan_deg)
+        true_u = target_centre_px(world.scene.target_pose(), world.scene.camera_pose(), k)[0]
+        world.scene.set_pan(0.0)
+        assert min(true_u, k.width_px - true_u) < 0.3 * TARGET_PLATE_M / 1.489 * k.fx_px
+        found = tracker().find(image, focal_mm)
+        assert not found.lost, (pan_deg, found.score)
+        assert found.u_px == pytest.approx(true_u, abs=1.0)
+    gone = field_at(world, edge_pan_deg + 1.0, focal_mm)  # its centre out of the field
+    assert tracker().find(gone, focal_mm).lost
+
+
 def test_a_blank_field_is_lost() -> None:
     blank = np.full((480, 640), 120, np.uint8)
     blank += np.random.default_rng(0).integers(0, 3, blank.shape, dtype=np.uint8)
