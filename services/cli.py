@@ -467,6 +467,46 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_validate(args: argparse.Namespace) -> int:
+    from services.analysis.core import QueryError, parse_model_file
+    from services.validate import figure, validate, virtual_probe
+
+    model = ServiceConfig().model
+    if args.model:
+        path = Path(args.model)
+        path = path / "model.json" if path.is_dir() else path
+        try:
+            model = parse_model_file(path.read_bytes(), str(path))
+        except OSError as exc:
+            print(f"fixlab validate: cannot read the model {path}: {exc.strerror}",
+                  file=sys.stderr)
+            return 2
+        except QueryError as exc:
+            print(f"fixlab validate: {exc}", file=sys.stderr)
+            return 2
+    optics = ServiceConfig().optics
+    if not optics.focal_min_mm <= args.focal_mm <= optics.focal_max_mm:
+        print(f"fixlab validate: --focal-mm {args.focal_mm:g} is outside the lens's "
+              f"{optics.focal_min_mm:g}-{optics.focal_max_mm:g} mm", file=sys.stderr)
+        return 2
+    if any(not 0 < f <= 10 for f in args.freq_hz):
+        print("fixlab validate: --freq-hz values must be in (0, 10] Hz", file=sys.stderr)
+        return 2
+    try:
+        result = validate(args.focal_mm, args.freq_hz, ramps=not args.no_ramps, model=model,
+                          probe=virtual_probe(args.focal_mm, args.seed), quiet=args.quiet)
+    except KeyboardInterrupt:
+        print("fixlab validate: interrupted", file=sys.stderr)
+        return 130
+    out = Path(args.out) if args.out else lab.fixlab_home() / "validation" / f"{args.focal_mm:g}mm"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "validation.json").write_text(json.dumps(result.to_json(), indent=2))
+    written = figure(result, model, out / "validation")
+    print(result.table())
+    print(f"wrote {out / 'validation.json'}, " + ", ".join(str(p) for p in written))
+    return 0
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     from protocol.keys import REPLAY_PREFIX
     from services.recorder.store import SessionError
@@ -613,6 +653,19 @@ def build_parser() -> argparse.ArgumentParser:
     campaign.add_argument("--quiet", action="store_true", help="no progress display")
     _client_flags(campaign)
     campaign.set_defaults(run=cmd_campaign)
+
+    check = sub.add_parser("validate", help="drive the simulated system across the predicted "
+                           "bounds, in virtual time, and compare")
+    check.add_argument("--focal-mm", type=float, default=24.5)
+    check.add_argument("--freq-hz", type=float, nargs="*", default=[1.0, 2.0, 3.0],
+                       help="the sinusoid lines (default 1 2 3)")
+    check.add_argument("--no-ramps", action="store_true", help="no constant-velocity line")
+    check.add_argument("--model", metavar="MODEL_JSON",
+                       help="predict with an identified model (default: the paper's)")
+    check.add_argument("--seed", type=int, default=0)
+    check.add_argument("--out", metavar="DIR", help="default $FIXLAB_HOME/validation/<F>mm")
+    check.add_argument("--quiet", action="store_true", help="no progress display")
+    check.set_defaults(run=cmd_validate)
 
     replay = sub.add_parser("replay", help="republish a session with its recorded timing")
     replay.add_argument("session", help="a session's name or its .mcap file")

@@ -216,7 +216,8 @@ class VirtualLab:
 
     def __init__(self, config: ServiceConfig | None = None, *,
                  timing: VirtualTiming | None = None,
-                 clocks: Mapping[str, tuple[float, float]] = CLOCKS) -> None:
+                 clocks: Mapping[str, tuple[float, float]] = CLOCKS,
+                 arm_limit_scale: float = 1.0) -> None:
         self.config = config = config or ServiceConfig()
         self.timing = timing = timing or VirtualTiming()
         self.keys = keys = Keys(config.prefix)
@@ -237,7 +238,7 @@ class VirtualLab:
         self._build_world()
         self._build_vision()
         self._build_head()
-        self._build_robot()
+        self._build_robot(arm_limit_scale)
         self.bus.subscribe(keys.target_status, self._on_status)
         self.bus.subscribe(keys.world_events, lambda p, _a: self.world_events.append(
             decode(p, WorldEvent)))
@@ -382,11 +383,11 @@ class VirtualLab:
         self._put(self.keys.head_events,
                   HeadEvent(stamp_s=stamp, seq=seq, kind=kind, detail=detail))
 
-    def _build_robot(self) -> None:
+    def _build_robot(self, limit_scale: float) -> None:
         keys = self.keys
         scene = FixationScene()  # the robot's own kinematic model, for its IK
         self.robot = robot = RobotCore(lambda arc, radius, q0: scene.solve_arc(
-            arc, radius, initial_q=q0))
+            arc, radius, initial_q=q0), limit_scale=limit_scale)
         clock = self.clocks["target-robot"]
         log_every = round(CONTROL_RATE_HZ / POSE_LOG_RATE_HZ)
         ticks = itertools.count()

@@ -70,8 +70,15 @@ class ArmKinematics:
     kinematics): dq_i/dtheta and d2q_i/dtheta2 on a grid."""
 
     def __init__(self, solve: Callable[[float, FloatArray | None], FloatArray],
-                 radius_m: float, extent_deg: float = 20.0, step_deg: float = 0.5) -> None:
+                 radius_m: float, extent_deg: float = 20.0, step_deg: float = 0.5, *,
+                 limit_scale: float = 1.0) -> None:
         self.radius_m = radius_m
+        # The joints' limits times this (1: the Puma's, sim/puma560.py; more only for an
+        # idealized arm, e.g. to drive the camera past its bounds in a validation sweep).
+        self.limit_scale = limit_scale
+        self.speed_limits_dps = np.array(JOINT_SPEED_LIMITS_DPS) * limit_scale
+        self.accel_limits_dps2 = np.array(JOINT_ACCEL_LIMITS_DPS2) * limit_scale**2
+        self.jerk_limits_dps3 = np.array(JOINT_JERK_LIMITS_DPS3) * limit_scale**3
         self.grid_deg = np.arange(-extent_deg, extent_deg + step_deg / 2, step_deg)
         q = np.empty((len(self.grid_deg), 6))
         middle = len(self.grid_deg) // 2
@@ -98,9 +105,9 @@ class ArmKinematics:
         (first-order: the joint rates per degree of arc at their worst there)."""
         inside = (self.grid_deg >= lo_deg - 0.5) & (self.grid_deg <= hi_deg + 0.5)
         worst = np.max(np.abs(self.dq[inside]), axis=0)
-        return (float(np.min(np.array(JOINT_SPEED_LIMITS_DPS) / worst)),
-                float(np.min(np.array(JOINT_ACCEL_LIMITS_DPS2) / worst)),
-                float(np.min(np.array(JOINT_JERK_LIMITS_DPS3) / worst)))
+        return (float(np.min(self.speed_limits_dps / worst)),
+                float(np.min(self.accel_limits_dps2 / worst)),
+                float(np.min(self.jerk_limits_dps3 / worst)))
 
 
 def parse_motion(params: Mapping[str, str]) -> MotionSpec:
@@ -291,8 +298,8 @@ def check_motion(spec: MotionSpec, arm: ArmKinematics, *, start_deg: float = 0.0
     vel = np.array([p.velocity_dps for p in points])
     acc = np.array([p.acceleration_dps2 for p in points])
     joint_vel, joint_acc = arm.joint_rates(arc, vel, acc)
-    for values, limit, what in ((joint_vel, JOINT_SPEED_LIMITS_DPS, "velocity"),
-                                (joint_acc, JOINT_ACCEL_LIMITS_DPS2, "acceleration")):
+    for values, limit, what in ((joint_vel, arm.speed_limits_dps, "velocity"),
+                                (joint_acc, arm.accel_limits_dps2, "acceleration")):
         ratio = np.max(np.abs(values), axis=0) / np.array(limit)
         worst = int(np.argmax(ratio))
         if ratio[worst] > 1.0:
@@ -337,8 +344,10 @@ class RobotCore:
     `step` returns the setpoint to send (None at rest) and the status changes to announce
     as (state, kind, detail)."""
 
-    def __init__(self, solve: Callable[[float, float, FloatArray | None], FloatArray]) -> None:
+    def __init__(self, solve: Callable[[float, float, FloatArray | None], FloatArray], *,
+                 limit_scale: float = 1.0) -> None:
         self._solve = solve  # (arc_deg, radius_m, initial_q) -> joint angles, the arm's IK
+        self.limit_scale = limit_scale
         self._arms: dict[float, ArmKinematics] = {}
         self._motion: Iterator[Setpoint] | None = None
         self._generator: MotionGenerator | None = None
@@ -354,7 +363,7 @@ class RobotCore:
         key = round(radius_m, 4)
         if key not in self._arms:
             self._arms[key] = ArmKinematics(lambda arc, q0: self._solve(arc, radius_m, q0),
-                                            radius_m)
+                                            radius_m, limit_scale=self.limit_scale)
         return self._arms[key]
 
     def start(self, params: Mapping[str, str]) -> CheckedMotion:

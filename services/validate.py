@@ -1,0 +1,310 @@
+"""`fixlab validate`: test the paper's bounds by driving the simulated system across them.
+
+For one focal length, each line of the sweep holds the motion's shape and varies its size:
+sinusoids at fixed frequencies along the amplitude, and ramps along the velocity. Each probe
+is one run in virtual time (a fresh virtual lab, so a lost target never carries over) that
+either keeps the target or loses it; the simulated boundary is the midpoint between the
+largest kept and the smallest lost probe, found by stepping across the predicted boundary
+and then bisecting. The predicted boundary is the paper's: E(w, A) or v T/K reaching half
+the field of view.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from analysis.bounds import NotTrackable, ramp_bound, sinusoid_bound
+from analysis.optics import fov_deg
+from protocol.config import ServiceConfig
+from protocol.messages import FixationModel
+from services.plans import ramp, sinusoid
+from services.target_robot.core import MotionRefused
+
+STEPS = (0.7, 0.85, 0.95, 1.05, 1.15, 1.3)
+# The sweep tests the camera's bound, not the arm's: the target is carried by an idealized
+# arm this many times as fast as the Puma (whose limits keep Table 1 below the bound, as the
+# paper's arm did).
+ARM_LIMIT_SCALE = 4.0  # probes, as fractions of the predicted boundary
+BISECTIONS = 2
+MIN_FRACTION = 0.3  # the search gives up below this fraction of the prediction
+SINUSOID_MOTION_S = 4.0  # enough for the steady state after the start
+
+
+@dataclass(frozen=True, slots=True)
+class Probe:
+    value: float  # amplitude (deg) or velocity (deg/s)
+    lost: bool
+    max_visual_error_deg: float
+    refused: str = ""  # the arm could not make this motion
+
+
+@dataclass
+class Line:
+    kind: str  # "sinusoid" or "ramp"
+    freq_hz: float | None
+    predicted: float  # the paper's boundary: max amplitude (deg) or velocity (deg/s)
+    half_fov_deg: float
+    probes: list[Probe] = field(default_factory=list)
+    simulated: float | None = None
+    note: str = ""
+
+    @property
+    def unit(self) -> str:
+        return "deg" if self.kind == "sinusoid" else "deg/s"
+
+    def difference(self) -> float | None:
+        return None if self.simulated is None else self.simulated / self.predicted - 1.0
+
+
+def predicted_boundary(model: FixationModel, config: ServiceConfig, focal_mm: float,
+                       freq_hz: float | None) -> float:
+    if freq_hz is not None:
+        return sinusoid_bound(model, config.optics, focal_mm=focal_mm, freq_hz=freq_hz,
+                              margin=1.0).max_amplitude_deg
+    return ramp_bound(model, config.optics, focal_mm=focal_mm, margin=1.0).max_velocity_dps
+
+
+Probing = Callable[[str, float, float | None], Probe]
+
+
+def virtual_probe(focal_mm: float, seed: int = 0) -> Probing:
+    """One run per probe, each in a fresh virtual lab."""
+    import msgspec
+
+    from services.virtual import VirtualLab
+
+    base = ServiceConfig()
+    config = msgspec.structs.replace(base, world=msgspec.structs.replace(base.world, seed=seed))
+
+    def probe(kind: str, value: float, freq_hz: float | None) -> Probe:
+        if kind == "sinusoid":
+            assert freq_hz is not None
+            period = 1.0 / freq_hz
+            step = sinusoid(value, period, focal_mm=focal_mm,
+                            cycles=max(3, math.ceil(SINUSOID_MOTION_S / period)))
+        else:
+            step = ramp(value, focal_mm)
+        lab = VirtualLab(config, arm_limit_scale=ARM_LIMIT_SCALE)
+        lab.advance(1.0)
+        try:
+            run = lab.run(step.params, focal_mm=focal_mm, folder=None, name=step.name)
+        except MotionRefused as exc:
+            return Probe(value, False, 0.0, refused=str(exc))
+        return Probe(value, run.lost, run.max_visual_error_deg)
+
+    return probe
+
+
+def sweep(line: Line, probe: Probing, progress: Callable[[str], None]) -> Line:
+    """Step across the predicted boundary, then bisect between the last kept and the first
+    lost probe."""
+    kept: float | None = None
+    lost: float | None = None
+    for fraction in STEPS:
+        value = line.predicted * fraction
+        result = probe(line.kind, value, line.freq_hz)
+        line.probes.append(result)
+        progress(_probe_text(line, result))
+        if result.refused:
+            line.note = f"the arm refuses {value:.3g} {line.unit}: {result.refused}"
+            break
+        if result.lost:
+            lost = value
+            break
+        kept = value
+    fraction = STEPS[0]
+    while lost is not None and kept is None and fraction > MIN_FRACTION:
+        fraction *= 0.85  # lost from the first probe on: step down until it is kept
+        result = probe(line.kind, line.predicted * fraction, line.freq_hz)
+        line.probes.append(result)
+        progress(_probe_text(line, result))
+        if result.lost:
+            lost = line.predicted * fraction
+        else:
+            kept = line.predicted * fraction
+    if lost is not None and kept is not None:
+        for _ in range(BISECTIONS):
+            value = (kept + lost) / 2
+            result = probe(line.kind, value, line.freq_hz)
+            line.probes.append(result)
+            progress(_probe_text(line, result))
+            if result.refused:
+                break
+            if result.lost:
+                lost = value
+            else:
+                kept = value
+        line.simulated = (kept + lost) / 2
+    elif lost is not None:
+        line.note = (f"lost already at {lost:.3g} {line.unit}, "
+                     f"{fraction:.0%} of the predicted boundary")
+    elif not line.note:
+        line.note = f"kept up to {kept:.3g} {line.unit}, {STEPS[-1]:.0%} of the prediction"
+    return line
+
+
+def _probe_text(line: Line, p: Probe) -> str:
+    where = f"{line.freq_hz:g} Hz" if line.freq_hz is not None else "ramp"
+    state = "refused" if p.refused else "LOST" if p.lost else "kept"
+    return (f"  {where:>8}  {p.value:7.3f} {line.unit:<5} {state:<7} largest error "
+            f"{p.max_visual_error_deg:.2f} deg")
+
+
+def ramp_error_per_velocity_s_of(line: Line) -> float:
+    """The steady error per unit velocity the prediction used: FOV/2 over the predicted
+    boundary velocity."""
+    return line.half_fov_deg / line.predicted
+
+
+def explain(line: Line, focal_mm: float, half_fov_deg: float) -> str:
+    """Why the simulated boundary differs from the linear model's, where it does."""
+    if line.simulated is None:
+        return line.note
+    difference = line.difference()
+    assert difference is not None
+    lost = [p for p in line.probes if p.lost]
+    kept = [p for p in line.probes if not p.lost and not p.refused]
+    peak = max((p.max_visual_error_deg for p in kept), default=0.0)
+    if abs(difference) <= 0.10:
+        return (f"within {abs(difference):.0%} of the linear model; the largest error kept "
+                f"was {peak:.2f} deg (FOV/2 = {half_fov_deg:.2f} deg)")
+    if difference < 0 and line.kind == "ramp":
+        best = max(kept, key=lambda p: p.value)
+        steady_deg = best.value * ramp_error_per_velocity_s_of(line)
+        return (f"lost {abs(difference):.0%} before the prediction: at {best.value:.3g} deg/s the"
+                f" model's steady error v T/K is {steady_deg:.2f} deg, but the largest was "
+                f"{best.max_visual_error_deg:.2f} deg: the ramp's start (a velocity step as fast"
+                f" as the arm accelerates) overshoots the steady state by "
+                f"{best.max_visual_error_deg / steady_deg - 1:.0%}, which the paper's bound "
+                "v T/K < FOV/2 leaves out (it holds for the steady state only)")
+    if difference < 0:
+        first = min(p.value for p in lost)
+        return (f"lost {abs(difference):.0%} before the prediction: at {first:.3g} {line.unit} the"
+                f" largest error kept was {peak:.2f} deg of {half_fov_deg:.2f}: the start "
+                "transient overshoots the steady state the model describes, or the matcher "
+                "loses the target before its centre leaves the field")
+    return (f"kept {difference:.0%} beyond the prediction: the linear model overestimates the "
+            f"error here ({peak:.2f} deg kept against FOV/2 = {half_fov_deg:.2f} deg)")
+
+
+@dataclass
+class Validation:
+    focal_mm: float
+    half_fov_deg: float
+    model_source: str
+    lines: list[Line]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"focal_mm": self.focal_mm, "half_fov_deg": self.half_fov_deg,
+                "model": self.model_source,
+                "lines": [{**asdict(line), "difference": line.difference(),
+                           "explanation": explain(line, self.focal_mm, self.half_fov_deg)}
+                          for line in self.lines]}
+
+    def table(self) -> str:
+        rows = [f"bound validation at {self.focal_mm:g} mm (FOV/2 = {self.half_fov_deg:.2f} deg;"
+                f" predictions from {self.model_source})",
+                "   line        predicted      simulated    difference"]
+        for line in self.lines:
+            where = f"{line.freq_hz:g} Hz" if line.freq_hz is not None else "ramp"
+            simulated = f"{line.simulated:8.3f}" if line.simulated is not None else "       -"
+            diff = line.difference()
+            rows.append(f"   {where:<8} {line.predicted:8.3f} {line.unit:<5} {simulated} "
+                        f"{line.unit:<5} {f'{diff:+.1%}' if diff is not None else '-':>9}")
+            rows.append(f"            {explain(line, self.focal_mm, self.half_fov_deg)}")
+        return "\n".join(rows)
+
+
+def validate(focal_mm: float, freqs_hz: list[float], *, ramps: bool, model: FixationModel,
+             probe: Probing, quiet: bool = False) -> Validation:
+    config = ServiceConfig()
+    half_fov = fov_deg(focal_mm, config.optics.sensor_width_mm) / 2
+
+    def say(text: str) -> None:
+        if not quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    lines = []
+    for freq in [*freqs_hz, *([None] if ramps else [])]:
+        try:
+            predicted = predicted_boundary(model, config, focal_mm, freq)
+        except NotTrackable as exc:
+            lines.append(Line("sinusoid" if freq else "ramp", freq, math.nan, half_fov,
+                              note=str(exc)))
+            continue
+        lines.append(sweep(Line("sinusoid" if freq is not None else "ramp", freq, predicted,
+                                half_fov), probe, say))
+    return Validation(focal_mm, half_fov, model.source, lines)
+
+
+def figure(validation: Validation, model: FixationModel, stem: Path) -> list[Path]:
+    """The sweep on figure 5: the predicted boundary, the probes, the simulated boundary."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from analysis.bounds import error_per_amplitude
+
+    sines = [line for line in validation.lines if line.kind == "sinusoid"]
+    ramps = [line for line in validation.lines if line.kind == "ramp"]
+    fig, panels = plt.subplots(1, 2 if ramps else 1, figsize=(11 if ramps else 7, 5),
+                               squeeze=False)
+    axes = panels[0, 0]
+    top = max([p.value for line in sines for p in line.probes] + [5.0]) * 1.2
+    freq = np.linspace(0.1, max([line.freq_hz or 0 for line in sines] + [3.0]) * 1.3, 300)
+    amplitude = np.linspace(0.05, top, 300)
+    error = np.outer(amplitude, [error_per_amplitude(model, f) for f in freq])
+    axes.contour(freq, amplitude, error, levels=np.arange(1, 30), colors="C0",
+                 linewidths=0.5, alpha=0.5)
+    axes.contour(freq, amplitude, error, levels=[validation.half_fov_deg], colors="C3",
+                 linewidths=2)
+    axes.plot([], [], color="C3", lw=2, label=f"predicted: E = FOV/2 ({validation.half_fov_deg:.2f}"
+                                                " deg)")
+    for line in sines:
+        f = line.freq_hz
+        kept = [p.value for p in line.probes if not p.lost and not p.refused]
+        lost = [p.value for p in line.probes if p.lost]
+        axes.plot([f] * len(kept), kept, "o", mfc="none", color="k", ms=5)
+        axes.plot([f] * len(lost), lost, "x", color="C3", ms=7)
+        if line.simulated is not None:
+            axes.plot([f], [line.simulated], "D", color="C2", ms=7)
+    axes.plot([], [], "o", mfc="none", color="k", label="probe: target kept")
+    axes.plot([], [], "x", color="C3", label="probe: target lost")
+    axes.plot([], [], "D", color="C2", label="simulated boundary")
+    axes.set_xlabel("target frequency (Hz)")
+    axes.set_ylabel("target amplitude (deg)")
+    axes.set_title(f"Sinusoid bound at {validation.focal_mm:g} mm, validated by simulation")
+    axes.legend(fontsize=7)
+    axes.grid(True, alpha=0.3)
+    if ramps:
+        axes = panels[0, 1]
+        for i, line in enumerate(ramps):
+            axes.axvline(line.predicted, color="C3", lw=2,
+                         label="predicted: v T/K = FOV/2" if i == 0 else None)
+            for p in line.probes:
+                axes.plot(p.value, p.max_visual_error_deg, "x" if p.lost else "o",
+                          color="C3" if p.lost else "k", mfc="none")
+            if line.simulated is not None:
+                axes.axvline(line.simulated, color="C2", ls="--", label="simulated boundary")
+            speeds = np.linspace(0, max(p.value for p in line.probes) * 1.1, 2)
+            axes.plot(speeds, speeds * ramp_error_per_velocity_s_of(line), "--", color="C0",
+                      label="the model's steady error v T/K" if i == 0 else None)
+        axes.axhline(validation.half_fov_deg, color="C7", ls=":", label="FOV/2")
+        axes.set_xlabel("target velocity (deg/s)")
+        axes.set_ylabel("largest visual error (deg)")
+        axes.set_title("Constant-velocity bound")
+        axes.legend(fontsize=7)
+        axes.grid(True, alpha=0.3)
+    fig.tight_layout()
+    paths = [stem.with_suffix(".png"), stem.with_suffix(".svg")]
+    fig.savefig(paths[0], dpi=130)
+    fig.savefig(paths[1])
+    plt.close(fig)
+    return paths
