@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -93,9 +95,49 @@ class Campaign:
 ExecuteRun = Callable[[RunRecord, Path], tuple[str, str | None, str]]  # -> state, session, why
 
 
+class PauseAtRunEnd:
+    """Ctrl-Z (SIGTSTP) pauses the campaign once the run in progress has ended, so that no
+    motion is cut short; `fg` (SIGCONT) goes on. Only where signals can be handled (the
+    main thread of a process with job control)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: Any = None
+
+    def __enter__(self) -> PauseAtRunEnd:
+        if threading.current_thread() is threading.main_thread() and hasattr(signal, "SIGTSTP"):
+            self._previous = signal.signal(signal.SIGTSTP, self._request)
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGTSTP, self._previous)
+
+    def _request(self, _signum: int, _frame: object) -> None:
+        self.requested = True
+        print("\nfixlab campaign: pausing when this run ends (Ctrl-C aborts)", file=sys.stderr,
+              flush=True)
+
+    def pause_if_requested(self, done: int, total: int) -> None:
+        if not self.requested:
+            return
+        self.requested = False
+        print(f"fixlab campaign: paused after run {done} of {total}; `fg` to go on",
+              file=sys.stderr, flush=True)
+        os.kill(os.getpid(), signal.SIGSTOP)  # the shell's job control resumes us
+        print("fixlab campaign: going on", file=sys.stderr, flush=True)
+
+
 def carry_out(campaign: Campaign, execute: ExecuteRun, *, progress: bool = True) -> None:
     """Run every run not yet completed, saving the campaign after each; Ctrl-C stops
-    after marking the run in progress aborted (its session is closed as such)."""
+    after marking the run in progress aborted (its session is closed as such); Ctrl-Z
+    pauses between runs."""
+    with PauseAtRunEnd() as pause:
+        _carry_out(campaign, execute, progress, pause)
+
+
+def _carry_out(campaign: Campaign, execute: ExecuteRun, progress: bool,
+               pause: PauseAtRunEnd) -> None:
     todo = campaign.pending()
     done_before = len(campaign.runs) - len(todo)
     started = time.monotonic()
@@ -122,6 +164,7 @@ def carry_out(campaign: Campaign, execute: ExecuteRun, *, progress: bool = True)
         if run.state != "completed" and progress:
             print(f"   {run.state}: {run.reason}", file=sys.stderr, flush=True)
         campaign.save()
+        pause.pause_if_requested(done_before + n, len(campaign.runs))
 
 
 def report_html(results: dict[str, Any], figures: list[str], campaign: Campaign) -> str:

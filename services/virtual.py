@@ -539,6 +539,9 @@ class VirtualLab:
         except MotionRefused as exc:
             outcome, reason = "refused", str(exc)
             raise
+        except KeyboardInterrupt:
+            outcome, reason = "aborted", "interrupted (Ctrl-C)"
+            raise
         finally:
             info = None
             if recording is not None:
