@@ -277,10 +277,21 @@ def live_executor(session: Any, keys: Any, *, wait_s: float = 60.0, progress: bo
     from services.client import AliveWatcher
     from services.experiment import LOOP_SERVICES, RunError, run_experiment
 
+    def attempt(run: RunRecord) -> Any:
+        # After a failed run the robot may still be braking: wait for it, a while.
+        deadline = time.monotonic() + 20.0
+        while True:
+            try:
+                return run_experiment(session, keys, run.params, focal_mm=run.focal_mm,
+                                      progress=progress, record=True)
+            except RunError as exc:
+                if "another motion is running" not in str(exc) or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
+
     def execute(run: RunRecord, folder: Path) -> tuple[str, str | None, str]:
         try:
-            result = run_experiment(session, keys, run.params, focal_mm=run.focal_mm,
-                                    progress=progress, record=True)
+            result = attempt(run)
         except RunError as exc:
             state = "refused" if exc.exit_code == 2 and "refused" in str(exc) else "failed"
             watcher = AliveWatcher(session, keys)

@@ -137,6 +137,10 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
         plant = {"T_A_s": world.world.T_A_s, "K_A": world.world.K_A}
     result = identify(sinusoids, ramps, known, loop, plant=plant)
     result.warnings.extend(unreadable)
+    if not sinusoids:
+        result.warnings.append("no sinusoid sessions: no fit of G(s), no figures 4 and 5")
+    if not ramps:
+        result.warnings.append("no ramp sessions: no ramp slopes, no figure 7")
     if ramps and len(focals) == 1:
         result.warnings.append(f"all ramps at one focal length ({focals.pop():g} mm)")
     return result

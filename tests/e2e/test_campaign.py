@@ -77,7 +77,8 @@ def test_table1_fitted_in_the_papers_form_gives_the_papers_constants(
     # Every run was usable, and the reconstruction from the head record alone matched the
     # ground truth to under half of what the target moves in a field at its fastest (the
     # error is held for a field, so the reconstruction is a staircase).
-    assert len(results["sinusoids"]) == 17 and not results["warnings"]
+    assert len(results["sinusoids"]) == 17
+    assert results["warnings"] == ["no ramp sessions: no ramp slopes, no figure 7"]
     for point in results["sinusoids"]:
         per_field_deg = 2 * math.pi * point["freq_hz"] * point["amplitude_deg"] / 59.94
         assert point["reconstruction_rms_deg"] < 0.5 * per_field_deg, point
@@ -156,7 +157,7 @@ def test_ramp_slopes_per_focal_length_are_t_over_k(ramps: tuple[Path, dict[str, 
         assert slope == pytest.approx(ramp["expected_slope_s"], rel=0.03)
     assert ramp["paper_slope_s"] == pytest.approx((1 / 59.94) / 0.2)
     assert (folder / "report" / "figure7.png").stat().st_size > 10_000
-    assert not results["warnings"]
+    assert results["warnings"] == ["no sinusoid sessions: no fit of G(s), no figures 4 and 5"]
 
 
 def test_bad_plans_get_clear_errors(tmp_path: Path) -> None:

@@ -9,8 +9,12 @@ Tolerances, and why:
   and a few visual errors published late: runs give gains of 1.11-1.13 and lags of
   39-40 deg. So: gain within 0.08, phase within 4 deg.
 - 10 deg/s ramp at 39.8 mm: the plant's steady-state visual error per unit velocity is
-  1 / (K_C K_A) = 0.091 s (the visual error carries K_V, which cancels), 9 % above the paper's
-  T/K = 0.083 s; within 12 % of T/K.
+  1 / (K_C K_A) = 0.0916 s with the world's K_A = 54.6 (the visual error carries K_V, which
+  cancels): the discrete model's T/K with the loop's own gain per field, K = T K_C K_A (see
+  the README on the paper's 0.083 s); within 5 %.
+- Parity: the same 1 deg / 1 s run in the virtual-time runner (services/virtual.py), which
+  models the lab's timing but not its CPU contention: gain within 0.06, phase within 3 deg,
+  largest visual error within 15 %.
 """
 
 import os
@@ -24,11 +28,13 @@ import pytest
 import zenoh
 
 from analysis.model import closed_loop_response
+from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import FixationModel
 from services import lab
 from services.client import alive_services, open_client
-from services.experiment import RunError, run_experiment
+from services.experiment import RunError, analyze_session, run_experiment
+from services.virtual import VirtualLab
 from tests.conftest import fixlab
 
 pytestmark = pytest.mark.e2e
@@ -62,8 +68,27 @@ def test_ramp_10dps_at_39_8mm_has_the_steady_error_v_t_over_k(session: zenoh.Ses
     assert len(s.steady_errors_deg) == 2
     forward, back = s.steady_errors_deg
     assert forward > 0 > back  # the camera lags behind in both directions
-    assert s.steady_error_per_velocity_s == pytest.approx((1 / 59.94) / 0.2, rel=0.12)
+    plant = ServiceConfig().world
+    assert s.steady_error_per_velocity_s == pytest.approx(1 / (0.2 * plant.K_A), rel=0.05)
     assert not s.lost
+
+
+def test_the_virtual_runner_agrees_with_the_real_time_lab(session: zenoh.Session,
+                                                          tmp_path: Path) -> None:
+    params = {"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0", "cycles": "4"}
+    live = run_experiment(session, KEYS, params, focal_mm=24.5, progress=False,
+                          record=False).summary
+    virtual_lab = VirtualLab()
+    virtual_lab.advance(1.0)
+    run = virtual_lab.run(params, focal_mm=24.5, folder=tmp_path, name="parity")
+    assert run.outcome == "completed" and run.session is not None
+    virtual = analyze_session(Path(run.session.path)).summary
+    assert live.gain is not None and virtual.gain is not None
+    assert live.phase_deg is not None and virtual.phase_deg is not None
+    assert virtual.gain == pytest.approx(live.gain, abs=0.06)
+    assert virtual.phase_deg == pytest.approx(live.phase_deg, abs=3.0)
+    assert virtual.max_visual_error_deg == pytest.approx(live.max_visual_error_deg, rel=0.15)
+    assert not virtual.lost and not live.lost
 
 
 def test_a_motion_beyond_the_bound_loses_the_target(session: zenoh.Session) -> None:
