@@ -41,11 +41,11 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     seed: int = 0
     # The plant's own motor constants, calibrated so that the paper's method (a fit of its
     # continuous G(s), T_V = 50 ms, to a Table 1 campaign) gives its T_A = 0.025 s and
-    # K_A = 55: with the paper's values here that fit gives 0.0259 s and 55.4, because G(s)
+    # K_A = 55: with the paper's values here that fit gives 0.026 s and 55.4, because G(s)
     # ignores the field-rate sampling and hold (README, "How the world's motor constants
     # were chosen"). The sampled-data fit recovers these values themselves.
-    T_A_s: float = 0.0241  # pan motor lag
-    K_A: float = 54.6  # pan motor gain, 1/s
+    T_A_s: float = 0.0235  # pan motor lag
+    K_A: float = 54.5  # pan motor gain, 1/s
     pan_limit_deg: float = 90.0  # mechanical stops of the pan axis
     max_pan_speed_dps: float = 300.0  # a pan command asking for more is refused
     dead_man_s: float = 0.2  # no pan command for this long: the motor is commanded to stop

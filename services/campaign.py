@@ -211,8 +211,8 @@ img{{max-width:100%}}</style></head><body>
 <p>{sum(r.state == "completed" for r in campaign.runs)} of {len(campaign.runs)} runs completed.
 Numbers: <a href="results.json">results.json</a>.</p>
 <h2>Identified against the paper</h2>
-<table><tr><th></th><th>fit, paper's G(s) (T_V = 50 ms)</th><th>fit with the field-rate
-hold</th><th>paper</th><th>simulated plant / expected</th></tr>
+<table><tr><th></th><th>fit, paper's G(s) (T_V = 50 ms)</th><th>fit, sampled-data
+model</th><th>paper</th><th>simulated plant / expected</th></tr>
 {table}</table>
 <h2>Warnings</h2><ul>{warnings or "<li>none</li>"}</ul>
 <h2>Figures</h2>{images}

@@ -289,6 +289,16 @@ def cmd_zoom(args: argparse.Namespace) -> int:
 # --- run ----------------------------------------------------------------------------------
 
 
+def _lab_client(command: str, endpoint: str, alternative: str = "") -> zenoh.Session | None:
+    """A client session to the running lab, or None (and the reason on stderr)."""
+    try:
+        return open_client(endpoint)
+    except NoRouter:
+        print(f"fixlab {command}: the lab is down (no router at {endpoint}); start it with "
+              f"`fixlab up`{alternative}", file=sys.stderr)
+        return None
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from services.experiment import RunError, report, run_experiment
 
@@ -301,11 +311,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                   "arc_deg": repr(args.arc_deg)}
     if args.radius_m is not None:
         params["radius_m"] = repr(args.radius_m)
-    try:
-        session = open_client(endpoint)
-    except NoRouter:
-        print(f"fixlab run: the lab is down (no router at {endpoint}); start it with "
-              "`fixlab up`", file=sys.stderr)
+    session = _lab_client("run", endpoint)
+    if session is None:
         return 2
     frames = 0 if args.frames in (None, "none") else 1 if args.frames == "all" else int(
         args.frames)
@@ -395,6 +402,33 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         return 1
     print(summary_table(ident))
     print(f"wrote {len(written)} files to {out}: " + ", ".join(p.name for p in written))
+    return _serve_model(args, out) if args.serve else 0
+
+
+def _serve_model(args: argparse.Namespace, folder: Path) -> int:
+    """Have the running lab's analysis service answer from the model identified in
+    `folder` (its model.json)."""
+    from protocol.messages import ModelReply
+
+    if not (folder / "model.json").exists():
+        print("fixlab: no model was identified (no converged fit of G(s)): nothing to serve",
+              file=sys.stderr)
+        return 1
+    endpoint, prefix = _endpoint_and_prefix(args)
+    session = _lab_client("analyze", endpoint)
+    if session is None:
+        return 2
+    try:
+        answers = query(session, f"{Keys(prefix).analysis_load}?path={folder.resolve()}",
+                        timeout_s=5.0)
+    finally:
+        session.close()
+    if not answers or answers[0].ok is None:
+        print(f"fixlab: the analysis service did not load the model: "
+              f"{error_text(answers[0].error if answers else None)}", file=sys.stderr)
+        return 1
+    model = decode(answers[0].ok, ModelReply).model
+    print(f"the analysis service now answers from: {model.source}")
     return 0
 
 
@@ -413,11 +447,8 @@ def _carry_out_campaign(campaign: campaigns.Campaign, args: argparse.Namespace) 
                               "scheduling_s": t.scheduling_s(), "events": t.events})
     else:
         endpoint, prefix = _endpoint_and_prefix(args)
-        try:
-            session = open_client(endpoint)
-        except NoRouter:
-            print(f"fixlab campaign: the lab is down (no router at {endpoint}); start it "
-                  "with `fixlab up`, or add --virtual", file=sys.stderr)
+        session = _lab_client("campaign", endpoint, ", or add --virtual")
+        if session is None:
             return 2
         try:
             carry_out(campaign, live_executor(session, Keys(prefix), progress=not args.quiet),
@@ -464,7 +495,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     failed = [r for r in campaign.runs if r.state != "completed"]
     print(f"report: {page}" + (f"  ({len(failed)} runs not completed: "
                                + ", ".join(r.name for r in failed) + ")" if failed else ""))
-    return 0
+    return _serve_model(args, campaign.report_dir) if args.serve else 0
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -640,6 +671,9 @@ def build_parser() -> argparse.ArgumentParser:
     analyze.add_argument("sessions", nargs="*", help="session names or .mcap files")
     analyze.add_argument("--campaign", metavar="DIR", help="every session of a campaign folder")
     analyze.add_argument("--out", metavar="DIR", help="where to write the results and figures")
+    analyze.add_argument("--serve", action="store_true", help="then have the running lab's "
+                         "analysis service answer bounds and zoom from the identified model")
+    _client_flags(analyze)
     analyze.set_defaults(run=cmd_analyze)
 
     campaign = sub.add_parser("campaign", help="run the paper's tables (or a TOML plan) and "
@@ -651,6 +685,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "$FIXLAB_HOME/campaigns/<plan>-<live|virtual>; resumes if it exists)")
     campaign.add_argument("--seed", type=int, default=0, help="the virtual world's seed")
     campaign.add_argument("--quiet", action="store_true", help="no progress display")
+    campaign.add_argument("--serve", action="store_true", help="then have the running lab's "
+                          "analysis service answer bounds and zoom from the identified model")
     _client_flags(campaign)
     campaign.set_defaults(run=cmd_campaign)
 

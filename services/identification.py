@@ -34,7 +34,7 @@ from analysis.model import (
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from services.analysis.core import IdentifiedModel
-from services.experiment import recorded_config, session_streams
+from services.experiment import SessionStreams, recorded_config, session_streams
 from services.recorder.store import SessionError
 
 # One hop through the router on loopback (FIELD-NOTES: 0.33-0.42 ms round trip), where the
@@ -44,7 +44,10 @@ DEFAULT_TRANSPORT_S = 0.00025
 
 def measure_session(path: Path) -> SinusoidPoint | RampPoint:
     """One session's point, from its head record (SessionError: not a readable run)."""
-    streams = session_streams(path)
+    return _measure(session_streams(path), path.stem)
+
+
+def _measure(streams: SessionStreams, name: str) -> SinusoidPoint | RampPoint:
     plan, recorded = streams.plan, streams.recorded
     keys = Keys(recorded.messages[0].key.split("/", 1)[0])
     gaps = _recorded_gaps(recorded.metadata, keys.head_record)
@@ -52,7 +55,6 @@ def measure_session(path: Path) -> SinusoidPoint | RampPoint:
     t = np.array(streams.record.stamps)
     pan, error, tracking = streams.record.columns()
     state = recorded.metadata.get("fixlab.outcome", {}).get("state", "unclosed")
-    name = path.stem
     config = recorded_config(recorded, "analysis") or ServiceConfig()
     if plan.kind == "sinusoid":
         assert plan.period_s is not None and plan.amplitude_deg is not None
@@ -108,16 +110,20 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
     transport, plant_delay = DEFAULT_TRANSPORT_S, 2 * DEFAULT_TRANSPORT_S
     for path in sorted(paths):
         try:
-            point = measure_session(path)
+            streams = session_streams(path)
         except SessionError as exc:
             unreadable.append(f"{path.name}: not used ({exc})")
             continue
-        if config is None:
-            recorded = session_streams(path).recorded
+        point = _measure(streams, path.stem)
+        if config is None:  # the loop's configuration, from the first session
+            recorded = streams.recorded
             config = recorded_config(recorded, "analysis")
             world = recorded_config(recorded, "world")
             transport, plant_delay = _recorded_timing(recorded.metadata)
-        (sinusoids if isinstance(point, SinusoidPoint) else ramps).append(point)  # type: ignore[arg-type]
+        if isinstance(point, SinusoidPoint):
+            sinusoids.append(point)
+        else:
+            ramps.append(point)
     if not sinusoids and not ramps:
         raise SessionError("none of the sessions holds a run: " + "; ".join(unreadable))
     config = config or ServiceConfig()
@@ -234,7 +240,7 @@ def summary_table(ident: Identification) -> str:
                          f"{p.sigma_gain:6.3f}  {p.phase_deg:9.1f} {p.sigma_phase_deg:5.1f}"
                          f"     ({truth}){flag}")
     for fit, title in ((ident.paper_fit, "paper's G(s), T_V fixed"),
-                       (ident.sampled_fit, "with the field-rate sampling and hold")):
+                       (ident.sampled_fit, "sampled-data model: the loop's holds and delays")):
         if fit is None:
             continue
         g = complex(fit.response(1.0))

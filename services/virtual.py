@@ -91,13 +91,14 @@ class VirtualTiming:
 
     @property
     def plant_delay_s(self) -> float:
-        """The delay from the head's record to the motion, besides the controller's hold:
-        the pan it records is head_phase old (the encoder of the step before), and its
-        command reaches the world within that same step, which the world applies from the
-        step's start (head_phase before the command was sent). So none: the two cancel."""
-        encoder_age_s = self.head_phase_s
-        command_applied_s = -self.head_phase_s
-        return encoder_age_s + command_applied_s
+        """The mean delay from the head's record to the motion, besides the controller's
+        hold. At a head cycle a phase p after a world step, the pan it records is p old and
+        its command, arriving p + transport after the step, is applied from that step's
+        start: 0 in all. But where p < transport (the encoder has not arrived) or p > step -
+        transport (the command misses the next step), it is one step. The head's clock
+        drifts (30 ppm), so p takes every value in turn: one step times 2 transport / step,
+        on average 2 transport, as in the live lab."""
+        return 2.0 * self.transport_s
 
 
 # Each service stands for its own workstation: clocks that disagree, as in the paper's lab.

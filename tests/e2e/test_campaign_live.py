@@ -74,7 +74,8 @@ def test_a_live_campaign_survives_a_service_dying(running_lab: tuple[Path, str],
 
     helper = threading.Thread(target=kill_in_run_2_then_bring_back)
     helper.start()
-    done = fixlab("campaign", str(plan), "--out", str(out), home=home, timeout_s=400)
+    done = fixlab("campaign", str(plan), "--out", str(out), "--serve", home=home,
+                  timeout_s=400)
     helper.join()
     assert done.returncode == 0, done.stdout + done.stderr
     assert brought_back and "starting what is missing: vision" in brought_back[0]
@@ -94,3 +95,9 @@ def test_a_live_campaign_survives_a_service_dying(running_lab: tuple[Path, str],
         assert recorded.metadata["fixlab.outcome"]["state"] == "completed"
     report = (out / "report" / "report.html").read_text()
     assert "failed" in report and runs[1]["name"] in report
+    # --serve: the lab's analysis service now answers from the identified model.
+    assert "the analysis service now answers from: identified from 3 sinusoid" in done.stdout
+    bounds = fixlab("bounds", "--focal-mm", "24.5", "--freq-hz", "1", "--json", home=home)
+    assert bounds.returncode == 0, bounds.stderr
+    assert json.loads(bounds.stdout)["model"]["K_A"] == pytest.approx(fit["K_A"])
+    assert fixlab("analyze", "--campaign", str(out), "--serve", home=home).returncode == 0
