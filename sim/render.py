@@ -14,6 +14,7 @@ a real CCD, then adds seeded sensor noise and quantizes to mono8.
 from __future__ import annotations
 
 import functools
+import math
 import subprocess
 import sys
 from collections.abc import Sequence
@@ -207,16 +208,38 @@ class SensorNoise:
         total += self._scaled
 
 
+# The sub-steps of an exposure are rendered at least this close together in the image (in
+# pixels the target moves): finer steps would not change the blur.
+BLUR_STEP_PX = 1.0
+
+
+def blur_samples(samples: Sequence[tuple[FloatArray, FloatArray]], k: Intrinsics
+                 ) -> list[tuple[FloatArray, FloatArray]]:
+    """The sub-steps worth rendering: evenly spaced ones, as many as the target's motion in
+    the image over the exposure needs (one per BLUR_STEP_PX, all of them at most); a still
+    target is rendered once."""
+    first, last = samples[0], samples[-1]
+    moved_px = float(np.linalg.norm(target_centre_px(last[1], last[0], k)
+                                    - target_centre_px(first[1], first[0], k)))
+    count = min(len(samples), max(1, math.ceil(moved_px / BLUR_STEP_PX) + 1))
+    if count == len(samples):
+        return list(samples)
+    picks = np.rint(np.linspace(0, len(samples) - 1, count)).astype(int)
+    return [samples[i] for i in picks]
+
+
 def expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
            k: Intrinsics, *, noise_dn: float, noise: SensorNoise | None) -> Mono8:
-    """One field: the mean of the sub-step renders over the exposure, plus Gaussian sensor
-    noise of `noise_dn` grey levels (seeded, so a seed gives the same frames)."""
+    """One field: the mean of the sub-step renders over the exposure (as many as the motion
+    needs, see blur_samples), plus Gaussian sensor noise of `noise_dn` grey levels (seeded,
+    so a seed gives the same frames)."""
     if not samples:
         raise ValueError("an exposure needs at least one sub-step")
     total = np.zeros((k.height_px, k.width_px), np.float32)
-    for camera_pose, target_pose in samples:
+    rendered = blur_samples(samples, k)
+    for camera_pose, target_pose in rendered:
         renderer.render_into(total, camera_pose, target_pose, k)
-    total /= len(samples)
+    total /= len(rendered)
     if noise_dn > 0 and noise is not None:
         noise.add_to(total, noise_dn)
     np.clip(total, 0.0, 255.0, out=total)

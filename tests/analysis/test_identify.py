@@ -84,7 +84,7 @@ def test_fit_needs_enough_frequencies() -> None:
 # --- the sampled-data model and its fit ----------------------------------------------------
 
 TABLE1_FREQ = 1 / np.array([10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3])
-PLANT = msgspec.structs.replace(PAPER, T_A_s=0.0241, K_A=54.6)
+PLANT = msgspec.structs.replace(PAPER, T_A_s=0.0235, K_A=54.5)
 
 
 def _measured(model: FixationModel, loop: SampledLoop) -> tuple[np.ndarray, np.ndarray]:
@@ -105,8 +105,8 @@ def test_the_sampled_fit_recovers_the_plant_and_the_paper_fit_absorbs_the_hold()
     gain, phase = _measured(PLANT, loop)
     sampled = fit_g_of_s(TABLE1_FREQ, gain, phase, PAPER, loop=loop)
     assert sampled.converged and sampled.form == "sampled"
-    assert sampled.T_A_s == pytest.approx(0.0241, rel=1e-3)
-    assert sampled.K_A == pytest.approx(54.6, rel=1e-3)
+    assert sampled.T_A_s == pytest.approx(0.0235, rel=1e-3)
+    assert sampled.K_A == pytest.approx(54.5, rel=1e-3)
     paper = fit_g_of_s(TABLE1_FREQ, gain, phase, PAPER)
     # The continuous G(s) puts the controller's hold and the transport into a longer lag.
     assert paper.T_A_s > sampled.T_A_s * 1.02
