@@ -92,6 +92,16 @@ class Campaign:
         return [r for r in self.runs if r.state != "completed" and r.state != "refused"]
 
 
+def campaign_sessions(folder: Path) -> list[Path]:
+    """The sessions of a campaign folder: its completed runs' (campaign.json says where a
+    live campaign's recorder put them), else every .mcap in sessions/ or the folder."""
+    path = folder / CAMPAIGN_FILE
+    if path.exists():
+        runs = json.loads(path.read_text(encoding="utf-8"))["runs"]
+        return [Path(r["session"]) for r in runs if r["state"] == "completed" and r["session"]]
+    return sorted((folder / "sessions").glob("*.mcap")) or sorted(folder.glob("*.mcap"))
+
+
 ExecuteRun = Callable[[RunRecord, Path], tuple[str, str | None, str]]  # -> state, session, why
 
 
@@ -231,8 +241,7 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
         write_results,
     )
 
-    paths = [Path(r.session) for r in campaign.runs if r.state == "completed" and r.session]
-    ident = identify_sessions(paths)
+    ident = identify_sessions(campaign_sessions(campaign.folder))
     written = write_results(ident, campaign.report_dir)
     results = results_json(ident)
     results["campaign"] = {"plan": campaign.plan, "runner": campaign.runner,

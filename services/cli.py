@@ -386,8 +386,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             print(report(analyze_session(_session_path(args.sessions[0]))))
             return 0
         if args.campaign is not None:
-            paths = sorted((Path(args.campaign) / "sessions").glob("*.mcap")) or sorted(
-                Path(args.campaign).glob("*.mcap"))
+            paths = campaigns.campaign_sessions(Path(args.campaign))
             out = Path(args.out) if args.out else Path(args.campaign) / "report"
         elif args.sessions:
             paths = [_session_path(name) for name in args.sessions]
