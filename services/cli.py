@@ -255,16 +255,18 @@ def cmd_bounds(args: argparse.Namespace) -> int:
             ("field of view", f"{reply.fov_deg:.3f}", "deg"),
             (f"limit ({reply.margin:g} x FOV/2)", f"{reply.limit_deg:.3f}", "deg")]
     if reply.motion == "sinusoid":
-        print(f"sinusoid at {reply.freq_hz:g} Hz, {reply.focal_mm:g} mm:")
+        title = f"sinusoid at {reply.freq_hz:g} Hz, {reply.focal_mm:g} mm:"
         rows += [("camera gain |G|", f"{reply.gain:.4f}", ""),
                  ("camera phase", f"{reply.phase_deg:.2f}", "deg"),
                  ("visual error / amplitude", f"{reply.error_per_amplitude:.4f}", ""),
                  ("max amplitude", f"{reply.max_amplitude_deg:.3f}", "deg")]
     else:
-        print(f"constant velocity {reply.velocity_dps:g} deg/s, {reply.focal_mm:g} mm:")
+        title = f"constant velocity {reply.velocity_dps:g} deg/s, {reply.focal_mm:g} mm:"
         rows += [("steady-state visual error", f"{reply.predicted_error_deg:.3f}", "deg"),
                  ("max velocity", f"{reply.max_velocity_dps:.2f}", "deg/s"),
                  ("trackable", "yes" if reply.trackable else "NO", "")]
+    if not args.json:  # --json prints nothing but the JSON
+        print(title)
     _print_reply(reply, where, rows, args.json)
     return 0
 

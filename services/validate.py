@@ -33,6 +33,10 @@ ARM_LIMIT_SCALE = 4.0  # probes, as fractions of the predicted boundary
 BISECTIONS = 2
 MIN_FRACTION = 0.3  # the search gives up below this fraction of the prediction
 SINUSOID_MOTION_S = 4.0  # enough for the steady state after the start
+_LAB = ServiceConfig()
+K_V_OF_LAB = _LAB.model.K_V
+FIELD_RATE_HZ = _LAB.world.field_rate_hz
+SEARCH_MARGIN_DEG = _LAB.vision.search_margin_deg
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,6 +63,12 @@ class Line:
 
     def difference(self) -> float | None:
         return None if self.simulated is None else self.simulated / self.predicted - 1.0
+
+    @property
+    def predicted_in_image(self) -> float:
+        """Where the error in the image, K_V E for a sinusoid (v T/K already is one for a
+        ramp), reaches FOV/2: the paper's E(w, A) is the angle about the pan axis."""
+        return self.predicted / K_V_OF_LAB if self.kind == "sinusoid" else self.predicted
 
 
 def predicted_boundary(model: FixationModel, config: ServiceConfig, focal_mm: float,
@@ -170,10 +180,17 @@ def explain(line: Line, focal_mm: float, half_fov_deg: float) -> str:
     lost = [p for p in line.probes if p.lost]
     kept = [p for p in line.probes if not p.lost and not p.refused]
     peak = max((p.max_visual_error_deg for p in kept), default=0.0)
-    if abs(difference) <= 0.10:
-        return (f"within {abs(difference):.0%} of the linear model; the largest error kept "
-                f"was {peak:.2f} deg (FOV/2 = {half_fov_deg:.2f} deg)")
-    if difference < 0 and line.kind == "ramp":
+    in_image = line.simulated / line.predicted_in_image - 1.0
+    against = (f"{difference:+.0%} against the paper's bound"
+               f"{' (within 10 %)' if abs(difference) <= 0.10 else ''}, {in_image:+.0%} against "
+               "K_V E = FOV/2")
+    if line.kind == "sinusoid" and abs(in_image) <= 0.10:
+        return (f"{against}: lost where the error in the image reaches FOV/2 (the largest kept "
+                f"was {peak:.2f} of {half_fov_deg:.2f} deg). The image shows the angle about "
+                "the lens's nodal point, K_V = 0.9 times the angle about the pan axis that "
+                "E(w, A) is, so the paper's bound, E < FOV/2, is "
+                f"{1 / K_V_OF_LAB - 1:.0%} conservative")
+    if line.kind == "ramp" and difference < -0.10:
         best = max(kept, key=lambda p: p.value)
         steady_deg = best.value * ramp_error_per_velocity_s_of(line)
         return (f"lost {abs(difference):.0%} before the prediction: at {best.value:.3g} deg/s the"
@@ -182,14 +199,22 @@ def explain(line: Line, focal_mm: float, half_fov_deg: float) -> str:
                 f" as the arm accelerates) overshoots the steady state by "
                 f"{best.max_visual_error_deg / steady_deg - 1:.0%}, which the paper's bound "
                 "v T/K < FOV/2 leaves out (it holds for the steady state only)")
-    if difference < 0:
-        first = min(p.value for p in lost)
-        return (f"lost {abs(difference):.0%} before the prediction: at {first:.3g} {line.unit} the"
-                f" largest error kept was {peak:.2f} deg of {half_fov_deg:.2f}: the start "
-                "transient overshoots the steady state the model describes, or the matcher "
-                "loses the target before its centre leaves the field")
-    return (f"kept {difference:.0%} beyond the prediction: the linear model overestimates the "
-            f"error here ({peak:.2f} deg kept against FOV/2 = {half_fov_deg:.2f} deg)")
+    if line.kind == "sinusoid" and line.freq_hz is not None and in_image < -0.10:
+        # The image moves fastest as the error crosses zero: 2 pi f times its amplitude.
+        per_field_deg = 2 * math.pi * line.freq_hz * half_fov_deg / FIELD_RATE_HZ
+        if per_field_deg > SEARCH_MARGIN_DEG * 0.9:
+            return (f"{against}: near the bound the target moves {per_field_deg:.2f} deg in the"
+                    " image from one field to the next, about the matcher's search window "
+                    f"(+-{SEARCH_MARGIN_DEG:g} deg around the last position), so it loses the "
+                    "target before its centre leaves the field: a limit of the vision, not of "
+                    "the loop the model describes")
+    if abs(difference) <= 0.10:
+        return (f"{against}; the largest error kept was {peak:.2f} deg (FOV/2 = "
+                f"{half_fov_deg:.2f} deg)")
+    first = min(p.value for p in lost)
+    return (f"{against}: at {first:.3g} {line.unit} the largest error kept was {peak:.2f} deg "
+            f"of {half_fov_deg:.2f}: the start transient overshoots the steady state the model "
+            "describes")
 
 
 @dataclass
@@ -202,20 +227,22 @@ class Validation:
     def to_json(self) -> dict[str, Any]:
         return {"focal_mm": self.focal_mm, "half_fov_deg": self.half_fov_deg,
                 "model": self.model_source,
-                "lines": [{**asdict(line), "difference": line.difference(),
+                "lines": [{**asdict(line), "predicted_in_image": line.predicted_in_image,
+                           "difference": line.difference(),
                            "explanation": explain(line, self.focal_mm, self.half_fov_deg)}
                           for line in self.lines]}
 
     def table(self) -> str:
         rows = [f"bound validation at {self.focal_mm:g} mm (FOV/2 = {self.half_fov_deg:.2f} deg;"
                 f" predictions from {self.model_source})",
-                "   line        predicted      simulated    difference"]
+                "   line       paper's bound   K_V E = FOV/2   simulated   difference"]
         for line in self.lines:
             where = f"{line.freq_hz:g} Hz" if line.freq_hz is not None else "ramp"
             simulated = f"{line.simulated:8.3f}" if line.simulated is not None else "       -"
             diff = line.difference()
-            rows.append(f"   {where:<8} {line.predicted:8.3f} {line.unit:<5} {simulated} "
-                        f"{line.unit:<5} {f'{diff:+.1%}' if diff is not None else '-':>9}")
+            rows.append(f"   {where:<8} {line.predicted:8.3f} {line.unit:<5} "
+                        f"{line.predicted_in_image:8.3f} {line.unit:<5} {simulated} "
+                        f"{f'{diff:+.1%}' if diff is not None else '-':>9}")
             rows.append(f"            {explain(line, self.focal_mm, self.half_fov_deg)}")
         return "\n".join(rows)
 
@@ -265,6 +292,9 @@ def figure(validation: Validation, model: FixationModel, stem: Path) -> list[Pat
                  linewidths=0.5, alpha=0.5)
     axes.contour(freq, amplitude, error, levels=[validation.half_fov_deg], colors="C3",
                  linewidths=2)
+    axes.contour(freq, amplitude, error * model.K_V, levels=[validation.half_fov_deg],
+                 colors="C3", linewidths=1, linestyles="--")
+    axes.plot([], [], color="C3", lw=1, ls="--", label="K_V E = FOV/2 (the error in the image)")
     axes.plot([], [], color="C3", lw=2, label=f"predicted: E = FOV/2 ({validation.half_fov_deg:.2f}"
                                                 " deg)")
     for line in sines:
