@@ -189,7 +189,7 @@ def measure_sinusoid(session: str, t_s: FloatArray, pan_deg: FloatArray, error_d
     if not np.all(tracking[inside]):
         lost_at = float(t_s[inside][np.flatnonzero(~tracking[inside])[0]] - window_s[0])
         problems.append(f"the target was lost {lost_at:.2f} s into the motion")
-    if cycles < MIN_CYCLES:
+    if cycles < MIN_CYCLES - 0.01:  # (clocks drift: 2 cycles may measure 1.99997)
         problems.append(f"only {cycles:.1f} cycles after the start (need {MIN_CYCLES:g})")
     t_rec, target = reconstruct_target(t_s, pan_deg, error_deg, T_V_s, K_V)
     pan_at = np.interp(t_rec, t_s, pan_deg)

@@ -42,10 +42,11 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     # The plant's own motor constants, calibrated so that the paper's method (a fit of its
     # continuous G(s), T_V = 50 ms, to a Table 1 campaign) gives its T_A = 0.025 s and
     # K_A = 55: with the paper's values here that fit gives 0.026 s and 55.4, because G(s)
-    # ignores the field-rate sampling and hold (README, "How the world's motor constants
-    # were chosen"). The sampled-data fit recovers these values themselves.
-    T_A_s: float = 0.0235  # pan motor lag
-    K_A: float = 54.5  # pan motor gain, 1/s
+    # takes the controller's hold, the transports and the loops' scheduling for motor lag
+    # (README, "How the world's motor constants were chosen"). The sampled-data fit
+    # recovers these values themselves.
+    T_A_s: float = 0.0218  # pan motor lag
+    K_A: float = 54.1  # pan motor gain, 1/s
     pan_limit_deg: float = 90.0  # mechanical stops of the pan axis
     max_pan_speed_dps: float = 300.0  # a pan command asking for more is refused
     dead_man_s: float = 0.2  # no pan command for this long: the motor is commanded to stop

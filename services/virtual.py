@@ -78,6 +78,11 @@ class VirtualTiming:
     matcher's time per field, and where in their periods the loops start."""
 
     transport_s: float = 0.00025
+    # How late, besides the hop, the loops of the live lab on this 2-core machine take up
+    # the encoder (head) and the pan command (world): threads that wake late and wait for
+    # the CPU. Measured as the live lab's excess over the virtual's in a Table 1 campaign
+    # fitted in the paper's form (README, "How the world's motor constants were chosen").
+    scheduling_s: float = 0.0010
     render_s: float = 0.0025
     processing_s: float = 0.0004
     head_phase_s: float = 0.0009
@@ -85,25 +90,24 @@ class VirtualTiming:
 
     def __post_init__(self) -> None:
         step_s = 1.0 / 565.0
-        if not self.transport_s <= self.head_phase_s < step_s - self.transport_s:
-            raise ValueError("virtual timing: the head's cycles must fall between the world's "
-                             "steps with a transport delay to spare on each side")
+        if not 0.0 < self.head_phase_s < step_s:
+            raise ValueError("virtual timing: the head's cycles must start between two of "
+                             "the world's steps")
 
     @property
     def plant_delay_s(self) -> float:
         """The mean delay from the head's record to the motion, besides the controller's
-        hold. At a head cycle a phase p after a world step, the pan it records is p old and
-        its command, arriving p + transport after the step, is applied from that step's
-        start: 0 in all. But where p < transport (the encoder has not arrived) or p > step -
-        transport (the command misses the next step), it is one step. The head's clock
-        drifts (30 ppm), so p takes every value in turn: one step times 2 transport / step,
-        on average 2 transport, as in the live lab."""
-        return 2.0 * self.transport_s
+        hold: the encoder's age when the head records it (its latency plus, on average,
+        half a step) and the command's latency less the half step by which the world
+        applies it early (from the start of the step in which it arrives). The head's clock
+        drifts (30 ppm), so the two loops' phases take every value in turn, and on average
+        these add up to the two latencies."""
+        return 2.0 * (self.transport_s + self.scheduling_s)
 
 
 # Each service stands for its own workstation: clocks that disagree, as in the paper's lab.
 CLOCKS: Mapping[str, tuple[float, float]] = {  # service -> (offset_s, drift_ppm)
-    "world": (0.0, 0.0), "vision": (-250.0, -20.0), "head-controller": (1000.0, 30.0),
+    "world": (0.0, 0.0), "vision": (-250.0, -20.0), "head-controller": (1000.0, 150.0),
     "target-robot": (42.0, 50.0), "recorder": (7.0, -10.0),
 }
 
@@ -151,9 +155,11 @@ class Bus:
     """Zenoh's publish/subscribe as the lab uses it, on the scheduler: exact keys, bytes on
     the wire, each delivery `transport_s` after the publication."""
 
-    def __init__(self, scheduler: Scheduler, transport_s: float) -> None:
+    def __init__(self, scheduler: Scheduler, transport_s: float,
+                 later_s: Mapping[str, float] | None = None) -> None:
         self.scheduler = scheduler
         self.transport_s = transport_s
+        self.later_s = dict(later_s or {})  # keys whose subscribers take them up later
         self._subscribers: dict[str, list[Deliver]] = defaultdict(list)
         self.taps: list[Callable[[str, bytes, bytes | None, float], None]] = []
 
@@ -162,8 +168,9 @@ class Bus:
 
     def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
         arrives_s = self.scheduler.now_s + self.transport_s
+        taken_s = arrives_s + self.later_s.get(key, 0.0)
         for deliver in self._subscribers.get(key, ()):
-            self.scheduler.at(arrives_s, functools.partial(deliver, payload, attachment))
+            self.scheduler.at(taken_s, functools.partial(deliver, payload, attachment))
         for tap in self.taps:  # the recorder: written as it arrives, no event needed
             tap(key, payload, attachment, arrives_s)
 
@@ -223,7 +230,8 @@ class VirtualLab:
         self.timing = timing = timing or VirtualTiming()
         self.keys = keys = Keys(config.prefix)
         self.scheduler = sched = Scheduler()
-        self.bus = Bus(sched, timing.transport_s)
+        self.bus = Bus(sched, timing.transport_s, {keys.world_encoder: timing.scheduling_s,
+                                                   keys.world_cmd_pan: timing.scheduling_s})
         self.clocks = {name: ServiceClock(offset_s=offset, drift_ppm=drift,
                                           source=lambda: sched.now_s)
                        for name, (offset, drift) in clocks.items()}

@@ -9,7 +9,7 @@ Tolerances, and why:
   and a few visual errors published late: runs give gains of 1.11-1.13 and lags of
   39-40 deg. So: gain within 0.08, phase within 4 deg.
 - 10 deg/s ramp at 39.8 mm: the plant's steady-state visual error per unit velocity is
-  1 / (K_C K_A) = 0.0917 s with the world's K_A = 54.5 (the visual error carries K_V, which
+  1 / (K_C K_A) = 0.0924 s with the world's K_A = 54.1 (the visual error carries K_V, which
   cancels): the discrete model's T/K with the loop's own gain per field, K = T K_C K_A (see
   the README on the paper's 0.083 s); within 5 %.
 - Parity: the same 1 deg / 1 s run in the virtual-time runner (services/virtual.py), which
