@@ -24,7 +24,8 @@ from protocol.messages import BoundsReply, ErrorReply, FixationModel, ModelReply
 from services.client import alive_services, open_client, query
 from tests.conftest import StartService, fixlab
 
-pytestmark = pytest.mark.e2e
+# Whole campaigns: minutes, not the default 120 s per test.
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(900)]
 PAPER = FixationModel()
 
 

@@ -16,7 +16,8 @@ import pytest
 from services.recorder.store import read_session
 from tests.conftest import REPO
 
-pytestmark = pytest.mark.e2e
+# Whole campaigns: minutes, not the default 120 s per test.
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(900)]
 PLAN = """
 [[run]]
 kind = "sinusoid"

@@ -17,7 +17,8 @@ from services import lab
 from services.recorder.store import read_session
 from tests.conftest import fixlab
 
-pytestmark = pytest.mark.e2e
+# Whole campaigns: minutes, not the default 120 s per test.
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(900)]
 PLAN = """
 [[run]]
 kind = "sinusoid"

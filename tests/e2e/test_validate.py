@@ -10,7 +10,8 @@ import pytest
 
 from tests.conftest import fixlab
 
-pytestmark = pytest.mark.e2e
+# Whole campaigns: minutes, not the default 120 s per test.
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(900)]
 
 
 def test_the_sinusoid_bound_holds_within_10_percent_at_24_5_mm(tmp_path: Path) -> None:
