@@ -591,6 +591,12 @@ def _client_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prefix", help=f"key prefix (default {DEFAULT_PREFIX})")
 
 
+def _serve_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--serve", action="store_true", help="then have the running lab's "
+                        "analysis service answer bounds and zoom from the identified model")
+    _client_flags(parser)
+
+
 def _query_flags(parser: argparse.ArgumentParser) -> None:
     _client_flags(parser)
     parser.add_argument("--margin", type=float, help="fraction of FOV/2 to stay within (0, 1]")
@@ -672,9 +678,7 @@ def build_parser() -> argparse.ArgumentParser:
     analyze.add_argument("sessions", nargs="*", help="session names or .mcap files")
     analyze.add_argument("--campaign", metavar="DIR", help="every session of a campaign folder")
     analyze.add_argument("--out", metavar="DIR", help="where to write the results and figures")
-    analyze.add_argument("--serve", action="store_true", help="then have the running lab's "
-                         "analysis service answer bounds and zoom from the identified model")
-    _client_flags(analyze)
+    _serve_flags(analyze)
     analyze.set_defaults(run=cmd_analyze)
 
     campaign = sub.add_parser("campaign", help="run the paper's tables (or a TOML plan) and "
@@ -686,9 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "$FIXLAB_HOME/campaigns/<plan>-<live|virtual>; resumes if it exists)")
     campaign.add_argument("--seed", type=int, default=0, help="the virtual world's seed")
     campaign.add_argument("--quiet", action="store_true", help="no progress display")
-    campaign.add_argument("--serve", action="store_true", help="then have the running lab's "
-                          "analysis service answer bounds and zoom from the identified model")
-    _client_flags(campaign)
+    _serve_flags(campaign)
     campaign.set_defaults(run=cmd_campaign)
 
     check = sub.add_parser("validate", help="drive the simulated system across the predicted "
