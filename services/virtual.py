@@ -51,8 +51,8 @@ from protocol.messages import (
     ZoomCommand,
 )
 from services.head.core import HeadController, head_record
-from services.recorder.core import SessionBook, session_name
-from services.recorder.store import SessionWriter
+from services.recorder.core import SessionBook
+from services.recorder.store import SessionWriter, open_session
 from services.runner import config_record
 from services.target_robot.core import (
     CONTROL_RATE_HZ,
@@ -446,21 +446,7 @@ class VirtualLab:
 
     def _start_recording(self, folder: Path, name: str, experiment: dict[str, str],
                          frames: int) -> _Recording:
-        started_utc = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        base = session_name(name, started_utc)
-        for attempt in range(1, 100):
-            session = base if attempt == 1 else f"{base}-{attempt}"
-            path = folder / f"{session}.mcap"
-            info = SessionInfo(name=session, path=str(path), experiment=experiment,
-                               started_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                               state="recording", frames=frames)
-            try:
-                writer = SessionWriter(path, self.keys, info)
-                break
-            except FileExistsError:
-                continue
-        else:
-            raise FileExistsError(f"no free session file name for {base} in {folder}")
+        writer, info = open_session(folder, self.keys, name, experiment, frames)
         for service in CLOCKS:
             offset, drift = self.clocks[service].offset_s, self.clocks[service].drift_ppm
             config = msgspec.structs.replace(self.config, clock_offset_s=offset,

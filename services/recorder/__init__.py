@@ -29,8 +29,8 @@ from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import ErrorReply, SessionInfo
 from services.lab import fixlab_home
-from services.recorder.core import SessionBook, session_name
-from services.recorder.store import SessionWriter, list_sessions, sessions_dir
+from services.recorder.core import SessionBook
+from services.recorder.store import SessionWriter, list_sessions, open_session, sessions_dir
 from services.runner import (
     ServiceContext,
     query_params,
@@ -156,26 +156,15 @@ class Recorder:
             if self._session is not None:
                 self._reply_error(query, f"a session is recording: {self._session.info.name}")
                 return
-            started_utc = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-            base = session_name(params.get("name", "session"), started_utc)
-            for attempt in range(1, 100):  # two recordings never write the same file
-                name = base if attempt == 1 else f"{base}-{attempt}"
-                path = self.folder / f"{name}.mcap"
-                info = SessionInfo(name=name, path=str(path),
-                                   experiment={str(k): str(v) for k, v in experiment.items()},
-                                   started_at=time.strftime("%Y-%m-%dT%H:%M:%SZ",
-                                                            time.gmtime()),
-                                   state="recording", frames=frames)
-                try:
-                    writer = SessionWriter(path, self.context.keys, info)
-                    break
-                except FileExistsError:
-                    continue
-                except OSError as exc:
-                    self._reply_error(query, f"cannot create {path}: {exc.strerror or exc}")
-                    return
-            else:
-                self._reply_error(query, f"no free file name for {base}")
+            try:
+                writer, info = open_session(self.folder, self.context.keys,
+                                            params.get("name", "session"), experiment, frames)
+            except FileExistsError as exc:
+                self._reply_error(query, str(exc))
+                return
+            except OSError as exc:
+                self._reply_error(query, f"cannot create {exc.filename or self.folder}: "
+                                  f"{exc.strerror or exc}")
                 return
             self._record_configs(writer)
             session = _Session(writer, info, SessionBook(self.context.keys, frames=frames),
@@ -189,7 +178,7 @@ class Recorder:
             if frames:
                 self._subscribers.append(zs.declare_subscriber(self.context.keys.world_field,
                                                                self._on_sample))
-        self.context.log.info("session %s started (%s)", name, path)
+        self.context.log.info("session %s started (%s)", info.name, info.path)
         query.reply(self.context.keys.recorder_start, encode(info))
 
     def _record_configs(self, writer: SessionWriter) -> None:

@@ -23,6 +23,7 @@ import base64
 import collections
 import json
 import os
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +46,7 @@ from protocol.messages import (
     RecordEnvelope,
     SessionInfo,
 )
-from services.recorder.core import SessionBook, sender_stamp
+from services.recorder.core import SessionBook, sender_stamp, session_name
 
 ENVELOPE_PREFIX = "fixlab-recorder/envelope/"
 FIELD_ENCODING = "fixlab.mono8"
@@ -164,6 +165,27 @@ class SessionWriter:
         finally:
             self._file.close()
         write_summary(self.path, info)
+
+
+def open_session(folder: Path, keys: Keys, requested_name: str, experiment: dict[str, Any],
+                 frames: int) -> tuple[SessionWriter, SessionInfo]:
+    """Start a session file in `folder`, named by the start time and `requested_name`;
+    two recordings never write the same file (a taken name gets -2, -3, ...). OSError when
+    the folder cannot take it."""
+    started = time.gmtime()
+    base = session_name(requested_name, time.strftime("%Y%m%dT%H%M%SZ", started))
+    for attempt in range(1, 100):
+        name = base if attempt == 1 else f"{base}-{attempt}"
+        path = folder / f"{name}.mcap"
+        info = SessionInfo(name=name, path=str(path),
+                           experiment={str(k): str(v) for k, v in experiment.items()},
+                           started_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", started),
+                           state="recording", frames=frames)
+        try:
+            return SessionWriter(path, keys, info), info
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free file name for {base} in {folder}")
 
 
 def summary_path(path: Path) -> Path:
