@@ -35,7 +35,15 @@ class ServiceClock:
 
     def now_s(self) -> float:
         """This service's time now."""
-        return self._source() * (1.0 + self.drift_ppm * 1e-6) + self.offset_s
+        return self.reading_at(self._source())
+
+    def reading_at(self, source_s: float) -> float:
+        """What this clock reads when its source reads `source_s`."""
+        return source_s * (1.0 + self.drift_ppm * 1e-6) + self.offset_s
+
+    def source_at(self, reading_s: float) -> float:
+        """The source's time when this clock reads `reading_s` (the inverse)."""
+        return (reading_s - self.offset_s) / (1.0 + self.drift_ppm * 1e-6)
 
     def __repr__(self) -> str:
         return f"ServiceClock(offset_s={self.offset_s}, drift_ppm={self.drift_ppm})"

@@ -65,7 +65,7 @@ from services.vision.core import TargetTracker, visual_error
 from services.world.core import TRUTH_EVERY, field_meta, truth_sample
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
-from sim.scene import FixationScene
+from sim.scene import PHYSICS_RATE_HZ, FixationScene
 from sim.world import Exposure, SimWorld
 
 Deliver = Callable[[bytes, bytes | None], None]
@@ -89,8 +89,7 @@ class VirtualTiming:
     robot_phase_s: float = 0.0013
 
     def __post_init__(self) -> None:
-        step_s = 1.0 / 565.0
-        if not 0.0 < self.head_phase_s < step_s:
+        if not 0.0 < self.head_phase_s < 1.0 / PHYSICS_RATE_HZ:
             raise ValueError("virtual timing: the head's cycles must start between two of "
                              "the world's steps")
 
@@ -100,7 +99,7 @@ class VirtualTiming:
         hold: the encoder's age when the head records it (its latency plus, on average,
         half a step) and the command's latency less the half step by which the world
         applies it early (from the start of the step in which it arrives). The head's clock
-        drifts (30 ppm), so the two loops' phases take every value in turn, and on average
+        drifts (CLOCKS), so the two loops' phases take every value in turn, and on average
         these add up to the two latencies."""
         return 2.0 * (self.transport_s + self.scheduling_s)
 
@@ -188,9 +187,8 @@ class Timings:
     events: int = 0
 
     def add(self, other: Timings, sign: int = 1) -> None:
-        for name in ("physics_s", "render_s", "ncc_s", "recording_s", "total_s", "lab_s",
-                     "events"):
-            setattr(self, name, getattr(self, name) + sign * getattr(other, name))
+        for f in dataclasses.fields(self):
+            setattr(self, f.name, getattr(self, f.name) + sign * getattr(other, f.name))
 
     def scheduling_s(self) -> float:
         """Everything else: the scheduler, messages, the controller, the robot."""
@@ -203,7 +201,6 @@ class _Recording:
     book: SessionBook
     info: SessionInfo
     started_s: float
-    frames: int
 
 
 @dataclass
@@ -237,9 +234,6 @@ class VirtualLab:
                        for name, (offset, drift) in clocks.items()}
         self.stampers = {name: Stamper(clock) for name, clock in self.clocks.items()}
         self.timings = Timings()
-        self.world_events: list[WorldEvent] = []
-        self.head_events: list[HeadEvent] = []
-        self.statuses: list[MotionStatus] = []
         self._recording: _Recording | None = None
         self.motion_max_error_deg = 0.0
         self.motion_lost = False
@@ -248,11 +242,6 @@ class VirtualLab:
         self._build_vision()
         self._build_head()
         self._build_robot(arm_limit_scale)
-        self.bus.subscribe(keys.target_status, self._on_status)
-        self.bus.subscribe(keys.world_events, lambda p, _a: self.world_events.append(
-            decode(p, WorldEvent)))
-        self.bus.subscribe(keys.head_events, lambda p, _a: self.head_events.append(
-            decode(p, HeadEvent)))
 
     # --- the services ---------------------------------------------------------------------
 
@@ -319,8 +308,7 @@ class VirtualLab:
             frame = world.render(exposure)
             self.timings.render_s += time.perf_counter() - t0
             _, seq = self._stamp("world", keys.world_field)
-            meta = field_meta(world, frame, lambda t: t * (1 + clock.drift_ppm * 1e-6)
-                              + clock.offset_s, seq, self.timing.render_s)
+            meta = field_meta(world, frame, clock.reading_at, seq, self.timing.render_s)
             self.bus.put(keys.world_field, frame.image.tobytes(), encode(meta))
 
         # Physics step n happens at n dt, so the world's time is the time line's.
@@ -346,7 +334,7 @@ class VirtualLab:
             message = visual_error(found, meta, arrived_s, self.timing.processing_s,
                                    v.latency_s)
             ready_s = self.scheduler.now_s + self.timing.processing_s
-            due_s = self._true_time("vision", message.stamp_s)
+            due_s = clock.source_at(message.stamp_s)
             self.scheduler.at(max(ready_s, due_s), lambda: publish(message))
 
         def publish(message: VisionError) -> None:
@@ -424,23 +412,15 @@ class VirtualLab:
         self._put(self.keys.target_status, MotionStatus(
             stamp_s=stamp, seq=seq, state=state, kind=kind, detail=detail, plan=plan))
 
-    def _on_status(self, payload: bytes, _attachment: bytes | None) -> None:
-        self.statuses.append(decode(payload, MotionStatus))
-
-    def _true_time(self, service: str, stamp_s: float) -> float:
-        clock = self.clocks[service]
-        return (stamp_s - clock.offset_s) / (1 + clock.drift_ppm * 1e-6)
-
     # --- the recorder ---------------------------------------------------------------------
 
     def _record(self, key: str, payload: bytes, attachment: bytes | None,
                 arrives_s: float) -> None:
         recording = self._recording
-        if recording is None or (key == self.keys.world_field and not recording.frames):
+        if recording is None or (key == self.keys.world_field and not recording.book.frames):
             return
         t0 = time.perf_counter()
-        clock = self.clocks["recorder"]
-        received_s = arrives_s * (1 + clock.drift_ppm * 1e-6) + clock.offset_s
+        received_s = self.clocks["recorder"].reading_at(arrives_s)
         recording.writer.record(recording.book, key, payload, attachment, received_s, None)
         self.timings.recording_s += time.perf_counter() - t0
 
@@ -461,7 +441,7 @@ class VirtualLab:
         writer.add_config("analysis", config_record("analysis", "virtual", self.config,
                                                     {"runner": "virtual"}))
         recording = _Recording(writer, SessionBook(self.keys, frames=frames), info,
-                               self.scheduler.now_s, frames)
+                               self.scheduler.now_s)
         self._recording = recording
         return recording
 

@@ -44,3 +44,9 @@ def test_stamper_counts_each_channel_from_zero() -> None:
     source.t += 1
     assert stamper.next("a") == (102.0, 1)
     assert stamper.next("b") == (102.0, 0)
+
+
+def test_a_reading_maps_back_to_its_source_time() -> None:
+    clock = ServiceClock(offset_s=1000.0, drift_ppm=150.0, source=lambda: 2.0)
+    assert clock.now_s() == clock.reading_at(2.0) == pytest.approx(2.0 * 1.00015 + 1000.0)
+    assert clock.source_at(clock.reading_at(12.5)) == pytest.approx(12.5, abs=1e-12)
