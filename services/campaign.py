@@ -258,16 +258,10 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
 
 def virtual_executor(seed: int = 0) -> tuple[ExecuteRun, Any]:
     """Runs on one VirtualLab (built once, kept across runs like the real lab)."""
-    import msgspec
-
-    from protocol.config import ServiceConfig
     from services.target_robot.core import MotionRefused
     from services.virtual import VirtualLab
 
-    base = ServiceConfig()
-    lab = VirtualLab(msgspec.structs.replace(
-        base, world=msgspec.structs.replace(base.world, seed=seed)))
-    lab.advance(1.0)  # the loop locks on
+    lab = VirtualLab.started(seed=seed)
 
     def execute(run: RunRecord, folder: Path) -> tuple[str, str | None, str]:
         try:

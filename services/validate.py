@@ -84,12 +84,7 @@ Probing = Callable[[str, float, float | None], Probe]
 
 def virtual_probe(focal_mm: float, seed: int = 0) -> Probing:
     """One run per probe, each in a fresh virtual lab."""
-    import msgspec
-
     from services.virtual import VirtualLab
-
-    base = ServiceConfig()
-    config = msgspec.structs.replace(base, world=msgspec.structs.replace(base.world, seed=seed))
 
     def probe(kind: str, value: float, freq_hz: float | None) -> Probe:
         if kind == "sinusoid":
@@ -99,8 +94,7 @@ def virtual_probe(focal_mm: float, seed: int = 0) -> Probing:
                             cycles=max(3, math.ceil(SINUSOID_MOTION_S / period)))
         else:
             step = ramp(value, focal_mm)
-        lab = VirtualLab(config, arm_limit_scale=ARM_LIMIT_SCALE)
-        lab.advance(1.0)
+        lab = VirtualLab.started(seed=seed, arm_limit_scale=ARM_LIMIT_SCALE)
         try:
             run = lab.run(step.params, focal_mm=focal_mm, folder=None, name=step.name)
         except MotionRefused as exc:

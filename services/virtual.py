@@ -243,6 +243,17 @@ class VirtualLab:
         self._build_head()
         self._build_robot(arm_limit_scale)
 
+    @classmethod
+    def started(cls, *, seed: int = 0, arm_limit_scale: float = 1.0) -> VirtualLab:
+        """A lab with the default configuration and this world seed, run for a second so
+        that the loop has locked on to the target."""
+        base = ServiceConfig()
+        lab = cls(msgspec.structs.replace(base, world=msgspec.structs.replace(base.world,
+                                                                              seed=seed)),
+                  arm_limit_scale=arm_limit_scale)
+        lab.advance(1.0)
+        return lab
+
     # --- the services ---------------------------------------------------------------------
 
     def _put(self, key: str, message: msgspec.Struct) -> None:

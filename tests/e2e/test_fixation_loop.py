@@ -78,8 +78,7 @@ def test_the_virtual_runner_agrees_with_the_real_time_lab(session: zenoh.Session
     params = {"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0", "cycles": "4"}
     live = run_experiment(session, KEYS, params, focal_mm=24.5, progress=False,
                           record=False).summary
-    virtual_lab = VirtualLab()
-    virtual_lab.advance(1.0)
+    virtual_lab = VirtualLab.started()
     run = virtual_lab.run(params, focal_mm=24.5, folder=tmp_path, name="parity")
     assert run.outcome == "completed" and run.session is not None
     virtual = analyze_session(Path(run.session.path)).summary

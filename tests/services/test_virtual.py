@@ -4,11 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import msgspec
 import pytest
 
 from protocol.codec import decode
-from protocol.config import ServiceConfig
 from protocol.messages import HeadRecord, VisionError
 from services.recorder.store import read_session
 from services.virtual import Scheduler, VirtualLab, VirtualTiming
@@ -29,10 +27,7 @@ def test_the_scheduler_runs_events_in_time_order_and_ties_in_order_given() -> No
 
 
 def _record(tmp_path: Path, seed: int, name: str) -> tuple[list[HeadRecord], list[VisionError]]:
-    base = ServiceConfig()
-    lab = VirtualLab(msgspec.structs.replace(base, world=msgspec.structs.replace(
-        base.world, seed=seed)))
-    lab.advance(1.0)
+    lab = VirtualLab.started(seed=seed)
     run = lab.run(SHORT, focal_mm=24.5, folder=tmp_path / name, name=name)
     assert run.outcome == "completed" and run.session is not None and not run.lost
     recorded = read_session(Path(run.session.path))
