@@ -109,11 +109,16 @@ def sweep(line: Line, probe: Probing, progress: Callable[[str], None]) -> Line:
     lost probe."""
     kept: float | None = None
     lost: float | None = None
-    for fraction in STEPS:
-        value = line.predicted * fraction
+
+    def run(value: float) -> Probe:
         result = probe(line.kind, value, line.freq_hz)
         line.probes.append(result)
         progress(_probe_text(line, result))
+        return result
+
+    for fraction in STEPS:
+        value = line.predicted * fraction
+        result = run(value)
         if result.refused:
             line.note = f"the arm refuses {value:.3g} {line.unit}: {result.refused}"
             break
@@ -124,19 +129,15 @@ def sweep(line: Line, probe: Probing, progress: Callable[[str], None]) -> Line:
     fraction = STEPS[0]
     while lost is not None and kept is None and fraction > MIN_FRACTION:
         fraction *= 0.85  # lost from the first probe on: step down until it is kept
-        result = probe(line.kind, line.predicted * fraction, line.freq_hz)
-        line.probes.append(result)
-        progress(_probe_text(line, result))
-        if result.lost:
-            lost = line.predicted * fraction
+        value = line.predicted * fraction
+        if run(value).lost:
+            lost = value
         else:
-            kept = line.predicted * fraction
+            kept = value
     if lost is not None and kept is not None:
         for _ in range(BISECTIONS):
             value = (kept + lost) / 2
-            result = probe(line.kind, value, line.freq_hz)
-            line.probes.append(result)
-            progress(_probe_text(line, result))
+            result = run(value)
             if result.refused:
                 break
             if result.lost:
@@ -165,8 +166,9 @@ def ramp_error_per_velocity_s_of(line: Line) -> float:
     return line.half_fov_deg / line.predicted
 
 
-def explain(line: Line, focal_mm: float, half_fov_deg: float) -> str:
+def explain(line: Line) -> str:
     """Why the simulated boundary differs from the linear model's, where it does."""
+    half_fov_deg = line.half_fov_deg
     if line.simulated is None:
         return line.note
     difference = line.difference()
@@ -223,7 +225,7 @@ class Validation:
                 "model": self.model_source,
                 "lines": [{**asdict(line), "predicted_in_image": line.predicted_in_image,
                            "difference": line.difference(),
-                           "explanation": explain(line, self.focal_mm, self.half_fov_deg)}
+                           "explanation": explain(line)}
                           for line in self.lines]}
 
     def table(self) -> str:
@@ -237,7 +239,7 @@ class Validation:
             rows.append(f"   {where:<8} {line.predicted:8.3f} {line.unit:<5} "
                         f"{line.predicted_in_image:8.3f} {line.unit:<5} {simulated} "
                         f"{f'{diff:+.1%}' if diff is not None else '-':>9}")
-            rows.append(f"            {explain(line, self.focal_mm, self.half_fov_deg)}")
+            rows.append(f"            {explain(line)}")
         return "\n".join(rows)
 
 
