@@ -24,7 +24,13 @@ from analysis.model import (
     reconstructed_response,
     sampled_closed_loop_response,
 )
-from analysis.summary import RAMP_SETTLE_S, fit_sinusoid, gain_phase, steady_errors
+from analysis.summary import (
+    RAMP_SETTLE_S,
+    fit_sinusoid,
+    gain_phase,
+    lost_at_s,
+    steady_errors,
+)
 from protocol.messages import FixationModel
 
 FloatArray = npt.NDArray[np.float64]
@@ -163,6 +169,18 @@ MIN_CYCLES = 2.0  # after the skipped start
 SKIP_AT_LEAST_S = 1.0
 
 
+def _record_problems(t_s: FloatArray, tracking: npt.NDArray[np.bool_],
+                     window_s: tuple[float, float], gaps: int) -> list[str]:
+    """What makes a run's head record unfit for a fit: gaps, or a lost target."""
+    problems = []
+    if gaps:
+        problems.append(f"{gaps} messages of the head record missing")
+    lost_at = lost_at_s(t_s, tracking, window_s)
+    if lost_at is not None:
+        problems.append(f"the target was lost {lost_at:.2f} s into the motion")
+    return problems
+
+
 def _sigma_relative(fit_residual_rms: float, amplitude: float, fields: float) -> float:
     return fit_residual_rms / amplitude * math.sqrt(2.0 / max(fields, 1.0))
 
@@ -179,16 +197,10 @@ def measure_sinusoid(session: str, t_s: FloatArray, pan_deg: FloatArray, error_d
     of the known frequency over the motion window (on the record's clock) without its
     start (the first cycle, or SKIP_AT_LEAST_S). `truth` = (t, target, pan, window) on
     the world's clock, to compare."""
-    problems = []
+    problems = _record_problems(t_s, tracking, window_s, gaps)
     skip_s = max(1.0 / freq_hz, SKIP_AT_LEAST_S)
     begin, end = window_s[0] + skip_s, window_s[1]
     cycles = (end - begin) * freq_hz
-    inside = (t_s >= window_s[0]) & (t_s <= end)
-    if gaps:
-        problems.append(f"{gaps} messages of the head record missing")
-    if not np.all(tracking[inside]):
-        lost_at = float(t_s[inside][np.flatnonzero(~tracking[inside])[0]] - window_s[0])
-        problems.append(f"the target was lost {lost_at:.2f} s into the motion")
     if cycles < MIN_CYCLES - 0.01:  # (clocks drift: 2 cycles may measure 1.99997)
         problems.append(f"only {cycles:.1f} cycles after the start (need {MIN_CYCLES:g})")
     t_rec, target = reconstruct_target(t_s, pan_deg, error_deg, T_V_s, K_V)
@@ -257,13 +269,7 @@ def measure_ramp(session: str, t_s: FloatArray, error_deg: FloatArray,
                  gaps: int = 0) -> RampPoint:
     """The steady errors of a ramp run; `cruise_s` are the constant-velocity stretches on
     the record's clock."""
-    problems = []
-    if gaps:
-        problems.append(f"{gaps} messages of the head record missing")
-    inside = (t_s >= window_s[0]) & (t_s <= window_s[1])
-    if not np.all(tracking[inside]):
-        lost_at = float(t_s[inside][np.flatnonzero(~tracking[inside])[0]] - window_s[0])
-        problems.append(f"the target was lost {lost_at:.2f} s into the motion")
+    problems = _record_problems(t_s, tracking, window_s, gaps)
     steady = steady_errors(t_s, error_deg, cruise_s)
     if len(steady) < len(cruise_s) or not steady:
         problems.append("a constant-velocity stretch too short for a steady state (> "

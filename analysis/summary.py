@@ -71,6 +71,15 @@ def steady_errors(t_s: npt.ArrayLike, error_deg: npt.ArrayLike,
     return means
 
 
+def lost_at_s(t_s: FloatArray, tracking: npt.NDArray[np.bool_],
+              window_s: tuple[float, float]) -> float | None:
+    """When, from the window's start, the head first stopped tracking within it (None: it
+    tracked throughout)."""
+    inside = (t_s >= window_s[0]) & (t_s <= window_s[1])
+    holding = np.flatnonzero(~tracking[inside])
+    return float(t_s[inside][holding[0]] - window_s[0]) if holding.size else None
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RunSummary:
     """What `fixlab run` reports at the end of a motion."""
@@ -102,9 +111,7 @@ def summarize_run(*, kind: str, freq_hz: float | None, velocity_dps: float | Non
         record_t_s <= motion_window_record_s[1])
     errors = record_error_deg[in_record]
     max_error = float(np.max(np.abs(errors))) if errors.size else math.nan
-    holding = np.flatnonzero(~record_tracking[in_record])
-    lost_at = (float(record_t_s[in_record][holding[0]] - motion_window_record_s[0])
-               if holding.size else None)
+    lost_at = lost_at_s(record_t_s, record_tracking, motion_window_record_s)
     if kind == "sinusoid":
         assert freq_hz is not None
         # Skip the first cycle: the steady state is what the frequency response describes.
