@@ -8,6 +8,7 @@ Discrete, one field per sample (section 5.1):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,10 +52,15 @@ def low_frequency_delay_s(model: FixationModel) -> float:
     return float(-np.angle(closed_loop_response(model, omega / (2 * np.pi))) / omega)
 
 
+def peak_hz(response: Callable[[FloatArray], ComplexArray], max_hz: float = 10.0) -> float:
+    """The frequency of a response's gain peak, on a grid of 0.5 mHz up to max_hz."""
+    freq = np.linspace(0.01, max_hz, 20_000)
+    return float(freq[np.argmax(np.abs(response(freq)))])
+
+
 def resonance_hz(model: FixationModel, max_hz: float = 10.0) -> float:
     """The frequency of the gain peak (the paper: about 2 Hz)."""
-    freq = np.linspace(0.01, max_hz, 20_000)
-    return float(freq[np.argmax(np.abs(closed_loop_response(model, freq)))])
+    return peak_hz(lambda freq: closed_loop_response(model, freq), max_hz)
 
 
 # --- the discrete model ------------------------------------------------------------------

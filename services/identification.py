@@ -28,6 +28,7 @@ from analysis.model import (
     critical_gain,
     discrete_poles,
     low_frequency_delay_s,
+    peak_hz,
     ramp_error_per_velocity_s,
     stability_gain,
 )
@@ -159,7 +160,6 @@ def _fit_json(fit: ModelFit | None) -> dict[str, Any] | None:
     if fit is None:
         return None
     at_1hz = complex(fit.response(1.0))
-    freq = np.linspace(0.05, 10.0, 4000)
     return {
         "form": fit.form, "converged": fit.converged, "message": fit.message,
         "T_A_s": fit.T_A_s, "sigma_T_A_s": fit.sigma_T_A_s,
@@ -168,7 +168,7 @@ def _fit_json(fit: ModelFit | None) -> dict[str, Any] | None:
         "residual_rms": fit.residual_rms,
         "gain_at_1hz": abs(at_1hz),
         "phase_at_1hz_deg": math.degrees(math.atan2(at_1hz.imag, at_1hz.real)),
-        "resonance_hz": float(freq[np.argmax(np.abs(fit.response(freq)))]),
+        "resonance_hz": peak_hz(fit.response),
         "low_frequency_delay_s": (low_frequency_delay_s(fit.model) if fit.form == "paper"
                                   else None),
     }
