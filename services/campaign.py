@@ -234,22 +234,15 @@ model</th><th>paper</th><th>simulated plant / expected</th></tr>
 def write_report(campaign: Campaign) -> tuple[Path, str]:
     """Identify from the campaign's completed sessions and write report/; returns the
     report page and the printed summary."""
-    from services.identification import (
-        identify_sessions,
-        results_json,
-        summary_table,
-        write_results,
-    )
+    from services.identification import identify_sessions, summary_table, write_results
 
     ident = identify_sessions(campaign_sessions(campaign.folder))
-    written = write_results(ident, campaign.report_dir)
-    results = results_json(ident)
-    results["campaign"] = {"plan": campaign.plan, "runner": campaign.runner,
-                           "timings": campaign.timings,
-                           "failed_runs": [r.name for r in campaign.runs
-                                           if r.state not in ("completed",)]}
-    (campaign.report_dir / "results.json").write_text(json.dumps(results, indent=2),
-                                                       encoding="utf-8")
+    about = {"campaign": {"plan": campaign.plan, "runner": campaign.runner,
+                          "timings": campaign.timings,
+                          "failed_runs": [r.name for r in campaign.runs
+                                          if r.state != "completed"]}}
+    written = write_results(ident, campaign.report_dir, extra=about)
+    results = json.loads(written[0].read_text(encoding="utf-8"))
     figures = [p.name for p in written if p.suffix == ".png"]
     page = campaign.report_dir / "report.html"
     page.write_text(report_html(results, figures, campaign), encoding="utf-8")

@@ -265,13 +265,15 @@ def summary_table(ident: Identification) -> str:
     return "\n".join(lines)
 
 
-def write_results(ident: Identification, folder: Path, *, focal_mm: float = 24.5) -> list[Path]:
-    """results.json and the figures (PNG and SVG) in `folder`."""
+def write_results(ident: Identification, folder: Path, *, focal_mm: float = 24.5,
+                  extra: dict[str, Any] | None = None) -> list[Path]:
+    """results.json (with `extra` merged in) and the figures (PNG and SVG) in `folder`."""
     from analysis import figures  # matplotlib only here
 
     folder.mkdir(parents=True, exist_ok=True)
     written = [folder / "results.json"]
-    written[0].write_text(json.dumps(results_json(ident), indent=2), encoding="utf-8")
+    written[0].write_text(json.dumps({**results_json(ident), **(extra or {})}, indent=2),
+                          encoding="utf-8")
     if ident.paper_fit is not None and ident.paper_fit.converged:
         used = len(ident.used_sinusoids())
         model = ident.model(f"identified from {used} sinusoid and {len(ident.ramps)} ramp "
