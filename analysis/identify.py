@@ -17,6 +17,7 @@ import msgspec
 import numpy as np
 import numpy.typing as npt
 from scipy.optimize import least_squares, minimize_scalar
+from scipy.signal import lfilter
 
 from analysis.model import (
     SampledLoop,
@@ -318,6 +319,72 @@ def fit_ramp_slopes(points: list[RampPoint]) -> dict[float, RampSlope]:
                                   sigma_slope_s=float(math.sqrt(max(covariance[0, 0], 0.0))),
                                   intercept_deg=float(intercept), points=len(v))
     return slopes
+
+
+# --- the plant path, from the head's commands ------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlantPathFit:
+    """The actuation seen from the head's record alone: the increments it commanded and the
+    pan angles it read back. The pan is modelled as the motor's response (T_A, K_A) to the
+    increments, each held for its cycle, `delay_s` later: the command's way to the axis
+    plus the encoder reading's way back. No visual error and no clock but the head's."""
+
+    delay_s: float
+    T_A_s: float
+    K_A: float
+    residual_rms_deg: float  # of the detrended pan
+    signal_rms_deg: float
+
+
+PLANT_DETREND_S = 0.3  # a moving mean this long is taken off both, for the axis's drift
+PLANT_MAX_DELAY_S = 0.02
+
+
+def fit_plant_path(t_s: npt.ArrayLike, increment_deg: npt.ArrayLike, pan_deg: npt.ArrayLike,
+                   *, guess: FixationModel) -> PlantPathFit:
+    """Least-squares (delay, T_A, K_A) of the pan's response to the commanded increments.
+    The record is put on a uniform grid at its median period (each increment held, as the
+    world holds the last one it received, across any missed cycles)."""
+    t = np.asarray(t_s, dtype=np.float64)
+    u_rec = np.asarray(increment_deg, dtype=np.float64)
+    pan_rec = np.asarray(pan_deg, dtype=np.float64)
+    dt = float(np.median(np.diff(t)))
+    grid = np.arange(t[0], t[-1], dt)
+    u = u_rec[np.searchsorted(t, grid, side="right") - 1]
+    pan = np.interp(grid, t, pan_rec)
+    width = max(3, round(PLANT_DETREND_S / dt) | 1)
+    inner = slice(width, len(grid) - width)
+    if inner.stop - inner.start < width:
+        raise ValueError("the record is too short to identify the plant path")
+
+    def detrended(y: FloatArray) -> FloatArray:
+        return (y - np.convolve(y, np.ones(width) / width, mode="same"))[inner]
+
+    measured = detrended(pan)
+
+    def modelled(p: FloatArray) -> FloatArray:
+        delay, T_A, K_A = p
+        a = math.exp(-dt / T_A)
+        drive = K_A * u
+        v = lfilter([0.0, 1.0 - a], [1.0, -a], drive)  # the velocity at each grid time
+        step = drive * dt + (v - drive) * T_A * (1.0 - a)  # the pan's, exact for u held
+        response = np.concatenate(([0.0], np.cumsum(step)[:-1]))
+        return detrended(np.interp(grid - delay, grid, response))
+
+    def residual(p: FloatArray) -> FloatArray:
+        return modelled(p) - measured
+
+    fits = [least_squares(residual, [d0, guess.T_A_s, guess.K_A],
+                          bounds=([0.0, 1e-3, 1.0], [PLANT_MAX_DELAY_S, 1.0, 1e3]),
+                          x_scale=[1e-3, 1e-3, 1.0])
+            for d0 in (0.001, 0.004, 0.008)]  # the delay's cost has local minima a cycle apart
+    best = min(fits, key=lambda f: float(f.cost))
+    delay, T_A, K_A = (float(x) for x in best.x)
+    return PlantPathFit(delay_s=delay, T_A_s=T_A, K_A=K_A,
+                        residual_rms_deg=float(np.sqrt(np.mean(best.fun ** 2))),
+                        signal_rms_deg=float(np.sqrt(np.mean(measured ** 2))))
 
 
 # --- a campaign's identification -----------------------------------------------------------

@@ -137,12 +137,8 @@ class ServiceContext:
         counted in `bad_input` and logged, never fatal."""
 
         def guarded(sample: zenoh.Sample) -> None:
-            try:
-                message = decode(sample.payload.to_bytes(), message_type)
-            except DecodeError as exc:
-                self.bad_input[key] += 1
-                self.log.warning("malformed payload on %s (%d so far): %s",
-                                 sample.key_expr, self.bad_input[key], exc)
+            message = self._decoded(sample, key, message_type)
+            if message is None:
                 return
             try:
                 handle(message, sample)
@@ -151,6 +147,34 @@ class ServiceContext:
                 self.log.exception("handling a sample on %s failed", sample.key_expr)
 
         self._declared.append(self.session.declare_subscriber(key, guarded))
+
+    def declare_polled_subscriber(self, key: str, message_type: type[T]
+                                  ) -> Callable[[], list[T]]:
+        """A subscriber that queues its samples for a loop to take (the returned function:
+        every message since the last call, decoded, in order). No callback thread runs, so
+        no thread of Zenoh's takes the interpreter from a real-time loop."""
+        subscriber = self.session.declare_subscriber(key)
+        self._declared.append(subscriber)
+
+        def take() -> list[T]:
+            messages = []
+            while (sample := subscriber.try_recv()) is not None:
+                message = self._decoded(sample, key, message_type)
+                if message is not None:
+                    messages.append(message)
+            return messages
+
+        return take
+
+    def _decoded(self, sample: zenoh.Sample, key: str, message_type: type[T]) -> T | None:
+        """The sample's message; None (counted in `bad_input`, logged) if malformed."""
+        try:
+            return decode(sample.payload.to_bytes(), message_type)
+        except DecodeError as exc:
+            self.bad_input[key] += 1
+            self.log.warning("malformed payload on %s (%d so far): %s",
+                             sample.key_expr, self.bad_input[key], exc)
+            return None
 
     def declare_publisher(self, key: str) -> zenoh.Publisher:
         """A reliable publisher that blocks rather than drops under load."""

@@ -32,7 +32,6 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from protocol.backend import CommandRefused
 from protocol.clock import ServiceClock, Stamper
 from protocol.codec import decode, encode
 from protocol.config import ServiceConfig
@@ -50,7 +49,7 @@ from protocol.messages import (
     WorldEvent,
     ZoomCommand,
 )
-from services.head.core import HeadController, head_record
+from services.head.core import HeadController, head_record, take_newest
 from services.recorder.core import SessionBook
 from services.recorder.store import SessionWriter, open_session
 from services.runner import config_record
@@ -62,7 +61,7 @@ from services.target_robot.core import (
     motion_plan,
 )
 from services.vision.core import TargetTracker, visual_error
-from services.world.core import TRUTH_EVERY, field_meta, truth_sample
+from services.world.core import TRUTH_EVERY, apply_commands, field_meta, truth_sample
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
 from sim.scene import PHYSICS_RATE_HZ, FixationScene
@@ -265,37 +264,26 @@ class VirtualLab:
     def _build_world(self) -> None:
         keys, world_config = self.keys, self.config.world
         self.world = world = SimWorld(world_config, self.config.optics)
-        pending: list[Callable[[], None]] = []
+        zooms: list[ZoomCommand] = []
+        arcs: list[ArcSetpoint] = []
+        pans: list[PanCommand] = []
 
         def refused(detail: str) -> None:
             stamp, seq = self._stamp("world", keys.world_events)
             self._put(keys.world_events, WorldEvent(stamp_s=stamp, seq=seq,
                                                              kind="refused", detail=detail))
 
-        def on_pan(payload: bytes, _attachment: bytes | None) -> None:
-            m = decode(payload, PanCommand)
-            pending.append(lambda: world.set_pan_command(m.increment_deg))
-
-        def on_zoom(payload: bytes, _attachment: bytes | None) -> None:
-            m = decode(payload, ZoomCommand)
-            pending.append(lambda: world.set_zoom(m.focal_mm))
-
-        def on_arc(payload: bytes, _attachment: bytes | None) -> None:
-            m = decode(payload, ArcSetpoint)
-            pending.append(lambda: world.set_target_arc(m.arc_deg, m.radius_m, m.velocity_dps))
-
-        self.bus.subscribe(keys.world_cmd_pan, on_pan)
-        self.bus.subscribe(keys.world_cmd_zoom, on_zoom)
-        self.bus.subscribe(keys.world_cmd_arc, on_arc)
+        # Commands queue until the next step takes them, as the world service polls them.
+        self.bus.subscribe(keys.world_cmd_pan, lambda p, _a: pans.append(decode(p, PanCommand)))
+        self.bus.subscribe(keys.world_cmd_zoom,
+                           lambda p, _a: zooms.append(decode(p, ZoomCommand)))
+        self.bus.subscribe(keys.world_cmd_arc, lambda p, _a: arcs.append(decode(p, ArcSetpoint)))
         clock = self.clocks["world"]
 
         def physics() -> None:
-            for action in pending:  # commands apply at the next step, as in the real world
-                try:
-                    action()
-                except CommandRefused as exc:
-                    refused(str(exc))
-            pending.clear()
+            apply_commands(world, zooms=zooms, arcs=arcs, pans=pans, refused=refused)
+            for queued in (zooms, arcs, pans):
+                queued.clear()
             t0 = time.perf_counter()
             result = world.step(render_inline=False)
             self.timings.physics_s += time.perf_counter() - t0
@@ -361,13 +349,17 @@ class VirtualLab:
         self.controller = controller = HeadController(K_C=head.K_C,
                                                       hold_after_s=head.hold_after_s)
         clock = self.clocks["head-controller"]
-        self.bus.subscribe(keys.world_encoder, lambda p, _a: controller.on_encoder(
-            decode(p, EncoderSample).pan_deg))
-        self.bus.subscribe(keys.vision_error, lambda p, _a: controller.on_visual_error(
-            decode(p, VisionError), clock.now_s()))
+        # Samples queue until the next cycle takes the newest, as the head service polls them.
+        encoder: list[EncoderSample] = []
+        errors: list[VisionError] = []
+        self.bus.subscribe(keys.world_encoder, lambda p, _a: encoder.append(
+            decode(p, EncoderSample)))
+        self.bus.subscribe(keys.vision_error, lambda p, _a: errors.append(
+            decode(p, VisionError)))
 
         def cycle() -> None:
             now_s = clock.now_s()
+            take_newest(controller, encoder, errors, now_s)
             command = controller.step(now_s)
             if self.robot.running:
                 self.motion_max_error_deg = max(self.motion_max_error_deg,

@@ -30,7 +30,7 @@ from protocol.messages import (
     VisionError,
     ZoomCommand,
 )
-from services.head.core import HeadController, head_record
+from services.head.core import HeadController, head_record, take_newest
 from services.runner import ServiceContext, run_service, service_main, service_parser
 
 NAME = "head-controller"
@@ -42,7 +42,6 @@ class HeadService:
         head = context.config.head
         self.controller = HeadController(K_C=head.K_C, hold_after_s=head.hold_after_s)
         self.period_s = 1.0 / head.rate_hz
-        self._lock = threading.Lock()
         # Loop timing, for the shutdown log and the benchmark: the last minute of periods.
         self.periods_s: deque[float] = deque(maxlen=round(head.rate_hz * 60))
         self.missed = 0
@@ -51,19 +50,12 @@ class HeadService:
         self._record = context.declare_publisher(keys.head_record)
         self._events = context.declare_publisher(keys.head_events)
         self._zoom = context.declare_publisher(keys.world_cmd_zoom)
-        context.declare_subscriber(keys.world_encoder, EncoderSample, self._on_encoder)
-        context.declare_subscriber(keys.vision_error, VisionError, self._on_error)
+        # The control loop takes the encoder and the visual errors itself, each cycle: no
+        # callback thread competes with it for the interpreter (they delayed its cycles).
+        self._encoder = context.declare_polled_subscriber(keys.world_encoder, EncoderSample)
+        self._errors = context.declare_polled_subscriber(keys.vision_error, VisionError)
         context.declare_queryable(keys.head_zoom, self._on_zoom)
         self._thread = threading.Thread(target=self._loop, name="control", daemon=True)
-
-    def _on_encoder(self, message: EncoderSample, _sample: zenoh.Sample) -> None:
-        with self._lock:
-            self.controller.on_encoder(message.pan_deg)
-
-    def _on_error(self, message: VisionError, _sample: zenoh.Sample) -> None:
-        received_s = self.context.clock.now_s()
-        with self._lock:
-            self.controller.on_visual_error(message, received_s)
 
     def _on_zoom(self, query: zenoh.Query) -> None:
         optics = self.context.config.optics
@@ -108,9 +100,9 @@ class HeadService:
         try:
             while not context.stop.is_set():
                 now_s = clock.now_s()
-                with self._lock:
-                    command = self.controller.step(now_s)
-                    pan_deg = self.controller.pan_deg
+                take_newest(self.controller, self._encoder(), self._errors(), now_s)
+                command = self.controller.step(now_s)
+                pan_deg = self.controller.pan_deg
                 if command.event is not None:
                     self.event(*command.event)
                 _, seq = stamper.next(keys.world_cmd_pan)

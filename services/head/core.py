@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from protocol.messages import HeadRecord, VisionError
+from protocol.messages import EncoderSample, HeadRecord, VisionError
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,3 +68,15 @@ def head_record(command: Command, pan_deg: float, stamp_s: float, seq: int) -> H
                       visual_error_deg=command.visual_error_deg,
                       visual_error_age_s=command.visual_error_age_s,
                       increment_deg=command.increment_deg, tracking=command.tracking)
+
+
+def take_newest(controller: HeadController, encoder: list[EncoderSample],
+                errors: list[VisionError], now_s: float) -> None:
+    """Hand the controller the newest encoder reading and visual error that arrived since
+    the last cycle (the error counts as received now), and empty both lists."""
+    if encoder:
+        controller.on_encoder(encoder[-1].pan_deg)
+    if errors:
+        controller.on_visual_error(errors[-1], now_s)
+    encoder.clear()
+    errors.clear()

@@ -13,16 +13,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-import zenoh
-
-from protocol.backend import CommandRefused
 from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import (
@@ -33,7 +31,7 @@ from protocol.messages import (
     ZoomCommand,
 )
 from services.runner import ServiceContext, run_service, service_main, service_parser
-from services.world.core import TRUTH_EVERY, field_meta, truth_sample
+from services.world.core import TRUTH_EVERY, apply_commands, field_meta, truth_sample
 from sim.render import SapienRenderer, vulkan_device_available
 from sim.world import Exposure, SimWorld
 
@@ -53,8 +51,10 @@ class WorldStats:
     slips: int = 0
     started_s: float = 0.0
     stopped_s: float = 0.0
-    # The last minute of physics step durations (for the benchmark's figures).
+    # The last minute of physics step durations, and of how late each step started
+    # against its slot on the wall clock (for the shutdown log and the benchmark).
     step_s: deque[float] = field(default_factory=lambda: deque(maxlen=565 * 60))
+    late_s: deque[float] = field(default_factory=lambda: deque(maxlen=565 * 60))
 
     def real_time_factor(self, dt_s: float) -> float:
         """Simulated time over the wall time the physics loop ran."""
@@ -96,7 +96,6 @@ class WorldRunner:
         self.context = context
         self.world = world
         self.stats = WorldStats()
-        self._commands: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         # The newest exposure wins: a render thread starved of the CPU drops a field rather
         # than fall behind (a backlog would add its length to the loop's delay for good).
         self._exposures: queue.Queue[Exposure] = queue.Queue(maxsize=RENDER_QUEUE_FIELDS)
@@ -105,23 +104,15 @@ class WorldRunner:
         self._truth = context.declare_publisher(keys.world_truth)
         self._fields = context.declare_publisher(keys.world_field)
         self._events = context.declare_publisher(keys.world_events)
-        context.declare_subscriber(keys.world_cmd_pan, PanCommand, self._on_pan)
-        context.declare_subscriber(keys.world_cmd_zoom, ZoomCommand, self._on_zoom)
-        context.declare_subscriber(keys.world_cmd_arc, ArcSetpoint, self._on_arc)
+        # Commands are taken by the physics thread itself, between steps: no callback thread
+        # competes with it for the interpreter (with them, 1 % of steps started 16-27 ms late
+        # in the full lab; without, 3.6-5 ms).
+        self._pan_commands = context.declare_polled_subscriber(keys.world_cmd_pan, PanCommand)
+        self._zoom_commands = context.declare_polled_subscriber(keys.world_cmd_zoom, ZoomCommand)
+        self._arc_commands = context.declare_polled_subscriber(keys.world_cmd_arc, ArcSetpoint)
         self._epoch_s = 0.0
         self._threads = [threading.Thread(target=self._physics, name="physics", daemon=True),
                          threading.Thread(target=self._render, name="render", daemon=True)]
-
-    # Commands are applied by the physics thread, between steps.
-    def _on_pan(self, message: PanCommand, _sample: zenoh.Sample) -> None:
-        self._commands.put(lambda: self.world.set_pan_command(message.increment_deg))
-
-    def _on_zoom(self, message: ZoomCommand, _sample: zenoh.Sample) -> None:
-        self._commands.put(lambda: self.world.set_zoom(message.focal_mm))
-
-    def _on_arc(self, message: ArcSetpoint, _sample: zenoh.Sample) -> None:
-        self._commands.put(lambda: self.world.set_target_arc(message.arc_deg, message.radius_m,
-                                                             message.velocity_dps))
 
     def start(self) -> None:
         for thread in self._threads:
@@ -143,17 +134,6 @@ class WorldRunner:
         stamp_s, seq = self.context.stamper.next(self.context.keys.world_events)
         self._events.put(encode(WorldEvent(stamp_s=stamp_s, seq=seq, kind=kind, detail=detail)))
 
-    def _apply_commands(self) -> None:
-        while True:
-            try:
-                command = self._commands.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                command()
-            except CommandRefused as exc:
-                self.event("refused", str(exc))
-
     def _physics(self) -> None:
         world, stop, keys = self.world, self.context.stop, self.context.keys
         stamper = self.context.stamper
@@ -164,7 +144,10 @@ class WorldRunner:
         next_s = start
         try:
             while not stop.is_set():
-                self._apply_commands()
+                self.stats.late_s.append(time.monotonic() - next_s)
+                apply_commands(world, zooms=self._zoom_commands(), arcs=self._arc_commands(),
+                               pans=self._pan_commands(),
+                               refused=lambda detail: self.event("refused", detail))
                 t0 = time.perf_counter()
                 result = world.step(render_inline=False)
                 self.stats.step_s.append(time.perf_counter() - t0)
@@ -246,9 +229,11 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
     code = run_service(NAME, config, setup, log=log)
     for runner in runners:
         s = runner.stats
-        log.info("world ran %d steps (real-time factor %.3f), %d fields (%d dropped), %d slips",
-                 s.steps, s.real_time_factor(world.dt_s), s.fields,
-                 s.fields_dropped, s.slips)
+        late_ms = sorted(x * 1e3 for x in s.late_s) or [math.nan]
+        log.info("world ran %d steps (real-time factor %.3f), %d fields (%d dropped), %d slips; "
+                 "steps started late by median %.3f ms, p99 %.3f ms", s.steps,
+                 s.real_time_factor(world.dt_s), s.fields, s.fields_dropped, s.slips,
+                 late_ms[len(late_ms) // 2], late_ms[int(len(late_ms) * 0.99)])
     return code
 
 

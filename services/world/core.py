@@ -3,10 +3,10 @@ by the real-time world service and the virtual-time runner so both say the same 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
-from protocol.backend import Field
-from protocol.messages import CameraField, TruthSample
+from protocol.backend import CommandRefused, Field
+from protocol.messages import ArcSetpoint, CameraField, PanCommand, TruthSample, ZoomCommand
 from sim.world import SimWorld
 
 # Ground truth every 5th step (113 Hz): enough to validate against, and a fifth of the load
@@ -29,3 +29,24 @@ def field_meta(world: SimWorld, frame: Field, stamp: Callable[[float], float], s
                        width_px=world.optics.width_px, height_px=world.optics.height_px,
                        focal_mm=frame.focal_mm, renderer=world.renderer.name,
                        sub_steps=frame.sub_steps, readout_s=readout_s)
+
+
+def apply_commands(world: SimWorld, *, zooms: Sequence[ZoomCommand],
+                   arcs: Sequence[ArcSetpoint], pans: Sequence[PanCommand],
+                   refused: Callable[[str], None]) -> None:
+    """Apply the commands that arrived since the last step, before the next one. Each zoom
+    is applied; of the setpoints and pan increments only the newest matters (the world
+    holds it until the next), so only it is applied. A refused command is reported and
+    the last valid one held."""
+    def attempt(command: Callable[..., None], *args: float) -> None:
+        try:
+            command(*args)
+        except CommandRefused as exc:
+            refused(str(exc))
+
+    for zoom in zooms:
+        attempt(world.set_zoom, zoom.focal_mm)
+    if arcs:
+        attempt(world.set_target_arc, arcs[-1].arc_deg, arcs[-1].radius_m, arcs[-1].velocity_dps)
+    if pans:
+        attempt(world.set_pan_command, pans[-1].increment_deg)
