@@ -10,6 +10,7 @@ as well).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -331,6 +332,7 @@ class PlantPathFit:
     increments, each held for its cycle, `delay_s` later: the command's way to the axis
     plus the encoder reading's way back. No visual error and no clock but the head's."""
 
+    session: str
     delay_s: float
     T_A_s: float
     K_A: float
@@ -342,8 +344,8 @@ PLANT_DETREND_S = 0.3  # a moving mean this long is taken off both, for the axis
 PLANT_MAX_DELAY_S = 0.02
 
 
-def fit_plant_path(t_s: npt.ArrayLike, increment_deg: npt.ArrayLike, pan_deg: npt.ArrayLike,
-                   *, guess: FixationModel) -> PlantPathFit:
+def fit_plant_path(session: str, t_s: npt.ArrayLike, increment_deg: npt.ArrayLike,
+                   pan_deg: npt.ArrayLike, *, guess: FixationModel) -> PlantPathFit:
     """Least-squares (delay, T_A, K_A) of the pan's response to the commanded increments.
     The record is put on a uniform grid at its median period (each increment held, as the
     world holds the last one it received, across any missed cycles)."""
@@ -382,9 +384,19 @@ def fit_plant_path(t_s: npt.ArrayLike, increment_deg: npt.ArrayLike, pan_deg: np
             for d0 in (0.001, 0.004, 0.008)]  # the delay's cost has local minima a cycle apart
     best = min(fits, key=lambda f: float(f.cost))
     delay, T_A, K_A = (float(x) for x in best.x)
-    return PlantPathFit(delay_s=delay, T_A_s=T_A, K_A=K_A,
+    return PlantPathFit(session=session, delay_s=delay, T_A_s=T_A, K_A=K_A,
                         residual_rms_deg=float(np.sqrt(np.mean(best.fun ** 2))),
                         signal_rms_deg=float(np.sqrt(np.mean(measured ** 2))))
+
+
+def median_plant_path(fits: list[PlantPathFit]) -> PlantPathFit | None:
+    """The runs' plant path in one: the median of each figure."""
+    if not fits:
+        return None
+    return PlantPathFit(
+        session=f"median of {len(fits)} runs",
+        **{name: float(np.median([getattr(f, name) for f in fits]))
+           for name in ("delay_s", "T_A_s", "K_A", "residual_rms_deg", "signal_rms_deg")})
 
 
 # --- a campaign's identification -----------------------------------------------------------
@@ -403,6 +415,7 @@ class Identification:
     ramp_slopes: dict[float, RampSlope]
     warnings: list[str]
     plant: dict[str, float] | None = None  # the simulated plant's true constants, if known
+    plant_paths: list[PlantPathFit] = dataclasses.field(default_factory=list)
 
     def used_sinusoids(self) -> list[SinusoidPoint]:
         return [p for p in self.sinusoids if not p.problems]
@@ -429,7 +442,8 @@ class Identification:
 
 
 def identify(sinusoids: list[SinusoidPoint], ramps: list[RampPoint], known: FixationModel,
-             loop: SampledLoop, *, plant: dict[str, float] | None = None) -> Identification:
+             loop: SampledLoop, *, plant: dict[str, float] | None = None,
+             plant_paths: list[PlantPathFit] | None = None) -> Identification:
     """Fit both models to the usable sinusoid runs and a slope per focal length to the
     ramps. Runs with problems are left out, each with a warning naming its session."""
     runs: list[SinusoidPoint | RampPoint] = [*sinusoids, *ramps]
@@ -454,4 +468,4 @@ def identify(sinusoids: list[SinusoidPoint], ramps: list[RampPoint], known: Fixa
         warnings.append(f"{focal:g} mm: fewer than 2 usable velocities, no slope")
     return Identification(known=known, loop=loop, sinusoids=sinusoids, ramps=ramps,
                           paper_fit=paper, sampled_fit=sampled, ramp_slopes=slopes,
-                          warnings=warnings, plant=plant)
+                          warnings=warnings, plant=plant, plant_paths=plant_paths or [])

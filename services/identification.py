@@ -17,11 +17,14 @@ import numpy as np
 from analysis.identify import (
     Identification,
     ModelFit,
+    PlantPathFit,
     RampPoint,
     SinusoidPoint,
+    fit_plant_path,
     identify,
     measure_ramp,
     measure_sinusoid,
+    median_plant_path,
 )
 from analysis.model import (
     SampledLoop,
@@ -88,15 +91,27 @@ def _recorded_gaps(metadata: dict[str, dict[str, str]], key: str) -> int:
     return int(gaps.get(key, 0))
 
 
-def _recorded_timing(metadata: dict[str, dict[str, str]]) -> tuple[float, float]:
-    """(transport, plant-path delay) of the loop a session ran in. A virtual session
-    records them; for the live lab, one hop each way through the router, and the plant
-    path's two hops (command out, encoder back) at random phases of the two loops."""
+def _recorded_timing(metadata: dict[str, dict[str, str]]) -> tuple[float, float | None]:
+    """(transport, plant-path delay) of the loop a session ran in, as a virtual session
+    records them; a live one records neither: one hop through the router, and no plant
+    delay (it is measured from the head's record, see fit_plant_path)."""
     entry = metadata.get("fixlab.config.world")
     timing = json.loads(entry["json"]).get("details", {}).get("timing", {}) if entry else {}
-    transport = timing.get("transport_s", DEFAULT_TRANSPORT_S)
-    plant = timing.get("plant_delay_s", 2 * DEFAULT_TRANSPORT_S)
-    return float(transport), float(plant)
+    plant = timing.get("plant_delay_s")
+    return float(timing.get("transport_s", DEFAULT_TRANSPORT_S)), (
+        None if plant is None else float(plant))
+
+
+def _plant_path(streams: SessionStreams, name: str) -> PlantPathFit | None:
+    """The run's plant path from its head record (None for a record too short)."""
+    head = recorded_config(streams.recorded, "head-controller") or ServiceConfig()
+    t = np.array(streams.record.stamps)
+    pan, error, tracking = streams.record.columns()
+    try:  # the increments the head sent: K_C x the visual error, while tracking
+        return fit_plant_path(name, t, head.head.K_C * error * tracking, pan,
+                              guess=head.model)
+    except ValueError:
+        return None
 
 
 def identify_sessions(paths: Sequence[Path]) -> Identification:
@@ -108,7 +123,8 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
     unreadable = []
     config: ServiceConfig | None = None
     world: ServiceConfig | None = None
-    transport, plant_delay = DEFAULT_TRANSPORT_S, 2 * DEFAULT_TRANSPORT_S
+    transport, plant_delay = DEFAULT_TRANSPORT_S, None
+    plant_paths: list[PlantPathFit] = []
     for path in sorted(paths):
         try:
             streams = session_streams(path)
@@ -116,6 +132,8 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
             unreadable.append(f"{path.name}: not used ({exc})")
             continue
         point = _measure(streams, path.stem)
+        if (plant_path := _plant_path(streams, path.stem)) is not None:
+            plant_paths.append(plant_path)
         if config is None:  # the loop's configuration, from the first session
             recorded = streams.recorded
             config = recorded_config(recorded, "analysis")
@@ -129,6 +147,9 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
         raise SessionError("none of the sessions holds a run: " + "; ".join(unreadable))
     config = config or ServiceConfig()
     known = config.model
+    measured = median_plant_path(plant_paths)
+    if plant_delay is None:  # a live lab's: as measured, where the runs allow
+        plant_delay = measured.delay_s if measured is not None else 2 * DEFAULT_TRANSPORT_S
     loop = SampledLoop(field_rate_hz=(world or config).world.field_rate_hz,
                        exposure_s=(world or config).world.exposure_s,
                        latency_s=config.vision.latency_s, vision_transport_s=transport,
@@ -142,7 +163,7 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
     plant = None
     if world is not None:
         plant = {"T_A_s": world.world.T_A_s, "K_A": world.world.K_A}
-    result = identify(sinusoids, ramps, known, loop, plant=plant)
+    result = identify(sinusoids, ramps, known, loop, plant=plant, plant_paths=plant_paths)
     result.warnings.extend(unreadable)
     if not sinusoids:
         result.warnings.append("no sinusoid sessions: no fit of G(s), no figures 4 and 5")
@@ -184,6 +205,7 @@ def results_json(ident: Identification) -> dict[str, Any]:
         "fit": _fit_json(ident.paper_fit),
         "fit_sampled": _fit_json(ident.sampled_fit),
         "plant": ident.plant,
+        "plant_path": _plant_path_json(ident),
         "known": {"K_V": known.K_V, "K_C": known.K_C, "T_V_s": known.T_V_s,
                   "field_rate_hz": known.field_rate_hz},
         "loop": {"field_rate_hz": ident.loop.field_rate_hz, "exposure_s": ident.loop.exposure_s,
@@ -212,6 +234,18 @@ def results_json(ident: Identification) -> dict[str, Any]:
                   for p in ident.ramps],
         "warnings": ident.warnings,
     }
+
+
+def _plant_path_json(ident: Identification) -> dict[str, Any] | None:
+    median = median_plant_path(ident.plant_paths)
+    if median is None:
+        return None
+    fields = ("delay_s", "T_A_s", "K_A", "residual_rms_deg", "signal_rms_deg")
+    return {**{name: getattr(median, name) for name in fields},
+            "measured_from": "each run's head record: the pan's response to the commanded "
+                             "increments (median of the runs)",
+            "runs": [{"session": f.session, **{n: getattr(f, n) for n in fields}}
+                     for f in ident.plant_paths]}
 
 
 def _point_json(p: SinusoidPoint) -> dict[str, Any]:
@@ -252,6 +286,11 @@ def summary_table(ident: Identification) -> str:
     if ident.plant is not None:
         lines.append(f"the simulated plant's true constants: T_A = {ident.plant['T_A_s']:.4f} s,"
                      f" K_A = {ident.plant['K_A']:.2f} 1/s")
+    if (path := median_plant_path(ident.plant_paths)) is not None:
+        lines.append(f"plant path from the head's commands ({path.session}): delay "
+                     f"{path.delay_s * 1e3:.2f} ms, T_A = {path.T_A_s:.4f} s, K_A = "
+                     f"{path.K_A:.2f} 1/s, residual {path.residual_rms_deg:.4f} of "
+                     f"{path.signal_rms_deg:.4f} deg")
     lines.append(f"paper: T_A = 0.025 s, K_A = 55; discrete model: critical gain "
                  f"{critical_gain():.4f} (4/27), stable up to {stability_gain():.4f}")
     if ident.ramp_slopes:

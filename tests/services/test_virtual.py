@@ -4,12 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from analysis.identify import fit_plant_path
 from protocol.codec import decode
-from protocol.messages import HeadRecord, VisionError
+from protocol.messages import FixationModel, HeadRecord, VisionError
 from services.recorder.store import read_session
 from services.virtual import Scheduler, VirtualLab, VirtualTiming
+from sim.scene import PHYSICS_RATE_HZ
 
 SHORT = {"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0", "cycles": "2"}
 
@@ -30,7 +33,11 @@ def _record(tmp_path: Path, seed: int, name: str) -> tuple[list[HeadRecord], lis
     lab = VirtualLab.started(seed=seed)
     run = lab.run(SHORT, focal_mm=24.5, folder=tmp_path / name, name=name)
     assert run.outcome == "completed" and run.session is not None and not run.lost
-    recorded = read_session(Path(run.session.path))
+    return _records_of(lab, Path(run.session.path))
+
+
+def _records_of(lab: VirtualLab, session: Path) -> tuple[list[HeadRecord], list[VisionError]]:
+    recorded = read_session(session)
     records = [decode(m.payload, HeadRecord) for m in recorded.on(lab.keys.head_record)]
     errors = [decode(m.payload, VisionError) for m in recorded.on(lab.keys.vision_error)]
     return records, errors
@@ -45,8 +52,24 @@ def test_the_same_seed_gives_the_same_run_and_another_seed_another(tmp_path: Pat
     assert first[1] != other[1]  # the sensor noise differs, so the matches do
 
 
-def test_the_modelled_plant_delay_is_the_two_latencies() -> None:
-    timing = VirtualTiming()
-    assert timing.plant_delay_s == pytest.approx(2 * (timing.transport_s + timing.scheduling_s))
-    with pytest.raises(ValueError, match="between two"):
-        VirtualTiming(head_phase_s=0.0)
+def test_the_plant_path_measured_from_the_head_record_is_the_modelled_one(tmp_path: Path
+                                                                          ) -> None:
+    """fit_plant_path, on a virtual run's head record alone, finds the world's motor and
+    the delay VirtualTiming models (the two loops' phases drift, so one run's delay lies
+    within a cycle of the mean)."""
+    lab = VirtualLab.started(seed=3)
+    params = {"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "0.6", "cycles": "8"}
+    run = lab.run(params, focal_mm=24.5, folder=tmp_path, name="plant")
+    assert run.session is not None
+    records, _ = _records_of(lab, Path(run.session.path))
+    t = np.array([r.stamp_s for r in records])
+    increments = np.array([r.increment_deg for r in records])
+    pan = np.array([r.pan_deg for r in records])
+    fit = fit_plant_path("plant", t, increments, pan, guess=FixationModel())
+    world = lab.config.world
+    assert fit.T_A_s == pytest.approx(world.T_A_s, rel=0.05)
+    assert fit.K_A == pytest.approx(world.K_A, rel=0.01)
+    assert abs(fit.delay_s - VirtualTiming().plant_delay_s) < 1.0 / PHYSICS_RATE_HZ
+    assert fit.residual_rms_deg < 0.02 * fit.signal_rms_deg
+    with pytest.raises(ValueError, match="too short"):
+        fit_plant_path("short", t[:300], increments[:300], pan[:300], guess=FixationModel())
