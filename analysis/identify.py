@@ -380,7 +380,7 @@ def fit_plant_path(session: str, t_s: npt.ArrayLike, increment_deg: npt.ArrayLik
 
     fits = [least_squares(residual, [d0, guess.T_A_s, guess.K_A],
                           bounds=([0.0, 1e-3, 1.0], [PLANT_MAX_DELAY_S, 1.0, 1e3]),
-                          x_scale=[1e-3, 1e-3, 1.0])
+                          x_scale=[1e-3, 1e-3, 1.0], loss="soft_l1", f_scale=0.002)
             for d0 in (0.001, 0.004, 0.008)]  # the delay's cost has local minima a cycle apart
     best = min(fits, key=lambda f: float(f.cost))
     delay, T_A, K_A = (float(x) for x in best.x)

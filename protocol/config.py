@@ -45,7 +45,7 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     # takes the controller's hold, the transports and the loops' scheduling for motor lag
     # (README, "How the world's motor constants were chosen"). The sampled-data fit
     # recovers these values themselves.
-    T_A_s: float = 0.0218  # pan motor lag
+    T_A_s: float = 0.0223  # pan motor lag
     K_A: float = 54.1  # pan motor gain, 1/s
     pan_limit_deg: float = 90.0  # mechanical stops of the pan axis
     max_pan_speed_dps: float = 300.0  # a pan command asking for more is refused

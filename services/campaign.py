@@ -200,6 +200,13 @@ def report_html(results: dict[str, Any], figures: list[str], campaign: Campaign)
         ("critical gain (4/27)", results["discrete"]["critical_gain"], None, 4 / 27, None),
         ("stability gain", results["discrete"]["stability_gain"], None, 0.618, None),
     ]
+    path = results.get("plant_path")
+    if path is not None:
+        rows += [("plant path from the head's commands: T_A (s)", path["T_A_s"], None, None,
+                  plant.get("T_A_s")),
+                 ("plant path: K_A (1/s)", path["K_A"], None, None, plant.get("K_A")),
+                 ("plant path: delay (ms)", path["delay_s"] * 1e3, results["loop"]["plant_delay_s"]
+                  * 1e3, None, None)]
     for focal, slope in results["ramp"]["slope_s"].items():
         rows.append((f"ramp slope at {focal} mm (s)", slope, None, paper["ramp_slope_s"],
                      results["ramp"]["expected_slope_s"]))

@@ -40,10 +40,14 @@ from protocol.keys import Keys
 from services.analysis.core import IdentifiedModel
 from services.experiment import SessionStreams, recorded_config, session_streams
 from services.recorder.store import SessionError
+from services.virtual import VirtualTiming
 
 # One hop through the router on loopback (FIELD-NOTES: 0.33-0.42 ms round trip), where the
 # session does not say (the virtual runner records its own).
 DEFAULT_TRANSPORT_S = 0.00025
+# A plant path whose motor-and-delay model leaves more than this of the pan's motion
+# unexplained is reported with a warning (virtual runs: 0.5 %; live ones here: 11-19 %).
+PLANT_PATH_CLEAN = 0.05
 
 
 def measure_session(path: Path) -> SinusoidPoint | RampPoint:
@@ -93,8 +97,7 @@ def _recorded_gaps(metadata: dict[str, dict[str, str]], key: str) -> int:
 
 def _recorded_timing(metadata: dict[str, dict[str, str]]) -> tuple[float, float | None]:
     """(transport, plant-path delay) of the loop a session ran in, as a virtual session
-    records them; a live one records neither: one hop through the router, and no plant
-    delay (it is measured from the head's record, see fit_plant_path)."""
+    records them; a live one records neither (one hop through the router; no delay)."""
     entry = metadata.get("fixlab.config.world")
     timing = json.loads(entry["json"]).get("details", {}).get("timing", {}) if entry else {}
     plant = timing.get("plant_delay_s")
@@ -147,9 +150,8 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
         raise SessionError("none of the sessions holds a run: " + "; ".join(unreadable))
     config = config or ServiceConfig()
     known = config.model
-    measured = median_plant_path(plant_paths)
-    if plant_delay is None:  # a live lab's: as measured, where the runs allow
-        plant_delay = measured.delay_s if measured is not None else 2 * DEFAULT_TRANSPORT_S
+    if plant_delay is None:  # a live lab's, as the virtual runner models it on this machine
+        plant_delay = VirtualTiming().plant_delay_s
     loop = SampledLoop(field_rate_hz=(world or config).world.field_rate_hz,
                        exposure_s=(world or config).world.exposure_s,
                        latency_s=config.vision.latency_s, vision_transport_s=transport,
@@ -165,6 +167,12 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
         plant = {"T_A_s": world.world.T_A_s, "K_A": world.world.K_A}
     result = identify(sinusoids, ramps, known, loop, plant=plant, plant_paths=plant_paths)
     result.warnings.extend(unreadable)
+    median = median_plant_path(plant_paths)
+    if median is not None and median.residual_rms_deg > PLANT_PATH_CLEAN * median.signal_rms_deg:
+        result.warnings.append(
+            f"the plant path is not a clean motor and delay here (residual "
+            f"{100 * median.residual_rms_deg / median.signal_rms_deg:.0f} % of the pan's motion: "
+            "the loops' timing jitters), so its split between delay and T_A is uncertain")
     if not sinusoids:
         result.warnings.append("no sinusoid sessions: no fit of G(s), no figures 4 and 5")
     if not ramps:

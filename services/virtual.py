@@ -78,10 +78,10 @@ class VirtualTiming:
 
     transport_s: float = 0.00025
     # How late, besides the hop, the loops of the live lab on this 2-core machine take up
-    # the encoder (head) and the pan command (world): threads that wake late and wait for
-    # the CPU. Measured as the live lab's excess over the virtual's in a Table 1 campaign
-    # fitted in the paper's form (README, "How the world's motor constants were chosen").
-    scheduling_s: float = 0.0010
+    # the encoder (head) and the pan command (world): loops that poll once a cycle and wake
+    # late for want of the CPU. Set so that a virtual Table 1 fitted in the paper's form
+    # gives the live lab's T_A (README, "How the world's motor constants were chosen").
+    scheduling_s: float = 0.00065
     render_s: float = 0.0025
     processing_s: float = 0.0004
     head_phase_s: float = 0.0009

@@ -96,6 +96,13 @@ def test_the_sampled_data_fit_recovers_the_worlds_true_constants(
     assert sampled["converged"]
     assert sampled["T_A_s"] == pytest.approx(plant["T_A_s"], rel=0.05)
     assert sampled["K_A"] == pytest.approx(plant["K_A"], rel=0.05)
+    # The plant path from the head's commands and pan readings alone is the world's motor,
+    # and its delay the one the sampled-data model was given (recorded by the virtual lab).
+    path = results["plant_path"]
+    assert len(path["runs"]) == 17
+    assert path["T_A_s"] == pytest.approx(plant["T_A_s"], rel=0.02)
+    assert path["K_A"] == pytest.approx(plant["K_A"], rel=0.01)
+    assert path["delay_s"] == pytest.approx(results["loop"]["plant_delay_s"], abs=0.0005)
 
 
 def test_the_fitted_curve_matches_the_papers_at_1_hz_and_its_resonance(
@@ -124,6 +131,7 @@ def test_the_report_has_the_figures_and_every_number(
             assert (report / (name + suffix)).stat().st_size > 10_000, name + suffix
     page = (report / "report.html").read_text()
     assert 'src="figure4.png"' in page and "0.025" in page
+    assert "plant path: delay (ms)" in page
     assert {"fit", "fit_sampled", "discrete", "ramp"} <= set(results)
     model = json.loads((report / "model.json").read_text())["model"]
     assert model["K_A"] == pytest.approx(results["fit"]["K_A"])
