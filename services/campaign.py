@@ -107,26 +107,35 @@ ExecuteRun = Callable[[RunRecord, Path], tuple[str, str | None, str]]  # -> stat
 
 class PauseAtRunEnd:
     """Ctrl-Z (SIGTSTP) pauses the campaign once the run in progress has ended, so that no
-    motion is cut short; `fg` (SIGCONT) goes on. Only where signals can be handled (the
-    main thread of a process with job control)."""
+    motion is cut short; `fg` (SIGCONT) goes on. Ctrl-C (SIGINT) is noted as well as
+    raised, so that an interrupt Python had to drop (one raised in a finalizer is only
+    printed) still stops the campaign when the run ends. Only where signals can be handled
+    (the main thread of a process with job control)."""
 
     def __init__(self) -> None:
         self.requested = False
-        self._previous: Any = None
+        self.interrupted = False
+        self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> PauseAtRunEnd:
-        if threading.current_thread() is threading.main_thread() and hasattr(signal, "SIGTSTP"):
-            self._previous = signal.signal(signal.SIGTSTP, self._request)
+        if threading.current_thread() is threading.main_thread():
+            if hasattr(signal, "SIGTSTP"):
+                self._previous[signal.SIGTSTP] = signal.signal(signal.SIGTSTP, self._request)
+            self._previous[signal.SIGINT] = signal.signal(signal.SIGINT, self._interrupt)
         return self
 
     def __exit__(self, *_exc: object) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGTSTP, self._previous)
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
 
     def _request(self, _signum: int, _frame: object) -> None:
         self.requested = True
         print("\nfixlab campaign: pausing when this run ends (Ctrl-C aborts)", file=sys.stderr,
               flush=True)
+
+    def _interrupt(self, _signum: int, _frame: object) -> None:
+        self.interrupted = True
+        raise KeyboardInterrupt
 
     def pause_if_requested(self, done: int, total: int) -> None:
         if not self.requested:
@@ -174,6 +183,8 @@ def _carry_out(campaign: Campaign, execute: ExecuteRun, progress: bool,
         if run.state != "completed" and progress:
             print(f"   {run.state}: {run.reason}", file=sys.stderr, flush=True)
         campaign.save()
+        if pause.interrupted:  # Ctrl-C came, but not through the run: stop here
+            raise KeyboardInterrupt
         pause.pause_if_requested(done_before + n, len(campaign.runs))
 
 

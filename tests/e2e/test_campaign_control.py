@@ -86,13 +86,16 @@ def test_ctrl_c_marks_the_session_aborted_and_the_campaign_resumes(tmp_path: Pat
         _wait_for(proc, "[run 2 of 2")
         time.sleep(2.0)  # into the second run
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=60) == 130
+        code = proc.wait(timeout=60)
         assert proc.stderr is not None
-        assert "run the same command again to resume" in proc.stderr.read()
+        said = proc.stderr.read()
     finally:
         proc.kill()
     campaign = json.loads((out / "campaign.json").read_text())
-    assert [r["state"] for r in campaign["runs"]] == ["completed", "aborted"]
+    states = [(r["state"], r["reason"], r["wall_s"]) for r in campaign["runs"]]
+    assert code == 130, (states, said)
+    assert "run the same command again to resume" in said
+    assert [r["state"] for r in campaign["runs"]] == ["completed", "aborted"], (states, said)
     sessions = sorted((out / "sessions").glob("*.mcap"))
     assert len(sessions) == 2
     aborted = read_session(sessions[1])  # a whole, readable file, marked so
