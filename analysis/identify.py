@@ -342,6 +342,9 @@ class PlantPathFit:
 
 PLANT_DETREND_S = 0.3  # a moving mean this long is taken off both, for the axis's drift
 PLANT_MAX_DELAY_S = 0.02
+# A plant path whose motor-and-delay model leaves more than this of the pan's motion
+# unexplained is reported with a warning (virtual runs: 0.5 %; live ones here: 11-19 %).
+PLANT_PATH_CLEAN = 0.05
 
 
 def fit_plant_path(session: str, t_s: npt.ArrayLike, increment_deg: npt.ArrayLike,
@@ -371,7 +374,8 @@ def fit_plant_path(session: str, t_s: npt.ArrayLike, increment_deg: npt.ArrayLik
         a = math.exp(-dt / T_A)
         drive = K_A * u
         v = lfilter([0.0, 1.0 - a], [1.0, -a], drive)  # the velocity at each grid time
-        step = drive * dt + (v - drive) * T_A * (1.0 - a)  # the pan's, exact for u held
+        # the pan's, exact for u held (sim.motor.PanMotor.step, vectorized)
+        step = drive * dt + (v - drive) * T_A * (1.0 - a)
         response = np.concatenate(([0.0], np.cumsum(step)[:-1]))
         return detrended(np.interp(grid - delay, grid, response))
 
@@ -416,6 +420,7 @@ class Identification:
     warnings: list[str]
     plant: dict[str, float] | None = None  # the simulated plant's true constants, if known
     plant_paths: list[PlantPathFit] = dataclasses.field(default_factory=list)
+    plant_path: PlantPathFit | None = None  # the runs' median (median_plant_path)
 
     def used_sinusoids(self) -> list[SinusoidPoint]:
         return [p for p in self.sinusoids if not p.problems]
@@ -463,9 +468,16 @@ def identify(sinusoids: list[SinusoidPoint], ramps: list[RampPoint], known: Fixa
     elif sinusoids:
         warnings.append(f"only {len(used)} usable sinusoid runs at distinct frequencies: "
                         "need 3 for a fit of G(s)")
+    path = median_plant_path(plant_paths or [])
+    if path is not None and path.residual_rms_deg > PLANT_PATH_CLEAN * path.signal_rms_deg:
+        warnings.append(
+            f"the plant path is not a clean motor and delay here (residual "
+            f"{100 * path.residual_rms_deg / path.signal_rms_deg:.0f} % of the pan's motion: "
+            "the loops' timing jitters), so its split between delay and T_A is uncertain")
     slopes = fit_ramp_slopes(ramps)
     for focal in sorted({p.focal_mm for p in ramps if not p.problems} - set(slopes)):
         warnings.append(f"{focal:g} mm: fewer than 2 usable velocities, no slope")
     return Identification(known=known, loop=loop, sinusoids=sinusoids, ramps=ramps,
                           paper_fit=paper, sampled_fit=sampled, ramp_slopes=slopes,
-                          warnings=warnings, plant=plant, plant_paths=plant_paths or [])
+                          warnings=warnings, plant=plant, plant_paths=plant_paths or [],
+                          plant_path=path)

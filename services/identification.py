@@ -24,7 +24,6 @@ from analysis.identify import (
     identify,
     measure_ramp,
     measure_sinusoid,
-    median_plant_path,
 )
 from analysis.model import (
     SampledLoop,
@@ -45,9 +44,6 @@ from services.virtual import VirtualTiming
 # One hop through the router on loopback (FIELD-NOTES: 0.33-0.42 ms round trip), where the
 # session does not say (the virtual runner records its own).
 DEFAULT_TRANSPORT_S = 0.00025
-# A plant path whose motor-and-delay model leaves more than this of the pan's motion
-# unexplained is reported with a warning (virtual runs: 0.5 %; live ones here: 11-19 %).
-PLANT_PATH_CLEAN = 0.05
 
 
 def measure_session(path: Path) -> SinusoidPoint | RampPoint:
@@ -167,12 +163,6 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
         plant = {"T_A_s": world.world.T_A_s, "K_A": world.world.K_A}
     result = identify(sinusoids, ramps, known, loop, plant=plant, plant_paths=plant_paths)
     result.warnings.extend(unreadable)
-    median = median_plant_path(plant_paths)
-    if median is not None and median.residual_rms_deg > PLANT_PATH_CLEAN * median.signal_rms_deg:
-        result.warnings.append(
-            f"the plant path is not a clean motor and delay here (residual "
-            f"{100 * median.residual_rms_deg / median.signal_rms_deg:.0f} % of the pan's motion: "
-            "the loops' timing jitters), so its split between delay and T_A is uncertain")
     if not sinusoids:
         result.warnings.append("no sinusoid sessions: no fit of G(s), no figures 4 and 5")
     if not ramps:
@@ -245,7 +235,7 @@ def results_json(ident: Identification) -> dict[str, Any]:
 
 
 def _plant_path_json(ident: Identification) -> dict[str, Any] | None:
-    median = median_plant_path(ident.plant_paths)
+    median = ident.plant_path
     if median is None:
         return None
     fields = ("delay_s", "T_A_s", "K_A", "residual_rms_deg", "signal_rms_deg")
@@ -294,7 +284,7 @@ def summary_table(ident: Identification) -> str:
     if ident.plant is not None:
         lines.append(f"the simulated plant's true constants: T_A = {ident.plant['T_A_s']:.4f} s,"
                      f" K_A = {ident.plant['K_A']:.2f} 1/s")
-    if (path := median_plant_path(ident.plant_paths)) is not None:
+    if (path := ident.plant_path) is not None:
         lines.append(f"plant path from the head's commands ({path.session}): delay "
                      f"{path.delay_s * 1e3:.2f} ms, T_A = {path.T_A_s:.4f} s, K_A = "
                      f"{path.K_A:.2f} 1/s, residual {path.residual_rms_deg:.4f} of "
