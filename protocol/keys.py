@@ -45,6 +45,9 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
             "start a session -> SessionInfo"),
     KeySpec("recorder_stop", "recorder/stop", "queryable",
             "`outcome` (completed, failed, aborted), optional `reason`: end it -> SessionInfo"),
+    KeySpec("recorder_status", "recorder/status", "pub",
+            "a session opened or ended (and how: completed, failed with its reason, closed "
+            "by timeout): SessionInfo"),
     KeySpec("config", "config/<service>", "queryable",
             "each service's configuration (ServiceConfig JSON, and what it chose at start-up)"),
     KeySpec("world_truth", "world/truth", "pub",
@@ -58,6 +61,9 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
             "(a verbatim `@` chunk: `**` does not match it)"),
     KeySpec("world_events", "world/events", "pub",
             "refused commands, dead-man stops, dropped fields: WorldEvent"),
+    KeySpec("world_status", "world/status", "pub",
+            "the world's health once a second: renderer and why, render cost, real-time "
+            "factor, slips, fields dropped: WorldStatus"),
     KeySpec("world_cmd_pan", "world/cmd/pan", "pub",
             "pan command to the world (the world subscribes): PanCommand"),
     KeySpec("world_cmd_zoom", "world/cmd/zoom", "pub",
@@ -185,6 +191,14 @@ class Keys:
     @property
     def world_events(self) -> str:
         return self._named("world_events")
+
+    @property
+    def world_status(self) -> str:
+        return self._named("world_status")
+
+    @property
+    def recorder_status(self) -> str:
+        return self._named("recorder_status")
 
     @property
     def world_cmd_pan(self) -> str:

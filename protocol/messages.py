@@ -111,6 +111,24 @@ class WorldEvent(Message, frozen=True, kw_only=True):
     detail: str
 
 
+class WorldStatus(Message, frozen=True, kw_only=True):
+    """The world's health, once a second (world clock): whether it holds real time and the
+    field rate, so that a run can fail when the world did not do what the run claims.
+    Counts are since the world started; `window_*` cover the last second."""
+
+    renderer: str  # which renderer draws the fields ("projection", "sapien")
+    renderer_reason: str  # why that one (measured cost at start-up, or the configuration)
+    render_ms_p50: float  # measured cost of one field (all its sub-steps), median
+    real_time_factor: float  # simulated over wall time, since the world started
+    window_real_time_factor: float  # the same over the last window
+    window_s: float
+    steps: int
+    slips: int  # times the physics loop fell more than 50 ms behind and resumed from now
+    fields: int
+    fields_dropped: int
+    step_late_ms_p99: float  # how late steps started against their slot, last window
+
+
 class TargetPose(Message, frozen=True, kw_only=True):
     """The target robot's independent 50 Hz log of the target angle (robot clock)."""
 
@@ -290,6 +308,7 @@ STREAM_TYPES: Final[dict[str, type[Message]]] = {
     "world_encoder": EncoderSample,
     "world_field": CameraField,
     "world_events": WorldEvent,
+    "world_status": WorldStatus,
     "world_cmd_pan": PanCommand,
     "world_cmd_zoom": ZoomCommand,
     "world_cmd_arc": ArcSetpoint,
@@ -298,6 +317,11 @@ STREAM_TYPES: Final[dict[str, type[Message]]] = {
     "head_record": HeadRecord,
     "vision_error": VisionError,
     "target_pose": TargetPose,
+}
+
+# Published keys that carry a struct that is not a Message (no stamp or seq of a sender).
+STATUS_TYPES: Final[dict[str, type[msgspec.Struct]]] = {
+    "recorder_status": SessionInfo,
 }
 
 # The reply type of each queryable (recorder/sessions arrives with the recorder).

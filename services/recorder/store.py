@@ -41,6 +41,7 @@ from protocol.codec import encode, json_schema
 from protocol.keys import Keys
 from protocol.messages import (
     REPLY_TYPES,
+    STATUS_TYPES,
     STREAM_TYPES,
     EnvelopeBatch,
     RecordEnvelope,
@@ -99,7 +100,8 @@ class SessionWriter:
     def _channel(self, key: str, payload: bytes) -> tuple[int, int]:
         if key not in self._channels:
             name = self.keys.name_of(key)
-            kind = STREAM_TYPES.get(name or "") or REPLY_TYPES.get(name or "")
+            kind = (STREAM_TYPES.get(name or "") or STATUS_TYPES.get(name or "")
+                    or REPLY_TYPES.get(name or ""))
             if key == self.keys.world_field:
                 schema_id, encoding = 0, FIELD_ENCODING
             elif kind is not None:
