@@ -122,6 +122,7 @@ class WorldStatus(Message, frozen=True, kw_only=True):
     real_time_factor: float  # simulated over wall time, since the world started
     window_real_time_factor: float  # the same over the last window
     window_s: float
+    sim_time_s: float  # the world's simulated time (steps x 1/565 s)
     steps: int
     slips: int  # times the physics loop fell more than 50 ms behind and resumed from now
     fields: int
