@@ -316,7 +316,8 @@ def live_executor(session: Any, keys: Any, *, wait_s: float = 60.0, progress: bo
             if missing:
                 raise RuntimeError(f"{run.name} failed ({exc}) and {', '.join(sorted(missing))}"
                                    f" did not come back within {wait_s:g} s") from exc
-            return state, None, str(exc)
+            failed = exc.result.session if exc.result is not None else None
+            return state, failed.path if failed else None, str(exc)
         info = result.session
         return "completed", info.path if info else None, "" if info else "not recorded"
 

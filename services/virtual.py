@@ -50,6 +50,7 @@ from protocol.messages import (
     ZoomCommand,
 )
 from services.head.core import HeadController, head_record, take_newest
+from services.outcome import acquisition_problems
 from services.recorder.core import SessionBook
 from services.recorder.store import SessionWriter, open_session
 from services.runner import config_record
@@ -236,6 +237,7 @@ class VirtualLab:
         self._recording: _Recording | None = None
         self.motion_max_error_deg = 0.0
         self.motion_lost = False
+        self.head_tracking = False
         self.bus.taps.append(self._record)
         self._build_world()
         self._build_vision()
@@ -361,6 +363,7 @@ class VirtualLab:
             now_s = clock.now_s()
             take_newest(controller, encoder, errors, now_s)
             command = controller.step(now_s)
+            self.head_tracking = command.tracking
             if self.robot.running:
                 self.motion_max_error_deg = max(self.motion_max_error_deg,
                                                 abs(command.visual_error_deg))
@@ -507,12 +510,14 @@ class VirtualLab:
             plan = motion_plan(checked, stamp, seq)
             self.say("started", plan.kind, f"{json.dumps(dict(params))}; "
                      f"{checked.duration_s:.2f} s", plan=plan)
+            began_s = self.scheduler.now_s
+            self._run(lambda: not self.robot.running, began_s + checked.motion_start_s)
+            problems = acquisition_problems(self.head_tracking)
             ended = self._run(lambda: not self.robot.running,
-                              self.scheduler.now_s + checked.duration_s + 10.0)
+                              began_s + checked.duration_s + 10.0)
             if not ended:
-                outcome, reason = "failed", "the target robot never said the motion ended"
-            else:
-                outcome = "completed"
+                problems.append("the target robot never said the motion ended")
+            outcome, reason = ("failed", "; ".join(problems)) if problems else ("completed", "")
             self.advance(0.1)  # the last messages reach the recorder
         except MotionRefused as exc:
             outcome, reason = "refused", str(exc)
