@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from analysis.summary import RunSummary
 from protocol.messages import SessionInfo, WorldStatus
 from services.outcome import (
@@ -83,3 +85,24 @@ def test_a_recording_closed_by_someone_else_or_lost_fails() -> None:
     assert "closed failed: disk full" in recording_problems("s1", full, recorder_alive=True)[0]
     assert "recorder stopped" in recording_problems("s1", None, recorder_alive=False)[0]
     assert recording_problems("s1", None, recorder_alive=True) == []
+
+
+def test_a_virtual_run_whose_camera_never_finds_the_target_fails(tmp_path: Path) -> None:
+    # A vision server that finds nothing (no NCC peak reaches 0.999) stands for the issue's
+    # untextured plate: the head never tracks, and the run must not say "completed".
+    import msgspec
+
+    from protocol.config import ServiceConfig
+    from services.virtual import VirtualLab
+
+    base = ServiceConfig()
+    blind = msgspec.structs.replace(base, vision=msgspec.structs.replace(
+        base.vision, score_threshold=0.999))
+    lab = VirtualLab(blind)
+    lab.advance(1.0)
+    done = lab.run({"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0",
+                    "cycles": "2"}, focal_mm=24.5, folder=tmp_path, name="blind")
+    assert done.outcome == "failed"
+    assert "never acquired" in done.reason
+    assert done.session is not None and done.session.state == "failed"
+    assert "never acquired" in done.session.reason
