@@ -31,14 +31,29 @@ from protocol.messages import (
     ZoomCommand,
 )
 from services.runner import ServiceContext, run_service, service_main, service_parser
-from services.world.core import TRUTH_EVERY, apply_commands, field_meta, truth_sample
-from sim.render import SapienRenderer, vulkan_device_available
+from services.world.core import (
+    RENDER_BUDGET_SHARE,
+    STATUS_PERIOD_S,
+    TRUTH_EVERY,
+    CommandIntake,
+    RendererChoice,
+    RendererRefused,
+    WorldHealth,
+    choose_renderer,
+    field_meta,
+    truth_sample,
+)
+from sim.render import SapienRenderer
+from sim.render_cost import exposure_samples, field_costs_s, probe_sapien
 from sim.world import Exposure, SimWorld
 
 NAME = "world"
 # The loop gives up catching up (and counts a slip) when it falls this far behind.
 MAX_LAG_S = 0.05
 RENDER_QUEUE_FIELDS = 1
+# Fields rendered at start-up to measure a renderer's cost (SAPIEN's stops at the first
+# one over budget: with the p90 of five, one over budget already decides).
+PROBE_FIELDS = 5
 
 
 @dataclass
@@ -55,6 +70,10 @@ class WorldStats:
     # against its slot on the wall clock (for the shutdown log and the benchmark).
     step_s: deque[float] = field(default_factory=lambda: deque(maxlen=565 * 60))
     late_s: deque[float] = field(default_factory=lambda: deque(maxlen=565 * 60))
+    # Since the last WorldStatus (the status thread drains them): step lateness, and each
+    # field's render time.
+    window_late_s: deque[float] = field(default_factory=lambda: deque(maxlen=565 * 10))
+    window_render_s: deque[float] = field(default_factory=lambda: deque(maxlen=60 * 10))
 
     def real_time_factor(self, dt_s: float) -> float:
         """Simulated time over the wall time the physics loop ran."""
@@ -62,39 +81,50 @@ class WorldStats:
         return self.steps * dt_s / wall if wall > 0 else 0.0
 
 
-def choose_renderer(name: str) -> str:
-    if name == "auto":
-        return "sapien" if vulkan_device_available() else "projection"
-    if name == "sapien" and not vulkan_device_available():
-        raise RuntimeError("renderer 'sapien' asked for, but SAPIEN finds no Vulkan device here")
-    return name
-
-
-def build_world(config: ServiceConfig, log: logging.Logger) -> SimWorld:
-    renderer = choose_renderer(config.world.renderer)
-    if renderer == "sapien":
+def build_world(config: ServiceConfig, log: logging.Logger) -> tuple[SimWorld, RendererChoice]:
+    """The world, on the renderer its measured cost allows (services.world.core
+    .choose_renderer): each renderer draws a few full exposures here first."""
+    settings = config.world
+    exposure_s = min(settings.exposure_s, 1.0 / settings.field_rate_hz)
+    sapien_cost = None
+    if settings.renderer != "projection":
+        sapien_cost = probe_sapien(PROBE_FIELDS, exposure_s=exposure_s,
+                                   focal_mm=settings.focal_mm, give_up_above_s=(
+                                       RENDER_BUDGET_SHARE / settings.field_rate_hz))
+        if sapien_cost.device:
+            log.info("SAPIEN's renderer: %s; first render %.1f s, fields %s ms",
+                     sapien_cost.detail, sapien_cost.first_render_s,
+                     ", ".join(f"{v * 1000:.1f}" for v in sapien_cost.field_s))
+    world = SimWorld(settings, config.optics)
+    projection_s = field_costs_s(world.renderer, exposure_samples(world.scene, exposure_s),
+                                 world.intrinsics, 4 * PROBE_FIELDS)
+    choice = choose_renderer(settings.renderer, field_rate_hz=settings.field_rate_hz,
+                             projection_s=projection_s, sapien=sapien_cost)
+    if choice.renderer == "sapien":
         import sapien
 
-        world = SimWorld(config.world, config.optics, render_system=sapien.render.RenderSystem(),
+        world = SimWorld(settings, config.optics, render_system=sapien.render.RenderSystem(),
                          renderer_factory=lambda scene: SapienRenderer(
                              scene.scene, scene.layout.plate_size_m, config.optics.width_px,
                              config.optics.height_px))
-    else:
-        world = SimWorld(config.world, config.optics)
-    why = "" if config.world.renderer != "auto" else (
-        " (a Vulkan device was found)" if renderer == "sapien"
-        else " (no Vulkan device for SAPIEN's renderer here)")
-    log.info("renderer: %s%s; focal length %g mm; physics at %.0f Hz", world.renderer.name, why,
-             world.focal_mm, 1 / world.dt_s)
-    return world
+    log.info("renderer: %s (%s); a field costs p50 %.2f ms, p90 %.2f ms; focal length %g mm; "
+             "physics at %.0f Hz", choice.renderer, choice.reason, choice.render_ms_p50,
+             choice.render_ms_p90, world.focal_mm, 1 / world.dt_s)
+    if choice.render_ms_p90 > choice.budget_ms:
+        log.warning("the %s renderer itself takes p90 %.1f ms per field here, over the %.1f ms "
+                    "budget: expect dropped fields (world/status counts them)", choice.renderer,
+                    choice.render_ms_p90, choice.budget_ms)
+    return world, choice
 
 
 class WorldRunner:
     """The threads and Zenoh I/O around one SimWorld."""
 
-    def __init__(self, context: ServiceContext, world: SimWorld) -> None:
+    def __init__(self, context: ServiceContext, world: SimWorld,
+                 choice: RendererChoice) -> None:
         self.context = context
         self.world = world
+        self.choice = choice
         self.stats = WorldStats()
         # The newest exposure wins: a render thread starved of the CPU drops a field rather
         # than fall behind (a backlog would add its length to the loop's delay for good).
@@ -104,6 +134,8 @@ class WorldRunner:
         self._truth = context.declare_publisher(keys.world_truth)
         self._fields = context.declare_publisher(keys.world_field)
         self._events = context.declare_publisher(keys.world_events)
+        self._intake = CommandIntake(world)  # checks and rate-limits what the commands ask
+        self._status = context.declare_publisher(keys.world_status)
         # Commands are taken by the physics thread itself, between steps: no callback thread
         # competes with it for the interpreter (with them, 1 % of steps started 16-27 ms late
         # in the full lab; without, 3.6-5 ms).
@@ -112,7 +144,8 @@ class WorldRunner:
         self._arc_commands = context.declare_polled_subscriber(keys.world_cmd_arc, ArcSetpoint)
         self._epoch_s = 0.0
         self._threads = [threading.Thread(target=self._physics, name="physics", daemon=True),
-                         threading.Thread(target=self._render, name="render", daemon=True)]
+                         threading.Thread(target=self._render, name="render", daemon=True),
+                         threading.Thread(target=self._report, name="status", daemon=True)]
 
     def start(self) -> None:
         for thread in self._threads:
@@ -144,10 +177,13 @@ class WorldRunner:
         next_s = start
         try:
             while not stop.is_set():
-                self.stats.late_s.append(time.monotonic() - next_s)
-                apply_commands(world, zooms=self._zoom_commands(), arcs=self._arc_commands(),
-                               pans=self._pan_commands(),
-                               refused=lambda detail: self.event("refused", detail))
+                late_s = time.monotonic() - next_s
+                self.stats.late_s.append(late_s)
+                self.stats.window_late_s.append(late_s)
+                for kind, detail in self._intake.apply(zooms=self._zoom_commands(),
+                                                       arcs=self._arc_commands(),
+                                                       pans=self._pan_commands()):
+                    self.event(kind, detail)
                 t0 = time.perf_counter()
                 result = world.step(render_inline=False)
                 self.stats.step_s.append(time.perf_counter() - t0)
@@ -198,7 +234,9 @@ class WorldRunner:
                     exposure = self._exposures.get(timeout=0.1)
                 except queue.Empty:
                     continue
+                t0 = time.perf_counter()
                 frame = self.world.render(exposure)
+                self.stats.window_render_s.append(time.perf_counter() - t0)
                 _, seq = self.context.stamper.next(keys.world_field)
                 readout_s = self.context.clock.now_s() - self.stamp(frame.exposure_end_s)
                 meta = field_meta(self.world, frame, self.stamp, seq, readout_s)
@@ -209,19 +247,61 @@ class WorldRunner:
             stop.set()
 
 
+    def _report(self) -> None:
+        """Publish WorldStatus once a period (its numbers from services.world.core
+        .WorldHealth), on a thread of its own, off the physics loop's path."""
+        stats, stop, keys = self.stats, self.context.stop, self.context.keys
+        while not stats.started_s:  # the physics thread stamps its start
+            if stop.wait(0.01):
+                return
+        health = WorldHealth(self.choice, self.world.dt_s, stats.started_s)
+        next_s = stats.started_s + STATUS_PERIOD_S
+        behind = False
+        try:
+            while not stop.wait(max(0.0, next_s - time.monotonic())):
+                next_s += STATUS_PERIOD_S
+                stamp_s, seq = self.context.stamper.next(keys.world_status)
+                status = health.report(
+                    wall_s=time.monotonic(), steps=stats.steps, slips=stats.slips,
+                    fields=stats.fields, fields_dropped=stats.fields_dropped,
+                    late_s=_drain(stats.window_late_s), render_s=_drain(stats.window_render_s),
+                    stamp_s=stamp_s, seq=seq)
+                self._status.put(encode(status))
+                # Said when it starts and when it ends, not every second.
+                now_behind = status.window_real_time_factor < 0.95
+                if now_behind != behind:
+                    behind = now_behind
+                    (self.context.log.warning if behind else self.context.log.info)(
+                        "world %s real time: real-time factor %.3f over the last %.1f s "
+                        "(%.3f since start), %d slips, %d fields dropped",
+                        "behind" if behind else "back at", status.window_real_time_factor,
+                        status.window_s, status.real_time_factor, status.slips,
+                        status.fields_dropped)
+        except Exception:
+            self.context.log.exception("status loop failed; the world goes on without it")
+
+
+def _drain(values: deque[float]) -> list[float]:
+    """Take what another thread appended (deque's append and popleft are thread-safe)."""
+    taken = []
+    for _ in range(len(values)):
+        taken.append(values.popleft())
+    return taken
+
+
 def main(config: ServiceConfig, log: logging.Logger) -> int:
     """Serve the simulated world until SIGTERM/SIGINT."""
     try:
-        world = build_world(config, log)
-    except (RuntimeError, ValueError) as exc:
+        world, choice = build_world(config, log)
+    except (RendererRefused, RuntimeError, ValueError) as exc:
         log.error("cannot build the world: %s", exc)
         return 2
     runners: list[WorldRunner] = []
 
     def setup(context: ServiceContext) -> None:
-        context.details.update(renderer=world.renderer.name, physics_rate_hz=1 / world.dt_s,
+        context.details.update(choice.details(), physics_rate_hz=1 / world.dt_s,
                                focal_mm=world.focal_mm)
-        runner = WorldRunner(context, world)
+        runner = WorldRunner(context, world, choice)
         runners.append(runner)
         context.at_stop(runner.join)
         runner.start()

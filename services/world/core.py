@@ -3,10 +3,24 @@ by the real-time world service and the virtual-time runner so both say the same 
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import partial
 
 from protocol.backend import CommandRefused, Field
-from protocol.messages import ArcSetpoint, CameraField, PanCommand, TruthSample, ZoomCommand
+from protocol.messages import (
+    ArcSetpoint,
+    CameraField,
+    Message,
+    PanCommand,
+    TruthSample,
+    WorldStatus,
+    ZoomCommand,
+)
+from services.reporting import Throttle, shorten
+from sim.render_cost import SapienCost
 from sim.world import SimWorld
 
 # Ground truth every 5th step (113 Hz): enough to validate against, and a fifth of the load
@@ -31,22 +45,246 @@ def field_meta(world: SimWorld, frame: Field, stamp: Callable[[float], float], s
                        sub_steps=frame.sub_steps, readout_s=readout_s)
 
 
-def apply_commands(world: SimWorld, *, zooms: Sequence[ZoomCommand],
-                   arcs: Sequence[ArcSetpoint], pans: Sequence[PanCommand],
-                   refused: Callable[[str], None]) -> None:
-    """Apply the commands that arrived since the last step, before the next one. Each zoom
-    is applied; of the setpoints and pan increments only the newest matters (the world
-    holds it until the next), so only it is applied. A refused command is reported and
-    the last valid one held."""
-    def attempt(command: Callable[..., None], *args: float) -> None:
-        try:
-            command(*args)
-        except CommandRefused as exc:
-            refused(str(exc))
+# More commands of a kind than this per physics step, on average over the last
+# FLOOD_WINDOW_STEPS (100 ms), is more than the world can take: it is a flood (the head
+# sends one pan command per step, the robot one setpoint every 2.3 steps), refused until
+# the rate falls back under FLOOD_CLEAR_PER_STEP. The margin takes a stream bunched by the
+# world loop's catch-up (a 50 ms stall puts 28 extra commands in one window).
+FLOOD_WINDOW_STEPS = 57
+FLOOD_PER_STEP = 1.5
+FLOOD_CLEAR_PER_STEP = 1.2
+# Stamps are seconds on a service's clock; beyond this they are absurd (31,700 years).
+MAX_STAMP_S = 1e12
+MAX_SEQ = 2**53  # beyond this a sequence number no longer survives a JSON reader's float
 
-    for zoom in zooms:
-        attempt(world.set_zoom, zoom.focal_mm)
-    if arcs:
-        attempt(world.set_target_arc, arcs[-1].arc_deg, arcs[-1].radius_m, arcs[-1].velocity_dps)
-    if pans:
-        attempt(world.set_pan_command, pans[-1].increment_deg)
+
+class _RateGate:
+    """Counts one kind of command per physics step, and says when they come too fast."""
+
+    def __init__(self) -> None:
+        self.counts: deque[int] = deque(maxlen=FLOOD_WINDOW_STEPS)
+        self.flooded = False
+
+    def offer(self, n: int) -> bool:
+        """Count this step's `n` commands; True while the stream is a flood."""
+        self.counts.append(n)
+        total = sum(self.counts)
+        if self.flooded:
+            self.flooded = total > FLOOD_CLEAR_PER_STEP * FLOOD_WINDOW_STEPS
+        else:
+            self.flooded = total > FLOOD_PER_STEP * FLOOD_WINDOW_STEPS
+        return self.flooded
+
+
+def check_fields(message: Message) -> None:
+    """CommandRefused for a command whose stamp or sequence number cannot be real (JSON
+    carries no NaN or infinity, so the numbers' own values are checked where they are used)."""
+    if not (math.isfinite(message.stamp_s) and abs(message.stamp_s) <= MAX_STAMP_S):
+        raise CommandRefused(f"stamp_s {shorten(message.stamp_s)} refused: need a clock "
+                             f"reading within +-{MAX_STAMP_S:g} s")
+    if not 0 <= message.seq < MAX_SEQ:
+        raise CommandRefused(f"seq {shorten(message.seq)} refused: need 0 <= seq < 2^53")
+
+
+class CommandIntake:
+    """Takes the commands that arrived since the last physics step and applies what the
+    world can carry out, before the next step; both runners call `apply` once per step and
+    publish what it returns as WorldEvents.
+
+    Each zoom is applied; of the setpoints and pan increments only the newest matters (the
+    world holds it until the next), so only it is applied. A command is refused, and the
+    last valid one held, when a field is absurd, when it is beyond the lens, the arm's joint
+    rates (SimWorld.check_arc_rates) or the pan motor's speed, or when its kind comes faster
+    than the world takes it: a flood of pan commands holds the pan at rest while it lasts.
+    Refusals are reported with a rate limit: the first few per second of each kind, then a
+    count."""
+
+    def __init__(self, world: SimWorld) -> None:
+        self.world = world
+        self.refused = 0  # every refused command, reported or not
+        self._gates = {"pan": _RateGate(), "arc": _RateGate()}
+        self._throttle = Throttle(first=3, interval_s=1.0)
+        self._events: list[tuple[str, str]] = []
+
+    def apply(self, *, zooms: Sequence[ZoomCommand], arcs: Sequence[ArcSetpoint],
+              pans: Sequence[PanCommand]) -> list[tuple[str, str]]:
+        """Apply this step's commands; (kind, detail) events to report."""
+        world = self.world
+        for zoom in zooms:
+            self._attempt("zoom", zoom, partial(world.set_zoom, zoom.focal_mm))
+        # (the flood gates count every step, so both are asked before either is used)
+        arcs_flooded, pans_flooded = self._flooded("arc", arcs), self._flooded("pan", pans)
+        if arcs and not arcs_flooded:
+            arc = arcs[-1]
+
+            def drive() -> None:
+                goal = world.arc_goal(arc.arc_deg, arc.radius_m, arc.velocity_dps)
+                world.check_arc_rates(goal)
+                world.drive_arc(goal)
+
+            self._attempt("arc", arc, drive)
+        if pans_flooded:
+            world.hold_pan()
+        elif pans:
+            self._attempt("pan", pans[-1], partial(world.set_pan_command, pans[-1].increment_deg))
+        for kind, held, span_s in self._throttle.summaries(world.time_s):
+            self._events.append(("refused", f"{held} more {kind} refusals in the last "
+                                            f"{span_s:.1f} s (not each reported)"))
+        events, self._events = self._events, []
+        return events
+
+    def _flooded(self, kind: str, commands: Sequence[Message]) -> bool:
+        gate = self._gates[kind]
+        was = gate.flooded
+        if not gate.offer(len(commands)):
+            if was:
+                self._events.append(("resumed", f"{kind} commands back under "
+                                                f"{FLOOD_CLEAR_PER_STEP:g} per physics step"))
+            return False
+        self.refused += len(commands)
+        if not was:
+            rate_hz = sum(gate.counts) / (len(gate.counts) * self.world.dt_s)
+            held = " and holding the pan at rest" if kind == "pan" else ""
+            self._events.append(("refused", f"{kind} commands arriving at {rate_hz:.0f} Hz, "
+                                            f"more than the world takes ({FLOOD_PER_STEP:g} per "
+                                            f"{self.world.dt_s * 1e3:.2f} ms physics step): "
+                                            f"refusing them{held} while it lasts"))
+        elif commands:
+            self._refusal(kind, f"{len(commands)} {kind} commands refused: still a flood")
+        return True
+
+    def _attempt(self, kind: str, message: Message, command: Callable[[], None]) -> None:
+        try:
+            check_fields(message)
+            command()
+        except CommandRefused as exc:
+            self.refused += 1
+            self._refusal(kind, str(exc))
+
+    def _refusal(self, kind: str, detail: str) -> None:
+        if self._throttle.admit(kind, self.world.time_s):
+            self._events.append(("refused", detail))
+
+
+# --- which renderer, and the world's health -------------------------------------------------
+
+# A renderer runs live only if a field (every sub-step of its exposure) renders within this
+# share of the field period at the 90th percentile: the render thread shares the CPU with
+# the physics loop, Zenoh and the other services, and a field late by a period is dropped.
+RENDER_BUDGET_SHARE = 0.6
+STATUS_PERIOD_S = 1.0  # the world publishes its WorldStatus this often
+
+
+class RendererRefused(ValueError):
+    """The configured renderer cannot serve the live lab here."""
+
+
+def percentile(values: Sequence[float], q: float) -> float:
+    """The nearest-rank q-quantile (0 < q <= 1) of `values`; NaN when there are none."""
+    if not values:
+        return math.nan
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RendererChoice:
+    """The renderer the live world uses, why, and what a field costs with it."""
+
+    renderer: str
+    reason: str
+    render_ms_p50: float
+    render_ms_p90: float
+    budget_ms: float
+    sapien_ms_p90: float | None = None  # SAPIEN's measured cost where it was measured
+
+    def details(self) -> dict[str, object]:
+        """For config/world (and so every session's metadata)."""
+        return {"renderer": self.renderer, "renderer_reason": self.reason,
+                "render_ms_p50": round(self.render_ms_p50, 3),
+                "render_ms_p90": round(self.render_ms_p90, 3),
+                "render_budget_ms": round(self.budget_ms, 3),
+                "sapien_render_ms_p90": (None if self.sapien_ms_p90 is None
+                                         else round(self.sapien_ms_p90, 3))}
+
+
+def choose_renderer(asked: str, *, field_rate_hz: float, projection_s: Sequence[float],
+                    sapien: SapienCost | None) -> RendererChoice:
+    """The live world's renderer from measured costs (seconds per field, all sub-steps):
+    SAPIEN's only where it keeps the field rate with margin. `asked` is world.renderer;
+    an explicit "sapien" that cannot keep the rate is refused (RendererRefused): a world
+    that drops fields makes every run on it wrong, and a virtual run gives SAPIEN's camera
+    at any cost."""
+    period_ms = 1000.0 / field_rate_hz
+    budget_ms = RENDER_BUDGET_SHARE * period_ms
+    budget = (f"the {budget_ms:.1f} ms budget ({RENDER_BUDGET_SHARE:g} of the "
+              f"{period_ms:.2f} ms field period at {field_rate_hz:g} Hz)")
+    ms = [v * 1000.0 for v in projection_s]
+
+    def projection(reason: str, sapien_ms_p90: float | None = None) -> RendererChoice:
+        return RendererChoice(renderer="projection", reason=reason,
+                              render_ms_p50=percentile(ms, 0.5),
+                              render_ms_p90=percentile(ms, 0.9), budget_ms=budget_ms,
+                              sapien_ms_p90=sapien_ms_p90)
+
+    if asked == "projection":
+        return projection("configured (world.renderer = projection)")
+    if asked not in ("auto", "sapien"):
+        raise RendererRefused(f"world.renderer {asked!r}: auto, projection or sapien")
+    if sapien is None or not sapien.device:
+        why = "SAPIEN's renderer was not measured" if sapien is None else sapien.detail
+        if asked == "sapien":
+            raise RendererRefused(f"world.renderer = sapien, but {why}")
+        return projection(f"no Vulkan device for SAPIEN's renderer here: {why}")
+    sapien_ms = [v * 1000.0 for v in sapien.field_s]
+    if not sapien_ms:
+        slow = f"SAPIEN's renderer on {sapien.detail} rendered no field: too slow for {budget}"
+        if asked == "sapien":
+            raise RendererRefused(f"world.renderer = sapien, but {slow}")
+        return projection(slow)
+    p90 = percentile(sapien_ms, 0.9)
+    measured = (f"SAPIEN's renderer on {sapien.detail} takes p90 {p90:.1f} ms per field "
+                f"({sapien.sub_steps} sub-steps, {len(sapien_ms)} fields measured)")
+    if p90 <= budget_ms:
+        return RendererChoice(renderer="sapien", reason=f"{measured}, within {budget}",
+                              render_ms_p50=percentile(sapien_ms, 0.5), render_ms_p90=p90,
+                              budget_ms=budget_ms, sapien_ms_p90=p90)
+    if asked == "sapien":
+        raise RendererRefused(
+            f"world.renderer = sapien cannot hold {field_rate_hz:g} Hz here: {measured}, over "
+            f"{budget}. Use world.renderer = auto or projection for the live lab (a virtual "
+            "run renders SAPIEN's camera at any cost)")
+    return projection(f"{measured}, over {budget}", sapien_ms_p90=p90)
+
+
+class WorldHealth:
+    """The world's timing as WorldStatus, one report per window. Pure: the runner passes
+    the wall time and what its threads counted (cumulative counts, and the step lateness
+    and field render times since the last report)."""
+
+    def __init__(self, choice: RendererChoice, dt_s: float, started_wall_s: float) -> None:
+        self.choice = choice
+        self.dt_s = dt_s
+        self._start_s = started_wall_s
+        self._last_s, self._last_steps = started_wall_s, 0
+        self._render_ms_p50 = choice.render_ms_p50
+
+    def report(self, *, wall_s: float, steps: int, slips: int, fields: int,
+               fields_dropped: int, late_s: Sequence[float], render_s: Sequence[float],
+               stamp_s: float, seq: int) -> WorldStatus:
+        window_s = wall_s - self._last_s
+        window_steps = steps - self._last_steps
+        self._last_s, self._last_steps = wall_s, steps
+        if render_s:  # no field in the window: the last median stands (fields says why)
+            self._render_ms_p50 = percentile(render_s, 0.5) * 1000.0
+        since_s = wall_s - self._start_s
+        return WorldStatus(
+            stamp_s=stamp_s, seq=seq, renderer=self.choice.renderer,
+            renderer_reason=self.choice.reason, render_ms_p50=self._render_ms_p50,
+            real_time_factor=steps * self.dt_s / since_s if since_s > 0 else 0.0,
+            window_real_time_factor=(window_steps * self.dt_s / window_s if window_s > 0
+                                     else 0.0),
+            window_s=window_s, sim_time_s=steps * self.dt_s, steps=steps, slips=slips,
+            fields=fields,
+            fields_dropped=fields_dropped,
+            step_late_ms_p99=percentile(late_s, 0.99) * 1000.0 if late_s else 0.0)

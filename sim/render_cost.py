@@ -1,0 +1,154 @@
+"""What a field costs to render: the measurement behind the live world's choice of renderer.
+
+A field is the mean of the sub-step renders of its exposure (sim.render.expose); a target
+that moves renders every sub-step, so the cost that matters is that of all of them. Here a
+field is the head panning at 30 deg/s through one exposure at the physics rate, every
+sub-step rendered.
+
+SAPIEN's renderer is measured in a child process (`python -m sim.render_cost`): creating a
+render system where there is no usable device can abort the process that tried, and the
+live world should not hold a render system (and its driver's threads) it will not use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from protocol.messages import Optics
+from sim.camera import Intrinsics, intrinsics
+from sim.render import FloatArray, Image, Renderer
+from sim.scene import FixationScene
+
+PAN_RATE_DPS = 30.0  # fast enough that every sub-step is worth rendering (blur_samples)
+# The first SAPIEN render compiles its shaders (0.5-20 s here; Mesa caches them after).
+PROBE_TIMEOUT_S = 120.0
+
+
+def exposure_samples(scene: FixationScene, exposure_s: float,
+                     pan_rate_dps: float = PAN_RATE_DPS) -> list[tuple[FloatArray, FloatArray]]:
+    """The (camera, target) poses of one exposure's physics steps while the head pans at
+    `pan_rate_dps` (the scene's pan angle is left as it was)."""
+    steps = max(1, math.floor(exposure_s / scene.dt_s) + 1)
+    was = scene.pan_deg
+    target = scene.target_pose()
+    samples = []
+    for i in range(steps):
+        scene.set_pan(was + pan_rate_dps * scene.dt_s * (i - (steps - 1) / 2))
+        samples.append((scene.camera_pose(), target))
+    scene.set_pan(was)
+    return samples
+
+
+def field_costs_s(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
+                  k: Intrinsics, fields: int, *, give_up_above_s: float = math.inf
+                  ) -> list[float]:
+    """Wall time of each of `fields` field renders (every sample of the exposure); stops
+    early after a field that took longer than `give_up_above_s`."""
+    total: Image = np.zeros((k.height_px, k.width_px), np.float32)
+    costs: list[float] = []
+    for _ in range(fields):
+        t0 = time.perf_counter()
+        for camera_pose, target_pose in samples:
+            renderer.render_into(total, camera_pose, target_pose, k)
+        costs.append(time.perf_counter() - t0)
+        if costs[-1] > give_up_above_s:
+            break
+    return costs
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SapienCost:
+    """What the probe found: a device (its name) or why not, and what fields cost on it."""
+
+    device: bool
+    detail: str  # the device's name, or the error SAPIEN gave
+    sub_steps: int = 0
+    first_render_s: float = 0.0  # shader compilation, not counted in field_s
+    field_s: list[float] = field(default_factory=list)
+
+
+def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 24.5,
+                 give_up_above_s: float = math.inf, timeout_s: float = PROBE_TIMEOUT_S,
+                 env: dict[str, str] | None = None) -> SapienCost:
+    """Measure SAPIEN's renderer in a child process (see the module's docstring)."""
+    command = [sys.executable, "-m", "sim.render_cost", "--fields", str(fields),
+               "--exposure-s", repr(exposure_s), "--focal-mm", repr(focal_mm),
+               "--give-up-above-s", repr(give_up_above_s)]
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s,
+                              env=env)
+    except subprocess.TimeoutExpired:
+        return SapienCost(device=True, detail=f"the SAPIEN probe did not finish in "
+                                              f"{timeout_s:g} s")
+    except OSError as exc:
+        return SapienCost(device=False, detail=f"could not run the SAPIEN probe: {exc}")
+    lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+    if not lines:
+        tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        return SapienCost(device=False, detail=f"the SAPIEN probe failed "
+                                               f"(exit {done.returncode}): {tail}")
+    found = json.loads(lines[-1])
+    return SapienCost(device=bool(found["device"]), detail=str(found["detail"]),
+                      sub_steps=int(found["sub_steps"]),
+                      first_render_s=float(found["first_render_s"]),
+                      field_s=[float(v) for v in found["field_s"]])
+
+
+def _device_name(sapien: object) -> str:
+    summary: str = sapien.render.get_device_summary()  # type: ignore[attr-defined]
+    for line in summary.splitlines():
+        if "Supported: 1" in line or "Supported:1" in line:
+            return line.strip()
+    return summary.strip().splitlines()[0] if summary.strip() else "a Vulkan device"
+
+
+def _probe(fields: int, exposure_s: float, focal_mm: float, give_up_above_s: float
+           ) -> SapienCost:
+    import sapien
+
+    from sim.render import SapienRenderer
+
+    try:
+        system = sapien.render.RenderSystem()
+    except RuntimeError as exc:
+        return SapienCost(device=False, detail=f"SAPIEN finds no Vulkan device ({exc})")
+    optics = Optics()
+    scene = FixationScene(render_system=system)
+    renderer = SapienRenderer(scene.scene, scene.layout.plate_size_m, optics.width_px,
+                              optics.height_px)
+    k = intrinsics(optics, focal_mm)
+    samples = exposure_samples(scene, exposure_s)
+    t0 = time.perf_counter()
+    renderer.render_into(np.zeros((k.height_px, k.width_px), np.float32), *samples[0], k)
+    first_s = time.perf_counter() - t0
+    costs = field_costs_s(renderer, samples, k, fields, give_up_above_s=give_up_above_s)
+    return SapienCost(device=True, detail=_device_name(sapien), sub_steps=len(samples),
+                      first_render_s=first_s, field_s=costs)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Measure SAPIEN's cost per field here.")
+    parser.add_argument("--fields", type=int, default=5)
+    parser.add_argument("--exposure-s", type=float, default=0.0167)
+    parser.add_argument("--focal-mm", type=float, default=24.5)
+    parser.add_argument("--give-up-above-s", type=float, default=math.inf)
+    args = parser.parse_args(argv)
+    cost = _probe(args.fields, args.exposure_s, args.focal_mm, args.give_up_above_s)
+    print(json.dumps(asdict(cost)), flush=True)
+    # A process that failed to make a render system can abort in SAPIEN's exit handlers:
+    # the answer is out, so leave without them.
+    os._exit(0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
