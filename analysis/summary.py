@@ -34,6 +34,10 @@ def fit_sinusoid(t_s: npt.ArrayLike, y: npt.ArrayLike, freq_hz: float) -> SineFi
                    offset=float(offset), residual_rms=float(np.sqrt(np.mean(residual**2))))
 
 
+# Below this a fitted target amplitude is rounding, not motion (the smallest run is 0.5 deg).
+MIN_TARGET_AMPLITUDE_DEG = 1e-6
+
+
 @dataclass(frozen=True, slots=True)
 class GainPhase:
     gain: float
@@ -43,9 +47,13 @@ class GainPhase:
 
 def gain_phase(t_s: npt.ArrayLike, target_deg: npt.ArrayLike, camera_deg: npt.ArrayLike,
                freq_hz: float) -> GainPhase:
-    """The camera's gain and phase against the target, both sampled at t_s."""
+    """The camera's gain and phase against the target, both sampled at t_s (ValueError when
+    the target did not move at that frequency: there is nothing to compare against)."""
     target = fit_sinusoid(t_s, target_deg, freq_hz)
     camera = fit_sinusoid(t_s, camera_deg, freq_hz)
+    if not target.amplitude > MIN_TARGET_AMPLITUDE_DEG:
+        raise ValueError(f"the target did not move at {freq_hz:g} Hz (fitted amplitude "
+                         f"{target.amplitude:.2g} deg): no gain or phase against it")
     phase = math.degrees(camera.phase_rad - target.phase_rad)
     phase = (phase + 180.0) % 360.0 - 180.0
     return GainPhase(gain=camera.amplitude / target.amplitude, phase_deg=phase,
@@ -80,6 +88,14 @@ def lost_at_s(t_s: FloatArray, tracking: npt.NDArray[np.bool_],
     return float(t_s[inside][holding[0]] - window_s[0]) if holding.size else None
 
 
+def acquired(t_s: FloatArray, tracking: npt.NDArray[np.bool_],
+             window_s: tuple[float, float]) -> bool:
+    """Whether the head tracked the target at any time within the window (False: the run
+    never saw it, and nothing it recorded measures tracking)."""
+    inside = (t_s >= window_s[0]) & (t_s <= window_s[1])
+    return bool(np.any(tracking[inside]))
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RunSummary:
     """What `fixlab run` reports at the end of a motion."""
@@ -93,6 +109,9 @@ class RunSummary:
     target_amplitude_deg: float | None = None
     steady_errors_deg: tuple[float, ...] = ()  # per constant-velocity segment (forward, back)
     steady_error_per_velocity_s: float | None = None  # mean |error| / v
+    # False: the head never tracked the target during the motion; then the gain and phase
+    # (None where the truth cannot give them) measure no tracking.
+    acquired: bool = True
 
 
 def summarize_run(*, kind: str, freq_hz: float | None, velocity_dps: float | None,
@@ -112,6 +131,7 @@ def summarize_run(*, kind: str, freq_hz: float | None, velocity_dps: float | Non
     errors = record_error_deg[in_record]
     max_error = float(np.max(np.abs(errors))) if errors.size else math.nan
     lost_at = lost_at_s(record_t_s, record_tracking, motion_window_record_s)
+    seen = acquired(record_t_s, record_tracking, motion_window_record_s)
     if kind == "sinusoid":
         assert freq_hz is not None
         # Skip the first cycle: the steady state is what the frequency response describes.
@@ -119,14 +139,21 @@ def summarize_run(*, kind: str, freq_hz: float | None, velocity_dps: float | Non
         window = (truth_t_s >= start) & (truth_t_s <= motion_window_truth_s[1])
         if window.sum() < 10:
             raise ValueError("too few ground-truth samples in the motion to fit a sinusoid")
-        fit = gain_phase(truth_t_s[window], truth_target_deg[window], truth_pan_deg[window],
-                         freq_hz)
+        try:
+            fit: GainPhase | None = gain_phase(truth_t_s[window], truth_target_deg[window],
+                                               truth_pan_deg[window], freq_hz)
+        except ValueError:
+            if seen:
+                raise
+            fit = None  # a run that never saw the target: said by `acquired`
         return RunSummary(kind=kind, max_visual_error_deg=max_error, lost=lost_at is not None,
-                          lost_at_s=lost_at, gain=fit.gain, phase_deg=fit.phase_deg,
-                          target_amplitude_deg=fit.target_amplitude_deg)
+                          lost_at_s=lost_at, gain=fit.gain if fit else None,
+                          phase_deg=fit.phase_deg if fit else None,
+                          target_amplitude_deg=fit.target_amplitude_deg if fit else None,
+                          acquired=seen)
     assert velocity_dps is not None
     steady = tuple(steady_errors(record_t_s, record_error_deg, cruise_windows_record_s or []))
     per_velocity = (float(np.mean(np.abs(steady))) / velocity_dps) if steady else None
     return RunSummary(kind=kind, max_visual_error_deg=max_error, lost=lost_at is not None,
                       lost_at_s=lost_at, steady_errors_deg=steady,
-                      steady_error_per_velocity_s=per_velocity)
+                      steady_error_per_velocity_s=per_velocity, acquired=seen)

@@ -51,13 +51,16 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     max_pan_speed_dps: float = 300.0  # a pan command asking for more is refused
     dead_man_s: float = 0.2  # no pan command for this long: the motor is commanded to stop
     radius_m: float = 1.34  # where the target starts on its arc
+    # The target arm's joint limits (sim/puma560.py) times this: arc setpoints beyond them
+    # are refused. 1 is the Puma's; more only for an idealized arm (a validation sweep's).
+    arm_limit_scale: float = 1.0
     nodal_offset_m: float = -0.1489  # lens nodal point along the optical axis from the pan axis
 
     def __post_init__(self) -> None:
         if self.renderer not in ("auto", "projection", "sapien"):
             raise ValueError(f"world.renderer {self.renderer!r}: auto, projection or sapien")
         positive = ("field_rate_hz", "exposure_s", "T_A_s", "K_A", "pan_limit_deg",
-                    "max_pan_speed_dps", "dead_man_s", "radius_m")
+                    "max_pan_speed_dps", "dead_man_s", "radius_m", "arm_limit_scale")
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -102,11 +105,38 @@ class HeadConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
                 raise ValueError(f"head.{name} must be a positive number, not {value!r}")
 
 
+class RecorderConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The recorder (`[recorder]`)."""
+
+    # A session that receives nothing under the prefix for this long (the router or the lab
+    # went away) is closed as failed "no data for N s", so that it never blocks the next run.
+    idle_close_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.idle_close_s) and self.idle_close_s > 0):
+            raise ValueError("recorder.idle_close_s must be a positive number of seconds")
+
+
+class AnalysisConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """The analysis service (`[analysis]`)."""
+
+    # `analysis/load` reads model files only under $FIXLAB_HOME and this folder ("": none).
+    models_dir: str = ""
+    max_model_bytes: int = 1_000_000
+
+    def __post_init__(self) -> None:
+        if self.max_model_bytes <= 0:
+            raise ValueError("analysis.max_model_bytes must be positive")
+
+
 class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """What every service is configured with."""
 
     connect: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,)
     listen: tuple[str, ...] = ()
+    # A folder of `fixlab certs`: every link is mutual TLS with this service's certificate,
+    # and a router enforces the lab's access rules (services/security.py). Empty: plain links.
+    tls_dir: str = ""
     prefix: str = DEFAULT_PREFIX
     clock_offset_s: float = 0.0
     clock_drift_ppm: float = 0.0
@@ -115,6 +145,8 @@ class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     world: WorldConfig = msgspec.field(default_factory=WorldConfig)
     vision: VisionConfig = msgspec.field(default_factory=VisionConfig)
     head: HeadConfig = msgspec.field(default_factory=HeadConfig)
+    recorder: RecorderConfig = msgspec.field(default_factory=RecorderConfig)
+    analysis: AnalysisConfig = msgspec.field(default_factory=AnalysisConfig)
 
     def __post_init__(self) -> None:
         Keys(self.prefix)  # raises on a bad prefix

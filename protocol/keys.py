@@ -41,10 +41,15 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
     KeySpec("recorder_sessions", "recorder/sessions", "queryable",
             "JSON list of recorded sessions (SessionInfo)"),
     KeySpec("recorder_start", "recorder/start", "queryable",
-            "`name`, `experiment` (JSON), optional `frames` (0 none, 1 all, n every n-th): "
-            "start a session -> SessionInfo"),
+            "`name`, `experiment` (JSON), optional `frames` (0 none, 1 all, n every n-th), "
+            "optional `client` (the id of a recorder/client token the caller holds): start "
+            "a session -> SessionInfo"),
     KeySpec("recorder_stop", "recorder/stop", "queryable",
-            "`outcome` (completed, failed, aborted), optional `reason`: end it -> SessionInfo"),
+            "`outcome` (completed, failed, aborted), optional `reason`, optional `name` (only "
+            "that session; an error says how it ended if it has): end it -> SessionInfo"),
+    KeySpec("recorder_client", "recorder/client/<id>", "liveliness",
+            "held by the client that started a session with `client=<id>`: when it goes, "
+            "the recorder closes the session as failed"),
     KeySpec("recorder_status", "recorder/status", "pub",
             "a session opened or ended (and how: completed, failed with its reason, closed "
             "by timeout): SessionInfo"),
@@ -161,6 +166,14 @@ class Keys:
     @property
     def recorder_stop(self) -> str:
         return self._named("recorder_stop")
+
+    def recorder_client(self, client_id: str) -> str:
+        """The liveliness token a run's client holds while its session records."""
+        return self._key(f"recorder/client/{client_id}")
+
+    @property
+    def recorder_client_all(self) -> str:
+        return self._key("recorder/client/*")
 
     def with_prefix(self, key: str, prefix: str) -> str:
         """The same key under another prefix (for replays)."""

@@ -291,6 +291,8 @@ class SessionInfo(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True)
     reason: str = ""
     message_counts: dict[str, int] = msgspec.field(default_factory=dict)
     gaps: dict[str, int] = msgspec.field(default_factory=dict)
+    # Sequence jumps too large to be lost messages (a restarted or forged sender), per key.
+    seq_resets: dict[str, int] = msgspec.field(default_factory=dict)
     frames: int = 0  # 0 none, 1 every field, n every n-th
     protocol_version: int = 1
 

@@ -51,27 +51,28 @@ def cmd_up(args: argparse.Namespace) -> int:
     state = lab.LabState.load(home)
     if state and state.running():
         return _bring_back(state, home, args.timeout_s)
+    endpoint, certs = _secure_endpoint(args.router_endpoint, args.secure)
     compose_file = Path(args.compose or lab.default_compose_file())
     plan = lab.plan_local_services(lab.load_compose(compose_file), home=home,
-                                   router_endpoint=args.router_endpoint)
-    try:
-        open_client(args.router_endpoint).close()
-    except NoRouter:
-        pass
-    else:
-        raise lab.LabError(f"a Zenoh router already answers at {args.router_endpoint} (another "
+                                   router_endpoint=endpoint, certs=certs)
+    for probe in dict.fromkeys((endpoint, "tcp/" + endpoint.split("/", 1)[1])):
+        try:
+            open_client(probe).close()
+        except NoRouter:
+            continue
+        raise lab.LabError(f"a Zenoh router already answers at {endpoint} (another "
                            "lab?): stop it, or give --router-endpoint another port")
-    state = lab.LabState(router_endpoint=args.router_endpoint, prefix=args.prefix,
+    state = lab.LabState(router_endpoint=endpoint, prefix=args.prefix,
                          compose_file=str(compose_file),
-                         started_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+                         started_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"), secure=args.secure)
     t0 = time.monotonic()
     print(f"starting {len(plan)} services from {compose_file} (logs in {home / 'logs'})")
     try:
         state.services.append(lab.start_process(plan[0]))  # the router, first
         state.save(home)
-        session = open_client(args.router_endpoint, timeout_s=args.timeout_s)
+        session = open_client(endpoint, timeout_s=args.timeout_s)
     except NoRouter:
-        return _abort_up(state, home, f"the router did not answer at {args.router_endpoint} "
+        return _abort_up(state, home, f"the router did not answer at {endpoint} "
                          f"within {args.timeout_s:g} s", [plan[0].name], state.services)
     try:
         failed = _start_and_wait(state, home, plan[1:], session, t0 + args.timeout_s,
@@ -83,15 +84,40 @@ def cmd_up(args: argparse.Namespace) -> int:
     for started in state.services:
         print(f"  {started.name:<16} alive  pid {started.pid:<8} log {started.log_path}")
     print(f"lab up: {len(plan)} services alive in {time.monotonic() - t0:.2f} s; router "
-          f"{args.router_endpoint}, prefix {args.prefix!r}")
+          f"{endpoint}, prefix {args.prefix!r}"
+          + (f"; mutual TLS and access control, certificates in {certs}" if certs else ""))
     return 0
+
+
+def _secure_endpoint(endpoint: str, secure: bool) -> tuple[str, Path | None]:
+    """The router endpoint and certificate folder of `fixlab up [--secure]`: a secure lab
+    listens on tls/ (its certificates are made in $FIXLAB_HOME/certs if missing)."""
+    from services import security
+
+    if not secure:
+        if endpoint.startswith("tls/"):
+            raise lab.LabError("a tls/ router endpoint is for `fixlab up --secure`")
+        return endpoint, None
+    endpoint = "tls/" + endpoint.split("/", 1)[1]
+    certs = security.default_certs_dir()
+    missing = [name for name in security.IDENTITIES
+               if security.Identity.in_folder(certs, name).missing()]
+    if len(missing) == len(security.IDENTITIES) and not (certs / "ca.crt").exists():
+        security.make_certs(certs)
+        print(f"made the lab CA and {len(security.IDENTITIES)} certificates in {certs}")
+    elif missing:
+        raise lab.LabError(f"{certs} lacks certificates for {', '.join(missing)}: "
+                           f"`fixlab certs --out {certs} --force` makes a new set")
+    return endpoint, certs
 
 
 def _bring_back(state: lab.LabState, home: Path, timeout_s: float) -> int:
     """The lab is up: start only the services of its compose file that are not running."""
     running = {s.name for s in state.running()}
     plan = lab.plan_local_services(lab.load_compose(Path(state.compose_file)), home=home,
-                                   router_endpoint=state.router_endpoint)
+                                   router_endpoint=state.router_endpoint,
+                                   certs=_secure_endpoint(state.router_endpoint,
+                                                          state.secure)[1])
     missing = [s for s in plan if s.name not in running]
     if not missing:
         print(f"the lab is already up ({', '.join(sorted(running))}; router "
@@ -323,7 +349,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                                 progress=not args.quiet, record=not args.no_record,
                                 frames=frames)
     except RunError as exc:
-        print(f"fixlab run: {exc}", file=sys.stderr)
+        print(f"fixlab run: FAILED: {exc}" if exc.exit_code == 1 else f"fixlab run: {exc}",
+              file=sys.stderr)
+        if exc.result is not None:  # what it measured, for the record: not a result
+            print("what the failed run measured (not a valid result):\n" + report(exc.result))
         return exc.exit_code
     except KeyboardInterrupt:
         print("fixlab run: aborted; the target robot was told to stop", file=sys.stderr)
@@ -348,6 +377,8 @@ def cmd_sessions(args: argparse.Namespace) -> int:
     from services.recorder.store import list_sessions, sessions_dir
 
     endpoint, prefix = _endpoint_and_prefix(args)
+    if args.close is not None:
+        return _close_session(endpoint, prefix, args.close)
     listed: list[SessionInfo] | None = None
     where = ""
     try:
@@ -370,11 +401,38 @@ def cmd_sessions(args: argparse.Namespace) -> int:
         print(msgspec.json.format(msgspec.json.encode(listed)).decode())
         return 0
     for info in listed:
-        gaps = sum(info.gaps.values())
+        gaps, resets = sum(info.gaps.values()), sum(info.seq_resets.values())
         print(f"{info.name:<60} {info.state:<10} {info.duration_s:7.1f} s "
               f"{sum(info.message_counts.values()):8d} msgs  "
-              + (f"GAPS {gaps}" if gaps else "no gaps"))
+              + (f"GAPS {gaps}" if gaps else "no gaps")
+              + (f", SEQUENCE RESETS {resets}" if resets else "")
+              + (f"  ({info.reason})" if info.reason and info.state != "completed" else ""))
     print(f"{len(listed)} sessions ({where})")
+    return 0
+
+
+def _close_session(endpoint: str, prefix: str, name: str) -> int:
+    """`fixlab sessions --close NAME`: the recorder ends that session as failed."""
+    from protocol.messages import SessionInfo
+
+    session = _lab_client("sessions", endpoint)
+    if session is None:
+        return 2
+    try:
+        answers = query(session, f"{Keys(prefix).recorder_stop}?name={name};outcome=failed;"
+                        "reason=closed by hand", timeout_s=10.0)
+    finally:
+        session.close()
+    if not answers:
+        print("fixlab sessions: no recorder answers; a session its recorder left open is "
+              f"`unclosed`: `fixlab repair {name}` makes it readable", file=sys.stderr)
+        return 1
+    if answers[0].ok is None:
+        print(f"fixlab sessions: {error_text(answers[0].error)}", file=sys.stderr)
+        return 1
+    info = decode(answers[0].ok, SessionInfo)
+    print(f"closed {info.name}: {info.state} ({info.reason}), {info.duration_s:.1f} s, "
+          f"{sum(info.message_counts.values())} messages")
     return 0
 
 
@@ -385,7 +443,13 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
     try:
         if args.campaign is None and len(args.sessions) == 1 and args.out is None:
-            print(report(analyze_session(_session_path(args.sessions[0]))))
+            result = analyze_session(_session_path(args.sessions[0]))
+            if not result.summary.acquired:  # nothing it could print measured tracking
+                print(f"fixlab analyze: {args.sessions[0]}: the target was never acquired "
+                      "(the head did not track it at any time during the motion)",
+                      file=sys.stderr)
+                return 1
+            print(report(result))
             return 0
         if args.campaign is not None:
             paths = campaigns.campaign_sessions(Path(args.campaign))
@@ -416,11 +480,19 @@ def _serve_model(args: argparse.Namespace, folder: Path) -> int:
               file=sys.stderr)
         return 1
     endpoint, prefix = _endpoint_and_prefix(args)
+    # The service reads models only under the lab's folders: one written elsewhere is
+    # copied into $FIXLAB_HOME/models first.
+    model_file, home = (folder / "model.json").resolve(), lab.fixlab_home().resolve()
+    if not model_file.is_relative_to(home):
+        copy = home / "models" / f"{time.strftime('%Y%m%dT%H%M%S')}-{folder.name}-model.json"
+        copy.parent.mkdir(parents=True, exist_ok=True)
+        copy.write_bytes(model_file.read_bytes())
+        model_file = copy
     session = _lab_client("analyze", endpoint)
     if session is None:
         return 2
     try:
-        answers = query(session, f"{Keys(prefix).analysis_load}?path={folder.resolve()}",
+        answers = query(session, f"{Keys(prefix).analysis_load}?path={model_file}",
                         timeout_s=5.0)
     finally:
         session.close()
@@ -542,7 +614,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from protocol.keys import REPLAY_PREFIX
     from services.recorder.store import SessionError
-    from services.replay import replay
+    from services.replay import ReplayRefused, replay
 
     endpoint, prefix = _endpoint_and_prefix(args)
     target = prefix if args.live else (args.to_prefix or REPLAY_PREFIX)
@@ -557,7 +629,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return 1
     try:
         stats = replay(session, path, speed=args.speed, prefix=target, topics=args.topics or (),
-                       progress=not args.quiet)
+                       progress=not args.quiet, live_prefix=prefix, live=args.live,
+                       allow_commands=args.allow_commands)
+    except ReplayRefused as exc:
+        print(f"fixlab replay: refused: {exc}", file=sys.stderr)
+        return 2
     except SessionError as exc:
         print(f"fixlab replay: {exc}", file=sys.stderr)
         return 1
@@ -565,6 +641,25 @@ def cmd_replay(args: argparse.Namespace) -> int:
         session.close()
     print(f"replayed {stats.messages} messages of {path.name} under {stats.prefix!r}: "
           f"{stats.recorded_span_s:.2f} s recorded in {stats.wall_s:.2f} s")
+    return 0
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from services import security
+
+    out = args.out or security.default_certs_dir()
+    try:
+        written = security.make_certs(out, hosts=args.hosts, force=args.force)
+        if args.uid is not None:
+            security.give_service_keys(out, args.uid)
+    except (security.CertError, OSError) as exc:
+        print(f"fixlab certs: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote the lab CA and {len(security.IDENTITIES)} certificates to {out}: "
+          + ", ".join(p.name for p in written if p.suffix == ".crt"))
+    owner = "" if args.uid is None else f", the services' owned by uid {args.uid}"
+    names = ", ".join((*security.ROUTER_HOSTS, *args.hosts))
+    print(f"keys are mode 0600{owner}; the router's certificate names {names}")
     return 0
 
 
@@ -576,8 +671,9 @@ def cmd_repair(args: argparse.Namespace) -> int:
     except SessionError as exc:
         print(f"fixlab repair: {exc}", file=sys.stderr)
         return 1
-    print(f"repaired {path}: {sum(info.message_counts.values())} messages kept, marked "
-          f"truncated ({info.reason})")
+    gaps, resets = sum(info.gaps.values()), sum(info.seq_resets.values())
+    print(f"repaired {path}: {sum(info.message_counts.values())} messages kept, {gaps} gaps, "
+          f"{resets} sequence resets, marked truncated ({info.reason})")
     return 0
 
 
@@ -618,7 +714,20 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix of the services")
     up.add_argument("--timeout-s", type=float, default=lab.ALIVE_TIMEOUT_S,
                     help="how long to wait for every liveliness token")
+    up.add_argument("--secure", action="store_true",
+                    help="every link mutual TLS, the router's access rules on (certificates "
+                         "from $FIXLAB_HOME/certs, made if missing); the CLI connects as admin")
     up.set_defaults(run=cmd_up)
+
+    certs = sub.add_parser("certs", help="make the lab CA and a certificate per service and "
+                           "for admin (the CLI), for `fixlab up --secure` and compose")
+    certs.add_argument("--out", type=Path, help="folder (default $FIXLAB_HOME/certs)")
+    certs.add_argument("--hosts", nargs="+", default=[], metavar="NAME",
+                       help="more names or IP addresses clients dial the router by")
+    certs.add_argument("--uid", type=int, help="give the services' keys to this user (compose's "
+                       "containers run as 10001); admin's and the CA's stay yours")
+    certs.add_argument("--force", action="store_true", help="replace existing certificates")
+    certs.set_defaults(run=cmd_certs)
 
     down = sub.add_parser("down", help="stop the lab (SIGTERM, then SIGKILL after a grace period)")
     down.add_argument("--grace-s", type=float, default=lab.STOP_GRACE_S)
@@ -671,6 +780,8 @@ def build_parser() -> argparse.ArgumentParser:
     sessions = sub.add_parser("sessions", help="list the recorded sessions")
     _client_flags(sessions)
     sessions.add_argument("--json", action="store_true")
+    sessions.add_argument("--close", metavar="NAME", help="end the session NAME the recorder "
+                          "still records (it is marked failed, \"closed by hand\")")
     sessions.set_defaults(run=cmd_sessions)
 
     analyze = sub.add_parser("analyze", help="summarize a session, or identify the system "
@@ -716,6 +827,9 @@ def build_parser() -> argparse.ArgumentParser:
     target.add_argument("--to-prefix", help="publish under this prefix (default fixlab-replay)")
     target.add_argument("--live", action="store_true",
                         help="publish under the live lab's prefix (careful: services act on it)")
+    replay.add_argument("--allow-commands", action="store_true",
+                        help="with --live, also replay the keys services act on (world/cmd/*, "
+                             "vision/error, world/encoder, world/@field): this drives the lab")
     replay.add_argument("--quiet", action="store_true")
     _client_flags(replay)
     replay.set_defaults(run=cmd_replay)

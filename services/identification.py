@@ -34,6 +34,7 @@ from analysis.model import (
     ramp_error_per_velocity_s,
     stability_gain,
 )
+from analysis.summary import acquired
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from services.analysis.core import IdentifiedModel
@@ -130,7 +131,17 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
         except SessionError as exc:
             unreadable.append(f"{path.name}: not used ({exc})")
             continue
-        point = _measure(streams, path.stem)
+        record_window = streams.windows()[0]
+        if not acquired(np.array(streams.record.stamps),
+                        streams.record.columns()[2].astype(bool), record_window):
+            unreadable.append(f"{path.stem}: left out (the target was never acquired: the "
+                              "head did not track it at any time during the motion)")
+            continue
+        try:
+            point = _measure(streams, path.stem)
+        except ValueError as exc:  # a record the fits cannot use (a target that did not move)
+            unreadable.append(f"{path.stem}: left out ({exc})")
+            continue
         if (plant_path := _plant_path(streams, path.stem)) is not None:
             plant_paths.append(plant_path)
         if config is None:  # the loop's configuration, from the first session

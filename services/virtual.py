@@ -50,7 +50,7 @@ from protocol.messages import (
     ZoomCommand,
 )
 from services.head.core import HeadController, head_record, take_newest
-from services.outcome import acquisition_problems
+from services.outcome import Problem, acquisition_problems, describe
 from services.recorder.core import SessionBook
 from services.recorder.store import SessionWriter, open_session
 from services.runner import config_record
@@ -62,7 +62,7 @@ from services.target_robot.core import (
     motion_plan,
 )
 from services.vision.core import TargetTracker, visual_error
-from services.world.core import TRUTH_EVERY, apply_commands, field_meta, truth_sample
+from services.world.core import TRUTH_EVERY, CommandIntake, field_meta, truth_sample
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
 from sim.scene import PHYSICS_RATE_HZ, FixationScene
@@ -239,7 +239,7 @@ class VirtualLab:
         self.motion_lost = False
         self.head_tracking = False
         self.bus.taps.append(self._record)
-        self._build_world()
+        self._build_world(arm_limit_scale)
         self._build_vision()
         self._build_head()
         self._build_robot(arm_limit_scale)
@@ -263,17 +263,15 @@ class VirtualLab:
     def _stamp(self, service: str, key: str) -> tuple[float, int]:
         return self.stampers[service].next(key)
 
-    def _build_world(self) -> None:
+    def _build_world(self, arm_limit_scale: float) -> None:
         keys, world_config = self.keys, self.config.world
+        world_config = msgspec.structs.replace(
+            world_config, arm_limit_scale=world_config.arm_limit_scale * arm_limit_scale)
         self.world = world = SimWorld(world_config, self.config.optics)
+        intake = CommandIntake(world)
         zooms: list[ZoomCommand] = []
         arcs: list[ArcSetpoint] = []
         pans: list[PanCommand] = []
-
-        def refused(detail: str) -> None:
-            stamp, seq = self._stamp("world", keys.world_events)
-            self._put(keys.world_events, WorldEvent(stamp_s=stamp, seq=seq,
-                                                             kind="refused", detail=detail))
 
         # Commands queue until the next step takes them, as the world service polls them.
         self.bus.subscribe(keys.world_cmd_pan, lambda p, _a: pans.append(decode(p, PanCommand)))
@@ -283,7 +281,7 @@ class VirtualLab:
         clock = self.clocks["world"]
 
         def physics() -> None:
-            apply_commands(world, zooms=zooms, arcs=arcs, pans=pans, refused=refused)
+            said = intake.apply(zooms=zooms, arcs=arcs, pans=pans)
             for queued in (zooms, arcs, pans):
                 queued.clear()
             t0 = time.perf_counter()
@@ -295,7 +293,7 @@ class VirtualLab:
             if world.tick % TRUTH_EVERY == 0:
                 _, seq = self._stamp("world", keys.world_truth)
                 self._put(keys.world_truth, truth_sample(world, stamp, seq))
-            for kind, detail in result.events:
+            for kind, detail in said + result.events:
                 stamp, seq = self._stamp("world", keys.world_events)
                 self._put(keys.world_events,
                           WorldEvent(stamp_s=stamp, seq=seq, kind=kind, detail=detail))
@@ -457,10 +455,8 @@ class VirtualLab:
         book = recording.book
         info = msgspec.structs.replace(
             recording.info, state=outcome, reason=reason,
-            duration_s=self.scheduler.now_s - recording.started_s,
-            message_counts=dict(book.counts), gaps={k: v for k, v in book.gaps.items() if v})
-        recording.writer.close(info)
-        return info
+            duration_s=self.scheduler.now_s - recording.started_s, **book.tallies())
+        return recording.writer.close(info)
 
     # --- experiments ----------------------------------------------------------------------
 
@@ -516,8 +512,9 @@ class VirtualLab:
             ended = self._run(lambda: not self.robot.running,
                               began_s + checked.duration_s + 10.0)
             if not ended:
-                problems.append("the target robot never said the motion ended")
-            outcome, reason = ("failed", "; ".join(problems)) if problems else ("completed", "")
+                problems.append(Problem("motion", "the target robot never said the motion "
+                                                  "ended"))
+            outcome, reason = ("failed", describe(problems)) if problems else ("completed", "")
             self.advance(0.1)  # the last messages reach the recorder
         except MotionRefused as exc:
             outcome, reason = "refused", str(exc)

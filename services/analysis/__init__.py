@@ -6,6 +6,9 @@ parameter and its allowed range. The model is the paper's (protocol.messages.Fix
 overridable in the `[model]` table of the config file) until `analysis/load?path=...` loads
 one identified from sessions (a model.json from `fixlab analyze` or `fixlab campaign`);
 `analysis/load?paper=1` goes back. Bounds and zoom answers name the model they used.
+`load` reads only model files under $FIXLAB_HOME or `[analysis] models_dir`
+(services/analysis/models.py), checks the model (a stable loop, positive constants), and
+remembers the choice in $FIXLAB_HOME, so that a restarted service answers from it again.
 """
 
 from __future__ import annotations
@@ -20,8 +23,10 @@ import zenoh
 
 from protocol.codec import encode
 from protocol.config import ServiceConfig
-from protocol.messages import ErrorReply
+from protocol.messages import ErrorReply, FixationModel
 from services.analysis.core import AnalysisCore, QueryError, parse_model_file
+from services.analysis.models import model_roots, read_model_file, save_choice, saved_choice
+from services.lab import fixlab_home
 from services.runner import (
     ServiceContext,
     query_params,
@@ -38,25 +43,42 @@ Answer = Callable[..., msgspec.Struct]
 def main(config: ServiceConfig, log: logging.Logger) -> int:
     """Serve the analysis queryables until SIGTERM/SIGINT."""
     core = AnalysisCore(config.model, config.optics)
+    home = fixlab_home()
+    roots = model_roots(home, config.analysis.models_dir)
+    max_bytes = config.analysis.max_model_bytes
+
+    def read(given: str) -> tuple[Path, FixationModel]:
+        path, raw = read_model_file(given, roots, max_bytes)
+        return path, parse_model_file(raw, str(path))
+
+    def remember(path: Path | None) -> None:
+        try:
+            save_choice(home, path)
+        except OSError as exc:
+            log.warning("cannot remember the model in %s: %s (a restart forgets it)", home,
+                        exc.strerror or exc)
 
     def load(params: Mapping[str, str], *, stamp_s: float, seq: int) -> msgspec.Struct:
         if params.get("paper") == "1":
             core.model = config.model
+            remember(None)
         elif "path" in params:
-            path = Path(params["path"])
-            path = path / "model.json" if path.is_dir() else path
-            try:
-                raw = path.read_bytes()
-            except OSError as exc:
-                raise QueryError(f"cannot read {path}: {exc.strerror}", parameter="path",
-                                 allowed="a model.json written by `fixlab analyze` or "
-                                         "`fixlab campaign`, or its folder") from None
-            core.model = parse_model_file(raw, str(path))
+            path, core.model = read(params["path"])
+            remember(path)
         else:
             raise QueryError("give path=<model.json or its folder>, or paper=1",
                              parameter="path")
         log.info("model now: %s", core.model.source)
         return core.model_info({}, stamp_s=stamp_s, seq=seq)
+
+    if (previous := saved_choice(home)) is not None:  # checked again, as a load is
+        try:
+            _, model = read(previous)
+            core.model = model
+            log.info("model loaded before the restart: %s (%s)", model.source, previous)
+        except QueryError as exc:
+            log.warning("the model loaded before the restart is not usable now: %s; "
+                        "answering from %s", exc, config.model.source)
 
     def setup(context: ServiceContext) -> None:
         keys = context.keys

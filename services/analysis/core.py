@@ -10,6 +10,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import msgspec
+from scipy.optimize import brentq
 
 from analysis.bounds import (
     NotTrackable,
@@ -19,7 +20,7 @@ from analysis.bounds import (
     sinusoid_bound,
     sinusoid_error_deg,
 )
-from analysis.model import critical_gain, low_frequency_delay_s, stability_gain
+from analysis.model import critical_gain, loop_gain, low_frequency_delay_s, stability_gain
 from protocol.messages import BoundsReply, FixationModel, ModelReply, Optics, ZoomReply
 
 # Accepted ranges of the query parameters. A sinusoid above the field rate's Nyquist frequency
@@ -63,12 +64,58 @@ class IdentifiedModel(msgspec.Struct, frozen=True, kw_only=True):
 
 
 def parse_model_file(raw: bytes, where: str) -> FixationModel:
-    """The model in a model.json; QueryError says what is wrong with it."""
+    """The model in a model.json, checked (model_problems); QueryError says what is wrong
+    with it."""
     try:
-        return msgspec.json.decode(raw, type=IdentifiedModel).model
+        model = msgspec.json.decode(raw, type=IdentifiedModel).model
     except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-        raise QueryError(f"{where} is not an identified model.json: {exc}",
+        raise QueryError(f"{where} is not an identified model.json: {str(exc)[:200]}",
                          parameter="path") from None
+    problems = model_problems(model)
+    if problems:
+        raise QueryError(f"{where}: not a usable model: " + "; ".join(problems),
+                         parameter="path", allowed=MODEL_ALLOWED)
+    return model
+
+
+MODEL_ALLOWED = ("K_V, K_C, K_A, T_A_s, field_rate_hz positive and finite; T_V_s >= 0; "
+                 "a stable loop: discrete_gain in (0, (sqrt 5 - 1)/2) and G(s)'s gain "
+                 "margin above 1")
+
+
+def continuous_gain_margin(model: FixationModel) -> float:
+    """1 / |L(i w)| at the phase crossover of the open loop L(s) = K_V K_C K_A e^(-T_V s) /
+    (s (T_A s + 1)) (infinite without a delay: its phase never reaches -180 deg). G(s) is
+    stable when this is above 1."""
+    if model.T_V_s == 0:
+        return math.inf
+
+    def phase_past_180(w: float) -> float:
+        return math.pi / 2 - math.atan(w * model.T_A_s) - w * model.T_V_s
+
+    # The phase falls from -90 deg and passes -180 deg before w = pi / (2 T_V).
+    w = float(brentq(phase_past_180, 1e-12, math.pi / (2 * model.T_V_s)))
+    return w * math.hypot(1.0, w * model.T_A_s) / loop_gain(model)
+
+
+def model_problems(model: FixationModel) -> list[str]:
+    """What makes a model unusable for bounds and zoom (an empty list: nothing)."""
+    problems = [f"{name} = {getattr(model, name)!r} must be positive and finite"
+                for name in ("K_V", "K_C", "K_A", "T_A_s", "field_rate_hz")
+                if not (math.isfinite(getattr(model, name)) and getattr(model, name) > 0)]
+    if not (math.isfinite(model.T_V_s) and model.T_V_s >= 0):
+        problems.append(f"T_V_s = {model.T_V_s!r} must be >= 0 and finite")
+    limit = stability_gain()
+    if not (math.isfinite(model.discrete_gain) and 0 < model.discrete_gain < limit):
+        problems.append(f"discrete_gain = {model.discrete_gain!r}: the discrete loop is "
+                        f"stable only for 0 < K < {limit:.4f}")
+    if not problems:
+        margin = continuous_gain_margin(model)
+        if margin <= 1.0:
+            problems.append(f"G(s) is unstable: gain margin {margin:.3f} (K_V K_C K_A = "
+                            f"{loop_gain(model):.3g} 1/s with T_A = {model.T_A_s:g} s and "
+                            f"T_V = {model.T_V_s:g} s)")
+    return problems
 
 
 class AnalysisCore:

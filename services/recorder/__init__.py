@@ -1,12 +1,18 @@
 """The recorder service: one MCAP file per session, of everything under the prefix.
 
-`<prefix>/recorder/start?name=N;experiment=JSON[;frames=n]` opens a session (and records
-every service's configuration, asked on `<prefix>/config/*`); `<prefix>/recorder/stop?
-outcome=completed|failed|aborted[;reason=...]` closes it; `<prefix>/recorder/sessions`
-lists them. While a session is open, a subscriber on `<prefix>/**` (and one on the camera
-fields, when the session asks for them) hands every sample (its payload, attachment, Zenoh
-HLC timestamp and receive time) to a writer thread (services/recorder/store.py). Gaps
-A write that fails (the disk is full) ends the session as failed, with the reason; the
+`<prefix>/recorder/start?name=N;experiment=JSON[;frames=n][;client=ID]` opens a session
+(and records every service's configuration, asked on `<prefix>/config/*`);
+`<prefix>/recorder/stop?outcome=completed|failed|aborted[;reason=...][;name=N]` closes it;
+`<prefix>/recorder/sessions` lists them. While a session is open, a subscriber on
+`<prefix>/**` (and one on the camera fields, when the session asks for them) hands every
+sample (its payload, attachment, Zenoh HLC timestamp and receive time) to a writer thread
+(services/recorder/store.py).
+
+A session never stays open by accident: a watchdog ends it as failed, with the reason, when
+a write fails (the disk is full), when nothing arrives under the prefix for
+`[recorder] idle_close_s` (the router or the lab went away), or when the client that
+started it with `client=ID` lets go of its `recorder/client/ID` liveliness token (it died).
+Every opening and ending is published on `<prefix>/recorder/status` (SessionInfo). The
 recorder goes on serving.
 """
 
@@ -29,8 +35,14 @@ from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import ErrorReply, SessionInfo
 from services.lab import fixlab_home
-from services.recorder.core import SessionBook
-from services.recorder.store import SessionWriter, list_sessions, open_session, sessions_dir
+from services.recorder.core import CLIENT_ID, SessionBook, sender_stamp, why_close
+from services.recorder.store import (
+    SessionWriter,
+    describe_os_error,
+    list_sessions,
+    open_session,
+    sessions_dir,
+)
 from services.runner import (
     ServiceContext,
     query_params,
@@ -42,6 +54,8 @@ from services.runner import (
 NAME = "recorder"
 FLUSH_EVERY_S = 0.5  # a SIGKILL loses at most this much (and the chunk in progress)
 QUEUE_MESSAGES = 200_000
+WATCH_EVERY_S = 0.25
+ENDED_KEPT = 200  # ended sessions remembered for `recorder/stop?name=`
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,29 +69,41 @@ class _Sample:
 
 class _Session:
     def __init__(self, writer: SessionWriter, info: SessionInfo, book: SessionBook,
-                 started: float) -> None:
+                 started: float, client: str | None) -> None:
         self.writer = writer
         self.info = info
         self.book = book
         self.started = started
+        self.last_data = started  # monotonic: when the last sample of the lab arrived
+        self.client = client
+        self.client_gone = False
         self.samples: queue.Queue[_Sample | None] = queue.Queue(maxsize=QUEUE_MESSAGES)
         self.failure: str | None = None
         self.thread: threading.Thread | None = None
 
 
 class Recorder:
-    def __init__(self, context: ServiceContext, folder: Path) -> None:
+    def __init__(self, context: ServiceContext, folder: Path, idle_close_s: float) -> None:
         self.context = context
         self.folder = folder
+        self.idle_close_s = idle_close_s
         self._lock = threading.Lock()
         self._session: _Session | None = None
+        self._ended: dict[str, SessionInfo] = {}
         keys = context.keys
+        # The recorder's own keys are recorded but are not the lab's data.
+        self._own = keys.recorder_status.rsplit("/", 1)[0] + "/"
+        self._status = context.declare_publisher(keys.recorder_status)
         context.declare_queryable(keys.recorder_start, self._on_start)
         context.declare_queryable(keys.recorder_stop, self._on_stop)
         context.declare_queryable(keys.recorder_sessions, self._on_sessions)
+        self._clients = context.session.liveliness().declare_subscriber(
+            keys.recorder_client_all, self._on_client)
         # Subscribed only while a session records (nothing flows to an idle recorder); camera
         # fields, on a key `**` does not match, only when the session asks for them.
         self._subscribers: list[zenoh.Subscriber[None]] = []
+        self._watchdog = threading.Thread(target=self._watch, name="watchdog", daemon=True)
+        self._watchdog.start()
         context.at_stop(self._shutdown)
 
     # --- samples ------------------------------------------------------------------------
@@ -87,14 +113,18 @@ class Recorder:
         if session is None:
             return
         received_s = self.context.clock.now_s()
+        key = str(sample.key_expr)
+        if not key.startswith(self._own):
+            session.last_data = time.monotonic()
         attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
-        item = _Sample(str(sample.key_expr), sample.payload.to_bytes(), attachment,
+        item = _Sample(key, sample.payload.to_bytes(), attachment,
                        str(sample.timestamp) if sample.timestamp is not None else None,
                        received_s)
         try:  # back-pressure: a slow disk makes reliable publishers wait, not drop
             session.samples.put(item, timeout=1.0)
-        except queue.Full:
-            session.book.gaps[item.key] += 1  # lost here: it counts as a gap
+        except queue.Full:  # lost here: a gap (one with a sequence number shows as one)
+            if sender_stamp(item.payload)[1] is None:
+                session.book.gaps[item.key] += 1
 
     def _write(self, session: _Session) -> None:
         """The writer thread: record samples until the end-of-session marker, handing a
@@ -122,18 +152,45 @@ class Recorder:
             writer.record(session.book, item.key, item.payload, item.attachment,
                           item.received_s, item.hlc)
         except OSError as exc:
-            self._fail(session, f"writing {writer.path} failed: {exc.strerror or exc}")
+            self._fail(session, f"writing {writer.path.name} failed: {describe_os_error(exc)}")
 
     def _flush(self, session: _Session) -> None:
         try:
             session.writer.flush()
         except OSError as exc:
-            self._fail(session, f"writing {session.writer.path} failed: {exc.strerror or exc}")
+            self._fail(session, f"writing {session.writer.path.name} failed: "
+                       f"{describe_os_error(exc)}")
 
     def _fail(self, session: _Session, reason: str) -> None:
         if session.failure is None:
-            session.failure = reason
+            session.failure = reason  # the watchdog ends the session
             self.context.log.error("session %s failed: %s", session.info.name, reason)
+
+    # --- the watchdog -------------------------------------------------------------------
+
+    def _watch(self) -> None:
+        while not self.context.stop.wait(WATCH_EVERY_S):
+            session = self._session
+            if session is None:
+                continue
+            reason = why_close(now_s=time.monotonic(), last_data_s=session.last_data,
+                               idle_close_s=self.idle_close_s, failure=session.failure,
+                               client_gone=session.client_gone)
+            if reason is not None:
+                self.context.log.error("closing session %s: %s", session.info.name, reason)
+                self.close("failed", reason, only=session)
+
+    def _on_client(self, sample: zenoh.Sample) -> None:
+        session = self._session
+        if (sample.kind == zenoh.SampleKind.DELETE and session is not None
+                and session.client is not None
+                and str(sample.key_expr) == self.context.keys.recorder_client(session.client)):
+            session.client_gone = True
+
+    def _client_alive(self, client: str) -> bool:
+        key = self.context.keys.recorder_client(client)
+        replies = self.context.session.liveliness().get(key, timeout=2.0)
+        return any(reply.ok is not None for reply in replies)
 
     # --- queries ------------------------------------------------------------------------
 
@@ -152,9 +209,22 @@ class Recorder:
             self._reply_error(query, "experiment must be a JSON object and frames a whole "
                               "number >= 0 (0 none, 1 all, n every n-th)")
             return
+        client = params.get("client")
+        if client is not None:
+            if not CLIENT_ID.fullmatch(client):
+                self._reply_error(query, "client must be 1-80 of A-Z a-z 0-9 . _ -")
+                return
+            if not self._client_alive(client):
+                self._reply_error(query, f"client={client}: declare the liveliness token "
+                                  f"{self.context.keys.recorder_client(client)} first")
+                return
         with self._lock:
-            if self._session is not None:
-                self._reply_error(query, f"a session is recording: {self._session.info.name}")
+            current = self._session
+            if current is not None:
+                name = current.info.name
+                self._reply_error(query, f"a session is recording: {name} (for "
+                                  f"{time.monotonic() - current.started:.0f} s); close it "
+                                  f"with `fixlab sessions --close {name}`")
                 return
             try:
                 writer, info = open_session(self.folder, self.context.keys,
@@ -168,7 +238,7 @@ class Recorder:
                 return
             self._record_configs(writer)
             session = _Session(writer, info, SessionBook(self.context.keys, frames=frames),
-                               time.monotonic())
+                               time.monotonic(), client)
             session.thread = threading.Thread(target=self._write, args=(session,),
                                               name="writer", daemon=True)
             session.thread.start()
@@ -179,6 +249,7 @@ class Recorder:
                 self._subscribers.append(zs.declare_subscriber(self.context.keys.world_field,
                                                                self._on_sample))
         self.context.log.info("session %s started (%s)", info.name, info.path)
+        self._status.put(encode(info))
         query.reply(self.context.keys.recorder_start, encode(info))
 
     def _record_configs(self, writer: SessionWriter) -> None:
@@ -193,55 +264,90 @@ class Recorder:
                 self.context.log.warning("unreadable configuration from %s", reply.ok.key_expr)
 
     def _on_stop(self, query: zenoh.Query) -> None:
-        outcome = query.parameters.get("outcome") or "completed"
+        params = query_params(query)
+        outcome = params.get("outcome") or "completed"
         if outcome not in ("completed", "failed", "aborted"):
             self._reply_error(query, f"outcome={outcome}: completed, failed or aborted")
             return
-        info = self.close(outcome, query.parameters.get("reason") or "")
+        name = params.get("name")
+        current = self._session
+        if name is not None and (current is None or current.info.name != name):
+            self._reply_error(query, self._not_recording(name, current))
+            return
+        info = self.close(outcome, params.get("reason") or "",
+                          only=current if name is not None else None)
         if info is None:
-            self._reply_error(query, "no session is recording")
+            self._reply_error(query, "no session is recording" if name is None
+                              else self._not_recording(name, None))
             return
         query.reply(self.context.keys.recorder_stop, encode(info))
 
-    def close(self, outcome: str, reason: str) -> SessionInfo | None:
+    def _not_recording(self, name: str, current: _Session | None) -> str:
+        """Why `name` cannot be stopped: how it ended, or that there is no such session."""
+        ended = self._ended.get(name) or next(
+            (s for s in list_sessions(self.folder) if s.name == name), None)
+        now = f" (recording now: {current.info.name})" if current is not None else ""
+        if ended is None:
+            return f"no session {name}{now}"
+        how = f"{ended.state} ({ended.reason})" if ended.reason else ended.state
+        return f"session {name} already ended: {how}{now}"
+
+    def close(self, outcome: str, reason: str, *, only: _Session | None = None
+              ) -> SessionInfo | None:
+        """End the open session (only if it is still `only`, when given), write its file and
+        summary, and say so on recorder/status; None when there was none to end."""
         with self._lock:
-            session, self._session = self._session, None
+            session = self._session
+            if session is None or (only is not None and session is not only):
+                return None
+            self._session = None
             subscribers, self._subscribers = self._subscribers, []
-        if session is None:
-            return None
         for subscriber in subscribers:
             subscriber.undeclare()
         session.samples.put(None)
         if session.thread is not None:
             session.thread.join()
-        book = session.book
-        if session.failure is not None:
+        if session.failure is not None:  # the first reason is the true one
             outcome, reason = "failed", session.failure
         info = msgspec.structs.replace(
             session.info, state=outcome, reason=reason,
-            duration_s=time.monotonic() - session.started, message_counts=dict(book.counts),
-            gaps={k: v for k, v in book.gaps.items() if v})
+            duration_s=time.monotonic() - session.started, **session.book.tallies())
         try:
-            session.writer.close(info)
-        except OSError as exc:
-            info = msgspec.structs.replace(info, state="failed",
-                                           reason=f"closing the file failed: {exc}")
+            info = session.writer.close(info)
+        except OSError as exc:  # not even the reserved summary could be written
+            info = msgspec.structs.replace(
+                info, state="failed", reason=f"{reason + '; ' if reason else ''}writing the "
+                f"summary failed: {describe_os_error(exc)}")
+            self.context.log.error("session %s: %s", info.name, info.reason)
+        self._ended[info.name] = info
+        while len(self._ended) > ENDED_KEPT:
+            self._ended.pop(next(iter(self._ended)))
         gaps = sum(info.gaps.values())
-        self.context.log.info("session %s %s: %d messages, %d gaps%s", info.name, info.state,
-                              sum(info.message_counts.values()), gaps,
-                              f" ({reason})" if reason else "")
+        resets = sum(info.seq_resets.values())
+        self.context.log.info("session %s %s: %d messages, %d gaps, %d sequence resets%s",
+                              info.name, info.state, sum(info.message_counts.values()), gaps,
+                              resets, f" ({info.reason})" if info.reason else "")
+        try:
+            self._status.put(encode(info))
+        except zenoh.ZError as exc:  # the session is closed and kept whatever happens here
+            self.context.log.warning("could not publish the end of %s: %s", info.name, exc)
         return info
 
     def _on_sessions(self, query: zenoh.Query) -> None:
         listed = list_sessions(self.folder)
         current = self._session
         if current is not None:
-            listed = [s for s in listed if s.name != current.info.name] + [current.info]
+            live = msgspec.structs.replace(
+                current.info, duration_s=time.monotonic() - current.started,
+                **current.book.tallies())
+            listed = [s for s in listed if s.name != current.info.name] + [live]
         query.reply(self.context.keys.recorder_sessions, msgspec.json.encode(listed))
 
     def _shutdown(self) -> None:
+        self._watchdog.join()  # context.stop is set: it ends within WATCH_EVERY_S
         if self._session is not None:
             self.close("aborted", "the recorder was stopped")
+        self._clients.undeclare()
 
 
 def main(config: ServiceConfig, log: logging.Logger) -> int:
@@ -251,7 +357,7 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
     def setup(context: ServiceContext) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         context.details.update(sessions_dir=str(folder))
-        Recorder(context, folder)
+        Recorder(context, folder, config.recorder.idle_close_s)
         log.info("sessions in %s", folder)
 
     return run_service(NAME, config, setup, log=log)

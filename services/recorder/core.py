@@ -3,7 +3,10 @@
 Every message is kept byte for byte, except camera fields, which are large (about 550 MB
 per minute raw): a session keeps none, all (frames=1) or every n-th (frames=n, by the
 field's sequence number). Per channel it counts the messages and the gaps in the senders'
-sequence numbers: a gap is a message that was published but never arrived.
+sequence numbers: a gap is a message that was published but never arrived. A jump by more
+than MAX_PLAUSIBLE_JUMP (forward or back) is not a run of lost messages but a reset (a
+sender that restarted, or a forged sequence number): it is counted apart, and the channel's
+count goes on from the new number, so one bad number cannot claim a billion gaps.
 """
 
 from __future__ import annotations
@@ -17,6 +20,9 @@ import msgspec
 from protocol.keys import Keys
 
 MAX_TRACKED_GAP = 10_000  # longer gaps are counted, but not waited for
+# The largest jump counted as lost messages: 10,000 is 17 s of the fastest stream (565 Hz),
+# far longer than any queue between a sender and the recorder holds.
+MAX_PLAUSIBLE_JUMP = 10_000
 
 
 class _Stamped(msgspec.Struct):
@@ -43,6 +49,7 @@ class SessionBook:
     frames: int = 0  # 0 none, 1 all, n every n-th
     counts: Counter[str] = field(default_factory=Counter)
     gaps: Counter[str] = field(default_factory=Counter)
+    resets: Counter[str] = field(default_factory=Counter)  # implausible jumps, per channel
     frames_skipped: int = 0
     _last_seq: dict[str, int] = field(default_factory=dict)
     _missing: dict[str, set[int]] = field(default_factory=dict)
@@ -54,16 +61,7 @@ class SessionBook:
         """Whether to record this message; counts it, and the gaps in the sender's sequence
         (a message that arrives late, out of order, fills its gap again)."""
         if seq is not None:
-            last = self._last_seq.get(key)
-            missing = self._missing.setdefault(key, set())
-            if last is not None and seq > last + 1:
-                missing.update(range(last + 1, min(seq, last + 1 + MAX_TRACKED_GAP)))
-                self.gaps[key] += seq - last - 1
-            elif seq in missing:
-                missing.discard(seq)
-                self.gaps[key] -= 1
-            if last is None or seq > last:
-                self._last_seq[key] = seq
+            self.count_sequence(key, seq)
         if self.is_field(key) and not (self.frames and seq is not None and
                                        seq % self.frames == 0):
             self.frames_skipped += 1
@@ -71,8 +69,50 @@ class SessionBook:
         self.counts[key] += 1
         return True
 
+    def count_sequence(self, key: str, seq: int) -> None:
+        """Count the gaps (or a reset) that this sequence number shows on its channel."""
+        last = self._last_seq.get(key)
+        missing = self._missing.setdefault(key, set())
+        if last is not None and abs(seq - last) > MAX_PLAUSIBLE_JUMP:
+            self.resets[key] += 1  # not lost messages: count on from here
+            missing.clear()
+            self._last_seq[key] = seq
+            return
+        if last is not None and seq > last + 1:
+            missing.update(range(last + 1, min(seq, last + 1 + MAX_TRACKED_GAP)))
+            self.gaps[key] += seq - last - 1
+        elif seq in missing:
+            missing.discard(seq)
+            self.gaps[key] -= 1
+        if last is None or seq > last:
+            self._last_seq[key] = seq
+
+    def tallies(self) -> dict[str, dict[str, int]]:
+        """What a SessionInfo reports of this book: message counts, gaps and resets (the
+        channels that had any)."""
+        return {"message_counts": dict(self.counts),
+                "gaps": {k: v for k, v in self.gaps.items() if v},
+                "seq_resets": {k: v for k, v in self.resets.items() if v}}
+
 
 def session_name(requested: str, started_utc: str) -> str:
     """A file-safe session name: the start time, then what the caller asked for."""
     slug = re.sub(r"[^A-Za-z0-9._-]+", "-", requested).strip("-.")[:80] or "session"
     return f"{started_utc}-{slug}"
+
+
+CLIENT_ID = re.compile(r"[A-Za-z0-9._-]{1,80}")
+
+
+def why_close(*, now_s: float, last_data_s: float, idle_close_s: float, failure: str | None,
+              client_gone: bool) -> str | None:
+    """Why an open session must end now without being told (None: it goes on): its file
+    failed, nothing arrived under the prefix for idle_close_s (the router or the whole lab
+    went away), or the client that started it is gone."""
+    if failure is not None:
+        return failure
+    if client_gone:
+        return "the client that started it went away (its recorder/client token is gone)"
+    if now_s - last_data_s > idle_close_s:
+        return f"no data for {idle_close_s:g} s (the router or the lab went away)"
+    return None

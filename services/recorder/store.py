@@ -15,14 +15,20 @@ Metadata records: `fixlab.session` (name, experiment, start, frames, protocol ve
 `fixlab.config.<service>` (each service's configuration), `fixlab.outcome` (how it ended).
 The writer finishes a chunk at least every second, so a recorder killed mid-session leaves
 a file whose data up to the last chunk a stream reader can read; `repair` rewrites it whole.
+
+The summary JSON is written when the session opens, padded to SUMMARY_RESERVE_BYTES, and
+rewritten in place when it ends: a session that ends because the disk is full still says so
+in its summary (rewriting allocated bytes needs no free space).
 """
 
 from __future__ import annotations
 
 import base64
 import collections
+import errno
 import json
 import os
+import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -54,10 +60,18 @@ FIELD_ENCODING = "fixlab.mono8"
 CHUNK_BYTES = 4 * 1024 * 1024
 MAX_BATCH = 2000  # envelopes held before a batch is written anyway
 PROFILE = "fixlab"
+SUMMARY_RESERVE_BYTES = 16 * 1024  # a SessionInfo is a few kB
 
 
 class SessionError(ValueError):
     """A session that does not exist, or a file that is not a readable fixlab session."""
+
+
+def describe_os_error(exc: BaseException) -> str:
+    """An OSError as a reason a person reads ("disk full" first when it is that)."""
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"disk full ({exc.strerror})"
+    return (exc.strerror if isinstance(exc, OSError) and exc.strerror else None) or str(exc)
 
 
 def sessions_dir(default_home: Path) -> Path:
@@ -73,6 +87,12 @@ class SessionWriter:
         self.keys = keys
         path.parent.mkdir(parents=True, exist_ok=True)
         self._file: IO[bytes] = open(path, "xb")  # noqa: SIM115 (closed in close())
+        try:  # the summary's room, taken now: it must be writable on a full disk later
+            write_summary(path, info, reserve=SUMMARY_RESERVE_BYTES)
+        except OSError:
+            self._file.close()
+            path.unlink(missing_ok=True)
+            raise
         self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
                               compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="fixlab")
@@ -155,18 +175,34 @@ class SessionWriter:
             self._write_envelopes(key)
         self._writer.flush()
 
-    def close(self, info: SessionInfo) -> None:
+    def close(self, info: SessionInfo) -> SessionInfo:
+        """Finish the file and write the summary; returns the session as it really ended
+        (failed, with the first reason, when the file could not be finished). The summary
+        is written whatever happened to the file."""
+        failure: BaseException | None = None
         try:
             for key in list(self._pending):
                 self._write_envelopes(key)
-            self._writer.add_metadata("fixlab.outcome", {
-                "state": info.state, "reason": info.reason, "duration_s": repr(info.duration_s),
-                "message_counts": json.dumps(info.message_counts),
-                "gaps": json.dumps(info.gaps)})
+            self._writer.add_metadata("fixlab.outcome", _outcome_metadata(info))
             self._writer.finish()
-        finally:
-            self._file.close()
+        except Exception as exc:  # OSError, or the writer's state after one
+            failure = exc
+        try:
+            self._file.close()  # flushes the buffer: a full disk shows here too
+        except OSError as exc:
+            failure = failure or exc
+        if failure is not None:
+            reason = (info.reason if info.state == "failed" and info.reason else
+                      f"finishing {self.path.name} failed: {describe_os_error(failure)}")
+            info = msgspec.structs.replace(info, state="failed", reason=reason)
         write_summary(self.path, info)
+        return info
+
+
+def _outcome_metadata(info: SessionInfo) -> dict[str, str]:
+    return {"state": info.state, "reason": info.reason, "duration_s": repr(info.duration_s),
+            "message_counts": json.dumps(info.message_counts),
+            "gaps": json.dumps(info.gaps), "seq_resets": json.dumps(info.seq_resets)}
 
 
 def open_session(folder: Path, keys: Keys, requested_name: str, experiment: dict[str, Any],
@@ -194,10 +230,32 @@ def summary_path(path: Path) -> Path:
     return path.with_suffix(".json")
 
 
-def write_summary(path: Path, info: SessionInfo) -> None:
-    tmp = summary_path(path).with_suffix(".json.tmp")
-    tmp.write_bytes(msgspec.json.format(msgspec.json.encode(info)))
-    tmp.replace(summary_path(path))
+def write_summary(path: Path, info: SessionInfo, *, reserve: int = 0) -> None:
+    """The session's summary JSON beside it, padded with spaces to `reserve` bytes. Where a
+    summary at least as large exists (the one reserved at the start), it is rewritten in
+    place, which needs no free space."""
+    data = msgspec.json.format(msgspec.json.encode(info)) + b"\n"
+    target = summary_path(path)
+    try:
+        fd = os.open(target, os.O_WRONLY | os.O_NOFOLLOW)
+    except FileNotFoundError:
+        fd = -1
+    if fd >= 0:
+        try:
+            if os.fstat(fd).st_size >= len(data):
+                padded = data.ljust(max(reserve, len(data)))
+                os.write(fd, padded)
+                os.ftruncate(fd, len(padded))
+                return
+        finally:
+            os.close(fd)
+    tmp = target.with_suffix(".json.tmp")
+    try:
+        tmp.write_bytes(data.ljust(reserve))
+        tmp.replace(target)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def list_sessions(folder: Path) -> list[SessionInfo]:
@@ -214,7 +272,10 @@ def list_sessions(folder: Path) -> list[SessionInfo]:
         found.append(SessionInfo(name=mcap_path.stem, path=str(mcap_path), experiment={},
                                  started_at="", state="unclosed",
                                  reason="the recorder did not close it: `fixlab repair` it"))
-    return found
+    # A summary still saying "recording" is one the recorder reserved and never rewrote.
+    return [msgspec.structs.replace(
+        s, state="unclosed", reason="the recorder did not close it: `fixlab repair` it")
+        if s.state == "recording" else s for s in found]
 
 
 def resolve(session: str, folder: Path) -> Path:
@@ -305,70 +366,150 @@ def _pair(stream: Iterator[tuple[str, Message]]) -> list[Recorded]:
     return out
 
 
-def repair(path: Path) -> tuple[Path, SessionInfo]:
-    """Rewrite a session whose recorder died: everything a stream reader can still read, a
-    proper summary and index, and the outcome `truncated`. The original is kept beside it
-    as `<name>.mcap.truncated`."""
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    metadata: list[Metadata] = []
-    messages: list[Message] = []
+def _readable(path: Path) -> bool:
+    """Whether a file is a whole MCAP file (its summary at the end can be read)."""
+    try:
+        with open(path, "rb") as stream:
+            return make_reader(stream).get_summary() is not None
+    except Exception:  # mcap, zstd and OS errors alike: not whole
+        return False
+
+
+@dataclass
+class _Salvage:
+    """What a stream reader still reads of a session file."""
+
+    schemas: dict[int, Schema]
+    channels: dict[int, Channel]
+    metadata: list[Metadata]
+    messages: list[Message]
+
+
+def _salvage(path: Path) -> _Salvage:
+    found = _Salvage({}, {}, [], [])
     try:
         with open(path, "rb") as stream:
             for record in StreamReader(stream, skip_magic=False).records:
                 if isinstance(record, Schema):
-                    schemas[record.id] = record
+                    found.schemas[record.id] = record
                 elif isinstance(record, Channel):
-                    channels[record.id] = record
+                    found.channels[record.id] = record
                 elif isinstance(record, Metadata):
-                    metadata.append(record)
+                    found.metadata.append(record)
                 elif isinstance(record, Message):
-                    messages.append(record)
+                    found.messages.append(record)
     except (McapError, OSError, ValueError, EOFError, AssertionError):
         pass  # the file ends mid-record: keep what came before
     except Exception as exc:  # zstd errors and the like, from a chunk cut in the middle
-        if not messages and not channels:
+        if not found.messages and not found.channels:
             raise SessionError(f"{path} has nothing readable: {exc}") from exc
-    if "fixlab.session" not in {m.name for m in metadata}:
-        raise SessionError(f"{path} is not a fixlab session (no session metadata)")
+    return found
+
+
+def _recount(found: _Salvage, frames: int) -> SessionBook:
+    """The session's counts, gaps and resets again, from the envelopes' sequence numbers
+    (a stream of every n-th camera field shows no gaps of its own: it is not recounted)."""
+    topics = [c.topic for c in found.channels.values() if not c.topic.startswith(
+        ENVELOPE_PREFIX) and "/" in c.topic]
+    book = SessionBook(Keys(topics[0].split("/", 1)[0]) if topics else Keys(), frames=frames)
+    for message in found.messages:
+        channel = found.channels.get(message.channel_id)
+        if channel is None:
+            continue
+        if not channel.topic.startswith(ENVELOPE_PREFIX):
+            book.counts[channel.topic] += 1
+            continue
+        key = channel.topic[len(ENVELOPE_PREFIX):]
+        if book.is_field(key) and frames != 1:
+            continue
+        try:
+            batch = msgspec.json.decode(message.data, type=EnvelopeBatch)
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            continue
+        for envelope in batch.envelopes:
+            if envelope.sender_seq is not None:
+                book.count_sequence(key, envelope.sender_seq)
+    return book
+
+
+def repair(path: Path) -> tuple[Path, SessionInfo]:
+    """Rewrite a session whose recorder died (or whose disk filled): everything a stream
+    reader can still read, a proper summary and index, the counts, gaps and resets counted
+    again from the envelopes, and the outcome `truncated` (the reason it ended, where the
+    recorder wrote one, is kept). The original is kept beside it as `<name>.mcap.truncated`.
+
+    The repaired copy is written beside the original first and swapped in only when it is
+    whole: when the disk cannot take it, SessionError says so and nothing changes. A
+    repair that an older fixlab left half done (an unreadable `.mcap` beside its
+    `.truncated`) is done again from the `.truncated` original."""
     original = path.with_suffix(".mcap.truncated")
+    source = path
     if original.exists():
-        raise SessionError(f"{original} exists already: this session was repaired before")
-    path.rename(original)
-    session = next(m for m in metadata if m.name == "fixlab.session").metadata
-    counts: dict[str, int] = {}
-    with open(path, "xb") as out:
-        writer = Writer(out, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-        writer.start(profile=PROFILE, library="fixlab repair")
-        schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data)
-                      for sid, s in schemas.items()}
-        channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding,
-                                                    schema_ids.get(c.schema_id, 0), c.metadata)
-                       for cid, c in channels.items()}
-        for m in metadata:
-            if m.name != "fixlab.outcome":
-                writer.add_metadata(m.name, dict(m.metadata))
-        for message in messages:
-            if message.channel_id not in channel_ids:
-                continue
-            writer.add_message(channel_ids[message.channel_id], message.log_time,
-                               bytes(message.data), message.publish_time, message.sequence)
-            topic = channels[message.channel_id].topic
-            if not topic.startswith(ENVELOPE_PREFIX):
-                counts[topic] = counts.get(topic, 0) + 1
-        times = [m.log_time for m in messages]
-        duration = (max(times) - min(times)) / 1e9 if times else 0.0
-        reason = (f"the recorder stopped without closing the session; repaired from "
-                  f"{original.name}: {len(messages)} records kept")
-        writer.add_metadata("fixlab.outcome", {"state": "truncated", "reason": reason,
-                                               "duration_s": repr(duration),
-                                               "message_counts": json.dumps(counts),
-                                               "gaps": "{}"})
-        writer.finish()
+        if _readable(path):
+            raise SessionError(f"{original} exists already: this session was repaired before")
+        source = original
+    found = _salvage(source)
+    names = {m.name for m in found.metadata}
+    if "fixlab.session" not in names:
+        raise SessionError(f"{source} is not a fixlab session (no session metadata)")
+    session = next(m for m in found.metadata if m.name == "fixlab.session").metadata
+    ended = next((m.metadata for m in found.metadata if m.name == "fixlab.outcome"), {})
+    frames = int(session.get("frames", "0"))
+    book = _recount(found, frames)
+    tallies = book.tallies()
+    if ended.get("gaps"):  # the recorder's own count also knows what it dropped itself
+        tallies["gaps"] = {str(k): int(v) for k, v in json.loads(ended["gaps"]).items()}
+    times = [m.log_time for m in found.messages]
+    duration = (max(times) - min(times)) / 1e9 if times else 0.0
+    kept = f"repaired from {original.name}: {len(found.messages)} records kept"
+    why = ended.get("reason") or "the recorder stopped without closing the session"
+    reason = f"{why}; {kept}"
     info = SessionInfo(name=session.get("name", path.stem), path=str(path),
                        experiment=json.loads(session.get("experiment", "{}")),
                        started_at=session.get("started_at", ""), state="truncated",
-                       duration_s=duration, reason=reason, message_counts=counts,
-                       frames=int(session.get("frames", "0")))
-    write_summary(path, info)
+                       duration_s=duration, reason=reason, frames=frames,
+                       message_counts=tallies["message_counts"], gaps=tallies["gaps"],
+                       seq_resets=tallies["seq_resets"])
+    needed = source.stat().st_size + SUMMARY_RESERVE_BYTES
+    free = shutil.disk_usage(path.parent).free
+    if free < needed:
+        raise SessionError(f"cannot repair {path.name}: the disk holding {path.parent} has "
+                           f"{free / 1e6:.1f} MB free and the repaired copy needs about "
+                           f"{needed / 1e6:.1f} MB; nothing was changed (free some space and "
+                           "run `fixlab repair` again)")
+    partial = path.with_suffix(".mcap.repairing")
+    try:
+        _write_repaired(partial, found, info)
+        write_summary(partial, info)  # beside the copy: <name>.json is not touched yet
+    except OSError as exc:
+        partial.unlink(missing_ok=True)
+        summary_path(partial).unlink(missing_ok=True)
+        raise SessionError(f"cannot repair {path.name}: writing the repaired copy failed "
+                           f"({describe_os_error(exc)}); nothing was changed") from exc
+    if source == path:
+        path.rename(original)
+    partial.replace(path)
+    summary_path(partial).replace(summary_path(path))
     return path, info
+
+
+def _write_repaired(out_path: Path, found: _Salvage, info: SessionInfo) -> None:
+    with open(out_path, "wb") as out:
+        writer = Writer(out, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        writer.start(profile=PROFILE, library="fixlab repair")
+        schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data)
+                      for sid, s in found.schemas.items()}
+        channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding,
+                                                    schema_ids.get(c.schema_id, 0), c.metadata)
+                       for cid, c in found.channels.items()}
+        for m in found.metadata:
+            if m.name != "fixlab.outcome":
+                writer.add_metadata(m.name, dict(m.metadata))
+        for message in found.messages:
+            if message.channel_id in channel_ids:
+                writer.add_message(channel_ids[message.channel_id], message.log_time,
+                                   bytes(message.data), message.publish_time, message.sequence)
+        writer.add_metadata("fixlab.outcome", _outcome_metadata(info))
+        writer.finish()
+        out.flush()
+        os.fsync(out.fileno())
