@@ -46,9 +46,9 @@ def world_up(start_service: StartService, endpoint: str, *args: str
 
 
 def world_details(client: zenoh.Session) -> dict[str, object]:
-    replies = [r for r in client.get(KEYS.config("world"), timeout=10) if r.ok is not None]
+    replies = [r.ok for r in client.get(KEYS.config("world"), timeout=10) if r.ok is not None]
     assert len(replies) == 1
-    details: dict[str, object] = json.loads(replies[0].ok.payload.to_string())["details"]
+    details: dict[str, object] = json.loads(replies[0].payload.to_string())["details"]
     return details
 
 

@@ -52,7 +52,7 @@ def test_auto_without_a_device_says_so() -> None:
 
 @pytest.mark.parametrize("sapien", [SLOW, NO_DEVICE], ids=["too-slow", "no-device"])
 def test_an_explicit_sapien_that_cannot_serve_is_refused(sapien: SapienCost) -> None:
-    with pytest.raises(RendererRefused, match="world.renderer = sapien"):
+    with pytest.raises(RendererRefused, match=r"world\.renderer = sapien"):
         choose_renderer("sapien", field_rate_hz=RATE, projection_s=PROJECTION_S, sapien=sapien)
 
 
