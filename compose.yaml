@@ -1,29 +1,44 @@
-# The fixlab lab: a Zenoh router and one container per service.
-#   docker compose up          on a host with a Docker engine
-#   fixlab up                  everywhere else: the same services, run as local processes
-# `fixlab up` runs each service's `command` with its `environment`; hosts of other services
-# in endpoints and 0.0.0.0 become 127.0.0.1, and a named volume becomes a folder under
-# $FIXLAB_HOME. `x-fixlab-local` gives the local command that stands for an image's own
-# entrypoint (the router: fixlab's router-mode session instead of zenohd).
+# The fixlab lab: a Zenoh router and one container per service, every link mutual TLS.
+#   fixlab certs --out ./certs --uid 10001   the lab CA and one certificate per service
+#   docker compose up                        on a host with a Docker engine
+#   fixlab up [--secure]                     everywhere else: the same services, as local processes
+# The router (fixlab's own router-mode session, so the access rules are built from the key
+# table: services/security.py) listens on tls/ only, asks every client for a certificate
+# signed by the lab CA and lets each service publish only its own keys. Each container gets
+# only its own key, as a secret in /run/secrets; containers run as the user fixlab (10001).
+# `fixlab up` runs each service's `command` with its `environment`; hosts of other services in
+# endpoints and 0.0.0.0 become 127.0.0.1, and a named volume becomes a folder under
+# $FIXLAB_HOME. `fixlab up --secure` keeps TLS (/run/secrets is $FIXLAB_HOME/certs); plain
+# `fixlab up` drops `--tls-dir` and dials tcp/ on loopback.
 services:
   router:
-    image: eclipse/zenoh:1.10.2
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
-    x-fixlab-local: ["fixlab", "service", "router"]
+    build: .
+    image: fixlab:latest
+    command: ["fixlab", "service", "router", "--listen", "tls/0.0.0.0:7447",
+              "--no-multicast-scouting", "--tls-dir", "/run/secrets"]
     ports:
-      - "7447:7447"
+      - "127.0.0.1:7447:7447"  # TLS only, and only on the host's loopback
     environment:
       RUST_LOG: "warn"
+    secrets:
+      - {source: ca, target: ca.crt}
+      - {source: router-crt, target: router.crt}
+      - {source: router-key, target: router.key}
     restart: unless-stopped
 
   analysis:
     build: .
     image: fixlab:latest
-    command: ["fixlab", "service", "analysis", "--connect", "tcp/router:7447"]
+    command: ["fixlab", "service", "analysis", "--connect", "tls/router:7447",
+              "--tls-dir", "/run/secrets"]
     environment:
       RUST_LOG: "warn"
     volumes:
       - sessions:/data/sessions
+    secrets:
+      - {source: ca, target: ca.crt}
+      - {source: analysis-crt, target: analysis.crt}
+      - {source: analysis-key, target: analysis.key}
     depends_on:
       - router
     restart: unless-stopped
@@ -31,9 +46,14 @@ services:
   world:
     build: .
     image: fixlab:latest
-    command: ["fixlab", "service", "world", "--connect", "tcp/router:7447"]
+    command: ["fixlab", "service", "world", "--connect", "tls/router:7447",
+              "--tls-dir", "/run/secrets"]
     environment:
       RUST_LOG: "warn"
+    secrets:
+      - {source: ca, target: ca.crt}
+      - {source: world-crt, target: world.crt}
+      - {source: world-key, target: world.key}
     depends_on:
       - router
     restart: unless-stopped
@@ -41,9 +61,14 @@ services:
   target-robot:
     build: .
     image: fixlab:latest
-    command: ["fixlab", "service", "target-robot", "--connect", "tcp/router:7447"]
+    command: ["fixlab", "service", "target-robot", "--connect", "tls/router:7447",
+              "--tls-dir", "/run/secrets"]
     environment:
       RUST_LOG: "warn"
+    secrets:
+      - {source: ca, target: ca.crt}
+      - {source: target-robot-crt, target: target-robot.crt}
+      - {source: target-robot-key, target: target-robot.key}
     depends_on:
       - router
     restart: unless-stopped
@@ -51,9 +76,14 @@ services:
   vision:
     build: .
     image: fixlab:latest
-    command: ["fixlab", "service", "vision", "--connect", "tcp/router:7447"]
+    command: ["fixlab", "service", "vision", "--connect", "tls/router:7447",
+              "--tls-dir", "/run/secrets"]
     environment:
       RUST_LOG: "warn"
+    secrets:
+      - {source: ca, target: ca.crt}
+      - {source: vision-crt, target: vision.crt}
+      - {source: vision-key, target: vision.key}
     depends_on:
       - router
     restart: unless-stopped
@@ -61,9 +91,14 @@ services:
   head-controller:
     build: .
     image: fixlab:latest
-    command: ["fixlab", "service", "head-controller", "--connect", "tcp/router:7447"]
+    command: ["fixlab", "service", "head-controller", "--connect", "tls/router:7447",
+              "--tls-dir", "/run/secrets"]
     environment:
       RUST_LOG: "warn"
+    secrets:
+      - {source: ca, target: ca.crt}
+      - {source: head-controller-crt, target: head-controller.crt}
+      - {source: head-controller-key, target: head-controller.key}
     depends_on:
       - router
     restart: unless-stopped
@@ -71,15 +106,39 @@ services:
   recorder:
     build: .
     image: fixlab:latest
-    command: ["fixlab", "service", "recorder", "--connect", "tcp/router:7447"]
+    command: ["fixlab", "service", "recorder", "--connect", "tls/router:7447",
+              "--tls-dir", "/run/secrets"]
     environment:
       RUST_LOG: "warn"
       FIXLAB_SESSIONS_DIR: "/data/sessions"
     volumes:
       - sessions:/data/sessions
+    secrets:
+      - {source: ca, target: ca.crt}
+      - {source: recorder-crt, target: recorder.crt}
+      - {source: recorder-key, target: recorder.key}
     depends_on:
       - router
     restart: unless-stopped
 
 volumes:
   sessions: {}
+
+# Made by `fixlab certs --out ./certs` (keys mode 0600; `--uid 10001` gives the services' keys
+# to the containers' user).
+secrets:
+  ca: {file: ./certs/ca.crt}
+  router-crt: {file: ./certs/router.crt}
+  router-key: {file: ./certs/router.key}
+  analysis-crt: {file: ./certs/analysis.crt}
+  analysis-key: {file: ./certs/analysis.key}
+  world-crt: {file: ./certs/world.crt}
+  world-key: {file: ./certs/world.key}
+  target-robot-crt: {file: ./certs/target-robot.crt}
+  target-robot-key: {file: ./certs/target-robot.key}
+  vision-crt: {file: ./certs/vision.crt}
+  vision-key: {file: ./certs/vision.key}
+  head-controller-crt: {file: ./certs/head-controller.crt}
+  head-controller-key: {file: ./certs/head-controller.key}
+  recorder-crt: {file: ./certs/recorder.crt}
+  recorder-key: {file: ./certs/recorder.key}

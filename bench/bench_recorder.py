@@ -27,7 +27,7 @@ from protocol.keys import Keys  # noqa: E402
 from protocol.messages import SessionInfo  # noqa: E402
 from services.client import alive_services, open_client, query  # noqa: E402
 from services.recorder.store import read_session  # noqa: E402
-from services.replay import replay  # noqa: E402
+from services.replay import plan_replay, replay  # noqa: E402
 
 # Nominal rates (Hz) of the lab's streams; the load runs them at 10x.
 NOMINAL_HZ = {"world/encoder": 565, "world/truth": 565, "head/record": 565,
@@ -151,7 +151,7 @@ def main() -> None:
                            session.declare_subscriber(Keys("bench-replay").world_field, count)]
             time.sleep(0.5)
             t0 = time.monotonic()
-            stats = replay(session, newest, speed=0.0, prefix="bench-replay")
+            stats = replay(session, plan_replay(newest, prefix="bench-replay"), speed=0.0)
             done.wait(60)
             wall = time.monotonic() - t0
             for subscriber in subscribers:

@@ -614,13 +614,18 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from protocol.keys import REPLAY_PREFIX
     from services.recorder.store import SessionError
-    from services.replay import ReplayRefused, replay
+    from services.replay import ReplayRefused, plan_replay, replay
 
     endpoint, prefix = _endpoint_and_prefix(args)
     target = prefix if args.live else (args.to_prefix or REPLAY_PREFIX)
-    try:
-        path = _session_path(args.session)
+    try:  # refused before anything is sent, and before connecting
+        plan = plan_replay(_session_path(args.session), prefix=target, topics=args.topics or (),
+                           live_prefix=prefix, live=args.live,
+                           allow_commands=args.allow_commands)
         session = open_client(endpoint)
+    except ReplayRefused as exc:
+        print(f"fixlab replay: refused: {exc}", file=sys.stderr)
+        return 2
     except SessionError as exc:
         print(f"fixlab replay: {exc}", file=sys.stderr)
         return 1
@@ -628,18 +633,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"fixlab replay: no router at {endpoint} (`fixlab up`)", file=sys.stderr)
         return 1
     try:
-        stats = replay(session, path, speed=args.speed, prefix=target, topics=args.topics or (),
-                       progress=not args.quiet, live_prefix=prefix, live=args.live,
-                       allow_commands=args.allow_commands)
-    except ReplayRefused as exc:
-        print(f"fixlab replay: refused: {exc}", file=sys.stderr)
-        return 2
+        stats = replay(session, plan, speed=args.speed, progress=not args.quiet)
     except SessionError as exc:
         print(f"fixlab replay: {exc}", file=sys.stderr)
         return 1
     finally:
         session.close()
-    print(f"replayed {stats.messages} messages of {path.name} under {stats.prefix!r}: "
+    print(f"replayed {stats.messages} messages of {plan.path.name} under {stats.prefix!r}: "
           f"{stats.recorded_span_s:.2f} s recorded in {stats.wall_s:.2f} s")
     return 0
 

@@ -13,28 +13,40 @@ import zenoh
 from protocol.codec import DecodeError, decode
 from protocol.keys import Keys
 from protocol.messages import ErrorReply
+from services import security
 
 
 class NoRouter(ConnectionError):
     """No Zenoh router answers at the endpoint."""
 
 
-def client_config(endpoint: str, *, timeout_ms: int = 0) -> zenoh.Config:
+def client_config(endpoint: str, *, timeout_ms: int = 0,
+                  identity: security.Identity | None = None) -> zenoh.Config:
+    """A client's configuration; a `tls/` endpoint is dialed with mutual TLS as `identity`
+    (default: `admin` from $FIXLAB_HOME/certs, the command line's identity)."""
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if endpoint.startswith("tls/"):
+        identity = identity or security.Identity.in_folder(security.default_certs_dir(),
+                                                           security.ADMIN)
+        conf.insert_json5("transport/link/tls",
+                          json.dumps(security.tls_settings(identity, listen=False)))
     if timeout_ms:
         conf.insert_json5("connect/timeout_ms", str(timeout_ms))
     return conf
 
 
-def open_client(endpoint: str, *, timeout_s: float = 0.0) -> zenoh.Session:
-    """A client session on the router at `endpoint`, retrying for up to timeout_s."""
+def open_client(endpoint: str, *, timeout_s: float = 0.0,
+                identity: security.Identity | None = None) -> zenoh.Session:
+    """A client session on the router at `endpoint`, retrying for up to timeout_s (a
+    `tls/` endpoint as `identity`, see client_config)."""
     deadline = time.monotonic() + timeout_s
+    conf = client_config(endpoint, identity=identity)  # CertError: no use retrying
     while True:
         try:
-            return zenoh.open(client_config(endpoint))
+            return zenoh.open(conf)
         except zenoh.ZError as exc:
             if time.monotonic() >= deadline:
                 raise NoRouter(f"no Zenoh router answers at {endpoint}") from exc

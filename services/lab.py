@@ -30,7 +30,11 @@ from protocol.keys import DEFAULT_ROUTER_ENDPOINT
 LOCAL_COMMAND_KEY = "x-fixlab-local"
 ALIVE_TIMEOUT_S = 15.0
 STOP_GRACE_S = 5.0
-_ENDPOINT = re.compile(r"\b(tcp|udp)/([A-Za-z0-9_.\-]+):(\d+)")
+_ENDPOINT = re.compile(r"\b(tcp|udp|tls)/([A-Za-z0-9_.\-]+):(\d+)")
+# Where compose mounts a service's secrets (its certificate, key and the lab CA), and the flag
+# that points a service at them (services/runner.py).
+SECRETS_PATH = "/run/secrets"
+TLS_FLAG = "--tls-dir"
 
 
 class LabError(RuntimeError):
@@ -76,7 +80,7 @@ def load_compose(path: Path) -> dict[str, Any]:
 
 def plan_local_services(
     compose: Mapping[str, Any], *, home: Path, router_endpoint: str = DEFAULT_ROUTER_ENDPOINT,
-    python: str = sys.executable,
+    python: str = sys.executable, certs: Path | None = None,
 ) -> list[LocalService]:
     """The local processes that stand for the compose services, in start order.
 
@@ -84,12 +88,17 @@ def plan_local_services(
     - the command is `x-fixlab-local` + `command` when the service's image is not ours
       (the router), else `command`; a leading `fixlab` runs this Python's fixlab;
     - in endpoints, the host of any compose service and 0.0.0.0 become 127.0.0.1, and the
-      router's port becomes `router_endpoint`'s (so tests can use a free port);
+      router's port becomes `router_endpoint`'s, protocol included (so tests can use a free
+      port, and a plain lab dials tcp/ where compose says tls/);
+    - secure (`certs`, a `fixlab certs` folder): compose's secrets folder /run/secrets is
+      `certs`, and every service must have `--tls-dir`; plain: `--tls-dir` is dropped and
+      tls/ endpoints become tcp/ (the loopback lab of `fixlab up`);
     - a named volume `NAME:/path` becomes the folder `home/NAME`, in arguments and values;
     - the environment is this process's, with the service's `environment` laid over it.
     """
     services: Mapping[str, Any] = compose["services"]
     router_host, router_port = _endpoint_host_port(router_endpoint)
+    router_proto = router_endpoint.split("/", 1)[0]
     compose_router_port = _router_port(services)
     hosts = set(services) | {"0.0.0.0", "localhost", "127.0.0.1"}
 
@@ -98,8 +107,8 @@ def plan_local_services(
         if host not in hosts:
             return match.group(0)
         if port == compose_router_port:
-            return f"{proto}/{router_host}:{router_port}"
-        return f"{proto}/127.0.0.1:{port}"
+            return f"{router_proto}/{router_host}:{router_port}"
+        return f"{'tcp' if proto == 'tls' and certs is None else proto}/127.0.0.1:{port}"
 
     planned = []
     for name in _start_order(services):
@@ -114,7 +123,9 @@ def plan_local_services(
         if argv[0] != "fixlab":
             raise LabError(f"service {name}: `fixlab up` runs fixlab commands, not {argv[0]!r}")
         volumes = _volume_folders(name, spec.get("volumes") or [], home)
-        argv = [_local_value(a, volumes, local_endpoint) for a in argv]
+        argv = _secured(name, argv, certs)
+        mapped = {**volumes, SECRETS_PATH: certs} if certs is not None else volumes
+        argv = [_local_value(a, mapped, local_endpoint) for a in argv]
         env = {str(k): _local_value(str(v), volumes, local_endpoint)
                for k, v in _environment(spec.get("environment")).items()}
         planned.append(LocalService(
@@ -127,10 +138,29 @@ def plan_local_services(
     return planned
 
 
+def _secured(service: str, argv: list[str], certs: Path | None) -> list[str]:
+    """A secure lab's command keeps its TLS folder (and must have one); a plain lab's drops it."""
+    if certs is not None:
+        if not any(a == TLS_FLAG or a.startswith(TLS_FLAG + "=") for a in argv):
+            raise LabError(f"service {service}: a secure lab needs `{TLS_FLAG} DIR` in its "
+                           "command")
+        return argv
+    kept: list[str] = []
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == TLS_FLAG:
+            skip = True
+        elif not arg.startswith(TLS_FLAG + "="):
+            kept.append(arg)
+    return kept
+
+
 def _endpoint_host_port(endpoint: str) -> tuple[str, str]:
     match = _ENDPOINT.fullmatch(endpoint)
     if not match:
-        raise LabError(f"not a tcp/HOST:PORT endpoint: {endpoint!r}")
+        raise LabError(f"not a tcp/HOST:PORT or tls/HOST:PORT endpoint: {endpoint!r}")
     return match.group(2), match.group(3)
 
 
@@ -222,6 +252,8 @@ class LabState:
     compose_file: str
     started_at: str
     services: list[RunningService] = field(default_factory=list)
+    # Mutual TLS and access control (`fixlab up --secure`): the CLI connects as admin.
+    secure: bool = False
 
     @staticmethod
     def path(home: Path) -> Path:

@@ -27,6 +27,7 @@ from protocol.clock import ServiceClock, Stamper
 from protocol.codec import DecodeError, decode
 from protocol.config import ConfigError, ServiceConfig, load_config
 from protocol.keys import Keys
+from services import security
 
 T = TypeVar("T")
 Mode = Literal["client", "peer", "router"]
@@ -43,6 +44,10 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Zenoh endpoint to listen on (repeatable)")
     parser.add_argument("--config", "-c", type=Path, metavar="FILE",
                         help="TOML configuration file (see protocol/config.py)")
+    parser.add_argument("--tls-dir", metavar="DIR", help=(
+                        "folder of `fixlab certs`: mutual TLS with DIR/ca.crt and this "
+                        "service's DIR/NAME.crt and NAME.key; a router also enforces the "
+                        "lab's access rules"))
     parser.add_argument("--prefix", help="key prefix of the lab (default fixlab)")
     parser.add_argument("--clock-offset-s", type=float, metavar="S",
                         help="offset of this service's clock, in seconds")
@@ -60,7 +65,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         overrides["connect"] = tuple(args.connect)
     if args.listen:
         overrides["listen"] = tuple(args.listen)
-    for name in ("prefix", "clock_offset_s", "clock_drift_ppm"):
+    for name in ("prefix", "tls_dir", "clock_offset_s", "clock_drift_ppm"):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     try:
@@ -69,8 +74,9 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         raise ConfigError(str(exc)) from exc
 
 
-def zenoh_config(config: ServiceConfig, mode: Mode = "client") -> zenoh.Config:
-    """A Zenoh configuration: the given endpoints, multicast scouting off, timestamps on."""
+def zenoh_config(config: ServiceConfig, mode: Mode = "client", name: str = "") -> zenoh.Config:
+    """A Zenoh configuration: the given endpoints, multicast scouting off, timestamps on;
+    with `config.tls_dir`, mutual TLS as `name` (and, in a router, the lab's access rules)."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     if mode == "router":
@@ -82,6 +88,17 @@ def zenoh_config(config: ServiceConfig, mode: Mode = "client") -> zenoh.Config:
         if config.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(config.listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if config.tls_dir:
+        used = config.listen if mode == "router" else (*config.connect, *config.listen)
+        plain = [e for e in used if not e.startswith("tls/")]
+        if plain:  # a secure service has no plain links (the router would deny them anyway)
+            raise security.CertError(f"with a TLS folder every endpoint must be tls/: {plain}")
+        identity = security.Identity.in_folder(Path(config.tls_dir), name)
+        conf.insert_json5("transport/link/tls", json.dumps(
+            security.tls_settings(identity, listen=mode == "router")))
+        if mode == "router":
+            conf.insert_json5("access_control", json.dumps(
+                security.access_control(config.prefix)))
     # Every sample gets an HLC timestamp, which the recorder keeps.
     conf.insert_json5("timestamping/enabled", json.dumps({"router": True, "peer": True,
                                                           "client": True}))
@@ -230,7 +247,10 @@ def run_service(
     keys = Keys(config.prefix)
     clock = ServiceClock(offset_s=config.clock_offset_s, drift_ppm=config.clock_drift_ppm)
     try:
-        session = zenoh.open(zenoh_config(config, mode))
+        session = zenoh.open(zenoh_config(config, mode, name))
+    except security.CertError as exc:
+        log.error("%s", exc)
+        return 1
     except zenoh.ZError as exc:
         where = ", ".join(config.listen if mode == "router" else config.connect)
         log.error("cannot open a Zenoh %s session on %s: %s", mode, where, exc)

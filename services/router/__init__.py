@@ -15,6 +15,7 @@ import msgspec
 
 from protocol.config import ServiceConfig
 from protocol.keys import DEFAULT_ROUTER_ENDPOINT
+from services import security
 from services.runner import ServiceContext, run_service, service_main, service_parser
 
 NAME = "router"
@@ -28,6 +29,13 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
     def setup(context: ServiceContext) -> None:
         context.log.info("router listening on %s (multicast scouting off)",
                          ", ".join(config.listen))
+        if config.tls_dir:
+            rules = security.access_control(config.prefix)["rules"]
+            context.log.info("mutual TLS (certificates in %s), access control on: default "
+                             "deny, %d allow rules", config.tls_dir, len(rules))
+            if unowned := security.unowned_keys():  # denied to everyone: say so
+                context.log.warning("no owner in services/security.py for %s: nobody may "
+                                    "publish or serve them", ", ".join(unowned))
 
     return run_service(NAME, config, setup, mode="router", log=log)
 

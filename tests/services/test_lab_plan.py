@@ -33,15 +33,16 @@ def test_docker_compose_config_accepts_the_file() -> None:
     subprocess.run(["docker-compose", "-f", str(COMPOSE), "config", "-q"], check=True)
 
 
-def test_compose_has_router_image_sessions_volume_and_router_endpoints() -> None:
+def test_compose_has_sessions_volume_and_tls_router_endpoints() -> None:
     data = yaml.safe_load(COMPOSE.read_text())
     services = data["services"]
-    assert services["router"]["image"].startswith("eclipse/zenoh")
     assert "sessions" in data["volumes"]
+    router = services["router"]["command"]
+    assert router[router.index("--listen") + 1] == "tls/0.0.0.0:7447"
     for name, spec in services.items():
         if name != "router":
-            assert "tcp/router:7447" in spec["command"], name
-            assert spec["build"] == "."
+            assert "tls/router:7447" in spec["command"], name
+        assert spec["build"] == "."
 
 
 def test_plan_runs_every_compose_command_locally(tmp_path: Path) -> None:
