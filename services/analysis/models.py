@@ -45,26 +45,31 @@ def read_model_file(given: str, roots: list[Path], max_bytes: int,
     where = " or ".join(str(root) for root in roots)
     allowed = (f"a model.json (or its folder) under {where}: a regular file of at most "
                f"{max_bytes} bytes")
-    refused = QueryError(f"path={given[:200]!r}: no model file this service may read there "
-                         f"(it reads {allowed})", parameter="path", allowed=allowed)
+
+    def refused() -> QueryError:
+        # A new one each time: one kept in a local would hold the query (through the
+        # traceback) until the garbage collector ran, and the query would never end.
+        return QueryError(f"path={given[:200]!r}: no model file this service may read "
+                          f"there (it reads {allowed})", parameter="path", allowed=allowed)
+
     if not given or "\0" in given:
-        raise refused
+        raise refused()
     path = Path(os.path.realpath(roots[0] / Path(given).expanduser()))
     if not _inside(path, roots):
-        raise refused
+        raise refused()
     if path.is_dir():
         path = Path(os.path.realpath(path / MODEL_FILE))
         if not _inside(path, roots):
-            raise refused
+            raise refused()
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW | os.O_CLOEXEC)
     except OSError:
-        raise refused from None
+        raise refused() from None
     try:
         info = os.fstat(fd)
         opened = Path(os.path.realpath(f"/proc/self/fd/{fd}"))
         if not stat.S_ISREG(info.st_mode) or not _inside(opened, roots):
-            raise refused
+            raise refused()
         if info.st_size > max_bytes:
             raise QueryError(f"{path}: {info.st_size} bytes, more than a model file has (at "
                              f"most {max_bytes})", parameter="path", allowed=allowed)

@@ -432,6 +432,15 @@ def _recount(found: _Salvage, frames: int) -> SessionBook:
     return book
 
 
+def _ended_summary(path: Path) -> SessionInfo | None:
+    """The summary beside a session, if the recorder wrote how it ended."""
+    try:
+        info = msgspec.json.decode(summary_path(path).read_bytes(), type=SessionInfo)
+    except (OSError, msgspec.DecodeError, msgspec.ValidationError):
+        return None
+    return info if info.state not in ("recording", "truncated") else None
+
+
 def repair(path: Path) -> tuple[Path, SessionInfo]:
     """Rewrite a session whose recorder died (or whose disk filled): everything a stream
     reader can still read, a proper summary and index, the counts, gaps and resets counted
@@ -457,12 +466,18 @@ def repair(path: Path) -> tuple[Path, SessionInfo]:
     frames = int(session.get("frames", "0"))
     book = _recount(found, frames)
     tallies = book.tallies()
-    if ended.get("gaps"):  # the recorder's own count also knows what it dropped itself
+    # How the recorder ended it, where it could say so: in the file, or (a full disk) only
+    # in the summary it had reserved. Its own gap count also knows what it dropped itself.
+    said = _ended_summary(path)
+    why = ended.get("reason") or (said.reason if said else "")
+    if ended.get("gaps"):
         tallies["gaps"] = {str(k): int(v) for k, v in json.loads(ended["gaps"]).items()}
+    elif said is not None and said.gaps:
+        tallies["gaps"] = dict(said.gaps)
     times = [m.log_time for m in found.messages]
     duration = (max(times) - min(times)) / 1e9 if times else 0.0
     kept = f"repaired from {original.name}: {len(found.messages)} records kept"
-    why = ended.get("reason") or "the recorder stopped without closing the session"
+    why = why or "the recorder stopped without closing the session"
     reason = f"{why}; {kept}"
     info = SessionInfo(name=session.get("name", path.stem), path=str(path),
                        experiment=json.loads(session.get("experiment", "{}")),

@@ -22,7 +22,7 @@ from protocol.codec import decode
 from protocol.keys import REPLAY_PREFIX, Keys
 from protocol.messages import SessionInfo
 from services import lab
-from services.client import alive_services, open_client, query
+from services.client import alive_services, error_text, open_client, query
 from services.experiment import run_experiment
 from services.recorder.store import ENVELOPE_PREFIX, FIELD_ENCODING
 from tests.conftest import StartService, fixlab, free_port
@@ -226,6 +226,7 @@ def test_a_full_disk_fails_the_session_not_the_recorder(
                 time.sleep(0.1)
             answers = query(session, keys.recorder_start + "?name=big;experiment={}")
             assert answers and answers[0].ok is not None
+            name = decode(answers[0].ok, SessionInfo).name
             rng = np.random.default_rng(0)
             publisher = session.declare_publisher(
                 keys.target_pose, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -235,9 +236,12 @@ def test_a_full_disk_fails_the_session_not_the_recorder(
                 time.sleep(0.02)
             publisher.undeclare()
             time.sleep(1.0)
-            answers = query(session, keys.recorder_stop + "?outcome=completed", timeout_s=10)
-            assert answers and answers[0].ok is not None, answers
-            info = decode(answers[0].ok, SessionInfo)
+            # The recorder ended the session itself; a stop names how it ended.
+            answers = query(session, keys.recorder_stop + f"?outcome=completed;name={name}",
+                            timeout_s=10)
+            assert answers and answers[0].error is not None, answers
+            assert f"session {name} already ended: failed" in error_text(answers[0].error)
+            info = msgspec.json.decode((disk / f"{name}.json").read_bytes(), type=SessionInfo)
             assert info.state == "failed" and "No space left" in info.reason, (info, recorder.log())
             assert recorder.proc.poll() is None
             assert query(session, keys.recorder_sessions)[0].ok is not None  # still serving
