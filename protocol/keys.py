@@ -36,8 +36,9 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
     KeySpec("analysis_model", "analysis/model", "queryable",
             "the model in use and where it came from -> ModelReply JSON"),
     KeySpec("analysis_load", "analysis/load", "queryable",
-            "`path` (an identified model.json, or the folder holding it), or `paper=1`: use "
-            "that model from now on -> ModelReply JSON"),
+            "`path` (an identified model.json, or the folder holding it, under $FIXLAB_HOME "
+            "or `[analysis] models_dir`), or `paper=1`: use that model from now on -> "
+            "ModelReply JSON"),
     KeySpec("recorder_sessions", "recorder/sessions", "queryable",
             "JSON list of recorded sessions (SessionInfo)"),
     KeySpec("recorder_start", "recorder/start", "queryable",

@@ -185,9 +185,11 @@ def test_bad_plans_get_clear_errors(tmp_path: Path) -> None:
 
 def test_the_analysis_service_serves_the_identified_model(
         table1: tuple[Path, dict[str, Any], str], start_service: StartService,
-        endpoint: str) -> None:
+        endpoint: str, monkeypatch: pytest.MonkeyPatch) -> None:
     folder, results, _ = table1
     keys = Keys()
+    # The service reads models only under its lab's folders: the campaign's is in its home.
+    monkeypatch.setenv("FIXLAB_HOME", str(folder.parent))
     start_service("router", "--listen", endpoint)
     client = open_client(endpoint, timeout_s=15)
     try:
@@ -213,8 +215,8 @@ def test_the_analysis_service_serves_the_identified_model(
         reply = decode(bounds[0].ok, BoundsReply)
         assert reply.model.T_A_s == pytest.approx(results["fit"]["T_A_s"])
         bad = query(client, f"{keys.analysis_load}?path={folder / 'nothing.json'}")
-        assert bad[0].error is not None and "cannot read" in decode(bad[0].error,
-                                                                    ErrorReply).error
+        assert bad[0].error is not None and "no model file" in decode(bad[0].error,
+                                                                      ErrorReply).error
         assert model().K_A == pytest.approx(results["fit"]["K_A"])  # unchanged by the error
         assert query(client, f"{keys.analysis_load}?paper=1")[0].ok is not None
         assert model().K_A == 55.0

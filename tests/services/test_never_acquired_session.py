@@ -1,0 +1,49 @@
+"""A recorded run that never saw the target (a virtual run whose camera points 40 deg away):
+`fixlab analyze` says so and exits 1, and identification leaves the run out by name."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from services.identification import identify_sessions
+from services.virtual import VirtualLab
+from tests.conftest import fixlab
+
+SINE = {"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0", "cycles": "3"}
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """(home, a session that never saw the target, one that tracked it)."""
+    home = tmp_path_factory.mktemp("home")
+    folder = home / "sessions"
+    blind = VirtualLab()
+    blind.world.motor.pan_deg = 40.0  # the target is 40 deg off a 15 deg field of view
+    blind.advance(1.0)
+    never = blind.run(SINE, focal_mm=24.5, folder=folder, name="never")
+    seeing = VirtualLab.started(seed=1).run(SINE, focal_mm=24.5, folder=folder, name="seen")
+    assert never.session is not None and seeing.session is not None
+    return home, Path(never.session.path), Path(seeing.session.path)
+
+
+def test_analyze_on_a_run_that_never_saw_the_target_says_so(
+        sessions: tuple[Path, Path, Path]) -> None:
+    home, never, seen = sessions
+    done = fixlab("analyze", never.stem, home=home)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "the target was never acquired" in done.stderr
+    assert "gain" not in done.stdout  # no gain printed as if it were measured
+    fine = fixlab("analyze", seen.stem, home=home)
+    assert fine.returncode == 0, fine.stderr
+    assert "camera gain" in fine.stdout
+
+
+def test_identification_leaves_it_out_with_a_warning_naming_it(
+        sessions: tuple[Path, Path, Path]) -> None:
+    _, never, seen = sessions
+    ident = identify_sessions([never, seen])
+    warning = next(w for w in ident.warnings if never.stem in w)
+    assert "never acquired" in warning
+    assert [p.session for p in ident.sinusoids] == [seen.stem]
