@@ -294,11 +294,20 @@ def live_executor(session: Any, keys: Any, *, wait_s: float = 60.0, progress: bo
     def attempt(run: RunRecord) -> Any:
         # After a failed run the robot may still be braking: wait for it, a while.
         deadline = time.monotonic() + 20.0
+        retried = False
         while True:
             try:
                 return run_experiment(session, keys, run.params, focal_mm=run.focal_mm,
                                       progress=progress, record=True)
             except RunError as exc:
+                # A world that fell behind real time once (a loaded machine) is worth one
+                # more try; its failed session stays, marked so.
+                timing_only = bool(exc.problems) and all(
+                    p.kind == "timing" for p in exc.problems)
+                if timing_only and not retried:
+                    retried = True
+                    print(f"{run.name}: {exc}; trying once more", file=sys.stderr)
+                    continue
                 if "another motion is running" not in str(exc) or time.monotonic() > deadline:
                     raise
                 time.sleep(0.5)

@@ -40,19 +40,36 @@ from protocol.messages import (
     SessionInfo,
     TruthSample,
     VisionError,
+    WorldStatus,
 )
 from services.client import AliveWatcher, error_text, query
+from services.outcome import (
+    DEFAULT_LIMITS,
+    Problem,
+    RunLimits,
+    WorldTiming,
+    acquisition_problems,
+    describe,
+    recording_problems,
+    tracking_at_motion_start,
+    world_ready_problems,
+    world_run_problems,
+)
 from services.recorder.store import SessionError, SessionFile, read_session, summary_path
 
 LOOP_SERVICES = ("world", "target-robot", "vision", "head-controller")
 
 
 class RunError(RuntimeError):
-    """The run could not start (exit 2) or failed (exit 1); the message says why."""
+    """The run could not start (exit 2) or failed (exit 1); the message says why. A run that
+    went to its end but did not measure what it claims carries what it did measure."""
 
-    def __init__(self, message: str, exit_code: int) -> None:
+    def __init__(self, message: str, exit_code: int, result: RunResult | None = None,
+                 problems: tuple[Problem, ...] = ()) -> None:
         super().__init__(message)
         self.exit_code = exit_code
+        self.result = result
+        self.problems = problems
 
 
 @dataclass
@@ -85,8 +102,12 @@ class _Collector:
         self.truth = _Stream()
         self.record = _Stream()
         self.focal_seen: float | None = None  # the focal length of the newest visual error
+        self.target_in_view: bool | None = None  # from the newest visual error
         self.status: list[MotionStatus] = []
         self.head_events: list[HeadEvent] = []
+        # The world's status messages with this client's receive times (monotonic).
+        self.world_status: list[tuple[float, WorldStatus]] = []
+        self.sessions_ended: dict[str, SessionInfo] = {}  # recorder/status, by session
         self.malformed = 0
         self._subscribers = [
             session.declare_subscriber(keys.world_truth, self._on_truth),
@@ -94,6 +115,8 @@ class _Collector:
             session.declare_subscriber(keys.vision_error, self._on_vision),
             session.declare_subscriber(keys.target_status, self._on_status),
             session.declare_subscriber(keys.head_events, self._on_head_event),
+            session.declare_subscriber(keys.world_status, self._on_world_status),
+            session.declare_subscriber(keys.recorder_status, self._on_recorder_status),
         ]
 
     def _decode(self, sample: zenoh.Sample, kind: type[Any]) -> Any:
@@ -120,6 +143,7 @@ class _Collector:
         if m is not None:
             with self.lock:
                 self.focal_seen = m.focal_mm
+                self.target_in_view = not m.lost
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         m = self._decode(sample, MotionStatus)
@@ -132,6 +156,30 @@ class _Collector:
         if m is not None:
             with self.lock:
                 self.head_events.append(m)
+
+    def _on_world_status(self, sample: zenoh.Sample) -> None:
+        m = self._decode(sample, WorldStatus)
+        if m is not None:
+            with self.lock:
+                self.world_status.append((time.monotonic(), m))
+
+    def _on_recorder_status(self, sample: zenoh.Sample) -> None:
+        m = self._decode(sample, SessionInfo)
+        if m is not None and m.state != "recording":
+            with self.lock:
+                self.sessions_ended[m.name] = m
+
+    def world_status_after(self, after_s: float, timeout_s: float) -> WorldStatus | None:
+        """The first world status received after `after_s` (monotonic), waiting for it."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self.lock:
+                for received_s, status in self.world_status:
+                    if received_s >= after_s:
+                        return status
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.05)
 
     def close(self) -> None:
         for subscriber in self._subscribers:
@@ -147,6 +195,7 @@ class RunResult:
     focal_mm: float
     fov_limit_deg: float
     session: SessionInfo | None = None
+    world: WorldTiming | None = None  # live runs: what the world's timing was in the motion
 
 
 def _model(session: zenoh.Session, keys: Keys) -> tuple[FixationModel, str]:
@@ -176,41 +225,44 @@ def _start_recording(session: zenoh.Session, keys: Keys, params: dict[str, str],
     return decode(answers[0].ok, SessionInfo).name
 
 
-def _stop_recording(session: zenoh.Session, keys: Keys, outcome: str, reason: str
-                    ) -> SessionInfo | None:
-    selector = f"{keys.recorder_stop}?outcome={outcome}"
+def _stop_recording(session: zenoh.Session, keys: Keys, name: str, outcome: str, reason: str
+                    ) -> SessionInfo | str:
+    """End the run's session: its SessionInfo, or why the recorder could not end it."""
+    selector = f"{keys.recorder_stop}?name={name};outcome={outcome}"
     if reason:
         selector += ";reason=" + reason.replace(";", ",").replace("=", ":")
     answers = query(session, selector, timeout_s=10.0)
-    if answers and answers[0].ok is not None:
-        return decode(answers[0].ok, SessionInfo)
-    return None
+    if not answers:
+        return f"the recorder did not answer when asked to close session {name}"
+    if answers[0].ok is None:
+        return f"the recorder could not close session {name}: {error_text(answers[0].error)}"
+    return decode(answers[0].ok, SessionInfo)
+
+
+class RouterGone(RunError):
+    """The router went away mid-run: nothing of the lab can be reached any more."""
 
 
 def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *,
                    focal_mm: float, progress: bool = True, record: bool = True,
-                   frames: int = 0) -> RunResult:
-    """Run one motion, recording it as a session when a recorder runs, and summarize it;
-    RunError says why it could not start or failed (the session is marked so too)."""
+                   frames: int = 0, limits: RunLimits = DEFAULT_LIMITS) -> RunResult:
+    """Run one motion, recording it as a session when a recorder runs, and summarize it.
+    RunError says why it could not start (exit 2) or failed (exit 1): a run that did not
+    measure what it claims (the target never acquired, the world behind real time, the
+    recording lost) fails, and its session is marked failed with the reason."""
     watcher = AliveWatcher(session, keys)
     collector = _Collector(session, keys)
     recording: str | None = None
     outcome, reason = "failed", ""
+    result: RunResult | None = None
+    info: SessionInfo | None = None
     try:
         missing = watcher.wait_for(LOOP_SERVICES, 3.0)
         if missing:
             raise RunError(f"not running: {', '.join(sorted(missing))} (start the lab with "
                            "`fixlab up`)", 2)
         model, model_source = _model(session, keys)
-        answers = query(session, f"{keys.head_zoom}?focal_mm={focal_mm!r}", timeout_s=2.0)
-        if not answers or answers[0].ok is None:
-            raise RunError(f"zoom refused: {error_text(answers[0].error if answers else None)}",
-                           2)
-        deadline = time.monotonic() + 3.0
-        while collector.focal_seen != focal_mm:  # wait until the fields have the new zoom
-            if time.monotonic() > deadline:
-                raise RunError(f"the vision server never reported a {focal_mm:g} mm field", 1)
-            time.sleep(0.02)
+        _check_lab_ready(session, keys, collector, focal_mm, limits)
         if record and "recorder" in watcher.alive:
             recording = _start_recording(session, keys, params, focal_mm, frames)
         elif record:
@@ -224,10 +276,28 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
         started = time.monotonic()
         plan = decode(answers[0].ok, MotionPlan)
         _follow(plan, started, watcher, collector, session, keys, progress)
+        ended = time.monotonic()
         with collector.lock:
             result = summarize_streams(plan, started, collector.truth, collector.record,
                                        model, model_source, focal_mm)
+        first = collector.world_status_after(started + plan.motion_start_s, 0.0)
+        last = collector.world_status_after(ended, limits.status_max_age_s)
+        timing = (WorldTiming.between(first, last)
+                  if first is not None and last is not None and last.seq > first.seq else None)
+        result = dataclasses.replace(result, world=timing)
+        problems = acquisition_problems(tracking_at_motion_start(result.summary))
+        problems += world_run_problems(timing, limits)
+        if recording is not None:
+            with collector.lock:
+                early = collector.sessions_ended.get(recording)
+            problems += recording_problems(recording, early,
+                                           recorder_alive="recorder" in watcher.alive)
+        if problems:
+            raise RunError(describe(problems), 1, result, tuple(problems))
         outcome = "completed"
+    except RouterGone as exc:
+        reason, recording = str(exc), None  # nothing can be told: the recorder times it out
+        raise
     except RunError as exc:
         reason = str(exc)
         raise
@@ -238,10 +308,52 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
         collector.close()
         watcher.close()
         if recording is not None:
-            info = _stop_recording(session, keys, outcome, reason)
-            if outcome != "completed" and info is not None:
-                print(f"fixlab run: session {info.name} marked {info.state}", file=sys.stderr)
-    return dataclasses.replace(result, session=info if recording is not None else None)
+            with collector.lock:
+                early = collector.sessions_ended.get(recording)
+            closed = early if early is not None else _stop_recording(
+                session, keys, recording, outcome, reason)
+            if isinstance(closed, str):
+                if outcome == "completed":  # the run measured, but its record is lost
+                    raise RunError(f"the recording was lost: {closed}", 1, result)
+                print(f"fixlab run: {closed}", file=sys.stderr)
+            else:
+                info = closed
+                if result is not None:
+                    result = dataclasses.replace(result, session=info)
+                if outcome != "completed":
+                    print(f"fixlab run: session {info.name} marked {info.state}",
+                          file=sys.stderr)
+    assert result is not None
+    return result
+
+
+def _check_lab_ready(session: zenoh.Session, keys: Keys, collector: _Collector,
+                     focal_mm: float, limits: RunLimits) -> None:
+    """Before a run: the world holds real time, the zoom is set, the target is in view."""
+    status = collector.world_status_after(time.monotonic() - limits.status_max_age_s,
+                                          limits.status_max_age_s)
+    problems = world_ready_problems(status, limits)
+    if problems:
+        raise RunError(f"refused: {problems[0]}", 2, problems=tuple(problems))
+    answers = query(session, f"{keys.head_zoom}?focal_mm={focal_mm!r}", timeout_s=2.0)
+    if not answers or answers[0].ok is None:
+        raise RunError(f"zoom refused: {error_text(answers[0].error if answers else None)}",
+                       2)
+    deadline = time.monotonic() + 3.0
+    while collector.focal_seen != focal_mm:  # wait until the fields have the new zoom
+        if time.monotonic() > deadline:
+            raise RunError(f"the vision server never reported a {focal_mm:g} mm field", 1)
+        time.sleep(0.02)
+    deadline = time.monotonic() + 2.0
+    while not collector.target_in_view:
+        if time.monotonic() > deadline:
+            with collector.lock:
+                where = (f" (pan at {collector.truth.values[-1][1]:.1f} deg, target at "
+                         f"{collector.truth.values[-1][0]:.1f} deg)"
+                         if collector.truth.values else "")
+            raise RunError(f"refused: the target is not in view{where}: the vision server "
+                           "reports it lost, so the run would measure no tracking", 2)
+        time.sleep(0.02)
 
 
 def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: _Collector,
@@ -249,6 +361,7 @@ def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: 
     deadline = started + plan.duration_s + 10.0
     last_line = 0.0
     tty = progress and sys.stderr.isatty()
+    router_token = "router" in watcher.alive
     try:
         while True:
             now = time.monotonic()
@@ -258,7 +371,13 @@ def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: 
                 if ended[-1].state == "aborted":
                     raise RunError(f"the motion was aborted: {ended[-1].detail}", 1)
                 break
-            gone = set(LOOP_SERVICES) - watcher.alive
+            alive = watcher.alive
+            # A router of fixlab's own has a token; a zenohd (compose) has none, and then
+            # every token going at once is the router going.
+            if ("router" not in alive if router_token else not alive):
+                raise RouterGone(f"run failed: the router went away {now - started:.1f} s "
+                                 "into the run (every service became unreachable)", 1)
+            gone = set(LOOP_SERVICES) - alive
             if gone:
                 query(session, keys.target_stop, timeout_s=1.0)
                 raise RunError(f"run failed: {', '.join(sorted(gone))} stopped "
@@ -422,6 +541,8 @@ def report(result: RunResult) -> str:
         + (f"YES, {s.lost_at_s:.2f} s into the motion" if s.lost else "no"),
         f"  (predictions from {result.model_source})",
     ]
+    if result.world is not None:
+        lines.append(f"  world during the motion           {result.world}")
     if result.session is not None:
         info = result.session
         gaps = sum(info.gaps.values())

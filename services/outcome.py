@@ -33,43 +33,88 @@ class RunLimits:
 DEFAULT_LIMITS = RunLimits()
 
 
+@dataclass(frozen=True, slots=True)
+class Problem:
+    """One reason a run did not measure what it claims. `kind` says what failed: "timing"
+    (the world behind real time: worth one retry on a loaded machine), "acquisition",
+    "recording"."""
+
+    kind: str
+    text: str
+
+    def __str__(self) -> str:
+        return self.text
+
+
+def describe(problems: list[Problem]) -> str:
+    return "; ".join(p.text for p in problems)
+
+
+@dataclass(frozen=True, slots=True)
+class WorldTiming:
+    """What the world did between two of its status messages."""
+
+    renderer: str
+    renderer_reason: str
+    real_time_factor: float
+    slips: int
+    fields: int  # published
+    fields_dropped: int
+    step_late_ms_p99: float  # the worst window's
+
+    @classmethod
+    def between(cls, first: WorldStatus, last: WorldStatus) -> WorldTiming:
+        wall_s = last.stamp_s - first.stamp_s
+        return cls(renderer=last.renderer, renderer_reason=last.renderer_reason,
+                   real_time_factor=(last.sim_time_s - first.sim_time_s) / wall_s
+                   if wall_s > 0 else 0.0,
+                   slips=last.slips - first.slips, fields=last.fields - first.fields,
+                   fields_dropped=last.fields_dropped - first.fields_dropped,
+                   step_late_ms_p99=max(first.step_late_ms_p99, last.step_late_ms_p99))
+
+    def __str__(self) -> str:
+        return (f"renderer {self.renderer} ({self.renderer_reason}), real-time factor "
+                f"{self.real_time_factor:.3f}, {self.slips} slips, {self.fields_dropped} of "
+                f"{self.fields + self.fields_dropped} fields dropped")
+
+
 def world_ready_problems(status: WorldStatus | None, limits: RunLimits = DEFAULT_LIMITS
-                         ) -> list[str]:
+                         ) -> list[Problem]:
     """Why the world cannot start a run now (its newest status)."""
     if status is None:
-        return ["the world sends no status on world/status (is it an older world service?)"]
+        return [Problem("timing", "the world sends no status on world/status (is it an "
+                                  "older world service?)")]
     if status.window_real_time_factor < limits.min_real_time_factor:
-        return [f"the world is behind real time: real-time factor "
-                f"{status.window_real_time_factor:.3f} over the last {status.window_s:.1f} s "
-                f"(at least {limits.min_real_time_factor:g} needed; renderer "
-                f"{status.renderer}, {status.render_ms_p50:.1f} ms a field)"]
+        return [Problem("timing", f"the world is behind real time: real-time factor "
+                        f"{status.window_real_time_factor:.3f} over the last "
+                        f"{status.window_s:.1f} s (at least {limits.min_real_time_factor:g} "
+                        f"needed; renderer {status.renderer}, {status.render_ms_p50:.1f} ms "
+                        "a field)")]
     return []
 
 
-def world_run_problems(first: WorldStatus | None, last: WorldStatus | None,
-                       limits: RunLimits = DEFAULT_LIMITS) -> list[str]:
-    """What went wrong in the world between two of its status messages (the first after
-    the motion began and the last after it ended)."""
-    if first is None or last is None or last.steps <= first.steps:
-        return ["the world sent no status during the run: its timing is unknown"]
+def world_run_problems(timing: WorldTiming | None, limits: RunLimits = DEFAULT_LIMITS
+                       ) -> list[Problem]:
+    """What went wrong in the world during the run (None: it sent no status then)."""
+    if timing is None:
+        return [Problem("timing", "the world sent no status during the run: its timing is "
+                                  "unknown")]
     problems = []
-    wall_s = last.stamp_s - first.stamp_s
-    factor = (last.sim_time_s - first.sim_time_s) / wall_s if wall_s > 0 else 0.0
-    if factor < limits.min_real_time_factor:
-        problems.append(f"the world fell behind real time: real-time factor {factor:.3f} "
-                        f"during the run (at least {limits.min_real_time_factor:g} needed)")
-    slips = last.slips - first.slips
-    if slips > limits.max_slips:
-        problems.append(f"the world's physics slipped {slips} times during the run (a step "
-                        "more than 50 ms late: world time jumped)")
-    fields = last.fields - first.fields
-    dropped = last.fields_dropped - first.fields_dropped
-    if fields + dropped > 0 and dropped / (fields + dropped) > limits.max_fields_dropped_fraction:
-        problems.append(f"the world dropped {dropped} of {fields + dropped} camera fields "
-                        f"during the run ({100 * dropped / (fields + dropped):.1f} %, at most "
-                        f"{100 * limits.max_fields_dropped_fraction:g} % allowed)")
+    if timing.real_time_factor < limits.min_real_time_factor:
+        problems.append(Problem("timing", f"the world fell behind real time: real-time factor "
+                                f"{timing.real_time_factor:.3f} during the run (at least "
+                                f"{limits.min_real_time_factor:g} needed)"))
+    if timing.slips > limits.max_slips:
+        problems.append(Problem("timing", f"the world's physics slipped {timing.slips} times "
+                                "during the run (a step more than 50 ms late: world time "
+                                "jumped)"))
+    total = timing.fields + timing.fields_dropped
+    if total > 0 and timing.fields_dropped / total > limits.max_fields_dropped_fraction:
+        problems.append(Problem("timing", f"the world dropped {timing.fields_dropped} of "
+                                f"{total} camera fields during the run "
+                                f"({100 * timing.fields_dropped / total:.1f} %, at most "
+                                f"{100 * limits.max_fields_dropped_fraction:g} % allowed)"))
     return problems
-
 
 
 # The head record comes at 565 Hz: a run whose head was not tracking within the first few
@@ -83,23 +128,23 @@ def tracking_at_motion_start(summary: RunSummary) -> bool:
                 and summary.lost_at_s <= ACQUIRED_WITHIN_S)
 
 
-def acquisition_problems(tracking_at_start: bool) -> list[str]:
+def acquisition_problems(tracking_at_start: bool) -> list[Problem]:
     """A run whose head was not tracking when the motion began measured no tracking."""
     if not tracking_at_start:
-        return ["the target was never acquired: the head was not tracking when the motion "
-                "began, so the run measured no tracking"]
+        return [Problem("acquisition", "the target was never acquired: the head was not "
+                        "tracking when the motion began, so the run measured no tracking")]
     return []
 
 
 def recording_problems(name: str, ended: SessionInfo | None, *, recorder_alive: bool
-                       ) -> list[str]:
+                       ) -> list[Problem]:
     """Whether the run's session `name` was still recording when the run ended: `ended` is
     the recorder's word that it ended (recorder/status), if one came."""
     if ended is not None:
         why = f": {ended.reason}" if ended.reason else ""
-        return [f"the recording ended before the run did: session {name} was closed "
-                f"{ended.state}{why}"]
+        return [Problem("recording", f"the recording ended before the run did: session "
+                        f"{name} was closed {ended.state}{why}")]
     if not recorder_alive:
-        return [f"the recorder stopped during the run: session {name} is lost or unclosed "
-                "(`fixlab repair` may recover it)"]
+        return [Problem("recording", f"the recorder stopped during the run: session {name} "
+                        "is lost or unclosed (`fixlab repair` may recover it)")]
     return []

@@ -281,7 +281,7 @@ class VirtualLab:
         clock = self.clocks["world"]
 
         def physics() -> None:
-            said = intake.apply(zooms=zooms, arcs=arcs, pans=pans)
+            said = intake.apply(zooms=zooms, arcs=arcs, pans=pans, now_s=self.scheduler.now_s)
             for queued in (zooms, arcs, pans):
                 queued.clear()
             t0 = time.perf_counter()

@@ -7,6 +7,7 @@ from pathlib import Path
 from analysis.summary import RunSummary
 from protocol.messages import SessionInfo, WorldStatus
 from services.outcome import (
+    WorldTiming,
     acquisition_problems,
     recording_problems,
     tracking_at_motion_start,
@@ -29,7 +30,7 @@ def status(stamp_s: float, *, steps: int, slips: int = 0, fields: int = 0, dropp
 def test_a_world_at_real_time_passes() -> None:
     first = status(10.0, steps=5650, fields=600)
     last = status(20.0, steps=5650 + 5650, fields=1199, dropped=1)
-    assert world_run_problems(first, last) == []
+    assert world_run_problems(WorldTiming.between(first, last)) == []
     assert world_ready_problems(last) == []
 
 
@@ -37,27 +38,30 @@ def test_the_issues_world_at_a_real_time_factor_of_0_122_fails() -> None:
     # The renderer-bound world of the issue: 370 fields (94 dropped), 487 slips.
     first = status(0.0, steps=0)
     last = status(30.0, steps=round(0.122 * 30 / DT_S), slips=487, fields=370, dropped=94)
-    problems = world_run_problems(first, last)
+    problems = [p.text for p in world_run_problems(WorldTiming.between(first, last))]
     assert any("behind real time: real-time factor 0.122" in p for p in problems)
     assert any("slipped 487 times" in p for p in problems)
     assert any("dropped 94 of 464 camera fields" in p for p in problems)
     ready = world_ready_problems(status(30.0, steps=1, window_rtf=0.122))
-    assert ready and "behind real time" in ready[0]
+    assert ready and "behind real time" in ready[0].text and ready[0].kind == "timing"
 
 
 def test_one_slip_or_three_percent_dropped_fails() -> None:
     first = status(0.0, steps=0)
-    assert "slipped 1 times" in world_run_problems(first, status(10.0, steps=5650, slips=1,
-                                                                 fields=600))[0]
-    dropped = world_run_problems(first, status(10.0, steps=5650, fields=582, dropped=18))
-    assert dropped == ["the world dropped 18 of 600 camera fields during the run (3.0 %, at "
-                       "most 2 % allowed)"]
+    slipped = world_run_problems(WorldTiming.between(
+        first, status(10.0, steps=5650, slips=1, fields=600)))
+    assert "slipped 1 times" in slipped[0].text
+    dropped = world_run_problems(WorldTiming.between(
+        first, status(10.0, steps=5650, fields=582, dropped=18)))
+    assert [p.text for p in dropped] == [
+        "the world dropped 18 of 600 camera fields during the run (3.0 %, at most 2 % "
+        "allowed)"]
 
 
 def test_no_status_means_unknown_timing() -> None:
-    assert world_run_problems(None, None) == [
+    assert [p.text for p in world_run_problems(None)] == [
         "the world sent no status during the run: its timing is unknown"]
-    assert "no status" in world_ready_problems(None)[0]
+    assert "no status" in world_ready_problems(None)[0].text
 
 
 def summary(*, lost_at_s: float | None) -> RunSummary:
@@ -68,7 +72,7 @@ def summary(*, lost_at_s: float | None) -> RunSummary:
 def test_a_head_that_never_tracked_never_acquired_the_target() -> None:
     # The issue's run: "camera gain 0.000 ... target lost YES, 0.00 s".
     assert not tracking_at_motion_start(summary(lost_at_s=0.0))
-    assert "never acquired" in acquisition_problems(False)[0]
+    assert "never acquired" in acquisition_problems(False)[0].text
     # Lost halfway is what the run measured, not a failure to measure.
     assert tracking_at_motion_start(summary(lost_at_s=3.6))
     assert tracking_at_motion_start(summary(lost_at_s=None))
@@ -78,12 +82,13 @@ def test_a_head_that_never_tracked_never_acquired_the_target() -> None:
 def test_a_recording_closed_by_someone_else_or_lost_fails() -> None:
     closed = SessionInfo(name="s1", path="/x/s1.mcap", experiment={}, started_at="",
                          state="completed", reason="")
-    assert recording_problems("s1", closed, recorder_alive=True) == [
+    assert [p.text for p in recording_problems("s1", closed, recorder_alive=True)] == [
         "the recording ended before the run did: session s1 was closed completed"]
     full = SessionInfo(name="s1", path="/x/s1.mcap", experiment={}, started_at="",
                        state="failed", reason="disk full")
-    assert "closed failed: disk full" in recording_problems("s1", full, recorder_alive=True)[0]
-    assert "recorder stopped" in recording_problems("s1", None, recorder_alive=False)[0]
+    assert "closed failed: disk full" in str(recording_problems("s1", full,
+                                                                recorder_alive=True)[0])
+    assert "recorder stopped" in str(recording_problems("s1", None, recorder_alive=False)[0])
     assert recording_problems("s1", None, recorder_alive=True) == []
 
 
