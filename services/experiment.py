@@ -330,11 +330,17 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
 def _check_lab_ready(session: zenoh.Session, keys: Keys, collector: _Collector,
                      focal_mm: float, limits: RunLimits) -> None:
     """Before a run: the world holds real time, the zoom is set, the target is in view."""
-    status = collector.world_status_after(time.monotonic() - limits.status_max_age_s,
-                                          limits.status_max_age_s)
-    problems = world_ready_problems(status, limits)
-    if problems:
-        raise RunError(f"refused: {problems[0]}", 2, problems=tuple(problems))
+    # A world a moment behind (a burst of load) gets a few seconds to catch up.
+    deadline = time.monotonic() + limits.catch_up_s
+    since = time.monotonic() - limits.status_max_age_s
+    while True:
+        status = collector.world_status_after(since, limits.status_max_age_s)
+        problems = world_ready_problems(status, limits)
+        if not problems:
+            break
+        if status is None or time.monotonic() > deadline:
+            raise RunError(f"refused: {problems[0]}", 2, problems=tuple(problems))
+        since = time.monotonic()
     answers = query(session, f"{keys.head_zoom}?focal_mm={focal_mm!r}", timeout_s=2.0)
     if not answers or answers[0].ok is None:
         raise RunError(f"zoom refused: {error_text(answers[0].error if answers else None)}",

@@ -28,6 +28,8 @@ class RunLimits:
     max_fields_dropped_fraction: float = 0.02
     # How old the world's newest status may be before a run (it comes once a second).
     status_max_age_s: float = 2.5
+    # How long a run waits for a world behind real time to catch up before refusing.
+    catch_up_s: float = 5.0
 
 
 DEFAULT_LIMITS = RunLimits()
