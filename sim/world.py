@@ -18,11 +18,21 @@ from protocol.config import WorldConfig
 from protocol.messages import Optics
 from sim.camera import Intrinsics, intrinsics
 from sim.motor import MotorParams, PanMotor
+from sim.puma560 import JOINT_ACCEL_LIMITS_DPS2, JOINT_SPEED_LIMITS_DPS
 from sim.render import ProjectionRenderer, Renderer, SensorNoise, expose, load_texture
 from sim.scene import PHYSICS_RATE_HZ, FixationScene, ReachError, SceneLayout
 
 FloatArray = npt.NDArray[np.float64]
 EXTRAPOLATE_S = 0.02  # 5 setpoints of a 250 Hz stream
+# An arc setpoint may ask each joint to go at most as far as it turns in this time at its
+# speed limit (and to change its velocity by its acceleration limit times this), from where
+# its drive is now. The drives' PD response takes ~50 ms (damping / stiffness), so a step
+# this size moves no joint faster than its limit; it also covers a 250 Hz stream arriving
+# bunched by up to the world loop's own catch-up bound (50 ms).
+ARC_SLACK_S = 0.05
+MAX_ARC_DEG = 180.0
+MAX_ARC_VELOCITY_DPS = 1000.0  # beyond this a setpoint's velocity is absurd, whatever the arm
+VELOCITY_TOLERANCE = 1.02  # the setpoint's joint velocities may exceed the limits by 2 %
 
 
 @dataclass(frozen=True, slots=True)
@@ -34,6 +44,18 @@ class Exposure:
     end_s: float
     focal_mm: float
     samples: list[tuple[FloatArray, FloatArray]]
+
+
+@dataclass(frozen=True, slots=True)
+class ArcGoal:
+    """An arc setpoint solved to the target arm's joints: where (rad) and how fast (rad/s)."""
+
+    arc_deg: float
+    radius_m: float
+    velocity_dps: float
+    q: FloatArray
+    qd: FloatArray
+    dq_per_deg: FloatArray
 
 
 @dataclass(slots=True)
@@ -76,8 +98,14 @@ class SimWorld:
         self._arc_q = self.scene.solve_arc(0.0, s.radius_m)
         self.scene.place_target(self._arc_q)
         self._arc_qd = np.zeros(6)
-        self._dq_per_deg = np.zeros(6)
+        # The joints' rate per degree of arc here, until setpoints give their own (so that a
+        # first setpoint's velocity is checked against the arm's real rates).
+        self._dq_per_deg = (self.scene.solve_arc(0.5, s.radius_m, initial_q=self._arc_q)
+                            - self._arc_q) / 0.5
         self._arc_deg, self._arc_radius_m = 0.0, s.radius_m
+        self.arm_limit_scale = s.arm_limit_scale
+        self._speed_rad_s = np.radians(JOINT_SPEED_LIMITS_DPS) * s.arm_limit_scale
+        self._accel_rad_s2 = np.radians(JOINT_ACCEL_LIMITS_DPS2) * s.arm_limit_scale**2
         self._arc_set_s = 0.0
         self._pending_field: Field | None = None
 
@@ -106,10 +134,22 @@ class SimWorld:
 
     def set_target_arc(self, arc_deg: float, radius_m: float, velocity_dps: float = 0.0
                        ) -> None:
-        if not all(math.isfinite(v) for v in (arc_deg, radius_m, velocity_dps)) or radius_m <= 0:
+        """Drive the target arm to an arc point (the plant's own interface, for set-up and
+        tests: the world service checks each setpoint with `check_arc_rates` first)."""
+        self.drive_arc(self.arc_goal(arc_deg, radius_m, velocity_dps))
+
+    def arc_goal(self, arc_deg: float, radius_m: float, velocity_dps: float = 0.0) -> ArcGoal:
+        """An arc setpoint solved to joints; CommandRefused if it is not a number, absurd or
+        out of the arm's reach."""
+        values = (arc_deg, radius_m, velocity_dps)
+        if not all(math.isfinite(v) for v in values) or radius_m <= 0:
             raise CommandRefused(f"arc setpoint ({arc_deg!r} deg, {radius_m!r} m, "
                                  f"{velocity_dps!r} deg/s) refused: need finite numbers and a "
                                  "positive radius")
+        if abs(arc_deg) > MAX_ARC_DEG or abs(velocity_dps) > MAX_ARC_VELOCITY_DPS:
+            raise CommandRefused(f"arc setpoint ({arc_deg:.6g} deg, {velocity_dps:.6g} deg/s) "
+                                 f"refused: need |arc| <= {MAX_ARC_DEG:g} deg and |velocity| "
+                                 f"<= {MAX_ARC_VELOCITY_DPS:g} deg/s")
         try:
             q = self.scene.solve_arc(arc_deg, radius_m, initial_q=self._arc_q)
         except ReachError as exc:
@@ -117,12 +157,58 @@ class SimWorld:
         # Joint velocities to feed forward: the joints' rate per degree of arc (from this
         # setpoint and the one before) times the arc velocity the robot asks for. Taken from
         # the arc, not from when setpoints arrive, so a late or bunched stream does not upset it.
+        dq_per_deg = self._dq_per_deg
         step_deg = arc_deg - self._arc_deg
         if abs(step_deg) > 1e-9 and abs(radius_m - self._arc_radius_m) < 1e-9:
-            self._dq_per_deg = (q - self._arc_q) / step_deg
-        self._arc_qd = self._dq_per_deg * velocity_dps
-        self._arc_q, self._arc_deg, self._arc_radius_m = q, arc_deg, radius_m
+            dq_per_deg = (q - self._arc_q) / step_deg
+        return ArcGoal(arc_deg, radius_m, velocity_dps, q, dq_per_deg * velocity_dps,
+                       dq_per_deg)
+
+    def drive_target(self) -> tuple[FloatArray, FloatArray]:
+        """The target arm's drive target now: joint angles (rad) and velocities (rad/s)."""
+        elapsed_s = self.time_s - self._arc_set_s
+        moving = elapsed_s <= EXTRAPOLATE_S
+        return (self._arc_q + self._arc_qd * min(elapsed_s, EXTRAPOLATE_S),
+                self._arc_qd if moving else np.zeros(6))
+
+    def check_arc_rates(self, goal: ArcGoal) -> None:
+        """CommandRefused if the setpoint asks a joint for more than the arm's limits
+        (sim/puma560.py, times arm_limit_scale): a velocity beyond its speed limit, or a step
+        from where the drive is now beyond what it turns in ARC_SLACK_S (at its speed limit;
+        its velocity, from the last setpoint's, by its acceleration limit)."""
+        q_now, _ = self.drive_target()
+        qd_now = self._arc_qd  # the last setpoint's (a stream held back stops the drive)
+        where = f"arc setpoint {goal.arc_deg:.6g} deg at {goal.radius_m:.6g} m"
+        checks = (
+            (np.abs(goal.qd), self._speed_rad_s * VELOCITY_TOLERANCE, "a velocity of",
+             "deg/s", f"its speed limit {{limit:.4g}} deg/s ({goal.velocity_dps:.6g} deg/s "
+                      "of arc asked)"),
+            (np.abs(goal.q - q_now), self._speed_rad_s * ARC_SLACK_S, "a step of", "deg",
+             f"the {{limit:.3g}} deg it turns in {ARC_SLACK_S * 1e3:.0f} ms"),
+            (np.abs(goal.qd - qd_now), self._accel_rad_s2 * ARC_SLACK_S,
+             "a velocity change of", "deg/s",
+             f"the {{limit:.4g}} deg/s its acceleration limit allows in "
+             f"{ARC_SLACK_S * 1e3:.0f} ms"),
+        )
+        for asked, limit, what, unit, beyond in checks:
+            over = asked / limit
+            joint = int(np.argmax(over))
+            if over[joint] > 1.0:
+                raise CommandRefused(
+                    f"{where} refused: joint {joint + 1} would need {what} "
+                    f"{math.degrees(asked[joint]):.4g} {unit}, beyond "
+                    + beyond.format(limit=math.degrees(limit[joint])))
+
+    def drive_arc(self, goal: ArcGoal) -> None:
+        """Hold the target arm's drives on a solved setpoint, moving on at its velocity."""
+        self._dq_per_deg = goal.dq_per_deg
+        self._arc_qd = goal.qd
+        self._arc_q, self._arc_deg, self._arc_radius_m = goal.q, goal.arc_deg, goal.radius_m
         self._arc_set_s = self.time_s
+
+    def hold_pan(self) -> None:
+        """Command the pan motor to zero velocity (the world refuses the commands it gets)."""
+        self._increment_deg = 0.0
 
     def read_encoder(self) -> float:
         return self.motor.pan_deg
@@ -162,10 +248,9 @@ class SimWorld:
             self.scene.sync_head()
         # Move on from the newest setpoint at its velocity until the next one comes (for at
         # most EXTRAPOLATE_S: a stream that stops leaves the arm where it was sent).
-        ahead_s = min(self.time_s - self._arc_set_s, EXTRAPOLATE_S)
         moving = self.time_s - self._arc_set_s <= EXTRAPOLATE_S
-        self.scene.drive_target_arm(self._arc_q + self._arc_qd * ahead_s,
-                                    self._arc_qd if moving else None)
+        q_drive, qd_drive = self.drive_target()
+        self.scene.drive_target_arm(q_drive, qd_drive if moving else None)
         self.scene.step()
         self.tick += 1
         now = self.time_s

@@ -19,6 +19,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 from protocol.codec import encode
@@ -87,17 +88,19 @@ def build_world(config: ServiceConfig, log: logging.Logger) -> tuple[SimWorld, R
     settings = config.world
     exposure_s = min(settings.exposure_s, 1.0 / settings.field_rate_hz)
     sapien_cost = None
-    if settings.renderer != "projection":
-        sapien_cost = probe_sapien(PROBE_FIELDS, exposure_s=exposure_s,
-                                   focal_mm=settings.focal_mm, give_up_above_s=(
-                                       RENDER_BUDGET_SHARE / settings.field_rate_hz))
-        if sapien_cost.device:
-            log.info("SAPIEN's renderer: %s; first render %.1f s, fields %s ms",
-                     sapien_cost.detail, sapien_cost.first_render_s,
-                     ", ".join(f"{v * 1000:.1f}" for v in sapien_cost.field_s))
-    world = SimWorld(settings, config.optics)
-    projection_s = field_costs_s(world.renderer, exposure_samples(world.scene, exposure_s),
-                                 world.intrinsics, 4 * PROBE_FIELDS)
+    with ThreadPoolExecutor(1) as pool:  # SAPIEN's probe (a child process) meanwhile
+        probe = None if settings.renderer == "projection" else pool.submit(
+            probe_sapien, PROBE_FIELDS, exposure_s=exposure_s, focal_mm=settings.focal_mm,
+            give_up_above_s=RENDER_BUDGET_SHARE / settings.field_rate_hz)
+        world = SimWorld(settings, config.optics)
+        projection_s = field_costs_s(world.renderer, exposure_samples(world.scene, exposure_s),
+                                     world.intrinsics, 4 * PROBE_FIELDS)
+        if probe is not None:
+            sapien_cost = probe.result()
+            if sapien_cost.device:
+                log.info("SAPIEN's renderer: %s; first render %.1f s, fields %s ms",
+                         sapien_cost.detail, sapien_cost.first_render_s,
+                         ", ".join(f"{v * 1000:.1f}" for v in sapien_cost.field_s))
     choice = choose_renderer(settings.renderer, field_rate_hz=settings.field_rate_hz,
                              projection_s=projection_s, sapien=sapien_cost)
     if choice.renderer == "sapien":
@@ -182,7 +185,8 @@ class WorldRunner:
                 self.stats.window_late_s.append(late_s)
                 for kind, detail in self._intake.apply(zooms=self._zoom_commands(),
                                                        arcs=self._arc_commands(),
-                                                       pans=self._pan_commands()):
+                                                       pans=self._pan_commands(),
+                                                       now_s=time.monotonic()):
                     self.event(kind, detail)
                 t0 = time.perf_counter()
                 result = world.step(render_inline=False)

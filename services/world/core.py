@@ -4,7 +4,6 @@ by the real-time world service and the virtual-time runner so both say the same 
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -45,34 +44,43 @@ def field_meta(world: SimWorld, frame: Field, stamp: Callable[[float], float], s
                        sub_steps=frame.sub_steps, readout_s=readout_s)
 
 
-# More commands of a kind than this per physics step, on average over the last
-# FLOOD_WINDOW_STEPS (100 ms), is more than the world can take: it is a flood (the head
-# sends one pan command per step, the robot one setpoint every 2.3 steps), refused until
-# the rate falls back under FLOOD_CLEAR_PER_STEP. The margin takes a stream bunched by the
-# world loop's catch-up (a 50 ms stall puts 28 extra commands in one window).
-FLOOD_WINDOW_STEPS = 57
-FLOOD_PER_STEP = 1.5
-FLOOD_CLEAR_PER_STEP = 1.2
+# The world takes one command of a kind per physics step (the head sends one pan command a
+# step, the robot one setpoint every 2.3 steps), counted by a token bucket on the runner's
+# clock: it refills at FLOOD_RATE_SHARE x the physics rate (the margin is for the
+# senders' clocks, which run at their own rates) and holds a burst of FLOOD_BURST_S of
+# steps (a stream bunched by the world loop falling behind by up to its 50 ms catch-up
+# bound). An empty bucket is a flood: refused until it is half full again. Counted on the
+# runner's clock, not in physics steps, so a world that falls behind real time does not
+# take the head's own stream for a flood.
+FLOOD_RATE_SHARE = 1.1
+FLOOD_BURST_S = 0.05
 # Stamps are seconds on a service's clock; beyond this they are absurd (31,700 years).
 MAX_STAMP_S = 1e12
 MAX_SEQ = 2**53  # beyond this a sequence number no longer survives a JSON reader's float
 
 
 class _RateGate:
-    """Counts one kind of command per physics step, and says when they come too fast."""
+    """Counts one kind of command as it arrives, and says when they come too fast."""
 
-    def __init__(self) -> None:
-        self.counts: deque[int] = deque(maxlen=FLOOD_WINDOW_STEPS)
+    def __init__(self, step_s: float) -> None:
+        self.rate_hz = FLOOD_RATE_SHARE / step_s
+        self.burst = FLOOD_BURST_S / step_s
+        self.tokens = self.burst
         self.flooded = False
+        self._last_s: float | None = None
 
-    def offer(self, n: int) -> bool:
-        """Count this step's `n` commands; True while the stream is a flood."""
-        self.counts.append(n)
-        total = sum(self.counts)
-        if self.flooded:
-            self.flooded = total > FLOOD_CLEAR_PER_STEP * FLOOD_WINDOW_STEPS
-        else:
-            self.flooded = total > FLOOD_PER_STEP * FLOOD_WINDOW_STEPS
+    def offer(self, n: int, now_s: float) -> bool:
+        """Count `n` commands arrived at `now_s`; True while the stream is a flood."""
+        if self._last_s is None:  # what queued before the world ran is no rate
+            self._last_s = now_s
+            return False
+        elapsed_s = max(0.0, now_s - self._last_s)
+        self._last_s = now_s
+        # A world loop that stalled takes what queued meanwhile at once: the bucket holds
+        # whatever the stall's time refills.
+        cap = max(self.burst, elapsed_s * self.rate_hz)
+        self.tokens = max(-self.burst, min(cap, self.tokens + elapsed_s * self.rate_hz) - n)
+        self.flooded = self.tokens < self.burst / 2 if self.flooded else self.tokens < 0
         return self.flooded
 
 
@@ -97,23 +105,27 @@ class CommandIntake:
     rates (SimWorld.check_arc_rates) or the pan motor's speed, or when its kind comes faster
     than the world takes it: a flood of pan commands holds the pan at rest while it lasts.
     Refusals are reported with a rate limit: the first few per second of each kind, then a
-    count."""
+    count. `now_s` is the runner's clock (the monotonic clock live, the time line in the
+    virtual runner): the rates are counted on it."""
 
     def __init__(self, world: SimWorld) -> None:
         self.world = world
         self.refused = 0  # every refused command, reported or not
-        self._gates = {"pan": _RateGate(), "arc": _RateGate()}
+        self._gates = {"pan": _RateGate(world.dt_s), "arc": _RateGate(world.dt_s)}
         self._throttle = Throttle(first=3, interval_s=1.0)
         self._events: list[tuple[str, str]] = []
+        self._now_s = 0.0
 
     def apply(self, *, zooms: Sequence[ZoomCommand], arcs: Sequence[ArcSetpoint],
-              pans: Sequence[PanCommand]) -> list[tuple[str, str]]:
+              pans: Sequence[PanCommand], now_s: float) -> list[tuple[str, str]]:
         """Apply this step's commands; (kind, detail) events to report."""
         world = self.world
+        self._now_s = now_s
         for zoom in zooms:
             self._attempt("zoom", zoom, partial(world.set_zoom, zoom.focal_mm))
         # (the flood gates count every step, so both are asked before either is used)
-        arcs_flooded, pans_flooded = self._flooded("arc", arcs), self._flooded("pan", pans)
+        arcs_flooded = self._flooded("arc", arcs)
+        pans_flooded = self._flooded("pan", pans)
         if arcs and not arcs_flooded:
             arc = arcs[-1]
 
@@ -127,7 +139,7 @@ class CommandIntake:
             world.hold_pan()
         elif pans:
             self._attempt("pan", pans[-1], partial(world.set_pan_command, pans[-1].increment_deg))
-        for kind, held, span_s in self._throttle.summaries(world.time_s):
+        for kind, held, span_s in self._throttle.summaries(now_s):
             self._events.append(("refused", f"{held} more {kind} refusals in the last "
                                             f"{span_s:.1f} s (not each reported)"))
         events, self._events = self._events, []
@@ -136,19 +148,19 @@ class CommandIntake:
     def _flooded(self, kind: str, commands: Sequence[Message]) -> bool:
         gate = self._gates[kind]
         was = gate.flooded
-        if not gate.offer(len(commands)):
+        if not gate.offer(len(commands), self._now_s):
             if was:
-                self._events.append(("resumed", f"{kind} commands back under "
-                                                f"{FLOOD_CLEAR_PER_STEP:g} per physics step"))
+                self._events.append(("resumed", f"{kind} commands back to a rate the world "
+                                                "takes"))
             return False
         self.refused += len(commands)
         if not was:
-            rate_hz = sum(gate.counts) / (len(gate.counts) * self.world.dt_s)
             held = " and holding the pan at rest" if kind == "pan" else ""
-            self._events.append(("refused", f"{kind} commands arriving at {rate_hz:.0f} Hz, "
-                                            f"more than the world takes ({FLOOD_PER_STEP:g} per "
-                                            f"{self.world.dt_s * 1e3:.2f} ms physics step): "
-                                            f"refusing them{held} while it lasts"))
+            self._events.append(("refused", f"{kind} commands arriving faster than the world "
+                                            f"takes them (one per {self.world.dt_s * 1e3:.2f} "
+                                            f"ms physics step, bursts of "
+                                            f"{FLOOD_BURST_S * 1e3:.0f} ms): refusing them"
+                                            f"{held} while it lasts"))
         elif commands:
             self._refusal(kind, f"{len(commands)} {kind} commands refused: still a flood")
         return True
@@ -162,7 +174,7 @@ class CommandIntake:
             self._refusal(kind, str(exc))
 
     def _refusal(self, kind: str, detail: str) -> None:
-        if self._throttle.admit(kind, self.world.time_s):
+        if self._throttle.admit(kind, self._now_s):
             self._events.append(("refused", detail))
 
 

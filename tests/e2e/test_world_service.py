@@ -100,9 +100,12 @@ def test_world_service(start_service: StartService, endpoint: str) -> None:
         assert meta.exposure_end_s > time.monotonic() + 50  # the world clock's +100 s offset
         assert f"renderer: {meta.renderer}" in world.log()
 
-        # An arc setpoint moves the target; a zoom changes the fields' focal length.
-        client.put(KEYS.world_cmd_arc, encode(ArcSetpoint(stamp_s=0, seq=0, arc_deg=3.0,
-                                                          radius_m=1.34)))
+        # Arc setpoints move the target (a stream at 10 deg/s: the world refuses a jump
+        # beyond the arm's joint rates); a zoom changes the fields' focal length.
+        for i in range(1, 31):
+            client.put(KEYS.world_cmd_arc, encode(ArcSetpoint(stamp_s=0, seq=i, arc_deg=0.1 * i,
+                                                              radius_m=1.34)))
+            time.sleep(0.01)
         client.put(KEYS.world_cmd_zoom, encode(ZoomCommand(stamp_s=0, seq=0, focal_mm=39.8)))
         listener.wait_for("the target at 3 deg", lambda: listener.truth is not None
                           and abs(listener.truth.target_deg - 3.0) < 0.01)

@@ -1,0 +1,149 @@
+"""The world's command intake (services/world/core.py CommandIntake): what it refuses of
+arc setpoints, pan and zoom commands, and how it reports refusals, stepped by hand."""
+
+import math
+
+import pytest
+
+from protocol.config import WorldConfig
+from protocol.messages import ArcSetpoint, PanCommand, ZoomCommand
+from services.world.core import CommandIntake
+from sim.world import SimWorld
+
+
+@pytest.fixture(scope="module")
+def world() -> SimWorld:
+    return SimWorld(WorldConfig(noise_dn=0.0))
+
+
+def fresh(world: SimWorld) -> tuple[SimWorld, CommandIntake]:
+    """A new world (its scene is costly: the module's one is only used for its settings)."""
+    new = SimWorld(world.settings)
+    return new, CommandIntake(new)
+
+
+def arc(arc_deg: float, velocity_dps: float = 0.0, *, seq: int = 0, stamp_s: float = 1.0,
+        radius_m: float = 1.34) -> ArcSetpoint:
+    return ArcSetpoint(stamp_s=stamp_s, seq=seq, arc_deg=arc_deg, radius_m=radius_m,
+                       velocity_dps=velocity_dps)
+
+
+def pan(increment_deg: float, seq: int = 0) -> PanCommand:
+    return PanCommand(stamp_s=1.0, seq=seq, increment_deg=increment_deg)
+
+
+def steps(world: SimWorld, intake: CommandIntake, n: int, *, arcs: list[ArcSetpoint] | None = None,
+          pans: list[PanCommand] | None = None, real_time_factor: float = 1.0
+          ) -> list[tuple[str, str]]:
+    """Step n times with these commands each step; the runner's clock runs at world time
+    over `real_time_factor`."""
+    said = []
+    for _ in range(n):
+        said += intake.apply(zooms=[], arcs=arcs or [], pans=pans or [],
+                             now_s=world.time_s / real_time_factor)
+        world.step(render_inline=False)
+    return said
+
+
+def test_an_arc_jump_beyond_the_joints_rates_is_refused_and_the_arm_stays(world: SimWorld
+                                                                          ) -> None:
+    world, intake = fresh(world)
+    said = steps(world, intake, 1, arcs=[arc(15.0)])
+    assert [kind for kind, _ in said] == ["refused"]
+    assert "joint" in said[0][1] and "50 ms" in said[0][1]
+    steps(world, intake, 300)
+    target_deg, radius_m, _ = world.truth()
+    assert abs(target_deg) < 0.01 and radius_m == pytest.approx(1.34, abs=1e-3)
+
+
+@pytest.mark.parametrize("velocity_dps, words", [
+    (1e300, "|velocity| <= 1000"),
+    (200.0, "speed limit"),  # the arm allows ~45 deg/s of arc here
+])
+def test_an_arc_velocity_beyond_the_arm_is_refused(world: SimWorld, velocity_dps: float,
+                                                   words: str) -> None:
+    world, intake = fresh(world)
+    said = steps(world, intake, 1, arcs=[arc(0.0, velocity_dps)])
+    assert len(said) == 1 and said[0][0] == "refused" and words in said[0][1]
+    steps(world, intake, 300)
+    _, radius_m, _ = world.truth()
+    assert radius_m == pytest.approx(1.34, abs=1e-3)
+
+
+def test_a_stream_within_the_limits_is_followed_even_bunched(world: SimWorld) -> None:
+    """30 deg/s of arc at 250 Hz (after a 300 deg/s^2 start), with the setpoints of 40 ms
+    held back and then delivered at once (the world takes the newest), is all accepted."""
+    world, intake = fresh(world)
+
+    def setpoint(t_s: float) -> ArcSetpoint:
+        if t_s < 0.1:
+            return arc(150.0 * t_s**2, 300.0 * t_s)
+        return arc(1.5 + 30.0 * (t_s - 0.1), 30.0)
+
+    said: list[tuple[str, str]] = []
+    sent = 0
+    while world.time_s < 0.4:
+        due = [setpoint(i * 0.004) for i in range(sent, int(world.time_s / 0.004) + 1)]
+        held_back = 0.2 < world.time_s < 0.24
+        said += intake.apply(zooms=[], arcs=[] if held_back else due, pans=[],
+                              now_s=world.time_s)
+        sent += 0 if held_back else len(due)
+        world.step(render_inline=False)
+    assert [s for s in said if s[0] == "refused"] == []
+    assert world.truth()[0] == pytest.approx(1.5 + 30.0 * 0.3, abs=0.3)
+
+
+def test_absurd_stamps_and_sequence_numbers_are_refused(world: SimWorld) -> None:
+    world, intake = fresh(world)
+    said = steps(world, intake, 1, pans=[PanCommand(stamp_s=1e300, seq=0, increment_deg=0.1)])
+    said += steps(world, intake, 1, pans=[pan(0.1, seq=-1)])
+    said += steps(world, intake, 1, arcs=[arc(0.0, seq=2**60)])
+    said += intake.apply(zooms=[ZoomCommand(stamp_s=-1e13, seq=0, focal_mm=30.0)], arcs=[],
+                         pans=[], now_s=world.time_s)
+    assert [kind for kind, _ in said] == ["refused"] * 4
+    assert "stamp_s" in said[0][1] and "seq" in said[1][1] and "seq" in said[2][1]
+    assert world.focal_mm == 24.5 and world.motor.velocity_dps == 0.0
+
+
+def test_a_pan_flood_is_refused_and_the_pan_held_at_rest(world: SimWorld) -> None:
+    """The head's 0 and a forger's top-speed increment, both every step (1130 Hz in all):
+    the world refuses the flood within a window and holds the pan still."""
+    world, intake = fresh(world)
+    limit = world.settings.max_pan_speed_dps / world.settings.K_A
+    forged = 0.99 * limit
+    said = steps(world, intake, round(2.0 / world.dt_s), pans=[pan(0.0), pan(forged)])
+    assert abs(world.motor.pan_deg) < 20.0  # unchecked: at the 90 deg stop within 0.4 s
+    assert abs(world.motor.velocity_dps) < 1.0
+    refusals = [detail for kind, detail in said if kind == "refused"]
+    assert "faster than the world takes" in refusals[0] and "holding the pan" in refusals[0]
+    assert len(refusals) < 20  # rate-limited: a few a second and a count
+    assert any("more pan refusals" in detail for detail in refusals)
+    # When the flood ends the head's commands are taken again.
+    said = steps(world, intake, round(1.0 / world.dt_s), pans=[pan(0.02)])
+    assert ("resumed", "pan commands back to a rate the world takes") in said
+    assert world.motor.velocity_dps == pytest.approx(0.02 * world.settings.K_A, rel=0.05)
+
+
+def test_the_heads_stream_is_no_flood_bunched_or_on_a_slow_world(world: SimWorld) -> None:
+    world, intake = fresh(world)
+    said = steps(world, intake, 200, pans=[pan(0.01)])
+    # a 50 ms gap in the stream: nothing for 28 steps, then the 28 commands at once
+    said += steps(world, intake, 28)
+    said += steps(world, intake, 1, pans=[pan(0.01)] * 28)
+    # the world loop stalled 300 ms: it takes the 170 commands sent meanwhile at once
+    said += intake.apply(zooms=[], arcs=[], pans=[pan(0.01)] * 170, now_s=world.time_s + 0.3)
+    said += steps(world, intake, 200, pans=[pan(0.01)], real_time_factor=world.time_s /
+                  (world.time_s + 0.3))
+    said += steps(world, intake, 200, pans=[pan(0.01)])
+    # a world at half real time takes the head's 565 Hz two a step
+    said += steps(world, intake, 200, pans=[pan(0.01)] * 2, real_time_factor=0.5)
+    assert [s for s in said if s[0] == "refused"] == []
+    assert world.motor.velocity_dps == pytest.approx(0.01 * world.settings.K_A, rel=0.05)
+
+
+def test_pan_increments_beyond_the_motor_are_refused(world: SimWorld) -> None:
+    world, intake = fresh(world)
+    said = steps(world, intake, 10, pans=[pan(6.0)])
+    said += steps(world, intake, 10, pans=[pan(math.inf)])
+    assert len(said) == 3 and all(kind == "refused" for kind, _ in said)  # 3 a second
+    assert "300 deg/s" in said[0][1] and world.motor.velocity_dps == 0.0
