@@ -4,8 +4,10 @@
   by the homography of the plate as the true camera sees it (OpenCV), over a uniform
   background. The texture is pre-filtered (an image pyramid) to the scale it is seen at, so
   that a short focal length does not alias it.
-- `SapienRenderer`: SAPIEN's own renderer, where a Vulkan device exists (it does not on
-  Debian 12's lavapipe, nor on this project's CI machines).
+- `SapienRenderer`: SAPIEN's own renderer of the whole scene (the arms, the head, the
+  textured plate, a uniform backdrop), where a Vulkan device exists (Mesa >= 25's lavapipe
+  on a CPU: scripts/setup installs it where it can). The reference the projection renderer
+  is tested against; far too slow on a CPU for live fields (sim/render_cost.py measures it).
 
 `expose` renders the sub-steps of one exposure and averages them, so fast motion blurs as on
 a real CCD, then adds seeded sensor noise and quantizes to mono8.
@@ -18,7 +20,7 @@ import math
 import subprocess
 import sys
 from collections.abc import Sequence
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import cv2
 import numpy as np
@@ -26,6 +28,9 @@ import numpy.typing as npt
 
 from sim.camera import Intrinsics, project
 from sim.urdf import ASSETS
+
+if TYPE_CHECKING:
+    from sim.scene import FixationScene
 
 FloatArray = npt.NDArray[np.float64]
 Image = npt.NDArray[np.float32]
@@ -130,43 +135,64 @@ def vulkan_device_available() -> bool:
     return done.returncode == 0
 
 
+# SAPIEN's shaders write pow(colour, 1/2.2) (vulkan_shader/*/composite0.frag, gbuffer.frag):
+# undone on the way out, so that a texel of grey g under the unit ambient light reads g, as in
+# the projection renderer (and the backdrop the same BACKGROUND_LEVEL).
+SAPIEN_GAMMA = 2.2
+SAPIEN_SHADERS = ("default", "minimal")
+
+
 class SapienRenderer:
-    """SAPIEN's renderer: a camera on the head and the textured plate in the scene."""
+    """SAPIEN's renderer: a camera on the head, the textured plate where the target is.
+
+    Lighting is fixed: a unit white ambient light and no other (every surface shows its own
+    colour; the plate's grey levels are the texture's). The URDF's plate is an untextured
+    grey box (the physics and the other renderer need only its pose) whose face lies 1 mm in
+    front of the plate's plane: it is hidden here, and a textured plane drawn in its place."""
 
     name = "sapien"
 
-    def __init__(self, scene: Any, plate_size_m: float, width_px: int, height_px: int,
-                 background_level: float = BACKGROUND_LEVEL) -> None:
+    def __init__(self, scene: FixationScene, width_px: int, height_px: int,
+                 background_level: float = BACKGROUND_LEVEL, shader: str = "default") -> None:
         import sapien
 
+        if shader not in SAPIEN_SHADERS:
+            raise ValueError(f"SAPIEN shader {shader!r}: one of {', '.join(SAPIEN_SHADERS)}")
         self._sapien = sapien
-        self._scene = scene
-        scene.set_ambient_light([1.0, 1.0, 1.0])
+        self._scene = scene.scene
+        self.shader = shader
+        # (a global setting of SAPIEN's, read when a camera is made)
+        sapien.render.set_camera_shader_dir(shader)
+        self._scene.set_ambient_light([1.0, 1.0, 1.0])
+        for body in scene.target_entity().get_components():
+            if isinstance(body, sapien.render.RenderBodyComponent):
+                body.visibility = 0.0
         material = sapien.render.RenderMaterial(base_color=[1.0, 1.0, 1.0, 1.0])
         material.base_color_texture = sapien.render.RenderTexture2D(
             str(ASSETS / "target.png"), srgb=False)
-        half = plate_size_m / 2.0
+        half = scene.layout.plate_size_m / 2.0
         # A plane primitive lies in its local y-z plane with its normal along +x.
         body = sapien.render.RenderBodyComponent()
         body.attach(sapien.render.RenderShapePlane([1.0, half, half], material))
         self._plate = sapien.Entity()
         self._plate.add_component(body)
-        scene.add_entity(self._plate)
+        self._scene.add_entity(self._plate)
         grey = background_level / 255.0
         backdrop = sapien.render.RenderBodyComponent()
         backdrop.attach(sapien.render.RenderShapePlane(
             [1.0, 50.0, 50.0], sapien.render.RenderMaterial(base_color=[grey, grey, grey, 1.0])))
         self._backdrop = sapien.Entity()
         self._backdrop.add_component(backdrop)
-        scene.add_entity(self._backdrop)
+        self._scene.add_entity(self._backdrop)
         self._camera = sapien.render.RenderCameraComponent(width_px, height_px)
         self._camera.near, self._camera.far = 0.05, 100.0
         self._camera_entity = sapien.Entity()
         self._camera_entity.add_component(self._camera)
-        scene.add_entity(self._camera_entity)
+        self._scene.add_entity(self._camera_entity)
         # Plate frame (x right, y up, z toward the camera) -> plane frame (normal +x).
         self._plate_to_plane = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0],
                                          [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]).T
+        self._luma = np.array([0.299, 0.587, 0.114], np.float32)
 
     def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
                     k: Intrinsics) -> None:
@@ -181,8 +207,9 @@ class SapienRenderer:
         self._camera.set_principal_point(k.cx_px, k.cy_px)
         self._scene.update_render()
         self._camera.take_picture()
-        rgba = np.asarray(self._camera.get_picture("Color"), dtype=np.float32)
-        total += rgba[..., :3] @ np.array([0.299 * 255, 0.587 * 255, 0.114 * 255], np.float32)
+        rgb = np.asarray(self._camera.get_picture("Color"), dtype=np.float32)[..., :3]
+        linear = np.power(np.clip(rgb, 0.0, 1.0), SAPIEN_GAMMA)
+        total += (linear @ self._luma) * 255.0
 
 
 class SensorNoise:

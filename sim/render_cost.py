@@ -26,12 +26,14 @@ import numpy as np
 
 from protocol.messages import Optics
 from sim.camera import Intrinsics, intrinsics
-from sim.render import FloatArray, Image, Renderer
+from sim.render import SAPIEN_SHADERS, FloatArray, Image, Renderer
 from sim.scene import FixationScene
 
 PAN_RATE_DPS = 30.0  # fast enough that every sub-step is worth rendering (blur_samples)
-# The first SAPIEN render compiles its shaders (0.5-20 s here; Mesa caches them after).
-PROBE_TIMEOUT_S = 120.0
+# The first SAPIEN render compiles its shaders and uploads the scene (0.5 s on a GPU; 20-70 s
+# on lavapipe on this 2-core machine under load). A renderer that has not drawn a field by
+# then cannot hold any field rate: the world's start-up does not wait longer for it.
+PROBE_TIMEOUT_S = 6.0
 
 
 def exposure_samples(scene: FixationScene, exposure_s: float,
@@ -72,24 +74,30 @@ class SapienCost:
 
     device: bool
     detail: str  # the device's name, or the error SAPIEN gave
+    shader: str = ""
     sub_steps: int = 0
     first_render_s: float = 0.0  # shader compilation, not counted in field_s
     field_s: list[float] = field(default_factory=list)
 
 
 def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 24.5,
-                 give_up_above_s: float = math.inf, timeout_s: float = PROBE_TIMEOUT_S,
-                 env: dict[str, str] | None = None) -> SapienCost:
+                 shader: str = "minimal", give_up_above_s: float = math.inf,
+                 timeout_s: float = PROBE_TIMEOUT_S, env: dict[str, str] | None = None
+                 ) -> SapienCost:
     """Measure SAPIEN's renderer in a child process (see the module's docstring)."""
     command = [sys.executable, "-m", "sim.render_cost", "--fields", str(fields),
                "--exposure-s", repr(exposure_s), "--focal-mm", repr(focal_mm),
-               "--give-up-above-s", repr(give_up_above_s)]
+               "--shader", shader, "--give-up-above-s", repr(give_up_above_s)]
     try:
         done = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s,
                               env=env)
-    except subprocess.TimeoutExpired:
-        return SapienCost(device=True, detail=f"the SAPIEN probe did not finish in "
-                                              f"{timeout_s:g} s")
+    except subprocess.TimeoutExpired as late:
+        # The child says which device it found before it renders.
+        out = late.stdout.decode() if isinstance(late.stdout, bytes) else (late.stdout or "")
+        device = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+        name = str(device[0]["detail"]) if device else "a Vulkan device"
+        return SapienCost(device=True, detail=f"{name} (its first field was not rendered "
+                                              f"within {timeout_s:g} s)")
     except OSError as exc:
         return SapienCost(device=False, detail=f"could not run the SAPIEN probe: {exc}")
     lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
@@ -99,21 +107,25 @@ def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 2
                                                f"(exit {done.returncode}): {tail}")
     found = json.loads(lines[-1])
     return SapienCost(device=bool(found["device"]), detail=str(found["detail"]),
-                      sub_steps=int(found["sub_steps"]),
-                      first_render_s=float(found["first_render_s"]),
-                      field_s=[float(v) for v in found["field_s"]])
+                      shader=str(found.get("shader", shader)),
+                      sub_steps=int(found.get("sub_steps", 0)),
+                      first_render_s=float(found.get("first_render_s", 0.0)),
+                      field_s=[float(v) for v in found.get("field_s", [])])
 
 
 def _device_name(sapien: object) -> str:
+    """The first supported device of SAPIEN's summary ("GPU: llvmpipe (LLVM 15.0.6, 256
+    bits)\n  Supported: 1\n ...", one block per device)."""
     summary: str = sapien.render.get_device_summary()  # type: ignore[attr-defined]
-    for line in summary.splitlines():
-        if "Supported: 1" in line or "Supported:1" in line:
-            return line.strip()
-    return summary.strip().splitlines()[0] if summary.strip() else "a Vulkan device"
+    blocks = summary.replace("\n  ", " ").splitlines()
+    for block in blocks:
+        if "Supported: 1" in block:
+            return block.split("Supported:")[0].removeprefix("GPU:").strip()
+    return "a Vulkan device"
 
 
-def _probe(fields: int, exposure_s: float, focal_mm: float, give_up_above_s: float
-           ) -> SapienCost:
+def _probe(fields: int, exposure_s: float, focal_mm: float, shader: str,
+           give_up_above_s: float) -> SapienCost:
     import sapien
 
     from sim.render import SapienRenderer
@@ -122,17 +134,18 @@ def _probe(fields: int, exposure_s: float, focal_mm: float, give_up_above_s: flo
         system = sapien.render.RenderSystem()
     except RuntimeError as exc:
         return SapienCost(device=False, detail=f"SAPIEN finds no Vulkan device ({exc})")
+    name = _device_name(sapien)
+    print(json.dumps({"device": True, "detail": name}), flush=True)
     optics = Optics()
     scene = FixationScene(render_system=system)
-    renderer = SapienRenderer(scene.scene, scene.layout.plate_size_m, optics.width_px,
-                              optics.height_px)
+    renderer = SapienRenderer(scene, optics.width_px, optics.height_px, shader=shader)
     k = intrinsics(optics, focal_mm)
     samples = exposure_samples(scene, exposure_s)
     t0 = time.perf_counter()
     renderer.render_into(np.zeros((k.height_px, k.width_px), np.float32), *samples[0], k)
     first_s = time.perf_counter() - t0
     costs = field_costs_s(renderer, samples, k, fields, give_up_above_s=give_up_above_s)
-    return SapienCost(device=True, detail=_device_name(sapien), sub_steps=len(samples),
+    return SapienCost(device=True, detail=name, shader=shader, sub_steps=len(samples),
                       first_render_s=first_s, field_s=costs)
 
 
@@ -141,9 +154,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--fields", type=int, default=5)
     parser.add_argument("--exposure-s", type=float, default=0.0167)
     parser.add_argument("--focal-mm", type=float, default=24.5)
+    parser.add_argument("--shader", default="minimal", choices=SAPIEN_SHADERS)
     parser.add_argument("--give-up-above-s", type=float, default=math.inf)
     args = parser.parse_args(argv)
-    cost = _probe(args.fields, args.exposure_s, args.focal_mm, args.give_up_above_s)
+    cost = _probe(args.fields, args.exposure_s, args.focal_mm, args.shader,
+                  args.give_up_above_s)
     print(json.dumps(asdict(cost)), flush=True)
     # A process that failed to make a render system can abort in SAPIEN's exit handlers:
     # the answer is out, so leave without them.

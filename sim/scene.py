@@ -238,6 +238,10 @@ class FixationScene:
         """The target plate's centre and orientation (x right, y up, z toward the head)."""
         return np.asarray(self._arms.target_link.entity_pose.to_transformation_matrix())
 
+    def target_entity(self) -> Any:
+        """The plate link's SAPIEN entity (its visual, where a renderer exists)."""
+        return self._arms.target_link.entity
+
     def target_arc(self) -> tuple[float, float]:
         """The plate centre's true arc angle (deg) and radius (m) about the pan axis."""
         p = self.target_pose()[:3, 3] - self.pan_axis_m

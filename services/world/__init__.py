@@ -19,7 +19,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 from protocol.codec import encode
@@ -55,6 +54,9 @@ RENDER_QUEUE_FIELDS = 1
 # Fields rendered at start-up to measure a renderer's cost (SAPIEN's stops at the first
 # one over budget: with the p90 of five, one over budget already decides).
 PROBE_FIELDS = 5
+# SAPIEN's cheapest shader: with the fixed, ambient-only lighting it draws what the default
+# one does (tests/sim/test_render.py), at a fraction of the cost.
+LIVE_SHADER = "minimal"
 
 
 @dataclass
@@ -87,20 +89,19 @@ def build_world(config: ServiceConfig, log: logging.Logger) -> tuple[SimWorld, R
     .choose_renderer): each renderer draws a few full exposures here first."""
     settings = config.world
     exposure_s = min(settings.exposure_s, 1.0 / settings.field_rate_hz)
+    # The projection renderer first: SAPIEN's probe (a child process) would load the CPU.
+    world = SimWorld(settings, config.optics)
+    projection_s = field_costs_s(world.renderer, exposure_samples(world.scene, exposure_s),
+                                 world.intrinsics, 4 * PROBE_FIELDS)
     sapien_cost = None
-    with ThreadPoolExecutor(1) as pool:  # SAPIEN's probe (a child process) meanwhile
-        probe = None if settings.renderer == "projection" else pool.submit(
-            probe_sapien, PROBE_FIELDS, exposure_s=exposure_s, focal_mm=settings.focal_mm,
-            give_up_above_s=RENDER_BUDGET_SHARE / settings.field_rate_hz)
-        world = SimWorld(settings, config.optics)
-        projection_s = field_costs_s(world.renderer, exposure_samples(world.scene, exposure_s),
-                                     world.intrinsics, 4 * PROBE_FIELDS)
-        if probe is not None:
-            sapien_cost = probe.result()
-            if sapien_cost.device:
-                log.info("SAPIEN's renderer: %s; first render %.1f s, fields %s ms",
-                         sapien_cost.detail, sapien_cost.first_render_s,
-                         ", ".join(f"{v * 1000:.1f}" for v in sapien_cost.field_s))
+    if settings.renderer != "projection":
+        sapien_cost = probe_sapien(PROBE_FIELDS, exposure_s=exposure_s,
+                                   focal_mm=settings.focal_mm, shader=LIVE_SHADER,
+                                   give_up_above_s=RENDER_BUDGET_SHARE / settings.field_rate_hz)
+        if sapien_cost.device:
+            log.info("SAPIEN's renderer (%s shader): %s; first render %.1f s, fields %s ms",
+                     sapien_cost.shader, sapien_cost.detail, sapien_cost.first_render_s,
+                     ", ".join(f"{v * 1000:.1f}" for v in sapien_cost.field_s) or "none")
     choice = choose_renderer(settings.renderer, field_rate_hz=settings.field_rate_hz,
                              projection_s=projection_s, sapien=sapien_cost)
     if choice.renderer == "sapien":
@@ -108,8 +109,8 @@ def build_world(config: ServiceConfig, log: logging.Logger) -> tuple[SimWorld, R
 
         world = SimWorld(settings, config.optics, render_system=sapien.render.RenderSystem(),
                          renderer_factory=lambda scene: SapienRenderer(
-                             scene.scene, scene.layout.plate_size_m, config.optics.width_px,
-                             config.optics.height_px))
+                             scene, config.optics.width_px, config.optics.height_px,
+                             shader=LIVE_SHADER))
     log.info("renderer: %s (%s); a field costs p50 %.2f ms, p90 %.2f ms; focal length %g mm; "
              "physics at %.0f Hz", choice.renderer, choice.reason, choice.render_ms_p50,
              choice.render_ms_p90, world.focal_mm, 1 / world.dt_s)

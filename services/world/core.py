@@ -255,8 +255,9 @@ def choose_renderer(asked: str, *, field_rate_hz: float, projection_s: Sequence[
             raise RendererRefused(f"world.renderer = sapien, but {slow}")
         return projection(slow)
     p90 = percentile(sapien_ms, 0.9)
-    measured = (f"SAPIEN's renderer on {sapien.detail} takes p90 {p90:.1f} ms per field "
-                f"({sapien.sub_steps} sub-steps, {len(sapien_ms)} fields measured)")
+    measured = (f"SAPIEN's renderer ({sapien.shader} shader) on {sapien.detail} takes p90 "
+                f"{p90:.1f} ms per field ({sapien.sub_steps} sub-steps, {len(sapien_ms)} "
+                "fields measured)")
     if p90 <= budget_ms:
         return RendererChoice(renderer="sapien", reason=f"{measured}, within {budget}",
                               render_ms_p50=percentile(sapien_ms, 0.5), render_ms_p90=p90,

@@ -116,8 +116,7 @@ def test_sapien_and_projection_renderers_agree_within_a_pixel() -> None:
 
     world = SimWorld(render_system=sapien.render.RenderSystem(),
                      renderer_factory=lambda scene: SapienRenderer(
-                         scene.scene, scene.layout.plate_size_m, OPTICS.width_px,
-                         OPTICS.height_px))
+                         scene, OPTICS.width_px, OPTICS.height_px))
     projection = ProjectionRenderer(np.full((64, 64), 255, np.uint8),
                                     world.scene.layout.plate_size_m)
     k = intrinsics(OPTICS, 24.5)
