@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import secrets
 import sys
 import threading
 import time
@@ -51,7 +53,6 @@ from services.outcome import (
     acquisition_problems,
     describe,
     recording_problems,
-    tracking_at_motion_start,
     world_ready_problems,
     world_run_problems,
 )
@@ -206,8 +207,10 @@ def _model(session: zenoh.Session, keys: Keys) -> tuple[FixationModel, str]:
 
 
 def _start_recording(session: zenoh.Session, keys: Keys, params: dict[str, str],
-                     focal_mm: float, frames: int) -> str | None:
-    """Open a recorder session; None (and a warning) when no recorder runs."""
+                     focal_mm: float, frames: int, client: str) -> str | None:
+    """Open a recorder session held by `client` (whose liveliness token the recorder
+    watches: it closes the session if this process dies); None (and a warning) when no
+    recorder runs."""
     experiment = {**params, "focal_mm": repr(focal_mm)}
     if params["kind"] == "sinusoid":
         name = (f"sinusoid-{float(params['amplitude_deg']):g}deg-"
@@ -215,7 +218,7 @@ def _start_recording(session: zenoh.Session, keys: Keys, params: dict[str, str],
     else:
         name = f"ramp-{float(params['velocity_dps']):g}dps-{focal_mm:g}mm"
     answers = query(session, f"{keys.recorder_start}?name={name};frames={frames};"
-                    f"experiment={json.dumps(experiment, separators=(',', ':'))}",
+                    f"client={client};experiment={json.dumps(experiment, separators=(',', ':'))}",
                     timeout_s=5.0)
     if not answers:
         print("fixlab run: no recorder answers: this run is not recorded", file=sys.stderr)
@@ -256,6 +259,9 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
     outcome, reason = "failed", ""
     result: RunResult | None = None
     info: SessionInfo | None = None
+    failure: RunError | None = None
+    client = f"run-{os.getpid()}-{secrets.token_hex(4)}"
+    client_token = session.liveliness().declare_token(keys.recorder_client(client))
     try:
         missing = watcher.wait_for(LOOP_SERVICES, 3.0)
         if missing:
@@ -264,7 +270,7 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
         model, model_source = _model(session, keys)
         _check_lab_ready(session, keys, collector, focal_mm, limits)
         if record and "recorder" in watcher.alive:
-            recording = _start_recording(session, keys, params, focal_mm, frames)
+            recording = _start_recording(session, keys, params, focal_mm, frames, client)
         elif record:
             print("fixlab run: the recorder is not running: this run is not recorded",
                   file=sys.stderr)
@@ -285,7 +291,7 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
         timing = (WorldTiming.between(first, last)
                   if first is not None and last is not None and last.seq > first.seq else None)
         result = dataclasses.replace(result, world=timing)
-        problems = acquisition_problems(tracking_at_motion_start(result.summary))
+        problems = acquisition_problems(result.summary.acquired)
         problems += world_run_problems(timing, limits)
         if recording is not None:
             with collector.lock:
@@ -299,7 +305,7 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
         reason, recording = str(exc), None  # nothing can be told: the recorder times it out
         raise
     except RunError as exc:
-        reason = str(exc)
+        reason, failure = str(exc), exc
         raise
     except KeyboardInterrupt:
         outcome, reason = "aborted", "interrupted (Ctrl-C)"
@@ -307,22 +313,27 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
     finally:
         collector.close()
         watcher.close()
-        if recording is not None:
-            with collector.lock:
-                early = collector.sessions_ended.get(recording)
-            closed = early if early is not None else _stop_recording(
-                session, keys, recording, outcome, reason)
-            if isinstance(closed, str):
-                if outcome == "completed":  # the run measured, but its record is lost
-                    raise RunError(f"the recording was lost: {closed}", 1, result)
-                print(f"fixlab run: {closed}", file=sys.stderr)
-            else:
-                info = closed
-                if result is not None:
-                    result = dataclasses.replace(result, session=info)
-                if outcome != "completed":
-                    print(f"fixlab run: session {info.name} marked {info.state}",
-                          file=sys.stderr)
+        try:
+            if recording is not None:
+                with collector.lock:
+                    early = collector.sessions_ended.get(recording)
+                closed = early if early is not None else _stop_recording(
+                    session, keys, recording, outcome, reason)
+                if isinstance(closed, str):
+                    if outcome == "completed":  # the run measured, but its record is lost
+                        raise RunError(f"the recording was lost: {closed}", 1, result)
+                    print(f"fixlab run: {closed}", file=sys.stderr)
+                else:
+                    info = closed
+                    if result is not None:
+                        result = dataclasses.replace(result, session=info)
+                    if failure is not None and failure.result is not None:
+                        failure.result = dataclasses.replace(failure.result, session=info)
+                    if outcome != "completed":
+                        print(f"fixlab run: session {info.name} marked {info.state}",
+                              file=sys.stderr)
+        finally:
+            client_token.undeclare()
     assert result is not None
     return result
 
@@ -517,7 +528,10 @@ def report(result: RunResult) -> str:
     """The summary as a user reads it."""
     p, s, m = result.plan, result.summary, result.model
     lines = []
-    if p.kind == "sinusoid":
+    if p.kind == "sinusoid" and (s.gain is None or s.phase_deg is None):
+        lines.append(f"sinusoid {p.amplitude_deg:g} deg, period {p.period_s:g} s: no gain or "
+                     "phase (the ground truth gives none)")
+    elif p.kind == "sinusoid":
         assert p.period_s and s.gain is not None and s.phase_deg is not None
         g = complex(closed_loop_response(m, 1.0 / p.period_s))
         lines += [
@@ -540,6 +554,8 @@ def report(result: RunResult) -> str:
             + f"   (the paper's v T/K: {ramp_error_per_velocity_s(m):.4f} s, "
               f"{ramp_error_deg(m, p.velocity_dps):.3f} deg)",
         ]
+    if not s.acquired:
+        lines.append("  THE TARGET WAS NEVER ACQUIRED: nothing here measures tracking")
     lines += [
         f"  largest visual error             {s.max_visual_error_deg:.3f} deg   (FOV/2 at "
         f"{result.focal_mm:g} mm: {result.fov_limit_deg:.3f} deg)",

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from analysis.summary import RunSummary
 from protocol.messages import SessionInfo, WorldStatus
 
 
@@ -119,22 +118,12 @@ def world_run_problems(timing: WorldTiming | None, limits: RunLimits = DEFAULT_L
     return problems
 
 
-# The head record comes at 565 Hz: a run whose head was not tracking within the first few
-# records of the motion never had the target when the motion began.
-ACQUIRED_WITHIN_S = 0.01
-
-
-def tracking_at_motion_start(summary: RunSummary) -> bool:
-    """Whether the head had the target when the motion began (from its record)."""
-    return not (summary.lost and summary.lost_at_s is not None
-                and summary.lost_at_s <= ACQUIRED_WITHIN_S)
-
-
-def acquisition_problems(tracking_at_start: bool) -> list[Problem]:
-    """A run whose head was not tracking when the motion began measured no tracking."""
-    if not tracking_at_start:
-        return [Problem("acquisition", "the target was never acquired: the head was not "
-                        "tracking when the motion began, so the run measured no tracking")]
+def acquisition_problems(acquired: bool) -> list[Problem]:
+    """A run whose head never tracked the target during the motion measured no tracking
+    (`acquired`: analysis.summary.acquired, from the head's record)."""
+    if not acquired:
+        return [Problem("acquisition", "the target was never acquired: the head did not "
+                        "track it at any time in the motion, so the run measured no tracking")]
     return []
 
 

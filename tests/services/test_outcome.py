@@ -4,13 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from analysis.summary import RunSummary
 from protocol.messages import SessionInfo, WorldStatus
 from services.outcome import (
     WorldTiming,
     acquisition_problems,
     recording_problems,
-    tracking_at_motion_start,
     world_ready_problems,
     world_run_problems,
 )
@@ -64,18 +62,9 @@ def test_no_status_means_unknown_timing() -> None:
     assert "no status" in world_ready_problems(None)[0].text
 
 
-def summary(*, lost_at_s: float | None) -> RunSummary:
-    return RunSummary(kind="sinusoid", max_visual_error_deg=0.0, lost=lost_at_s is not None,
-                      lost_at_s=lost_at_s, gain=0.0, phase_deg=0.0, target_amplitude_deg=1.0)
-
-
 def test_a_head_that_never_tracked_never_acquired_the_target() -> None:
-    # The run: "camera gain 0.000 ... target lost YES, 0.00 s".
-    assert not tracking_at_motion_start(summary(lost_at_s=0.0))
+    # The run: "camera gain 0.000 ... target lost YES, 0.00 s ... (completed)".
     assert "never acquired" in acquisition_problems(False)[0].text
-    # Lost halfway is what the run measured, not a failure to measure.
-    assert tracking_at_motion_start(summary(lost_at_s=3.6))
-    assert tracking_at_motion_start(summary(lost_at_s=None))
     assert acquisition_problems(True) == []
 
 
