@@ -163,7 +163,8 @@ def secure_home(fixlab_home: Path, tls_endpoint: str) -> Iterator[Path]:
 def test_a_sinusoid_run_over_tls_with_access_control(secure_home: Path,
                                                      tls_endpoint: str) -> None:
     home = secure_home
-    up = fixlab("up", "--secure", "--router-endpoint", tls_endpoint, home=home, timeout_s=180)
+    up = fixlab("up", "--secure", "--router-endpoint", tls_endpoint, "--timeout-s", "60",
+                home=home, timeout_s=180)
     assert up.returncode == 0, up.stdout + up.stderr
     assert "mutual TLS and access control" in up.stdout
     assert (home / "certs" / "admin.key").stat().st_mode & 0o777 == 0o600
