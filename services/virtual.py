@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
-import numpy as np
 
 from protocol.clock import ServiceClock, Stamper
 from protocol.codec import decode, encode
@@ -38,7 +37,6 @@ from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import (
     ArcSetpoint,
-    CameraField,
     EncoderSample,
     HeadEvent,
     MotionStatus,
@@ -53,6 +51,7 @@ from services.head.core import HeadController, head_record, take_newest
 from services.outcome import Problem, acquisition_problems, describe
 from services.recorder.core import SessionBook
 from services.recorder.store import SessionWriter, open_session
+from services.reporting import Throttle
 from services.runner import config_record
 from services.target_robot.core import (
     CONTROL_RATE_HZ,
@@ -61,7 +60,7 @@ from services.target_robot.core import (
     RobotCore,
     motion_plan,
 )
-from services.vision.core import TargetTracker, visual_error
+from services.vision.core import TargetTracker, read_field, visual_error
 from services.world.core import TRUTH_EVERY, CommandIntake, field_meta, truth_sample
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
@@ -237,7 +236,8 @@ class VirtualLab:
         self._recording: _Recording | None = None
         self.motion_max_error_deg = 0.0
         self.motion_lost = False
-        self.head_tracking = False
+        # Whether the head tracked at any time in the experiment motion (not positioning).
+        self.in_motion, self.motion_tracked = False, False
         self.bus.taps.append(self._record)
         self._build_world(arm_limit_scale)
         self._build_vision()
@@ -323,10 +323,9 @@ class VirtualLab:
         self.vision_focal_mm: float | None = None
 
         def on_field(pixels: bytes, attachment: bytes | None) -> None:
-            assert attachment is not None
-            meta = decode(attachment, CameraField)
+            # (a field the world made is never bad here: BadField is a bug, so it is raised)
+            meta, image = read_field(pixels, attachment, self.config.optics)
             arrived_s = clock.now_s()
-            image = np.frombuffer(pixels, np.uint8).reshape(meta.height_px, meta.width_px)
             t0 = time.perf_counter()
             found = tracker.find(image, meta.focal_mm)
             self.timings.ncc_s += time.perf_counter() - t0
@@ -346,8 +345,8 @@ class VirtualLab:
 
     def _build_head(self) -> None:
         keys, head = self.keys, self.config.head
-        self.controller = controller = HeadController(K_C=head.K_C,
-                                                      hold_after_s=head.hold_after_s)
+        self.controller = controller = HeadController.from_config(self.config)
+        ignored = Throttle()
         clock = self.clocks["head-controller"]
         # Samples queue until the next cycle takes the newest, as the head service polls them.
         encoder: list[EncoderSample] = []
@@ -359,9 +358,10 @@ class VirtualLab:
 
         def cycle() -> None:
             now_s = clock.now_s()
-            take_newest(controller, encoder, errors, now_s)
+            for kind, detail in take_newest(controller, encoder, errors, now_s, ignored):
+                self.head_event(kind, detail)
             command = controller.step(now_s)
-            self.head_tracking = command.tracking
+            self.motion_tracked |= self.in_motion and command.tracking
             if self.robot.running:
                 self.motion_max_error_deg = max(self.motion_max_error_deg,
                                                 abs(command.visual_error_deg))
@@ -508,7 +508,10 @@ class VirtualLab:
                      f"{checked.duration_s:.2f} s", plan=plan)
             began_s = self.scheduler.now_s
             self._run(lambda: not self.robot.running, began_s + checked.motion_start_s)
-            problems = acquisition_problems(self.head_tracking)
+            self.in_motion, self.motion_tracked = True, False
+            self._run(lambda: not self.robot.running, began_s + checked.motion_end_s)
+            self.in_motion = False
+            problems = acquisition_problems(self.motion_tracked)
             ended = self._run(lambda: not self.robot.running,
                               began_s + checked.duration_s + 10.0)
             if not ended:

@@ -31,6 +31,7 @@ from protocol.messages import (
     ZoomCommand,
 )
 from services.head.core import HeadController, head_record, take_newest
+from services.reporting import Throttle
 from services.runner import ServiceContext, run_service, service_main, service_parser
 
 NAME = "head-controller"
@@ -40,7 +41,8 @@ class HeadService:
     def __init__(self, context: ServiceContext) -> None:
         self.context = context
         head = context.config.head
-        self.controller = HeadController(K_C=head.K_C, hold_after_s=head.hold_after_s)
+        self.controller = HeadController.from_config(context.config)
+        self._ignored = Throttle()  # what the head ignores, said a few times a second
         self.period_s = 1.0 / head.rate_hz
         # Loop timing, for the shutdown log and the benchmark: the last minute of periods.
         self.periods_s: deque[float] = deque(maxlen=round(head.rate_hz * 60))
@@ -100,7 +102,9 @@ class HeadService:
         try:
             while not context.stop.is_set():
                 now_s = clock.now_s()
-                take_newest(self.controller, self._encoder(), self._errors(), now_s)
+                for kind, detail in take_newest(self.controller, self._encoder(),
+                                                self._errors(), now_s, self._ignored):
+                    self.event(kind, detail)
                 command = self.controller.step(now_s)
                 pan_deg = self.controller.pan_deg
                 if command.event is not None:

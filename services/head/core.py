@@ -5,13 +5,45 @@ commands a position increment of K_C x visual error (the pan motor turns it into
 velocity, see protocol.messages.PanCommand). K_V is not a controller gain: it is what the
 optics do to the error before the controller sees it. With no fresh visual error for
 `hold_after_s`, or the target reported lost, it commands nothing (0) and says so.
+
+It ignores, and says so, readings that cannot be real (forged, or corrupted on the way):
+an encoder reading that is not a number, beyond the pan axis's stops, or farther from the
+last one than the motor's top speed goes in the time between; a visual error that is not
+a number, or beyond half the field of view at its field's focal length (the camera cannot
+see a target there), or from a focal length outside the lens.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
-from protocol.messages import EncoderSample, HeadRecord, VisionError
+from protocol.config import ServiceConfig
+from protocol.messages import EncoderSample, HeadRecord, Optics, VisionError
+from services.reporting import Throttle, shorten
+from sim.camera import intrinsics
+
+# An encoder reading may be this much farther than the motor's top speed covers since the
+# last one (the readings' arrival jitters against the head's cycle).
+ENCODER_SLACK_S = 0.02
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Plausible:
+    """What real readings can be: the pan axis's stops and top speed, and the lens."""
+
+    pan_limit_deg: float = 90.0
+    max_pan_speed_dps: float = 300.0
+    optics: Optics = field(default_factory=Optics)
+
+    @classmethod
+    def from_config(cls, config: ServiceConfig) -> Plausible:
+        return cls(pan_limit_deg=config.world.pan_limit_deg,
+                   max_pan_speed_dps=config.world.max_pan_speed_dps, optics=config.optics)
+
+    def half_fov_deg(self, focal_mm: float) -> float:
+        k = intrinsics(self.optics, focal_mm)
+        return math.degrees(math.atan((k.width_px / 2) / k.fx_px))
 
 
 @dataclass(frozen=True, slots=True)
@@ -24,16 +56,57 @@ class Command:
 
 
 class HeadController:
-    def __init__(self, *, K_C: float, hold_after_s: float) -> None:
+    def __init__(self, *, K_C: float, hold_after_s: float,
+                 plausible: Plausible | None = None) -> None:
         self.K_C = K_C
         self.hold_after_s = hold_after_s
+        self.plausible = plausible or Plausible()
         self.pan_deg = 0.0
+        self._encoder_s: float | None = None  # when the last reading was taken
         self._error: VisionError | None = None
         self._error_received_s = float("-inf")
         self._tracking = False
 
-    def on_encoder(self, pan_deg: float) -> None:
+    @classmethod
+    def from_config(cls, config: ServiceConfig) -> HeadController:
+        return cls(K_C=config.head.K_C, hold_after_s=config.head.hold_after_s,
+                   plausible=Plausible.from_config(config))
+
+    def on_encoder(self, pan_deg: float, now_s: float | None = None) -> None:
         self.pan_deg = pan_deg
+        if now_s is not None:
+            self._encoder_s = now_s
+
+    def encoder_problem(self, pan_deg: float, now_s: float) -> str | None:
+        """Why an encoder reading at `now_s` cannot be real, or None."""
+        p = self.plausible
+        if not (math.isfinite(pan_deg) and abs(pan_deg) <= p.pan_limit_deg):
+            return (f"encoder reading {shorten(pan_deg)} deg ignored: beyond the pan axis's "
+                    f"+-{p.pan_limit_deg:g} deg stops")
+        if self._encoder_s is not None:
+            reach_deg = p.max_pan_speed_dps * (now_s - self._encoder_s + ENCODER_SLACK_S)
+            if abs(pan_deg - self.pan_deg) > reach_deg:
+                jump_deg = pan_deg - self.pan_deg
+                return (f"encoder reading {pan_deg:.6g} deg ignored: {jump_deg:+.4g} deg from "
+                        f"the last, more than the motor's top speed {p.max_pan_speed_dps:g} "
+                        f"deg/s covers since ({reach_deg:.3g} deg)")
+        return None
+
+    def error_problem(self, error: VisionError) -> str | None:
+        """Why a visual error cannot have come from the camera, or None."""
+        o = self.plausible.optics
+        if not (math.isfinite(error.focal_mm) and o.focal_min_mm <= error.focal_mm
+                <= o.focal_max_mm):
+            return (f"visual error at focal length {shorten(error.focal_mm)} mm ignored: the "
+                    f"lens covers {o.focal_min_mm:g}-{o.focal_max_mm:g} mm")
+        if not (math.isfinite(error.visual_error_deg) and math.isfinite(error.score)):
+            return (f"visual error {shorten(error.visual_error_deg)} deg (score "
+                    f"{shorten(error.score)}) ignored: not a number")
+        half_fov_deg = self.plausible.half_fov_deg(error.focal_mm)
+        if abs(error.visual_error_deg) > half_fov_deg * (1 + 1e-9):
+            return (f"visual error {error.visual_error_deg:.6g} deg ignored: beyond half the "
+                    f"field of view ({half_fov_deg:.3g} deg at {error.focal_mm:g} mm)")
+        return None
 
     def on_visual_error(self, error: VisionError, received_s: float) -> None:
         self._error = error
@@ -71,12 +144,33 @@ def head_record(command: Command, pan_deg: float, stamp_s: float, seq: int) -> H
 
 
 def take_newest(controller: HeadController, encoder: list[EncoderSample],
-                errors: list[VisionError], now_s: float) -> None:
-    """Hand the controller the newest encoder reading and visual error that arrived since
-    the last cycle (the error counts as received now), and empty both lists."""
-    if encoder:
-        controller.on_encoder(encoder[-1].pan_deg)
-    if errors:
-        controller.on_visual_error(errors[-1], now_s)
+                errors: list[VisionError], now_s: float, throttle: Throttle
+                ) -> list[tuple[str, str]]:
+    """Hand the controller the newest plausible encoder reading and visual error that
+    arrived since the last cycle (the error counts as received now), and empty both lists.
+    Returns the ("ignored", why) events to say, a few a second of each kind and then a
+    count (`throttle`, on the head's clock)."""
+    said: list[tuple[str, str]] = []
+
+    def ignored(kind: str, why: str) -> None:
+        if throttle.admit(kind, now_s):
+            said.append(("ignored", why))
+
+    for sample in reversed(encoder):
+        problem = controller.encoder_problem(sample.pan_deg, now_s)
+        if problem is None:
+            controller.on_encoder(sample.pan_deg, now_s)
+            break
+        ignored("encoder", problem)
+    for message in reversed(errors):
+        problem = controller.error_problem(message)
+        if problem is None:
+            controller.on_visual_error(message, now_s)
+            break
+        ignored("visual error", problem)
+    for kind, held, span_s in throttle.summaries(now_s):
+        said.append(("ignored", f"{held} more {kind} readings ignored in the last "
+                                f"{span_s:.1f} s (not each said)"))
     encoder.clear()
     errors.clear()
+    return said

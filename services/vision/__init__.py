@@ -23,14 +23,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import msgspec
-import numpy as np
 import zenoh
 
-from protocol.codec import DecodeError, decode, encode
+from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import CameraField, VisionError
+from services.reporting import Throttle, shorten
 from services.runner import ServiceContext, run_service, service_main, service_parser
-from services.vision.core import TargetTracker, visual_error
+from services.vision.core import BadField, Mono8, TargetTracker, read_field, visual_error
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
 
@@ -40,7 +40,7 @@ NAME = "vision"
 @dataclass(frozen=True, slots=True)
 class _Arrival:
     meta: CameraField
-    pixels: bytes
+    image: Mono8
     arrived_s: float  # vision clock
 
 
@@ -52,6 +52,8 @@ class VisionServer:
         self.skipped = 0
         self.late = 0
         self.processed = 0
+        self._throttle = Throttle()
+        self._bad_lock = threading.Lock()
         self._fields: queue.Queue[_Arrival] = queue.Queue(maxsize=self.config.queue_fields)
         self._due: list[tuple[float, int, VisionError]] = []
         self._due_changed = threading.Condition()
@@ -64,21 +66,14 @@ class VisionServer:
 
     def _on_field(self, sample: zenoh.Sample) -> None:
         arrived_s = self.context.clock.now_s()
-        key = self.context.keys.world_field
+        attachment = None if sample.attachment is None else sample.attachment.to_bytes()
         try:
-            if sample.attachment is None:
-                raise DecodeError("a camera field without its CameraField attachment")
-            meta = decode(sample.attachment.to_bytes(), CameraField)
-            pixels = sample.payload.to_bytes()
-            if len(pixels) != meta.width_px * meta.height_px:
-                raise DecodeError(f"{len(pixels)} bytes for a {meta.width_px}x{meta.height_px}"
-                                  " mono8 field")
-        except DecodeError as exc:
-            self.context.bad_input[key] += 1
-            self.context.log.warning("malformed field (%d so far): %s",
-                                     self.context.bad_input[key], exc)
+            meta, image = read_field(sample.payload.to_bytes(), attachment,
+                                     self.context.config.optics)
+        except BadField as exc:
+            self.bad_field(str(exc))
             return
-        arrival = _Arrival(meta, pixels, arrived_s)
+        arrival = _Arrival(meta, image, arrived_s)
         try:
             self._fields.put_nowait(arrival)
         except queue.Full:
@@ -88,6 +83,21 @@ class VisionServer:
             except queue.Empty:
                 pass
             self._fields.put_nowait(arrival)
+
+    def bad_field(self, why: str) -> None:
+        """Count a field vision could not use, and say so a few times a second."""
+        key = self.context.keys.world_field
+        with self._bad_lock:
+            self.context.bad_input[key] += 1
+            count = self.context.bad_input[key]
+            now_s = self.context.clock.now_s()
+            say = self._throttle.admit("field", now_s)
+            summaries = self._throttle.summaries(now_s)
+        if say:
+            self.context.log.warning("bad camera field skipped (%d so far): %s", count, why)
+        for _, held, span_s in summaries:
+            self.context.log.warning("%d more bad camera fields skipped in the last %.1f s "
+                                     "(%d so far)", held, span_s, count)
 
     def start(self) -> None:
         for thread in self._threads:
@@ -110,10 +120,13 @@ class VisionServer:
                 except queue.Empty:
                     continue
                 meta = arrival.meta
-                image = np.frombuffer(arrival.pixels, np.uint8).reshape(meta.height_px,
-                                                                        meta.width_px)
                 t0 = time.perf_counter()
-                found = self.tracker.find(image, meta.focal_mm)
+                try:
+                    found = self.tracker.find(arrival.image, meta.focal_mm)
+                except Exception as exc:  # one field never stops vision
+                    self.context.log.debug("matching field %d failed", meta.seq, exc_info=True)
+                    self.bad_field(f"matching field {meta.seq} failed: {shorten(exc)}")
+                    continue
                 processing_s = time.perf_counter() - t0
                 self.processed += 1
                 message = visual_error(found, meta, arrival.arrived_s, processing_s,

@@ -18,13 +18,49 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from protocol.codec import DecodeError, decode
 from protocol.messages import CameraField, Optics, VisionError
+from services.reporting import shorten
 from sim.camera import Intrinsics, intrinsics
 
 Mono8 = npt.NDArray[np.uint8]
 CvImage = npt.NDArray[Any]  # what OpenCV's stubs return
 COARSE_TEMPLATE_PX = 16  # the coarse search's template is at least this big
 REFINE_MARGIN_PX = 3  # extra full-resolution pixels searched around the coarse peak
+TEMPLATE_CACHE = 16  # templates kept (one per focal length): a zoom sweep, not a flood
+MAX_FIELD_TIME_S = 1e12  # a field's times beyond this (seconds on a clock) are absurd
+
+
+class BadField(ValueError):
+    """A camera field vision cannot use (malformed, wrong size, beyond the lens)."""
+
+
+def read_field(pixels: bytes, attachment: bytes | None, optics: Optics
+               ) -> tuple[CameraField, Mono8]:
+    """A field's metadata and image, checked against the camera (its pixel grid, its lens
+    and sane times); BadField says what is wrong."""
+    if attachment is None:
+        raise BadField("a camera field without its CameraField attachment")
+    try:
+        meta = decode(attachment, CameraField)
+    except DecodeError as exc:
+        raise BadField(f"malformed CameraField attachment: {shorten(str(exc))}") from None
+    if (meta.width_px, meta.height_px) != (optics.width_px, optics.height_px):
+        raise BadField(f"a {shorten(meta.width_px)}x{shorten(meta.height_px)} field; the "
+                       f"camera's is {optics.width_px}x{optics.height_px}")
+    if len(pixels) != meta.width_px * meta.height_px:
+        raise BadField(f"{len(pixels)} bytes for a {meta.width_px}x{meta.height_px} mono8 field")
+    if not (math.isfinite(meta.focal_mm)
+            and optics.focal_min_mm <= meta.focal_mm <= optics.focal_max_mm):
+        raise BadField(f"focal_mm {shorten(meta.focal_mm)} is outside the lens's "
+                       f"{optics.focal_min_mm:g}-{optics.focal_max_mm:g} mm")
+    times = (meta.stamp_s, meta.exposure_start_s, meta.exposure_end_s, meta.readout_s)
+    if not all(math.isfinite(t) and abs(t) <= MAX_FIELD_TIME_S for t in times) or not (
+            0 <= meta.exposure_end_s - meta.exposure_start_s <= 1.0 and meta.readout_s >= 0):
+        raise BadField("the field's times are absurd (exposure_start_s, exposure_end_s, "
+                       "readout_s: finite, an exposure of at most 1 s, a readout >= 0)")
+    image = np.frombuffer(pixels, np.uint8).reshape(meta.height_px, meta.width_px)
+    return meta, image
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,6 +103,8 @@ class TargetTracker:
     def _template(self, focal_mm: float) -> tuple[CvImage, list[CvImage], int]:
         """The template as the target appears at this focal length, and its pyramid."""
         if focal_mm not in self._templates:
+            if len(self._templates) >= TEMPLATE_CACHE:
+                del self._templates[next(iter(self._templates))]  # the oldest
             k = intrinsics(self.optics, focal_mm)
             size = max(8, round(self.plate_size_m / self.target_distance_m * k.fx_px))
             full = cv2.resize(self.texture, (size, size), interpolation=cv2.INTER_AREA)
