@@ -221,7 +221,9 @@ def tls_settings(identity: Identity, *, listen: bool) -> dict[str, Any]:
     if missing:
         raise CertError(f"no certificate for {identity.name}: missing "
                         + ", ".join(str(p) for p in missing) + " (make them with `fixlab certs`)")
-    block: dict[str, Any] = {"root_ca_certificate": str(identity.ca), "enable_mtls": True}
+    # (an expired certificate ends its links, not only new connections)
+    block: dict[str, Any] = {"root_ca_certificate": str(identity.ca), "enable_mtls": True,
+                             "close_link_on_expiration": True}
     if listen:
         block |= {"listen_private_key": str(identity.key),
                   "listen_certificate": str(identity.cert)}
