@@ -632,6 +632,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except NoRouter:
         print(f"fixlab replay: no router at {endpoint} (`fixlab up`)", file=sys.stderr)
         return 1
+    if args.live and endpoint.startswith("tls/"):
+        print("fixlab replay: warning: on a secure lab only each key's owner may publish on the "
+              "live prefix; the router drops what admin replays there", file=sys.stderr)
     try:
         stats = replay(session, plan, speed=args.speed, progress=not args.quiet)
     except SessionError as exc:

@@ -10,14 +10,16 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import msgspec
 import pytest
 import zenoh
 
 from protocol.codec import decode, encode
 from protocol.keys import Keys
-from protocol.messages import ArcSetpoint, TruthSample
+from protocol.messages import ArcSetpoint, RecordEnvelope, SessionInfo, TruthSample
 from services import security
 from services.client import NoRouter, alive_services, open_client
+from services.recorder.store import SessionWriter
 from tests.conftest import StartService, fixlab, fixlab_processes, free_port
 
 pytestmark = pytest.mark.e2e
@@ -106,22 +108,42 @@ class Truth:
             time.sleep(0.05)
 
 
-def smooth_move(session: zenoh.Session, to_deg: float, duration_s: float = 1.0) -> None:
-    """A gentle, valid arc move (well inside the arm's rates), as the target robot sends it."""
-    publisher = session.declare_publisher(KEYS.world_cmd_arc)
+def smooth_setpoints(to_deg: float, duration_s: float = 1.0) -> list[ArcSetpoint]:
+    """A gentle, valid arc move at 50 Hz (well inside the arm's rates)."""
     steps = int(duration_s * 50)
+    setpoints = []
     for i in range(steps + 1):
         phase = math.pi * i / steps
-        arc = to_deg * (1 - math.cos(phase)) / 2
-        velocity = to_deg * math.pi / (2 * duration_s) * math.sin(phase)
-        publisher.put(encode(ArcSetpoint(stamp_s=time.monotonic(), seq=i, arc_deg=arc,
-                                         radius_m=1.34, velocity_dps=velocity)))
+        setpoints.append(ArcSetpoint(
+            stamp_s=i / 50, seq=i, arc_deg=to_deg * (1 - math.cos(phase)) / 2, radius_m=1.34,
+            velocity_dps=to_deg * math.pi / (2 * duration_s) * math.sin(phase)))
+    return setpoints
+
+
+def smooth_move(session: zenoh.Session, to_deg: float, duration_s: float = 1.0) -> None:
+    """The smooth move, as the target robot sends it."""
+    publisher = session.declare_publisher(KEYS.world_cmd_arc)
+    for setpoint in smooth_setpoints(to_deg, duration_s):
+        publisher.put(encode(setpoint))
         time.sleep(0.02)
     publisher.undeclare()
 
 
+def recorded_move(path: Path, to_deg: float) -> Path:
+    """A session file holding the smooth move's setpoints on world/cmd/arc."""
+    info = SessionInfo(name=path.stem, path=str(path), experiment={"kind": "test"},
+                       started_at="2026-12-16T00:00:00Z", state="recording")
+    writer = SessionWriter(path, KEYS, info)
+    for setpoint in smooth_setpoints(to_deg):
+        writer.write(KEYS.world_cmd_arc, encode(setpoint), RecordEnvelope(
+            received_s=10 + setpoint.stamp_s, sender_stamp_s=setpoint.stamp_s,
+            sender_seq=setpoint.seq))
+    writer.close(msgspec.structs.replace(info, state="completed"))
+    return path
+
+
 def test_a_valid_certificate_without_permission_does_not_move_the_arm(
-    start_service: StartService, certs: Path, tls_endpoint: str
+    start_service: StartService, certs: Path, tls_endpoint: str, tmp_path: Path
 ) -> None:
     secure_router(start_service, tls_endpoint, certs)
     world = start_service("world", "--connect", tls_endpoint, "--tls-dir", str(certs))
@@ -140,6 +162,16 @@ def test_a_valid_certificate_without_permission_does_not_move_the_arm(
             time.sleep(0.5)
             assert truth.target_deg() == pytest.approx(start, abs=0.01), name
             assert world.proc.poll() is None
+        # Nor does admin, replaying the move into the live lab even when it insists.
+        home = tmp_path / "home"
+        home.mkdir()
+        (home / "certs").symlink_to(certs)
+        replayed = fixlab("replay", str(recorded_move(tmp_path / "move.mcap", start + 2.0)),
+                          "--live", "--allow-commands", "--quiet", "--connect", tls_endpoint,
+                          home=home)
+        assert replayed.returncode == 0 and "router drops" in replayed.stderr, replayed.stderr
+        time.sleep(0.5)
+        assert truth.target_deg() == pytest.approx(start, abs=0.01)
         # The one identity that may: the same commands move the arm (so the test can see it).
         smooth_move(sessions["target-robot"], start + 2.0)
         deadline = time.monotonic() + 10
