@@ -297,12 +297,14 @@ class SessionInfo(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True)
     protocol_version: int = 1
 
 
-class ErrorReply(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
-    """Payload of a `reply_err`: what was wrong, and with which parameter."""
+class ErrorReply(msgspec.Struct, frozen=True, kw_only=True):
+    """Payload of a `reply_err`: what was wrong, with which parameter ("" when the query's
+    parameters are not at fault, e.g. the service is busy), and what is allowed (or what to
+    do). Values given in the query are echoed only shortened."""
 
     error: str
-    parameter: str | None = None
-    allowed: str | None = None
+    parameter: str = ""
+    allowed: str = ""
 
 
 # The message type carried on each published key of protocol.keys.KEY_TABLE.

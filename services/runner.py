@@ -14,6 +14,7 @@ import json
 import logging
 import signal
 import threading
+import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -24,10 +25,13 @@ import msgspec
 import zenoh
 
 from protocol.clock import ServiceClock, Stamper
-from protocol.codec import DecodeError, decode
+from protocol.codec import DecodeError, decode, encode
 from protocol.config import ConfigError, ServiceConfig, load_config
 from protocol.keys import Keys
+from protocol.messages import ErrorReply
 from services import security
+from services.params import QueryError, only
+from services.reporting import Throttle, shorten
 
 T = TypeVar("T")
 Mode = Literal["client", "peer", "router"]
@@ -126,6 +130,20 @@ class ServiceContext:
     details: dict[str, Any] = field(default_factory=dict)
     _declared: list[Any] = field(default_factory=list)
     _at_stop: list[Callable[[], None]] = field(default_factory=list)
+    _refusals: Throttle = field(default_factory=Throttle)
+    _refusals_lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def refusal(self, kind: str, detail: str) -> None:
+        """Log a refused input: the first few a second of each kind, then a count."""
+        with self._refusals_lock:
+            now_s = time.monotonic()
+            say = self._refusals.admit(kind, now_s)
+            summaries = self._refusals.summaries(now_s)
+        if say:
+            self.log.warning("%s", detail)
+        for what, held, span_s in summaries:
+            self.log.warning("%d more refused on %s in the last %.1f s (not each logged)",
+                             held, what, span_s)
 
     def at_stop(self, stop_work: Callable[[], None]) -> None:
         """Run `stop_work` once the service is told to stop, before anything is undeclared
@@ -140,10 +158,15 @@ class ServiceContext:
         def guarded(query: zenoh.Query) -> None:
             try:
                 answer(query)
+            except QueryError as exc:  # bad parameters: said, with a rate limit on the log
+                self.bad_input[key] += 1
+                self.refusal(key, f"refused {shorten(str(query.selector))}: {shorten(exc)}")
+                query.reply_err(encode(exc.reply()))
             except Exception as exc:  # a service never dies of one bad query
                 self.bad_input[key] += 1
-                self.log.exception("query %s failed", query.selector)
-                query.reply_err(json.dumps({"error": f"internal error: {exc}"}))
+                self.log.exception("query %s failed", shorten(str(query.selector)))
+                query.reply_err(encode(ErrorReply(error=f"internal error: {shorten(exc)}",
+                                                  parameter="", allowed="")))
 
         self._declared.append(self.session.declare_queryable(key, guarded))
 
@@ -189,8 +212,8 @@ class ServiceContext:
             return decode(sample.payload.to_bytes(), message_type)
         except DecodeError as exc:
             self.bad_input[key] += 1
-            self.log.warning("malformed payload on %s (%d so far): %s",
-                             sample.key_expr, self.bad_input[key], exc)
+            self.refusal(key, f"malformed payload on {sample.key_expr} "
+                              f"({self.bad_input[key]} so far): {shorten(exc)}")
             return None
 
     def declare_publisher(self, key: str) -> zenoh.Publisher:
@@ -260,9 +283,12 @@ def run_service(
     token = None
     try:
         # (replies on its own key: a query for config/* gets one reply per service)
-        context.declare_queryable(keys.config(name), lambda query: query.reply(
-            keys.config(name), json.dumps(config_record(name, mode, config,
-                                                        context.details))))
+        def answer_config(query: zenoh.Query) -> None:
+            only(query_params(query), ())
+            query.reply(keys.config(name), json.dumps(config_record(name, mode, config,
+                                                                    context.details)))
+
+        context.declare_queryable(keys.config(name), answer_config)
         setup(context)
         token = session.liveliness().declare_token(keys.alive(name))
         log.info("%s up (%s mode, prefix %r, clock offset %g s, drift %g ppm)", name, mode,

@@ -23,10 +23,11 @@ import zenoh
 
 from protocol.codec import encode
 from protocol.config import ServiceConfig
-from protocol.messages import ErrorReply, FixationModel
+from protocol.messages import FixationModel
 from services.analysis.core import AnalysisCore, QueryError, parse_model_file
 from services.analysis.models import model_roots, read_model_file, save_choice, saved_choice
 from services.lab import fixlab_home
+from services.params import only
 from services.runner import (
     ServiceContext,
     query_params,
@@ -59,6 +60,7 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
                         exc.strerror or exc)
 
     def load(params: Mapping[str, str], *, stamp_s: float, seq: int) -> msgspec.Struct:
+        only(params, ("path", "paper"))
         if params.get("paper") == "1":
             core.model = config.model
             remember(None)
@@ -94,15 +96,8 @@ def _answering(context: ServiceContext, key: str, answer: Answer) -> Callable[[z
     def handle(query: zenoh.Query) -> None:
         params = query_params(query)
         stamp_s, seq = context.stamper.next(key)
-        try:
-            reply = answer(params, stamp_s=stamp_s, seq=seq)
-        except QueryError as exc:
-            context.bad_input[key] += 1
-            context.log.warning("refused %s: %s", query.selector, exc)
-            query.reply_err(encode(ErrorReply(error=str(exc), parameter=exc.parameter,
-                                              allowed=exc.allowed)))
-            return
-        query.reply(key, encode(reply))
+        # (a QueryError becomes the reply_err, logged shortened: ServiceContext.declare_queryable)
+        query.reply(key, encode(answer(params, stamp_s=stamp_s, seq=seq)))
 
     return handle
 

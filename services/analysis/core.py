@@ -22,21 +22,13 @@ from analysis.bounds import (
 )
 from analysis.model import critical_gain, loop_gain, low_frequency_delay_s, stability_gain
 from protocol.messages import BoundsReply, FixationModel, ModelReply, Optics, ZoomReply
+from services.params import QueryError as QueryError  # (where the other modules found it)
+from services.params import number, only
 
 # Accepted ranges of the query parameters. A sinusoid above the field rate's Nyquist frequency
 # cannot be seen by a 59.94 Hz vision system at all.
 MAX_AMPLITUDE_DEG = 90.0
 MAX_VELOCITY_DPS = 1000.0
-
-
-class QueryError(ValueError):
-    """A query parameter that is missing, malformed or out of range."""
-
-    def __init__(self, message: str, *, parameter: str | None = None,
-                 allowed: str | None = None) -> None:
-        super().__init__(message)
-        self.parameter = parameter
-        self.allowed = allowed
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,30 +133,12 @@ class AnalysisCore:
         allowed = f"{self._ranges[name].text()} {self._units[name]}"
         if name == "focal_mm":
             allowed += " (the lens's range)"
-        raw = params.get(name)
-        if raw is None or raw.strip() == "":
-            raise QueryError(f"missing parameter {name}: give a number in {allowed}",
-                             parameter=name, allowed=allowed)
-        try:
-            value = float(raw)
-        except ValueError:
-            raise QueryError(f"parameter {name}={raw!r} is not a number; allowed {allowed}",
-                             parameter=name, allowed=allowed) from None
-        if not math.isfinite(value) or not self._ranges[name].contains(value):
-            raise QueryError(f"parameter {name}={raw} is out of range; allowed {allowed}",
-                             parameter=name, allowed=allowed)
-        return value
+        r = self._ranges[name]
+        return number(params, name, allowed=allowed, within=(r.low, r.high),
+                      low_inclusive=r.low_inclusive, high_inclusive=r.high_inclusive)
 
     def _margin(self, params: Mapping[str, str]) -> float:
         return self._number(params, "margin") if "margin" in params else 1.0
-
-    @staticmethod
-    def _only(params: Mapping[str, str], allowed: set[str]) -> None:
-        unknown = sorted(set(params) - allowed)
-        if unknown:
-            raise QueryError(
-                f"unknown parameter {unknown[0]}; this query takes {', '.join(sorted(allowed))}",
-                parameter=unknown[0], allowed=", ".join(sorted(allowed)))
 
     @staticmethod
     def _one_of(params: Mapping[str, str], first: str, second: str) -> str:
@@ -180,7 +154,7 @@ class AnalysisCore:
     def bounds(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> BoundsReply:
         """What is trackable at `focal_mm`: the largest amplitude at `freq_hz`, or the largest
         constant velocity (and whether `velocity_dps` is within it)."""
-        self._only(params, {"focal_mm", "freq_hz", "velocity_dps", "margin"})
+        only(params, {"focal_mm", "freq_hz", "velocity_dps", "margin"})
         focal_mm = self._number(params, "focal_mm")
         motion = self._one_of(params, "freq_hz", "velocity_dps")
         margin = self._margin(params)
@@ -204,7 +178,7 @@ class AnalysisCore:
 
     def zoom(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> ZoomReply:
         """The longest focal length that keeps the motion within margin x FOV/2."""
-        self._only(params, {"amplitude_deg", "freq_hz", "velocity_dps", "margin"})
+        only(params, {"amplitude_deg", "freq_hz", "velocity_dps", "margin"})
         motion = self._one_of(params, "freq_hz", "velocity_dps")
         margin = self._margin(params)
         amplitude_deg = freq_hz = velocity_dps = None
@@ -221,7 +195,8 @@ class AnalysisCore:
         try:
             choice = recommend_zoom(self.optics, predicted_error_deg=error, margin=margin)
         except NotTrackable as exc:
-            raise QueryError(str(exc)) from None
+            raise QueryError(str(exc), parameter=motion,
+                             allowed="a motion the widest focal length keeps in view") from None
         return ZoomReply(stamp_s=stamp_s, seq=seq,
                          motion="sinusoid" if freq_hz is not None else "ramp",
                          focal_mm=choice.focal_mm, fov_deg=choice.fov_deg, margin=margin,
@@ -232,7 +207,7 @@ class AnalysisCore:
 
     def model_info(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> ModelReply:
         """The model in use, where it came from, and the figures derived from it."""
-        self._only(params, set())
+        only(params, set())
         return ModelReply(stamp_s=stamp_s, seq=seq, model=self.model, optics=self.optics,
                           low_frequency_delay_s=low_frequency_delay_s(self.model),
                           critical_gain=critical_gain(), stability_gain=stability_gain())

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import threading
 import time
 from collections import deque
@@ -24,15 +23,15 @@ from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import (
     EncoderSample,
-    ErrorReply,
     HeadEvent,
     PanCommand,
     VisionError,
     ZoomCommand,
 )
 from services.head.core import HeadController, head_record, take_newest
+from services.params import number, only
 from services.reporting import Throttle
-from services.runner import ServiceContext, run_service, service_main, service_parser
+from services.runner import ServiceContext, query_params, run_service, service_main, service_parser
 
 NAME = "head-controller"
 
@@ -61,18 +60,11 @@ class HeadService:
 
     def _on_zoom(self, query: zenoh.Query) -> None:
         optics = self.context.config.optics
-        raw = query.parameters.get("focal_mm")
-        try:
-            focal_mm = float(raw) if raw is not None else math.nan
-        except ValueError:
-            focal_mm = math.nan
-        if not (optics.focal_min_mm <= focal_mm <= optics.focal_max_mm):
-            allowed = f"[{optics.focal_min_mm:g}, {optics.focal_max_mm:g}] mm"
-            query.reply_err(encode(ErrorReply(
-                error=f"zoom refused: focal_mm={raw} is outside the lens's {allowed}",
-                parameter="focal_mm", allowed=allowed)))
-            self.context.log.warning("refused zoom to %s mm", raw)
-            return
+        params = query_params(query)
+        only(params, ("focal_mm",))
+        focal_mm = number(params, "focal_mm", within=(optics.focal_min_mm, optics.focal_max_mm),
+                          low_inclusive=True, allowed=f"[{optics.focal_min_mm:g}, "
+                          f"{optics.focal_max_mm:g}] mm (the lens's range)")
         stamp_s, seq = self.context.stamper.next(self.context.keys.world_cmd_zoom)
         self._zoom.put(encode(ZoomCommand(stamp_s=stamp_s, seq=seq, focal_mm=focal_mm)))
         self.event("zoom", f"focal length set to {focal_mm:g} mm")

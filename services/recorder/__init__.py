@@ -35,6 +35,8 @@ from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import ErrorReply, SessionInfo
 from services.lab import fixlab_home
+from services.params import only as only_params
+from services.params import whole
 from services.recorder.core import CLIENT_ID, SessionBook, sender_stamp, why_close
 from services.recorder.store import (
     SessionWriter,
@@ -43,6 +45,7 @@ from services.recorder.store import (
     open_session,
     sessions_dir,
 )
+from services.reporting import shorten
 from services.runner import (
     ServiceContext,
     query_params,
@@ -194,15 +197,19 @@ class Recorder:
 
     # --- queries ------------------------------------------------------------------------
 
-    def _reply_error(self, query: zenoh.Query, message: str) -> None:
-        self.context.log.warning("%s: %s", query.selector, message)
-        query.reply_err(encode(ErrorReply(error=message)))
+    def _reply_error(self, query: zenoh.Query, message: str, parameter: str = "",
+                     allowed: str = "") -> None:
+        self.context.refusal(str(query.key_expr), f"{shorten(str(query.selector))}: "
+                                                  f"{shorten(message, 400)}")
+        query.reply_err(encode(ErrorReply(error=shorten(message, 400), parameter=parameter,
+                                          allowed=allowed)))
 
     def _on_start(self, query: zenoh.Query) -> None:
         params = query_params(query)
+        only_params(params, ("name", "experiment", "frames", "client"))
         try:
             experiment = json.loads(params.get("experiment", "{}"))
-            frames = int(params.get("frames", "0"))
+            frames = whole(params, "frames", within=(0, 10**6)) if "frames" in params else 0
             if not isinstance(experiment, dict) or frames < 0:
                 raise ValueError
         except ValueError:
@@ -265,9 +272,11 @@ class Recorder:
 
     def _on_stop(self, query: zenoh.Query) -> None:
         params = query_params(query)
+        only_params(params, ("outcome", "reason", "name"))
         outcome = params.get("outcome") or "completed"
         if outcome not in ("completed", "failed", "aborted"):
-            self._reply_error(query, f"outcome={outcome}: completed, failed or aborted")
+            self._reply_error(query, f"outcome={outcome}: completed, failed or aborted",
+                              "outcome", "completed | failed | aborted")
             return
         name = params.get("name")
         current = self._session
@@ -334,6 +343,7 @@ class Recorder:
         return info
 
     def _on_sessions(self, query: zenoh.Query) -> None:
+        only_params(query_params(query), ())
         listed = list_sessions(self.folder)
         current = self._session
         if current is not None:

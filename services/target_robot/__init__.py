@@ -22,7 +22,9 @@ import zenoh
 
 from protocol.codec import encode
 from protocol.config import ServiceConfig
-from protocol.messages import ArcSetpoint, ErrorReply, MotionPlan, MotionStatus, TargetPose
+from protocol.messages import ArcSetpoint, MotionPlan, MotionStatus, TargetPose
+from services.params import only
+from services.reporting import shorten
 from services.runner import (
     ServiceContext,
     query_params,
@@ -66,9 +68,10 @@ class TargetRobot:
         try:
             with self._lock:
                 checked = self.core.start(params)
-        except (MotionRefused, ValueError) as exc:
-            self.context.log.warning("refused motion %s: %s", query.selector, exc)
-            query.reply_err(encode(ErrorReply(error=str(exc))))
+        except MotionRefused as exc:
+            self.context.refusal("target_motion", f"refused motion "
+                                 f"{shorten(str(query.selector))}: {shorten(exc, 400)}")
+            query.reply_err(encode(exc.reply()))
             return
         stamp_s, seq = self.context.stamper.next(self.context.keys.target_motion)
         plan = motion_plan(checked, stamp_s, seq)
@@ -78,6 +81,7 @@ class TargetRobot:
         query.reply(self.context.keys.target_motion, encode(plan))
 
     def _on_stop(self, query: zenoh.Query) -> None:
+        only(query_params(query), ())
         with self._lock:
             running = self.core.request_stop()
         detail = "braking the running motion to rest" if running else "no motion was running"

@@ -21,6 +21,8 @@ import numpy.typing as npt
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
 
 from protocol.messages import MotionPlan
+from services.params import QueryError, choice, only, whole
+from services.params import number as query_number
 from sim.puma560 import JOINT_ACCEL_LIMITS_DPS2, JOINT_JERK_LIMITS_DPS3, JOINT_SPEED_LIMITS_DPS
 
 FloatArray = npt.NDArray[np.float64]
@@ -41,7 +43,7 @@ SETTLE_S = 1.0  # rest at the start before the experiment motion, so the camera 
 RADIUS_LIMITS = (0.05, 0.2, 2.0)  # m/s, m/s^2, m/s^3
 
 
-class MotionRefused(ValueError):
+class MotionRefused(QueryError):
     """A motion request that is malformed, or that the arm cannot carry out."""
 
 
@@ -113,36 +115,29 @@ class ArmKinematics:
 def parse_motion(params: Mapping[str, str]) -> MotionSpec:
     """A motion request from query parameters; MotionRefused names what is wrong."""
 
-    def number(name: str, low: float, high: float) -> float:
-        raw = params.get(name)
-        if raw is None:
-            raise MotionRefused(f"missing parameter {name}")
-        try:
-            value = float(raw)
-        except ValueError:
-            raise MotionRefused(f"parameter {name}={raw!r} is not a number") from None
-        if not (math.isfinite(value) and low < value <= high):
-            raise MotionRefused(f"parameter {name}={raw} is out of range ({low:g}, {high:g}]")
-        return value
+    try:
+        return _parse_motion(params)
+    except MotionRefused:
+        raise
+    except QueryError as exc:  # (one kind of refusal for the runners to catch)
+        raise MotionRefused(str(exc), parameter=exc.parameter, allowed=exc.allowed) from None
 
-    kind = params.get("kind")
+
+def _parse_motion(params: Mapping[str, str]) -> MotionSpec:
+    def number(name: str, low: float, high: float) -> float:
+        return query_number(params, name, allowed=f"({low:g}, {high:g}]", within=(low, high))
+
     allowed = {"sinusoid": {"kind", "amplitude_deg", "period_s", "cycles", "radius_m"},
                "ramp": {"kind", "velocity_dps", "arc_deg", "radius_m"}}
-    if kind not in allowed:
-        raise MotionRefused(f"kind={kind!r}: give kind=sinusoid or kind=ramp")
-    unknown = sorted(set(params) - allowed[kind])
-    if unknown:
-        raise MotionRefused(f"unknown parameter {unknown[0]} for a {kind}; it takes "
-                            f"{', '.join(sorted(allowed[kind]))}")
+    kind = choice(params, "kind", allowed)
+    only(params, allowed[kind])
     default_radius = SINUSOID_RADIUS_M if kind == "sinusoid" else RAMP_RADIUS_M
     radius = number("radius_m", 0.0, 5.0) if "radius_m" in params else default_radius
     if kind == "sinusoid":
-        cycles = number("cycles", 0, 100) if "cycles" in params else 4.0
-        if cycles != int(cycles):
-            raise MotionRefused(f"parameter cycles={params['cycles']} must be a whole number")
+        cycles = whole(params, "cycles", within=(1, 100)) if "cycles" in params else 4
         return MotionSpec(kind=kind, radius_m=radius,
                           amplitude_deg=number("amplitude_deg", 0.0, 20.0),
-                          period_s=number("period_s", 0.0, 60.0), cycles=int(cycles))
+                          period_s=number("period_s", 0.0, 60.0), cycles=cycles)
     return MotionSpec(kind=kind, radius_m=radius, velocity_dps=number("velocity_dps", 0.0, 200.0),
                       arc_deg=number("arc_deg", 0.0, 40.0) if "arc_deg" in params else 20.0)
 

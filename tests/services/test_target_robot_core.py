@@ -119,12 +119,12 @@ def test_brake_comes_to_rest(arms: dict[float, ArmKinematics]) -> None:
 
 
 @pytest.mark.parametrize("params, words", [
-    ({}, "kind=None"),
-    ({"kind": "circle"}, "give kind=sinusoid or kind=ramp"),
+    ({}, "missing: give kind= one of sinusoid | ramp"),
+    ({"kind": "circle"}, "kind=circle: give kind= one of sinusoid | ramp"),
     ({"kind": "sinusoid", "period_s": "1"}, "missing parameter amplitude_deg"),
     ({"kind": "sinusoid", "amplitude_deg": "x", "period_s": "1"}, "not a number"),
     ({"kind": "sinusoid", "amplitude_deg": "-1", "period_s": "1"}, "out of range"),
-    ({"kind": "sinusoid", "amplitude_deg": "nan", "period_s": "1"}, "out of range"),
+    ({"kind": "sinusoid", "amplitude_deg": "nan", "period_s": "1"}, "not a number"),
     ({"kind": "sinusoid", "amplitude_deg": "1", "period_s": "1", "cycles": "2.5"},
      "whole number"),
     ({"kind": "ramp", "velocity_dps": "10", "amplitude_deg": "1"}, "unknown parameter"),
