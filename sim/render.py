@@ -140,6 +140,10 @@ def vulkan_device_available() -> bool:
 # the projection renderer (and the backdrop the same BACKGROUND_LEVEL).
 SAPIEN_GAMMA = 2.2
 SAPIEN_SHADERS = ("default", "minimal")
+# The URDF's plate is a 2 mm box about the target frame (sim/urdf.py), in front of the
+# flange, whose face lies in the target frame's plane: the texture goes on the box's face.
+# (In that plane it fought the flange's face for depth, in wedges.)
+PLATE_FACE_M = 0.001
 
 
 class SapienRenderer:
@@ -147,8 +151,10 @@ class SapienRenderer:
 
     Lighting is fixed: a unit white ambient light and no other (every surface shows its own
     colour; the plate's grey levels are the texture's). The URDF's plate is an untextured
-    grey box (the physics and the other renderer need only its pose) whose face lies 1 mm in
-    front of the plate's plane: it is hidden here, and a textured plane drawn in its place."""
+    grey box (the physics and the other renderer need only its pose), which hid the texture:
+    it is hidden here, and a textured plane drawn on its face (PLATE_FACE_M in front of the
+    target frame; the projection renderer draws the plate in that frame's plane, 1 mm
+    further, a 0.07 % difference in scale at 1.34 m)."""
 
     name = "sapien"
 
@@ -168,8 +174,15 @@ class SapienRenderer:
             if isinstance(body, sapien.render.RenderBodyComponent):
                 body.visibility = 0.0
         material = sapien.render.RenderMaterial(base_color=[1.0, 1.0, 1.0, 1.0])
+        # The texture as RGBA (a grey PNG loads into the red channel alone, a dark red plate),
+        # transposed (a plane primitive's u runs along its z axis, v along its y), mipmapped
+        # as the projection renderer's pyramid is, and clamped at its edges.
+        texture = load_texture().T
+        rgba = np.dstack([texture, texture, texture, np.full_like(texture, 255)])
+        levels = int(math.log2(max(texture.shape))) + 1
         material.base_color_texture = sapien.render.RenderTexture2D(
-            str(ASSETS / "target.png"), srgb=False)
+            np.ascontiguousarray(rgba), "R8G8B8A8Unorm", mipmap_levels=levels,
+            filter_mode="linear", address_mode="edge", srgb=False)
         half = scene.layout.plate_size_m / 2.0
         # A plane primitive lies in its local y-z plane with its normal along +x.
         body = sapien.render.RenderBodyComponent()
@@ -191,7 +204,7 @@ class SapienRenderer:
         self._scene.add_entity(self._camera_entity)
         # Plate frame (x right, y up, z toward the camera) -> plane frame (normal +x).
         self._plate_to_plane = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0],
-                                         [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]).T
+                                         [1.0, 0.0, 0.0, PLATE_FACE_M], [0.0, 0.0, 0.0, 1.0]])
         self._luma = np.array([0.299, 0.587, 0.114], np.float32)
 
     def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
@@ -204,7 +217,10 @@ class SapienRenderer:
         self._backdrop.set_pose(pose(behind @ np.diag([-1.0, -1.0, 1.0, 1.0])))
         self._camera_entity.set_pose(pose(camera_pose))
         self._camera.set_focal_lengths(k.fx_px, k.fy_px)
-        self._camera.set_principal_point(k.cx_px, k.cy_px)
+        # SAPIEN's principal point is in continuous image coordinates (pixel i spans [i, i+1),
+        # its centre at i + 0.5); ours puts pixel centres at integers (sim/camera.py). Given
+        # ours unchanged, its image sat half a pixel up and left.
+        self._camera.set_principal_point(k.cx_px + 0.5, k.cy_px + 0.5)
         self._scene.update_render()
         self._camera.take_picture()
         rgb = np.asarray(self._camera.get_picture("Color"), dtype=np.float32)[..., :3]

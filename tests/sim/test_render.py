@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 
 from protocol.messages import Optics
-from sim.camera import intrinsics
+from sim.camera import Intrinsics, intrinsics, project
 from sim.render import (
     BACKGROUND_LEVEL,
     ProjectionRenderer,
     expose,
+    load_texture,
+    plate_corners,
     render,
     target_centre_px,
     vulkan_device_available,
@@ -106,23 +108,74 @@ def test_same_seed_same_frames() -> None:
     assert frames(7) != frames(8)
 
 
-@pytest.mark.skipif(not vulkan_device_available(),
-                    reason="SAPIEN's renderer needs a Vulkan device, and none is here "
-                           "(Debian 12's lavapipe lacks VK_KHR_external_semaphore_fd)")
-def test_sapien_and_projection_renderers_agree_within_a_pixel() -> None:
+needs_sapien = pytest.mark.skipif(
+    not vulkan_device_available(),
+    reason="SAPIEN's renderer needs a Vulkan device, and none is here (Mesa >= 25's lavapipe "
+           "gives one on a CPU: scripts/setup installs it on Debian 12 and 13; Debian 12's own "
+           "Mesa 22.3 lacks descriptorBindingPartiallyBound)")
+FOCAL_LENGTHS_MM = (19.9, 24.5, 39.8, 60.6, 80.5, 100.8)
+
+
+@pytest.fixture(scope="module")
+def sapien_world() -> SimWorld:
     import sapien
 
     from sim.render import SapienRenderer
 
-    world = SimWorld(render_system=sapien.render.RenderSystem(),
-                     renderer_factory=lambda scene: SapienRenderer(
-                         scene, OPTICS.width_px, OPTICS.height_px))
-    projection = ProjectionRenderer(np.full((64, 64), 255, np.uint8),
-                                    world.scene.layout.plate_size_m)
-    k = intrinsics(OPTICS, 24.5)
+    # (its first render takes 20-70 s on lavapipe here: the shaders are compiled)
+    return SimWorld(render_system=sapien.render.RenderSystem(),
+                    renderer_factory=lambda scene: SapienRenderer(
+                        scene, OPTICS.width_px, OPTICS.height_px))
+
+
+def plate_window(world: SimWorld, camera: np.ndarray, target: np.ndarray,
+                 k: Intrinsics) -> tuple[slice, slice]:
+    """The pixels the plate covers (its projected corners' bounding box): SAPIEN draws the
+    arm and flange around it, which the projection renderer leaves out."""
+    corners = project(plate_corners(target, world.scene.layout.plate_size_m), camera, k)
+    (x0, y0), (x1, y1) = np.floor(corners.min(axis=0)), np.ceil(corners.max(axis=0)) + 1
+    return slice(int(y0), int(y1)), slice(int(x0), int(x1))
+
+
+def ncc(a: np.ndarray, b: np.ndarray) -> float:
+    za, zb = (a - a.mean()) / a.std(), (b - b.mean()) / b.std()
+    return float((za * zb).mean())
+
+
+@needs_sapien
+@pytest.mark.parametrize("focal_mm", FOCAL_LENGTHS_MM)
+def test_sapien_and_projection_renderers_agree_within_a_pixel(sapien_world: SimWorld,
+                                                              focal_mm: float) -> None:
+    # The same scene and pose, the same texture: the target lands on the same pixels and
+    # looks the same. (Before: SAPIEN drew the URDF's plain plate over the texture, its
+    # principal point half a pixel off, and the whole-image centroid took in the arm: 2.97 px.)
+    projection = ProjectionRenderer(load_texture(), sapien_world.scene.layout.plate_size_m)
+    k = intrinsics(OPTICS, focal_mm)
     for pan_deg in (0.0, 0.5):
-        world.scene.set_pan(pan_deg)
-        camera, target = world.scene.camera_pose(), world.scene.target_pose()
-        ours = centroid_px(render(projection, camera, target, k))
-        theirs = centroid_px(render(world.renderer, camera, target, k))
-        assert np.linalg.norm(ours - theirs) < 1.0
+        sapien_world.scene.set_pan(pan_deg)
+        camera, target = sapien_world.scene.camera_pose(), sapien_world.scene.target_pose()
+        window = plate_window(sapien_world, camera, target, k)
+        ours = render(projection, camera, target, k)[window]
+        theirs = render(sapien_world.renderer, camera, target, k)[window]
+        assert np.linalg.norm(centroid_px(ours) - centroid_px(theirs)) < 1.0
+        assert ncc(ours, theirs) >= 0.9
+    sapien_world.scene.set_pan(0.0)
+
+
+@needs_sapien
+def test_sapien_render_shows_the_target_texture(sapien_world: SimWorld) -> None:
+    k = intrinsics(OPTICS, 24.5)
+    camera, target = sapien_world.scene.camera_pose(), sapien_world.scene.target_pose()
+    window = plate_window(sapien_world, camera, target, k)
+    inside = (slice(window[0].start + 2, window[0].stop - 2),
+              slice(window[1].start + 2, window[1].stop - 2))
+    theirs = render(sapien_world.renderer, camera, target, k)[inside]
+    plain = render(ProjectionRenderer(np.full((64, 64), 230, np.uint8),
+                                      sapien_world.scene.layout.plate_size_m),
+                   camera, target, k)[inside]
+    texture = load_texture().astype(np.float64)
+    # A plain plate is flat inside its edges; the textured one spreads its grey levels as
+    # the texture does (std 56 of 0-255), about the texture's mean grey.
+    assert plain.std() < 1.0
+    assert theirs.std() > 0.8 * texture.std()
+    assert theirs.mean() == pytest.approx(texture.mean(), abs=10.0)
