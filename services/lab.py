@@ -26,6 +26,7 @@ import psutil
 import yaml
 
 from protocol.keys import DEFAULT_ROUTER_ENDPOINT
+from services.runner import LOG_FILE_ENV
 
 LOCAL_COMMAND_KEY = "x-fixlab-local"
 ALIVE_TIMEOUT_S = 15.0
@@ -293,7 +294,9 @@ def start_process(service: LocalService) -> RunningService:
         log.flush()
         proc = subprocess.Popen(
             service.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env={**os.environ, **service.environment}, start_new_session=True,
+            # (the service logs to the same file itself, rotating it: services/runner.py)
+            env={**os.environ, **service.environment, LOG_FILE_ENV: service.log_path},
+            start_new_session=True,
         )
     return RunningService(name=service.name, pid=proc.pid,
                           create_time=psutil.Process(proc.pid).create_time(),

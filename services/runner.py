@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import logging.handlers
+import os
 import signal
 import threading
 import time
@@ -241,10 +243,23 @@ def query_params(query: zenoh.Query) -> dict[str, str]:
     return dict(cast(Iterable[tuple[str, str]], query.parameters))
 
 
+# A service given a log file ($FIXLAB_LOG_FILE: `fixlab up` sets it) rotates it at this size,
+# keeping this many old ones: the logs stay bounded whatever a flood of bad input does.
+LOG_FILE_ENV = "FIXLAB_LOG_FILE"
+LOG_MAX_BYTES = 10_000_000
+LOG_BACKUPS = 3
+
+
 def configure_logging(service: str, level: str = "INFO") -> logging.Logger:
+    log_file = os.environ.get(LOG_FILE_ENV)
+    handlers: list[logging.Handler] | None = None
+    if log_file:
+        handlers = [logging.handlers.RotatingFileHandler(
+            log_file, maxBytes=LOG_MAX_BYTES, backupCount=LOG_BACKUPS, encoding="utf-8")]
     logging.basicConfig(
         level=level,
         format=f"%(asctime)s {service} %(levelname)s %(message)s",
+        handlers=handlers,
     )
     zenoh.init_log_from_env_or("error")
     return logging.getLogger(f"fixlab.{service}")
