@@ -78,6 +78,7 @@ class SapienCost:
     sub_steps: int = 0
     first_render_s: float = 0.0  # shader compilation, not counted in field_s
     field_s: list[float] = field(default_factory=list)
+    timed_out_s: float = 0.0  # the probe was stopped after this long, before any field
 
 
 def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 24.5,
@@ -95,9 +96,8 @@ def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 2
         # The child says which device it found before it renders.
         out = late.stdout.decode() if isinstance(late.stdout, bytes) else (late.stdout or "")
         device = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
-        name = str(device[0]["detail"]) if device else "a Vulkan device"
-        return SapienCost(device=True, detail=f"{name} (its first field was not rendered "
-                                              f"within {timeout_s:g} s)")
+        name = str(device[0]["detail"]) if device else "a Vulkan device it had not named yet"
+        return SapienCost(device=True, detail=name, shader=shader, timed_out_s=timeout_s)
     except OSError as exc:
         return SapienCost(device=False, detail=f"could not run the SAPIEN probe: {exc}")
     lines = [line for line in done.stdout.splitlines() if line.startswith("{")]

@@ -249,25 +249,26 @@ def choose_renderer(asked: str, *, field_rate_hz: float, projection_s: Sequence[
             raise RendererRefused(f"world.renderer = sapien, but {why}")
         return projection(f"no Vulkan device for SAPIEN's renderer here: {why}")
     sapien_ms = [v * 1000.0 for v in sapien.field_s]
-    if not sapien_ms:
-        slow = f"SAPIEN's renderer on {sapien.detail} rendered no field: too slow for {budget}"
-        if asked == "sapien":
-            raise RendererRefused(f"world.renderer = sapien, but {slow}")
-        return projection(slow)
-    p90 = percentile(sapien_ms, 0.9)
-    measured = (f"SAPIEN's renderer ({sapien.shader} shader) on {sapien.detail} takes p90 "
-                f"{p90:.1f} ms per field ({sapien.sub_steps} sub-steps, {len(sapien_ms)} "
-                "fields measured)")
-    if p90 <= budget_ms:
-        return RendererChoice(renderer="sapien", reason=f"{measured}, within {budget}",
-                              render_ms_p50=percentile(sapien_ms, 0.5), render_ms_p90=p90,
-                              budget_ms=budget_ms, sapien_ms_p90=p90)
+    p90 = percentile(sapien_ms, 0.9) if sapien_ms else None
+    if p90 is None:
+        slow = (f"SAPIEN's renderer ({sapien.shader} shader) on {sapien.detail} drew no field "
+                f"within {sapien.timed_out_s:g} s of start-up (its first render compiles its "
+                f"shaders), far over {budget}")
+    else:
+        measured = (f"SAPIEN's renderer ({sapien.shader} shader) on {sapien.detail} takes p90 "
+                    f"{p90:.1f} ms per field ({sapien.sub_steps} sub-steps, {len(sapien_ms)} "
+                    "fields measured)")
+        if p90 <= budget_ms:
+            return RendererChoice(renderer="sapien", reason=f"{measured}, within {budget}",
+                                  render_ms_p50=percentile(sapien_ms, 0.5), render_ms_p90=p90,
+                                  budget_ms=budget_ms, sapien_ms_p90=p90)
+        slow = f"{measured}, over {budget}"
     if asked == "sapien":
         raise RendererRefused(
-            f"world.renderer = sapien cannot hold {field_rate_hz:g} Hz here: {measured}, over "
-            f"{budget}. Use world.renderer = auto or projection for the live lab (a virtual "
-            "run renders SAPIEN's camera at any cost)")
-    return projection(f"{measured}, over {budget}", sapien_ms_p90=p90)
+            f"world.renderer = sapien cannot hold {field_rate_hz:g} Hz here: {slow}. Use "
+            "world.renderer = auto or projection for the live lab (a virtual run renders "
+            "SAPIEN's camera at any cost)")
+    return projection(slow, sapien_ms_p90=p90)
 
 
 class WorldHealth:

@@ -82,10 +82,15 @@ def test_live_world_with_a_device_runs_sapien_only_if_it_holds_the_field_rate(
     assert isinstance(budget_ms, float) and budget_ms == pytest.approx(0.6 * 1000 / 59.94,
                                                                       abs=0.01)
     if details["renderer"] == "projection":
-        # The measured cost is what ruled SAPIEN out, and the log and the details say so.
-        assert isinstance(sapien_ms, float) and sapien_ms > budget_ms, details
-        assert "SAPIEN's renderer on" in line and "over the 10.0 ms budget" in line, line
-        assert "over the 10.0 ms budget" in str(details["renderer_reason"])
+        # The measured cost is what ruled SAPIEN out (a field over budget, or none drawn
+        # in the time start-up allows it), and the log and the details say so.
+        reason = str(details["renderer_reason"])
+        assert "SAPIEN's renderer (minimal shader) on" in line, line
+        assert "over the 10.0 ms budget" in line and reason in line, line
+        if sapien_ms is None:
+            assert "drew no field within 6 s of start-up" in reason, reason
+        else:
+            assert isinstance(sapien_ms, float) and sapien_ms > budget_ms, details
     else:  # a machine with a real GPU
         assert details["renderer"] == "sapien"
         assert isinstance(sapien_ms, float) and sapien_ms <= budget_ms, details
@@ -115,6 +120,7 @@ def test_an_explicit_sapien_renderer_that_cannot_hold_the_rate_refuses_to_start(
         assert "no Vulkan device" in log, log
     else:
         assert "cannot hold 59.94 Hz here" in log and "over the 10.0 ms budget" in log, log
+        assert "SAPIEN's renderer (minimal shader) on" in log, log
 
 
 @pytest.mark.parametrize("device", [pytest.param("visible", marks=needs_device), "hidden"])

@@ -18,8 +18,12 @@ PROJECTION_S = [0.004, 0.005, 0.006, 0.005, 0.020]
 NO_DEVICE = SapienCost(device=False, detail="SAPIEN finds no Vulkan device (failed to find "
                                             "a rendering device)")
 # The defect's machine: lavapipe, ten sub-steps at ~75 ms each.
-SLOW = SapienCost(device=True, detail="llvmpipe (LLVM 15.0.6, 256 bits)", sub_steps=10,
+SLOW = SapienCost(device=True, detail="llvmpipe (LLVM 15.0.6, 256 bits)", shader="minimal",
+                  sub_steps=10,
                   first_render_s=3.0, field_s=[0.81])
+# lavapipe under load: the first render (shader compilation) outlasts start-up's patience.
+TIMED_OUT = SapienCost(device=True, detail="llvmpipe (LLVM 15.0.6, 256 bits)",
+                       shader="minimal", timed_out_s=6.0)
 FAST = SapienCost(device=True, detail="NVIDIA RTX", sub_steps=10, first_render_s=0.4,
                   field_s=[0.003, 0.004, 0.004, 0.005, 0.006])
 
@@ -50,7 +54,17 @@ def test_auto_without_a_device_says_so() -> None:
     assert choice.reason.startswith("no Vulkan device for SAPIEN's renderer here")
 
 
-@pytest.mark.parametrize("sapien", [SLOW, NO_DEVICE], ids=["too-slow", "no-device"])
+def test_a_sapien_that_drew_no_field_at_start_up_is_too_slow() -> None:
+    choice = choose_renderer("auto", field_rate_hz=RATE, projection_s=PROJECTION_S,
+                             sapien=TIMED_OUT)
+    assert choice.renderer == "projection" and choice.sapien_ms_p90 is None
+    assert "(minimal shader) on llvmpipe" in choice.reason
+    assert "drew no field within 6 s of start-up" in choice.reason
+    assert "far over the 10.0 ms budget" in choice.reason
+
+
+@pytest.mark.parametrize("sapien", [SLOW, TIMED_OUT, NO_DEVICE],
+                         ids=["too-slow", "timed-out", "no-device"])
 def test_an_explicit_sapien_that_cannot_serve_is_refused(sapien: SapienCost) -> None:
     with pytest.raises(RendererRefused, match=r"world\.renderer = sapien"):
         choose_renderer("sapien", field_rate_hz=RATE, projection_s=PROJECTION_S, sapien=sapien)
