@@ -23,7 +23,7 @@ from protocol.config import ServiceConfig
 from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, Keys
 from protocol.messages import BoundsReply, ZoomReply
 from services import campaign as campaigns
-from services import lab
+from services import lab, security
 from services.analysis.core import AnalysisCore, QueryError
 from services.client import (
     AliveWatcher,
@@ -92,8 +92,6 @@ def cmd_up(args: argparse.Namespace) -> int:
 def _secure_endpoint(endpoint: str, secure: bool) -> tuple[str, Path | None]:
     """The router endpoint and certificate folder of `fixlab up [--secure]`: a secure lab
     listens on tls/ (its certificates are made in $FIXLAB_HOME/certs if missing)."""
-    from services import security
-
     if not secure:
         if endpoint.startswith("tls/"):
             raise lab.LabError("a tls/ router endpoint is for `fixlab up --secure`")
@@ -648,8 +646,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_certs(args: argparse.Namespace) -> int:
-    from services import security
-
     out = args.out or security.default_certs_dir()
     try:
         written = security.make_certs(out, hosts=args.hosts, force=args.force)
@@ -861,7 +857,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except QueryError as exc:
         print(f"fixlab {args.command}: {exc}", file=sys.stderr)
         return 2
-    except lab.LabError as exc:
+    except (lab.LabError, security.CertError) as exc:
         print(f"fixlab {args.command}: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -67,12 +67,12 @@ _NOT_OWNED: Final = frozenset({"alive", "config"})
 
 
 class CertError(RuntimeError):
-    """A certificate folder that cannot be made or used as asked."""
+    """A certificate folder that cannot be made or used as asked (the CLI says so, exit 1)."""
 
 
 def default_certs_dir() -> Path:
     """$FIXLAB_HOME/certs."""
-    from services.lab import fixlab_home
+    from services.lab import fixlab_home  # (lab imports the runner, which imports this)
 
     return fixlab_home() / "certs"
 
