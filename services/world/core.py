@@ -4,6 +4,7 @@ by the real-time world service and the virtual-time runner so both say the same 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -45,32 +46,47 @@ def field_meta(world: SimWorld, frame: Field, stamp: Callable[[float], float], s
 
 
 # The world takes one command of a kind per physics step (the head sends one pan command a
-# step, the robot one setpoint every 2.3 steps), counted by a token bucket on the runner's
-# clock: it refills at FLOOD_RATE_SHARE x the physics rate (the margin is for the
-# senders' clocks, which run at their own rates) and holds a burst of FLOOD_BURST_S of
-# steps (a stream bunched by the world loop falling behind by up to its 50 ms catch-up
-# bound). An empty bucket is a flood: refused until it is half full again. Counted on the
-# runner's clock, not in physics steps, so a world that falls behind real time does not
-# take the head's own stream for a flood.
+# step, the robot one setpoint every 2.3 steps). Two things make a flood: a second sender
+# (FLOOD_REGRESSIONS sequence numbers that go back within FLOOD_REGRESSION_S: one sender's
+# stream arrives in order, and a restarted sender goes back once), or a sustained rate
+# beyond one a step, counted by a token bucket on the runner's clock that refills at
+# FLOOD_RATE_SHARE x the physics rate (a margin for the senders' clocks) and holds
+# FLOOD_BURST_S of steps: a stream bunched by a stalled sender, router or world loop (at
+# 5 loaded processes on 2 cores, stalls of 100-300 ms are seen) is taken. Counted on the
+# runner's clock, not in physics steps, so a world behind real time does not take the
+# head's own stream for a flood. A flood is refused until it has stopped (FLOOD_CLEAR_S).
 FLOOD_RATE_SHARE = 1.1
-FLOOD_BURST_S = 0.05
+FLOOD_BURST_S = 0.5
+FLOOD_REGRESSIONS = 3
+FLOOD_REGRESSION_S = 1.0
+FLOOD_CLEAR_S = 0.5  # a flood by rate ends when the bucket has not run dry for this long
 # Stamps are seconds on a service's clock; beyond this they are absurd (31,700 years).
 MAX_STAMP_S = 1e12
 MAX_SEQ = 2**53  # beyond this a sequence number no longer survives a JSON reader's float
 
 
 class _RateGate:
-    """Counts one kind of command as it arrives, and says when they come too fast."""
+    """Watches one kind of command as it arrives, and says when it is a flood."""
 
     def __init__(self, step_s: float) -> None:
         self.rate_hz = FLOOD_RATE_SHARE / step_s
         self.burst = FLOOD_BURST_S / step_s
         self.tokens = self.burst
         self.flooded = False
+        self.why = ""
         self._last_s: float | None = None
+        self._last_seq: int | None = None
+        self._regressions: deque[float] = deque()
+        self._excess_s = -math.inf  # when the bucket last ran dry
 
-    def offer(self, n: int, now_s: float) -> bool:
-        """Count `n` commands arrived at `now_s`; True while the stream is a flood."""
+    def offer(self, commands: Sequence[Message], now_s: float) -> bool:
+        """Count the commands arrived at `now_s`; True while the stream is a flood."""
+        for command in commands:
+            if self._last_seq is not None and command.seq <= self._last_seq:
+                self._regressions.append(now_s)
+            self._last_seq = command.seq
+        while self._regressions and self._regressions[0] <= now_s - FLOOD_REGRESSION_S:
+            self._regressions.popleft()
         if self._last_s is None:  # what queued before the world ran is no rate
             self._last_s = now_s
             return False
@@ -79,8 +95,19 @@ class _RateGate:
         # A world loop that stalled takes what queued meanwhile at once: the bucket holds
         # whatever the stall's time refills.
         cap = max(self.burst, elapsed_s * self.rate_hz)
-        self.tokens = max(-self.burst, min(cap, self.tokens + elapsed_s * self.rate_hz) - n)
-        self.flooded = self.tokens < self.burst / 2 if self.flooded else self.tokens < 0
+        self.tokens = min(cap, self.tokens + elapsed_s * self.rate_hz) - len(commands)
+        if self.tokens < 0:
+            self.tokens = 0.0
+            self._excess_s = now_s
+        senders = len(self._regressions) >= FLOOD_REGRESSIONS
+        rate = now_s - self._excess_s < FLOOD_CLEAR_S  # (until the excess has stopped)
+        self.flooded = senders or rate
+        if senders:
+            self.why = "from more than one sender (their sequence numbers interleave)"
+        elif rate:
+            physics_hz = self.rate_hz / FLOOD_RATE_SHARE
+            self.why = (f"faster than the world takes them (one per physics step at "
+                        f"{physics_hz:.0f} Hz, bursts of {FLOOD_BURST_S:g} s)")
         return self.flooded
 
 
@@ -148,19 +175,16 @@ class CommandIntake:
     def _flooded(self, kind: str, commands: Sequence[Message]) -> bool:
         gate = self._gates[kind]
         was = gate.flooded
-        if not gate.offer(len(commands), self._now_s):
+        if not gate.offer(commands, self._now_s):
             if was:
-                self._events.append(("resumed", f"{kind} commands back to a rate the world "
-                                                "takes"))
+                self._events.append(("resumed", f"{kind} commands back to one sender at a "
+                                                "rate the world takes"))
             return False
         self.refused += len(commands)
         if not was:
             held = " and holding the pan at rest" if kind == "pan" else ""
-            self._events.append(("refused", f"{kind} commands arriving faster than the world "
-                                            f"takes them (one per {self.world.dt_s * 1e3:.2f} "
-                                            f"ms physics step, bursts of "
-                                            f"{FLOOD_BURST_S * 1e3:.0f} ms): refusing them"
-                                            f"{held} while it lasts"))
+            self._events.append(("refused", f"{kind} commands arriving {gate.why}: refusing "
+                                            f"them{held} while it lasts"))
         elif commands:
             self._refusal(kind, f"{len(commands)} {kind} commands refused: still a flood")
         return True

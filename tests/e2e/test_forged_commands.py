@@ -99,7 +99,7 @@ def test_a_pan_flood_at_1_khz_does_not_slew_the_pan(lab: tuple[zenoh.Session, Wa
         stamp_s=0.0, seq=i, increment_deg=5.5)), rate_hz=1000.0, duration_s=2.0)
     assert sent >= 1900
     watch.wait_for("the flood's refusal", lambda: any(
-        "faster than the world takes" in r for r in watch.refusals()))
+        "more than one sender" in r for r in watch.refusals()))
     time.sleep(0.3)
     with watch.lock:
         pans = list(watch.pan_deg)
@@ -124,7 +124,7 @@ def test_arc_jumps_and_absurd_velocities_do_not_move_the_arm(
         time.sleep(0.1)  # (the world takes the newest setpoint of a step)
     watch.wait_for("three refusals", lambda: len(watch.refusals()) >= 3)
     refusals = watch.refusals()
-    assert not any("faster than the world takes" in r for r in refusals), refusals
+    assert not any("arriving" in r for r in refusals), refusals
     assert any("15 deg" in r and "50 ms" in r for r in refusals), refusals
     assert any("|velocity| <= 1000" in r for r in refusals), refusals
     assert any("speed limit" in r for r in refusals), refusals

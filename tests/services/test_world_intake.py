@@ -1,8 +1,10 @@
 """The world's command intake (services/world/core.py CommandIntake): what it refuses of
 arc setpoints, pan and zoom commands, and how it reports refusals, stepped by hand."""
 
+import itertools
 import math
 
+import msgspec
 import pytest
 
 from protocol.config import WorldConfig
@@ -22,10 +24,13 @@ def fresh(world: SimWorld) -> tuple[SimWorld, CommandIntake]:
     return new, CommandIntake(new)
 
 
-def arc(arc_deg: float, velocity_dps: float = 0.0, *, seq: int = 0, stamp_s: float = 1.0,
-        radius_m: float = 1.34) -> ArcSetpoint:
-    return ArcSetpoint(stamp_s=stamp_s, seq=seq, arc_deg=arc_deg, radius_m=radius_m,
-                       velocity_dps=velocity_dps)
+_ARC_SEQ = itertools.count()
+
+
+def arc(arc_deg: float, velocity_dps: float = 0.0, *, seq: int | None = None,
+        stamp_s: float = 1.0, radius_m: float = 1.34) -> ArcSetpoint:
+    return ArcSetpoint(stamp_s=stamp_s, seq=next(_ARC_SEQ) if seq is None else seq,
+                       arc_deg=arc_deg, radius_m=radius_m, velocity_dps=velocity_dps)
 
 
 def pan(increment_deg: float, seq: int = 0) -> PanCommand:
@@ -33,16 +38,25 @@ def pan(increment_deg: float, seq: int = 0) -> PanCommand:
 
 
 def steps(world: SimWorld, intake: CommandIntake, n: int, *, arcs: list[ArcSetpoint] | None = None,
-          pans: list[PanCommand] | None = None, real_time_factor: float = 1.0
-          ) -> list[tuple[str, str]]:
-    """Step n times with these commands each step; the runner's clock runs at world time
-    over `real_time_factor`."""
+          pans: list[PanCommand] | None = None, real_time_factor: float = 1.0,
+          senders: int = 1) -> list[tuple[str, str]]:
+    """Step n times with these commands each step, numbered in order (`senders` > 1: the
+    i-th command of a step from sender i % senders, each numbering its own); the runner's
+    clock runs at world time over `real_time_factor`."""
     said = []
     for _ in range(n):
-        said += intake.apply(zooms=[], arcs=arcs or [], pans=pans or [],
+        numbered = []
+        for i, command in enumerate(pans or []):
+            sender = i % senders
+            numbered.append(msgspec.structs.replace(command, seq=_SEQS[sender]))
+            _SEQS[sender] += 1
+        said += intake.apply(zooms=[], arcs=arcs or [], pans=numbered,
                              now_s=world.time_s / real_time_factor)
         world.step(render_inline=False)
     return said
+
+
+_SEQS = [10**6, 0]  # the head's and a forger's sequence numbers
 
 
 def test_an_arc_jump_beyond_the_joints_rates_is_refused_and_the_arm_stays(world: SimWorld
@@ -95,8 +109,9 @@ def test_a_stream_within_the_limits_is_followed_even_bunched(world: SimWorld) ->
 
 def test_absurd_stamps_and_sequence_numbers_are_refused(world: SimWorld) -> None:
     world, intake = fresh(world)
-    said = steps(world, intake, 1, pans=[PanCommand(stamp_s=1e300, seq=0, increment_deg=0.1)])
-    said += steps(world, intake, 1, pans=[pan(0.1, seq=-1)])
+    said = intake.apply(zooms=[], arcs=[], now_s=0.0,
+                        pans=[PanCommand(stamp_s=1e300, seq=0, increment_deg=0.1)])
+    said += intake.apply(zooms=[], arcs=[], pans=[pan(0.1, seq=-1)], now_s=0.001)
     said += steps(world, intake, 1, arcs=[arc(0.0, seq=2**60)])
     said += intake.apply(zooms=[ZoomCommand(stamp_s=-1e13, seq=0, focal_mm=30.0)], arcs=[],
                          pans=[], now_s=world.time_s)
@@ -111,16 +126,17 @@ def test_a_pan_flood_is_refused_and_the_pan_held_at_rest(world: SimWorld) -> Non
     world, intake = fresh(world)
     limit = world.settings.max_pan_speed_dps / world.settings.K_A
     forged = 0.99 * limit
-    said = steps(world, intake, round(2.0 / world.dt_s), pans=[pan(0.0), pan(forged)])
-    assert abs(world.motor.pan_deg) < 20.0  # unchecked: at the 90 deg stop within 0.4 s
+    said = steps(world, intake, round(2.0 / world.dt_s), pans=[pan(0.0), pan(forged)],
+                 senders=2)
+    assert abs(world.motor.pan_deg) < 5.0  # unchecked: at the 90 deg stop within 0.4 s
     assert abs(world.motor.velocity_dps) < 1.0
     refusals = [detail for kind, detail in said if kind == "refused"]
-    assert "faster than the world takes" in refusals[0] and "holding the pan" in refusals[0]
+    assert "more than one sender" in refusals[0] and "holding the pan" in refusals[0]
     assert len(refusals) < 20  # rate-limited: a few a second and a count
     assert any("more pan refusals" in detail for detail in refusals)
     # When the flood ends the head's commands are taken again.
-    said = steps(world, intake, round(1.0 / world.dt_s), pans=[pan(0.02)])
-    assert ("resumed", "pan commands back to a rate the world takes") in said
+    said = steps(world, intake, round(1.5 / world.dt_s), pans=[pan(0.02)])
+    assert ("resumed", "pan commands back to one sender at a rate the world takes") in said
     assert world.motor.velocity_dps == pytest.approx(0.02 * world.settings.K_A, rel=0.05)
 
 
@@ -130,8 +146,12 @@ def test_the_heads_stream_is_no_flood_bunched_or_on_a_slow_world(world: SimWorld
     # a 50 ms gap in the stream: nothing for 28 steps, then the 28 commands at once
     said += steps(world, intake, 28)
     said += steps(world, intake, 1, pans=[pan(0.01)] * 28)
+    # the stream arrives bunched: 250 ms of it at once (a sender or the router stalled)
+    said += steps(world, intake, 1, pans=[pan(0.01)] * 141)
     # the world loop stalled 300 ms: it takes the 170 commands sent meanwhile at once
-    said += intake.apply(zooms=[], arcs=[], pans=[pan(0.01)] * 170, now_s=world.time_s + 0.3)
+    said += intake.apply(zooms=[], arcs=[], now_s=world.time_s + 0.3,
+                         pans=[pan(0.01, seq=_SEQS[0] + i) for i in range(170)])
+    _SEQS[0] += 170
     said += steps(world, intake, 200, pans=[pan(0.01)], real_time_factor=world.time_s /
                   (world.time_s + 0.3))
     said += steps(world, intake, 200, pans=[pan(0.01)])
