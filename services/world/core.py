@@ -46,20 +46,19 @@ def field_meta(world: SimWorld, frame: Field, stamp: Callable[[float], float], s
 
 
 # The world takes one command of a kind per physics step (the head sends one pan command a
-# step, the robot one setpoint every 2.3 steps). Two things make a flood: a second sender
-# (FLOOD_REGRESSIONS sequence numbers that go back within FLOOD_REGRESSION_S: one sender's
-# stream arrives in order, and a restarted sender goes back once), or a sustained rate
-# beyond one a step, counted by a token bucket on the runner's clock that refills at
-# FLOOD_RATE_SHARE x the physics rate (a margin for the senders' clocks) and holds
-# FLOOD_BURST_S of steps: a stream bunched by a stalled sender, router or world loop (at
-# 5 loaded processes on 2 cores, stalls of 100-300 ms are seen) is taken. Counted on the
-# runner's clock, not in physics steps, so a world behind real time does not take the
-# head's own stream for a flood. A flood is refused until it has stopped (FLOOD_CLEAR_S).
+# step, the robot one setpoint every 2.3 steps), from one sender:
+# - a second sender is a flood (FLOOD_REGRESSIONS sequence numbers that go back within
+#   FLOOD_REGRESSION_S: one sender's stream arrives in order, a restarted one goes back
+#   once): its kind is refused, and the pan held at rest, until it has stopped;
+# - beyond one a step on average the excess is refused (the last valid command held): a
+#   token bucket on the runner's clock refills at FLOOD_RATE_SHARE x the physics rate (a
+#   margin for the senders' clocks) and holds FLOOD_BURST_S of steps, so a stream bunched
+#   by a stalled sender, router or world loop (stalls of 100-300 ms are seen on a loaded
+#   machine) is taken, and a world behind real time does not refuse the head's own stream.
 FLOOD_RATE_SHARE = 1.1
 FLOOD_BURST_S = 0.5
 FLOOD_REGRESSIONS = 3
 FLOOD_REGRESSION_S = 1.0
-FLOOD_CLEAR_S = 0.5  # a flood by rate ends when the bucket has not run dry for this long
 # Stamps are seconds on a service's clock; beyond this they are absurd (31,700 years).
 MAX_STAMP_S = 1e12
 MAX_SEQ = 2**53  # beyond this a sequence number no longer survives a JSON reader's float
@@ -77,7 +76,7 @@ class _RateGate:
         self._last_s: float | None = None
         self._last_seq: int | None = None
         self._regressions: deque[float] = deque()
-        self._excess_s = -math.inf  # when the bucket last ran dry
+        self.over_rate = False  # the bucket ran dry at the last offer
 
     def offer(self, commands: Sequence[Message], now_s: float) -> bool:
         """Count the commands arrived at `now_s`; True while the stream is a flood."""
@@ -96,18 +95,9 @@ class _RateGate:
         # whatever the stall's time refills.
         cap = max(self.burst, elapsed_s * self.rate_hz)
         self.tokens = min(cap, self.tokens + elapsed_s * self.rate_hz) - len(commands)
-        if self.tokens < 0:
-            self.tokens = 0.0
-            self._excess_s = now_s
-        senders = len(self._regressions) >= FLOOD_REGRESSIONS
-        rate = now_s - self._excess_s < FLOOD_CLEAR_S  # (until the excess has stopped)
-        self.flooded = senders or rate
-        if senders:
-            self.why = "from more than one sender (their sequence numbers interleave)"
-        elif rate:
-            physics_hz = self.rate_hz / FLOOD_RATE_SHARE
-            self.why = (f"faster than the world takes them (one per physics step at "
-                        f"{physics_hz:.0f} Hz, bursts of {FLOOD_BURST_S:g} s)")
+        self.over_rate = self.tokens < 0
+        self.tokens = max(0.0, self.tokens)
+        self.flooded = len(self._regressions) >= FLOOD_REGRESSIONS
         return self.flooded
 
 
@@ -151,9 +141,8 @@ class CommandIntake:
         for zoom in zooms:
             self._attempt("zoom", zoom, partial(world.set_zoom, zoom.focal_mm))
         # (the flood gates count every step, so both are asked before either is used)
-        arcs_flooded = self._flooded("arc", arcs)
-        pans_flooded = self._flooded("pan", pans)
-        if arcs and not arcs_flooded:
+        arcs_gate, pans_gate = self._gate("arc", arcs), self._gate("pan", pans)
+        if arcs and not arcs_gate:
             arc = arcs[-1]
 
             def drive() -> None:
@@ -162,9 +151,9 @@ class CommandIntake:
                 world.drive_arc(goal)
 
             self._attempt("arc", arc, drive)
-        if pans_flooded:
+        if pans_gate == "flood":
             world.hold_pan()
-        elif pans:
+        elif pans and not pans_gate:
             self._attempt("pan", pans[-1], partial(world.set_pan_command, pans[-1].increment_deg))
         for kind, held, span_s in self._throttle.summaries(now_s):
             self._events.append(("refused", f"{held} more {kind} refusals in the last "
@@ -172,22 +161,30 @@ class CommandIntake:
         events, self._events = self._events, []
         return events
 
-    def _flooded(self, kind: str, commands: Sequence[Message]) -> bool:
+    def _gate(self, kind: str, commands: Sequence[Message]) -> str:
+        """"" to take the newest of these commands; "excess" (refused: more than the world
+        takes) or "flood" (refused: a second sender, the pan held at rest)."""
         gate = self._gates[kind]
         was = gate.flooded
         if not gate.offer(commands, self._now_s):
             if was:
-                self._events.append(("resumed", f"{kind} commands back to one sender at a "
-                                                "rate the world takes"))
-            return False
+                self._events.append(("resumed", f"{kind} commands back to one sender"))
+            if gate.over_rate and commands:  # refused, the last valid one held
+                self.refused += len(commands)
+                self._refusal(kind, f"{len(commands)} {kind} commands refused: more than one "
+                                    f"a physics step ({1 / self.world.dt_s:.0f} Hz) on average, "
+                                    f"beyond a {FLOOD_BURST_S:g} s burst")
+                return "excess"
+            return ""
         self.refused += len(commands)
         if not was:
             held = " and holding the pan at rest" if kind == "pan" else ""
-            self._events.append(("refused", f"{kind} commands arriving {gate.why}: refusing "
-                                            f"them{held} while it lasts"))
+            self._events.append(("refused", f"{kind} commands arriving from more than one "
+                                            "sender (their sequence numbers interleave): "
+                                            f"refusing them{held} while it lasts"))
         elif commands:
             self._refusal(kind, f"{len(commands)} {kind} commands refused: still a flood")
-        return True
+        return "flood"
 
     def _attempt(self, kind: str, message: Message, command: Callable[[], None]) -> None:
         try:

@@ -136,7 +136,7 @@ def test_a_pan_flood_is_refused_and_the_pan_held_at_rest(world: SimWorld) -> Non
     assert any("more pan refusals" in detail for detail in refusals)
     # When the flood ends the head's commands are taken again.
     said = steps(world, intake, round(1.5 / world.dt_s), pans=[pan(0.02)])
-    assert ("resumed", "pan commands back to one sender at a rate the world takes") in said
+    assert ("resumed", "pan commands back to one sender") in said
     assert world.motor.velocity_dps == pytest.approx(0.02 * world.settings.K_A, rel=0.05)
 
 
@@ -167,3 +167,12 @@ def test_pan_increments_beyond_the_motor_are_refused(world: SimWorld) -> None:
     said += steps(world, intake, 10, pans=[pan(math.inf)])
     assert len(said) == 3 and all(kind == "refused" for kind, _ in said)  # 3 a second
     assert "300 deg/s" in said[0][1] and world.motor.velocity_dps == 0.0
+
+
+def test_one_sender_beyond_one_command_a_step_has_the_excess_refused(world: SimWorld) -> None:
+    world, intake = fresh(world)
+    said = steps(world, intake, round(1.0 / world.dt_s), pans=[pan(0.01)] * 3)
+    refusals = [detail for kind, detail in said if kind == "refused"]
+    assert refusals and "more than one a physics step" in refusals[0]
+    assert intake.refused > 1000  # of the 1695 sent beyond one a step, after the 0.5 s burst
+    assert not any("more than one sender" in detail for detail in refusals)
