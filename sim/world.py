@@ -30,6 +30,12 @@ EXTRAPOLATE_S = 0.02  # 5 setpoints of a 250 Hz stream
 # this size moves no joint faster than its limit; it also covers a 250 Hz stream arriving
 # bunched by up to the world loop's own catch-up bound (50 ms).
 ARC_SLACK_S = 0.05
+# A setpoint may be as far from the drive as the joints turn in ARC_SLACK_S plus the time
+# since the last accepted one (on the runner's clock), up to this: a stream the world fell
+# behind on (a stall, a loaded machine) is taken up again, and the drive's slew limit moves
+# the arm there within its rates. Beyond it the stream is taken as new, and must start where
+# the arm is.
+ARC_CATCH_UP_S = 5.0
 MAX_ARC_DEG = 180.0
 MAX_ARC_VELOCITY_DPS = 1000.0  # beyond this a setpoint's velocity is absurd, whatever the arm
 VELOCITY_TOLERANCE = 1.02  # the setpoint's joint velocities may exceed the limits by 2 %
@@ -107,6 +113,7 @@ class SimWorld:
         self._speed_rad_s = np.radians(JOINT_SPEED_LIMITS_DPS) * s.arm_limit_scale
         self._accel_rad_s2 = np.radians(JOINT_ACCEL_LIMITS_DPS2) * s.arm_limit_scale**2
         self._arc_set_s = 0.0
+        self._q_drive = self._arc_q.copy()  # where the target arm's drives are sent now
         self._pending_field: Field | None = None
 
     @property
@@ -171,24 +178,28 @@ class SimWorld:
         return (self._arc_q + self._arc_qd * min(elapsed_s, EXTRAPOLATE_S),
                 self._arc_qd if moving else np.zeros(6))
 
-    def check_arc_rates(self, goal: ArcGoal) -> None:
+    def check_arc_rates(self, goal: ArcGoal, since_accepted_s: float = 0.0) -> None:
         """CommandRefused if the setpoint asks a joint for more than the arm's limits
         (sim/puma560.py, times arm_limit_scale): a velocity beyond its speed limit, or a step
         from where the drive is now beyond what it turns in ARC_SLACK_S (at its speed limit;
-        its velocity, from the last setpoint's, by its acceleration limit)."""
+        its velocity, from the last setpoint's, by its acceleration limit), plus
+        `since_accepted_s` (the runner's time since the last setpoint it accepted, up to
+        ARC_CATCH_UP_S) at those limits."""
         q_now, _ = self.drive_target()
         qd_now = self._arc_qd  # the last setpoint's (a stream held back stops the drive)
+        slack_s = ARC_SLACK_S + (since_accepted_s if since_accepted_s <= ARC_CATCH_UP_S
+                                 else 0.0)
         where = f"arc setpoint {goal.arc_deg:.6g} deg at {goal.radius_m:.6g} m"
         checks = (
             (np.abs(goal.qd), self._speed_rad_s * VELOCITY_TOLERANCE, "a velocity of",
              "deg/s", f"its speed limit {{limit:.4g}} deg/s ({goal.velocity_dps:.6g} deg/s "
                       "of arc asked)"),
-            (np.abs(goal.q - q_now), self._speed_rad_s * ARC_SLACK_S, "a step of", "deg",
-             f"the {{limit:.3g}} deg it turns in {ARC_SLACK_S * 1e3:.0f} ms"),
-            (np.abs(goal.qd - qd_now), self._accel_rad_s2 * ARC_SLACK_S,
+            (np.abs(goal.q - q_now), self._speed_rad_s * slack_s, "a step of", "deg",
+             f"the {{limit:.3g}} deg it turns in {slack_s * 1e3:.0f} ms"),
+            (np.abs(goal.qd - qd_now), self._accel_rad_s2 * slack_s,
              "a velocity change of", "deg/s",
              f"the {{limit:.4g}} deg/s its acceleration limit allows in "
-             f"{ARC_SLACK_S * 1e3:.0f} ms"),
+             f"{slack_s * 1e3:.0f} ms"),
         )
         for asked, limit, what, unit, beyond in checks:
             over = asked / limit
@@ -250,7 +261,14 @@ class SimWorld:
         # most EXTRAPOLATE_S: a stream that stops leaves the arm where it was sent).
         moving = self.time_s - self._arc_set_s <= EXTRAPOLATE_S
         q_drive, qd_drive = self.drive_target()
-        self.scene.drive_target_arm(q_drive, qd_drive if moving else None)
+        # The drives slew at most at the joints' speed limits, whatever they were sent (a
+        # stream taken up again after a stall catches up within the arm's rates).
+        reach = self._speed_rad_s * self.dt_s
+        q_slewed = self._q_drive + np.clip(q_drive - self._q_drive, -reach, reach)
+        if not np.array_equal(q_slewed, q_drive):
+            qd_drive, moving = (q_slewed - self._q_drive) / self.dt_s, True
+        self._q_drive = q_slewed
+        self.scene.drive_target_arm(q_slewed, qd_drive if moving else None)
         self.scene.step()
         self.tick += 1
         now = self.time_s

@@ -132,6 +132,7 @@ class CommandIntake:
         self._throttle = Throttle(first=3, interval_s=1.0)
         self._events: list[tuple[str, str]] = []
         self._now_s = 0.0
+        self._arc_accepted_s = -math.inf  # when the last arc setpoint was taken
 
     def apply(self, *, zooms: Sequence[ZoomCommand], arcs: Sequence[ArcSetpoint],
               pans: Sequence[PanCommand], now_s: float) -> list[tuple[str, str]]:
@@ -147,8 +148,9 @@ class CommandIntake:
 
             def drive() -> None:
                 goal = world.arc_goal(arc.arc_deg, arc.radius_m, arc.velocity_dps)
-                world.check_arc_rates(goal)
+                world.check_arc_rates(goal, now_s - self._arc_accepted_s)
                 world.drive_arc(goal)
+                self._arc_accepted_s = now_s
 
             self._attempt("arc", arc, drive)
         if pans_gate == "flood":

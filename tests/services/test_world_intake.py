@@ -176,3 +176,45 @@ def test_one_sender_beyond_one_command_a_step_has_the_excess_refused(world: SimW
     assert refusals and "more than one a physics step" in refusals[0]
     assert intake.refused > 1000  # of the 1695 sent beyond one a step, after the 0.5 s burst
     assert not any("more than one sender" in detail for detail in refusals)
+
+
+def test_a_stream_the_world_fell_behind_on_is_taken_up_again_within_the_arms_rates(
+        world: SimWorld) -> None:
+    # A 10 deg/s arc stream; the world stalls for 0.4 s of the runner's clock (a
+    # SIGSTOP, a loaded machine) while the robot goes on. Before: every later setpoint was
+    # refused as a jump, for good. Now it is taken up, and the drives slew within the limits.
+    world, intake = fresh(world)
+    velocity_dps, now_s, sent_deg = 10.0, 0.0, 0.0
+    dt_s = world.dt_s
+    refusals = []
+
+    def stream_for(duration_s: float) -> None:
+        nonlocal now_s, sent_deg
+        for _ in range(round(duration_s / dt_s)):
+            now_s += dt_s
+            sent_deg = min(velocity_dps * now_s, 6.0)
+            speed = velocity_dps if sent_deg < 6.0 else 0.0
+            refusals.extend(intake.apply(zooms=[], arcs=[arc(sent_deg, speed)], pans=[],
+                                         now_s=now_s))
+            world.step(render_inline=False)
+
+    stream_for(0.1)
+    now_s += 0.4  # the stall: the runner's clock moves on, the world does not step
+    before = [d for _, d in refusals]
+    positions = []
+    for _ in range(565):
+        stream_for(dt_s)
+        positions.append(world.truth()[0])
+    assert before == [] and not [d for _, d in refusals if "refused" in d], refusals
+    assert world.truth()[0] == pytest.approx(6.0, abs=0.05)
+    # the target never moved faster than the arm allows (joint 1 carries the arc: 120 deg/s)
+    speeds = [abs(b - a) / dt_s for a, b in itertools.pairwise(positions)]
+    assert max(speeds) < 130.0
+
+
+def test_a_jump_after_the_stream_stopped_is_still_refused(world: SimWorld) -> None:
+    world, intake = fresh(world)
+    intake.apply(zooms=[], arcs=[arc(0.0)], pans=[], now_s=1.0)
+    world.step(render_inline=False)
+    said = intake.apply(zooms=[], arcs=[arc(15.0)], pans=[], now_s=100.0)
+    assert any("15 deg" in d and "refused" in d for _, d in said), said
