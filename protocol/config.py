@@ -140,6 +140,10 @@ class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     prefix: str = DEFAULT_PREFIX
     clock_offset_s: float = 0.0
     clock_drift_ppm: float = 0.0
+    # SCHED_FIFO priority of the loops that are the plant (the world's physics, the head's
+    # control loop) where the process may have it (root, CAP_SYS_NICE, an rtprio limit);
+    # 0: the plain policy. Without it, on a loaded 2-core machine the world's steps slip.
+    realtime_priority: int = 50
     model: FixationModel = msgspec.field(default_factory=FixationModel)
     optics: Optics = msgspec.field(default_factory=Optics)
     world: WorldConfig = msgspec.field(default_factory=WorldConfig)
@@ -153,6 +157,8 @@ class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
         for name in ("clock_offset_s", "clock_drift_ppm"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be a finite number")
+        if not 0 <= self.realtime_priority <= 99:
+            raise ValueError("realtime_priority must be 0 (off) to 99")
         o = self.optics
         if not 0 < o.focal_min_mm < o.focal_max_mm:
             raise ValueError("optics: need 0 < focal_min_mm < focal_max_mm")

@@ -30,6 +30,7 @@ from protocol.messages import (
 )
 from services.head.core import HeadController, head_record, take_newest
 from services.params import number, only
+from services.realtime import make_current_thread_realtime
 from services.reporting import Throttle
 from services.runner import ServiceContext, query_params, run_service, service_main, service_parser
 
@@ -89,6 +90,8 @@ class HeadService:
     def _loop(self) -> None:
         context, keys, clock = self.context, self.context.keys, self.context.clock
         stamper = context.stamper
+        make_current_thread_realtime(context.config.realtime_priority, "control loop",
+                                     context.log)
         next_s = time.monotonic()
         last_s = None
         try:

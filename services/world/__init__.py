@@ -30,6 +30,7 @@ from protocol.messages import (
     WorldEvent,
     ZoomCommand,
 )
+from services.realtime import make_current_thread_realtime
 from services.runner import ServiceContext, run_service, service_main, service_parser
 from services.world.core import (
     RENDER_BUDGET_SHARE,
@@ -174,6 +175,8 @@ class WorldRunner:
     def _physics(self) -> None:
         world, stop, keys = self.world, self.context.stop, self.context.keys
         stamper = self.context.stamper
+        make_current_thread_realtime(self.context.config.realtime_priority, "physics loop",
+                                     self.context.log)
         dt = world.dt_s
         start = time.monotonic()
         self.stats.started_s = start
