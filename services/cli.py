@@ -349,6 +349,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     except RunError as exc:
         print(f"fixlab run: FAILED: {exc}" if exc.exit_code == 1 else f"fixlab run: {exc}",
               file=sys.stderr)
+        if exc.problems:
+            kinds = ", ".join(sorted({p.kind for p in exc.problems}))
+            print(f"fixlab run: failed checks: {kinds}", file=sys.stderr)
         if exc.result is not None:  # what it measured, for the record: not a result
             print("what the failed run measured (not a valid result):\n" + report(exc.result))
         return exc.exit_code

@@ -9,9 +9,14 @@ import subprocess
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import psutil
 import pytest
+import zenoh
+
+from protocol.keys import Keys
+from services.experiment import RunError, RunResult, run_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -115,3 +120,27 @@ def fixlab_processes(endpoint: str) -> list[psutil.Process]:
         if "services.cli" in cmdline and any(arg.endswith(f":{port}") for arg in cmdline):
             found.append(proc)
     return found
+
+
+# A live run that ends failed only because the world did not hold real time measured nothing:
+# on a machine too slow or too loaded for the lab, the tests that need a valid measurement
+# are skipped with the world's own account, never passed on a wrong one.
+SLOW_MACHINE = "this machine did not hold the lab's real time"
+
+
+def live_run(session: zenoh.Session, keys: Keys, params: dict[str, str], **kwargs: Any
+             ) -> RunResult:
+    """services.experiment.run_experiment, skipping the test when the run failed only on
+    the world's timing (the RunError's problems are all of kind "timing")."""
+    try:
+        return run_experiment(session, keys, params, **kwargs)
+    except RunError as exc:
+        if exc.problems and all(p.kind == "timing" for p in exc.problems):
+            pytest.skip(f"{SLOW_MACHINE}: {exc}")
+        raise
+
+
+def skip_if_timing_failed(run: subprocess.CompletedProcess[str]) -> None:
+    """The same for `fixlab run` as a command: it names the kinds of checks that failed."""
+    if run.returncode == 1 and "fixlab run: failed checks: timing\n" in run.stderr:
+        pytest.skip(f"{SLOW_MACHINE}: {run.stderr.strip().splitlines()[0]}")

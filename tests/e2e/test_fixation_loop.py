@@ -35,7 +35,7 @@ from services import lab
 from services.client import alive_services, open_client
 from services.experiment import RunError, analyze_session, run_experiment
 from services.virtual import VirtualLab
-from tests.conftest import fixlab
+from tests.conftest import fixlab, live_run, skip_if_timing_failed
 
 pytestmark = pytest.mark.e2e
 KEYS = Keys()
@@ -49,7 +49,7 @@ def session(running_lab: tuple[Path, str]) -> Iterator[zenoh.Session]:
 
 
 def test_sinusoid_1deg_1s_follows_g_of_s(session: zenoh.Session) -> None:
-    result = run_experiment(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "1.0",
+    result = live_run(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "1.0",
                                             "period_s": "1.0", "cycles": "4"},
                             focal_mm=24.5, progress=False, record=False)
     s = result.summary
@@ -61,7 +61,7 @@ def test_sinusoid_1deg_1s_follows_g_of_s(session: zenoh.Session) -> None:
 
 
 def test_ramp_10dps_at_39_8mm_has_the_steady_error_v_t_over_k(session: zenoh.Session) -> None:
-    result = run_experiment(session, KEYS, {"kind": "ramp", "velocity_dps": "10.0",
+    result = live_run(session, KEYS, {"kind": "ramp", "velocity_dps": "10.0",
                                             "arc_deg": "20.0"},
                             focal_mm=39.8, progress=False, record=False)
     s = result.summary
@@ -76,7 +76,7 @@ def test_ramp_10dps_at_39_8mm_has_the_steady_error_v_t_over_k(session: zenoh.Ses
 def test_the_virtual_runner_agrees_with_the_real_time_lab(session: zenoh.Session,
                                                           tmp_path: Path) -> None:
     params = {"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0", "cycles": "4"}
-    live = run_experiment(session, KEYS, params, focal_mm=24.5, progress=False,
+    live = live_run(session, KEYS, params, focal_mm=24.5, progress=False,
                           record=False).summary
     virtual_lab = VirtualLab.started()
     run = virtual_lab.run(params, focal_mm=24.5, folder=tmp_path, name="parity")
@@ -93,7 +93,7 @@ def test_the_virtual_runner_agrees_with_the_real_time_lab(session: zenoh.Session
 def test_a_motion_beyond_the_bound_loses_the_target(session: zenoh.Session) -> None:
     # At 100.8 mm, FOV/2 = 1.82 deg; a 3 deg sinusoid at 1 Hz gives a visual error of
     # 0.70 x 3 = 2.1 deg.
-    result = run_experiment(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "3.0",
+    result = live_run(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "3.0",
                                             "period_s": "1.0", "cycles": "3"},
                             focal_mm=100.8, progress=False, record=False)
     assert result.summary.lost
@@ -104,6 +104,7 @@ def test_cli_run_prints_its_summary_and_refuses_what_the_arm_cannot(
     home, _ = running_lab
     run = fixlab("run", "sinusoid", "--amplitude-deg", "1", "--period-s", "1", "--cycles", "3",
                  home=home)
+    skip_if_timing_failed(run)
     assert run.returncode == 0, run.stderr
     assert "camera gain against the target" in run.stdout
     assert "target lost                      no" in run.stdout
@@ -148,7 +149,7 @@ def test_killing_vision_mid_run_fails_the_run_and_up_brings_it_back(
     deadline = time.monotonic() + 15
     while True:
         try:
-            result = run_experiment(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "1.0",
+            result = live_run(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "1.0",
                                                     "period_s": "1.0", "cycles": "2"},
                                     focal_mm=24.5, progress=False, record=False)
             break

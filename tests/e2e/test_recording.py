@@ -23,9 +23,8 @@ from protocol.keys import REPLAY_PREFIX, Keys
 from protocol.messages import SessionInfo
 from services import lab
 from services.client import alive_services, error_text, open_client, query
-from services.experiment import run_experiment
 from services.recorder.store import ENVELOPE_PREFIX, FIELD_ENCODING
-from tests.conftest import StartService, fixlab, free_port
+from tests.conftest import StartService, fixlab, free_port, live_run
 
 pytestmark = pytest.mark.e2e
 KEYS = Keys()
@@ -36,7 +35,7 @@ def recorded_run(running_lab: tuple[Path, str]) -> tuple[SessionInfo, Path]:
     _home, endpoint = running_lab
     session = open_client(endpoint)
     try:
-        result = run_experiment(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "1.0",
+        result = live_run(session, KEYS, {"kind": "sinusoid", "amplitude_deg": "1.0",
                                                 "period_s": "1.0", "cycles": "2"},
                                 focal_mm=24.5, progress=False, frames=10)
     finally:

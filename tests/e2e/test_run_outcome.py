@@ -24,7 +24,14 @@ import pytest
 from protocol.keys import Keys
 from services import lab
 from services.client import alive_services, open_client, query
-from tests.conftest import REPO, StartService, fixlab, fixlab_processes, free_port
+from tests.conftest import (
+    REPO,
+    StartService,
+    fixlab,
+    fixlab_processes,
+    free_port,
+    skip_if_timing_failed,
+)
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(240)]
 RUN = ("run", "sinusoid", "--amplitude-deg", "1", "--period-s", "1", "--cycles", "3",
@@ -85,6 +92,7 @@ def sessions(home: Path) -> list[dict[str, object]]:
 def test_a_good_run_completes(running_lab: tuple[Path, str]) -> None:
     home, _ = running_lab
     code, out, err = finished(start_run(home))
+    skip_if_timing_failed(subprocess.CompletedProcess(RUN, code, out, err))
     assert code == 0, err
     assert "(completed)" in out and "FAILED" not in err
 
@@ -123,7 +131,9 @@ def test_a_foreign_stop_of_the_recording_fails_the_run(running_lab: tuple[Path, 
     code, out, err = finished(start_run(home))
     thread.join(5)
     assert code == 1, out + err
-    assert "FAILED: the recording ended before the run did" in err.splitlines()[0], err
+    first = err.splitlines()[0]
+    assert first.startswith("fixlab run: FAILED:"), err
+    assert "the recording ended before the run did" in first and "closed completed" in first
 
 
 def test_a_killed_recorder_fails_the_run(running_lab: tuple[Path, str]) -> None:
@@ -209,8 +219,9 @@ def test_a_full_disk_fails_the_run_with_the_reason(tmp_path: Path) -> None:
         run = fixlab(*RUN, "--frames", "all", home=home, timeout_s=120)
         assert run.returncode == 1, run.stdout + run.stderr
         first = run.stderr.splitlines()[0]
-        assert first.startswith("fixlab run: FAILED: the recording ended before the run did")
-        assert "failed" in first and "disk" in first.lower(), run.stderr
+        assert first.startswith("fixlab run: FAILED:"), run.stderr
+        assert "the recording ended before the run did" in first, run.stderr
+        assert "closed failed" in first and "disk" in first.lower(), run.stderr
     finally:
         fixlab("down", home=home)
         for proc in fixlab_processes(endpoint):

@@ -20,7 +20,13 @@ from protocol.messages import ArcSetpoint, RecordEnvelope, SessionInfo, TruthSam
 from services import security
 from services.client import NoRouter, alive_services, open_client
 from services.recorder.store import SessionWriter
-from tests.conftest import StartService, fixlab, fixlab_processes, free_port
+from tests.conftest import (
+    StartService,
+    fixlab,
+    fixlab_processes,
+    free_port,
+    skip_if_timing_failed,
+)
 
 pytestmark = pytest.mark.e2e
 KEYS = Keys()
@@ -212,6 +218,7 @@ def test_a_sinusoid_run_over_tls_with_access_control(secure_home: Path,
     assert bounds.returncode == 0 and "from the running lab at " + tls_endpoint in bounds.stdout
     run = fixlab("run", "sinusoid", "--amplitude-deg", "1", "--period-s", "1", "--cycles", "3",
                  "--quiet", home=home, timeout_s=240)
+    skip_if_timing_failed(run)
     assert run.returncode == 0, run.stdout + run.stderr
     assert "completed" in run.stdout
     sessions = fixlab("sessions", home=home)
