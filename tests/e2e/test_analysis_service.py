@@ -85,4 +85,6 @@ def test_queries_errors_and_clean_shutdown(
         assert "stopped cleanly" in service.log()
     assert fixlab_processes(endpoint) == []
     analysis_log = services[0].log()
-    assert analysis_log.count("refused") == 6
+    # Six bad queries in well under a second: refusals are logged with a rate limit, the
+    # first three a second (services/reporting.py Throttle), not one line each.
+    assert analysis_log.count("refused") == 3
