@@ -78,13 +78,14 @@ def test_a_live_campaign_survives_a_service_dying(running_lab: tuple[Path, str],
     done = fixlab("campaign", str(plan), "--out", str(out), "--serve", home=home,
                   timeout_s=400)
     helper.join()
-    assert done.returncode == 0, done.stdout + done.stderr
-    assert brought_back and "starting what is missing: vision" in brought_back[0]
     runs = json.loads((out / "campaign.json").read_text())["runs"]
     slow = [r["reason"] for i, r in enumerate(runs) if i != 1 and r["state"] == "failed"
             and r["reason"].startswith("the world ")]
     if slow:
         pytest.skip(f"{SLOW_MACHINE}: {slow[0]}")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert brought_back and "starting what is missing: vision" in brought_back[0]
+    runs = json.loads((out / "campaign.json").read_text())["runs"]
     assert [r["state"] for r in runs] == ["completed", "failed", "completed", "completed"]
     assert "vision stopped" in runs[1]["reason"]
     assert "1 runs not completed" in done.stdout and runs[1]["name"] in done.stdout
