@@ -352,6 +352,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         if exc.problems:
             kinds = ", ".join(sorted({p.kind for p in exc.problems}))
             print(f"fixlab run: failed checks: {kinds}", file=sys.stderr)
+        for note in exc.notes:
+            print(f"fixlab run: {note}", file=sys.stderr)
         if exc.result is not None:  # what it measured, for the record: not a result
             print("what the failed run measured (not a valid result):\n" + report(exc.result))
         return exc.exit_code

@@ -71,6 +71,7 @@ class RunError(RuntimeError):
         self.exit_code = exit_code
         self.result = result
         self.problems = problems
+        self.notes: list[str] = []  # said after the reason (what became of the session)
 
 
 @dataclass
@@ -322,7 +323,7 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
                 if isinstance(closed, str):
                     if outcome == "completed":  # the run measured, but its record is lost
                         raise RunError(f"the recording was lost: {closed}", 1, result)
-                    print(f"fixlab run: {closed}", file=sys.stderr)
+                    _note(failure, closed)
                 else:
                     info = closed
                     if result is not None:
@@ -330,12 +331,19 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
                     if failure is not None and failure.result is not None:
                         failure.result = dataclasses.replace(failure.result, session=info)
                     if outcome != "completed":
-                        print(f"fixlab run: session {info.name} marked {info.state}",
-                              file=sys.stderr)
+                        _note(failure, f"session {info.name} marked {info.state}")
         finally:
             client_token.undeclare()
     assert result is not None
     return result
+
+
+def _note(failure: RunError | None, note: str) -> None:
+    """Say `note` after the failure's reason (the reason comes first), or now."""
+    if failure is not None:
+        failure.notes.append(note)
+    else:
+        print(f"fixlab run: {note}", file=sys.stderr)
 
 
 def _check_lab_ready(session: zenoh.Session, keys: Keys, collector: _Collector,
