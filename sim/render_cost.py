@@ -13,6 +13,7 @@ live world should not hold a render system (and its driver's threads) it will no
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import math
 import os
@@ -21,6 +22,8 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -111,6 +114,51 @@ def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 2
                       sub_steps=int(found.get("sub_steps", 0)),
                       first_render_s=float(found.get("first_render_s", 0.0)),
                       field_s=[float(v) for v in found.get("field_s", [])])
+
+
+# A SAPIEN probe costs up to PROBE_TIMEOUT_S of a core at every world start, and its answer
+# changes only with the machine: it is kept this long, per machine and setting.
+PROBE_CACHE_S = 24 * 3600.0
+
+
+def probe_cache_path() -> Path:
+    """$XDG_CACHE_HOME/fixlab/sapien-probe.json (default ~/.cache)."""
+    root = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(root) / "fixlab" / "sapien-probe.json"
+
+
+def probe_sapien_cached(fields: int, *, now_s: float, **settings: Any) -> tuple[SapienCost, str]:
+    """probe_sapien, its answer kept for PROBE_CACHE_S (wall clock `now_s`) for the same
+    settings, SAPIEN version and Vulkan device selection; and where the figure came from."""
+    key = json.dumps({"fields": fields, **settings, "sapien": _sapien_version(),
+                      "icd": os.environ.get("VK_ICD_FILENAMES", "")}, sort_keys=True,
+                     default=str)
+    path = probe_cache_path()
+    try:
+        kept = json.loads(path.read_text(encoding="utf-8"))
+        if kept["key"] == key and 0 <= now_s - float(kept["at_s"]) < PROBE_CACHE_S:
+            cost = SapienCost(**kept["cost"])
+            age_min = (now_s - float(kept["at_s"])) / 60
+            return cost, f"measured {age_min:.0f} min ago, kept in {path}"
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # none kept, or from another setting: measure
+    cost = probe_sapien(fields, **settings)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"key": key, "at_s": now_s, "cost": asdict(cost)}),
+                       encoding="utf-8")
+        tmp.replace(path)
+    except OSError:
+        pass  # a read-only home: measure again next time
+    return cost, "measured now"
+
+
+def _sapien_version() -> str:
+    try:
+        return importlib.metadata.version("sapien")
+    except importlib.metadata.PackageNotFoundError:
+        return "none"
 
 
 def _device_name(sapien: object) -> str:

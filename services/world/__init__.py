@@ -45,7 +45,7 @@ from services.world.core import (
     truth_sample,
 )
 from sim.render import SapienRenderer
-from sim.render_cost import exposure_samples, field_costs_s, probe_sapien
+from sim.render_cost import exposure_samples, field_costs_s, probe_sapien_cached
 from sim.world import Exposure, SimWorld
 
 NAME = "world"
@@ -96,13 +96,14 @@ def build_world(config: ServiceConfig, log: logging.Logger) -> tuple[SimWorld, R
                                  world.intrinsics, 4 * PROBE_FIELDS)
     sapien_cost = None
     if settings.renderer != "projection":
-        sapien_cost = probe_sapien(PROBE_FIELDS, exposure_s=exposure_s,
-                                   focal_mm=settings.focal_mm, shader=LIVE_SHADER,
-                                   give_up_above_s=RENDER_BUDGET_SHARE / settings.field_rate_hz)
+        sapien_cost, measured = probe_sapien_cached(
+            PROBE_FIELDS, now_s=time.time(), exposure_s=exposure_s, focal_mm=settings.focal_mm,
+            shader=LIVE_SHADER, give_up_above_s=RENDER_BUDGET_SHARE / settings.field_rate_hz)
         if sapien_cost.device:
-            log.info("SAPIEN's renderer (%s shader): %s; first render %.1f s, fields %s ms",
-                     sapien_cost.shader, sapien_cost.detail, sapien_cost.first_render_s,
-                     ", ".join(f"{v * 1000:.1f}" for v in sapien_cost.field_s) or "none")
+            log.info("SAPIEN's renderer (%s shader): %s; first render %.1f s, fields %s ms "
+                     "(%s)", sapien_cost.shader, sapien_cost.detail, sapien_cost.first_render_s,
+                     ", ".join(f"{v * 1000:.1f}" for v in sapien_cost.field_s) or "none",
+                     measured)
     choice = choose_renderer(settings.renderer, field_rate_hz=settings.field_rate_hz,
                              projection_s=projection_s, sapien=sapien_cost)
     if choice.renderer == "sapien":

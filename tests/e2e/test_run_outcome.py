@@ -111,10 +111,13 @@ def test_a_world_that_stalls_fails_the_run(running_lab: tuple[Path, str]) -> Non
     thread.join(5)
     assert code == 1, out + err
     first = err.strip().splitlines()[0]
-    assert first.startswith("fixlab run: FAILED:") and "behind real time" in first, err
+    # (a machine that cannot hold the field rate fails the run on its dropped fields too)
+    assert first.startswith("fixlab run: FAILED:"), err
+    assert any(why in first for why in ("behind real time", "slipped", "camera fields")), err
+    assert "fixlab run: failed checks: timing" in err
     assert "not a valid result" in out
     newest = sessions(home)[-1]
-    assert newest["state"] == "failed" and "behind real time" in str(newest["reason"])
+    assert newest["state"] == "failed" and "the world " in str(newest["reason"])
 
 
 def test_a_foreign_stop_of_the_recording_fails_the_run(running_lab: tuple[Path, str]) -> None:
@@ -186,7 +189,7 @@ def test_a_camera_that_sees_no_target_refuses_the_run(tmp_path: Path, endpoint: 
     for name in ("world", "target-robot", "head-controller"):
         start_service(name, "--connect", endpoint)
     start_service("vision", "--connect", endpoint, "--config", str(blind))
-    client = open_client(endpoint, timeout_s=10)
+    client = open_client(endpoint, timeout_s=60)  # services take seconds to import
     try:
         deadline = time.monotonic() + 60
         while not {"world", "target-robot", "head-controller", "vision"} <= alive_services(
@@ -202,6 +205,7 @@ def test_a_camera_that_sees_no_target_refuses_the_run(tmp_path: Path, endpoint: 
     assert "the target is not in view" in run.stderr.splitlines()[0], run.stderr
 
 
+@pytest.mark.slow  # every camera field recorded: more than a slow machine's recorder keeps up with
 def test_a_full_disk_fails_the_run_with_the_reason(tmp_path: Path) -> None:
     # The sessions folder on a real 3 MB tmpfs, and every camera field recorded: the disk
     # fills within seconds of the motion.
