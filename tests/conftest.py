@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -98,17 +99,25 @@ def fixlab(*args: str, home: Path, timeout_s: float = 90) -> subprocess.Complete
                           capture_output=True, timeout=timeout_s)
 
 
-@pytest.fixture(scope="module")
-def running_lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str]]:
-    """The whole lab (`fixlab up` on a free port), shared by one test module: (home, endpoint)."""
-    home = tmp_path_factory.mktemp("lab")
+@contextlib.contextmanager
+def lab_up(home: Path) -> Iterator[tuple[Path, str]]:
+    """The whole lab (`fixlab up` on a free port) in `home`, down again after: (home, endpoint)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     up = fixlab("up", "--router-endpoint", endpoint, home=home)
     assert up.returncode == 0, up.stdout + up.stderr
-    yield home, endpoint
-    fixlab("down", home=home)
-    for proc in fixlab_processes(endpoint):
-        proc.kill()
+    try:
+        yield home, endpoint
+    finally:
+        fixlab("down", home=home)
+        for proc in fixlab_processes(endpoint):
+            proc.kill()
+
+
+@pytest.fixture(scope="module")
+def running_lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str]]:
+    """The whole lab, shared by one test module: (home, endpoint)."""
+    with lab_up(tmp_path_factory.mktemp("lab")) as running:
+        yield running
 
 
 def fixlab_processes(endpoint: str) -> list[psutil.Process]:

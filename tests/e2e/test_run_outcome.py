@@ -30,6 +30,7 @@ from tests.conftest import (
     fixlab,
     fixlab_processes,
     free_port,
+    lab_up,
     skip_if_timing_failed,
 )
 
@@ -154,14 +155,8 @@ def test_a_killed_recorder_fails_the_run(running_lab: tuple[Path, str]) -> None:
 @pytest.fixture
 def own_lab(tmp_path: Path) -> Iterator[tuple[Path, str]]:
     """A lab of the test's own, for faults that take the whole lab down."""
-    home = tmp_path / "lab"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    up = fixlab("up", "--router-endpoint", endpoint, home=home)
-    assert up.returncode == 0, up.stdout + up.stderr
-    yield home, endpoint
-    fixlab("down", home=home)
-    for proc in fixlab_processes(endpoint):
-        proc.kill()
+    with lab_up(tmp_path / "lab") as running:
+        yield running
 
 
 def test_a_killed_router_is_named_and_fails_the_run_quickly(own_lab: tuple[Path, str]
