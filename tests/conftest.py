@@ -152,4 +152,5 @@ def live_run(session: zenoh.Session, keys: Keys, params: dict[str, str], **kwarg
 def skip_if_timing_failed(run: subprocess.CompletedProcess[str]) -> None:
     """The same for `fixlab run` as a command: it names the kinds of checks that failed."""
     if run.returncode == 1 and "fixlab run: failed checks: timing\n" in run.stderr:
-        pytest.skip(f"{SLOW_MACHINE}: {run.stderr.strip().splitlines()[0]}")
+        reason = next(line for line in run.stderr.splitlines() if "FAILED" in line)
+        pytest.skip(f"{SLOW_MACHINE}: {reason}")
