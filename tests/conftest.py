@@ -108,9 +108,14 @@ def lab_up(home: Path) -> Iterator[tuple[Path, str]]:
     try:
         yield home, endpoint
     finally:
-        fixlab("down", home=home)
-        for proc in fixlab_processes(endpoint):
-            proc.kill()
+        lab_down(home, endpoint)
+
+
+def lab_down(home: Path, endpoint: str) -> None:
+    """`fixlab down`, then kill whatever of the lab at `endpoint` is still running."""
+    fixlab("down", home=home)
+    for proc in fixlab_processes(endpoint):
+        proc.kill()
 
 
 @pytest.fixture(scope="module")

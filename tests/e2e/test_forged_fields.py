@@ -14,7 +14,6 @@ import zenoh
 from protocol.codec import decode, encode
 from protocol.keys import Keys
 from protocol.messages import (
-    CameraField,
     EncoderSample,
     HeadEvent,
     HeadRecord,
@@ -23,6 +22,7 @@ from protocol.messages import (
 )
 from services.client import alive_services, open_client
 from tests.conftest import ServiceProcess, StartService
+from tests.services.test_vision_fields import meta
 
 pytestmark = pytest.mark.e2e
 KEYS = Keys()
@@ -44,12 +44,7 @@ def up(client: zenoh.Session, services: list[ServiceProcess], names: set[str]) -
 
 
 def field(**changes: object) -> bytes:
-    values: dict[str, object] = dict(stamp_s=10.0, seq=1, exposure_start_s=9.98,
-                                     exposure_end_s=9.9967, width_px=640, height_px=480,
-                                     focal_mm=24.5, renderer="projection", sub_steps=9,
-                                     readout_s=0.001)
-    values.update(changes)
-    return encode(CameraField(**values))  # type: ignore[arg-type]
+    return encode(meta(**changes))
 
 
 def test_vision_survives_bad_fields(start_service: StartService, endpoint: str) -> None:

@@ -7,7 +7,7 @@ import pytest
 import yaml
 
 from services.client import open_client
-from tests.conftest import REPO, StartService, fixlab, fixlab_processes
+from tests.conftest import REPO, StartService, fixlab, fixlab_processes, lab_down
 
 pytestmark = pytest.mark.e2e
 
@@ -15,9 +15,7 @@ pytestmark = pytest.mark.e2e
 @pytest.fixture
 def home(fixlab_home: Path, endpoint: str) -> Iterator[Path]:
     yield fixlab_home
-    fixlab("down", home=fixlab_home)  # whatever a failed test left up
-    for proc in fixlab_processes(endpoint):
-        proc.kill()
+    lab_down(fixlab_home, endpoint)  # whatever a failed test left up
 
 
 def test_up_status_query_down(home: Path, endpoint: str) -> None:

@@ -25,6 +25,7 @@ from tests.conftest import (
     fixlab,
     fixlab_processes,
     free_port,
+    lab_down,
     skip_if_timing_failed,
 )
 
@@ -193,9 +194,7 @@ def test_a_valid_certificate_without_permission_does_not_move_the_arm(
 @pytest.fixture
 def secure_home(fixlab_home: Path, tls_endpoint: str) -> Iterator[Path]:
     yield fixlab_home
-    fixlab("down", home=fixlab_home)  # whatever a failed test left up
-    for proc in fixlab_processes(tls_endpoint):
-        proc.kill()
+    lab_down(fixlab_home, tls_endpoint)  # whatever a failed test left up
 
 
 def test_a_sinusoid_run_over_tls_with_access_control(secure_home: Path,
