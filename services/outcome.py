@@ -61,7 +61,6 @@ class WorldTiming:
     slips: int
     fields: int  # published
     fields_dropped: int
-    step_late_ms_p99: float  # the worst window's
 
     @classmethod
     def between(cls, first: WorldStatus, last: WorldStatus) -> WorldTiming:
@@ -70,8 +69,7 @@ class WorldTiming:
                    real_time_factor=(last.sim_time_s - first.sim_time_s) / wall_s
                    if wall_s > 0 else 0.0,
                    slips=last.slips - first.slips, fields=last.fields - first.fields,
-                   fields_dropped=last.fields_dropped - first.fields_dropped,
-                   step_late_ms_p99=max(first.step_late_ms_p99, last.step_late_ms_p99))
+                   fields_dropped=last.fields_dropped - first.fields_dropped)
 
     def __str__(self) -> str:
         return (f"renderer {self.renderer} ({self.renderer_reason}), real-time factor "
