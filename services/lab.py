@@ -26,6 +26,7 @@ import psutil
 import yaml
 
 from protocol.keys import DEFAULT_ROUTER_ENDPOINT
+from services.home import fixlab_home as fixlab_home  # (re-exported: the lab's state)
 from services.runner import LOG_FILE_ENV
 
 LOCAL_COMMAND_KEY = "x-fixlab-local"
@@ -43,11 +44,6 @@ TLS_FLAG = "--tls-dir"
 
 class LabError(RuntimeError):
     """Something about the lab a user must fix (a bad compose file, a busy port, ...)."""
-
-
-def fixlab_home() -> Path:
-    """Where the lab keeps its state, logs and volumes: $FIXLAB_HOME or ~/.fixlab."""
-    return Path(os.environ.get("FIXLAB_HOME", Path.home() / ".fixlab")).expanduser()
 
 
 def default_compose_file() -> Path:

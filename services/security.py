@@ -28,6 +28,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from protocol.keys import KEY_TABLE, REPLAY_PREFIX, Keys
+from services.home import fixlab_home
 
 ADMIN: Final = "admin"
 ROUTER: Final = "router"
@@ -72,8 +73,6 @@ class CertError(RuntimeError):
 
 def default_certs_dir() -> Path:
     """$FIXLAB_HOME/certs."""
-    from services.lab import fixlab_home  # (lab imports the runner, which imports this)
-
     return fixlab_home() / "certs"
 
 

@@ -26,7 +26,7 @@ from protocol.config import ServiceConfig
 from protocol.messages import FixationModel
 from services.analysis.core import AnalysisCore, QueryError, parse_model_file
 from services.analysis.models import model_roots, read_model_file, save_choice, saved_choice
-from services.lab import fixlab_home
+from services.home import fixlab_home
 from services.params import only
 from services.runner import (
     ServiceContext,

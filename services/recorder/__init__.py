@@ -34,7 +34,7 @@ import zenoh
 from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import ErrorReply, SessionInfo
-from services.lab import fixlab_home
+from services.home import fixlab_home
 from services.params import only as only_params
 from services.params import whole
 from services.recorder.core import CLIENT_ID, SessionBook, sender_stamp, why_close
