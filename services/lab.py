@@ -1,4 +1,4 @@
-"""`fixlab up/down/status`: run the services compose.yaml lists as local processes.
+"""The lab supervisor (`fixlab up/down`): run the services compose.yaml lists as local processes.
 
 The plan (which processes, with which command and environment) is a pure function of the
 compose file; the supervisor starts, watches and stops the processes. State lives under
@@ -17,15 +17,18 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import psutil
 import yaml
+import zenoh
 
-from protocol.keys import DEFAULT_ROUTER_ENDPOINT
+from protocol.keys import DEFAULT_ROUTER_ENDPOINT, Keys
+from services import security
+from services.client import AliveWatcher, NoRouter, open_client
 from services.home import fixlab_home as fixlab_home  # (re-exported: the lab's state)
 from services.runner import LOG_FILE_ENV
 
@@ -350,3 +353,155 @@ def tail(path: str, lines: int = 8) -> str:
     except OSError:
         return ""
     return "\n".join(text.splitlines()[-lines:])
+
+
+# --- bringing the lab up and down (`fixlab up`, `fixlab down`) ------------------------------
+
+
+def up(home: Path, *, compose_file: Path | None, router_endpoint: str, prefix: str,
+       timeout_s: float, secure: bool) -> int:
+    """`fixlab up`: start the compose file's services (or, if the lab is up, those of them
+    that are not running) and wait for their liveliness tokens; the exit code."""
+    state = LabState.load(home)
+    if state and state.running():
+        return _bring_back(state, home, timeout_s)
+    endpoint, certs = _secure_endpoint(router_endpoint, secure)
+    compose_file = compose_file or default_compose_file()
+    plan = plan_local_services(load_compose(compose_file), home=home,
+                               router_endpoint=endpoint, certs=certs)
+    for probe in dict.fromkeys((endpoint, "tcp/" + endpoint.split("/", 1)[1])):
+        try:
+            open_client(probe).close()
+        except NoRouter:
+            continue
+        raise LabError(f"a Zenoh router already answers at {endpoint} (another "
+                       "lab?): stop it, or give --router-endpoint another port")
+    state = LabState(router_endpoint=endpoint, prefix=prefix, compose_file=str(compose_file),
+                     started_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"), secure=secure)
+    t0 = time.monotonic()
+    print(f"starting {len(plan)} services from {compose_file} (logs in {home / 'logs'})")
+    try:
+        state.services.append(start_process(plan[0]))  # the router, first
+        state.save(home)
+        session = open_client(endpoint, timeout_s=timeout_s)
+    except NoRouter:
+        return _abort_up(state, home, f"the router did not answer at {endpoint} "
+                         f"within {timeout_s:g} s", [plan[0].name], state.services)
+    try:
+        failed = _start_and_wait(state, home, plan[1:], session, t0 + timeout_s,
+                                 wait_also=[plan[0].name])
+    finally:
+        session.close()
+    if failed:
+        return _abort_up(state, home, *failed, state.services)
+    for started in state.services:
+        print(f"  {started.name:<16} alive  pid {started.pid:<8} log {started.log_path}")
+    print(f"lab up: {len(plan)} services alive in {time.monotonic() - t0:.2f} s; router "
+          f"{endpoint}, prefix {prefix!r}"
+          + (f"; mutual TLS and access control, certificates in {certs}" if certs else ""))
+    return 0
+
+
+def _secure_endpoint(endpoint: str, secure: bool) -> tuple[str, Path | None]:
+    """The router endpoint and certificate folder of `fixlab up [--secure]`: a secure lab
+    listens on tls/ (its certificates are made in $FIXLAB_HOME/certs if missing)."""
+    if not secure:
+        if endpoint.startswith("tls/"):
+            raise LabError("a tls/ router endpoint is for `fixlab up --secure`")
+        return endpoint, None
+    endpoint = "tls/" + endpoint.split("/", 1)[1]
+    certs = security.default_certs_dir()
+    missing = [name for name in security.IDENTITIES
+               if security.Identity.in_folder(certs, name).missing()]
+    if len(missing) == len(security.IDENTITIES) and not (certs / "ca.crt").exists():
+        security.make_certs(certs)
+        print(f"made the lab CA and {len(security.IDENTITIES)} certificates in {certs}")
+    elif missing:
+        raise LabError(f"{certs} lacks certificates for {', '.join(missing)}: "
+                       f"`fixlab certs --out {certs} --force` makes a new set")
+    return endpoint, certs
+
+
+def _bring_back(state: LabState, home: Path, timeout_s: float) -> int:
+    """The lab is up: start only the services of its compose file that are not running."""
+    running = {s.name for s in state.running()}
+    plan = plan_local_services(load_compose(Path(state.compose_file)), home=home,
+                               router_endpoint=state.router_endpoint,
+                               certs=_secure_endpoint(state.router_endpoint, state.secure)[1])
+    missing = [s for s in plan if s.name not in running]
+    if not missing:
+        print(f"the lab is already up ({', '.join(sorted(running))}; router "
+              f"{state.router_endpoint}). `fixlab status` shows it, `fixlab down` stops it.")
+        return 0
+    if plan[0] in missing:
+        raise LabError("the router of the running lab is gone: `fixlab down`, then "
+                       "`fixlab up`")
+    print(f"the lab is up; starting what is missing: {', '.join(s.name for s in missing)}")
+    state.services = [s for s in state.services if s.name in running]
+    before = list(state.services)
+    t0 = time.monotonic()
+    session = open_client(state.router_endpoint, timeout_s=timeout_s)
+    try:
+        failed = _start_and_wait(state, home, missing, session, t0 + timeout_s)
+    finally:
+        session.close()
+    if failed:
+        return _abort_up(state, home, *failed, [s for s in state.services if s not in before],
+                         keep_state=True)
+    print(f"back up in {time.monotonic() - t0:.2f} s: {', '.join(s.name for s in missing)}")
+    return 0
+
+
+def _start_and_wait(state: LabState, home: Path, services: list[LocalService],
+                    session: zenoh.Session, deadline: float, wait_also: Sequence[str] = ()
+                    ) -> tuple[str, list[str]] | None:
+    """Start services and wait for their liveliness tokens; (why, which) if some failed."""
+    watcher = AliveWatcher(session, Keys(state.prefix))
+    try:
+        for service in services:
+            state.services.append(start_process(service))
+            state.save(home)
+        names = [*wait_also, *(service.name for service in services)]
+        missing = set(names)
+        while missing and time.monotonic() < deadline:
+            missing = watcher.wait_for(names, min(0.2, max(0.0, deadline - time.monotonic())))
+            exited = [s.name for s in state.services if s.process() is None and s.name in missing]
+            if exited:
+                return "exited during start-up", exited
+    finally:
+        watcher.close()
+    if missing:
+        return "no liveliness token within the time allowed", sorted(missing)
+    return None
+
+
+def _abort_up(state: LabState, home: Path, why: str, culprits: list[str],
+              to_stop: Sequence[RunningService], *, keep_state: bool = False) -> int:
+    print(f"fixlab up failed: {', '.join(culprits)}: {why}", file=sys.stderr)
+    for service in state.services:
+        if service.name in culprits:
+            print(f"--- last lines of {service.log_path}:\n{tail(service.log_path)}",
+                  file=sys.stderr)
+    outcome = stop_processes(list(reversed(to_stop)))
+    if keep_state:
+        state.services = [s for s in state.services if s not in to_stop]
+        state.save(home)
+    else:
+        LabState.path(home).unlink(missing_ok=True)
+    print("stopped: " + ", ".join(f"{n} {o}" for n, o in outcome.items()), file=sys.stderr)
+    return 1
+
+
+def down(home: Path, grace_s: float = STOP_GRACE_S) -> int:
+    """`fixlab down`: stop every service the lab started, last first; the exit code."""
+    state = LabState.load(home)
+    if state is None or not state.running():
+        LabState.path(home).unlink(missing_ok=True)
+        print("the lab is not up: nothing to stop")
+        return 0
+    outcome = stop_processes(reversed(state.services), grace_s=grace_s)
+    LabState.path(home).unlink(missing_ok=True)
+    for name, how in outcome.items():
+        print(f"  {name:<16} {how}")
+    print("lab down")
+    return 0

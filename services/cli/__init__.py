@@ -1,0 +1,66 @@
+"""`fixlab`: the lab's command line.
+
+    fixlab up | down | status | certs      start, stop and look at the lab
+    fixlab bounds | zoom | run             what can be tracked, and one experiment
+    fixlab sessions | analyze | replay | repair   the recorded sessions
+    fixlab campaign | validate             the paper's tables, and the bounds checked
+    fixlab service NAME [flags]            run one service in the foreground
+"""
+
+# One module per command group, each with `add_commands(sub)` registering its subcommands
+# (and the function each one runs): a new command goes in its group's module, a new group in
+# a new module listed in GROUPS.
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from types import ModuleType
+
+from services import lab, security
+from services.analysis.core import QueryError
+from services.cli import experiment, lab_commands, sessions, studies
+
+GROUPS: tuple[ModuleType, ...] = (lab_commands, experiment, sessions, studies)
+
+
+def service_modules() -> dict[str, ModuleType]:
+    """Every service `fixlab service NAME` can run: a module with `parser()` and `cli(argv)`."""
+    from services import analysis, head, recorder, router, target_robot, vision, world
+
+    return {"router": router, "analysis": analysis, "world": world, "vision": vision,
+            "head-controller": head, "target-robot": target_robot, "recorder": recorder}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fixlab", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for group in GROUPS:
+        group.add_commands(sub)
+    service = sub.add_parser("service", help="run one service in the foreground",
+                             add_help=False)
+    service.add_argument("name", choices=sorted(service_modules()))
+    service.add_argument("service_args", nargs=argparse.REMAINDER)
+    service.set_defaults(run=None)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "service":
+        service_code: int = service_modules()[args.name].cli(args.service_args)
+        return service_code
+    try:
+        code: int = args.run(args)
+        return code
+    except QueryError as exc:
+        print(f"fixlab {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except (lab.LabError, security.CertError) as exc:
+        print(f"fixlab {args.command}: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130

@@ -1,0 +1,193 @@
+"""Experiments: `fixlab bounds` and `zoom` (what can be tracked), `fixlab run` (one run)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+
+import msgspec
+
+from protocol.codec import decode, to_builtins
+from protocol.config import ServiceConfig
+from protocol.keys import Keys
+from protocol.messages import BoundsReply, ZoomReply
+from services.analysis.core import AnalysisCore, QueryError
+from services.cli.common import client_flags, endpoint_and_prefix, lab_client
+from services.client import NoRouter, error_text, open_client, query
+
+
+def _ask(args: argparse.Namespace, what: str, params: dict[str, str],
+         reply_type: type[BoundsReply] | type[ZoomReply]) -> tuple[msgspec.Struct, str]:
+    """Ask the running lab; compute locally when none answers. Returns (reply, where)."""
+    endpoint, prefix = endpoint_and_prefix(args)
+    keys = Keys(prefix)
+    key = keys.analysis_bounds if what == "bounds" else keys.analysis_zoom
+    if not args.local:
+        try:
+            session = open_client(endpoint)
+        except NoRouter:
+            pass
+        else:
+            try:
+                selector = key + "?" + ";".join(f"{k}={v}" for k, v in params.items())
+                answers = query(session, selector, timeout_s=args.timeout_s)
+            finally:
+                session.close()
+            for answer in answers:
+                if answer.error is not None:
+                    raise QueryError(error_text(answer.error))
+                assert answer.ok is not None
+                return decode(answer.ok, reply_type), f"from the running lab at {endpoint}"
+    defaults = ServiceConfig()
+    core = AnalysisCore(defaults.model, defaults.optics)
+    answer_locally = core.bounds if what == "bounds" else core.zoom
+    reason = "--local" if args.local else f"no analysis service answered at {endpoint}"
+    return answer_locally(params, stamp_s=time.monotonic(), seq=0), f"computed locally ({reason})"
+
+
+def _params(args: argparse.Namespace, names: Sequence[str]) -> dict[str, str]:
+    return {n: repr(getattr(args, n)) for n in names if getattr(args, n) is not None}
+
+
+def _print_reply(reply: msgspec.Struct, where: str, rows: list[tuple[str, str, str]],
+                 as_json: bool) -> None:
+    if as_json:
+        print(json.dumps({"source": where, **to_builtins(reply)}, indent=2))
+        return
+    for label, value, unit in rows:
+        print(f"  {label:<28} {value} {unit}".rstrip())
+    print(f"  ({where}; model: {reply.model.source})")  # type: ignore[attr-defined]
+
+
+def cmd_bounds(args: argparse.Namespace) -> int:
+    params = _params(args, ["focal_mm", "freq_hz", "velocity_dps", "margin"])
+    reply, where = _ask(args, "bounds", params, BoundsReply)
+    assert isinstance(reply, BoundsReply)
+    rows = [("focal length", f"{reply.focal_mm:g}", "mm"),
+            ("field of view", f"{reply.fov_deg:.3f}", "deg"),
+            (f"limit ({reply.margin:g} x FOV/2)", f"{reply.limit_deg:.3f}", "deg")]
+    if reply.motion == "sinusoid":
+        title = f"sinusoid at {reply.freq_hz:g} Hz, {reply.focal_mm:g} mm:"
+        rows += [("camera gain |G|", f"{reply.gain:.4f}", ""),
+                 ("camera phase", f"{reply.phase_deg:.2f}", "deg"),
+                 ("visual error / amplitude", f"{reply.error_per_amplitude:.4f}", ""),
+                 ("max amplitude", f"{reply.max_amplitude_deg:.3f}", "deg")]
+    else:
+        title = f"constant velocity {reply.velocity_dps:g} deg/s, {reply.focal_mm:g} mm:"
+        rows += [("steady-state visual error", f"{reply.predicted_error_deg:.3f}", "deg"),
+                 ("max velocity", f"{reply.max_velocity_dps:.2f}", "deg/s"),
+                 ("trackable", "yes" if reply.trackable else "NO", "")]
+    if not args.json:  # --json prints nothing but the JSON
+        print(title)
+    _print_reply(reply, where, rows, args.json)
+    return 0
+
+
+def cmd_zoom(args: argparse.Namespace) -> int:
+    params = _params(args, ["amplitude_deg", "freq_hz", "velocity_dps", "margin"])
+    reply, where = _ask(args, "zoom", params, ZoomReply)
+    assert isinstance(reply, ZoomReply)
+    if reply.motion == "sinusoid":
+        print(f"zoom for a {reply.amplitude_deg:g} deg sinusoid at {reply.freq_hz:g} Hz:")
+    else:
+        print(f"zoom for a constant velocity of {reply.velocity_dps:g} deg/s:")
+    rows = [("focal length", f"{reply.focal_mm:.2f}",
+             "mm (the lens's longest)" if reply.lens_limited else "mm"),
+            ("field of view", f"{reply.fov_deg:.3f}", "deg"),
+            ("predicted visual error", f"{reply.predicted_error_deg:.3f}", "deg"),
+            (f"limit ({reply.margin:g} x FOV/2)", f"{reply.limit_deg:.3f}", "deg")]
+    _print_reply(reply, where, rows, args.json)
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from services.experiment import RunError, report, run_experiment
+
+    endpoint, prefix = endpoint_and_prefix(args)
+    if args.motion == "sinusoid":
+        params = {"kind": "sinusoid", "amplitude_deg": repr(args.amplitude_deg),
+                  "period_s": repr(args.period_s), "cycles": str(args.cycles)}
+    else:
+        params = {"kind": "ramp", "velocity_dps": repr(args.velocity_dps),
+                  "arc_deg": repr(args.arc_deg)}
+    if args.radius_m is not None:
+        params["radius_m"] = repr(args.radius_m)
+    session = lab_client("run", endpoint)
+    if session is None:
+        return 2
+    frames = 0 if args.frames in (None, "none") else 1 if args.frames == "all" else int(
+        args.frames)
+    try:
+        result = run_experiment(session, Keys(prefix), params, focal_mm=args.focal_mm,
+                                progress=not args.quiet, record=not args.no_record,
+                                frames=frames)
+    except RunError as exc:
+        print(f"fixlab run: FAILED: {exc}" if exc.exit_code == 1 else f"fixlab run: {exc}",
+              file=sys.stderr)
+        if exc.problems:
+            kinds = ", ".join(sorted({p.kind for p in exc.problems}))
+            print(f"fixlab run: failed checks: {kinds}", file=sys.stderr)
+        for note in exc.notes:
+            print(f"fixlab run: {note}", file=sys.stderr)
+        if exc.result is not None:  # what it measured, for the record: not a result
+            print("what the failed run measured (not a valid result):\n" + report(exc.result))
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("fixlab run: aborted; the target robot was told to stop", file=sys.stderr)
+        return 130
+    finally:
+        session.close()
+    print(report(result))
+    return 0
+
+
+def _query_flags(parser: argparse.ArgumentParser) -> None:
+    client_flags(parser)
+    parser.add_argument("--margin", type=float, help="fraction of FOV/2 to stay within (0, 1]")
+    parser.add_argument("--local", action="store_true",
+                        help="compute here with the paper's model; do not ask the lab")
+    parser.add_argument("--timeout-s", type=float, default=2.0, help="query timeout")
+    parser.add_argument("--json", action="store_true", help="print the reply as JSON")
+
+
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    bounds = sub.add_parser("bounds", help="what is trackable at a focal length")
+    bounds.add_argument("--focal-mm", type=float, required=True)
+    motion = bounds.add_mutually_exclusive_group(required=True)
+    motion.add_argument("--freq-hz", type=float, help="sinusoid frequency")
+    motion.add_argument("--velocity-dps", type=float, help="constant velocity")
+    _query_flags(bounds)
+    bounds.set_defaults(run=cmd_bounds)
+    zoom = sub.add_parser("zoom", help="the longest focal length that keeps a motion in view")
+    zoom.add_argument("--amplitude-deg", type=float, help="sinusoid amplitude (with --freq-hz)")
+    zmotion = zoom.add_mutually_exclusive_group(required=True)
+    zmotion.add_argument("--freq-hz", type=float, help="sinusoid frequency")
+    zmotion.add_argument("--velocity-dps", type=float, help="constant velocity")
+    _query_flags(zoom)
+    zoom.set_defaults(run=cmd_zoom)
+    run = sub.add_parser("run", help="run one experiment against the running lab")
+    motions = run.add_subparsers(dest="motion", required=True, metavar="MOTION")
+    sine = motions.add_parser("sinusoid", help="a sinusoidal target motion (section 4)")
+    sine.add_argument("--amplitude-deg", type=float, required=True)
+    sine.add_argument("--period-s", type=float, required=True)
+    sine.add_argument("--cycles", type=int, default=4)
+    sine.add_argument("--focal-mm", type=float, default=24.5,
+                      help="focal length (default 24.5 mm, the paper's)")
+    ramp = motions.add_parser("ramp", help="constant velocity through an arc and back (5.3)")
+    ramp.add_argument("--velocity-dps", type=float, required=True)
+    ramp.add_argument("--arc-deg", type=float, default=20.0)
+    ramp.add_argument("--focal-mm", type=float, default=24.5)
+    for motion_parser in (sine, ramp):
+        motion_parser.add_argument("--radius-m", type=float,
+                                   help="target radius (default 1.34 m sinusoid, 1.37 m ramp)")
+        motion_parser.add_argument("--frames", default="none",
+                                   help="camera fields to record: none (default), all, or N "
+                                        "(every N-th)")
+        motion_parser.add_argument("--no-record", action="store_true",
+                                   help="do not record this run as a session")
+        motion_parser.add_argument("--quiet", action="store_true", help="no progress display")
+        client_flags(motion_parser)
+    run.set_defaults(run=cmd_run)

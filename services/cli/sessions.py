@@ -1,0 +1,206 @@
+"""Recorded sessions: `fixlab sessions`, `analyze`, `replay`, `repair`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import msgspec
+
+from protocol.codec import decode
+from protocol.keys import Keys
+from services import campaign as campaigns
+from services import lab
+from services.cli.common import (
+    client_flags,
+    endpoint_and_prefix,
+    lab_client,
+    serve_flags,
+    serve_model,
+    session_path,
+)
+from services.client import NoRouter, error_text, open_client, query
+
+
+def cmd_sessions(args: argparse.Namespace) -> int:
+    from protocol.messages import SessionInfo
+    from services.recorder.store import list_sessions, sessions_dir
+
+    endpoint, prefix = endpoint_and_prefix(args)
+    if args.close is not None:
+        return _close_session(endpoint, prefix, args.close)
+    listed: list[SessionInfo] | None = None
+    where = ""
+    try:
+        session = open_client(endpoint)
+    except NoRouter:
+        session = None
+    if session is not None:
+        try:
+            answers = query(session, Keys(prefix).recorder_sessions, timeout_s=2.0)
+        finally:
+            session.close()
+        if answers and answers[0].ok is not None:
+            listed = msgspec.json.decode(answers[0].ok, type=list[SessionInfo])
+            where = "from the recorder"
+    if listed is None:
+        folder = sessions_dir(lab.fixlab_home())
+        listed = list_sessions(folder) if folder.is_dir() else []
+        where = f"from {folder} (no recorder answered)"
+    if args.json:
+        print(msgspec.json.format(msgspec.json.encode(listed)).decode())
+        return 0
+    for info in listed:
+        gaps, resets = sum(info.gaps.values()), sum(info.seq_resets.values())
+        print(f"{info.name:<60} {info.state:<10} {info.duration_s:7.1f} s "
+              f"{sum(info.message_counts.values()):8d} msgs  "
+              + (f"GAPS {gaps}" if gaps else "no gaps")
+              + (f", SEQUENCE RESETS {resets}" if resets else "")
+              + (f"  ({info.reason})" if info.reason and info.state != "completed" else ""))
+    print(f"{len(listed)} sessions ({where})")
+    return 0
+
+
+def _close_session(endpoint: str, prefix: str, name: str) -> int:
+    """`fixlab sessions --close NAME`: the recorder ends that session as failed."""
+    from protocol.messages import SessionInfo
+
+    session = lab_client("sessions", endpoint)
+    if session is None:
+        return 2
+    try:
+        answers = query(session, f"{Keys(prefix).recorder_stop}?name={name};outcome=failed;"
+                        "reason=closed by hand", timeout_s=10.0)
+    finally:
+        session.close()
+    if not answers:
+        print("fixlab sessions: no recorder answers; a session its recorder left open is "
+              f"`unclosed`: `fixlab repair {name}` makes it readable", file=sys.stderr)
+        return 1
+    if answers[0].ok is None:
+        print(f"fixlab sessions: {error_text(answers[0].error)}", file=sys.stderr)
+        return 1
+    info = decode(answers[0].ok, SessionInfo)
+    print(f"closed {info.name}: {info.state} ({info.reason}), {info.duration_s:.1f} s, "
+          f"{sum(info.message_counts.values())} messages")
+    return 0
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from services.experiment import RunError, analyze_session, report
+    from services.identification import identify_sessions, summary_table, write_results
+    from services.recorder.store import SessionError
+
+    try:
+        if args.campaign is None and len(args.sessions) == 1 and args.out is None:
+            result = analyze_session(session_path(args.sessions[0]))
+            if not result.summary.acquired:  # nothing it could print measured tracking
+                print(f"fixlab analyze: {args.sessions[0]}: the target was never acquired "
+                      "(the head did not track it at any time during the motion)",
+                      file=sys.stderr)
+                return 1
+            print(report(result))
+            return 0
+        if args.campaign is not None:
+            paths = campaigns.campaign_sessions(Path(args.campaign))
+            out = Path(args.out) if args.out else Path(args.campaign) / "report"
+        elif args.sessions:
+            paths = [session_path(name) for name in args.sessions]
+            out = Path(args.out) if args.out else Path("fixlab-analysis")
+        else:
+            print("fixlab analyze: give sessions or --campaign DIR", file=sys.stderr)
+            return 2
+        ident = identify_sessions(paths)
+        written = write_results(ident, out)
+    except (SessionError, RunError, ValueError) as exc:
+        print(f"fixlab analyze: {exc}", file=sys.stderr)
+        return 1
+    print(summary_table(ident))
+    print(f"wrote {len(written)} files to {out}: " + ", ".join(p.name for p in written))
+    return serve_model(args, out) if args.serve else 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from protocol.keys import REPLAY_PREFIX
+    from services.recorder.store import SessionError
+    from services.replay import ReplayRefused, plan_replay, replay
+
+    endpoint, prefix = endpoint_and_prefix(args)
+    target = prefix if args.live else (args.to_prefix or REPLAY_PREFIX)
+    try:  # refused before anything is sent, and before connecting
+        plan = plan_replay(session_path(args.session), prefix=target, topics=args.topics or (),
+                           live_prefix=prefix, live=args.live,
+                           allow_commands=args.allow_commands)
+        session = open_client(endpoint)
+    except ReplayRefused as exc:
+        print(f"fixlab replay: refused: {exc}", file=sys.stderr)
+        return 2
+    except SessionError as exc:
+        print(f"fixlab replay: {exc}", file=sys.stderr)
+        return 1
+    except NoRouter:
+        print(f"fixlab replay: no router at {endpoint} (`fixlab up`)", file=sys.stderr)
+        return 1
+    if args.live and endpoint.startswith("tls/"):
+        print("fixlab replay: warning: on a secure lab only each key's owner may publish on the "
+              "live prefix; the router drops what admin replays there", file=sys.stderr)
+    try:
+        stats = replay(session, plan, speed=args.speed, progress=not args.quiet)
+    except SessionError as exc:
+        print(f"fixlab replay: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        session.close()
+    print(f"replayed {stats.messages} messages of {plan.path.name} under {stats.prefix!r}: "
+          f"{stats.recorded_span_s:.2f} s recorded in {stats.wall_s:.2f} s")
+    return 0
+
+
+def cmd_repair(args: argparse.Namespace) -> int:
+    from services.recorder.store import SessionError, repair
+
+    try:
+        path, info = repair(session_path(args.session))
+    except SessionError as exc:
+        print(f"fixlab repair: {exc}", file=sys.stderr)
+        return 1
+    gaps, resets = sum(info.gaps.values()), sum(info.seq_resets.values())
+    print(f"repaired {path}: {sum(info.message_counts.values())} messages kept, {gaps} gaps, "
+          f"{resets} sequence resets, marked truncated ({info.reason})")
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    sessions = sub.add_parser("sessions", help="list the recorded sessions")
+    client_flags(sessions)
+    sessions.add_argument("--json", action="store_true")
+    sessions.add_argument("--close", metavar="NAME", help="end the session NAME the recorder "
+                          "still records (it is marked failed, \"closed by hand\")")
+    sessions.set_defaults(run=cmd_sessions)
+    analyze = sub.add_parser("analyze", help="summarize a session, or identify the system "
+                             "from several (figures 4, 5, 7 and results.json)")
+    analyze.add_argument("sessions", nargs="*", help="session names or .mcap files")
+    analyze.add_argument("--campaign", metavar="DIR", help="every session of a campaign folder")
+    analyze.add_argument("--out", metavar="DIR", help="where to write the results and figures")
+    serve_flags(analyze)
+    analyze.set_defaults(run=cmd_analyze)
+    replay = sub.add_parser("replay", help="republish a session with its recorded timing")
+    replay.add_argument("session", help="a session's name or its .mcap file")
+    replay.add_argument("--speed", type=float, default=1.0,
+                        help="time scale (default 1; 0: as fast as possible)")
+    replay.add_argument("--topics", nargs="+", metavar="KEY",
+                        help="only these keys (below the prefix, e.g. head/record)")
+    target = replay.add_mutually_exclusive_group()
+    target.add_argument("--to-prefix", help="publish under this prefix (default fixlab-replay)")
+    target.add_argument("--live", action="store_true",
+                        help="publish under the live lab's prefix (careful: services act on it)")
+    replay.add_argument("--allow-commands", action="store_true",
+                        help="with --live, also replay the keys services act on (world/cmd/*, "
+                             "vision/error, world/encoder, world/@field): this drives the lab")
+    replay.add_argument("--quiet", action="store_true")
+    client_flags(replay)
+    replay.set_defaults(run=cmd_replay)
+    repair = sub.add_parser("repair", help="make a session whose recorder died readable")
+    repair.add_argument("session")
+    repair.set_defaults(run=cmd_repair)

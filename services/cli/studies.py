@@ -1,0 +1,147 @@
+"""Studies of many runs: `fixlab campaign` (the paper's tables) and `validate`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from protocol.config import ServiceConfig
+from protocol.keys import Keys
+from services import campaign as campaigns
+from services import lab
+from services.cli.common import endpoint_and_prefix, lab_client, serve_flags, serve_model
+
+
+def _carry_out_campaign(campaign: campaigns.Campaign, args: argparse.Namespace) -> int:
+    """Run what is left of a campaign (virtual or live); 2 when the lab is down."""
+    from services.campaign import carry_out, live_executor, virtual_executor
+
+    t0 = time.monotonic()
+    if args.virtual:
+        execute, virtual_lab = virtual_executor(args.seed)
+        carry_out(campaign, execute, progress=not args.quiet)
+        t = virtual_lab.timings
+        campaign.add_timings({"wall_s": time.monotonic() - t0, "lab_s": t.lab_s,
+                              "physics_s": t.physics_s, "render_s": t.render_s,
+                              "ncc_s": t.ncc_s, "recording_s": t.recording_s,
+                              "scheduling_s": t.scheduling_s(), "events": t.events})
+    else:
+        endpoint, prefix = endpoint_and_prefix(args)
+        session = lab_client("campaign", endpoint, ", or add --virtual")
+        if session is None:
+            return 2
+        try:
+            carry_out(campaign, live_executor(session, Keys(prefix), progress=not args.quiet),
+                      progress=not args.quiet)
+        finally:
+            session.close()
+        campaign.add_timings({"wall_s": time.monotonic() - t0})
+    campaign.save()
+    return 0
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from services.campaign import Campaign, write_report
+    from services.plans import PlanError, plan_named
+    from services.recorder.store import SessionError
+
+    try:
+        steps = plan_named(args.plan)
+    except PlanError as exc:
+        print(f"fixlab campaign: {exc}", file=sys.stderr)
+        return 2
+    stem = Path(args.plan).stem if args.plan.endswith(".toml") else args.plan
+    out = Path(args.out) if args.out else lab.fixlab_home() / "campaigns" / (
+        f"{stem}-{'virtual' if args.virtual else 'live'}")
+    try:
+        campaign = Campaign.open(out, args.plan, steps, "virtual" if args.virtual else "live")
+    except ValueError as exc:
+        print(f"fixlab campaign: {exc}", file=sys.stderr)
+        return 2
+    print(f"fixlab campaign: {args.plan}, {len(steps)} runs ({len(campaign.pending())} to do),"
+          f" {'virtual time' if args.virtual else 'real time'}, in {out}", file=sys.stderr)
+    try:
+        if campaign.pending() and _carry_out_campaign(campaign, args) == 2:
+            return 2
+        page, summary = write_report(campaign)
+    except KeyboardInterrupt:
+        print(f"fixlab campaign: interrupted; finished sessions are kept in {out}; run the "
+              "same command again to resume", file=sys.stderr)
+        return 130
+    except (RuntimeError, SessionError, ValueError) as exc:
+        print(f"fixlab campaign: {exc}", file=sys.stderr)
+        return 1
+    print(summary)
+    failed = [r for r in campaign.runs if r.state != "completed"]
+    print(f"report: {page}" + (f"  ({len(failed)} runs not completed: "
+                               + ", ".join(r.name for r in failed) + ")" if failed else ""))
+    return serve_model(args, campaign.report_dir) if args.serve else 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from services.analysis.core import QueryError, parse_model_file
+    from services.validate import figure, validate, virtual_probe
+
+    model = ServiceConfig().model
+    if args.model:
+        path = Path(args.model)
+        path = path / "model.json" if path.is_dir() else path
+        try:
+            model = parse_model_file(path.read_bytes(), str(path))
+        except OSError as exc:
+            print(f"fixlab validate: cannot read the model {path}: {exc.strerror}",
+                  file=sys.stderr)
+            return 2
+        except QueryError as exc:
+            print(f"fixlab validate: {exc}", file=sys.stderr)
+            return 2
+    optics = ServiceConfig().optics
+    if not optics.focal_min_mm <= args.focal_mm <= optics.focal_max_mm:
+        print(f"fixlab validate: --focal-mm {args.focal_mm:g} is outside the lens's "
+              f"{optics.focal_min_mm:g}-{optics.focal_max_mm:g} mm", file=sys.stderr)
+        return 2
+    if any(not 0 < f <= 10 for f in args.freq_hz):
+        print("fixlab validate: --freq-hz values must be in (0, 10] Hz", file=sys.stderr)
+        return 2
+    try:
+        result = validate(args.focal_mm, args.freq_hz, ramps=not args.no_ramps, model=model,
+                          probe=virtual_probe(args.focal_mm, args.seed), quiet=args.quiet)
+    except KeyboardInterrupt:
+        print("fixlab validate: interrupted", file=sys.stderr)
+        return 130
+    out = Path(args.out) if args.out else lab.fixlab_home() / "validation" / f"{args.focal_mm:g}mm"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "validation.json").write_text(json.dumps(result.to_json(), indent=2))
+    written = figure(result, model, out / "validation")
+    print(result.table())
+    print(f"wrote {out / 'validation.json'}, " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    campaign = sub.add_parser("campaign", help="run the paper's tables (or a TOML plan) and "
+                              "write the report")
+    campaign.add_argument("plan", help="table1, table2, all, or a plan .toml file")
+    campaign.add_argument("--virtual", action="store_true",
+                          help="in virtual time, in this process (no lab needed)")
+    campaign.add_argument("--out", metavar="DIR", help="the campaign folder (default: "
+                          "$FIXLAB_HOME/campaigns/<plan>-<live|virtual>; resumes if it exists)")
+    campaign.add_argument("--seed", type=int, default=0, help="the virtual world's seed")
+    campaign.add_argument("--quiet", action="store_true", help="no progress display")
+    serve_flags(campaign)
+    campaign.set_defaults(run=cmd_campaign)
+    check = sub.add_parser("validate", help="drive the simulated system across the predicted "
+                           "bounds, in virtual time, and compare")
+    check.add_argument("--focal-mm", type=float, default=24.5)
+    check.add_argument("--freq-hz", type=float, nargs="*", default=[1.0, 2.0, 3.0],
+                       help="the sinusoid lines (default 1 2 3)")
+    check.add_argument("--no-ramps", action="store_true", help="no constant-velocity line")
+    check.add_argument("--model", metavar="MODEL_JSON",
+                       help="predict with an identified model (default: the paper's)")
+    check.add_argument("--seed", type=int, default=0)
+    check.add_argument("--out", metavar="DIR", help="default $FIXLAB_HOME/validation/<F>mm")
+    check.add_argument("--quiet", action="store_true", help="no progress display")
+    check.set_defaults(run=cmd_validate)
