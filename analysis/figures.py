@@ -1,9 +1,16 @@
-"""The paper's figures 4, 5 and 7 from an identification, as PNG and SVG (matplotlib).
-Only plotting lives here; the numerics never import this module."""
+"""Every figure fixlab draws, as PNG and SVG (matplotlib): the paper's figures 4, 5 and 7
+from an identification, and `fixlab validate`'s sweep drawn on figure 5.
+
+Only drawing lives here; the numerics never import this module. The sweep is typed by
+the small Protocols below (services.validate's Line and Validation satisfy them), so that
+this module imports nothing of services/.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Protocol
 
 import matplotlib
 
@@ -11,115 +18,210 @@ matplotlib.use("Agg")  # files only, never a window
 
 import matplotlib.pyplot as plt
 import numpy as np
+import numpy.typing as npt
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from analysis.bounds import error_per_amplitude
-from analysis.identify import Identification, ModelFit
+from analysis.identify import Identification, ModelFit, SinusoidPoint
 from analysis.model import closed_loop_response, ramp_error_per_velocity_s
 from analysis.optics import fov_deg
 from protocol.messages import FixationModel, Optics
 
+PAPER_COLOUR = "C3"  # the paper's numbers are red in every figure
+# Figures 4 and 5 span the paper's Table 1 (0.1 to 3.3 Hz) with a margin on a log axis.
+FREQ_RANGE_HZ = (0.07, 5.0)
+
 
 def _save(figure: Figure, stem: Path) -> list[Path]:
+    """`figure` as stem.png and stem.svg; each `figureN` is `draw_figureN` saved."""
     paths = [stem.with_suffix(".png"), stem.with_suffix(".svg")]
-    figure.tight_layout()
-    figure.savefig(paths[0], dpi=130)
-    figure.savefig(paths[1])
+    figure.savefig(paths[0], dpi=130, bbox_inches="tight")
+    figure.savefig(paths[1], bbox_inches="tight")
     plt.close(figure)
     return paths
 
 
-def figure4(ident: Identification, stem: Path) -> list[Path]:
-    """Frequency response: measured points, the fitted G(s) (both forms), the paper's."""
+def _fit_label(fit: ModelFit) -> str:
+    name = "fitted G(s)" if fit.form == "paper" else "fitted sampled-data model"
+    return (f"{name}: T_A = {fit.T_A_s:.4f} ± {fit.sigma_T_A_s:.4f} s, "
+            f"K_A = {fit.K_A:.1f} ± {fit.sigma_K_A:.1f} 1/s")
+
+
+def _measured_phase_deg(points: Sequence[SinusoidPoint]) -> npt.NDArray[np.float64]:
+    phase = np.array([p.phase_deg for p in points])
+    return np.where(phase > 30, phase - 360, phase)  # lags below zero, as the paper draws them
+
+
+def draw_figure4(ident: Identification) -> Figure:
+    """Frequency response: the measured points, the fitted models, the paper's G(s) drawn
+    over them (dashed, so that it shows where a fit lies on it), and the measured points'
+    residuals against each fit."""
     used = ident.used_sinusoids()
-    freq = np.logspace(np.log10(0.08), np.log10(5.0), 400)
-    figure, (top, bottom) = plt.subplots(2, 1, sharex=True, figsize=(7, 6.5))
-    curves: list[tuple[FixationModel, ModelFit | None, str, str, str]] = [
-        (FixationModel(), None, "paper's G(s): T_A = 0.025 s, K_A = 55", "C7", "--")]
-    for fit, colour in ((ident.paper_fit, "C0"), (ident.sampled_fit, "C2")):
-        if fit is not None and fit.converged:
-            label = (f"{'fitted G(s)' if fit.form == 'paper' else 'fitted sampled-data model'}"
-                     f": T_A = {fit.T_A_s:.4f} s, K_A = {fit.K_A:.1f}")
-            curves.append((fit.model, fit, label, colour, "-"))
-    for model, fit, label, colour, style in curves:
-        g = fit.response(freq) if fit is not None else closed_loop_response(model, freq)
-        top.semilogx(freq, 20 * np.log10(np.abs(g)), style, color=colour, label=label)
-        bottom.semilogx(freq, np.degrees(np.unwrap(np.angle(g))), style, color=colour)
+    freq = np.geomspace(*FREQ_RANGE_HZ, 400)
+    figure, (top, bottom, gain_res, phase_res) = plt.subplots(
+        4, 1, sharex=True, figsize=(7.5, 9.0), height_ratios=[3, 3, 1.3, 1.3])
+    fits = [(fit, colour) for fit, colour in ((ident.paper_fit, "C0"), (ident.sampled_fit, "C2"))
+            if fit is not None and fit.converged]
+    for (fit, colour), width in zip(fits, (4.0, 1.8), strict=False):
+        # Wide and light for the first fit, narrower for the second: both show where they agree.
+        g = fit.response(freq)
+        top.semilogx(freq, 20 * np.log10(np.abs(g)), "-", color=colour, lw=width, alpha=0.6,
+                     label=_fit_label(fit))
+        bottom.semilogx(freq, np.degrees(np.unwrap(np.angle(g))), "-", color=colour, lw=width,
+                        alpha=0.6)
+    # The paper's curve last and on top: thin and dashed, the fits show through its gaps.
+    paper = closed_loop_response(FixationModel(), freq)
+    top.semilogx(freq, 20 * np.log10(np.abs(paper)), "--", color=PAPER_COLOUR, lw=1.3,
+                 zorder=4, label="paper's G(s): T_A = 0.025 s, K_A = 55 1/s")
+    bottom.semilogx(freq, np.degrees(np.unwrap(np.angle(paper))), "--", color=PAPER_COLOUR,
+                    lw=1.3, zorder=4)
+    top.plot([1.0], [20 * np.log10(1.15)], "x", color=PAPER_COLOUR, ms=9, mew=2, zorder=6,
+             label="paper at 1 Hz: +15 % (1.2 dB), -37°")
+    bottom.plot([1.0], [-37.0], "x", color=PAPER_COLOUR, ms=9, mew=2, zorder=6)
     if used:
         f = np.array([p.freq_hz for p in used])
         gain = np.array([p.gain for p in used])
-        phase = np.array([p.phase_deg for p in used])
-        phase = np.where(phase > 30, phase - 360, phase)
-        top.errorbar(f, 20 * np.log10(gain), yerr=20 / np.log(10) * np.array(
-            [p.sigma_gain for p in used]) / gain, fmt="o", mfc="none", color="k",
-            label="measured (reconstructed target)")
-        bottom.errorbar(f, phase, yerr=[p.sigma_phase_deg for p in used], fmt="o", mfc="none",
-                        color="k")
-    top.plot([1.0], [20 * np.log10(1.15)], "x", color="C3", ms=9,
-             label="paper at 1 Hz: +15 %, -37 deg")
-    bottom.plot([1.0], [-37.0], "x", color="C3", ms=9)
+        sigma_db = 20 / np.log(10) * np.array([p.sigma_gain for p in used]) / gain
+        sigma_phase = np.array([p.sigma_phase_deg for p in used])
+        phase = _measured_phase_deg(used)
+        top.errorbar(f, 20 * np.log10(gain), yerr=sigma_db, fmt="o", mfc="white", color="k",
+                     ms=5, zorder=5, label="measured (reconstructed target), ± 1 sigma")
+        bottom.errorbar(f, phase, yerr=sigma_phase, fmt="o", mfc="white", color="k", ms=5,
+                        zorder=5)
+        for fit, colour in fits:
+            g = fit.response(f)
+            # Side by side, not on top of each other: a small shift along the log axis.
+            shift = 1.015 if fit.form == "paper" else 1 / 1.015
+            res_db = 20 * np.log10(gain) - 20 * np.log10(np.abs(g))
+            res_phase = (phase - np.degrees(np.angle(g)) + 180) % 360 - 180
+            gain_res.errorbar(f * shift, res_db, yerr=sigma_db, fmt="o", ms=4, color=colour)
+            phase_res.errorbar(f * shift, res_phase, yerr=sigma_phase, fmt="o", ms=4,
+                               color=colour)
+    for axes in (gain_res, phase_res):
+        axes.axhline(0.0, color="k", lw=0.8)
     top.set_ylabel("gain (dB)")
-    bottom.set_ylabel("phase (deg)")
-    bottom.set_xlabel("target frequency (Hz)")
+    bottom.set_ylabel("phase (°)")
+    gain_res.set_ylabel("gain resid.\n(dB)")
+    phase_res.set_ylabel("phase resid.\n(°)")
+    phase_res.set_xlabel("target frequency (Hz)")
     top.set_title("Figure 4: frequency response of the fixating system (24.5 mm, 1.34 m)")
+    gain_res.set_title("measured - fitted (in the colour of the fit)", fontsize=8, loc="left")
     top.legend(fontsize=7, loc="lower left")
-    for axes in (top, bottom):
+    for axes in (top, bottom, gain_res, phase_res):
         axes.grid(True, which="both", alpha=0.3)
-    return _save(figure, stem)
+    phase_res.set_xlim(*FREQ_RANGE_HZ)
+    figure.align_ylabels()
+    figure.tight_layout()
+    return figure
+
+
+def figure4(ident: Identification, stem: Path) -> list[Path]:
+    return _save(draw_figure4(ident), stem)
+
+
+def _error_contours(axes: Axes, model: FixationModel, freq_hz: npt.NDArray[np.float64],
+                    amplitude_deg: npt.NDArray[np.float64], levels_deg: npt.ArrayLike,
+                    *, linewidth: float, alpha: float = 1.0, labels: bool) -> None:
+    """Lines of constant visual error E(w, A) = A |1 - G(i w)| over (frequency, amplitude)."""
+    error = np.outer(amplitude_deg, [error_per_amplitude(model, f) for f in freq_hz])
+    lines = axes.contour(freq_hz, amplitude_deg, error, levels=levels_deg, colors="C0",
+                         linewidths=linewidth, alpha=alpha)
+    if labels:
+        axes.clabel(lines, fmt="%d°", fontsize=7,
+                    manual=_label_places(model, freq_hz, amplitude_deg, levels_deg))
+
+
+def _label_places(model: FixationModel, freq_hz: npt.NDArray[np.float64],
+                  amplitude_deg: npt.NDArray[np.float64], levels_deg: npt.ArrayLike
+                  ) -> list[tuple[float, float]]:
+    """One label per contour, all at one frequency on the lines' falling (right) branch,
+    where they are evenly spaced and inside the axes (matplotlib's own placement cuts some
+    at the top edge): the highest frequency at which the highest line is still in view."""
+    levels = np.atleast_1d(np.asarray(levels_deg, dtype=float))
+    per_amplitude = np.array([error_per_amplitude(model, f) for f in freq_hz])
+    top_deg = float(amplitude_deg[-1]) * 0.92
+    peak = int(np.argmax(per_amplitude))
+    in_view = [i for i in range(peak, int(0.93 * (len(freq_hz) - 1)) + 1)
+               if levels.max() / per_amplitude[i] < top_deg]
+    at = in_view[-1] if in_view else peak
+    return [(float(freq_hz[at]), float(level / per_amplitude[at])) for level in levels]
+
+
+def _bound_contour(axes: Axes, model: FixationModel, freq_hz: npt.NDArray[np.float64],
+                   amplitude_deg: npt.NDArray[np.float64], half_fov_deg: float, *,
+                   scale: float = 1.0, style: str = "-", linewidth: float = 2.0) -> None:
+    """The line where `scale` E(w, A) reaches half the field of view."""
+    error = np.outer(amplitude_deg, [error_per_amplitude(model, f) for f in freq_hz]) * scale
+    axes.contour(freq_hz, amplitude_deg, error, levels=[half_fov_deg], colors=PAPER_COLOUR,
+                 linewidths=linewidth, linestyles=style)
+
+
+def _legend_below(axes: Axes, columns: int = 2) -> None:
+    """The legend under the axes, where it covers no line and no contour label."""
+    axes.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncols=columns,
+                frameon=False)
+
+
+def draw_figure5(ident: Identification, *, focal_mm: float = 24.5,
+            optics: Optics | None = None) -> Figure:
+    """Lines of constant visual error over (frequency, amplitude), 1° apart, the
+    half-field-of-view bound, and the runs that were made."""
+    optics = optics or Optics()
+    fit = ident.paper_fit
+    identified = fit is not None and fit.converged
+    model = fit.model if fit is not None and identified else FixationModel()
+    freq = np.geomspace(*FREQ_RANGE_HZ, 300)
+    amplitude = np.linspace(0.05, 10.0, 300)
+    half_fov = fov_deg(focal_mm, optics.sensor_width_mm) / 2
+    figure, axes = plt.subplots(figsize=(7, 6))
+    _error_contours(axes, model, freq, amplitude, np.arange(1, 16), linewidth=0.8, labels=True)
+    _bound_contour(axes, model, freq, amplitude, half_fov)
+    axes.plot([], [], color=PAPER_COLOUR, lw=2, label=f"visual error = FOV/2 at {focal_mm:g} mm "
+                                                       f"({half_fov:.2f}°)")
+    axes.plot([], [], color="C0", lw=0.8, label="visual error 1°, 2°, 3° …")
+    if ident.sinusoids:
+        used = [p for p in ident.sinusoids if not p.problems]
+        left = [p for p in ident.sinusoids if p.problems]
+        axes.plot([p.freq_hz for p in used], [p.amplitude_deg for p in used], "o", mfc="white",
+                  color="k", zorder=5, label="runs used (Table 1)")
+        if left:
+            axes.plot([p.freq_hz for p in left], [p.amplitude_deg for p in left], "x",
+                      color=PAPER_COLOUR, mew=2, zorder=5, label="runs left out")
+    axes.set_xscale("log")
+    axes.set_xlim(*FREQ_RANGE_HZ)
+    axes.set_xlabel("target frequency (Hz)")
+    axes.set_ylabel("target amplitude (°)")
+    axes.set_title("Figure 5: lines of constant visual error ("
+                   + ("identified model" if identified else "paper's model") + ")")
+    axes.grid(True, which="both", alpha=0.3)
+    _legend_below(axes)
+    figure.tight_layout()
+    return figure
 
 
 def figure5(ident: Identification, stem: Path, *, focal_mm: float = 24.5,
             optics: Optics | None = None) -> list[Path]:
-    """Lines of constant visual error over (frequency, amplitude), 1 deg apart, the
-    half-field-of-view bound, and the runs that were made."""
-    optics = optics or Optics()
-    fit = ident.paper_fit
-    model = fit.model if fit is not None and fit.converged else FixationModel()
-    freq = np.linspace(0.05, 4.0, 300)
-    amplitude = np.linspace(0.05, 10.0, 300)
-    error = np.outer(amplitude, [error_per_amplitude(model, f) for f in freq])
-    half_fov = fov_deg(focal_mm, optics.sensor_width_mm) / 2
-    figure, axes = plt.subplots(figsize=(7, 5.5))
-    lines = axes.contour(freq, amplitude, error, levels=np.arange(1, 16), colors="C0",
-                         linewidths=0.8)
-    axes.clabel(lines, fmt="%d deg", fontsize=7)
-    axes.contour(freq, amplitude, error, levels=[half_fov], colors="C3", linewidths=2)
-    axes.plot([], [], color="C3", lw=2, label=f"visual error = FOV/2 at {focal_mm:g} mm "
-                                               f"({half_fov:.2f} deg)")
-    axes.plot([], [], color="C0", lw=0.8, label="visual error 1, 2, 3 ... deg")
-    if ident.sinusoids:
-        used = [p for p in ident.sinusoids if not p.problems]
-        left = [p for p in ident.sinusoids if p.problems]
-        axes.plot([p.freq_hz for p in used], [p.amplitude_deg for p in used], "o", mfc="none",
-                  color="k", label="runs (Table 1)")
-        if left:
-            axes.plot([p.freq_hz for p in left], [p.amplitude_deg for p in left], "x",
-                      color="C3", label="runs left out")
-    axes.set_xlabel("target frequency (Hz)")
-    axes.set_ylabel("target amplitude (deg)")
-    identified = fit is not None and fit.converged
-    axes.set_title("Figure 5: lines of constant visual error ("
-                   + ("identified model" if identified else "paper's model") + ")")
-    axes.legend(fontsize=7, loc="upper right")
-    axes.grid(True, alpha=0.3)
-    return _save(figure, stem)
+    return _save(draw_figure5(ident, focal_mm=focal_mm, optics=optics), stem)
 
 
-def figure7(ident: Identification, stem: Path) -> list[Path]:
-    """Steady-state ramp error against velocity, one panel per focal length, with the
-    least-squares lines and the expected slope."""
+def draw_figure7(ident: Identification) -> Figure:
+    """Steady-state ramp error against velocity, one panel per focal length: forward runs
+    below zero, backward above (as in the paper), the least-squares lines and the paper's
+    T/K."""
     focals = sorted({p.focal_mm for p in ident.ramps})
-    figure, panels = plt.subplots(len(focals), 1, sharex=True,
-                                  figsize=(6.5, 1.9 * len(focals) + 1), squeeze=False)
+    # Each panel on its own velocity range: Table 2 goes slower at the longer focal lengths.
+    figure, panels = plt.subplots(len(focals), 1, figsize=(7, 1.8 * len(focals) + 1.2),
+                                  squeeze=False)
     expected = ident.ramp_slope_expected_s()
     paper = ramp_error_per_velocity_s(ident.known)
     for axes, focal in zip(panels[:, 0], focals, strict=True):
         runs = [p for p in ident.ramps if p.focal_mm == focal and not p.problems]
         for p in runs:
             for i, error in enumerate(p.steady_errors_deg):
-                v = p.velocity_dps if i % 2 == 0 else -p.velocity_dps
-                axes.plot(abs(v), error, "o" if v > 0 else "s", mfc="none",
-                          color="C0" if v > 0 else "C1", ms=4)
+                forward = i % 2 == 0  # the stretches alternate, forward first
+                axes.plot(p.velocity_dps, error, "o" if forward else "s", mfc="none",
+                          color="C0" if forward else "C1", ms=4)
         top = max([p.velocity_dps for p in runs], default=1.0) * 1.05
         speeds = np.linspace(0, top, 2)
         slope = ident.ramp_slopes.get(focal)
@@ -127,19 +229,143 @@ def figure7(ident: Identification, stem: Path) -> list[Path]:
             for sign in (1, -1):
                 axes.plot(speeds, sign * slope.slope_s * speeds + slope.intercept_deg, "-",
                           color="k", lw=0.8)
-            label = f"{focal:g} mm: slope {slope.slope_s:.4f} s"
+            label = f"{focal:g} mm: slope {slope.slope_s:.4f} ± {slope.sigma_slope_s:.4f} s"
         else:
-            label = f"{focal:g} mm: no slope"
+            label = f"{focal:g} mm: no slope (fewer than 2 velocities)"
         for sign in (1, -1):
-            axes.plot(speeds, sign * paper * speeds, ":", color="C3", lw=0.8)
-        axes.text(0.01, 0.9, label, transform=axes.transAxes, fontsize=8, va="top")
-        axes.set_ylabel("error (deg)")
+            axes.plot(speeds, sign * paper * speeds, ":", color=PAPER_COLOUR, lw=1.0)
+        # The panel's label sits at the upper left, where the lines are near zero: the y
+        # range is made symmetric and wide enough that the label clears both lines there.
+        reach = max([abs(e) for p in runs for e in p.steady_errors_deg] + [paper * top]) * 1.25
+        axes.set_ylim(-reach, reach)
+        axes.set_xlim(0, top)
+        axes.text(0.015, 0.93, label, transform=axes.transAxes, fontsize=8, va="top",
+                  bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.85, "pad": 1.5})
+        axes.set_ylabel("error (°)")
         axes.grid(True, alpha=0.3)
-    panels[0, 0].set_title(f"Figure 7: steady-state ramp error (expected {expected:.4f} s, "
-                           f"paper's T/K {paper:.4f} s dotted)", fontsize=9)
-    panels[0, 0].plot([], [], "o", mfc="none", color="C0", label="forward")
-    panels[0, 0].plot([], [], "s", mfc="none", color="C1", label="backward")
-    panels[0, 0].plot([], [], "-", color="k", label="least-squares fit")
-    panels[0, 0].legend(fontsize=7, loc="lower right")
-    panels[-1, 0].set_xlabel("target velocity (deg/s)")
-    return _save(figure, stem)
+    panels[-1, 0].set_xlabel("target velocity (°/s)")
+    handles = [
+        panels[0, 0].plot([], [], "o", mfc="none", color="C0", label="forward")[0],
+        panels[0, 0].plot([], [], "s", mfc="none", color="C1", label="backward")[0],
+        panels[0, 0].plot([], [], "-", color="k", lw=0.8, label="least-squares fit")[0],
+        panels[0, 0].plot([], [], ":", color=PAPER_COLOUR, label=f"paper's T/K = {paper:.4f} s")[0],
+    ]
+    figure.suptitle(f"Figure 7: steady-state ramp error (expected slope 1/(K_C K_A) = "
+                    f"{expected:.4f} s)", fontsize=10)
+    # Above the panels, where it hides no point.
+    figure.legend(handles=handles, fontsize=7, loc="upper center", ncols=4, frameon=False,
+                  bbox_to_anchor=(0.5, 1 - 0.3 / figure.get_figheight()))
+    figure.tight_layout(rect=(0, 0, 1, 1 - 0.55 / figure.get_figheight()))
+    return figure
+
+
+def figure7(ident: Identification, stem: Path) -> list[Path]:
+    return _save(draw_figure7(ident), stem)
+
+
+# --- fixlab validate -------------------------------------------------------------------
+
+
+class SweepProbe(Protocol):
+    @property
+    def value(self) -> float: ...  # amplitude (deg) or velocity (deg/s)
+    @property
+    def lost(self) -> bool: ...
+    @property
+    def max_visual_error_deg(self) -> float: ...
+    @property
+    def refused(self) -> str: ...
+
+
+class SweepLine(Protocol):
+    @property
+    def kind(self) -> str: ...  # "sinusoid" or "ramp"
+    @property
+    def freq_hz(self) -> float | None: ...
+    @property
+    def predicted(self) -> float: ...
+    @property
+    def half_fov_deg(self) -> float: ...
+    @property
+    def probes(self) -> Sequence[SweepProbe]: ...
+    @property
+    def simulated(self) -> float | None: ...
+
+
+class Sweep(Protocol):
+    @property
+    def focal_mm(self) -> float: ...
+    @property
+    def half_fov_deg(self) -> float: ...
+    @property
+    def lines(self) -> Sequence[SweepLine]: ...
+
+
+def draw_validation_figure(validation: Sweep, model: FixationModel) -> Figure:
+    """The bound sweep on figure 5: the predicted boundary, the probes, the simulated
+    boundary; and the ramps' largest errors against velocity."""
+    sines = [line for line in validation.lines if line.kind == "sinusoid"]
+    ramps = [line for line in validation.lines if line.kind == "ramp"]
+    figure, panels = plt.subplots(1, 2 if ramps else 1, figsize=(12 if ramps else 7, 5.5),
+                                  squeeze=False)
+    axes = panels[0, 0]
+    top = max([p.value for line in sines for p in line.probes] + [5.0]) * 1.2
+    highest_hz = max([line.freq_hz or 0.0 for line in sines] + [3.0]) * 1.3
+    freq = np.geomspace(0.1, highest_hz, 300)
+    amplitude = np.linspace(0.05, top, 300)
+    _error_contours(axes, model, freq, amplitude, np.arange(1, 30), linewidth=0.5, alpha=0.5,
+                    labels=False)
+    _bound_contour(axes, model, freq, amplitude, validation.half_fov_deg)
+    _bound_contour(axes, model, freq, amplitude, validation.half_fov_deg, scale=model.K_V,
+                   style="--", linewidth=1.0)
+    axes.plot([], [], color=PAPER_COLOUR, lw=2,
+              label=f"predicted: E = FOV/2 ({validation.half_fov_deg:.2f}°)")
+    axes.plot([], [], color=PAPER_COLOUR, lw=1, ls="--",
+              label="K_V E = FOV/2 (the error in the image)")
+    for line in sines:
+        f = line.freq_hz
+        kept = [p.value for p in line.probes if not p.lost and not p.refused]
+        lost = [p.value for p in line.probes if p.lost]
+        axes.plot([f] * len(kept), kept, "o", mfc="none", color="k", ms=5)
+        axes.plot([f] * len(lost), lost, "x", color=PAPER_COLOUR, ms=7)
+        if line.simulated is not None:
+            axes.plot([f], [line.simulated], "D", color="C2", ms=7)
+    axes.plot([], [], "o", mfc="none", color="k", label="probe: target kept")
+    axes.plot([], [], "x", color=PAPER_COLOUR, label="probe: target lost")
+    axes.plot([], [], "D", color="C2", label="simulated boundary")
+    axes.set_xscale("log")
+    axes.set_xlabel("target frequency (Hz)")
+    axes.set_ylabel("target amplitude (°)")
+    axes.set_title(f"Sinusoid bound at {validation.focal_mm:g} mm, validated by simulation")
+    axes.grid(True, which="both", alpha=0.3)
+    _legend_below(axes)
+    if ramps:
+        axes = panels[0, 1]
+        for i, line in enumerate(ramps):
+            axes.axvline(line.predicted, color=PAPER_COLOUR, lw=2,
+                         label="predicted: v T/K = FOV/2" if i == 0 else None)
+            for p in line.probes:
+                axes.plot(p.value, p.max_visual_error_deg, "x" if p.lost else "o",
+                          color=PAPER_COLOUR if p.lost else "k", mfc="none")
+            if line.simulated is not None:
+                axes.axvline(line.simulated, color="C2", ls="--",
+                             label="simulated boundary" if i == 0 else None)
+            if line.probes:
+                speeds = np.linspace(0, max(p.value for p in line.probes) * 1.1, 2)
+                # v T/K, with T/K the one that puts the predicted boundary at FOV/2.
+                axes.plot(speeds, speeds * line.half_fov_deg / line.predicted, "--",
+                          color="C0", label="the model's steady error v T/K" if i == 0 else None)
+        axes.axhline(validation.half_fov_deg, color="C7", ls=":", label="FOV/2")
+        axes.plot([], [], "o", mfc="none", color="k", label="probe: target kept")
+        axes.plot([], [], "x", color=PAPER_COLOUR, label="probe: target lost")
+        axes.set_xlabel("target velocity (°/s)")
+        axes.set_ylabel("largest visual error (°)")
+        axes.set_title("Constant-velocity bound")
+        axes.grid(True, alpha=0.3)
+        _legend_below(axes)
+    figure.tight_layout()
+    return figure
+
+
+def validation_figure(validation: Sweep, model: FixationModel, stem: Path) -> list[Path]:
+    return _save(draw_validation_figure(validation, model), stem)

@@ -266,71 +266,7 @@ def validate(focal_mm: float, freqs_hz: list[float], *, ramps: bool, model: Fixa
 
 
 def figure(validation: Validation, model: FixationModel, stem: Path) -> list[Path]:
-    """The sweep on figure 5: the predicted boundary, the probes, the simulated boundary."""
-    import matplotlib
+    """The sweep drawn on figure 5, as PNG and SVG (analysis.figures draws it)."""
+    from analysis.figures import validation_figure  # matplotlib only when drawing
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from analysis.bounds import error_per_amplitude
-
-    sines = [line for line in validation.lines if line.kind == "sinusoid"]
-    ramps = [line for line in validation.lines if line.kind == "ramp"]
-    fig, panels = plt.subplots(1, 2 if ramps else 1, figsize=(11 if ramps else 7, 5),
-                               squeeze=False)
-    axes = panels[0, 0]
-    top = max([p.value for line in sines for p in line.probes] + [5.0]) * 1.2
-    freq = np.linspace(0.1, max([line.freq_hz or 0 for line in sines] + [3.0]) * 1.3, 300)
-    amplitude = np.linspace(0.05, top, 300)
-    error = np.outer(amplitude, [error_per_amplitude(model, f) for f in freq])
-    axes.contour(freq, amplitude, error, levels=np.arange(1, 30), colors="C0",
-                 linewidths=0.5, alpha=0.5)
-    axes.contour(freq, amplitude, error, levels=[validation.half_fov_deg], colors="C3",
-                 linewidths=2)
-    axes.contour(freq, amplitude, error * model.K_V, levels=[validation.half_fov_deg],
-                 colors="C3", linewidths=1, linestyles="--")
-    axes.plot([], [], color="C3", lw=1, ls="--", label="K_V E = FOV/2 (the error in the image)")
-    axes.plot([], [], color="C3", lw=2, label=f"predicted: E = FOV/2 ({validation.half_fov_deg:.2f}"
-                                                " deg)")
-    for line in sines:
-        f = line.freq_hz
-        kept = [p.value for p in line.probes if not p.lost and not p.refused]
-        lost = [p.value for p in line.probes if p.lost]
-        axes.plot([f] * len(kept), kept, "o", mfc="none", color="k", ms=5)
-        axes.plot([f] * len(lost), lost, "x", color="C3", ms=7)
-        if line.simulated is not None:
-            axes.plot([f], [line.simulated], "D", color="C2", ms=7)
-    axes.plot([], [], "o", mfc="none", color="k", label="probe: target kept")
-    axes.plot([], [], "x", color="C3", label="probe: target lost")
-    axes.plot([], [], "D", color="C2", label="simulated boundary")
-    axes.set_xlabel("target frequency (Hz)")
-    axes.set_ylabel("target amplitude (deg)")
-    axes.set_title(f"Sinusoid bound at {validation.focal_mm:g} mm, validated by simulation")
-    axes.legend(fontsize=7)
-    axes.grid(True, alpha=0.3)
-    if ramps:
-        axes = panels[0, 1]
-        for i, line in enumerate(ramps):
-            axes.axvline(line.predicted, color="C3", lw=2,
-                         label="predicted: v T/K = FOV/2" if i == 0 else None)
-            for p in line.probes:
-                axes.plot(p.value, p.max_visual_error_deg, "x" if p.lost else "o",
-                          color="C3" if p.lost else "k", mfc="none")
-            if line.simulated is not None:
-                axes.axvline(line.simulated, color="C2", ls="--", label="simulated boundary")
-            speeds = np.linspace(0, max(p.value for p in line.probes) * 1.1, 2)
-            axes.plot(speeds, speeds * ramp_error_per_velocity_s_of(line), "--", color="C0",
-                      label="the model's steady error v T/K" if i == 0 else None)
-        axes.axhline(validation.half_fov_deg, color="C7", ls=":", label="FOV/2")
-        axes.set_xlabel("target velocity (deg/s)")
-        axes.set_ylabel("largest visual error (deg)")
-        axes.set_title("Constant-velocity bound")
-        axes.legend(fontsize=7)
-        axes.grid(True, alpha=0.3)
-    fig.tight_layout()
-    paths = [stem.with_suffix(".png"), stem.with_suffix(".svg")]
-    fig.savefig(paths[0], dpi=130)
-    fig.savefig(paths[1])
-    plt.close(fig)
-    return paths
+    return validation_figure(validation, model, stem)
