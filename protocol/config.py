@@ -28,6 +28,8 @@ import msgspec
 from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, Keys
 from protocol.messages import FixationModel, Optics
 
+PHYSICS_RATE_HZ = 565.0  # the world's physics step rate (the paper's encoder rate)
+
 
 class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """The simulated world (`[world]`). The motor constants are the plant's own; the

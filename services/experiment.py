@@ -12,23 +12,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import secrets
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-import msgspec
-import numpy as np
 import zenoh
 
-from analysis.bounds import limit_deg, ramp_error_deg
-from analysis.model import closed_loop_response, ramp_error_per_velocity_s
-from analysis.summary import RunSummary, summarize_run
 from protocol.codec import DecodeError, decode
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
@@ -47,7 +39,6 @@ from protocol.messages import (
 from services.client import AliveWatcher, error_text, query
 from services.outcome import (
     DEFAULT_LIMITS,
-    Problem,
     RunLimits,
     WorldTiming,
     acquisition_problems,
@@ -56,46 +47,25 @@ from services.outcome import (
     world_ready_problems,
     world_run_problems,
 )
-from services.recorder.store import SessionError, SessionFile, read_session, summary_path
+from services.run_result import RunError as RunError
+from services.run_result import RunResult as RunResult
+from services.run_result import analyze_session as analyze_session
+from services.run_result import report as report
+from services.run_result import summarize_streams
+from services.sessions import SessionError as SessionError
+from services.sessions import SessionStreams as SessionStreams
+from services.sessions import Stream
+from services.sessions import recorded_config as recorded_config
+from services.sessions import session_streams as session_streams
 
 LOOP_SERVICES = ("world", "target-robot", "vision", "head-controller")
 
 
-class RunError(RuntimeError):
-    """The run could not start (exit 2) or failed (exit 1); the message says why. A run that
-    went to its end but did not measure what it claims carries what it did measure."""
-
-    def __init__(self, message: str, exit_code: int, result: RunResult | None = None,
-                 problems: tuple[Problem, ...] = ()) -> None:
-        super().__init__(message)
-        self.exit_code = exit_code
-        self.result = result
-        self.problems = problems
-        self.notes: list[str] = []  # said after the reason (what became of the session)
-
-
-@dataclass
-class _Stream:
-    """Samples of one stream with this client's receive times (monotonic)."""
-
-    stamps: list[float] = field(default_factory=list)
-    received: list[float] = field(default_factory=list)
-    values: list[tuple[Any, ...]] = field(default_factory=list)
+class _Stream(Stream):
+    """A stream received live, with this client's receive times (monotonic)."""
 
     def add(self, stamp: float, *values: Any) -> None:
         self.add_received(stamp, time.monotonic(), *values)
-
-    def add_received(self, stamp: float, received: float, *values: Any) -> None:
-        self.received.append(received)
-        self.stamps.append(stamp)
-        self.values.append(values)
-
-    def clock_offset_s(self) -> float:
-        """Sender's clock minus this client's (the smallest difference: least delayed)."""
-        return float(np.min(np.array(self.stamps) - np.array(self.received)))
-
-    def columns(self) -> list[np.ndarray]:
-        return [np.array(c) for c in zip(*self.values, strict=True)] if self.values else []
 
 
 class _Collector:
@@ -186,18 +156,6 @@ class _Collector:
     def close(self) -> None:
         for subscriber in self._subscribers:
             subscriber.undeclare()
-
-
-@dataclass(frozen=True, slots=True)
-class RunResult:
-    plan: MotionPlan
-    summary: RunSummary
-    model: FixationModel
-    model_source: str
-    focal_mm: float
-    fov_limit_deg: float
-    session: SessionInfo | None = None
-    world: WorldTiming | None = None  # live runs: what the world's timing was in the motion
 
 
 def _model(session: zenoh.Session, keys: Keys) -> tuple[FixationModel, str]:
@@ -425,158 +383,3 @@ def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: 
             print(file=sys.stderr)
 
 
-def summarize_streams(plan: MotionPlan, started: float, truth: _Stream, record: _Stream,
-                      model: FixationModel, model_source: str, focal_mm: float) -> RunResult:
-    """The run's summary from the ground truth and the head's record. `started` is when the
-    motion began on the clock the streams' receive times are on (this client's live, the
-    recorder's offline)."""
-    if not truth.values or not record.values:
-        raise RunError("run failed: no ground truth or head record arrived", 1)
-    truth_t, target, truth_pan = (np.array(truth.stamps), *truth.columns())
-    record_t, pan, error, tracking = (np.array(record.stamps), *record.columns())
-    truth_offset, record_offset = truth.clock_offset_s(), record.clock_offset_s()
-    window = (started + plan.motion_start_s, started + plan.motion_end_s)
-    summary = summarize_run(
-        kind=plan.kind, freq_hz=1.0 / plan.period_s if plan.period_s else None,
-        velocity_dps=plan.velocity_dps, truth_t_s=truth_t, truth_target_deg=target,
-        truth_pan_deg=truth_pan, record_t_s=record_t, record_pan_deg=pan,
-        record_error_deg=error, record_tracking=tracking.astype(bool),
-        motion_window_truth_s=(window[0] + truth_offset, window[1] + truth_offset),
-        motion_window_record_s=(window[0] + record_offset, window[1] + record_offset),
-        cruise_windows_record_s=[(started + a + record_offset, started + b + record_offset)
-                                 for a, b in plan.cruise_s])
-    optics = ServiceConfig().optics
-    return RunResult(plan=plan, summary=summary, model=model, model_source=model_source,
-                     focal_mm=focal_mm, fov_limit_deg=limit_deg(focal_mm, optics, 1.0))
-
-
-@dataclass(frozen=True)
-class SessionStreams:
-    """What a recorded session holds of one run: its plan, when it started (recorder
-    clock), the ground truth and the head's record (stamps on their senders' clocks, with
-    the recorder's receive times), and the focal length."""
-
-    recorded: SessionFile
-    plan: MotionPlan
-    started_s: float
-    truth: _Stream
-    record: _Stream
-    focal_mm: float
-
-    def windows(self) -> tuple[tuple[float, float], tuple[float, float],
-                               list[tuple[float, float]]]:
-        """The experiment motion on the record's clock and on the truth's, and a ramp's
-        constant-velocity stretches on the record's clock."""
-        record_offset = self.record.clock_offset_s()
-        truth_offset = self.truth.clock_offset_s() if self.truth.values else 0.0
-        start, p = self.started_s, self.plan
-        return ((start + p.motion_start_s + record_offset, start + p.motion_end_s + record_offset),
-                (start + p.motion_start_s + truth_offset, start + p.motion_end_s + truth_offset),
-                [(start + a + record_offset, start + b + record_offset) for a, b in p.cruise_s])
-
-
-def session_streams(path: Path) -> SessionStreams:
-    """Read one run's streams from its session (SessionError when it holds no run)."""
-    recorded = read_session(path)
-    keys = Keys(_recorded_prefix(recorded))
-    starts = [(m, decode(m.payload, MotionStatus)) for m in recorded.on(keys.target_status)]
-    started = [(m, s) for m, s in starts if s.state == "started" and s.plan is not None]
-    if not started:
-        raise SessionError(f"{path}: no motion started in this session (no target/status "
-                           "'started' with its plan)")
-    message, status = started[0]
-    assert status.plan is not None
-    truth, record = _Stream(), _Stream()
-    for m in recorded.on(keys.world_truth):
-        t = decode(m.payload, TruthSample)
-        truth.add_received(t.stamp_s, m.envelope.received_s, t.target_deg, t.pan_deg)
-    for m in recorded.on(keys.head_record):
-        r = decode(m.payload, HeadRecord)
-        record.add_received(r.stamp_s, m.envelope.received_s, r.pan_deg, r.visual_error_deg,
-                            r.tracking)
-    if not record.values:
-        raise SessionError(f"{path}: no head record in this session")
-    focal_mm = float(recorded.experiment.get("focal_mm", "24.5"))
-    return SessionStreams(recorded, status.plan, message.envelope.received_s, truth, record,
-                          focal_mm)
-
-
-def recorded_config(recorded: SessionFile, service: str) -> ServiceConfig | None:
-    """A service's configuration as the session recorded it."""
-    entry = recorded.metadata.get(f"fixlab.config.{service}")
-    if entry is None:
-        return None
-    return msgspec.convert(json.loads(entry["json"])["config"], ServiceConfig)
-
-
-def analyze_session(path: Path) -> RunResult:
-    """What `fixlab run` printed, from a recorded session alone."""
-    streams = session_streams(path)
-    config = recorded_config(streams.recorded, "analysis")
-    model, source = ServiceConfig().model, "the paper's model"
-    if config is not None:
-        model, source = config.model, "the analysis service's model when the session was recorded"
-    result = summarize_streams(streams.plan, streams.started_s, streams.truth, streams.record,
-                               model, source, streams.focal_mm)
-    summary = summary_path(path)
-    if summary.exists():
-        result = dataclasses.replace(result, session=msgspec.json.decode(
-            summary.read_bytes(), type=SessionInfo))
-    return result
-
-
-def _recorded_prefix(recorded: SessionFile) -> str:
-    for m in recorded.messages:
-        if "/" in m.key:
-            return m.key.split("/", 1)[0]
-    raise SessionError(f"{recorded.path} holds no messages")
-
-
-def report(result: RunResult) -> str:
-    """The summary as a user reads it."""
-    p, s, m = result.plan, result.summary, result.model
-    lines = []
-    if p.kind == "sinusoid" and (s.gain is None or s.phase_deg is None):
-        lines.append(f"sinusoid {p.amplitude_deg:g} deg, period {p.period_s:g} s: no gain or "
-                     "phase (the ground truth gives none)")
-    elif p.kind == "sinusoid":
-        assert p.period_s and s.gain is not None and s.phase_deg is not None
-        g = complex(closed_loop_response(m, 1.0 / p.period_s))
-        lines += [
-            f"sinusoid {p.amplitude_deg:g} deg, period {p.period_s:g} s, {p.cycles} cycles, at "
-            f"{result.focal_mm:g} mm and {p.radius_m:g} m",
-            f"  camera gain against the target   {s.gain:.3f}   (G(s) predicts {abs(g):.3f})",
-            f"  camera phase against the target  {s.phase_deg:.1f} deg   (G(s) predicts "
-            f"{math.degrees(math.atan2(g.imag, g.real)):.1f} deg)",
-        ]
-    else:
-        assert p.velocity_dps is not None
-        steady = ", ".join(f"{e:+.3f}" for e in s.steady_errors_deg) or "none found"
-        lines += [
-            f"ramp {p.velocity_dps:g} deg/s over {p.arc_deg:g} deg, forward and back, at "
-            f"{result.focal_mm:g} mm and {p.radius_m:g} m",
-            f"  steady-state visual error        {steady} deg (forward, back)",
-            "  per unit velocity                "
-            + (f"{s.steady_error_per_velocity_s:.4f} s" if s.steady_error_per_velocity_s
-               else "-")
-            + f"   (the paper's v T/K: {ramp_error_per_velocity_s(m):.4f} s, "
-              f"{ramp_error_deg(m, p.velocity_dps):.3f} deg)",
-        ]
-    if not s.acquired:
-        lines.append("  THE TARGET WAS NEVER ACQUIRED: nothing here measures tracking")
-    lines += [
-        f"  largest visual error             {s.max_visual_error_deg:.3f} deg   (FOV/2 at "
-        f"{result.focal_mm:g} mm: {result.fov_limit_deg:.3f} deg)",
-        "  target lost                      "
-        + (f"YES, {s.lost_at_s:.2f} s into the motion" if s.lost else "no"),
-        f"  (predictions from {result.model_source})",
-    ]
-    if result.world is not None:
-        lines.append(f"  world during the motion           {result.world}")
-    if result.session is not None:
-        info = result.session
-        gaps = sum(info.gaps.values())
-        lines.append(f"  session {info.name} ({info.state}): "
-                     f"{sum(info.message_counts.values())} messages, "
-                     + (f"GAPS: {info.gaps}" if gaps else "no gaps"))
-    return "\n".join(lines)

@@ -37,10 +37,9 @@ from analysis.model import (
 from analysis.summary import acquired
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
-from services.analysis.core import IdentifiedModel
-from services.experiment import SessionStreams, recorded_config, session_streams
-from services.recorder.store import SessionError
-from services.virtual import VirtualTiming
+from protocol.model_file import IdentifiedModel
+from services.sessions import SessionError, SessionStreams, recorded_config, session_streams
+from services.virtual_timing import VirtualTiming
 
 # One hop through the router on loopback (FIELD-NOTES: 0.33-0.42 ms round trip), where the
 # session does not say (the virtual runner records its own).

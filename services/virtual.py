@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
-
 from protocol.clock import ServiceClock, Stamper
 from protocol.codec import decode, encode
 from protocol.config import ServiceConfig
@@ -60,47 +59,15 @@ from services.target_robot.core import (
     RobotCore,
     motion_plan,
 )
+from services.virtual_timing import VirtualTiming as VirtualTiming
 from services.vision.core import TargetTracker, read_field, visual_error
 from services.world.core import TRUTH_EVERY, CommandIntake, field_meta, truth_sample
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
-from sim.scene import PHYSICS_RATE_HZ, FixationScene
+from sim.scene import FixationScene
 from sim.world import Exposure, SimWorld
 
 Deliver = Callable[[bytes, bytes | None], None]
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class VirtualTiming:
-    """The per-message timing of the virtual lab, taken from the real lab on this machine
-    (FIELD-NOTES and bench/): a hop through the router, a field's render and readout, the
-    matcher's time per field, and where in their periods the loops start."""
-
-    transport_s: float = 0.00025
-    # How late, besides the hop, the loops of the live lab on this 2-core machine take up
-    # the encoder (head) and the pan command (world): loops that poll once a cycle and wake
-    # late for want of the CPU. Set so that a virtual Table 1 fitted in the paper's form
-    # gives the live lab's T_A (README, "How the world's motor constants were chosen").
-    scheduling_s: float = 0.00065
-    render_s: float = 0.0025
-    processing_s: float = 0.0004
-    head_phase_s: float = 0.0009
-    robot_phase_s: float = 0.0013
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.head_phase_s < 1.0 / PHYSICS_RATE_HZ:
-            raise ValueError("virtual timing: the head's cycles must start between two of "
-                             "the world's steps")
-
-    @property
-    def plant_delay_s(self) -> float:
-        """The mean delay from the head's record to the motion, besides the controller's
-        hold: the encoder's age when the head records it (its latency plus, on average,
-        half a step) and the command's latency less the half step by which the world
-        applies it early (from the start of the step in which it arrives). The head's clock
-        drifts (CLOCKS), so the two loops' phases take every value in turn, and on average
-        these add up to the two latencies."""
-        return 2.0 * (self.transport_s + self.scheduling_s)
 
 
 # Each service stands for its own workstation: clocks that disagree, as in the paper's lab.

@@ -27,12 +27,12 @@ import numpy as np
 import numpy.typing as npt
 import sapien
 
+from protocol.config import PHYSICS_RATE_HZ as PHYSICS_RATE_HZ
 from sim.assets import DEFAULT_NODAL_OFFSET_M, PLATE_OFFSET_M, TARGET_PLATE_M
 from sim.puma560 import JOINT_LIMITS_DEG
 from sim.urdf import ASSETS, CAMERA_LINK, PAN_JOINT, TARGET_LINK
 
 FloatArray = npt.NDArray[np.float64]
-PHYSICS_RATE_HZ = 565.0
 
 
 class ReachError(ValueError):

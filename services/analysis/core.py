@@ -22,6 +22,7 @@ from analysis.bounds import (
 )
 from analysis.model import critical_gain, loop_gain, low_frequency_delay_s, stability_gain
 from protocol.messages import BoundsReply, FixationModel, ModelReply, Optics, ZoomReply
+from protocol.model_file import IdentifiedModel as IdentifiedModel
 from services.params import QueryError as QueryError  # (where the other modules found it)
 from services.params import number, only
 
@@ -47,12 +48,6 @@ class _Range:
         left = "[" if self.low_inclusive else "("
         right = "]" if self.high_inclusive else ")"
         return f"{left}{self.low:g}, {self.high:g}{right}"
-
-
-class IdentifiedModel(msgspec.Struct, frozen=True, kw_only=True):
-    """The file an identification writes (model.json) and `analysis/load` reads."""
-
-    model: FixationModel
 
 
 def parse_model_file(raw: bytes, where: str) -> FixationModel:

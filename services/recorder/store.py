@@ -1,18 +1,6 @@
-"""Sessions on disk: one MCAP file per session, and a JSON summary beside it.
+"""Sessions on disk: writing one MCAP file per session and a JSON summary beside it, and
+repairing a file whose recorder died. The format, and reading it, are services/sessions.py.
 
-Each Zenoh key is an MCAP channel (its topic is the key) whose messages are the payloads
-byte for byte: JSON messages carry the JSON Schema of their protocol type (message encoding
-`json`, schema encoding `jsonschema`, which Foxglove reads); camera fields are raw mono8
-bytes (encoding `fixlab.mono8`). Beside every channel, `fixlab-recorder/envelope/<key>`
-holds a RecordEnvelope per message, in the same order, batched (EnvelopeBatch: one record
-per channel each time a chunk goes to disk, so recording costs one MCAP record per message,
-not two): the
-sender's stamp and sequence number, the recorder's receive time, Zenoh's HLC timestamp and
-the attachment. MCAP log_time is the recorder's receive time, publish_time the sender's
-stamp (both ns on their own clocks), sequence the sender's sequence number.
-
-Metadata records: `fixlab.session` (name, experiment, start, frames, protocol version),
-`fixlab.config.<service>` (each service's configuration), `fixlab.outcome` (how it ended).
 The writer finishes a chunk at least every second, so a recorder killed mid-session leaves
 a file whose data up to the last chunk a stream reader can read; `repair` rewrites it whole.
 
@@ -24,18 +12,17 @@ in its summary (rewriting allocated bytes needs no free space).
 from __future__ import annotations
 
 import base64
-import collections
 import errno
 import json
 import os
 import shutil
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
 import msgspec
+from foxglove.messages import RawImage, Timestamp
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata, Schema
@@ -49,22 +36,36 @@ from protocol.messages import (
     REPLY_TYPES,
     STATUS_TYPES,
     STREAM_TYPES,
+    CameraField,
     EnvelopeBatch,
     RecordEnvelope,
     SessionInfo,
 )
 from services.recorder.core import SessionBook, sender_stamp, session_name
+from services.sessions import (
+    CONFIG_METADATA,
+    ENVELOPE_PREFIX,
+    FORMAT_VERSION,
+    OUTCOME_METADATA,
+    PROFILE,
+    RAW_IMAGE_SCHEMA,
+    SESSION_METADATA,
+    hlc_epoch_ns,
+)
 
-ENVELOPE_PREFIX = "fixlab-recorder/envelope/"
-FIELD_ENCODING = "fixlab.mono8"
+# Readers and the recorder found these here before services/sessions.py held them.
+from services.sessions import Recorded as Recorded
+from services.sessions import SessionError as SessionError
+from services.sessions import SessionFile as SessionFile
+from services.sessions import list_sessions as list_sessions
+from services.sessions import read_session as read_session
+from services.sessions import resolve as resolve
+from services.sessions import summary_path as summary_path
+
 CHUNK_BYTES = 4 * 1024 * 1024
 MAX_BATCH = 2000  # envelopes held before a batch is written anyway
-PROFILE = "fixlab"
 SUMMARY_RESERVE_BYTES = 16 * 1024  # a SessionInfo is a few kB
-
-
-class SessionError(ValueError):
-    """A session that does not exist, or a file that is not a readable fixlab session."""
+CAMERA_FRAME = "camera"  # the frame_id of the camera fields' RawImage
 
 
 def describe_os_error(exc: BaseException) -> str:
@@ -98,17 +99,21 @@ class SessionWriter:
         self._writer.start(profile=PROFILE, library="fixlab")
         self._channels: dict[str, tuple[int, int]] = {}  # key -> (channel, envelope channel)
         self._schemas: dict[str, int] = {}
-        self._writer.add_metadata("fixlab.session", {
+        self._writer.add_metadata(SESSION_METADATA, {
             "name": info.name, "experiment": json.dumps(info.experiment),
             "started_at": info.started_at, "frames": str(info.frames),
-            "protocol_version": str(PROTOCOL_VERSION)})
+            "protocol_version": str(PROTOCOL_VERSION), "format_version": str(FORMAT_VERSION)})
+        # Where a sample has no HLC timestamp, its log time is the session's start on the
+        # epoch plus the recorder's time since its first sample (virtual runs: their time).
+        self._epoch_start_ns = time.time_ns()
+        self._clock_start_s: float | None = None
         envelope = json.dumps(json_schema(EnvelopeBatch)).encode()
         self._envelope_schema = self._writer.register_schema(
             "fixlab.EnvelopeBatch", "jsonschema", envelope)
         self._pending: dict[str, list[tuple[int, int, int, RecordEnvelope]]] = {}
 
     def add_config(self, service: str, config: dict[str, Any]) -> None:
-        self._writer.add_metadata(f"fixlab.config.{service}",
+        self._writer.add_metadata(f"{CONFIG_METADATA}{service}",
                                   {"json": json.dumps(config, sort_keys=True)})
 
     def _schema(self, type_name: str, schema: dict[str, Any]) -> int:
@@ -123,7 +128,10 @@ class SessionWriter:
             kind = (STREAM_TYPES.get(name or "") or STATUS_TYPES.get(name or "")
                     or REPLY_TYPES.get(name or ""))
             if key == self.keys.world_field:
-                schema_id, encoding = 0, FIELD_ENCODING
+                raw = RawImage.get_schema()
+                schema_id = self._writer.register_schema(raw.name, raw.encoding, raw.data)
+                encoding = "protobuf"
+                assert raw.name == RAW_IMAGE_SCHEMA
             elif kind is not None:
                 schema_id = self._schema(kind.__name__, json_schema(kind))
                 encoding = "json"
@@ -136,15 +144,28 @@ class SessionWriter:
             self._channels[key] = (channel, envelope)
         return self._channels[key]
 
+    def _log_ns(self, envelope: RecordEnvelope) -> int:
+        """The message's time on the epoch: its HLC timestamp, else the recorder's clock
+        from the session's start (never before the epoch)."""
+        hlc = hlc_epoch_ns(envelope.hlc)
+        if hlc is not None:
+            return hlc
+        if self._clock_start_s is None:
+            self._clock_start_s = envelope.received_s
+        since_s = envelope.received_s - self._clock_start_s
+        return max(0, self._epoch_start_ns + round(since_s * 1e9))
+
     def write(self, key: str, payload: bytes, envelope: RecordEnvelope) -> None:
         channel, _ = self._channel(key, payload)
-        log_ns = max(0, int(envelope.received_s * 1e9))
-        publish_ns = (max(0, int(envelope.sender_stamp_s * 1e9))
-                      if envelope.sender_stamp_s is not None else log_ns)
+        log_ns = self._log_ns(envelope)
+        if key == self.keys.world_field:
+            payload = _raw_image(payload, envelope, log_ns)
         sequence = (envelope.sender_seq or 0) & 0xFFFFFFFF
-        self._writer.add_message(channel, log_ns, payload, publish_ns, sequence)
+        # publish_time: the senders' own stamps are on their own clocks (kept in the payload
+        # and the envelope); MCAP asks for the log time where no other is known.
+        self._writer.add_message(channel, log_ns, payload, log_ns, sequence)
         pending = self._pending.setdefault(key, [])
-        pending.append((log_ns, publish_ns, sequence, envelope))
+        pending.append((log_ns, log_ns, sequence, envelope))
         if len(pending) >= MAX_BATCH:
             self._write_envelopes(key)
 
@@ -183,7 +204,7 @@ class SessionWriter:
         try:
             for key in list(self._pending):
                 self._write_envelopes(key)
-            self._writer.add_metadata("fixlab.outcome", _outcome_metadata(info))
+            self._writer.add_metadata(OUTCOME_METADATA, _outcome_metadata(info))
             self._writer.finish()
         except Exception as exc:  # OSError, or the writer's state after one
             failure = exc
@@ -197,6 +218,22 @@ class SessionWriter:
             info = msgspec.structs.replace(info, state="failed", reason=reason)
         write_summary(self.path, info)
         return info
+
+
+def _raw_image(pixels: bytes, envelope: RecordEnvelope, log_ns: int) -> bytes:
+    """A camera field as a protobuf foxglove.RawImage (mono8), its pixels byte for byte; the
+    size from the field's metadata, or one row where that does not fit the bytes."""
+    width, height = len(pixels), 1
+    try:
+        meta = msgspec.json.decode(base64.b64decode(envelope.attachment_b64 or ""),
+                                   type=CameraField)
+        if meta.width_px * meta.height_px == len(pixels):
+            width, height = meta.width_px, meta.height_px
+    except (msgspec.DecodeError, msgspec.ValidationError, ValueError):
+        pass  # kept as it came; the reader gives back the same bytes
+    stamp = Timestamp(sec=log_ns // 1_000_000_000, nsec=log_ns % 1_000_000_000)
+    return RawImage(timestamp=stamp, frame_id=CAMERA_FRAME, width=width, height=height,
+                    encoding="mono8", step=width, data=pixels).encode()
 
 
 def _outcome_metadata(info: SessionInfo) -> dict[str, str]:
@@ -226,10 +263,6 @@ def open_session(folder: Path, keys: Keys, requested_name: str, experiment: dict
     raise FileExistsError(f"no free file name for {base} in {folder}")
 
 
-def summary_path(path: Path) -> Path:
-    return path.with_suffix(".json")
-
-
 def write_summary(path: Path, info: SessionInfo, *, reserve: int = 0) -> None:
     """The session's summary JSON beside it, padded with spaces to `reserve` bytes. Where a
     summary at least as large exists (the one reserved at the start), it is rewritten in
@@ -256,114 +289,6 @@ def write_summary(path: Path, info: SessionInfo, *, reserve: int = 0) -> None:
     except OSError:
         tmp.unlink(missing_ok=True)
         raise
-
-
-def list_sessions(folder: Path) -> list[SessionInfo]:
-    """Every session in a folder; one whose recorder died before closing it is `unclosed`."""
-    found = []
-    for mcap_path in sorted(folder.glob("*.mcap")):
-        summary = summary_path(mcap_path)
-        if summary.exists():
-            try:
-                found.append(msgspec.json.decode(summary.read_bytes(), type=SessionInfo))
-                continue
-            except msgspec.DecodeError:
-                pass
-        found.append(SessionInfo(name=mcap_path.stem, path=str(mcap_path), experiment={},
-                                 started_at="", state="unclosed",
-                                 reason="the recorder did not close it: `fixlab repair` it"))
-    # A summary still saying "recording" is one the recorder reserved and never rewrote.
-    return [msgspec.structs.replace(
-        s, state="unclosed", reason="the recorder did not close it: `fixlab repair` it")
-        if s.state == "recording" else s for s in found]
-
-
-def resolve(session: str, folder: Path) -> Path:
-    """A session's file from its name or a path; SessionError if there is none."""
-    candidates = [Path(session), folder / session, folder / f"{session}.mcap"]
-    for candidate in candidates:
-        if candidate.is_file():
-            return candidate
-    names = ", ".join(p.stem for p in sorted(folder.glob("*.mcap"))[-5:]) or "none"
-    raise SessionError(f"no session {session!r} (in {folder}; the newest: {names})")
-
-
-@dataclass(frozen=True, slots=True)
-class Recorded:
-    """One recorded message with its envelope."""
-
-    key: str
-    payload: bytes
-    log_time_ns: int
-    envelope: RecordEnvelope
-
-    @property
-    def attachment(self) -> bytes | None:
-        b64 = self.envelope.attachment_b64
-        return base64.b64decode(b64) if b64 is not None else None
-
-
-@dataclass
-class SessionFile:
-    """A session read back: its metadata and its messages in log-time order."""
-
-    path: Path
-    metadata: dict[str, dict[str, str]]
-    messages: list[Recorded]
-
-    @property
-    def experiment(self) -> dict[str, str]:
-        result: dict[str, str] = json.loads(self.metadata.get("fixlab.session", {}).get(
-            "experiment", "{}"))
-        return result
-
-    def on(self, key: str) -> list[Recorded]:
-        return [m for m in self.messages if m.key == key]
-
-
-def read_session(path: Path) -> SessionFile:
-    """Read a whole session (SessionError if it is not a readable fixlab session)."""
-    try:
-        with open(path, "rb") as stream:
-            reader = make_reader(stream)
-            header = reader.get_header()
-            if header.profile != PROFILE:
-                raise SessionError(f"{path} is an MCAP file but not a fixlab session "
-                                   f"(profile {header.profile!r})")
-            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-            version = metadata.get("fixlab.session", {}).get("protocol_version")
-            if version != str(PROTOCOL_VERSION):
-                raise SessionError(f"{path} was recorded with protocol version {version}; this "
-                                   f"fixlab reads version {PROTOCOL_VERSION}")
-            return SessionFile(path, metadata, _pair(
-                (channel.topic, message) for _, channel, message in reader.iter_messages(
-                    log_time_order=False)))
-    except (McapError, OSError, ValueError, KeyError, AssertionError) as exc:
-        if isinstance(exc, SessionError):
-            raise
-        raise SessionError(f"cannot read {path}: {exc} (if the recorder died, try "
-                           "`fixlab repair`)") from exc
-
-
-def _pair(stream: Iterator[tuple[str, Message]]) -> list[Recorded]:
-    """Messages matched with their envelopes (a batch follows the messages it describes)."""
-    pending: dict[str, collections.deque[tuple[bytes, int]]] = {}
-    out = []
-    for topic, message in stream:
-        if topic.startswith(ENVELOPE_PREFIX):
-            key = topic[len(ENVELOPE_PREFIX):]
-            queue = pending.get(key, collections.deque())
-            batch = msgspec.json.decode(message.data, type=EnvelopeBatch)
-            for envelope in batch.envelopes:
-                if not queue:
-                    break  # its message was lost with a truncated chunk
-                payload, log_ns = queue.popleft()
-                out.append(Recorded(key, payload, log_ns, envelope))
-        else:
-            pending.setdefault(topic, collections.deque()).append(
-                (bytes(message.data), message.log_time))
-    out.sort(key=lambda m: m.log_time_ns)
-    return out
 
 
 def _readable(path: Path) -> bool:
@@ -459,10 +384,10 @@ def repair(path: Path) -> tuple[Path, SessionInfo]:
         source = original
     found = _salvage(source)
     names = {m.name for m in found.metadata}
-    if "fixlab.session" not in names:
+    if SESSION_METADATA not in names:
         raise SessionError(f"{source} is not a fixlab session (no session metadata)")
-    session = next(m for m in found.metadata if m.name == "fixlab.session").metadata
-    ended = next((m.metadata for m in found.metadata if m.name == "fixlab.outcome"), {})
+    session = next(m for m in found.metadata if m.name == SESSION_METADATA).metadata
+    ended = next((m.metadata for m in found.metadata if m.name == OUTCOME_METADATA), {})
     frames = int(session.get("frames", "0"))
     book = _recount(found, frames)
     tallies = book.tallies()
@@ -518,13 +443,13 @@ def _write_repaired(out_path: Path, found: _Salvage, info: SessionInfo) -> None:
                                                     schema_ids.get(c.schema_id, 0), c.metadata)
                        for cid, c in found.channels.items()}
         for m in found.metadata:
-            if m.name != "fixlab.outcome":
+            if m.name != OUTCOME_METADATA:
                 writer.add_metadata(m.name, dict(m.metadata))
         for message in found.messages:
             if message.channel_id in channel_ids:
                 writer.add_message(channel_ids[message.channel_id], message.log_time,
                                    bytes(message.data), message.publish_time, message.sequence)
-        writer.add_metadata("fixlab.outcome", _outcome_metadata(info))
+        writer.add_metadata(OUTCOME_METADATA, _outcome_metadata(info))
         writer.finish()
         out.flush()
         os.fsync(out.fileno())

@@ -23,7 +23,7 @@ from protocol.keys import REPLAY_PREFIX, Keys
 from protocol.messages import SessionInfo
 from services import lab
 from services.client import alive_services, error_text, open_client, query
-from services.recorder.store import ENVELOPE_PREFIX, FIELD_ENCODING
+from services.sessions import ENVELOPE_PREFIX, RAW_IMAGE_SCHEMA
 from tests.conftest import StartService, fixlab, free_port, live_run
 
 pytestmark = pytest.mark.e2e
@@ -66,7 +66,8 @@ def test_a_run_is_recorded_losslessly(recorded_run: tuple[SessionInfo, Path],
                 json.loads(schema.data)
             else:
                 assert channel.topic == KEYS.world_field
-                assert channel.message_encoding == FIELD_ENCODING
+                assert channel.message_encoding == "protobuf"
+                assert summary.schemas[channel.schema_id].name == RAW_IMAGE_SCHEMA
         metadata = {m.name for m in reader.iter_metadata()}
     for key in (KEYS.world_encoder, KEYS.world_truth, KEYS.head_record, KEYS.vision_error,
                 KEYS.target_pose, KEYS.world_cmd_pan, KEYS.world_cmd_arc):

@@ -27,7 +27,6 @@ from protocol.messages import (
 from services.recorder import store
 from services.recorder.core import SessionBook, sender_stamp, session_name
 from services.recorder.store import (
-    ENVELOPE_PREFIX,
     SessionError,
     SessionWriter,
     list_sessions,
@@ -35,8 +34,10 @@ from services.recorder.store import (
     repair,
     resolve,
 )
+from services.sessions import ENVELOPE_PREFIX
 
 KEYS = Keys()
+HLC_0 = 7720171651739196992  # a Zenoh HLC time: 2026-12-17T07:28:54.792795Z (zenoh says)
 
 
 def info(path: Path, state: str = "recording") -> SessionInfo:
@@ -71,7 +72,7 @@ def write_session(path: Path, n: int = 50) -> None:
     for i in range(n):
         pose = TargetPose(stamp_s=10 + i * 0.02, seq=i, target_deg=0.1 * i, radius_m=1.34)
         writer.write(KEYS.target_pose, encode(pose),
-                     RecordEnvelope(received_s=20 + i * 0.02, hlc=f"7{i}/abc",
+                     RecordEnvelope(received_s=20 + i * 0.02, hlc=f"{HLC_0 + i}/abc",
                                     sender_stamp_s=pose.stamp_s, sender_seq=i))
     meta = CameraField(stamp_s=1, seq=0, exposure_start_s=0.98, exposure_end_s=1.0,
                        width_px=4, height_px=2, focal_mm=24.5, renderer="projection",
@@ -94,21 +95,23 @@ def test_mcap_layout_read_by_the_mcap_library_alone(tmp_path: Path) -> None:
         assert pose.message_encoding == "json"
         schema = summary.schemas[pose.schema_id]
         assert schema.encoding == "jsonschema" and b"target_deg" in schema.data
-        assert topics[KEYS.world_field].message_encoding == "fixlab.mono8"
+        assert topics[KEYS.world_field].message_encoding == "protobuf"
+        assert summary.schemas[topics[KEYS.world_field].schema_id].name == "foxglove.RawImage"
         assert ENVELOPE_PREFIX + KEYS.target_pose in topics
         counts = summary.statistics.channel_message_counts
         assert counts[pose.id] == 50
         messages = [(c.topic, m) for _, c, m in reader.iter_messages()]
         first = next(m for topic, m in messages if topic == KEYS.target_pose)
-        assert first.sequence == 0 and first.log_time == 20_000_000_000
-        assert first.publish_time == 10_000_000_000
+        assert first.sequence == 0  # the HLC time, in µs as zenoh prints it:
+        assert first.log_time // 1000 == 1_797_492_534_792_795
+        assert first.publish_time == first.log_time  # the sender's stamp is in the payload
         metadata = {m.name for m in reader.iter_metadata()}
         assert {"fixlab.session", "fixlab.config.world", "fixlab.outcome"} <= metadata
     recorded = read_session(path)
     field = recorded.on(KEYS.world_field)[0]
     assert field.payload == bytes(range(8)) and field.attachment is not None
     assert json.loads(field.attachment)["width_px"] == 4
-    assert recorded.on(KEYS.target_pose)[3].envelope.hlc == "73/abc"
+    assert recorded.on(KEYS.target_pose)[3].envelope.hlc == f"{HLC_0 + 3}/abc"
 
 
 def test_never_overwrites_and_lists(tmp_path: Path) -> None:

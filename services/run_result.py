@@ -1,0 +1,137 @@
+"""A run's result, from its streams: what `fixlab run` prints live and `fixlab analyze`
+prints from a session (neither Zenoh nor SAPIEN needed: this module reads sessions through
+services/sessions.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgspec
+import numpy as np
+
+from analysis.bounds import limit_deg, ramp_error_deg
+from analysis.model import closed_loop_response, ramp_error_per_velocity_s
+from analysis.summary import RunSummary, summarize_run
+from protocol.config import ServiceConfig
+from protocol.messages import FixationModel, MotionPlan, SessionInfo
+from services.outcome import Problem, WorldTiming
+from services.sessions import Stream, recorded_config, session_streams, summary_path
+
+
+class RunError(RuntimeError):
+    """The run could not start (exit 2) or failed (exit 1); the message says why. A run that
+    went to its end but did not measure what it claims carries what it did measure."""
+
+    def __init__(self, message: str, exit_code: int, result: RunResult | None = None,
+                 problems: tuple[Problem, ...] = ()) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+        self.result = result
+        self.problems = problems
+        self.notes: list[str] = []  # said after the reason (what became of the session)
+
+
+@dataclass(frozen=True, slots=True)
+class RunResult:
+    plan: MotionPlan
+    summary: RunSummary
+    model: FixationModel
+    model_source: str
+    focal_mm: float
+    fov_limit_deg: float
+    session: SessionInfo | None = None
+    world: WorldTiming | None = None  # live runs: what the world's timing was in the motion
+
+
+def summarize_streams(plan: MotionPlan, started: float, truth: Stream, record: Stream,
+                      model: FixationModel, model_source: str, focal_mm: float) -> RunResult:
+    """The run's summary from the ground truth and the head's record. `started` is when the
+    motion began on the clock the streams' receive times are on (this client's live, the
+    recorder's offline)."""
+    if not truth.values or not record.values:
+        raise RunError("run failed: no ground truth or head record arrived", 1)
+    truth_t, target, truth_pan = (np.array(truth.stamps), *truth.columns())
+    record_t, pan, error, tracking = (np.array(record.stamps), *record.columns())
+    truth_offset, record_offset = truth.clock_offset_s(), record.clock_offset_s()
+    window = (started + plan.motion_start_s, started + plan.motion_end_s)
+    summary = summarize_run(
+        kind=plan.kind, freq_hz=1.0 / plan.period_s if plan.period_s else None,
+        velocity_dps=plan.velocity_dps, truth_t_s=truth_t, truth_target_deg=target,
+        truth_pan_deg=truth_pan, record_t_s=record_t, record_pan_deg=pan,
+        record_error_deg=error, record_tracking=tracking.astype(bool),
+        motion_window_truth_s=(window[0] + truth_offset, window[1] + truth_offset),
+        motion_window_record_s=(window[0] + record_offset, window[1] + record_offset),
+        cruise_windows_record_s=[(started + a + record_offset, started + b + record_offset)
+                                 for a, b in plan.cruise_s])
+    optics = ServiceConfig().optics
+    return RunResult(plan=plan, summary=summary, model=model, model_source=model_source,
+                     focal_mm=focal_mm, fov_limit_deg=limit_deg(focal_mm, optics, 1.0))
+
+
+def analyze_session(path: Path) -> RunResult:
+    """What `fixlab run` printed, from a recorded session alone."""
+    streams = session_streams(path)
+    config = recorded_config(streams.recorded, "analysis")
+    model, source = ServiceConfig().model, "the paper's model"
+    if config is not None:
+        model, source = config.model, "the analysis service's model when the session was recorded"
+    result = summarize_streams(streams.plan, streams.started_s, streams.truth, streams.record,
+                               model, source, streams.focal_mm)
+    summary = summary_path(path)
+    if summary.exists():
+        result = dataclasses.replace(result, session=msgspec.json.decode(
+            summary.read_bytes(), type=SessionInfo))
+    return result
+
+
+def report(result: RunResult) -> str:
+    """The summary as a user reads it."""
+    p, s, m = result.plan, result.summary, result.model
+    lines = []
+    if p.kind == "sinusoid" and (s.gain is None or s.phase_deg is None):
+        lines.append(f"sinusoid {p.amplitude_deg:g} deg, period {p.period_s:g} s: no gain or "
+                     "phase (the ground truth gives none)")
+    elif p.kind == "sinusoid":
+        assert p.period_s and s.gain is not None and s.phase_deg is not None
+        g = complex(closed_loop_response(m, 1.0 / p.period_s))
+        lines += [
+            f"sinusoid {p.amplitude_deg:g} deg, period {p.period_s:g} s, {p.cycles} cycles, at "
+            f"{result.focal_mm:g} mm and {p.radius_m:g} m",
+            f"  camera gain against the target   {s.gain:.3f}   (G(s) predicts {abs(g):.3f})",
+            f"  camera phase against the target  {s.phase_deg:.1f} deg   (G(s) predicts "
+            f"{math.degrees(math.atan2(g.imag, g.real)):.1f} deg)",
+        ]
+    else:
+        assert p.velocity_dps is not None
+        steady = ", ".join(f"{e:+.3f}" for e in s.steady_errors_deg) or "none found"
+        lines += [
+            f"ramp {p.velocity_dps:g} deg/s over {p.arc_deg:g} deg, forward and back, at "
+            f"{result.focal_mm:g} mm and {p.radius_m:g} m",
+            f"  steady-state visual error        {steady} deg (forward, back)",
+            "  per unit velocity                "
+            + (f"{s.steady_error_per_velocity_s:.4f} s" if s.steady_error_per_velocity_s
+               else "-")
+            + f"   (the paper's v T/K: {ramp_error_per_velocity_s(m):.4f} s, "
+              f"{ramp_error_deg(m, p.velocity_dps):.3f} deg)",
+        ]
+    if not s.acquired:
+        lines.append("  THE TARGET WAS NEVER ACQUIRED: nothing here measures tracking")
+    lines += [
+        f"  largest visual error             {s.max_visual_error_deg:.3f} deg   (FOV/2 at "
+        f"{result.focal_mm:g} mm: {result.fov_limit_deg:.3f} deg)",
+        "  target lost                      "
+        + (f"YES, {s.lost_at_s:.2f} s into the motion" if s.lost else "no"),
+        f"  (predictions from {result.model_source})",
+    ]
+    if result.world is not None:
+        lines.append(f"  world during the motion           {result.world}")
+    if result.session is not None:
+        info = result.session
+        gaps = sum(info.gaps.values())
+        lines.append(f"  session {info.name} ({info.state}): "
+                     f"{sum(info.message_counts.values())} messages, "
+                     + (f"GAPS: {info.gaps}" if gaps else "no gaps"))
+    return "\n".join(lines)
