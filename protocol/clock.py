@@ -45,6 +45,15 @@ class ServiceClock:
         """The source's time when this clock reads `reading_s` (the inverse)."""
         return (reading_s - self.offset_s) / (1.0 + self.drift_ppm * 1e-6)
 
+    def elapsed(self, source_s: float) -> float:
+        """How much this clock advances while its source advances `source_s`."""
+        return source_s * (1.0 + self.drift_ppm * 1e-6)
+
+    def source_elapsed(self, reading_s: float) -> float:
+        """How much the source advances while this clock advances `reading_s` (a period on
+        this clock, on the source's time line)."""
+        return reading_s / (1.0 + self.drift_ppm * 1e-6)
+
     def __repr__(self) -> str:
         return f"ServiceClock(offset_s={self.offset_s}, drift_ppm={self.drift_ppm})"
 

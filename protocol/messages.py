@@ -8,6 +8,7 @@ number (`seq`).
 
 from __future__ import annotations
 
+import math
 from typing import Final
 
 import msgspec
@@ -206,6 +207,18 @@ class Optics(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=Tr
     height_px: int = 480
     focal_min_mm: float = 12.5
     focal_max_mm: float = 125.0
+
+    @property
+    def lens_range(self) -> str:
+        return f"[{self.focal_min_mm:g}, {self.focal_max_mm:g}] mm"
+
+    def lens_problem(self, focal_mm: float) -> str | None:
+        """Why the lens cannot be set to `focal_mm` (not a number, or beyond its range), or
+        None: the one focal-range check, for every service and command."""
+        if math.isfinite(focal_mm) and self.focal_min_mm <= focal_mm <= self.focal_max_mm:
+            return None
+        return (f"focal_mm={focal_mm:g} is outside the lens's "
+                f"{self.focal_min_mm:g}-{self.focal_max_mm:g} mm")
 
 
 class ModelReply(Message, frozen=True, kw_only=True):

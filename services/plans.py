@@ -65,6 +65,85 @@ class RunStep:
     def kind(self) -> str:
         return self.params["kind"]
 
+    @property
+    def experiment(self) -> dict[str, str]:
+        """What the run's session records of it."""
+        return {**self.params, "focal_mm": repr(self.focal_mm)}
+
+
+def run_name(params: dict[str, str], focal_mm: float, suffix: str = "") -> str:
+    """A run's name (and its session's): the motion and the focal length."""
+    if params["kind"] == "sinusoid":
+        return (f"sinusoid-{float(params['amplitude_deg']):g}deg-"
+                f"{float(params['period_s']):g}s-{focal_mm:g}mm{suffix}")
+    return f"ramp-{float(params['velocity_dps']):g}dps-{focal_mm:g}mm{suffix}"
+
+
+def run_of(params: dict[str, str], focal_mm: float) -> RunStep:
+    """The run a user asked for (`fixlab run`): these motion parameters at this zoom."""
+    return RunStep(run_name(params, focal_mm), dict(params), focal_mm)
+
+
+# --- one run as a plan of typed steps, which either engine carries out --------------------
+# (the live one over Zenoh, services.experiment; the virtual one, services.virtual)
+
+@dataclass(frozen=True, slots=True)
+class SetZoom:
+    """Zoom through the head controller and wait for a field at the new focal length."""
+
+    focal_mm: float
+
+
+@dataclass(frozen=True, slots=True)
+class Settle:
+    """Let the loop run this long at the new zoom before anything is recorded."""
+
+    duration_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class OpenSession:
+    """Start the recorder's session for the run."""
+
+    name: str
+    experiment: dict[str, str]
+    frames: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class StartMotion:
+    """Ask the target robot for the motion (refused, or its MotionPlan)."""
+
+    params: dict[str, str]
+
+
+@dataclass(frozen=True, slots=True)
+class AwaitMotionEnd:
+    """Follow the motion until the robot says it ended; then judge what it measured."""
+
+
+@dataclass(frozen=True, slots=True)
+class CloseSession:
+    """End the run's session with the outcome the engine decided (an engine closes an open
+    session this way whatever happened, marked failed, refused or aborted)."""
+
+
+PlanStep = SetZoom | Settle | OpenSession | StartMotion | AwaitMotionEnd | CloseSession
+SETTLE_S = 0.5
+
+
+def run_plan(run: RunStep, *, record: bool = True, frames: int = 0,
+             settle_s: float = SETTLE_S) -> Iterator[PlanStep]:
+    """One run, start to finish: zoom, settle, record, move, follow, close."""
+    yield SetZoom(run.focal_mm)
+    yield Settle(settle_s)
+    if record:
+        yield OpenSession(run.name, run.experiment, frames)
+    yield StartMotion(run.params)
+    yield AwaitMotionEnd()
+    if record:
+        yield CloseSession()
+
 
 def sinusoid_cycles(period_s: float) -> int:
     return max(3, math.ceil(SINUSOID_MOTION_S / period_s))
@@ -73,16 +152,16 @@ def sinusoid_cycles(period_s: float) -> int:
 def sinusoid(amplitude_deg: float, period_s: float, *, focal_mm: float = SINUSOID_FOCAL_MM,
              cycles: int | None = None, suffix: str = "") -> RunStep:
     cycles = cycles or sinusoid_cycles(period_s)
-    return RunStep(f"sinusoid-{amplitude_deg:g}deg-{period_s:g}s-{focal_mm:g}mm{suffix}",
-                   {"kind": "sinusoid", "amplitude_deg": repr(float(amplitude_deg)),
-                    "period_s": repr(float(period_s)), "cycles": str(cycles)}, focal_mm)
+    params = {"kind": "sinusoid", "amplitude_deg": repr(float(amplitude_deg)),
+              "period_s": repr(float(period_s)), "cycles": str(cycles)}
+    return RunStep(run_name(params, focal_mm, suffix), params, focal_mm)
 
 
 def ramp(velocity_dps: float, focal_mm: float, *, arc_deg: float = 20.0, suffix: str = ""
          ) -> RunStep:
-    return RunStep(f"ramp-{velocity_dps:g}dps-{focal_mm:g}mm{suffix}",
-                   {"kind": "ramp", "velocity_dps": repr(float(velocity_dps)),
-                    "arc_deg": repr(float(arc_deg))}, focal_mm)
+    params = {"kind": "ramp", "velocity_dps": repr(float(velocity_dps)),
+              "arc_deg": repr(float(arc_deg))}
+    return RunStep(run_name(params, focal_mm, suffix), params, focal_mm)
 
 
 def estimated_lab_s(params: dict[str, str]) -> float:

@@ -17,11 +17,11 @@ import os
 import signal
 import threading
 import time
-from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, TypeVar, cast
+from typing import Any, Generic, Literal, TypeVar, cast
 
 import msgspec
 import zenoh
@@ -32,6 +32,7 @@ from protocol.config import ConfigError, ServiceConfig, load_config
 from protocol.keys import Keys
 from protocol.messages import ErrorReply
 from services import security
+from services.bus import Answer, Inbox, Received, newest_of
 from services.params import QueryError, only
 from services.reporting import Throttle, shorten
 
@@ -113,7 +114,8 @@ def zenoh_config(config: ServiceConfig, mode: Mode = "client", name: str = "") -
 
 @dataclass
 class ServiceContext:
-    """What a service's setup function gets: its session, keys, clock and a logger.
+    """What a service's setup function gets: its keys, clock, a logger, and the Bus over
+    its Zenoh session (services.bus: publish, take, answer, declare_liveliness).
 
     Everything declared through it is undeclared when the service stops.
     """
@@ -134,6 +136,7 @@ class ServiceContext:
     _at_stop: list[Callable[[], None]] = field(default_factory=list)
     _refusals: Throttle = field(default_factory=Throttle)
     _refusals_lock: threading.Lock = field(default_factory=threading.Lock)
+    _publishers: dict[str, zenoh.Publisher] = field(default_factory=dict)
 
     def refusal(self, kind: str, detail: str) -> None:
         """Log a refused input: the first few a second of each kind, then a count."""
@@ -152,6 +155,54 @@ class ServiceContext:
         (to join threads that still publish)."""
         self._at_stop.append(stop_work)
 
+    # --- the Bus (services.bus): what cores and handlers use -----------------------------
+
+    def publish(self, key: str, message: msgspec.Struct | bytes,
+                attachment: bytes | None = None) -> None:
+        """Publish reliably, blocking rather than dropping under load (one publisher a key,
+        declared at the first publication)."""
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self._publishers[key] = self.declare_publisher(key)
+        payload = message if isinstance(message, bytes) else encode(message)
+        publisher.put(payload, attachment=attachment)
+
+    def take(self, key: str, message_type: type[T], *,
+             on_arrival: Callable[[], None] | None = None) -> Inbox[T]:
+        """An inbox on `key`. Without `on_arrival` it is polled: samples wait in Zenoh's
+        queue until taken, so no callback thread of Zenoh's takes the interpreter from a
+        real-time loop (arrival is stamped when taken). With it, a callback stamps each
+        arrival on this service's clock and calls `on_arrival`."""
+        if on_arrival is None:
+            subscriber = self.session.declare_subscriber(key)
+            self._declared.append(subscriber)
+            return _PolledInbox(self, key, message_type, subscriber)
+        inbox: _PushedInbox[T] = _PushedInbox()
+
+        def arrived(sample: zenoh.Sample) -> None:
+            received = self._received(sample, key, message_type)
+            if received is not None:
+                inbox.add(received)
+                on_arrival()
+
+        self._declared.append(self.session.declare_subscriber(key, arrived))
+        return inbox
+
+    def answer(self, key: str, handler: Answer) -> None:
+        """A queryable on `key` replying (on its own key) with what `handler` returns for
+        the query's parameters; its errors are logged and answered, never fatal."""
+
+        def reply(query: zenoh.Query) -> None:
+            out = handler(query_params(query))
+            query.reply(key, encode(out) if isinstance(out, msgspec.Struct) else out)
+
+        self.declare_queryable(key, reply)
+
+    def declare_liveliness(self, key: str) -> None:
+        self._declared.append(self.session.liveliness().declare_token(key))
+
+    # --- Zenoh itself (for this module and the analysis service) -------------------------
+
     def declare_queryable(
         self, key: str, answer: Callable[[zenoh.Query], None]
     ) -> None:
@@ -162,7 +213,7 @@ class ServiceContext:
                 answer(query)
             except QueryError as exc:  # bad parameters: said, with a rate limit on the log
                 self.bad_input[key] += 1
-                self.refusal(key, f"refused {shorten(str(query.selector))}: {shorten(exc)}")
+                self.refusal(key, f"refused {shorten(str(query.selector))}: {shorten(exc, 400)}")
                 query.reply_err(encode(exc.reply()))
             except Exception as exc:  # a service never dies of one bad query
                 self.bad_input[key] += 1
@@ -172,46 +223,17 @@ class ServiceContext:
 
         self._declared.append(self.session.declare_queryable(key, guarded))
 
-    def declare_subscriber(
-        self, key: str, message_type: type[T], handle: Callable[[T, zenoh.Sample], None]
-    ) -> None:
-        """A subscriber that decodes each sample as `message_type`; malformed ones are
-        counted in `bad_input` and logged, never fatal."""
-
-        def guarded(sample: zenoh.Sample) -> None:
-            message = self._decoded(sample, key, message_type)
-            if message is None:
-                return
-            try:
-                handle(message, sample)
-            except Exception:
-                self.bad_input[key] += 1
-                self.log.exception("handling a sample on %s failed", sample.key_expr)
-
-        self._declared.append(self.session.declare_subscriber(key, guarded))
-
-    def declare_polled_subscriber(self, key: str, message_type: type[T]
-                                  ) -> Callable[[], list[T]]:
-        """A subscriber that queues its samples for a loop to take (the returned function:
-        every message since the last call, decoded, in order). No callback thread runs, so
-        no thread of Zenoh's takes the interpreter from a real-time loop."""
-        subscriber = self.session.declare_subscriber(key)
-        self._declared.append(subscriber)
-
-        def take() -> list[T]:
-            messages = []
-            while (sample := subscriber.try_recv()) is not None:
-                message = self._decoded(sample, key, message_type)
-                if message is not None:
-                    messages.append(message)
-            return messages
-
-        return take
-
-    def _decoded(self, sample: zenoh.Sample, key: str, message_type: type[T]) -> T | None:
-        """The sample's message; None (counted in `bad_input`, logged) if malformed."""
+    def _received(self, sample: zenoh.Sample, key: str, message_type: type[T]
+                  ) -> Received[T] | None:
+        """The sample as it arrived now; None (counted in `bad_input`, logged) if
+        malformed."""
+        received_s = self.clock.now_s()
+        attachment = None if sample.attachment is None else sample.attachment.to_bytes()
+        payload = sample.payload.to_bytes()
+        if message_type is bytes:
+            return Received(cast(T, payload), received_s, attachment)
         try:
-            return decode(sample.payload.to_bytes(), message_type)
+            return Received(decode(payload, message_type), received_s, attachment)
         except DecodeError as exc:
             self.bad_input[key] += 1
             self.refusal(key, f"malformed payload on {sample.key_expr} "
@@ -235,6 +257,39 @@ class ServiceContext:
             except Exception:  # already gone with the session: nothing left to release
                 self.log.debug("undeclare failed", exc_info=True)
         self._declared.clear()
+
+
+class _PolledInbox(Generic[T]):
+    def __init__(self, context: ServiceContext, key: str, message_type: type[T],
+                 subscriber: zenoh.Subscriber[Any]) -> None:
+        self._context, self._key, self._type = context, key, message_type
+        self._subscriber = subscriber
+
+    def all(self) -> list[Received[T]]:
+        taken = []
+        while (sample := self._subscriber.try_recv()) is not None:
+            received = self._context._received(sample, self._key, self._type)
+            if received is not None:
+                taken.append(received)
+        return taken
+
+    def newest(self) -> Received[T] | None:
+        return newest_of(self.all())
+
+
+class _PushedInbox(Generic[T]):
+    def __init__(self) -> None:
+        self._queue: deque[Received[T]] = deque()
+
+    def add(self, received: Received[T]) -> None:
+        self._queue.append(received)
+
+    def all(self) -> list[Received[T]]:
+        # (deque's append and popleft are thread-safe: the callback appends meanwhile)
+        return [self._queue.popleft() for _ in range(len(self._queue))]
+
+    def newest(self) -> Received[T] | None:
+        return newest_of(self.all())
 
 
 def query_params(query: zenoh.Query) -> dict[str, str]:
@@ -298,12 +353,11 @@ def run_service(
     token = None
     try:
         # (replies on its own key: a query for config/* gets one reply per service)
-        def answer_config(query: zenoh.Query) -> None:
-            only(query_params(query), ())
-            query.reply(keys.config(name), json.dumps(config_record(name, mode, config,
-                                                                    context.details)))
+        def answer_config(params: Mapping[str, str]) -> str:
+            only(params, ())
+            return json.dumps(config_record(name, mode, config, context.details))
 
-        context.declare_queryable(keys.config(name), answer_config)
+        context.answer(keys.config(name), answer_config)
         setup(context)
         token = session.liveliness().declare_token(keys.alive(name))
         log.info("%s up (%s mode, prefix %r, clock offset %g s, drift %g ppm)", name, mode,

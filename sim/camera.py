@@ -43,9 +43,9 @@ class Intrinsics:
 
 
 def intrinsics(optics: Optics, focal_mm: float) -> Intrinsics:
-    if not optics.focal_min_mm <= focal_mm <= optics.focal_max_mm:
-        raise ValueError(f"focal length {focal_mm} mm is outside the lens's "
-                         f"{optics.focal_min_mm:g}-{optics.focal_max_mm:g} mm")
+    problem = optics.lens_problem(focal_mm)
+    if problem is not None:
+        raise ValueError(problem)
     pitch_x_mm = optics.sensor_width_mm / optics.width_px
     pitch_y_mm = optics.sensor_height_mm / optics.height_px
     return Intrinsics(fx_px=focal_mm / pitch_x_mm, fy_px=focal_mm / pitch_y_mm,

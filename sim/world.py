@@ -229,10 +229,9 @@ class SimWorld:
         return field
 
     def _checked_focal(self, focal_mm: float) -> float:
-        o = self.optics
-        if not (math.isfinite(focal_mm) and o.focal_min_mm <= focal_mm <= o.focal_max_mm):
-            raise CommandRefused(f"zoom to {focal_mm!r} mm refused: the lens covers "
-                                 f"{o.focal_min_mm:g}-{o.focal_max_mm:g} mm")
+        problem = self.optics.lens_problem(focal_mm)
+        if problem is not None:
+            raise CommandRefused(f"zoom refused: {problem}")
         return focal_mm
 
     # --- stepping ---------------------------------------------------------------------------

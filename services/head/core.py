@@ -15,11 +15,24 @@ see a target there), or from a focal length outside the lens.
 
 from __future__ import annotations
 
+import json
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 from protocol.config import ServiceConfig
-from protocol.messages import EncoderSample, HeadRecord, Optics, VisionError
+from protocol.keys import Keys
+from protocol.messages import (
+    EncoderSample,
+    HeadEvent,
+    HeadRecord,
+    Optics,
+    PanCommand,
+    VisionError,
+    ZoomCommand,
+)
+from services.bus import Bus, Sequences, messages
+from services.params import QueryError, number, only
 from services.reporting import Throttle, shorten
 from sim.camera import intrinsics
 
@@ -94,11 +107,9 @@ class HeadController:
 
     def error_problem(self, error: VisionError) -> str | None:
         """Why a visual error cannot have come from the camera, or None."""
-        o = self.plausible.optics
-        if not (math.isfinite(error.focal_mm) and o.focal_min_mm <= error.focal_mm
-                <= o.focal_max_mm):
-            return (f"visual error at focal length {shorten(error.focal_mm)} mm ignored: the "
-                    f"lens covers {o.focal_min_mm:g}-{o.focal_max_mm:g} mm")
+        lens = self.plausible.optics.lens_problem(error.focal_mm)
+        if lens is not None:
+            return f"visual error ignored: {lens}"
         if not (math.isfinite(error.visual_error_deg) and math.isfinite(error.score)):
             return (f"visual error {shorten(error.visual_error_deg)} deg (score "
                     f"{shorten(error.score)}) ignored: not a number")
@@ -174,3 +185,68 @@ def take_newest(controller: HeadController, encoder: list[EncoderSample],
     encoder.clear()
     errors.clear()
     return said
+
+
+class HeadLoop:
+    """The head controller's service over a Bus, the same in both runners: `cycle(now_s)`
+    takes the newest encoder reading and visual error, steps the controller, and publishes
+    the pan command and the paper's record; it answers head/zoom (`zoom`). `said` hears
+    every event as it is published (the live service logs it)."""
+
+    def __init__(self, bus: Bus, keys: Keys, controller: HeadController,
+                 now_s: Callable[[], float], *,
+                 said: Callable[[str, str], None] | None = None) -> None:
+        self.bus, self.keys, self.controller = bus, keys, controller
+        self.now_s = now_s  # the head's clock, for when a query comes
+        self._said = said
+        self._seq = Sequences()
+        self._ignored = Throttle()  # what the head ignores, said a few times a second
+        # Polled each cycle: no callback thread competes with the loop for the interpreter.
+        self._encoder = bus.take(keys.world_encoder, EncoderSample)
+        self._errors = bus.take(keys.vision_error, VisionError)
+        bus.answer(keys.head_zoom, self._zoom_query)
+        self.cycles = 0
+
+    def cycle(self, now_s: float) -> Command:
+        """One control cycle at `now_s` on the head's clock."""
+        keys = self.keys
+        for kind, detail in take_newest(self.controller, messages(self._encoder.all()),
+                                        messages(self._errors.all()), now_s, self._ignored):
+            self.event(kind, detail, now_s)
+        command = self.controller.step(now_s)
+        if command.event is not None:
+            self.event(*command.event, now_s)
+        self.bus.publish(keys.world_cmd_pan, PanCommand(
+            stamp_s=now_s, seq=self._seq.next(keys.world_cmd_pan),
+            increment_deg=command.increment_deg))
+        self.bus.publish(keys.head_record, head_record(
+            command, self.controller.pan_deg, now_s, self._seq.next(keys.head_record)))
+        self.cycles += 1
+        return command
+
+    def event(self, kind: str, detail: str, now_s: float) -> None:
+        if self._said is not None:
+            self._said(kind, detail)
+        self.bus.publish(self.keys.head_events, HeadEvent(
+            stamp_s=now_s, seq=self._seq.next(self.keys.head_events), kind=kind,
+            detail=detail))
+
+    def zoom(self, focal_mm: float, now_s: float) -> None:
+        """Forward a zoom to the world (QueryError for one the lens cannot do)."""
+        optics = self.controller.plausible.optics
+        lens = optics.lens_problem(focal_mm)
+        if lens is not None:
+            raise QueryError(f"zoom refused: {lens}; allowed {optics.lens_range}",
+                             parameter="focal_mm",
+                             allowed=f"{optics.lens_range} (the lens's range)")
+        self.bus.publish(self.keys.world_cmd_zoom, ZoomCommand(
+            stamp_s=now_s, seq=self._seq.next(self.keys.world_cmd_zoom), focal_mm=focal_mm))
+        self.event("zoom", f"focal length set to {focal_mm:g} mm", now_s)
+
+    def _zoom_query(self, params: Mapping[str, str]) -> str:
+        only(params, ("focal_mm",))
+        focal_mm = number(params, "focal_mm", within=(-math.inf, math.inf),
+                          allowed=f"{self.controller.plausible.optics.lens_range} (the lens's "
+                          "range)")
+        self.zoom(focal_mm, self.now_s())
+        return json.dumps({"focal_mm": focal_mm})

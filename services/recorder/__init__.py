@@ -37,7 +37,13 @@ from protocol.messages import ErrorReply, SessionInfo
 from services.home import fixlab_home
 from services.params import only as only_params
 from services.params import whole
-from services.recorder.core import CLIENT_ID, SessionBook, sender_stamp, why_close
+from services.recorder.core import (
+    CLIENT_ID,
+    SessionBook,
+    sender_stamp,
+    session_end,
+    why_close,
+)
 from services.recorder.store import (
     SessionWriter,
     describe_os_error,
@@ -316,11 +322,9 @@ class Recorder:
         session.samples.put(None)
         if session.thread is not None:
             session.thread.join()
-        if session.failure is not None:  # the first reason is the true one
-            outcome, reason = "failed", session.failure
-        info = msgspec.structs.replace(
-            session.info, state=outcome, reason=reason,
-            duration_s=time.monotonic() - session.started, **session.book.tallies())
+        info = session_end(session.info, session.book, outcome=outcome, reason=reason,
+                           duration_s=time.monotonic() - session.started,
+                           failure=session.failure)
         try:
             info = session.writer.close(info)
         except OSError as exc:  # not even the reserved summary could be written

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import msgspec
 
 from protocol.keys import Keys
+from protocol.messages import SessionInfo
 
 MAX_TRACKED_GAP = 10_000  # longer gaps are counted, but not waited for
 # The largest jump counted as lost messages: 10,000 is 17 s of the fastest stream (565 Hz),
@@ -116,3 +117,13 @@ def why_close(*, now_s: float, last_data_s: float, idle_close_s: float, failure:
     if now_s - last_data_s > idle_close_s:
         return f"no data for {idle_close_s:g} s (the router or the lab went away)"
     return None
+
+
+def session_end(info: SessionInfo, book: SessionBook, *, outcome: str, reason: str,
+                duration_s: float, failure: str | None = None) -> SessionInfo:
+    """What a session says of itself as it closes: how it ended (a write failure first: the
+    first reason is the true one), how long it lasted, and its book's tallies."""
+    if failure is not None:
+        outcome, reason = "failed", failure
+    return msgspec.structs.replace(info, state=outcome, reason=reason, duration_s=duration_s,
+                                   **book.tallies())

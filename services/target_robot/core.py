@@ -12,15 +12,20 @@ acceleration is refused with the figure and by how much, never clipped.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable, Iterator, Mapping
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
 
-from protocol.messages import MotionPlan
+from protocol.keys import Keys
+from protocol.messages import ArcSetpoint, MotionPlan, MotionStatus, TargetPose
+from services.bus import Bus, Sequences
 from services.params import QueryError, choice, only, whole
 from services.params import number as query_number
 from sim.puma560 import JOINT_ACCEL_LIMITS_DPS2, JOINT_JERK_LIMITS_DPS3, JOINT_SPEED_LIMITS_DPS
@@ -400,3 +405,67 @@ class RobotCore:
             return None, said
         self.position = point
         return point, said
+
+
+class RobotLoop:
+    """The target robot's service over a Bus, the same in both runners: `cycle(now_s)`
+    streams the motion's setpoint to the world and logs the pose every 5th cycle (50 Hz);
+    it answers target/motion (`start_motion`) and target/stop. `said` hears each status
+    as it is published (the live service logs it)."""
+
+    def __init__(self, bus: Bus, keys: Keys, core: RobotCore, now_s: Callable[[], float], *,
+                 said: Callable[[MotionStatus], None] | None = None,
+                 lock: AbstractContextManager[Any] | None = None) -> None:
+        self.bus, self.keys, self.core, self.now_s = bus, keys, core, now_s
+        # (live, queries come on Zenoh's threads while the loop steps the core)
+        self._lock = lock or nullcontext()
+        self._said = said
+        self._seq = Sequences()
+        self._log_every = round(CONTROL_RATE_HZ / POSE_LOG_RATE_HZ)
+        self.cycles = 0
+        bus.answer(keys.target_motion, self.start_motion)
+        bus.answer(keys.target_stop, self._stop)
+
+    def cycle(self, now_s: float) -> None:
+        keys = self.keys
+        with self._lock:
+            point, said = self.core.step()
+            position = self.core.position
+        for state, kind, detail in said:
+            self.say(state, kind, detail, now_s)
+        if point is not None:
+            self.bus.publish(keys.world_cmd_arc, ArcSetpoint(
+                stamp_s=now_s, seq=self._seq.next(keys.world_cmd_arc), arc_deg=point.arc_deg,
+                radius_m=point.radius_m, velocity_dps=point.velocity_dps))
+        if self.cycles % self._log_every == 0:
+            self.bus.publish(keys.target_pose, TargetPose(
+                stamp_s=now_s, seq=self._seq.next(keys.target_pose),
+                target_deg=position.arc_deg, radius_m=position.radius_m))
+        self.cycles += 1
+
+    def start_motion(self, params: Mapping[str, str]) -> MotionPlan:
+        """Check and begin a motion: its plan (announced on target/status), or
+        MotionRefused (busy when another motion runs)."""
+        with self._lock:
+            checked = self.core.start(params)
+        now_s = self.now_s()
+        plan = motion_plan(checked, now_s, self._seq.next(self.keys.target_motion))
+        self.say("started", plan.kind, f"{json.dumps(dict(params))}; {checked.duration_s:.2f} "
+                 f"s, the experiment motion from {checked.motion_start_s:.2f} s to "
+                 f"{checked.motion_end_s:.2f} s", now_s, plan=plan)
+        return plan
+
+    def _stop(self, params: Mapping[str, str]) -> str:
+        only(params, ())
+        with self._lock:
+            running = self.core.request_stop()
+        detail = "braking the running motion to rest" if running else "no motion was running"
+        return json.dumps({"stopped": running, "detail": detail})
+
+    def say(self, state: str, kind: str, detail: str, now_s: float,
+            plan: MotionPlan | None = None) -> None:
+        status = MotionStatus(stamp_s=now_s, seq=self._seq.next(self.keys.target_status),
+                              state=state, kind=kind, detail=detail, plan=plan)
+        if self._said is not None:
+            self._said(status)
+        self.bus.publish(self.keys.target_status, status)

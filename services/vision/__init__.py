@@ -16,73 +16,40 @@ from __future__ import annotations
 import argparse
 import heapq
 import logging
-import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
 
-import msgspec
-import zenoh
-
-from protocol.codec import encode
 from protocol.config import ServiceConfig
-from protocol.messages import CameraField, VisionError
+from protocol.messages import VisionError
+from services.bus import Received
 from services.reporting import Throttle, shorten
 from services.runner import ServiceContext, run_service, service_main, service_parser
-from services.vision.core import BadField, Mono8, TargetTracker, read_field, visual_error
+from services.vision.core import BadField, TargetTracker, VisionLoop
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
 
 NAME = "vision"
 
 
-@dataclass(frozen=True, slots=True)
-class _Arrival:
-    meta: CameraField
-    image: Mono8
-    arrived_s: float  # vision clock
-
-
 class VisionServer:
+    """The matcher's and the publisher's threads around the vision core (VisionLoop)."""
+
     def __init__(self, context: ServiceContext, tracker: TargetTracker) -> None:
         self.context = context
         self.config = context.config.vision
-        self.tracker = tracker
         self.skipped = 0
-        self.late = 0
-        self.processed = 0
         self._throttle = Throttle()
         self._bad_lock = threading.Lock()
-        self._fields: queue.Queue[_Arrival] = queue.Queue(maxsize=self.config.queue_fields)
+        self._arrived = threading.Event()
         self._due: list[tuple[float, int, VisionError]] = []
         self._due_changed = threading.Condition()
-        self._publisher = context.declare_publisher(context.keys.vision_error)
-        self._subscriber = context.session.declare_subscriber(context.keys.world_field,
-                                                              self._on_field)
-        context.at_stop(self._subscriber.undeclare)
+        # Each field is stamped on the vision clock as it arrives (the Zenoh callback).
+        self.loop = VisionLoop(context, context.keys, tracker, latency_s=self.config.latency_s,
+                               on_arrival=self._arrived.set)
         self._threads = [threading.Thread(target=self._match, name="match", daemon=True),
                          threading.Thread(target=self._publish, name="publish", daemon=True)]
-
-    def _on_field(self, sample: zenoh.Sample) -> None:
-        arrived_s = self.context.clock.now_s()
-        attachment = None if sample.attachment is None else sample.attachment.to_bytes()
-        try:
-            meta, image = read_field(sample.payload.to_bytes(), attachment,
-                                     self.context.config.optics)
-        except BadField as exc:
-            self.bad_field(str(exc))
-            return
-        arrival = _Arrival(meta, image, arrived_s)
-        try:
-            self._fields.put_nowait(arrival)
-        except queue.Full:
-            try:
-                self._fields.get_nowait()
-                self.skipped += 1
-            except queue.Empty:
-                pass
-            self._fields.put_nowait(arrival)
 
     def bad_field(self, why: str) -> None:
         """Count a field vision could not use, and say so a few times a second."""
@@ -109,30 +76,37 @@ class VisionServer:
         for thread in self._threads:
             thread.join(5.0)
         self.context.log.info("vision processed %d fields, skipped %d, published %d late",
-                              self.processed, self.skipped, self.late)
+                              self.loop.processed, self.skipped, self.loop.late)
 
     def _match(self) -> None:
         stop = self.context.stop
+        # Fields that arrive while the matcher is behind wait in a short queue; beyond it
+        # the oldest is skipped and counted.
+        pending: deque[Received[bytes]] = deque()
         try:
             while not stop.is_set():
-                try:
-                    arrival = self._fields.get(timeout=0.1)
-                except queue.Empty:
+                pending.extend(self.loop.fields.all())
+                while len(pending) > self.config.queue_fields:
+                    pending.popleft()
+                    self.skipped += 1
+                if not pending:
+                    self._arrived.wait(0.1)
+                    self._arrived.clear()
                     continue
-                meta = arrival.meta
+                arrival = pending.popleft()
                 t0 = time.perf_counter()
                 try:
-                    found = self.tracker.find(arrival.image, meta.focal_mm)
-                except Exception as exc:  # one field never stops vision
-                    self.context.log.debug("matching field %d failed", meta.seq, exc_info=True)
-                    self.bad_field(f"matching field {meta.seq} failed: {shorten(exc)}")
+                    found = self.loop.find(arrival)
+                except BadField as exc:
+                    self.bad_field(str(exc))
                     continue
-                processing_s = time.perf_counter() - t0
-                self.processed += 1
-                message = visual_error(found, meta, arrival.arrived_s, processing_s,
-                                       self.config.latency_s)
+                except Exception as exc:  # one field never stops vision
+                    self.context.log.debug("matching a field failed", exc_info=True)
+                    self.bad_field(f"matching a field failed: {shorten(exc)}")
+                    continue
+                message = self.loop.message(found, time.perf_counter() - t0)
                 with self._due_changed:
-                    heapq.heappush(self._due, (message.stamp_s, meta.seq, message))
+                    heapq.heappush(self._due, (message.stamp_s, message.field_seq, message))
                     self._due_changed.notify()
         except Exception:
             self.context.log.exception("matcher failed; stopping")
@@ -150,14 +124,8 @@ class VisionServer:
                     if wait_s > 0:
                         self._due_changed.wait(wait_s)
                         continue
-                    due_s, _, message = heapq.heappop(self._due)
-                now_s = clock.now_s()
-                if now_s - due_s > 0.002:  # the matcher ran past the latency
-                    self.late += 1
-                # Numbered in publication order, so a receiver's gap count means loss.
-                _, seq = self.context.stamper.next(self.context.keys.vision_error)
-                self._publisher.put(encode(msgspec.structs.replace(
-                    message, seq=seq, stamp_s=max(now_s, due_s))))
+                    _, _, message = heapq.heappop(self._due)
+                self.loop.publish(message, clock.now_s())
         except Exception:
             self.context.log.exception("publisher failed; stopping")
             stop.set()

@@ -11,15 +11,19 @@ position.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import cv2
+import msgspec
 import numpy as np
 import numpy.typing as npt
 
 from protocol.codec import DecodeError, decode
+from protocol.keys import Keys
 from protocol.messages import CameraField, Optics, VisionError
+from services.bus import Bus, Received, Sequences
 from services.reporting import shorten
 from sim.camera import Intrinsics, intrinsics
 
@@ -50,10 +54,9 @@ def read_field(pixels: bytes, attachment: bytes | None, optics: Optics
                        f"camera's is {optics.width_px}x{optics.height_px}")
     if len(pixels) != meta.width_px * meta.height_px:
         raise BadField(f"{len(pixels)} bytes for a {meta.width_px}x{meta.height_px} mono8 field")
-    if not (math.isfinite(meta.focal_mm)
-            and optics.focal_min_mm <= meta.focal_mm <= optics.focal_max_mm):
-        raise BadField(f"focal_mm {shorten(meta.focal_mm)} is outside the lens's "
-                       f"{optics.focal_min_mm:g}-{optics.focal_max_mm:g} mm")
+    lens = optics.lens_problem(meta.focal_mm)
+    if lens is not None:
+        raise BadField(lens)
     times = (meta.stamp_s, meta.exposure_start_s, meta.exposure_end_s, meta.readout_s)
     if not all(math.isfinite(t) and abs(t) <= MAX_FIELD_TIME_S for t in times) or not (
             0 <= meta.exposure_end_s - meta.exposure_start_s <= 1.0 and meta.readout_s >= 0):
@@ -198,3 +201,50 @@ def visual_error(found: Detection, meta: CameraField, arrived_s: float, processi
                        visual_error_deg=found.visual_error_deg, score=found.score,
                        lost=found.lost, exposure_s=exposure_s, processing_s=processing_s,
                        field_seq=meta.seq, focal_mm=meta.focal_mm, u_px=found.u_px)
+
+
+# A visual error published this much after it was due counts as late (the matcher ran past
+# the latency).
+LATE_S = 0.002
+
+
+@dataclass(frozen=True, slots=True)
+class Found:
+    """What the matcher made of one field."""
+
+    meta: CameraField
+    detection: Detection
+    arrived_s: float  # the vision clock
+
+
+class VisionLoop:
+    """The vision server over a Bus, the same in both runners: `find` reads a field that
+    arrived (BadField for one vision cannot use) and matches it; `message` is the visual
+    error it gives, due `latency_s` after its exposure began; `publish` sends it when due,
+    numbered in publication order (so a receiver's gap count means loss). `on_arrival` is
+    called as each field arrives."""
+
+    def __init__(self, bus: Bus, keys: Keys, tracker: TargetTracker, *, latency_s: float,
+                 on_arrival: Callable[[], None] | None = None) -> None:
+        self.bus, self.keys, self.tracker, self.latency_s = bus, keys, tracker, latency_s
+        self.fields = bus.take(keys.world_field, bytes, on_arrival=on_arrival)
+        self._seq = Sequences()
+        self.processed = 0
+        self.late = 0
+
+    def find(self, received: Received[bytes]) -> Found:
+        meta, image = read_field(received.message, received.attachment, self.tracker.optics)
+        detection = self.tracker.find(image, meta.focal_mm)
+        self.processed += 1
+        return Found(meta, detection, received.received_s)
+
+    def message(self, found: Found, processing_s: float) -> VisionError:
+        return visual_error(found.detection, found.meta, found.arrived_s, processing_s,
+                            self.latency_s)
+
+    def publish(self, message: VisionError, now_s: float) -> None:
+        if now_s - message.stamp_s > LATE_S:
+            self.late += 1
+        key = self.keys.vision_error
+        self.bus.publish(key, msgspec.structs.replace(
+            message, seq=self._seq.next(key), stamp_s=max(now_s, message.stamp_s)))

@@ -21,28 +21,17 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from protocol.codec import encode
 from protocol.config import ServiceConfig
-from protocol.messages import (
-    ArcSetpoint,
-    EncoderSample,
-    PanCommand,
-    WorldEvent,
-    ZoomCommand,
-)
 from services.realtime import make_current_thread_realtime
 from services.runner import ServiceContext, run_service, service_main, service_parser
 from services.world.core import (
     RENDER_BUDGET_SHARE,
     STATUS_PERIOD_S,
-    TRUTH_EVERY,
-    CommandIntake,
     RendererChoice,
     RendererRefused,
     WorldHealth,
+    WorldLoop,
     choose_renderer,
-    field_meta,
-    truth_sample,
 )
 from sim.render import SapienRenderer
 from sim.render_cost import exposure_samples, field_costs_s, probe_sapien_cached
@@ -135,19 +124,11 @@ class WorldRunner:
         # The newest exposure wins: a render thread starved of the CPU drops a field rather
         # than fall behind (a backlog would add its length to the loop's delay for good).
         self._exposures: queue.Queue[Exposure] = queue.Queue(maxsize=RENDER_QUEUE_FIELDS)
-        keys = context.keys
-        self._encoder = context.declare_publisher(keys.world_encoder)
-        self._truth = context.declare_publisher(keys.world_truth)
-        self._fields = context.declare_publisher(keys.world_field)
-        self._events = context.declare_publisher(keys.world_events)
-        self._intake = CommandIntake(world)  # checks and rate-limits what the commands ask
-        self._status = context.declare_publisher(keys.world_status)
-        # Commands are taken by the physics thread itself, between steps: no callback thread
-        # competes with it for the interpreter (with them, 1 % of steps started 16-27 ms late
-        # in the full lab; without, 3.6-5 ms).
-        self._pan_commands = context.declare_polled_subscriber(keys.world_cmd_pan, PanCommand)
-        self._zoom_commands = context.declare_polled_subscriber(keys.world_cmd_zoom, ZoomCommand)
-        self._arc_commands = context.declare_polled_subscriber(keys.world_cmd_arc, ArcSetpoint)
+        # Commands are taken by the physics thread itself, between steps (polled inboxes): no
+        # callback thread competes with it for the interpreter (with them, 1 % of steps
+        # started 16-27 ms late in the full lab; without, 3.6-5 ms).
+        self.loop = WorldLoop(context, context.keys, world, context.clock.now_s,
+                              said=self._log)
         self._epoch_s = 0.0
         self._threads = [threading.Thread(target=self._physics, name="physics", daemon=True),
                          threading.Thread(target=self._render, name="render", daemon=True),
@@ -163,19 +144,15 @@ class WorldRunner:
 
     def stamp(self, world_time_s: float) -> float:
         """The world clock's reading at a moment of world (simulation) time."""
-        clock = self.context.clock
-        return self._epoch_s + world_time_s * (1.0 + clock.drift_ppm * 1e-6)
+        return self._epoch_s + self.context.clock.elapsed(world_time_s)
 
-    def event(self, kind: str, detail: str) -> None:
+    def _log(self, kind: str, detail: str) -> None:
         log = self.context.log.warning if kind in ("refused", "field_dropped") else (
             self.context.log.info)
         log("%s: %s", kind, detail)
-        stamp_s, seq = self.context.stamper.next(self.context.keys.world_events)
-        self._events.put(encode(WorldEvent(stamp_s=stamp_s, seq=seq, kind=kind, detail=detail)))
 
     def _physics(self) -> None:
-        world, stop, keys = self.world, self.context.stop, self.context.keys
-        stamper = self.context.stamper
+        world, stop, loop = self.world, self.context.stop, self.loop
         make_current_thread_realtime(self.context.config.realtime_priority, "physics loop",
                                      self.context.log)
         dt = world.dt_s
@@ -188,26 +165,14 @@ class WorldRunner:
                 late_s = time.monotonic() - next_s
                 self.stats.late_s.append(late_s)
                 self.stats.window_late_s.append(late_s)
-                for kind, detail in self._intake.apply(zooms=self._zoom_commands(),
-                                                       arcs=self._arc_commands(),
-                                                       pans=self._pan_commands(),
-                                                       now_s=time.monotonic()):
-                    self.event(kind, detail)
+                loop.take_commands(time.monotonic())
                 t0 = time.perf_counter()
                 result = world.step(render_inline=False)
                 self.stats.step_s.append(time.perf_counter() - t0)
                 self.stats.steps += 1
-                stamp = self.stamp(result.time_s)
-                _, seq = stamper.next(keys.world_encoder)
-                self._encoder.put(encode(EncoderSample(stamp_s=stamp, seq=seq,
-                                                       pan_deg=result.pan_deg)))
-                if world.tick % TRUTH_EVERY == 0:
-                    _, seq = stamper.next(keys.world_truth)
-                    self._truth.put(encode(truth_sample(world, stamp, seq)))
-                for kind, detail in result.events:
-                    self.event(kind, detail)
-                if result.exposure is not None:
-                    self._hand_over(result.exposure)
+                exposure = loop.publish_step(result, self.stamp)
+                if exposure is not None:
+                    self._hand_over(exposure)
                 next_s += dt
                 lag = time.monotonic() - next_s
                 if lag > MAX_LAG_S:  # fell too far behind: resume from now, world time slips
@@ -233,10 +198,10 @@ class WorldRunner:
             self._exposures.put_nowait(exposure)
             if dropped is not None:
                 self.stats.fields_dropped += 1
-                self.event("field_dropped", f"field {dropped.index} not rendered in time")
+                self.loop.event("field_dropped", f"field {dropped.index} not rendered in time")
 
     def _render(self) -> None:
-        keys, stop = self.context.keys, self.context.stop
+        stop = self.context.stop
         try:
             while not stop.is_set():
                 try:
@@ -246,10 +211,7 @@ class WorldRunner:
                 t0 = time.perf_counter()
                 frame = self.world.render(exposure)
                 self.stats.window_render_s.append(time.perf_counter() - t0)
-                _, seq = self.context.stamper.next(keys.world_field)
-                readout_s = self.context.clock.now_s() - self.stamp(frame.exposure_end_s)
-                meta = field_meta(self.world, frame, self.stamp, seq, readout_s)
-                self._fields.put(frame.image.tobytes(), attachment=encode(meta))
+                self.loop.publish_field(frame, self.stamp)
                 self.stats.fields += 1
         except Exception:
             self.context.log.exception("render loop failed; stopping the world")
@@ -275,7 +237,7 @@ class WorldRunner:
                     fields=stats.fields, fields_dropped=stats.fields_dropped,
                     late_s=_drain(stats.window_late_s), render_s=_drain(stats.window_render_s),
                     stamp_s=stamp_s, seq=seq)
-                self._status.put(encode(status))
+                self.context.publish(keys.world_status, status)
                 # Said when it starts and when it ends, not every second.
                 now_behind = status.window_real_time_factor < 0.95
                 if now_behind != behind:

@@ -10,18 +10,23 @@ from dataclasses import dataclass
 from functools import partial
 
 from protocol.backend import CommandRefused, Field
+from protocol.codec import encode
+from protocol.keys import Keys
 from protocol.messages import (
     ArcSetpoint,
     CameraField,
+    EncoderSample,
     Message,
     PanCommand,
     TruthSample,
+    WorldEvent,
     WorldStatus,
     ZoomCommand,
 )
+from services.bus import Bus, Sequences, messages
 from services.reporting import Throttle, shorten
 from sim.render_cost import SapienCost
-from sim.world import SimWorld
+from sim.world import Exposure, SimWorld, StepResult
 
 # Ground truth every 5th step (113 Hz): enough to validate against, and a fifth of the load
 # it would put on the router, the recorder and every listener at 565 Hz.
@@ -43,6 +48,63 @@ def field_meta(world: SimWorld, frame: Field, stamp: Callable[[float], float], s
                        width_px=world.optics.width_px, height_px=world.optics.height_px,
                        focal_mm=frame.focal_mm, renderer=world.renderer.name,
                        sub_steps=frame.sub_steps, readout_s=readout_s)
+
+
+class WorldLoop:
+    """The world's service over a Bus, the same in both runners. Around each physics step
+    the runner calls `take_commands` (what arrived since the last step, through the
+    CommandIntake) and `publish_step` (the encoder, the truth every TRUTH_EVERY-th step,
+    the world's events; it returns the exposure to render, if one ended); each rendered
+    field goes out through `publish_field`. `stamp` maps world time to the world's clock,
+    `now_s` is the world's clock; `said` hears every event as it is published."""
+
+    def __init__(self, bus: Bus, keys: Keys, world: SimWorld, now_s: Callable[[], float], *,
+                 said: Callable[[str, str], None] | None = None) -> None:
+        self.bus, self.keys, self.world, self.now_s = bus, keys, world, now_s
+        self.intake = CommandIntake(world)  # checks and rate-limits what the commands ask
+        self._said = said
+        self._seq = Sequences()
+        self._pans = bus.take(keys.world_cmd_pan, PanCommand)
+        self._zooms = bus.take(keys.world_cmd_zoom, ZoomCommand)
+        self._arcs = bus.take(keys.world_cmd_arc, ArcSetpoint)
+        self.steps = 0
+        self.fields = 0
+
+    def take_commands(self, runner_s: float) -> None:
+        """Apply what arrived since the last step (rates counted on the runner's clock)."""
+        for kind, detail in self.intake.apply(zooms=messages(self._zooms.all()),
+                                              arcs=messages(self._arcs.all()),
+                                              pans=messages(self._pans.all()), now_s=runner_s):
+            self.event(kind, detail)
+
+    def publish_step(self, result: StepResult, stamp: Callable[[float], float]
+                     ) -> Exposure | None:
+        keys, world = self.keys, self.world
+        stamp_s = stamp(result.time_s)
+        self.bus.publish(keys.world_encoder, EncoderSample(
+            stamp_s=stamp_s, seq=self._seq.next(keys.world_encoder), pan_deg=result.pan_deg))
+        if world.tick % TRUTH_EVERY == 0:
+            self.bus.publish(keys.world_truth, truth_sample(
+                world, stamp_s, self._seq.next(keys.world_truth)))
+        for kind, detail in result.events:
+            self.event(kind, detail)
+        self.steps += 1
+        return result.exposure
+
+    def publish_field(self, frame: Field, stamp: Callable[[float], float]) -> None:
+        """A rendered field, with its readout (from the exposure's end until now)."""
+        readout_s = self.now_s() - stamp(frame.exposure_end_s)
+        meta = field_meta(self.world, frame, stamp, self._seq.next(self.keys.world_field),
+                          readout_s)
+        self.bus.publish(self.keys.world_field, frame.image.tobytes(), encode(meta))
+        self.fields += 1
+
+    def event(self, kind: str, detail: str) -> None:
+        if self._said is not None:
+            self._said(kind, detail)
+        self.bus.publish(self.keys.world_events, WorldEvent(
+            stamp_s=self.now_s(), seq=self._seq.next(self.keys.world_events), kind=kind,
+            detail=detail))
 
 
 # The world takes one command of a kind per physics step (the head sends one pan command a

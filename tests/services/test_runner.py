@@ -12,6 +12,7 @@ from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import TruthSample
 from services import runner
+from services.bus import Inbox
 from services.client import alive_services, open_client
 from services.runner import ServiceContext, run_service, zenoh_config
 
@@ -30,11 +31,12 @@ def test_service_lifecycle_token_and_bad_payloads(router: str) -> None:
     stop = threading.Event()
     got: list[TruthSample] = []
     contexts: list[ServiceContext] = []
+    inboxes: list[Inbox[TruthSample]] = []
 
     def setup(context: ServiceContext) -> None:
         contexts.append(context)
-        context.declare_subscriber(context.keys.world_truth, TruthSample,
-                                   lambda message, _sample: got.append(message))
+        inboxes.append(context.take(context.keys.world_truth, TruthSample, on_arrival=lambda:
+                                    got.extend(r.message for r in inboxes[0].all())))
 
     result: list[int] = []
     thread = threading.Thread(target=lambda: result.append(

@@ -1,0 +1,86 @@
+"""The one transport seam under every service (the role httpx's transport plays).
+
+A service's cycle (in its core) talks to a `Bus`: it publishes messages on keys, takes what
+arrived on a key (all since the last take, or the newest), answers a key with a handler
+that gets the query's parameters and returns the reply (or raises QueryError), and declares
+its liveliness. Two implementations: Zenoh (services.runner.ServiceContext, the live lab)
+and the discrete-event time line (services.virtual.VirtualBus). Nothing behind this seam
+sees a zenoh.Query or zenoh.Sample.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Generic, Protocol, TypeVar
+
+import msgspec
+
+T = TypeVar("T")
+T_co = TypeVar("T_co", covariant=True)
+
+# A reply: a message (encoded as JSON on the wire) or JSON text already made.
+Reply = msgspec.Struct | str | bytes
+Answer = Callable[[Mapping[str, str]], Reply]
+
+
+@dataclass(frozen=True, slots=True)
+class Received(Generic[T_co]):
+    """One message as it arrived: decoded (raw bytes for `bytes`), its attachment, and when
+    it arrived on the receiving service's clock."""
+
+    message: T_co
+    received_s: float
+    attachment: bytes | None = None
+
+
+class Inbox(Protocol[T]):
+    """What arrived on one key, in order, until taken."""
+
+    def all(self) -> list[Received[T]]:
+        """Everything that arrived since the last take (oldest first)."""
+
+    def newest(self) -> Received[T] | None:
+        """The newest of what arrived since the last take (the rest is dropped)."""
+
+
+class Bus(Protocol):
+    def publish(self, key: str, message: msgspec.Struct | bytes,
+                attachment: bytes | None = None) -> None:
+        """Send a message (raw bytes are sent as they are) to every subscriber of `key`."""
+
+    def take(self, key: str, message_type: type[T], *,
+             on_arrival: Callable[[], None] | None = None) -> Inbox[T]:
+        """Subscribe to `key`: what arrives queues in the returned inbox (malformed
+        messages are counted and said, never queued). `on_arrival` is called at each
+        arrival (to wake a thread, or schedule the step that takes it)."""
+
+    def answer(self, key: str, handler: Answer) -> None:
+        """Answer queries on `key`: the handler's reply, or QueryError's ErrorReply."""
+
+    def declare_liveliness(self, key: str) -> None:
+        """Say this service is alive under `key` until it stops."""
+
+
+def newest_of(received: list[Received[T]]) -> Received[T] | None:
+    """The last of a take (the inboxes' `newest`)."""
+    return received[-1] if received else None
+
+
+def messages(received: list[Received[T]]) -> list[T]:
+    """The messages of a take, without their arrival times."""
+    return [r.message for r in received]
+
+
+class Sequences:
+    """The next sequence number of each key a service publishes on, from 0."""
+
+    def __init__(self) -> None:
+        self._next: dict[str, itertools.count[int]] = {}
+
+    def next(self, key: str) -> int:
+        counter = self._next.get(key)
+        if counter is None:
+            counter = self._next[key] = itertools.count()
+        return next(counter)
