@@ -14,6 +14,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 from collections.abc import Sequence
 from types import ModuleType
@@ -21,6 +23,7 @@ from types import ModuleType
 from services import lab, security
 from services.analysis.core import QueryError
 from services.cli import experiment, lab_commands, sessions, studies
+from services.cli.common import command
 
 GROUPS: tuple[ModuleType, ...] = (lab_commands, experiment, sessions, studies)
 
@@ -39,15 +42,33 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for group in GROUPS:
         group.add_commands(sub)
-    service = sub.add_parser("service", help="run one service in the foreground",
-                             add_help=False)
-    service.add_argument("name", choices=sorted(service_modules()))
-    service.add_argument("service_args", nargs=argparse.REMAINDER)
+    service = command(sub, "service", "run one service in the foreground",
+                      "fixlab service analysis --connect tcp/127.0.0.1:7447",
+                      "fixlab service world --help", add_help=False,
+                      details="What `fixlab up` and compose run for each service; the "
+                      "service's own flags follow\nits name.")
+    service.add_argument("name", choices=sorted(service_modules()), help="the service")
+    service.add_argument("service_args", nargs=argparse.REMAINDER,
+                         help="the service's flags (`fixlab service NAME --help` lists them)")
     service.set_defaults(run=None)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The `fixlab` command; its exit code."""
+    try:
+        try:
+            return _main(argv)
+        finally:
+            sys.stdout.flush()  # so that a closed pipe shows here, not at interpreter exit
+    except BrokenPipeError:
+        # The reader went away (`fixlab sessions --json | head`): end quietly, as cat does;
+        # what is still buffered goes to /dev/null when Python flushes at exit.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "service":

@@ -6,6 +6,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import TypeAlias
 
 import zenoh
 
@@ -73,11 +74,27 @@ def serve_model(args: argparse.Namespace, folder: Path) -> int:
     return 0
 
 
+# (a string: argparse's class is not subscriptable at run time)
+Subcommands: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
+
+
+def command(sub: Subcommands, name: str, summary: str, *examples: str, details: str = "",
+            add_help: bool = True) -> argparse.ArgumentParser:
+    """A subcommand: `summary` is its line in `fixlab --help`; its own --help opens with the
+    summary and `details` (already wrapped) and ends with the examples."""
+    description = summary[0].upper() + summary[1:] + "." + (f"\n\n{details}" if details else "")
+    return sub.add_parser(name, help=summary, description=description,
+                          epilog="examples:\n" + "\n".join(f"  {e}" for e in examples),
+                          formatter_class=argparse.RawDescriptionHelpFormatter,
+                          add_help=add_help)
+
+
 def client_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", metavar="ENDPOINT",
                         help="router endpoint (default: the running lab's, else "
                              f"{DEFAULT_ROUTER_ENDPOINT})")
-    parser.add_argument("--prefix", help=f"key prefix (default {DEFAULT_PREFIX})")
+    parser.add_argument("--prefix", help="key prefix (default: the running lab's, else "
+                        f"{DEFAULT_PREFIX})")
 
 
 def serve_flags(parser: argparse.ArgumentParser) -> None:

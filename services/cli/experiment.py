@@ -15,7 +15,13 @@ from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import BoundsReply, ZoomReply
 from services.analysis.core import AnalysisCore, QueryError
-from services.cli.common import client_flags, endpoint_and_prefix, lab_client
+from services.cli.common import (
+    Subcommands,
+    client_flags,
+    command,
+    endpoint_and_prefix,
+    lab_client,
+)
 from services.client import NoRouter, error_text, open_client, query
 
 
@@ -52,11 +58,13 @@ def _params(args: argparse.Namespace, names: Sequence[str]) -> dict[str, str]:
     return {n: repr(getattr(args, n)) for n in names if getattr(args, n) is not None}
 
 
-def _print_reply(reply: msgspec.Struct, where: str, rows: list[tuple[str, str, str]],
-                 as_json: bool) -> None:
+def _print_reply(reply: msgspec.Struct, where: str, title: str,
+                 rows: list[tuple[str, str, str]], as_json: bool) -> None:
+    """The reply as a titled table, or (--json) only the JSON."""
     if as_json:
         print(json.dumps({"source": where, **to_builtins(reply)}, indent=2))
         return
+    print(title)
     for label, value, unit in rows:
         print(f"  {label:<28} {value} {unit}".rstrip())
     print(f"  ({where}; model: {reply.model.source})")  # type: ignore[attr-defined]
@@ -80,9 +88,7 @@ def cmd_bounds(args: argparse.Namespace) -> int:
         rows += [("steady-state visual error", f"{reply.predicted_error_deg:.3f}", "deg"),
                  ("max velocity", f"{reply.max_velocity_dps:.2f}", "deg/s"),
                  ("trackable", "yes" if reply.trackable else "NO", "")]
-    if not args.json:  # --json prints nothing but the JSON
-        print(title)
-    _print_reply(reply, where, rows, args.json)
+    _print_reply(reply, where, title, rows, args.json)
     return 0
 
 
@@ -91,15 +97,15 @@ def cmd_zoom(args: argparse.Namespace) -> int:
     reply, where = _ask(args, "zoom", params, ZoomReply)
     assert isinstance(reply, ZoomReply)
     if reply.motion == "sinusoid":
-        print(f"zoom for a {reply.amplitude_deg:g} deg sinusoid at {reply.freq_hz:g} Hz:")
+        title = f"zoom for a {reply.amplitude_deg:g} deg sinusoid at {reply.freq_hz:g} Hz:"
     else:
-        print(f"zoom for a constant velocity of {reply.velocity_dps:g} deg/s:")
+        title = f"zoom for a constant velocity of {reply.velocity_dps:g} deg/s:"
     rows = [("focal length", f"{reply.focal_mm:.2f}",
              "mm (the lens's longest)" if reply.lens_limited else "mm"),
             ("field of view", f"{reply.fov_deg:.3f}", "deg"),
             ("predicted visual error", f"{reply.predicted_error_deg:.3f}", "deg"),
             (f"limit ({reply.margin:g} x FOV/2)", f"{reply.limit_deg:.3f}", "deg")]
-    _print_reply(reply, where, rows, args.json)
+    _print_reply(reply, where, title, rows, args.json)
     return 0
 
 
@@ -146,43 +152,65 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _query_flags(parser: argparse.ArgumentParser) -> None:
     client_flags(parser)
-    parser.add_argument("--margin", type=float, help="fraction of FOV/2 to stay within (0, 1]")
+    parser.add_argument("--margin", type=float, help="the fraction of FOV/2 the visual error "
+                        "may reach, in (0, 1] (default: the analysis service's)")
     parser.add_argument("--local", action="store_true",
                         help="compute here with the paper's model; do not ask the lab")
-    parser.add_argument("--timeout-s", type=float, default=2.0, help="query timeout")
-    parser.add_argument("--json", action="store_true", help="print the reply as JSON")
+    parser.add_argument("--timeout-s", type=float, default=2.0,
+                        help="how long to wait for the lab's answer, in s (default 2)")
+    parser.add_argument("--json", action="store_true", help="print only the reply, as JSON")
 
 
-def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    bounds = sub.add_parser("bounds", help="what is trackable at a focal length")
-    bounds.add_argument("--focal-mm", type=float, required=True)
+def add_commands(sub: Subcommands) -> None:
+    bounds = command(sub, "bounds", "what is trackable at a focal length",
+                     "fixlab bounds --focal-mm 24.5 --freq-hz 1",
+                     "fixlab bounds --focal-mm 50 --velocity-dps 20 --json",
+                     details="The largest sinusoid amplitude, or constant velocity, that keeps "
+                     "the visual error\nwithin the margin of FOV/2 (the running lab's analysis "
+                     "service answers, else\nit is computed here with the paper's model).")
+    bounds.add_argument("--focal-mm", type=float, required=True, help="focal length, in mm")
     motion = bounds.add_mutually_exclusive_group(required=True)
-    motion.add_argument("--freq-hz", type=float, help="sinusoid frequency")
-    motion.add_argument("--velocity-dps", type=float, help="constant velocity")
+    motion.add_argument("--freq-hz", type=float, help="sinusoid frequency, in Hz")
+    motion.add_argument("--velocity-dps", type=float, help="constant velocity, in deg/s")
     _query_flags(bounds)
     bounds.set_defaults(run=cmd_bounds)
-    zoom = sub.add_parser("zoom", help="the longest focal length that keeps a motion in view")
-    zoom.add_argument("--amplitude-deg", type=float, help="sinusoid amplitude (with --freq-hz)")
+
+    zoom = command(sub, "zoom", "the longest focal length that keeps a motion in view",
+                   "fixlab zoom --amplitude-deg 5 --freq-hz 1",
+                   "fixlab zoom --velocity-dps 30 --json")
+    zoom.add_argument("--amplitude-deg", type=float,
+                      help="sinusoid amplitude, in deg (with --freq-hz)")
     zmotion = zoom.add_mutually_exclusive_group(required=True)
-    zmotion.add_argument("--freq-hz", type=float, help="sinusoid frequency")
-    zmotion.add_argument("--velocity-dps", type=float, help="constant velocity")
+    zmotion.add_argument("--freq-hz", type=float, help="sinusoid frequency, in Hz")
+    zmotion.add_argument("--velocity-dps", type=float, help="constant velocity, in deg/s")
     _query_flags(zoom)
     zoom.set_defaults(run=cmd_zoom)
-    run = sub.add_parser("run", help="run one experiment against the running lab")
+
+    run = command(sub, "run", "run one experiment against the running lab",
+                  "fixlab run sinusoid --amplitude-deg 5 --period-s 1",
+                  "fixlab run ramp --velocity-dps 20 --frames 4",
+                  details="The target robot moves the target, the recorder records the run "
+                  "as a session, and\nthe run's summary (visual error, gain, phase) is printed.")
     motions = run.add_subparsers(dest="motion", required=True, metavar="MOTION")
-    sine = motions.add_parser("sinusoid", help="a sinusoidal target motion (section 4)")
-    sine.add_argument("--amplitude-deg", type=float, required=True)
-    sine.add_argument("--period-s", type=float, required=True)
-    sine.add_argument("--cycles", type=int, default=4)
-    sine.add_argument("--focal-mm", type=float, default=24.5,
-                      help="focal length (default 24.5 mm, the paper's)")
-    ramp = motions.add_parser("ramp", help="constant velocity through an arc and back (5.3)")
-    ramp.add_argument("--velocity-dps", type=float, required=True)
-    ramp.add_argument("--arc-deg", type=float, default=20.0)
-    ramp.add_argument("--focal-mm", type=float, default=24.5)
+    sine = command(motions, "sinusoid", "a sinusoidal target motion (section 4)",
+                   "fixlab run sinusoid --amplitude-deg 5 --period-s 1 --cycles 6")
+    sine.add_argument("--amplitude-deg", type=float, required=True,
+                      help="amplitude of the target's angle, in deg")
+    sine.add_argument("--period-s", type=float, required=True, help="period, in s")
+    sine.add_argument("--cycles", type=int, default=4,
+                      help="how many periods the motion lasts (default 4)")
+    ramp = command(motions, "ramp", "constant velocity through an arc and back (5.3)",
+                   "fixlab run ramp --velocity-dps 20 --arc-deg 30")
+    ramp.add_argument("--velocity-dps", type=float, required=True,
+                      help="the target's angular velocity, in deg/s")
+    ramp.add_argument("--arc-deg", type=float, default=20.0,
+                      help="the arc it sweeps each way, in deg (default 20)")
     for motion_parser in (sine, ramp):
+        motion_parser.add_argument("--focal-mm", type=float, default=24.5,
+                                   help="focal length, in mm (default 24.5, the paper's)")
         motion_parser.add_argument("--radius-m", type=float,
-                                   help="target radius (default 1.34 m sinusoid, 1.37 m ramp)")
+                                   help="radius of the target's circle, in m "
+                                        "(default 1.34 sinusoid, 1.37 ramp)")
         motion_parser.add_argument("--frames", default="none",
                                    help="camera fields to record: none (default), all, or N "
                                         "(every N-th)")

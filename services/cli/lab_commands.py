@@ -8,7 +8,7 @@ from pathlib import Path
 
 from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, Keys
 from services import lab, security
-from services.cli.common import client_flags, endpoint_and_prefix
+from services.cli.common import Subcommands, client_flags, command, endpoint_and_prefix
 from services.client import NoRouter, alive_services, open_client
 
 
@@ -62,20 +62,31 @@ def cmd_certs(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    up = sub.add_parser("up", help="start the services compose.yaml lists, as local processes")
-    up.add_argument("--compose", type=Path, help="compose file (default ./compose.yaml)")
+def add_commands(sub: Subcommands) -> None:
+    up = command(sub, "up", "start the services compose.yaml lists, as local processes",
+                 "fixlab up", "fixlab up --router-endpoint tcp/127.0.0.1:7448 --secure",
+                 details="Each service runs in its own process, its output in "
+                 "$FIXLAB_HOME/logs/<service>.log;\nit returns once every service's liveliness "
+                 "token is seen. When the lab is up,\nit starts only the services that are not "
+                 "running.")
+    up.add_argument("--compose", type=Path,
+                    help="compose file (default ./compose.yaml, else this checkout's)")
     up.add_argument("--router-endpoint", default=DEFAULT_ROUTER_ENDPOINT,
                     help=f"where the local router listens (default {DEFAULT_ROUTER_ENDPOINT})")
-    up.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix of the services")
+    up.add_argument("--prefix", default=DEFAULT_PREFIX,
+                    help=f"key prefix of the services (default {DEFAULT_PREFIX})")
     up.add_argument("--timeout-s", type=float, default=lab.ALIVE_TIMEOUT_S,
-                    help="how long to wait for every liveliness token")
+                    help="how long to wait for every liveliness token, in s "
+                         f"(default {lab.ALIVE_TIMEOUT_S:g})")
     up.add_argument("--secure", action="store_true",
                     help="every link mutual TLS, the router's access rules on (certificates "
                          "from $FIXLAB_HOME/certs, made if missing); the CLI connects as admin")
     up.set_defaults(run=cmd_up)
-    certs = sub.add_parser("certs", help="make the lab CA and a certificate per service and "
-                           "for admin (the CLI), for `fixlab up --secure` and compose")
+
+    certs = command(sub, "certs", "make the lab CA and a certificate per service and for "
+                    "admin (the CLI), for `fixlab up --secure` and compose",
+                    "fixlab certs", "fixlab certs --out certs --hosts lab-pc 192.168.1.20 "
+                    "--uid 10001")
     certs.add_argument("--out", type=Path, help="folder (default $FIXLAB_HOME/certs)")
     certs.add_argument("--hosts", nargs="+", default=[], metavar="NAME",
                        help="more names or IP addresses clients dial the router by")
@@ -83,9 +94,15 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
                        "containers run as 10001); admin's and the CA's stay yours")
     certs.add_argument("--force", action="store_true", help="replace existing certificates")
     certs.set_defaults(run=cmd_certs)
-    down = sub.add_parser("down", help="stop the lab (SIGTERM, then SIGKILL after a grace period)")
-    down.add_argument("--grace-s", type=float, default=lab.STOP_GRACE_S)
+
+    down = command(sub, "down", "stop the lab (SIGTERM, then SIGKILL after a grace period)",
+                   "fixlab down", "fixlab down --grace-s 1")
+    down.add_argument("--grace-s", type=float, default=lab.STOP_GRACE_S,
+                      help="how long each service has to exit after SIGTERM, in s "
+                           f"(default {lab.STOP_GRACE_S:g})")
     down.set_defaults(run=cmd_down)
-    status = sub.add_parser("status", help="which services are alive (from liveliness)")
+
+    status = command(sub, "status", "which services are alive (from liveliness)",
+                     "fixlab status", "fixlab status --connect tcp/192.168.1.20:7447")
     client_flags(status)
     status.set_defaults(run=cmd_status)

@@ -13,7 +13,9 @@ from protocol.keys import Keys
 from services import campaign as campaigns
 from services import lab
 from services.cli.common import (
+    Subcommands,
     client_flags,
+    command,
     endpoint_and_prefix,
     lab_client,
     serve_flags,
@@ -171,24 +173,38 @@ def cmd_repair(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    sessions = sub.add_parser("sessions", help="list the recorded sessions")
+def add_commands(sub: Subcommands) -> None:
+    sessions = command(sub, "sessions", "list the recorded sessions",
+                       "fixlab sessions", "fixlab sessions --json | jq -r '.[].name'",
+                       "fixlab sessions --close NAME",
+                       details="The recorder answers when the lab is up; else the sessions "
+                       "folder of $FIXLAB_HOME is read.")
     client_flags(sessions)
-    sessions.add_argument("--json", action="store_true")
-    sessions.add_argument("--close", metavar="NAME", help="end the session NAME the recorder "
-                          "still records (it is marked failed, \"closed by hand\")")
+    what = sessions.add_mutually_exclusive_group()
+    what.add_argument("--json", action="store_true", help="print only the list, as JSON")
+    what.add_argument("--close", metavar="NAME", help="end the session NAME the recorder "
+                      "still records (it is marked failed, \"closed by hand\")")
     sessions.set_defaults(run=cmd_sessions)
-    analyze = sub.add_parser("analyze", help="summarize a session, or identify the system "
-                             "from several (figures 4, 5, 7 and results.json)")
+
+    analyze = command(sub, "analyze", "summarize a session, or identify the system from "
+                      "several (figures 4, 5, 7 and results.json)",
+                      "fixlab analyze NAME",
+                      "fixlab analyze --campaign ~/.fixlab/campaigns/table1-virtual --serve",
+                      details="One session: its summary. Several, or a campaign: the fit of "
+                      "G(s), results.json,\nmodel.json and the figures, in --out.")
     analyze.add_argument("sessions", nargs="*", help="session names or .mcap files")
     analyze.add_argument("--campaign", metavar="DIR", help="every session of a campaign folder")
-    analyze.add_argument("--out", metavar="DIR", help="where to write the results and figures")
+    analyze.add_argument("--out", metavar="DIR", help="where to write the results and figures "
+                         "(default DIR/report with --campaign, else ./fixlab-analysis)")
     serve_flags(analyze)
     analyze.set_defaults(run=cmd_analyze)
-    replay = sub.add_parser("replay", help="republish a session with its recorded timing")
+
+    replay = command(sub, "replay", "republish a session with its recorded timing",
+                     "fixlab replay NAME", "fixlab replay NAME --speed 0 --topics head/record")
     replay.add_argument("session", help="a session's name or its .mcap file")
     replay.add_argument("--speed", type=float, default=1.0,
-                        help="time scale (default 1; 0: as fast as possible)")
+                        help="time scale: 1 as recorded (default), 2 twice as fast, 0 as fast "
+                             "as possible")
     replay.add_argument("--topics", nargs="+", metavar="KEY",
                         help="only these keys (below the prefix, e.g. head/record)")
     target = replay.add_mutually_exclusive_group()
@@ -198,9 +214,13 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     replay.add_argument("--allow-commands", action="store_true",
                         help="with --live, also replay the keys services act on (world/cmd/*, "
                              "vision/error, world/encoder, world/@field): this drives the lab")
-    replay.add_argument("--quiet", action="store_true")
+    replay.add_argument("--quiet", action="store_true", help="no progress display")
     client_flags(replay)
     replay.set_defaults(run=cmd_replay)
-    repair = sub.add_parser("repair", help="make a session whose recorder died readable")
-    repair.add_argument("session")
+
+    repair = command(sub, "repair", "make a session whose recorder died readable",
+                     "fixlab repair NAME",
+                     details="It keeps every complete message and marks the session "
+                     "truncated.")
+    repair.add_argument("session", help="a session's name or its .mcap file")
     repair.set_defaults(run=cmd_repair)

@@ -12,7 +12,14 @@ from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from services import campaign as campaigns
 from services import lab
-from services.cli.common import endpoint_and_prefix, lab_client, serve_flags, serve_model
+from services.cli.common import (
+    Subcommands,
+    command,
+    endpoint_and_prefix,
+    lab_client,
+    serve_flags,
+    serve_model,
+)
 
 
 def _carry_out_campaign(campaign: campaigns.Campaign, args: argparse.Namespace) -> int:
@@ -121,27 +128,35 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    campaign = sub.add_parser("campaign", help="run the paper's tables (or a TOML plan) and "
-                              "write the report")
+def add_commands(sub: Subcommands) -> None:
+    campaign = command(sub, "campaign", "run the paper's tables (or a TOML plan) and write "
+                       "the report", "fixlab campaign table1 --virtual",
+                       "fixlab campaign all --out runs/all-live --serve",
+                       details="Runs what the campaign folder does not have yet (it resumes), "
+                       "then identifies the\nsystem and writes report/index.html.")
     campaign.add_argument("plan", help="table1, table2, all, or a plan .toml file")
     campaign.add_argument("--virtual", action="store_true",
                           help="in virtual time, in this process (no lab needed)")
     campaign.add_argument("--out", metavar="DIR", help="the campaign folder (default: "
                           "$FIXLAB_HOME/campaigns/<plan>-<live|virtual>; resumes if it exists)")
-    campaign.add_argument("--seed", type=int, default=0, help="the virtual world's seed")
+    campaign.add_argument("--seed", type=int, default=0,
+                          help="the virtual world's seed (default 0)")
     campaign.add_argument("--quiet", action="store_true", help="no progress display")
     serve_flags(campaign)
     campaign.set_defaults(run=cmd_campaign)
-    check = sub.add_parser("validate", help="drive the simulated system across the predicted "
-                           "bounds, in virtual time, and compare")
-    check.add_argument("--focal-mm", type=float, default=24.5)
+
+    check = command(sub, "validate", "drive the simulated system across the predicted bounds, "
+                    "in virtual time, and compare", "fixlab validate",
+                    "fixlab validate --focal-mm 50 --freq-hz 0.5 1 --model runs/all/report")
+    check.add_argument("--focal-mm", type=float, default=24.5,
+                       help="focal length, in mm (default 24.5, the paper's)")
     check.add_argument("--freq-hz", type=float, nargs="*", default=[1.0, 2.0, 3.0],
-                       help="the sinusoid lines (default 1 2 3)")
+                       help="the sinusoid lines' frequencies, in Hz (default 1 2 3)")
     check.add_argument("--no-ramps", action="store_true", help="no constant-velocity line")
-    check.add_argument("--model", metavar="MODEL_JSON",
-                       help="predict with an identified model (default: the paper's)")
-    check.add_argument("--seed", type=int, default=0)
-    check.add_argument("--out", metavar="DIR", help="default $FIXLAB_HOME/validation/<F>mm")
+    check.add_argument("--model", metavar="MODEL_JSON", help="predict with an identified model "
+                       "(a model.json or its folder; default: the paper's)")
+    check.add_argument("--seed", type=int, default=0, help="the virtual world's seed (default 0)")
+    check.add_argument("--out", metavar="DIR", help="where to write validation.json and the "
+                       "figure (default $FIXLAB_HOME/validation/<F>mm)")
     check.add_argument("--quiet", action="store_true", help="no progress display")
     check.set_defaults(run=cmd_validate)
