@@ -21,53 +21,60 @@ import dataclasses
 import functools
 import heapq
 import itertools
-import json
 import time
 from collections import defaultdict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar, cast
 
 import msgspec
-from protocol.clock import ServiceClock, Stamper
+
+from analysis.summary import RunSummary
+from protocol.clock import ServiceClock
 from protocol.codec import decode, encode
-from protocol.config import ServiceConfig
+from protocol.config import ServiceConfig, load_config
 from protocol.keys import Keys
 from protocol.messages import (
-    ArcSetpoint,
-    EncoderSample,
-    HeadEvent,
+    HeadRecord,
+    MotionPlan,
     MotionStatus,
-    PanCommand,
     SessionInfo,
-    TargetPose,
+    TruthSample,
     VisionError,
-    WorldEvent,
-    ZoomCommand,
 )
-from services.head.core import HeadController, head_record, take_newest
+from services.bus import Answer, Inbox, Received, Reply, newest_of
+from services.head.core import HeadController, HeadLoop
 from services.outcome import Problem, acquisition_problems, describe
-from services.recorder.core import SessionBook
-from services.recorder.store import SessionWriter, open_session
-from services.reporting import Throttle
-from services.runner import config_record
-from services.target_robot.core import (
-    CONTROL_RATE_HZ,
-    POSE_LOG_RATE_HZ,
-    MotionRefused,
-    RobotCore,
-    motion_plan,
+from services.params import QueryError
+from services.plans import (
+    SETTLE_S,
+    AwaitMotionEnd,
+    CloseSession,
+    OpenSession,
+    PlanStep,
+    RunStep,
+    Settle,
+    SetZoom,
+    StartMotion,
+    run_plan,
 )
+from services.recorder.core import SessionBook, session_end
+from services.recorder.store import SessionWriter, open_session
+from services.run_result import summarize_streams
+from services.runner import config_record
+from services.sessions import Stream
+from services.target_robot.core import CONTROL_RATE_HZ, MotionRefused, RobotCore, RobotLoop
 from services.virtual_timing import VirtualTiming as VirtualTiming
-from services.vision.core import TargetTracker, read_field, visual_error
-from services.world.core import TRUTH_EVERY, CommandIntake, field_meta, truth_sample
+from services.vision.core import TargetTracker, VisionLoop
+from services.world.core import WorldLoop
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
 from sim.scene import FixationScene
 from sim.world import Exposure, SimWorld
 
 Deliver = Callable[[bytes, bytes | None], None]
+T = TypeVar("T")
 
 
 # Each service stands for its own workstation: clocks that disagree, as in the paper's lab.
@@ -116,17 +123,24 @@ class Scheduler:
         return done()
 
 
-class Bus:
-    """Zenoh's publish/subscribe as the lab uses it, on the scheduler: exact keys, bytes on
-    the wire, each delivery `transport_s` after the publication."""
+class VirtualNetwork:
+    """Zenoh's routing as the lab uses it, on the scheduler: exact keys, bytes on the wire,
+    each delivery `transport_s` after the publication (later for the keys in `later_s`,
+    whose subscribers take them up later); queries answered at once."""
 
     def __init__(self, scheduler: Scheduler, transport_s: float,
                  later_s: Mapping[str, float] | None = None) -> None:
         self.scheduler = scheduler
         self.transport_s = transport_s
-        self.later_s = dict(later_s or {})  # keys whose subscribers take them up later
+        self.later_s = dict(later_s or {})
         self._subscribers: dict[str, list[Deliver]] = defaultdict(list)
+        self.answers: dict[str, Answer] = {}
+        self.alive: set[str] = set()
         self.taps: list[Callable[[str, bytes, bytes | None, float], None]] = []
+
+    def endpoint(self, clock: ServiceClock) -> VirtualBus:
+        """One service's Bus, stamping arrivals on its clock."""
+        return VirtualBus(self, clock)
 
     def subscribe(self, key: str, deliver: Deliver) -> None:
         self._subscribers[key].append(deliver)
@@ -138,6 +152,54 @@ class Bus:
             self.scheduler.at(taken_s, functools.partial(deliver, payload, attachment))
         for tap in self.taps:  # the recorder: written as it arrives, no event needed
             tap(key, payload, attachment, arrives_s)
+
+    def query(self, key: str, params: Mapping[str, str]) -> Reply:
+        """Ask the service answering `key` (QueryError as it raises it)."""
+        return self.answers[key](params)
+
+
+class _VirtualInbox(Generic[T]):
+    def __init__(self, message_type: type[T], clock: ServiceClock,
+                 on_arrival: Callable[[], None] | None) -> None:
+        self._type, self._clock, self._on_arrival = message_type, clock, on_arrival
+        self._queue: list[Received[T]] = []
+
+    def deliver(self, payload: bytes, attachment: bytes | None) -> None:
+        message = payload if self._type is bytes else decode(payload, self._type)
+        self._queue.append(Received(cast(T, message), self._clock.now_s(), attachment))
+        if self._on_arrival is not None:
+            self._on_arrival()
+
+    def all(self) -> list[Received[T]]:
+        taken, self._queue = self._queue, []
+        return taken
+
+    def newest(self) -> Received[T] | None:
+        return newest_of(self.all())
+
+
+class VirtualBus:
+    """One service's Bus on the virtual network."""
+
+    def __init__(self, network: VirtualNetwork, clock: ServiceClock) -> None:
+        self.network, self.clock = network, clock
+
+    def publish(self, key: str, message: msgspec.Struct | bytes,
+                attachment: bytes | None = None) -> None:
+        self.network.put(key, message if isinstance(message, bytes) else encode(message),
+                         attachment)
+
+    def take(self, key: str, message_type: type[T], *,
+             on_arrival: Callable[[], None] | None = None) -> Inbox[T]:
+        inbox = _VirtualInbox(message_type, self.clock, on_arrival)
+        self.network.subscribe(key, inbox.deliver)
+        return inbox
+
+    def answer(self, key: str, handler: Answer) -> None:
+        self.network.answers[key] = handler
+
+    def declare_liveliness(self, key: str) -> None:
+        self.network.alive.add(key)
 
 
 @dataclass
@@ -171,217 +233,145 @@ class _Recording:
 
 @dataclass
 class VirtualRun:
-    """One finished run: its session (None when not recorded) and how it ended."""
+    """One finished run: its session (None when not recorded), how it ended, what it
+    measured (the same summary as `fixlab run`'s, None when the motion never ran) and where
+    the runner's wall time went."""
 
     session: SessionInfo | None
     outcome: str
     reason: str
     timings: Timings = field(default_factory=Timings)
-    lost: bool = False  # the head stopped tracking during the motion
-    max_visual_error_deg: float = 0.0  # the largest the head recorded during the motion
+    summary: RunSummary | None = None
+
+    @property
+    def lost(self) -> bool:
+        """The head stopped tracking during the experiment motion (its record says so)."""
+        return self.summary is not None and self.summary.lost
+
+    @property
+    def max_visual_error_deg(self) -> float:
+        """The largest visual error the head recorded during the experiment motion."""
+        return self.summary.max_visual_error_deg if self.summary is not None else 0.0
 
 
 class VirtualLab:
-    """The whole lab in one process. `run` carries out one experiment like `fixlab run`
-    (zoom, record, motion, follow) and returns its session."""
+    """The whole lab in one process: each service's loop (its core's step, over a
+    VirtualBus) scheduled at its rate on its own clock. `carry_out` interprets a run's plan
+    (services.plans) as `fixlab run` does over Zenoh."""
 
-    def __init__(self, config: ServiceConfig | None = None, *,
-                 timing: VirtualTiming | None = None,
+    def __init__(self, config: ServiceConfig, *, timing: VirtualTiming | None = None,
                  clocks: Mapping[str, tuple[float, float]] = CLOCKS,
                  arm_limit_scale: float = 1.0) -> None:
-        self.config = config = config or ServiceConfig()
+        self.config = config
         self.timing = timing = timing or VirtualTiming()
         self.keys = keys = Keys(config.prefix)
         self.scheduler = sched = Scheduler()
-        self.bus = Bus(sched, timing.transport_s, {keys.world_encoder: timing.scheduling_s,
-                                                   keys.world_cmd_pan: timing.scheduling_s})
+        self.network = VirtualNetwork(sched, timing.transport_s, {
+            keys.world_encoder: timing.scheduling_s, keys.world_cmd_pan: timing.scheduling_s})
         self.clocks = {name: ServiceClock(offset_s=offset, drift_ppm=drift,
                                           source=lambda: sched.now_s)
                        for name, (offset, drift) in clocks.items()}
-        self.stampers = {name: Stamper(clock) for name, clock in self.clocks.items()}
         self.timings = Timings()
         self._recording: _Recording | None = None
-        self.motion_max_error_deg = 0.0
-        self.motion_lost = False
-        # Whether the head tracked at any time in the experiment motion (not positioning).
-        self.in_motion, self.motion_tracked = False, False
-        self.bus.taps.append(self._record)
+        self.network.taps.append(self._record)
         self._build_world(arm_limit_scale)
         self._build_vision()
         self._build_head()
         self._build_robot(arm_limit_scale)
+        # What the engine itself watches, as `fixlab run` does (on the time line's clock).
+        self._client = self.network.endpoint(ServiceClock(source=lambda: sched.now_s))
+        self._focal_seen: float | None = None
+        self._ended: MotionStatus | None = None
+        self._vision_seen = self._client.take(keys.vision_error, VisionError,
+                                              on_arrival=self._on_vision)
+        self._status = self._client.take(keys.target_status, MotionStatus,
+                                         on_arrival=self._on_status)
+        self._streams: tuple[Stream, Stream] | None = None  # (truth, record) while followed
+        self.network.taps.append(self._follow)
 
     @classmethod
-    def started(cls, *, seed: int = 0, arm_limit_scale: float = 1.0) -> VirtualLab:
-        """A lab with the default configuration and this world seed, run for a second so
-        that the loop has locked on to the target."""
-        base = ServiceConfig()
-        lab = cls(msgspec.structs.replace(base, world=msgspec.structs.replace(base.world,
-                                                                              seed=seed)),
-                  arm_limit_scale=arm_limit_scale)
+    def started(cls, config: ServiceConfig | None = None, *, seed: int = 0,
+                arm_limit_scale: float = 1.0) -> VirtualLab:
+        """A lab with this configuration (None: the lab's defaults, protocol.config
+        .load_config) and world seed, run for a second so that the loop has locked on to
+        the target."""
+        config = config or load_config(None)
+        lab = cls(msgspec.structs.replace(config, world=msgspec.structs.replace(
+            config.world, seed=seed)), arm_limit_scale=arm_limit_scale)
         lab.advance(1.0)
         return lab
 
-    # --- the services ---------------------------------------------------------------------
-
-    def _put(self, key: str, message: msgspec.Struct) -> None:
-        self.bus.put(key, encode(message))
-
-    def _stamp(self, service: str, key: str) -> tuple[float, int]:
-        return self.stampers[service].next(key)
+    # --- the services: their cores' loops, at their rates ------------------------------------
 
     def _build_world(self, arm_limit_scale: float) -> None:
-        keys, world_config = self.keys, self.config.world
+        world_config = self.config.world
         world_config = msgspec.structs.replace(
             world_config, arm_limit_scale=world_config.arm_limit_scale * arm_limit_scale)
         self.world = world = SimWorld(world_config, self.config.optics)
-        intake = CommandIntake(world)
-        zooms: list[ZoomCommand] = []
-        arcs: list[ArcSetpoint] = []
-        pans: list[PanCommand] = []
-
-        # Commands queue until the next step takes them, as the world service polls them.
-        self.bus.subscribe(keys.world_cmd_pan, lambda p, _a: pans.append(decode(p, PanCommand)))
-        self.bus.subscribe(keys.world_cmd_zoom,
-                           lambda p, _a: zooms.append(decode(p, ZoomCommand)))
-        self.bus.subscribe(keys.world_cmd_arc, lambda p, _a: arcs.append(decode(p, ArcSetpoint)))
-        clock = self.clocks["world"]
+        clock, sched, timings = self.clocks["world"], self.scheduler, self.timings
+        self.world_loop = loop = WorldLoop(self.network.endpoint(clock), self.keys, world,
+                                           clock.now_s)
 
         def physics() -> None:
-            said = intake.apply(zooms=zooms, arcs=arcs, pans=pans, now_s=self.scheduler.now_s)
-            for queued in (zooms, arcs, pans):
-                queued.clear()
+            loop.take_commands(sched.now_s)
             t0 = time.perf_counter()
             result = world.step(render_inline=False)
-            self.timings.physics_s += time.perf_counter() - t0
-            stamp, seq = self._stamp("world", keys.world_encoder)
-            self._put(keys.world_encoder,
-                      EncoderSample(stamp_s=stamp, seq=seq, pan_deg=result.pan_deg))
-            if world.tick % TRUTH_EVERY == 0:
-                _, seq = self._stamp("world", keys.world_truth)
-                self._put(keys.world_truth, truth_sample(world, stamp, seq))
-            for kind, detail in said + result.events:
-                stamp, seq = self._stamp("world", keys.world_events)
-                self._put(keys.world_events,
-                          WorldEvent(stamp_s=stamp, seq=seq, kind=kind, detail=detail))
-            if result.exposure is not None:
-                exposure = result.exposure
-                self.scheduler.at(self.scheduler.now_s + self.timing.render_s,
-                                  lambda: publish_field(exposure))
+            timings.physics_s += time.perf_counter() - t0
+            exposure = loop.publish_step(result, clock.reading_at)
+            if exposure is not None:  # rendered, and published after the world's readout
+                sched.at(sched.now_s + self.timing.render_s, functools.partial(render, exposure))
 
-        def publish_field(exposure: Exposure) -> None:
+        def render(exposure: Exposure) -> None:
             t0 = time.perf_counter()
             frame = world.render(exposure)
-            self.timings.render_s += time.perf_counter() - t0
-            _, seq = self._stamp("world", keys.world_field)
-            meta = field_meta(world, frame, clock.reading_at, seq, self.timing.render_s)
-            self.bus.put(keys.world_field, frame.image.tobytes(), encode(meta))
+            timings.render_s += time.perf_counter() - t0
+            loop.publish_field(frame, clock.reading_at)
 
         # Physics step n happens at n dt, so the world's time is the time line's.
-        self.scheduler.every(world.dt_s, world.dt_s, physics)
+        sched.every(world.dt_s, world.dt_s, physics)
 
     def _build_vision(self) -> None:
-        keys, v = self.keys, self.config.vision
-        self.tracker = tracker = TargetTracker(
+        v, clock, sched = self.config.vision, self.clocks["vision"], self.scheduler
+        tracker = TargetTracker(
             load_texture(), TARGET_PLATE_M, self.config.optics,
             target_distance_m=v.target_distance_m, score_threshold=v.score_threshold,
             search_margin_deg=v.search_margin_deg)
-        clock = self.clocks["vision"]
-        self.vision_focal_mm: float | None = None
 
-        def on_field(pixels: bytes, attachment: bytes | None) -> None:
+        def on_field() -> None:
             # (a field the world made is never bad here: BadField is a bug, so it is raised)
-            meta, image = read_field(pixels, attachment, self.config.optics)
-            arrived_s = clock.now_s()
-            t0 = time.perf_counter()
-            found = tracker.find(image, meta.focal_mm)
-            self.timings.ncc_s += time.perf_counter() - t0
-            message = visual_error(found, meta, arrived_s, self.timing.processing_s,
-                                   v.latency_s)
-            ready_s = self.scheduler.now_s + self.timing.processing_s
-            due_s = clock.source_at(message.stamp_s)
-            self.scheduler.at(max(ready_s, due_s), lambda: publish(message))
+            for received in loop.fields.all():
+                t0 = time.perf_counter()
+                found = loop.find(received)
+                self.timings.ncc_s += time.perf_counter() - t0
+                message = loop.message(found, self.timing.processing_s)
+                ready_s = sched.now_s + self.timing.processing_s
+                due_s = clock.source_at(message.stamp_s)
+                sched.at(max(ready_s, due_s),
+                         lambda m=message: loop.publish(m, clock.now_s()))  # type: ignore[misc]
 
-        def publish(message: VisionError) -> None:
-            _, seq = self._stamp("vision", keys.vision_error)
-            self.vision_focal_mm = message.focal_mm
-            self._put(keys.vision_error, msgspec.structs.replace(
-                message, seq=seq, stamp_s=max(clock.now_s(), message.stamp_s)))
-
-        self.bus.subscribe(keys.world_field, on_field)
+        self.vision_loop = loop = VisionLoop(self.network.endpoint(clock), self.keys, tracker,
+                                             latency_s=v.latency_s, on_arrival=on_field)
 
     def _build_head(self) -> None:
-        keys, head = self.keys, self.config.head
-        self.controller = controller = HeadController.from_config(self.config)
-        ignored = Throttle()
         clock = self.clocks["head-controller"]
-        # Samples queue until the next cycle takes the newest, as the head service polls them.
-        encoder: list[EncoderSample] = []
-        errors: list[VisionError] = []
-        self.bus.subscribe(keys.world_encoder, lambda p, _a: encoder.append(
-            decode(p, EncoderSample)))
-        self.bus.subscribe(keys.vision_error, lambda p, _a: errors.append(
-            decode(p, VisionError)))
-
-        def cycle() -> None:
-            now_s = clock.now_s()
-            for kind, detail in take_newest(controller, encoder, errors, now_s, ignored):
-                self.head_event(kind, detail)
-            command = controller.step(now_s)
-            self.motion_tracked |= self.in_motion and command.tracking
-            if self.robot.running:
-                self.motion_max_error_deg = max(self.motion_max_error_deg,
-                                                abs(command.visual_error_deg))
-                self.motion_lost |= not command.tracking
-            if command.event is not None:
-                self.head_event(*command.event)
-            _, seq = self._stamp("head-controller", keys.world_cmd_pan)
-            self._put(keys.world_cmd_pan, PanCommand(
-                stamp_s=now_s, seq=seq, increment_deg=command.increment_deg))
-            _, seq = self._stamp("head-controller", keys.head_record)
-            self._put(keys.head_record,
-                      head_record(command, controller.pan_deg, now_s, seq))
-
+        self.head_loop = loop = HeadLoop(self.network.endpoint(clock), self.keys,
+                                         HeadController.from_config(self.config), clock.now_s)
         # The head's period is on its own (drifting) clock.
-        period_s = 1.0 / head.rate_hz / (1 + clock.drift_ppm * 1e-6)
-        self.scheduler.every(period_s, self.timing.head_phase_s, cycle)
+        def cycle() -> None:
+            loop.cycle(clock.now_s())
 
-    def head_event(self, kind: str, detail: str) -> None:
-        stamp, seq = self._stamp("head-controller", self.keys.head_events)
-        self._put(self.keys.head_events,
-                  HeadEvent(stamp_s=stamp, seq=seq, kind=kind, detail=detail))
+        self.scheduler.every(clock.source_elapsed(1.0 / self.config.head.rate_hz),
+                             self.timing.head_phase_s, cycle)
 
     def _build_robot(self, limit_scale: float) -> None:
-        keys = self.keys
         scene = FixationScene()  # the robot's own kinematic model, for its IK
-        self.robot = robot = RobotCore(lambda arc, radius, q0: scene.solve_arc(
-            arc, radius, initial_q=q0), limit_scale=limit_scale)
         clock = self.clocks["target-robot"]
-        log_every = round(CONTROL_RATE_HZ / POSE_LOG_RATE_HZ)
-        ticks = itertools.count()
-
-        def control() -> None:
-            point, said = robot.step()
-            for state, kind, detail in said:
-                self.say(state, kind, detail)
-            if point is not None:
-                stamp, seq = self._stamp("target-robot", keys.world_cmd_arc)
-                self._put(keys.world_cmd_arc, ArcSetpoint(
-                    stamp_s=stamp, seq=seq, arc_deg=point.arc_deg, radius_m=point.radius_m,
-                    velocity_dps=point.velocity_dps))
-            if next(ticks) % log_every == 0:
-                stamp, seq = self._stamp("target-robot", keys.target_pose)
-                self._put(keys.target_pose, TargetPose(
-                    stamp_s=stamp, seq=seq, target_deg=robot.position.arc_deg,
-                    radius_m=robot.position.radius_m))
-
-        period_s = 1.0 / CONTROL_RATE_HZ / (1 + clock.drift_ppm * 1e-6)
-        self.scheduler.every(period_s, self.timing.robot_phase_s, control)
-
-    def say(self, state: str, kind: str, detail: str, plan: Any = None) -> None:
-        stamp, seq = self._stamp("target-robot", self.keys.target_status)
-        self._put(self.keys.target_status, MotionStatus(
-            stamp_s=stamp, seq=seq, state=state, kind=kind, detail=detail, plan=plan))
+        self.robot = RobotCore(lambda arc, radius, q0: scene.solve_arc(
+            arc, radius, initial_q=q0), limit_scale=limit_scale)
+        self.robot_loop = loop = RobotLoop(self.network.endpoint(clock), self.keys,
+                                           self.robot, clock.now_s)
+        self.scheduler.every(clock.source_elapsed(1.0 / CONTROL_RATE_HZ),
+                             self.timing.robot_phase_s, lambda: loop.cycle(clock.now_s()))
 
     # --- the recorder ---------------------------------------------------------------------
 
@@ -419,13 +409,38 @@ class VirtualLab:
     def _stop_recording(self, outcome: str, reason: str) -> SessionInfo:
         recording, self._recording = self._recording, None
         assert recording is not None
-        book = recording.book
-        info = msgspec.structs.replace(
-            recording.info, state=outcome, reason=reason,
-            duration_s=self.scheduler.now_s - recording.started_s, **book.tallies())
-        return recording.writer.close(info)
+        return recording.writer.close(session_end(
+            recording.info, recording.book, outcome=outcome, reason=reason,
+            duration_s=self.scheduler.now_s - recording.started_s))
 
-    # --- experiments ----------------------------------------------------------------------
+    # --- what the engine watches ------------------------------------------------------------
+
+    def _on_vision(self) -> None:
+        seen = self._vision_seen.newest()
+        if seen is not None:
+            self._focal_seen = seen.message.focal_mm
+
+    def _on_status(self) -> None:
+        for received in self._status.all():
+            if received.message.state in ("finished", "aborted"):
+                self._ended = received.message
+
+    def _follow(self, key: str, payload: bytes, _attachment: bytes | None,
+                arrives_s: float) -> None:
+        """The ground truth and the head's record while a motion is followed (as the live
+        engine subscribes to them), with their arrival on the time line."""
+        if self._streams is None:
+            return
+        truth, record = self._streams
+        if key == self.keys.head_record:
+            r = decode(payload, HeadRecord)
+            record.add_received(r.stamp_s, arrives_s, r.pan_deg, r.visual_error_deg,
+                                r.tracking)
+        elif key == self.keys.world_truth:
+            t = decode(payload, TruthSample)
+            truth.add_received(t.stamp_s, arrives_s, t.target_deg, t.pan_deg)
+
+    # --- the engine -------------------------------------------------------------------------
 
     def advance(self, duration_s: float) -> None:
         """Let the lab run on its own for a while."""
@@ -441,51 +456,48 @@ class VirtualLab:
             self.timings.events += self.scheduler.events - events0
 
     def set_zoom(self, focal_mm: float) -> None:
-        """Zoom as `head/zoom` does, and wait for a field at the new focal length."""
-        optics = self.config.optics
-        if not optics.focal_min_mm <= focal_mm <= optics.focal_max_mm:
-            raise MotionRefused(f"zoom refused: focal_mm={focal_mm} is outside the lens's "
-                                f"[{optics.focal_min_mm:g}, {optics.focal_max_mm:g}] mm")
-        stamp, seq = self._stamp("head-controller", self.keys.world_cmd_zoom)
-        self._put(self.keys.world_cmd_zoom,
-                  ZoomCommand(stamp_s=stamp, seq=seq, focal_mm=focal_mm))
-        self.head_event("zoom", f"focal length set to {focal_mm:g} mm")
-        if not self._run(lambda: self.vision_focal_mm == focal_mm, self.scheduler.now_s + 3.0):
+        """Zoom through head/zoom, and wait for a field at the new focal length."""
+        try:
+            self.network.query(self.keys.head_zoom, {"focal_mm": repr(focal_mm)})
+        except QueryError as exc:
+            raise MotionRefused(str(exc)) from None
+        if not self._run(lambda: self._focal_seen == focal_mm, self.scheduler.now_s + 3.0):
             raise RuntimeError(f"the vision server never reported a {focal_mm:g} mm field")
 
     def run(self, params: Mapping[str, str], *, focal_mm: float, folder: Path | None,
-            name: str, frames: int = 0, settle_s: float = 0.5) -> VirtualRun:
-        """One experiment; with `folder`, recorded there as a session. MotionRefused when
-        the robot refuses the motion (nothing is recorded then)."""
+            name: str, frames: int = 0, settle_s: float = SETTLE_S) -> VirtualRun:
+        """One experiment (services.plans.run_plan); with `folder`, recorded there as a
+        session. MotionRefused when the zoom or the motion is refused (nothing is recorded
+        then)."""
+        run = RunStep(name, dict(params), focal_mm)
+        return self.carry_out(run_plan(run, record=folder is not None, frames=frames,
+                                       settle_s=settle_s), folder=folder)
+
+    def carry_out(self, plan: Iterable[PlanStep], *, folder: Path | None) -> VirtualRun:
+        """Interpret a run's plan on the time line."""
         before = Timings()
         before.add(self.timings)
-        self.set_zoom(focal_mm)
-        self.advance(settle_s)
-        recording = None
-        if folder is not None:
-            experiment = {**dict(params), "focal_mm": repr(focal_mm)}
-            recording = self._start_recording(folder, name, experiment, frames)
         outcome, reason = "failed", ""
-        self.motion_max_error_deg, self.motion_lost = 0.0, False
+        summary: RunSummary | None = None
+        info: SessionInfo | None = None
         try:
-            checked = self.robot.start(params)
-            stamp, seq = self._stamp("target-robot", self.keys.target_motion)
-            plan = motion_plan(checked, stamp, seq)
-            self.say("started", plan.kind, f"{json.dumps(dict(params))}; "
-                     f"{checked.duration_s:.2f} s", plan=plan)
-            began_s = self.scheduler.now_s
-            self._run(lambda: not self.robot.running, began_s + checked.motion_start_s)
-            self.in_motion, self.motion_tracked = True, False
-            self._run(lambda: not self.robot.running, began_s + checked.motion_end_s)
-            self.in_motion = False
-            problems = acquisition_problems(self.motion_tracked)
-            ended = self._run(lambda: not self.robot.running,
-                              began_s + checked.duration_s + 10.0)
-            if not ended:
-                problems.append(Problem("motion", "the target robot never said the motion "
-                                                  "ended"))
-            outcome, reason = ("failed", describe(problems)) if problems else ("completed", "")
-            self.advance(0.1)  # the last messages reach the recorder
+            for step in plan:
+                if isinstance(step, SetZoom):
+                    self.set_zoom(step.focal_mm)
+                    focal_mm = step.focal_mm
+                elif isinstance(step, Settle):
+                    self.advance(step.duration_s)
+                elif isinstance(step, OpenSession):
+                    if folder is not None:
+                        self._start_recording(folder, step.name, step.experiment, step.frames)
+                elif isinstance(step, StartMotion):
+                    motion = self._start_motion(step.params)
+                elif isinstance(step, AwaitMotionEnd):
+                    summary, problems = self._await_end(motion, focal_mm)
+                    outcome, reason = (("failed", describe(problems)) if problems
+                                       else ("completed", ""))
+                elif isinstance(step, CloseSession) and self._recording is not None:
+                    info = self._stop_recording(outcome, reason)
         except MotionRefused as exc:
             outcome, reason = "refused", str(exc)
             raise
@@ -493,17 +505,38 @@ class VirtualLab:
             outcome, reason = "aborted", "interrupted (Ctrl-C)"
             raise
         finally:
-            info = None
-            if recording is not None:
-                if outcome == "refused":
-                    info = self._stop_recording("failed", f"motion refused: {reason}")
-                    Path(info.path).unlink(missing_ok=True)
-                    Path(info.path).with_suffix(".json").unlink(missing_ok=True)
-                else:
-                    info = self._stop_recording(outcome, reason)
+            self._streams = None
+            if self._recording is not None and outcome == "refused":
+                refused = self._stop_recording("failed", f"motion refused: {reason}")
+                Path(refused.path).unlink(missing_ok=True)
+                Path(refused.path).with_suffix(".json").unlink(missing_ok=True)
+            elif self._recording is not None:
+                info = self._stop_recording(outcome, reason)
         spent = Timings()
         spent.add(self.timings)
         spent.add(before, -1)
         return VirtualRun(session=info, outcome=outcome, reason=reason, timings=spent,
-                          lost=self.motion_lost, max_visual_error_deg=self.motion_max_error_deg)
+                          summary=summary)
 
+    def _start_motion(self, params: Mapping[str, str]) -> tuple[MotionPlan, float]:
+        plan = self.network.query(self.keys.target_motion, params)
+        assert isinstance(plan, MotionPlan)
+        self._ended = None
+        self._streams = (Stream(), Stream())
+        return plan, self.scheduler.now_s
+
+    def _await_end(self, motion: tuple[MotionPlan, float], focal_mm: float
+                   ) -> tuple[RunSummary | None, list[Problem]]:
+        plan, began_s = motion
+        ended = self._run(lambda: self._ended is not None, began_s + plan.duration_s + 10.0)
+        self.advance(0.1)  # the last messages reach the recorder
+        assert self._streams is not None
+        truth, record = self._streams
+        result = summarize_streams(plan, began_s, truth, record, self.config.model,
+                                   "the lab's configuration", focal_mm)
+        problems = acquisition_problems(result.summary.acquired)
+        if not ended:
+            problems.append(Problem("motion", "the target robot never said the motion ended"))
+        elif self._ended is not None and self._ended.state == "aborted":
+            problems.append(Problem("motion", f"the motion was aborted: {self._ended.detail}"))
+        return result.summary, problems

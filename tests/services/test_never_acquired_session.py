@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from protocol.config import load_config
 from services.identification import identify_sessions
 from services.virtual import VirtualLab
 from tests.conftest import fixlab
@@ -19,7 +20,7 @@ def sessions(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path
     """(home, a session that never saw the target, one that tracked it)."""
     home = tmp_path_factory.mktemp("home")
     folder = home / "sessions"
-    blind = VirtualLab()
+    blind = VirtualLab(load_config(None))
     blind.world.motor.pan_deg = 40.0  # the target is 40 deg off a 15 deg field of view
     blind.advance(1.0)
     never = blind.run(SINE, focal_mm=24.5, folder=folder, name="never")

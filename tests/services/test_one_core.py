@@ -1,0 +1,106 @@
+"""The live and the virtual engine call the same step functions: each service's cycle is
+its core's (services.*.core *Loop), counted here in a short run of each."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+import zenoh
+
+from protocol.config import ServiceConfig
+from services.head import HeadService
+from services.head.core import HeadLoop
+from services.runner import ServiceContext, run_service, zenoh_config
+from services.target_robot import TargetRobot
+from services.target_robot.core import RobotLoop
+from services.virtual import VirtualLab
+from services.vision import VisionServer
+from services.vision.core import TargetTracker, VisionLoop
+from services.world import WorldRunner
+from services.world.core import RendererChoice, WorldLoop
+from sim.assets import TARGET_PLATE_M
+from sim.render import load_texture
+from sim.world import SimWorld
+
+STEPS: tuple[tuple[type[Any], str], ...] = (
+    (WorldLoop, "publish_step"), (WorldLoop, "publish_field"), (VisionLoop, "find"),
+    (VisionLoop, "publish"), (HeadLoop, "cycle"), (RobotLoop, "cycle"))
+
+
+@pytest.fixture
+def calls(monkeypatch: pytest.MonkeyPatch) -> Counter[str]:
+    """Calls into each core's step function, by name."""
+    counted: Counter[str] = Counter()
+    for cls, name in STEPS:
+        step = getattr(cls, name)
+
+        def counting(*args: Any, _step: Callable[..., Any] = step,
+                     _name: str = f"{cls.__name__}.{name}", **kwargs: Any) -> Any:
+            counted[_name] += 1
+            return _step(*args, **kwargs)
+
+        monkeypatch.setattr(cls, name, counting)
+    return counted
+
+
+def _every_step_called(calls: Counter[str], lab_s: float) -> None:
+    assert set(calls) == {f"{cls.__name__}.{name}" for cls, name in STEPS}
+    # At their rates (a live loop on a loaded machine may run late: a third is enough).
+    assert calls["HeadLoop.cycle"] > 565 * lab_s / 3
+    assert calls["RobotLoop.cycle"] > 250 * lab_s / 3
+    assert calls["WorldLoop.publish_step"] > 565 * lab_s / 3
+
+
+def test_the_virtual_engine_steps_the_cores(calls: Counter[str]) -> None:
+    lab = VirtualLab(ServiceConfig())
+    lab.advance(0.5)
+    _every_step_called(calls, 0.5)
+
+
+@pytest.fixture
+def router(endpoint: str) -> Iterator[str]:
+    session = zenoh.open(zenoh_config(ServiceConfig(listen=(endpoint,)), "router"))
+    yield endpoint
+    session.close()
+
+
+def test_the_live_engine_steps_the_same_cores(calls: Counter[str], router: str) -> None:
+    config = ServiceConfig(connect=(router,), prefix="one-core")
+    stop = threading.Event()
+    tracker = TargetTracker(load_texture(), TARGET_PLATE_M, config.optics,
+                            target_distance_m=config.vision.target_distance_m,
+                            score_threshold=config.vision.score_threshold,
+                            search_margin_deg=config.vision.search_margin_deg)
+    choice = RendererChoice(renderer="projection", reason="test", render_ms_p50=1.0,
+                            render_ms_p90=1.0, budget_ms=10.0)
+
+    def serving(make: Callable[[ServiceContext], Any]) -> Callable[[ServiceContext], None]:
+        def setup(context: ServiceContext) -> None:
+            service = make(context)
+            context.at_stop(service.join)
+            service.start()
+        return setup
+
+    services = {
+        "world": serving(lambda c: WorldRunner(c, SimWorld(config.world, config.optics),
+                                               choice)),
+        "vision": serving(lambda c: VisionServer(c, tracker)),
+        "head-controller": serving(HeadService),
+        "target-robot": serving(TargetRobot),
+    }
+    threads = [threading.Thread(target=run_service, args=(name, config, setup),
+                                kwargs={"stop": stop}) for name, setup in services.items()]
+    for thread in threads:
+        thread.start()
+    try:
+        time.sleep(3.0)
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join(15)
+    _every_step_called(calls, 1.0)
