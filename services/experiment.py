@@ -17,6 +17,7 @@ import secrets
 import sys
 import threading
 import time
+from collections.abc import Iterable
 from typing import Any
 
 import zenoh
@@ -46,6 +47,16 @@ from services.outcome import (
     recording_problems,
     world_ready_problems,
     world_run_problems,
+)
+from services.plans import (
+    AwaitMotionEnd,
+    OpenSession,
+    PlanStep,
+    Settle,
+    SetZoom,
+    StartMotion,
+    run_of,
+    run_plan,
 )
 from services.run_result import RunError as RunError
 from services.run_result import RunResult as RunResult
@@ -165,20 +176,14 @@ def _model(session: zenoh.Session, keys: Keys) -> tuple[FixationModel, str]:
     return ServiceConfig().model, "the paper's model (no analysis service answered)"
 
 
-def _start_recording(session: zenoh.Session, keys: Keys, params: dict[str, str],
-                     focal_mm: float, frames: int, client: str) -> str | None:
+def _start_recording(session: zenoh.Session, keys: Keys, step: OpenSession, client: str
+                     ) -> str | None:
     """Open a recorder session held by `client` (whose liveliness token the recorder
     watches: it closes the session if this process dies); None (and a warning) when no
     recorder runs."""
-    experiment = {**params, "focal_mm": repr(focal_mm)}
-    if params["kind"] == "sinusoid":
-        name = (f"sinusoid-{float(params['amplitude_deg']):g}deg-"
-                f"{float(params['period_s']):g}s-{focal_mm:g}mm")
-    else:
-        name = f"ramp-{float(params['velocity_dps']):g}dps-{focal_mm:g}mm"
-    answers = query(session, f"{keys.recorder_start}?name={name};frames={frames};"
-                    f"client={client};experiment={json.dumps(experiment, separators=(',', ':'))}",
-                    timeout_s=5.0)
+    experiment = json.dumps(step.experiment, separators=(',', ':'))
+    answers = query(session, f"{keys.recorder_start}?name={step.name};frames={step.frames};"
+                    f"client={client};experiment={experiment}", timeout_s=5.0)
     if not answers:
         print("fixlab run: no recorder answers: this run is not recorded", file=sys.stderr)
         return None
@@ -208,10 +213,19 @@ class RouterGone(RunError):
 def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *,
                    focal_mm: float, progress: bool = True, record: bool = True,
                    frames: int = 0, limits: RunLimits = DEFAULT_LIMITS) -> RunResult:
-    """Run one motion, recording it as a session when a recorder runs, and summarize it.
-    RunError says why it could not start (exit 2) or failed (exit 1): a run that did not
-    measure what it claims (the target never acquired, the world behind real time, the
-    recording lost) fails, and its session is marked failed with the reason."""
+    """Run one motion, recording it as a session when a recorder runs, and summarize it:
+    its plan (services.plans.run_plan; the live lab waits for the target in view instead
+    of settling), carried out over Zenoh."""
+    plan = run_plan(run_of(params, focal_mm), record=record, frames=frames, settle_s=0.0)
+    return carry_out(session, keys, plan, progress=progress, limits=limits)
+
+
+def carry_out(session: zenoh.Session, keys: Keys, steps: Iterable[PlanStep], *,
+              progress: bool = True, limits: RunLimits = DEFAULT_LIMITS) -> RunResult:
+    """Interpret a run's plan against the running lab. RunError says why it could not
+    start (exit 2) or failed (exit 1): a run that did not measure what it claims (the
+    target never acquired, the world behind real time, the recording lost) fails, and its
+    session is marked failed with the reason."""
     watcher = AliveWatcher(session, keys)
     collector = _Collector(session, keys)
     recording: str | None = None
@@ -227,19 +241,28 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
             raise RunError(f"not running: {', '.join(sorted(missing))} (start the lab with "
                            "`fixlab up`)", 2)
         model, model_source = _model(session, keys)
-        _check_lab_ready(session, keys, collector, focal_mm, limits)
-        if record and "recorder" in watcher.alive:
-            recording = _start_recording(session, keys, params, focal_mm, frames, client)
-        elif record:
-            print("fixlab run: the recorder is not running: this run is not recorded",
-                  file=sys.stderr)
-        selector = keys.target_motion + "?" + ";".join(f"{k}={v}" for k, v in params.items())
-        answers = query(session, selector, timeout_s=5.0)
-        if not answers or answers[0].ok is None:
-            raise RunError(f"motion refused: "
-                           f"{error_text(answers[0].error if answers else None)}", 2)
-        started = time.monotonic()
-        plan = decode(answers[0].ok, MotionPlan)
+        for step in steps:
+            if isinstance(step, SetZoom):
+                focal_mm = step.focal_mm
+                _check_lab_ready(session, keys, collector, focal_mm, limits)
+            elif isinstance(step, Settle):
+                time.sleep(step.duration_s)
+            elif isinstance(step, OpenSession) and "recorder" in watcher.alive:
+                recording = _start_recording(session, keys, step, client)
+            elif isinstance(step, OpenSession):
+                print("fixlab run: the recorder is not running: this run is not recorded",
+                      file=sys.stderr)
+            elif isinstance(step, StartMotion):
+                selector = keys.target_motion + "?" + ";".join(
+                    f"{k}={v}" for k, v in step.params.items())
+                answers = query(session, selector, timeout_s=5.0)
+                if not answers or answers[0].ok is None:
+                    raise RunError(f"motion refused: "
+                                   f"{error_text(answers[0].error if answers else None)}", 2)
+                started = time.monotonic()
+                plan = decode(answers[0].ok, MotionPlan)
+            elif isinstance(step, AwaitMotionEnd):
+                break  # followed and judged below; the session closes in `finally`
         _follow(plan, started, watcher, collector, session, keys, progress)
         ended = time.monotonic()
         with collector.lock:
