@@ -188,83 +188,12 @@ def _carry_out(campaign: Campaign, execute: ExecuteRun, progress: bool,
         pause.pause_if_requested(done_before + n, len(campaign.runs))
 
 
-def report_html(results: dict[str, Any], figures: list[str], campaign: Campaign) -> str:
-    """The report page: the figures beside a table of the identified and the paper's
-    numbers, and every run's outcome."""
-    fit = results.get("fit") or {}
-    sampled = results.get("fit_sampled") or {}
-    paper = results["paper"]
-    plant = results.get("plant") or {}
-
-    def number(value: Any, digits: int = 4) -> str:
-        return f"{value:.{digits}g}" if isinstance(value, int | float) else "-"
-
-    rows = [
-        ("T_A (s)", fit.get("T_A_s"), sampled.get("T_A_s"), paper["T_A_s"], plant.get("T_A_s")),
-        ("K_A (1/s)", fit.get("K_A"), sampled.get("K_A"), paper["K_A"], plant.get("K_A")),
-        ("gain at 1 Hz", fit.get("gain_at_1hz"), sampled.get("gain_at_1hz"),
-         paper["gain_at_1hz"], None),
-        ("phase at 1 Hz (deg)", fit.get("phase_at_1hz_deg"), sampled.get("phase_at_1hz_deg"),
-         paper["phase_at_1hz_deg"], None),
-        ("resonance (Hz)", fit.get("resonance_hz"), sampled.get("resonance_hz"),
-         paper["resonance_hz"], None),
-        ("critical gain (4/27)", results["discrete"]["critical_gain"], None, 4 / 27, None),
-        ("stability gain", results["discrete"]["stability_gain"], None, 0.618, None),
-    ]
-    path = results.get("plant_path")
-    if path is not None:
-        rows += [("plant path from the head's commands: T_A (s)", path["T_A_s"], None, None,
-                  plant.get("T_A_s")),
-                 ("plant path: K_A (1/s)", path["K_A"], None, None, plant.get("K_A")),
-                 ("plant path: delay (ms)", path["delay_s"] * 1e3, results["loop"]["plant_delay_s"]
-                  * 1e3, None, None)]
-    for focal, slope in results["ramp"]["slope_s"].items():
-        rows.append((f"ramp slope at {focal} mm (s)", slope, None, paper["ramp_slope_s"],
-                     results["ramp"]["expected_slope_s"]))
-    table = "\n".join(
-        f"<tr><td>{name}</td><td>{number(a)}</td><td>{number(b)}</td><td>{number(c)}</td>"
-        f"<td>{number(d)}</td></tr>" for name, a, b, c, d in rows)
-    run_rows = "\n".join(
-        f"<tr><td>{r.index + 1}</td><td>{r.name}</td><td>{r.state}</td><td>{r.reason}</td>"
-        f"<td>{r.session or ''}</td></tr>" for r in campaign.runs)
-    warnings = "".join(f"<li>{w}</li>" for w in results.get("warnings", []))
-    images = "\n".join(f'<figure><img src="{f}" alt="{f}"><figcaption>{f}</figcaption></figure>'
-                       for f in figures)
-    return f"""<!doctype html>
-<html><head><meta charset="utf-8"><title>fixlab campaign {campaign.plan}</title>
-<style>body{{font-family:sans-serif;max-width:60em;margin:auto}}
-table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:2px 8px}}
-img{{max-width:100%}}</style></head><body>
-<h1>fixlab campaign: {campaign.plan} ({campaign.runner})</h1>
-<p>{sum(r.state == "completed" for r in campaign.runs)} of {len(campaign.runs)} runs completed.
-Numbers: <a href="results.json">results.json</a>.</p>
-<h2>Identified against the paper</h2>
-<table><tr><th></th><th>fit, paper's G(s) (T_V = 50 ms)</th><th>fit, sampled-data
-model</th><th>paper</th><th>simulated plant / expected</th></tr>
-{table}</table>
-<h2>Warnings</h2><ul>{warnings or "<li>none</li>"}</ul>
-<h2>Figures</h2>{images}
-<h2>Runs</h2><table><tr><th>#</th><th>run</th><th>outcome</th><th>why</th><th>session</th></tr>
-{run_rows}</table></body></html>
-"""
-
-
 def write_report(campaign: Campaign) -> tuple[Path, str]:
     """Identify from the campaign's completed sessions and write report/; returns the
-    report page and the printed summary."""
-    from services.identification import identify_sessions, summary_table, write_results
+    report page and the printed summary (services.report renders it)."""
+    from services.report import write_report as write  # jinja2 and matplotlib only here
 
-    ident = identify_sessions(campaign_sessions(campaign.folder))
-    about = {"campaign": {"plan": campaign.plan, "runner": campaign.runner,
-                          "timings": campaign.timings,
-                          "failed_runs": [r.name for r in campaign.runs
-                                          if r.state != "completed"]}}
-    written = write_results(ident, campaign.report_dir, extra=about)
-    results = json.loads(written[0].read_text(encoding="utf-8"))
-    figures = [p.name for p in written if p.suffix == ".png"]
-    page = campaign.report_dir / "report.html"
-    page.write_text(report_html(results, figures, campaign), encoding="utf-8")
-    return page, summary_table(ident)
+    return write(campaign)
 
 
 def virtual_executor(seed: int = 0) -> tuple[ExecuteRun, Any]:

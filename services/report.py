@@ -1,0 +1,367 @@
+"""A campaign's report page (report/report.html): what was identified, with its
+uncertainties, against the paper; the figures with captions that say what they show; how
+the campaign was run (runner, seed, the lab's settings as the sessions recorded them),
+with which software (versions, git commit) and a link to every run's session.
+
+The page is rendered from templates/report.html (Jinja2, autoescaped: a run name or a
+reason is text, never markup). `write_report` identifies the campaign from its sessions
+and writes results.json, the figures and the page; calling it again on a finished
+campaign's folder rebuilds them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import subprocess
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+from urllib.parse import quote
+
+import jinja2
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from analysis.optics import fov_deg
+from protocol.config import ServiceConfig
+
+if TYPE_CHECKING:
+    from services.campaign import Campaign
+
+FOCAL_MM_OF_TABLE1 = 24.5  # figures 4 and 5 are drawn at Table 1's focal length
+# What a result cited from this page was computed with.
+PACKAGES = ("fixlab", "numpy", "scipy", "sapien", "eclipse-zenoh", "matplotlib", "mcap")
+SERVICES = ("world", "vision", "head-controller", "target-robot", "recorder")
+CONFIG_METADATA = "fixlab.config."  # a session's recorded configuration, one per service
+
+_ENVIRONMENT = jinja2.Environment(
+    loader=jinja2.PackageLoader("services", "templates"),
+    autoescape=True,  # every value is text: names, reasons and captions cannot inject markup
+    undefined=jinja2.StrictUndefined,
+    trim_blocks=True,
+    lstrip_blocks=True,
+)
+
+
+# --- numbers ---------------------------------------------------------------------------
+
+
+def with_sigma(value: Any, sigma: Any = None, digits: int = 4) -> str:
+    """`value ± sigma`, the value rounded where its sigma's second significant digit is;
+    the value alone to `digits` significant digits when there is no sigma; "-" for none."""
+    if not isinstance(value, int | float) or not math.isfinite(value):
+        return "-"
+    if not isinstance(sigma, int | float) or not math.isfinite(sigma) or sigma <= 0:
+        return f"{value:.{digits}g}"
+    decimals = max(0, 1 - math.floor(math.log10(sigma)))
+    return f"{value:.{decimals}f} ± {sigma:.{decimals}f}"
+
+
+@dataclass(frozen=True, slots=True)
+class Row:
+    quantity: str
+    fit: str  # the paper's G(s) fitted, T_V fixed
+    sampled: str  # the sampled-data model fitted
+    paper: str
+    reference: str  # the simulated plant's true constant, or the expected value
+
+
+def result_rows(results: dict[str, Any]) -> list[Row]:
+    """The identified numbers beside the paper's, each with its one-sigma uncertainty
+    where the fit gives one."""
+    fit = results.get("fit") or {}
+    sampled = results.get("fit_sampled") or {}
+    paper = results["paper"]
+    plant = results.get("plant") or {}
+
+    def fitted(entry: dict[str, Any], name: str) -> str:
+        return with_sigma(entry.get(name), entry.get(f"sigma_{name}"))
+
+    rows = [
+        Row("T_A (s)", fitted(fit, "T_A_s"), fitted(sampled, "T_A_s"),
+            with_sigma(paper["T_A_s"]), with_sigma(plant.get("T_A_s"))),
+        Row("K_A (1/s)", fitted(fit, "K_A"), fitted(sampled, "K_A"), with_sigma(paper["K_A"]),
+            with_sigma(plant.get("K_A"))),
+        Row("gain at 1 Hz", with_sigma(fit.get("gain_at_1hz")),
+            with_sigma(sampled.get("gain_at_1hz")), with_sigma(paper["gain_at_1hz"]), "-"),
+        Row("phase at 1 Hz (deg)", with_sigma(fit.get("phase_at_1hz_deg")),
+            with_sigma(sampled.get("phase_at_1hz_deg")), with_sigma(paper["phase_at_1hz_deg"]),
+            "-"),
+        Row("resonance (Hz)", with_sigma(fit.get("resonance_hz")),
+            with_sigma(sampled.get("resonance_hz")), with_sigma(paper["resonance_hz"]), "-"),
+        Row("residual rms of |G| (fit)", with_sigma(fit.get("residual_rms")),
+            with_sigma(sampled.get("residual_rms")), "-", "-"),
+        Row("critical gain (4/27)", with_sigma(results["discrete"]["critical_gain"]), "-",
+            with_sigma(4 / 27), "-"),
+        Row("stability gain", with_sigma(results["discrete"]["stability_gain"]), "-",
+            with_sigma(0.618), "-"),
+    ]
+    path = results.get("plant_path")
+    if path is not None:
+        rows += [
+            Row("plant path from the head's commands: T_A (s)", with_sigma(path["T_A_s"]), "-",
+                "-", with_sigma(plant.get("T_A_s"))),
+            Row("plant path: K_A (1/s)", with_sigma(path["K_A"]), "-", "-",
+                with_sigma(plant.get("K_A"))),
+            Row("plant path: delay (ms)", with_sigma(path["delay_s"] * 1e3),
+                with_sigma(results["loop"]["plant_delay_s"] * 1e3), "-", "-"),
+        ]
+    ramp = results["ramp"]
+    sigmas = ramp.get("sigma_slope_s", {})
+    for focal, slope in ramp["slope_s"].items():
+        rows.append(Row(f"ramp slope at {focal} mm (s)", with_sigma(slope, sigmas.get(focal)),
+                        "-", with_sigma(paper["ramp_slope_s"]),
+                        with_sigma(ramp["expected_slope_s"])))
+    return rows
+
+
+# --- figures ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class FigureEntry:
+    src: str  # the PNG, relative to the page
+    vector: str | None  # the SVG beside it
+    caption: str
+
+
+def _fitted_text(fit: dict[str, Any] | None) -> str:
+    if not fit or not fit.get("converged"):
+        return "no converged fit"
+    return (f"T_A = {with_sigma(fit['T_A_s'], fit['sigma_T_A_s'])} s, "
+            f"K_A = {with_sigma(fit['K_A'], fit['sigma_K_A'])} 1/s")
+
+
+def figure_captions(results: dict[str, Any]) -> dict[str, str]:
+    """What each figure shows, in words and with the numbers drawn in it."""
+    sinusoids = results.get("sinusoids", [])
+    used = [p for p in sinusoids if not p["problems"]]
+    left = len(sinusoids) - len(used)
+    left_text = f"; {left} left out, see the warnings" if left else ""
+    half_fov = fov_deg(FOCAL_MM_OF_TABLE1, ServiceConfig().optics.sensor_width_mm) / 2
+    fit = results.get("fit")
+    identified = bool(fit and fit.get("converged"))
+    ramp = results["ramp"]
+    slopes = "; ".join(
+        f"{focal} mm: {with_sigma(s, ramp.get('sigma_slope_s', {}).get(focal))} s"
+        for focal, s in ramp["slope_s"].items())
+    return {
+        "figure4": (
+            f"Figure 4. Frequency response of the fixating system (focal length "
+            f"{FOCAL_MM_OF_TABLE1:g} mm, target at 1.34 m): gain and phase of the camera's pan "
+            "against the target reconstructed from the head controller's record, for the "
+            f"{len(used)} sinusoid runs used (circles, ± 1 sigma{left_text}). Overlaid: the "
+            f"paper's G(s) fitted with T_V held at 50 ms ({_fitted_text(fit)}; blue), the "
+            "sampled-data model with the lab's field-rate holds fitted "
+            f"({_fitted_text(results.get('fit_sampled'))}; green), and the paper's own G(s), "
+            "T_A = 0.025 s, K_A = 55 1/s (dashed red, drawn over the fits), with the paper's "
+            "1 Hz point (+15 %, -37°; red cross). The two lower panels are the measured "
+            "points minus each fit, in gain (dB) and phase (°)."),
+        "figure5": (
+            "Figure 5. Lines of constant visual error E(ω, A) = A |1 - G(iω)|, 1° apart, over "
+            "the target's frequency (log scale) and amplitude, for the "
+            + ("identified" if identified else "paper's") + " model. The thick red line is "
+            f"where the error reaches half the field of view at {FOCAL_MM_OF_TABLE1:g} mm "
+            f"({half_fov:.2f}°): motions below it keep the target in view. Circles: the "
+            f"sinusoid runs made (Table 1){', crosses: those left out' if left else ''}."),
+        "figure7": (
+            "Figure 7. Steady-state visual error of the constant-velocity runs against the "
+            "target's velocity, one panel per focal length: forward stretches (circles) and "
+            "backward (squares), the least-squares lines through both (slopes " + slopes
+            + "), and the paper's T/K = "
+            f"{with_sigma(ramp['paper_slope_s'])} s (dotted red). The expected slope with "
+            f"the identified K_A is 1/(K_C K_A) = {with_sigma(ramp['expected_slope_s'])} s; "
+            "the paper found its slopes within 5 % of T/K."),
+    }
+
+
+def figure_entries(figures: Iterable[str], results: dict[str, Any]) -> list[FigureEntry]:
+    names = set(figures)
+    captions = figure_captions(results)
+    return [FigureEntry(f"{stem}.png", f"{stem}.svg" if f"{stem}.svg" in names else None,
+                        captions.get(stem, stem))
+            for stem in sorted({Path(name).stem for name in names if name.endswith(".png")})]
+
+
+# --- how it was run --------------------------------------------------------------------
+
+
+def session_configs(path: Path) -> dict[str, dict[str, Any]]:
+    """Each service's recorded configuration record (config, mode, details), read from the
+    session's metadata alone (not its messages); empty for a session that cannot be read."""
+    try:
+        with open(path, "rb") as stream:
+            records = {m.name: dict(m.metadata) for m in make_reader(stream).iter_metadata()}
+    except (OSError, McapError, ValueError, KeyError, AssertionError):
+        return {}
+    return {name[len(CONFIG_METADATA):]: json.loads(entry["json"])
+            for name, entry in records.items() if name.startswith(CONFIG_METADATA)}
+
+
+def _values(found: Iterable[Any]) -> str:
+    """The distinct values seen, in order: one value, or all of them."""
+    distinct = list(dict.fromkeys(json.dumps(v) if isinstance(v, dict | list) else v
+                                  for v in found))
+    return ", ".join(str(v) for v in distinct) if distinct else "not recorded"
+
+
+@dataclass(frozen=True, slots=True)
+class RunSettings:
+    rows: list[tuple[str, str]]  # (setting, the values the sessions recorded)
+    seeds: list[int]  # the world seeds, distinct, in order
+
+    def to_json(self) -> dict[str, Any]:
+        return {"seeds": self.seeds, **dict(self.rows)}
+
+
+def run_settings(sessions: list[Path]) -> RunSettings:
+    """The lab's settings as the sessions recorded them: the seed, the renderer, rates,
+    the simulated plant and each service's clock."""
+    configs = [c for c in (session_configs(p) for p in sessions) if c]
+    if not configs:
+        return RunSettings([("recorded settings", "no readable session")], [])
+
+    def of(service: str, *keys: str) -> list[Any]:
+        found = []
+        for config in configs:
+            value: Any = config.get(service)
+            for key in keys:
+                value = value.get(key) if isinstance(value, dict) else None
+            if value is not None:
+                found.append(value)
+        return found
+
+    rows = [
+        ("mode (as recorded)", _values(of("world", "mode"))),
+        ("world seed", _values(of("world", "config", "world", "seed"))
+         + f" (in {len(configs)} sessions)"),
+        ("renderer", _values(of("world", "details", "renderer"))),
+        ("physics rate (Hz)", _values(of("world", "details", "physics_rate_hz"))),
+        ("field rate (Hz)", _values(of("world", "config", "world", "field_rate_hz"))),
+        ("head controller rate (Hz)", _values(of("head-controller", "config", "head",
+                                                 "rate_hz"))),
+        ("K_C", _values(of("head-controller", "config", "head", "K_C"))),
+        ("vision latency (s)", _values(of("vision", "config", "vision", "latency_s"))),
+        ("simulated plant T_A (s), K_A (1/s)",
+         _values(f"{t}, {k}" for t, k in zip(of("world", "config", "world", "T_A_s"),
+                                             of("world", "config", "world", "K_A"),
+                                             strict=False))),
+        ("arm limit scale", _values(of("world", "config", "world", "arm_limit_scale"))),
+        ("image noise (DN)", _values(of("world", "config", "world", "noise_dn"))),
+    ]
+    for service in SERVICES:
+        offsets = of(service, "config", "clock_offset_s")
+        drifts = of(service, "config", "clock_drift_ppm")
+        if offsets:
+            rows.append((f"{service} clock: offset (s), drift (ppm)",
+                         _values(f"{o:+g}, {d:+g}" for o, d in zip(offsets, drifts,
+                                                                   strict=False))))
+    seeds = list(dict.fromkeys(int(s) for s in of("world", "config", "world", "seed")))
+    return RunSettings(rows, seeds)
+
+
+def _git(source: Path, *args: str) -> str | None:
+    try:
+        done = subprocess.run(["git", "-C", str(source), *args], capture_output=True,
+                              text=True, timeout=10, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip() if done.returncode == 0 else None
+
+
+@dataclass(frozen=True, slots=True)
+class Software:
+    versions: dict[str, str]
+    commit: str | None  # None: not run from a git checkout
+    dirty_files: int  # tracked files changed since the commit
+
+    def to_json(self) -> dict[str, Any]:
+        return {"versions": self.versions, "commit": self.commit,
+                "dirty_files": self.dirty_files}
+
+
+def software() -> Software:
+    """The versions and the git commit of the software doing the identification."""
+    versions = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    source = Path(__file__).resolve().parent.parent
+    commit = _git(source, "rev-parse", "HEAD")
+    changed = _git(source, "status", "--porcelain", "--untracked-files=no") if commit else None
+    return Software(versions, commit, len(changed.splitlines()) if changed else 0)
+
+
+def session_link(session: str | None, page_dir: Path) -> str | None:
+    """A link to a run's session from the page: relative when the session is under the
+    page's campaign folder (the folder can then be moved or served as a whole), else a
+    file: URI."""
+    if not session:
+        return None
+    path = Path(session).resolve()
+    if path.is_relative_to(page_dir.resolve().parent):
+        # Percent-encoded: a name's ':' or '#' never reads as a scheme or a fragment.
+        return quote(Path(os.path.relpath(path, page_dir.resolve())).as_posix())
+    return path.as_uri()
+
+
+def reproduce_command(campaign: Campaign, seeds: list[int]) -> str:
+    """The command that runs this campaign again (a virtual one, to the same numbers)."""
+    if campaign.runner != "virtual":
+        return f"fixlab campaign {campaign.plan} --out {campaign.folder}"
+    seed = f" --seed {seeds[0]}" if len(seeds) == 1 else ""
+    return f"fixlab campaign {campaign.plan} --virtual{seed} --out NEW-FOLDER"
+
+
+# --- the page --------------------------------------------------------------------------
+
+
+def render_report(results: dict[str, Any], figures: Iterable[str], campaign: Campaign,
+                  *, settings: RunSettings, made_with: Software, page_dir: Path) -> str:
+    """The report page as HTML (every value escaped)."""
+    timings = [(name.replace("_s", " (s)"), f"{value:.1f}" if name.endswith("_s") else
+                f"{value:g}") for name, value in campaign.timings.items()]
+    runs = [{"number": r.index + 1, "name": r.name, "focal_mm": r.focal_mm, "state": r.state,
+             "reason": r.reason, "wall_s": r.wall_s,
+             "session": Path(r.session).name if r.session else None,
+             "href": session_link(r.session, page_dir)} for r in campaign.runs]
+    return _ENVIRONMENT.get_template("report.html").render(
+        campaign=campaign, completed=sum(r.state == "completed" for r in campaign.runs),
+        rows=result_rows(results), figures=figure_entries(figures, results),
+        warnings=results.get("warnings", []), settings=settings, timings=timings,
+        software=made_with, reproduce=reproduce_command(campaign, settings.seeds), runs=runs,
+        written_at=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()))
+
+
+def write_report(campaign: Campaign) -> tuple[Path, str]:
+    """Identify from the campaign's completed sessions and write report/ (results.json,
+    model.json, the figures, report.html); returns the page and the printed summary."""
+    from services.campaign import campaign_sessions
+    from services.identification import identify_sessions, summary_table, write_results
+
+    sessions = campaign_sessions(campaign.folder)
+    ident = identify_sessions(sessions)
+    made_with = software()
+    settings = run_settings(sessions)
+    about = {"campaign": {"plan": campaign.plan, "runner": campaign.runner,
+                          "timings": campaign.timings,
+                          "settings": settings.to_json(),
+                          "software": made_with.to_json(),
+                          "failed_runs": [r.name for r in campaign.runs
+                                          if r.state != "completed"]}}
+    written = write_results(ident, campaign.report_dir, focal_mm=FOCAL_MM_OF_TABLE1,
+                            extra=about)
+    results = json.loads(written[0].read_text(encoding="utf-8"))
+    page = campaign.report_dir / "report.html"
+    page.write_text(render_report(results, [p.name for p in written], campaign,
+                                  settings=settings, made_with=made_with,
+                                  page_dir=campaign.report_dir), encoding="utf-8")
+    return page, summary_table(ident)
