@@ -1,7 +1,9 @@
 """The Zenoh key space: one table, every key built from the prefix.
 
-No key string is typed anywhere else in fixlab; the README's key table is checked
-against `KEY_TABLE` by the tests.
+No key string is typed anywhere else in fixlab. Each row also says who publishes on the key
+(or serves it, or holds its token) and who subscribes (or asks, or watches): the router's
+access rules are built from the publishers (services/security.py), and the README's key
+table is generated from this one (`fixlab keys --markdown`; tests/protocol/test_keys.py).
 """
 
 from __future__ import annotations
@@ -16,83 +18,140 @@ DEFAULT_ROUTER_ENDPOINT: Final = "tcp/127.0.0.1:7447"
 KeyKind = Literal["liveliness", "queryable", "pub"]
 
 
+# Who stands on either side of a key besides the services themselves.
+EVERY_SERVICE: Final = "every service"
+ADMIN: Final = "admin"  # the command line's identity: `fixlab run`, `campaign`, `sessions`, ...
+RUN: Final = ("fixlab run", "fixlab campaign")  # a run's client (services/experiment.py)
+
+
 @dataclass(frozen=True, slots=True)
 class KeySpec:
-    """One row of the key table: a key below the prefix, what kind it is, and what it carries."""
+    """One row of the key table: a key below the prefix, what kind it is, what it carries,
+    who publishes it (serves the queryable, holds the token) and who subscribes to it (asks
+    the queryable, watches the token). The recorder records every `pub` key while a
+    session is open (camera fields only when the session asks for them)."""
 
     name: str
     suffix: str
     kind: KeyKind
     what: str
+    publisher: str
+    subscribers: tuple[str, ...]
 
 
 KEY_TABLE: Final[tuple[KeySpec, ...]] = (
     KeySpec("alive", "alive/<service>", "liveliness",
-            "one token per running service (router, analysis, world, ...)"),
+            "one token per running service (router, analysis, world, ...)",
+            EVERY_SERVICE, ("fixlab up", "fixlab status", *RUN)),
     KeySpec("analysis_bounds", "analysis/bounds", "queryable",
-            "`focal_mm` + `freq_hz` or `velocity_dps`, optional `margin` -> BoundsReply JSON"),
+            "`focal_mm` + `freq_hz` or `velocity_dps`, optional `margin` -> BoundsReply JSON",
+            "analysis", ("fixlab bounds",)),
     KeySpec("analysis_zoom", "analysis/zoom", "queryable",
-            "`amplitude_deg` + `freq_hz`, or `velocity_dps`, optional `margin` -> ZoomReply JSON"),
+            "`amplitude_deg` + `freq_hz`, or `velocity_dps`, optional `margin` -> ZoomReply JSON",
+            "analysis", ("fixlab zoom",)),
     KeySpec("analysis_model", "analysis/model", "queryable",
-            "the model in use and where it came from -> ModelReply JSON"),
+            "the model in use and where it came from -> ModelReply JSON",
+            "analysis", RUN),
     KeySpec("analysis_load", "analysis/load", "queryable",
             "`path` (an identified model.json, or the folder holding it, under $FIXLAB_HOME "
             "or `[analysis] models_dir`), or `paper=1`: use that model from now on -> "
-            "ModelReply JSON"),
+            "ModelReply JSON",
+            "analysis", ("fixlab analyze --serve", "fixlab campaign --serve")),
     KeySpec("recorder_sessions", "recorder/sessions", "queryable",
-            "JSON list of recorded sessions (SessionInfo)"),
+            "JSON list of recorded sessions (SessionInfo)",
+            "recorder", ("fixlab sessions",)),
     KeySpec("recorder_start", "recorder/start", "queryable",
             "`name`, `experiment` (JSON), optional `frames` (0 none, 1 all, n every n-th), "
             "optional `client` (the id of a recorder/client token the caller holds): start "
-            "a session -> SessionInfo"),
+            "a session -> SessionInfo",
+            "recorder", RUN),
     KeySpec("recorder_stop", "recorder/stop", "queryable",
             "`outcome` (completed, failed, aborted), optional `reason`, optional `name` (only "
-            "that session; an error says how it ended if it has): end it -> SessionInfo"),
+            "that session; an error says how it ended if it has): end it -> SessionInfo",
+            "recorder", (*RUN, "fixlab sessions --close")),
     KeySpec("recorder_client", "recorder/client/<id>", "liveliness",
             "held by the client that started a session with `client=<id>`: when it goes, "
-            "the recorder closes the session as failed"),
+            "the recorder closes the session as failed",
+            ADMIN, ("recorder",)),
     KeySpec("recorder_status", "recorder/status", "pub",
             "a session opened or ended (and how: completed, failed with its reason, closed "
-            "by timeout): SessionInfo"),
+            "by timeout): SessionInfo",
+            "recorder", RUN),
     KeySpec("config", "config/<service>", "queryable",
-            "each service's configuration (ServiceConfig JSON, and what it chose at start-up)"),
+            "each service's configuration (ServiceConfig JSON, and what it chose at start-up)",
+            EVERY_SERVICE, ("recorder",)),
     KeySpec("world_truth", "world/truth", "pub",
-            "ground truth at 113 Hz, for tests and validation only: TruthSample (world clock)"),
+            "ground truth at 113 Hz, for tests and validation only: TruthSample (world clock)",
+            "world", ("recorder", *RUN)),
     KeySpec("world_encoder", "world/encoder", "pub",
-            "the pan encoder at 565 Hz: EncoderSample (world clock)"),
+            "the pan encoder at 565 Hz: EncoderSample (world clock)",
+            "world", ("head-controller", "recorder")),
     # `@field` is a verbatim chunk: wildcards do not match it, so a subscriber to `fixlab/**`
     # does not pull 18 MB/s of pixels it did not ask for by name.
     KeySpec("world_field", "world/@field", "pub",
             "camera fields at 59.94 Hz: raw mono8 payload, CameraField JSON attachment "
-            "(a verbatim `@` chunk: `**` does not match it)"),
+            "(a verbatim `@` chunk: `**` does not match it)",
+            "world", ("vision", "recorder")),
     KeySpec("world_events", "world/events", "pub",
-            "refused commands, dead-man stops, dropped fields: WorldEvent"),
+            "refused commands, dead-man stops, dropped fields: WorldEvent",
+            "world", ("recorder",)),
     KeySpec("world_status", "world/status", "pub",
-            "the world's health once a second: renderer and why, render cost, real-time "
-            "factor, slips, fields dropped: WorldStatus"),
+            "the world's health once a second (world clock): `renderer` and `renderer_reason` "
+            "(chosen at start-up by measured cost), `render_ms_p50` (a field, all sub-steps, "
+            "last second), `real_time_factor` (since start) and `window_real_time_factor` "
+            "over `window_s`, `sim_time_s`, `steps`, `slips`, `fields`, `fields_dropped` "
+            "(since start), `step_late_ms_p99` (last second): WorldStatus",
+            "world", ("recorder", *RUN)),
     KeySpec("world_cmd_pan", "world/cmd/pan", "pub",
-            "pan command to the world (the world subscribes): PanCommand"),
+            "pan command to the world (the world subscribes): PanCommand",
+            "head-controller", ("world", "recorder")),
     KeySpec("world_cmd_zoom", "world/cmd/zoom", "pub",
-            "zoom command to the world: ZoomCommand"),
+            "zoom command to the world: ZoomCommand",
+            "head-controller", ("world", "recorder")),
     KeySpec("world_cmd_arc", "world/cmd/arc", "pub",
-            "target-arm arc setpoint to the world: ArcSetpoint"),
+            "target-arm arc setpoint to the world: ArcSetpoint",
+            "target-robot", ("world", "recorder")),
     KeySpec("head_record", "head/record", "pub",
-            "the paper's 565 Hz data record: HeadRecord (head clock)"),
+            "the paper's 565 Hz data record: HeadRecord (head clock)",
+            "head-controller", ("recorder", *RUN)),
     KeySpec("head_events", "head/events", "pub",
-            "the head stops or resumes commanding, and why: HeadEvent"),
+            "the head stops or resumes commanding, and why: HeadEvent",
+            "head-controller", ("recorder", *RUN)),
     KeySpec("head_zoom", "head/zoom", "queryable",
-            "`focal_mm`: set the zoom through the head (refused outside the lens)"),
+            "`focal_mm`: set the zoom through the head (refused outside the lens)",
+            "head-controller", RUN),
     KeySpec("vision_error", "vision/error", "pub",
-            "visual error per field: VisionError (vision clock)"),
+            "visual error per field: VisionError (vision clock)",
+            "vision", ("head-controller", "recorder")),
     KeySpec("target_pose", "target/pose", "pub",
-            "the robot's independent 50 Hz log: TargetPose (robot clock)"),
+            "the robot's independent 50 Hz log: TargetPose (robot clock)",
+            "target-robot", ("recorder",)),
     KeySpec("target_motion", "target/motion", "queryable",
             "`kind=sinusoid;amplitude_deg;period_s[;cycles]` or `kind=ramp;velocity_dps"
-            "[;arc_deg]`, optional `radius_m` -> MotionPlan JSON, or an error"),
-    KeySpec("target_stop", "target/stop", "queryable", "abort the running motion"),
+            "[;arc_deg]`, optional `radius_m` -> MotionPlan JSON, or an error",
+            "target-robot", RUN),
+    KeySpec("target_stop", "target/stop", "queryable", "abort the running motion",
+            "target-robot", RUN),
     KeySpec("target_status", "target/status", "pub",
-            "a motion started, finished or was aborted: MotionStatus"),
+            "a motion started, finished or was aborted: MotionStatus",
+            "target-robot", ("recorder", *RUN)),
 )
+
+
+def markdown_table(prefix: str = DEFAULT_PREFIX) -> str:
+    """The key table as the README shows it (`fixlab keys --markdown` prints it)."""
+    def who(name: str) -> str:
+        if name == ADMIN:
+            return "admin (the command line)"
+        return f"`{name}`" if name.startswith("fixlab ") else name
+
+    lines = ["| key | kind | published / served by | subscribed / asked by | what |",
+             "| --- | --- | --- | --- | --- |"]
+    for spec in KEY_TABLE:
+        cells = (f"`{prefix}/{spec.suffix}`", spec.kind, who(spec.publisher),
+                 ", ".join(who(s) for s in spec.subscribers), spec.what)
+        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 _SUFFIX_BY_NAME: Final = {spec.name: spec.suffix for spec in KEY_TABLE}

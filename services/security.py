@@ -27,10 +27,10 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from protocol.keys import KEY_TABLE, REPLAY_PREFIX, Keys
+from protocol.keys import ADMIN as ADMIN  # (re-exported: the command line's identity)
+from protocol.keys import EVERY_SERVICE, KEY_TABLE, REPLAY_PREFIX, Keys
 from services.home import fixlab_home
 
-ADMIN: Final = "admin"
 ROUTER: Final = "router"
 # Every identity the lab's CA signs: the services compose.yaml runs, and the CLI's.
 SERVICES: Final = ("router", "world", "target-robot", "vision", "head-controller",
@@ -41,30 +41,16 @@ CA_NAME: Final = "ca"
 ROUTER_HOSTS: Final = ("127.0.0.1", "localhost", "router")
 CERT_DAYS: Final = 825
 
-# Who may publish on each `pub` key of the key table, and who serves each queryable. A key
-# added to protocol/keys.py without an owner here is an error (tests/services/test_security).
-KEY_OWNERS: Final[Mapping[str, str]] = {
-    "world_truth": "world", "world_encoder": "world", "world_field": "world",
-    "world_events": "world", "world_status": "world",
-    "world_cmd_pan": "head-controller", "world_cmd_zoom": "head-controller",
-    "world_cmd_arc": "target-robot",
-    "head_record": "head-controller", "head_events": "head-controller",
-    "head_zoom": "head-controller",
-    "vision_error": "vision",
-    "target_pose": "target-robot", "target_motion": "target-robot",
-    "target_stop": "target-robot", "target_status": "target-robot",
-    "recorder_sessions": "recorder", "recorder_start": "recorder",
-    "recorder_stop": "recorder", "recorder_status": "recorder",
-    "analysis_bounds": "analysis", "analysis_zoom": "analysis", "analysis_model": "analysis",
-    "analysis_load": "analysis",
-    "recorder_client": ADMIN,  # a run's client holds it while its session records
-}
+# Who may publish on each `pub` key of the key table, serve each queryable, or hold each
+# token: its publisher in protocol/keys.py (rows of every service are covered per identity).
+KEY_OWNERS: Final[Mapping[str, str]] = {spec.name: spec.publisher for spec in KEY_TABLE
+                                        if spec.publisher != EVERY_SERVICE}
 # Queryables that only answer; any lab identity may ask them. Every other queryable changes
 # the lab, and only `admin` may query it.
 READ_ONLY_QUERIES: Final = frozenset({"analysis_bounds", "analysis_zoom", "analysis_model",
                                       "recorder_sessions"})
 # Keys per-identity rules do not cover (built from the prefix, not from a table row).
-_NOT_OWNED: Final = frozenset({"alive", "config"})
+_NOT_OWNED: Final = frozenset(spec.name for spec in KEY_TABLE if spec.publisher == EVERY_SERVICE)
 
 
 class CertError(RuntimeError):

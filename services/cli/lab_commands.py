@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
-from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, Keys
+from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, KEY_TABLE, Keys, markdown_table
 from services import lab, security
 from services.cli.common import Subcommands, client_flags, command, endpoint_and_prefix
 from services.client import NoRouter, alive_services, open_client
@@ -62,6 +64,46 @@ def cmd_certs(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from protocol.config import ServiceConfig
+    from services.view import view_main
+    from services.view_core import ViewRates
+
+    endpoint, prefix = endpoint_and_prefix(args)
+    try:
+        rates = ViewRates(field_hz=args.field_hz, field_scale=args.field_scale)
+    except ValueError as exc:
+        print(f"fixlab view: {exc}", file=sys.stderr)
+        return 2
+    try:
+        session = open_client(endpoint)
+    except NoRouter:
+        print(f"fixlab view: the lab is down (no router at {endpoint}); start it with "
+              "`fixlab up`", file=sys.stderr)
+        return 2
+    port = args.port or (8765 if args.foxglove else 9090)
+    try:
+        return view_main(session, Keys(prefix), foxglove=args.foxglove, port=port,
+                         grpc_port=args.grpc_port, rates=rates, config=ServiceConfig(),
+                         duration_s=args.duration_s, trace=args.trace)
+    finally:
+        session.close()
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    prefix = args.prefix or DEFAULT_PREFIX
+    if args.markdown:
+        print(markdown_table(prefix), end="")
+    elif args.json:
+        print(json.dumps([{**asdict(spec), "key": f"{prefix}/{spec.suffix}"}
+                          for spec in KEY_TABLE], indent=2))
+    else:
+        for spec in KEY_TABLE:
+            print(f"{prefix}/{spec.suffix:<22} {spec.kind:<10} {spec.publisher:<16} -> "
+                  + ", ".join(spec.subscribers))
+    return 0
+
+
 def add_commands(sub: Subcommands) -> None:
     up = command(sub, "up", "start the services compose.yaml lists, as local processes",
                  "fixlab up", "fixlab up --router-endpoint tcp/127.0.0.1:7448 --secure",
@@ -106,3 +148,42 @@ def add_commands(sub: Subcommands) -> None:
                      "fixlab status", "fixlab status --connect tcp/192.168.1.20:7447")
     client_flags(status)
     status.set_defaults(run=cmd_status)
+
+    keys = command(sub, "keys", "the lab's key space: each key, who publishes it and who "
+                   "subscribes", "fixlab keys", "fixlab keys --markdown > keys.md",
+                   details="From the one key table, protocol/keys.py (the README's table is "
+                   "its --markdown).")
+    keys.add_argument("--prefix", help=f"key prefix (default {DEFAULT_PREFIX})")
+    form = keys.add_mutually_exclusive_group()
+    form.add_argument("--markdown", action="store_true",
+                      help="print the table as Markdown, as the README has it")
+    form.add_argument("--json", action="store_true", help="print only the table, as JSON")
+    keys.set_defaults(run=cmd_keys)
+
+    view = command(sub, "view", "watch the running lab (or a replay) live in the browser",
+                   "fixlab view", "fixlab view --prefix fixlab-replay",
+                   "fixlab view --foxglove --port 8765",
+                   details="Rerun's web viewer, served on 127.0.0.1 (open the URL it prints): "
+                   "the camera field\nwith the matcher's window, the target found and the "
+                   "+-FOV/2 frame; pan, reconstructed\ntarget and visual error against time; "
+                   "focal length, loop timing, services alive.\nIt subscribes as a client of "
+                   "its own and shows fewer fields than the lab sends\n(it says how many): it "
+                   "never holds the loop back. --foxglove serves the same over\nFoxglove's "
+                   "WebSocket protocol instead.")
+    view.add_argument("--foxglove", action="store_true",
+                      help="serve Foxglove's WebSocket protocol instead of Rerun's viewer")
+    view.add_argument("--port", type=int, default=0,
+                      help="the viewer's port on 127.0.0.1 (default 9090, --foxglove 8765)")
+    view.add_argument("--grpc-port", type=int, default=9876,
+                      help="the Rerun gRPC server's port on 127.0.0.1 (default 9876)")
+    view.add_argument("--field-hz", type=float, default=10.0,
+                      help="camera fields shown a second, in Hz (default 10, of 59.94)")
+    view.add_argument("--field-scale", type=int, default=2,
+                      help="fields shown this many times smaller each way (default 2)")
+    view.add_argument("--duration-s", type=float, default=float("inf"),
+                      help="end after this long, in s (default: at Ctrl-C)")
+    view.add_argument("--trace", action="store_true",
+                      help="print a JSON line per shown field: its exposure and when shown "
+                           "(epoch s)")
+    client_flags(view)
+    view.set_defaults(run=cmd_view)
