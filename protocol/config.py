@@ -136,6 +136,9 @@ class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
 
     connect: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,)
     listen: tuple[str, ...] = ()
+    # A router's links to other routers (a lab across hosts: the router's --connect); the
+    # services' `connect` above is where they find their router, never a router's own.
+    router_connect: tuple[str, ...] = ()
     # A folder of `fixlab certs`: every link is mutual TLS with this service's certificate,
     # and a router enforces the lab's access rules (services/security.py). Empty: plain links.
     tls_dir: str = ""

@@ -88,7 +88,7 @@ def zenoh_config(config: ServiceConfig, mode: Mode = "client", name: str = "") -
     conf.insert_json5("mode", json.dumps(mode))
     if mode == "router":
         conf.insert_json5("listen/endpoints", json.dumps(list(config.listen)))
-        conf.insert_json5("connect/endpoints", json.dumps([]))
+        conf.insert_json5("connect/endpoints", json.dumps(list(config.router_connect)))
     else:
         conf.insert_json5("connect/endpoints", json.dumps(list(config.connect)))
         conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
@@ -96,7 +96,8 @@ def zenoh_config(config: ServiceConfig, mode: Mode = "client", name: str = "") -
             conf.insert_json5("listen/endpoints", json.dumps(list(config.listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     if config.tls_dir:
-        used = config.listen if mode == "router" else (*config.connect, *config.listen)
+        used = ((*config.listen, *config.router_connect) if mode == "router"
+                else (*config.connect, *config.listen))
         plain = [e for e in used if not e.startswith("tls/")]
         if plain:  # a secure service has no plain links (the router would deny them anyway)
             raise security.CertError(f"with a TLS folder every endpoint must be tls/: {plain}")

@@ -1,8 +1,8 @@
 """The lab's Zenoh router: a router-mode session of eclipse-zenoh (no zenohd binary here).
 
-Compose runs the `eclipse/zenoh` image instead; this module takes the zenohd flags that
-compose.yaml gives it (`--listen`, `--no-multicast-scouting`), so `fixlab up` runs the same
-command as a local process.
+It takes zenohd's flags (`--listen`, `--no-multicast-scouting`, and `--connect` for links to
+other routers: a lab across hosts, each host's services on their own router), so compose and
+`fixlab up` run the same command.
 """
 
 from __future__ import annotations
@@ -27,8 +27,10 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
         config = msgspec.structs.replace(config, listen=(DEFAULT_ROUTER_ENDPOINT,))
 
     def setup(context: ServiceContext) -> None:
-        context.log.info("router listening on %s (multicast scouting off)",
-                         ", ".join(config.listen))
+        context.log.info("router listening on %s (multicast scouting off)%s",
+                         ", ".join(config.listen),
+                         f"; linked to the routers at {', '.join(config.router_connect)}"
+                         if config.router_connect else "")
         if config.tls_dir:
             rules = security.access_control(config.prefix)["rules"]
             context.log.info("mutual TLS (certificates in %s), access control on: default "
@@ -50,4 +52,9 @@ def parser() -> argparse.ArgumentParser:
 
 
 def cli(argv: Sequence[str] | None = None) -> int:
-    return service_main(parser(), argv, main)
+    # A router's --connect names other routers: only those given here, never the services'
+    # default router endpoint (config.connect), which would link a lab to whatever runs there.
+    flags = parser()
+    routers = tuple(flags.parse_known_args(argv)[0].connect or ())
+    return service_main(flags, argv, lambda config, log: main(
+        msgspec.structs.replace(config, router_connect=routers or config.router_connect), log))
