@@ -21,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
 
 from analysis.bounds import error_per_amplitude
 from analysis.identify import Identification, ModelFit, SinusoidPoint
@@ -40,6 +41,17 @@ def _save(figure: Figure, stem: Path) -> list[Path]:
     figure.savefig(paths[1], bbox_inches="tight")
     plt.close(figure)
     return paths
+
+
+def _log_frequency_axis(axes: Axes, low_hz: float, high_hz: float) -> None:
+    """A log frequency axis labelled in plain numbers (0.1, 0.2, 0.5, 1, 2 ... Hz)."""
+    axes.set_xscale("log")
+    axes.set_xlim(low_hz, high_hz)
+    decades = 10.0 ** np.arange(np.floor(np.log10(low_hz)), np.ceil(np.log10(high_hz)) + 1)
+    ticks = [t for t in np.outer(decades, [1, 2, 5]).ravel() if low_hz <= t <= high_hz]
+    axes.xaxis.set_major_locator(FixedLocator(ticks))
+    axes.xaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+    axes.xaxis.set_minor_formatter(NullFormatter())
 
 
 def _fit_label(fit: ModelFit) -> str:
@@ -110,7 +122,7 @@ def draw_figure4(ident: Identification) -> Figure:
     top.legend(fontsize=7, loc="lower left")
     for axes in (top, bottom, gain_res, phase_res):
         axes.grid(True, which="both", alpha=0.3)
-    phase_res.set_xlim(*FREQ_RANGE_HZ)
+    _log_frequency_axis(phase_res, *FREQ_RANGE_HZ)
     figure.align_ylabels()
     figure.tight_layout()
     return figure
@@ -188,8 +200,7 @@ def draw_figure5(ident: Identification, *, focal_mm: float = 24.5,
         if left:
             axes.plot([p.freq_hz for p in left], [p.amplitude_deg for p in left], "x",
                       color=PAPER_COLOUR, mew=2, zorder=5, label="runs left out")
-    axes.set_xscale("log")
-    axes.set_xlim(*FREQ_RANGE_HZ)
+    _log_frequency_axis(axes, *FREQ_RANGE_HZ)
     axes.set_xlabel("target frequency (Hz)")
     axes.set_ylabel("target amplitude (°)")
     axes.set_title("Figure 5: lines of constant visual error ("
@@ -333,7 +344,7 @@ def draw_validation_figure(validation: Sweep, model: FixationModel) -> Figure:
     axes.plot([], [], "o", mfc="none", color="k", label="probe: target kept")
     axes.plot([], [], "x", color=PAPER_COLOUR, label="probe: target lost")
     axes.plot([], [], "D", color="C2", label="simulated boundary")
-    axes.set_xscale("log")
+    _log_frequency_axis(axes, float(freq[0]), float(freq[-1]))
     axes.set_xlabel("target frequency (Hz)")
     axes.set_ylabel("target amplitude (°)")
     axes.set_title(f"Sinusoid bound at {validation.focal_mm:g} mm, validated by simulation")
