@@ -295,7 +295,8 @@ def software() -> Software:
         except metadata.PackageNotFoundError:
             versions[name] = "not installed"
     source = Path(__file__).resolve().parent.parent
-    commit = _git(source, "rev-parse", "HEAD")
+    # Only the checkout this code runs from (an installed wheel may sit in another repository).
+    commit = _git(source, "rev-parse", "HEAD") if (source / ".git").exists() else None
     changed = _git(source, "status", "--porcelain", "--untracked-files=no") if commit else None
     return Software(versions, commit, len(changed.splitlines()) if changed else 0)
 
