@@ -105,6 +105,8 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: Subcommands) -> None:
+    from services.view_core import ViewRates
+
     up = command(sub, "up", "start the services compose.yaml lists, as local processes",
                  "fixlab up", "fixlab up --router-endpoint tcp/127.0.0.1:7448 --secure",
                  details="Each service runs in its own process, its output in "
@@ -176,10 +178,12 @@ def add_commands(sub: Subcommands) -> None:
                       help="the viewer's port on 127.0.0.1 (default 9090, --foxglove 8765)")
     view.add_argument("--grpc-port", type=int, default=9876,
                       help="the Rerun gRPC server's port on 127.0.0.1 (default 9876)")
-    view.add_argument("--field-hz", type=float, default=10.0,
-                      help="camera fields shown a second, in Hz (default 10, of 59.94)")
-    view.add_argument("--field-scale", type=int, default=2,
-                      help="fields shown this many times smaller each way (default 2)")
+    view.add_argument("--field-hz", type=float, default=ViewRates().field_hz,
+                      help="camera fields shown a second, in Hz (default "
+                           f"{ViewRates().field_hz:g}, of 59.94)")
+    view.add_argument("--field-scale", type=int, default=ViewRates().field_scale,
+                      help="fields shown this many times smaller each way (default "
+                           f"{ViewRates().field_scale})")
     view.add_argument("--duration-s", type=float, default=float("inf"),
                       help="end after this long, in s (default: at Ctrl-C)")
     view.add_argument("--trace", action="store_true",

@@ -1,0 +1,166 @@
+"""What `fixlab view` computes, apart from how it shows it (services/view.py): which samples it
+shows (it shows fewer than the lab sends, so that it never holds the loop back), the field
+shrunk for display with the matcher's window, the found target and the +-FOV/2 frame on it,
+the target reconstructed from the head's record, the head loop's timing, and the delay from
+a field's exposure. Pure: times are passed in, nothing is sent or drawn here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from analysis.identify import reconstruct_target
+from analysis.optics import fov_deg
+from protocol.messages import CameraField, HeadRecord, Optics, VisionError
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ViewRates:
+    """How much of the lab the view shows: at most `field_hz` camera fields a second, each
+    shrunk by `field_scale` in both directions, and the 565 Hz head record at `plot_hz`."""
+
+    field_hz: float = 5.0
+    field_scale: int = 2
+    plot_hz: float = 25.0
+    window_s: float = 3.0  # head record kept to reconstruct the target (>> T_V)
+
+    def __post_init__(self) -> None:
+        if not (self.field_hz > 0 and self.plot_hz > 0 and self.field_scale >= 1
+                and self.window_s > 0):
+            raise ValueError("view rates must be positive (field_scale >= 1)")
+
+    def describe(self, field_rate_hz: float, width_px: int, height_px: int) -> str:
+        """What the screen says about what it leaves out."""
+        return (f"fields shown: at most {self.field_hz:g} of {field_rate_hz:g} a second, at "
+                f"{width_px // self.field_scale}x{height_px // self.field_scale} of "
+                f"{width_px}x{height_px}; head record plotted at {self.plot_hz:g} Hz of 565")
+
+
+class Throttle:
+    """Lets a sample through when at least 1/rate_hz has passed since the last one let
+    through (by the sample's own time, so a burst is thinned, not queued)."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period_s = 1.0 / rate_hz
+        self._last_s: float | None = None
+
+    def due(self, t_s: float) -> bool:
+        if self._last_s is not None and 0.0 <= t_s - self._last_s < self.period_s:
+            return False
+        self._last_s = t_s
+        return True
+
+
+def shrink(pixels: bytes, width_px: int, height_px: int, scale: int) -> npt.NDArray[np.uint8]:
+    """A mono8 field as an image `scale` times smaller each way (every scale-th pixel: the
+    cheapest, and it keeps the noise the matcher sees). ValueError if the bytes do not fit."""
+    if len(pixels) != width_px * height_px:
+        raise ValueError(f"a {width_px}x{height_px} field has {width_px * height_px} bytes, "
+                         f"not {len(pixels)}")
+    image = np.frombuffer(pixels, dtype=np.uint8).reshape(height_px, width_px)
+    return np.ascontiguousarray(image[::scale, ::scale])
+
+
+@dataclass(frozen=True, slots=True)
+class Box:
+    """A rectangle in the shown image's pixels: centre and half sizes."""
+
+    cx: float
+    cy: float
+    half_w: float
+    half_h: float
+
+    def corners(self) -> list[tuple[float, float]]:
+        """The closed outline, for a line strip."""
+        x0, x1 = self.cx - self.half_w, self.cx + self.half_w
+        y0, y1 = self.cy - self.half_h, self.cy + self.half_h
+        return [(x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0)]
+
+
+@dataclass(frozen=True, slots=True)
+class FieldOverlay:
+    """What is drawn on a shown field: the matcher's search window (around where it last
+    found the target), the target it found, and the +-FOV/2 frame (the field's edges,
+    labelled with the angle: a visual error beyond it loses the target)."""
+
+    fov_half_deg: float
+    frame: Box
+    window: Box | None
+    target: Box | None
+    score: float | None
+
+
+def field_overlay(meta: CameraField, found: VisionError | None, last_u_px: float | None,
+                  optics: Optics, *, search_margin_deg: float, template_px: float,
+                  scale: int) -> FieldOverlay:
+    """The overlay of one field, in the shown (shrunk) image's pixels. `found` is the match in
+    this field, `last_u_px` the column of the match before it (where the window was). The
+    pan is the only axis: the target's row is the field's middle."""
+    f_px = meta.focal_mm / (optics.sensor_width_mm / meta.width_px)
+    cy = (meta.height_px - 1) / 2.0 / scale
+    half = template_px / 2.0 / scale
+    margin = math.radians(search_margin_deg) * f_px / scale
+    frame = Box((meta.width_px - 1) / 2.0 / scale, cy, meta.width_px / 2.0 / scale,
+                meta.height_px / 2.0 / scale)
+    window = (Box(last_u_px / scale, cy, half + margin, half + margin)
+              if last_u_px is not None else None)
+    target = (Box(found.u_px / scale, cy, half, half)
+              if found is not None and not found.lost else None)
+    return FieldOverlay(fov_half_deg=fov_deg(meta.focal_mm, optics.sensor_width_mm) / 2.0,
+                        frame=frame, window=window, target=target,
+                        score=found.score if found is not None else None)
+
+
+def template_px(optics: Optics, focal_mm: float, plate_m: float, distance_m: float) -> float:
+    """The target's size in the field, in pixels (as the matcher sizes its template)."""
+    return plate_m / distance_m * focal_mm / (optics.sensor_width_mm / optics.width_px)
+
+
+def exposure_end_epoch_s(hlc_epoch_s: float, meta: CameraField) -> float:
+    """When a field's exposure ended, on the epoch: the router's HLC time of the field less
+    the world's readout (from the end of the exposure to its publication)."""
+    return hlc_epoch_s - meta.readout_s
+
+
+class HeadHistory:
+    """The head's record as the view keeps it: the last `window_s` of (stamp, pan, error) on
+    the head's clock, to reconstruct the target as the paper does."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self._rows: deque[tuple[float, float, float]] = deque()
+        self._reconstructed_to_s = -math.inf
+
+    def add(self, record: HeadRecord) -> None:
+        self._rows.append((record.stamp_s, record.pan_deg, record.visual_error_deg))
+        while self._rows and self._rows[0][0] < record.stamp_s - self.window_s:
+            self._rows.popleft()
+
+    def new_target(self, T_V_s: float, K_V: float) -> tuple[FloatArray, FloatArray]:
+        """The reconstructed target, pan(t) + error(t + T_V) / K_V, at the stamps not yet
+        returned (those at least T_V old: their later error has arrived)."""
+        if len(self._rows) < 2:
+            return np.empty(0), np.empty(0)
+        t, pan, error = (np.array(c) for c in zip(*self._rows, strict=True))
+        t_rec, target = reconstruct_target(t, pan, error, T_V_s, K_V)
+        fresh = t_rec > self._reconstructed_to_s
+        if np.any(fresh):
+            self._reconstructed_to_s = float(t_rec[fresh][-1])
+        return t_rec[fresh], target[fresh]
+
+    def period_ms(self, last_s: float = 1.0) -> tuple[float, float] | None:
+        """The head loop's period over its last `last_s` of records (its own stamps): median
+        and p99, in ms; None with fewer than 10 records."""
+        t = np.array([row[0] for row in self._rows])
+        t = t[t >= t[-1] - last_s] if len(t) else t
+        if len(t) < 10:
+            return None
+        periods_ms = np.diff(t) * 1e3
+        return float(np.median(periods_ms)), float(np.percentile(periods_ms, 99))

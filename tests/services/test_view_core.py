@@ -1,0 +1,110 @@
+"""What `fixlab view` computes: thinning, the shrunk field and its overlay, the target
+reconstructed from the head record, the head loop's period."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from analysis.optics import fov_deg
+from protocol.messages import CameraField, HeadRecord, Optics, VisionError
+from services.view_core import (
+    HeadHistory,
+    Throttle,
+    ViewRates,
+    exposure_end_epoch_s,
+    field_overlay,
+    shrink,
+    template_px,
+)
+
+OPTICS = Optics()
+
+
+def _meta(seq: int = 0, focal_mm: float = 24.5) -> CameraField:
+    return CameraField(stamp_s=1.0, seq=seq, exposure_start_s=0.98, exposure_end_s=0.9967,
+                       width_px=OPTICS.width_px, height_px=OPTICS.height_px,
+                       focal_mm=focal_mm, renderer="projection", sub_steps=9, readout_s=0.004)
+
+
+def _match(u_px: float, lost: bool = False) -> VisionError:
+    return VisionError(stamp_s=1.05, seq=0, visual_error_deg=0.5, score=0.9, lost=lost,
+                       exposure_s=0.98, processing_s=0.001, field_seq=0, focal_mm=24.5,
+                       u_px=u_px)
+
+
+def test_the_throttle_lets_through_at_most_its_rate_by_the_samples_time() -> None:
+    gate = Throttle(10.0)
+    times = np.arange(0, 1.0, 1 / 59.94)  # one second of fields
+    passed = [t for t in times if gate.due(float(t))]
+    assert len(passed) == 10
+    assert np.all(np.diff(passed) >= 0.1 - 1e-9)
+    assert gate.due(-5.0)  # a clock that went back (a replay again): start over
+
+
+def test_a_field_is_shrunk_by_taking_every_nth_pixel() -> None:
+    pixels = np.arange(480 * 640, dtype=np.uint32).astype(np.uint8).reshape(480, 640)
+    small = shrink(pixels.tobytes(), 640, 480, 2)
+    assert small.shape == (240, 320) and np.array_equal(small, pixels[::2, ::2])
+    with pytest.raises(ValueError, match="bytes"):
+        shrink(b"\x00" * 10, 640, 480, 2)
+    assert ViewRates().describe(59.94, 640, 480).startswith(
+        "fields shown: at most 5 of 59.94 a second, at 320x240 of 640x480")
+
+
+def test_the_overlay_is_the_matchers_window_the_target_and_the_fov_frame() -> None:
+    meta = _meta()
+    f_px = 24.5 / (OPTICS.sensor_width_mm / OPTICS.width_px)
+    size = template_px(OPTICS, 24.5, 0.04, 1.489)
+    assert size == pytest.approx(0.04 / 1.489 * f_px)
+    overlay = field_overlay(meta, _match(400.0), 380.0, OPTICS, search_margin_deg=2.0,
+                            template_px=size, scale=2)
+    assert overlay.fov_half_deg == pytest.approx(fov_deg(24.5, OPTICS.sensor_width_mm) / 2)
+    # The frame is the field's edges: +-FOV/2 from the centre.
+    assert overlay.frame.corners()[0] == pytest.approx((-0.5 / 2, -0.5 / 2), abs=0.01)
+    assert overlay.frame.half_w * 2 == 320
+    assert overlay.target is not None and overlay.target.cx == 200.0
+    assert overlay.target.half_w == pytest.approx(size / 4)
+    window = overlay.window
+    assert window is not None and window.cx == 190.0  # where the previous match was
+    margin = math.radians(2.0) * f_px / 2
+    assert window.half_w == pytest.approx(size / 4 + margin)
+    lost = field_overlay(meta, _match(400.0, lost=True), None, OPTICS, search_margin_deg=2.0,
+                         template_px=size, scale=2)
+    assert lost.target is None and lost.window is None
+
+
+def test_the_exposure_end_is_the_fields_hlc_time_less_its_readout() -> None:
+    assert exposure_end_epoch_s(1_800_000_000.5, _meta()) == pytest.approx(1_800_000_000.496)
+
+
+def test_the_target_is_reconstructed_once_per_stamp_from_the_head_record() -> None:
+    """A head that tracks a 1 Hz sinusoid with the error the target's lead gives: the
+    reconstruction pan(t) + error(t + T_V)/K_V is the target (an independent oracle: the
+    target the record was made from)."""
+    K_V, T_V = 0.9, 0.05
+    t = np.arange(0, 2.0, 1 / 565)
+
+    def target(s: np.ndarray) -> np.ndarray:
+        return np.sin(2 * np.pi * s)
+
+    pan = 0.8 * np.sin(2 * np.pi * (t - 0.1))
+    # The error the head has at t is the one measured T_V before: K_V (target - pan) then.
+    error = K_V * (target(t - T_V) - 0.8 * np.sin(2 * np.pi * (t - T_V - 0.1)))
+    history = HeadHistory(window_s=3.0)
+    got_t, got = [], []
+    for i, ti in enumerate(t):
+        history.add(HeadRecord(stamp_s=float(ti), seq=i, pan_deg=float(pan[i]),
+                               visual_error_deg=float(error[i]), visual_error_age_s=0.0,
+                               increment_deg=0.0, tracking=True))
+        if i % 50 == 0:
+            new_t, new = history.new_target(T_V, K_V)
+            got_t += list(new_t)
+            got += list(new)
+    assert np.all(np.diff(got_t) > 0)  # each stamp once
+    assert len(got_t) > 0.9 * len(t)
+    assert np.max(np.abs(np.array(got) - target(np.array(got_t)))) < 0.02
+    p50, p99 = history.period_ms() or (0.0, 0.0)
+    assert p50 == pytest.approx(1000 / 565, rel=1e-6) and p99 == pytest.approx(p50)
