@@ -9,7 +9,7 @@ number (`seq`).
 from __future__ import annotations
 
 import math
-from typing import Final
+from typing import Final, Literal
 
 import msgspec
 
@@ -310,6 +310,9 @@ class SessionInfo(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True)
     protocol_version: int = 1
 
 
+ErrorKind = Literal["refused", "busy", "internal"]
+
+
 class ErrorReply(msgspec.Struct, frozen=True, kw_only=True):
     """Payload of a `reply_err`: what was wrong, with which parameter ("" when the query's
     parameters are not at fault, e.g. the service is busy), and what is allowed (or what to
@@ -318,6 +321,9 @@ class ErrorReply(msgspec.Struct, frozen=True, kw_only=True):
     error: str
     parameter: str = ""
     allowed: str = ""
+    # "refused": the query cannot be carried out as asked; "busy": not now (the service is
+    # doing something else: asking again later may succeed); "internal": the service failed.
+    kind: ErrorKind = "refused"
 
 
 # The message type carried on each published key of protocol.keys.KEY_TABLE.

@@ -20,13 +20,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.plans import RunStep, estimated_lab_s
+from services.plans import RunStep, estimated_lab_s, run_plan
+from services.run_result import RunError, RunResult
 
 CAMPAIGN_FILE = "campaign.json"
 
 
 @dataclass
 class RunRecord:
+    """What campaign.json keeps of one run of the plan (its RunStep) and how it ended."""
+
     index: int
     name: str
     params: dict[str, str]
@@ -35,6 +38,24 @@ class RunRecord:
     session: str | None = None
     reason: str = ""
     wall_s: float = 0.0
+
+    @property
+    def step(self) -> RunStep:
+        return RunStep(self.name, self.params, self.focal_mm)
+
+    def end(self, ended: RunResult | RunError) -> None:
+        """Keep how the run ended: the run that went to its end (completed or failed), or
+        the error that stopped it (refused when the lab refused it: typed, not read from
+        the message)."""
+        if isinstance(ended, RunResult):
+            self.state, self.reason = ended.outcome, ended.reason
+            self.session = ended.session.path if ended.session is not None else None
+            if self.session is None and not self.reason:
+                self.reason = "not recorded"
+            return
+        self.state, self.reason = ("refused" if ended.refused else "failed"), str(ended)
+        failed = ended.result.session if ended.result is not None else None
+        self.session = failed.path if failed is not None else None
 
 
 @dataclass
@@ -102,7 +123,8 @@ def campaign_sessions(folder: Path) -> list[Path]:
     return sorted((folder / "sessions").glob("*.mcap")) or sorted(folder.glob("*.mcap"))
 
 
-ExecuteRun = Callable[[RunRecord, Path], tuple[str, str | None, str]]  # -> state, session, why
+# One run, recorded in the folder: the run that went to its end, or RunError.
+ExecuteRun = Callable[[RunStep, Path], RunResult]
 
 
 class PauseAtRunEnd:
@@ -172,7 +194,9 @@ def _carry_out(campaign: Campaign, execute: ExecuteRun, progress: bool,
                   file=sys.stderr, flush=True)
         t0 = time.monotonic()
         try:
-            run.state, run.session, run.reason = execute(run, campaign.sessions_dir)
+            run.end(execute(run.step, campaign.sessions_dir))
+        except RunError as exc:
+            run.end(exc)
         except KeyboardInterrupt:
             run.state, run.reason = "aborted", "interrupted (Ctrl-C)"
             campaign.save()
@@ -198,17 +222,12 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
 
 def virtual_executor(seed: int = 0) -> tuple[ExecuteRun, Any]:
     """Runs on one VirtualLab (built once, kept across runs like the real lab)."""
-    from services.target_robot.core import MotionRefused
     from services.virtual import VirtualLab
 
     lab = VirtualLab.started(seed=seed)
 
-    def execute(run: RunRecord, folder: Path) -> tuple[str, str | None, str]:
-        try:
-            done = lab.run(run.params, focal_mm=run.focal_mm, folder=folder, name=run.name)
-        except MotionRefused as exc:
-            return "refused", None, str(exc)
-        return done.outcome, done.session.path if done.session else None, done.reason
+    def execute(step: RunStep, folder: Path) -> RunResult:
+        return lab.carry_out(run_plan(step), folder=folder)
 
     return execute, lab
 
@@ -218,15 +237,15 @@ def live_executor(session: Any, keys: Any, *, wait_s: float = 60.0, progress: bo
     """Runs against the running lab over Zenoh. A run that fails because a service died
     is marked failed; the campaign then waits up to `wait_s` for the lab to be whole."""
     from services.client import AliveWatcher
-    from services.experiment import LOOP_SERVICES, RunError, run_experiment
+    from services.experiment import LOOP_SERVICES, run_experiment
 
-    def attempt(run: RunRecord) -> Any:
+    def attempt(step: RunStep) -> RunResult:
         # After a failed run the robot may still be braking: wait for it, a while.
         deadline = time.monotonic() + 20.0
         retried = False
         while True:
             try:
-                return run_experiment(session, keys, run.params, focal_mm=run.focal_mm,
+                return run_experiment(session, keys, step.params, focal_mm=step.focal_mm,
                                       progress=progress, record=True)
             except RunError as exc:
                 # A world that fell behind real time once (a loaded machine) is worth one
@@ -235,28 +254,24 @@ def live_executor(session: Any, keys: Any, *, wait_s: float = 60.0, progress: bo
                     p.kind == "timing" for p in exc.problems)
                 if timing_only and not retried:
                     retried = True
-                    print(f"{run.name}: {exc}; trying once more", file=sys.stderr)
+                    print(f"{step.name}: {exc}; trying once more", file=sys.stderr)
                     continue
-                if "another motion is running" not in str(exc) or time.monotonic() > deadline:
+                if not exc.busy or time.monotonic() > deadline:
                     raise
                 time.sleep(0.5)
 
-    def execute(run: RunRecord, folder: Path) -> tuple[str, str | None, str]:
+    def execute(step: RunStep, _folder: Path) -> RunResult:
         try:
-            result = attempt(run)
+            return attempt(step)
         except RunError as exc:
-            state = "refused" if exc.exit_code == 2 and "refused" in str(exc) else "failed"
             watcher = AliveWatcher(session, keys)
             try:
                 missing = watcher.wait_for(LOOP_SERVICES, wait_s)
             finally:
                 watcher.close()
             if missing:
-                raise RuntimeError(f"{run.name} failed ({exc}) and {', '.join(sorted(missing))}"
+                raise RuntimeError(f"{step.name} failed ({exc}) and {', '.join(sorted(missing))}"
                                    f" did not come back within {wait_s:g} s") from exc
-            failed = exc.result.session if exc.result is not None else None
-            return state, failed.path if failed else None, str(exc)
-        info = result.session
-        return "completed", info.path if info else None, "" if info else "not recorded"
+            raise
 
     return execute

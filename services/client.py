@@ -62,14 +62,20 @@ class Answer:
     error: bytes | None
 
 
+def error_reply(payload: bytes | None) -> ErrorReply:
+    """What a `reply_err` said, typed: its ErrorReply (a payload that is none is read as
+    a refusal whose message is the raw text; no payload, as "no answer")."""
+    if payload is None:
+        return ErrorReply(error="no answer")
+    try:
+        return decode(payload, ErrorReply)
+    except DecodeError:
+        return ErrorReply(error=payload.decode(errors="replace"))
+
+
 def error_text(payload: bytes | None) -> str:
     """What a `reply_err` said: its ErrorReply's message, or its raw text."""
-    if payload is None:
-        return "no answer"
-    try:
-        return decode(payload, ErrorReply).error
-    except DecodeError:
-        return payload.decode(errors="replace")
+    return error_reply(payload).error
 
 
 def query(session: zenoh.Session, selector: str, *, timeout_s: float = 2.0) -> list[Answer]:

@@ -37,27 +37,17 @@ from protocol.messages import (
     VisionError,
     WorldStatus,
 )
-from services.client import AliveWatcher, error_text, query
+from services import plans
+from services.client import AliveWatcher, error_reply, error_text, query
 from services.outcome import (
     DEFAULT_LIMITS,
     RunLimits,
     WorldTiming,
-    acquisition_problems,
-    describe,
     recording_problems,
     world_ready_problems,
     world_run_problems,
 )
-from services.plans import (
-    AwaitMotionEnd,
-    OpenSession,
-    PlanStep,
-    Settle,
-    SetZoom,
-    StartMotion,
-    run_of,
-    run_plan,
-)
+from services.plans import OpenSession, PlanStep, run_of, run_plan
 from services.run_result import RunError as RunError
 from services.run_result import RunResult as RunResult
 from services.run_result import analyze_session as analyze_session
@@ -188,7 +178,8 @@ def _start_recording(session: zenoh.Session, keys: Keys, step: OpenSession, clie
         print("fixlab run: no recorder answers: this run is not recorded", file=sys.stderr)
         return None
     if answers[0].ok is None:
-        raise RunError(f"the recorder refused: {error_text(answers[0].error)}", 2)
+        raise RunError(f"the recorder refused: {error_text(answers[0].error)}", 2,
+                       refused=True)
     return decode(answers[0].ok, SessionInfo).name
 
 
@@ -222,17 +213,12 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
 
 def carry_out(session: zenoh.Session, keys: Keys, steps: Iterable[PlanStep], *,
               progress: bool = True, limits: RunLimits = DEFAULT_LIMITS) -> RunResult:
-    """Interpret a run's plan against the running lab. RunError says why it could not
-    start (exit 2) or failed (exit 1): a run that did not measure what it claims (the
-    target never acquired, the world behind real time, the recording lost) fails, and its
-    session is marked failed with the reason."""
+    """Interpret a run's plan against the running lab (services.plans.carry_out). RunError
+    says why it could not start (exit 2) or failed (exit 1): a run that did not measure
+    what it claims (the target never acquired, the world behind real time, the recording
+    lost) fails, and its session is marked failed with the reason."""
     watcher = AliveWatcher(session, keys)
     collector = _Collector(session, keys)
-    recording: str | None = None
-    outcome, reason = "failed", ""
-    result: RunResult | None = None
-    info: SessionInfo | None = None
-    failure: RunError | None = None
     client = f"run-{os.getpid()}-{secrets.token_hex(4)}"
     client_token = session.liveliness().declare_token(keys.recorder_client(client))
     try:
@@ -240,91 +226,91 @@ def carry_out(session: zenoh.Session, keys: Keys, steps: Iterable[PlanStep], *,
         if missing:
             raise RunError(f"not running: {', '.join(sorted(missing))} (start the lab with "
                            "`fixlab up`)", 2)
-        model, model_source = _model(session, keys)
-        for step in steps:
-            if isinstance(step, SetZoom):
-                focal_mm = step.focal_mm
-                _check_lab_ready(session, keys, collector, focal_mm, limits)
-            elif isinstance(step, Settle):
-                time.sleep(step.duration_s)
-            elif isinstance(step, OpenSession) and "recorder" in watcher.alive:
-                recording = _start_recording(session, keys, step, client)
-            elif isinstance(step, OpenSession):
-                print("fixlab run: the recorder is not running: this run is not recorded",
-                      file=sys.stderr)
-            elif isinstance(step, StartMotion):
-                selector = keys.target_motion + "?" + ";".join(
-                    f"{k}={v}" for k, v in step.params.items())
-                answers = query(session, selector, timeout_s=5.0)
-                if not answers or answers[0].ok is None:
-                    raise RunError(f"motion refused: "
-                                   f"{error_text(answers[0].error if answers else None)}", 2)
-                started = time.monotonic()
-                plan = decode(answers[0].ok, MotionPlan)
-            elif isinstance(step, AwaitMotionEnd):
-                break  # followed and judged below; the session closes in `finally`
-        _follow(plan, started, watcher, collector, session, keys, progress)
-        ended = time.monotonic()
-        with collector.lock:
-            result = summarize_streams(plan, started, collector.truth, collector.record,
-                                       model, model_source, focal_mm)
-        first = collector.world_status_after(started + plan.motion_start_s, 0.0)
-        last = collector.world_status_after(ended, limits.status_max_age_s)
-        timing = (WorldTiming.between(first, last)
-                  if first is not None and last is not None and last.seq > first.seq else None)
-        result = dataclasses.replace(result, world=timing)
-        problems = acquisition_problems(result.summary.acquired)
-        problems += world_run_problems(timing, limits)
-        if recording is not None:
-            with collector.lock:
-                early = collector.sessions_ended.get(recording)
-            problems += recording_problems(recording, early,
-                                           recorder_alive="recorder" in watcher.alive)
-        if problems:
-            raise RunError(describe(problems), 1, result, tuple(problems))
-        outcome = "completed"
-    except RouterGone as exc:
-        reason, recording = str(exc), None  # nothing can be told: the recorder times it out
-        raise
-    except RunError as exc:
-        reason, failure = str(exc), exc
-        raise
-    except KeyboardInterrupt:
-        outcome, reason = "aborted", "interrupted (Ctrl-C)"
-        raise
+        engine = LiveEngine(session, keys, watcher, collector, client, progress=progress,
+                            limits=limits)
+        result = plans.carry_out(steps, engine)
     finally:
         collector.close()
         watcher.close()
-        try:
-            if recording is not None:
-                with collector.lock:
-                    early = collector.sessions_ended.get(recording)
-                closed = early if early is not None else _stop_recording(
-                    session, keys, recording, outcome, reason)
-                if isinstance(closed, str):
-                    if outcome == "completed":  # the run measured, but its record is lost
-                        raise RunError(f"the recording was lost: {closed}", 1, result)
-                    _note(failure, closed)
-                else:
-                    info = closed
-                    if result is not None:
-                        result = dataclasses.replace(result, session=info)
-                    if failure is not None and failure.result is not None:
-                        failure.result = dataclasses.replace(failure.result, session=info)
-                    if outcome != "completed":
-                        _note(failure, f"session {info.name} marked {info.state}")
-        finally:
-            client_token.undeclare()
-    assert result is not None
+        client_token.undeclare()
+    if result.outcome != "completed":
+        failure = RunError(result.reason, 1, result, result.problems)
+        failure.notes.extend(result.notes)
+        raise failure
     return result
 
 
-def _note(failure: RunError | None, note: str) -> None:
-    """Say `note` after the failure's reason (the reason comes first), or now."""
-    if failure is not None:
-        failure.notes.append(note)
-    else:
-        print(f"fixlab run: {note}", file=sys.stderr)
+class LiveEngine:
+    """The steps of a run's plan (services.plans.Engine) over Zenoh, in real time."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, watcher: AliveWatcher,
+                 collector: _Collector, client: str, *, progress: bool,
+                 limits: RunLimits) -> None:
+        self.session, self.keys, self.watcher, self.collector = session, keys, watcher, collector
+        self.client, self.progress, self.limits = client, progress, limits
+        self.model, self.model_source = _model(session, keys)
+        self.recording: str | None = None
+        self.started = 0.0
+
+    def set_zoom(self, focal_mm: float) -> None:
+        _check_lab_ready(self.session, self.keys, self.collector, focal_mm, self.limits)
+
+    def settle(self, duration_s: float) -> None:
+        time.sleep(duration_s)
+
+    def open_session(self, step: OpenSession) -> None:
+        if "recorder" in self.watcher.alive:
+            self.recording = _start_recording(self.session, self.keys, step, self.client)
+        else:
+            print("fixlab run: the recorder is not running: this run is not recorded",
+                  file=sys.stderr)
+
+    def start_motion(self, params: dict[str, str]) -> MotionPlan:
+        selector = self.keys.target_motion + "?" + ";".join(
+            f"{k}={v}" for k, v in params.items())
+        answers = query(self.session, selector, timeout_s=5.0)
+        if not answers or answers[0].ok is None:
+            refusal = error_reply(answers[0].error if answers else None)
+            raise RunError(f"motion refused: {refusal.error}", 2, refused=True,
+                           busy=refusal.kind == "busy")
+        self.started = time.monotonic()
+        return decode(answers[0].ok, MotionPlan)
+
+    def follow(self, plan: MotionPlan, focal_mm: float) -> plans.Followed:
+        collector, limits, started = self.collector, self.limits, self.started
+        try:
+            ended = _follow(plan, started, self.watcher, collector, self.session, self.keys,
+                            self.progress)
+        except RouterGone:
+            self.recording = None  # nothing can be told: the recorder times it out
+            raise
+        over = time.monotonic()
+        with collector.lock:
+            result = summarize_streams(plan, started, collector.truth, collector.record,
+                                       self.model, self.model_source, focal_mm)
+        first = collector.world_status_after(started + plan.motion_start_s, 0.0)
+        last = collector.world_status_after(over, limits.status_max_age_s)
+        timing = (WorldTiming.between(first, last)
+                  if first is not None and last is not None and last.seq > first.seq else None)
+        observed = world_run_problems(timing, limits)
+        if self.recording is not None:
+            with collector.lock:
+                early = collector.sessions_ended.get(self.recording)
+            observed += recording_problems(self.recording, early,
+                                           recorder_alive="recorder" in self.watcher.alive)
+        return plans.Followed(dataclasses.replace(result, world=timing), ended, observed)
+
+    def close_session(self, outcome: str, reason: str) -> SessionInfo | str | None:
+        name, self.recording = self.recording, None
+        if name is None:
+            return None
+        with self.collector.lock:
+            early = self.collector.sessions_ended.get(name)
+        if early is not None:  # the recorder ended it first: how, it said then
+            return early
+        # (a refused run's session is kept, marked failed with the refusal)
+        return _stop_recording(self.session, self.keys, name,
+                               "failed" if outcome == "refused" else outcome, reason)
 
 
 def _check_lab_ready(session: zenoh.Session, keys: Keys, collector: _Collector,
@@ -339,12 +325,13 @@ def _check_lab_ready(session: zenoh.Session, keys: Keys, collector: _Collector,
         if not problems:
             break
         if status is None or time.monotonic() > deadline:
-            raise RunError(f"refused: {problems[0]}", 2, problems=tuple(problems))
+            raise RunError(f"refused: {problems[0]}", 2, problems=tuple(problems),
+                           refused=True)
         since = time.monotonic()
     answers = query(session, f"{keys.head_zoom}?focal_mm={focal_mm!r}", timeout_s=2.0)
     if not answers or answers[0].ok is None:
         raise RunError(f"zoom refused: {error_text(answers[0].error if answers else None)}",
-                       2)
+                       2, refused=True)
     deadline = time.monotonic() + 3.0
     while collector.focal_seen != focal_mm:  # wait until the fields have the new zoom
         if time.monotonic() > deadline:
@@ -358,12 +345,15 @@ def _check_lab_ready(session: zenoh.Session, keys: Keys, collector: _Collector,
                          f"{collector.truth.values[-1][0]:.1f} deg)"
                          if collector.truth.values else "")
             raise RunError(f"refused: the target is not in view{where}: the vision server "
-                           "reports it lost, so the run would measure no tracking", 2)
+                           "reports it lost, so the run would measure no tracking", 2,
+                           refused=True)
         time.sleep(0.02)
 
 
 def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: _Collector,
-            session: zenoh.Session, keys: Keys, progress: bool) -> None:
+            session: zenoh.Session, keys: Keys, progress: bool) -> MotionStatus | None:
+    """Follow the motion until the robot says it ended: its word (None when it is overdue);
+    RunError when the lab fell apart meanwhile."""
     deadline = started + plan.duration_s + 10.0
     last_line = 0.0
     tty = progress and sys.stderr.isatty()
@@ -374,9 +364,7 @@ def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: 
             with collector.lock:
                 ended = [s for s in collector.status if s.state in ("finished", "aborted")]
             if ended:
-                if ended[-1].state == "aborted":
-                    raise RunError(f"the motion was aborted: {ended[-1].detail}", 1)
-                break
+                return ended[-1]
             alive = watcher.alive
             # A router of fixlab's own has a token; a zenohd (compose) has none, and then
             # every token going at once is the router going.
@@ -389,7 +377,7 @@ def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: 
                 raise RunError(f"run failed: {', '.join(sorted(gone))} stopped "
                                f"{now - started:.1f} s into the run", 1)
             if now > deadline:
-                raise RunError("run failed: the target robot never said the motion ended", 1)
+                return None
             if progress and (tty or now - last_line > 2.0):
                 done = min(now - started, plan.duration_s)
                 bar = "#" * int(30 * done / plan.duration_s)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from protocol.messages import SessionInfo, WorldStatus
+from protocol.messages import MotionStatus, SessionInfo, WorldStatus
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -123,6 +123,25 @@ def acquisition_problems(acquired: bool) -> list[Problem]:
         return [Problem("acquisition", "the target was never acquired: the head did not "
                         "track it at any time in the motion, so the run measured no tracking")]
     return []
+
+
+def motion_problems(ended: MotionStatus | None) -> list[Problem]:
+    """Whether the robot carried the motion out: `ended` is its word that the motion
+    ended (target/status "finished" or "aborted"), None when none came in time."""
+    if ended is None:
+        return [Problem("motion", "the target robot never said the motion ended")]
+    if ended.state == "aborted":
+        return [Problem("motion", f"the motion was aborted: {ended.detail}")]
+    return []
+
+
+def judge(acquired: bool, ended: MotionStatus | None, observed: list[Problem]
+          ) -> list[Problem]:
+    """The one verdict on a run that went to its end, in either engine: the head's record
+    (`acquired`), the robot's word on the motion, and what the engine itself observed of
+    the lab while it ran (the world's timing, the recording: world_run_problems,
+    recording_problems; none in virtual time, which cannot fall behind)."""
+    return [*acquisition_problems(acquired), *motion_problems(ended), *observed]
 
 
 def recording_problems(name: str, ended: SessionInfo | None, *, recorder_alive: bool

@@ -12,7 +12,7 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable, Mapping
 
-from protocol.messages import ErrorReply
+from protocol.messages import ErrorKind, ErrorReply
 from services.reporting import shorten
 
 # A plain decimal: digits, an optional point and more digits; a sign allowed in front.
@@ -27,14 +27,15 @@ class QueryError(ValueError):
     the service cannot answer now: then `parameter` is the one at fault, or "")."""
 
     def __init__(self, message: str, *, parameter: str | None = None,
-                 allowed: str | None = None) -> None:
+                 allowed: str | None = None, kind: ErrorKind = "refused") -> None:
         super().__init__(message)
         self.parameter = parameter or ""
         self.allowed = allowed or ""
+        self.kind: ErrorKind = kind  # "busy": not now, asking again later may succeed
 
     def reply(self) -> ErrorReply:
         return ErrorReply(error=shorten(str(self), 400), parameter=shorten(self.parameter),
-                          allowed=shorten(self.allowed, 400))
+                          allowed=shorten(self.allowed, 400), kind=self.kind)
 
 
 def only(params: Mapping[str, str], allowed: Iterable[str]) -> None:

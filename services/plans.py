@@ -22,13 +22,18 @@ every combination of its lists, repeated `repeat` times:
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
+
+from protocol.messages import MotionPlan, MotionStatus, SessionInfo
+from services.outcome import Problem, describe, judge
+from services.run_result import RunError, RunResult
 
 SINUSOID_FOCAL_MM = 24.5  # the paper's sinusoid runs (section 4)
 TABLE1: tuple[tuple[float, tuple[float, ...]], ...] = (  # amplitude (deg), periods (s)
@@ -143,6 +148,108 @@ def run_plan(run: RunStep, *, record: bool = True, frames: int = 0,
     yield AwaitMotionEnd()
     if record:
         yield CloseSession()
+
+
+@dataclass(frozen=True, slots=True)
+class Followed:
+    """What an engine saw of a motion it followed to its end: what it measured, the robot's
+    word that the motion ended (None: none came in time), and the engine's own checks of
+    the lab during the motion (services.outcome)."""
+
+    result: RunResult
+    ended: MotionStatus | None
+    observed: list[Problem]
+
+
+class Engine(Protocol):
+    """What an engine does for each step of a run's plan: the live one over Zenoh
+    (services.experiment), the virtual one on its time line (services.virtual). A step the
+    lab refuses raises RunError(refused=True); one that fails, RunError."""
+
+    def set_zoom(self, focal_mm: float) -> None:
+        """Zoom, and wait for a field at the new focal length."""
+
+    def settle(self, duration_s: float) -> None:
+        """Let the loop run this long."""
+
+    def open_session(self, step: OpenSession) -> None:
+        """Start the run's session (or say why the run is not recorded)."""
+
+    def start_motion(self, params: dict[str, str]) -> MotionPlan:
+        """Ask the target robot for the motion: its plan."""
+
+    def follow(self, plan: MotionPlan, focal_mm: float) -> Followed:
+        """Follow the motion until the robot says it ended (or it is overdue)."""
+
+    def close_session(self, outcome: str, reason: str) -> SessionInfo | str | None:
+        """End the run's session if one is open: its SessionInfo, why it could not be
+        closed, or None (none open, or dropped: a refused run's). `outcome` is the run's:
+        completed, failed, refused or aborted."""
+
+
+def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
+    """Interpret a run's plan with an engine, and judge the run at AwaitMotionEnd
+    (services.outcome.judge): the run that went to its end, completed or failed. A session
+    still open is closed whatever happened, with the run's outcome; what became of it is
+    noted after the reason. RunError when the run could not start or failed on the way
+    (`refused` when the lab refused it), KeyboardInterrupt when interrupted (then
+    "aborted")."""
+    outcome, reason = "failed", ""
+    result: RunResult | None = None
+    failure: RunError | None = None
+    try:
+        for step in plan:
+            if isinstance(step, SetZoom):
+                engine.set_zoom(step.focal_mm)
+                focal_mm = step.focal_mm
+            elif isinstance(step, Settle):
+                engine.settle(step.duration_s)
+            elif isinstance(step, OpenSession):
+                engine.open_session(step)
+            elif isinstance(step, StartMotion):
+                motion = engine.start_motion(step.params)
+            elif isinstance(step, AwaitMotionEnd):
+                followed = engine.follow(motion, focal_mm)
+                problems = judge(followed.result.summary.acquired, followed.ended,
+                                 followed.observed)
+                outcome, reason = (("failed", describe(problems)) if problems
+                                   else ("completed", ""))
+                result = dataclasses.replace(followed.result, outcome=outcome, reason=reason,
+                                             problems=tuple(problems))
+            elif isinstance(step, CloseSession):
+                result = _close(engine, outcome, reason, result, None)
+    except RunError as exc:
+        outcome, reason, failure = ("refused" if exc.refused else "failed"), str(exc), exc
+        raise
+    except KeyboardInterrupt:
+        outcome, reason = "aborted", "interrupted (Ctrl-C)"
+        raise
+    finally:
+        result = _close(engine, outcome, reason, result, failure)
+    assert result is not None, "a plan ends with AwaitMotionEnd"
+    return result
+
+
+def _close(engine: Engine, outcome: str, reason: str, result: RunResult | None,
+           failure: RunError | None) -> RunResult | None:
+    closed = engine.close_session(outcome, reason)
+    if closed is None:
+        return result
+    if isinstance(closed, str):
+        if outcome == "completed":  # the run measured, but its record is lost
+            raise RunError(f"the recording was lost: {closed}", 1, result)
+        note: str | None = closed
+    else:
+        if result is not None:
+            result = dataclasses.replace(result, session=closed)
+        if failure is not None and failure.result is not None:
+            failure.result = dataclasses.replace(failure.result, session=closed)
+        note = f"session {closed.name} marked {closed.state}" if outcome != "completed" else None
+    if note is not None and failure is not None:
+        failure.notes.append(note)
+    elif note is not None and result is not None:
+        result = dataclasses.replace(result, notes=(*result.notes, note))
+    return result
 
 
 def sinusoid_cycles(period_s: float) -> int:

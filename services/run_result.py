@@ -23,19 +23,28 @@ from services.sessions import Stream, recorded_config, session_streams, summary_
 
 class RunError(RuntimeError):
     """The run could not start (exit 2) or failed (exit 1); the message says why. A run that
-    went to its end but did not measure what it claims carries what it did measure."""
+    went to its end but did not measure what it claims carries what it did measure.
+    `refused`: the lab refused the run as asked (typed from the services' replies, never
+    read from the message); `busy`: refused only for now (another motion is running)."""
 
     def __init__(self, message: str, exit_code: int, result: RunResult | None = None,
-                 problems: tuple[Problem, ...] = ()) -> None:
+                 problems: tuple[Problem, ...] = (), *, refused: bool = False,
+                 busy: bool = False) -> None:
         super().__init__(message)
         self.exit_code = exit_code
         self.result = result
         self.problems = problems
+        self.refused = refused
+        self.busy = busy
         self.notes: list[str] = []  # said after the reason (what became of the session)
 
 
 @dataclass(frozen=True, slots=True)
 class RunResult:
+    """A run that went to its end, in either engine: what it measured, and how the engine
+    judged it (`outcome` "completed" or "failed", with its reason and problems; from a
+    session alone, "completed")."""
+
     plan: MotionPlan
     summary: RunSummary
     model: FixationModel
@@ -44,6 +53,20 @@ class RunResult:
     fov_limit_deg: float
     session: SessionInfo | None = None
     world: WorldTiming | None = None  # live runs: what the world's timing was in the motion
+    outcome: str = "completed"
+    reason: str = ""
+    problems: tuple[Problem, ...] = ()
+    notes: tuple[str, ...] = ()  # what became of the session, said after the reason
+
+    @property
+    def lost(self) -> bool:
+        """The head stopped tracking during the experiment motion (its record says so)."""
+        return self.summary.lost
+
+    @property
+    def max_visual_error_deg(self) -> float:
+        """The largest visual error the head recorded during the experiment motion."""
+        return self.summary.max_visual_error_deg
 
 
 def summarize_streams(plan: MotionPlan, started: float, truth: Stream, record: Stream,

@@ -220,7 +220,7 @@ class ServiceContext:
                 self.bad_input[key] += 1
                 self.log.exception("query %s failed", shorten(str(query.selector)))
                 query.reply_err(encode(ErrorReply(error=f"internal error: {shorten(exc)}",
-                                                  parameter="", allowed="")))
+                                                  parameter="", allowed="", kind="internal")))
 
         self._declared.append(self.session.declare_queryable(key, guarded))
 

@@ -24,13 +24,12 @@ import itertools
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Generic, TypeVar, cast
 
 import msgspec
 
-from analysis.summary import RunSummary
 from protocol.clock import ServiceClock
 from protocol.codec import decode, encode
 from protocol.config import ServiceConfig, load_config
@@ -43,25 +42,14 @@ from protocol.messages import (
     TruthSample,
     VisionError,
 )
+from services import plans
 from services.bus import Answer, Inbox, Received, Reply, newest_of
 from services.head.core import HeadController, HeadLoop
-from services.outcome import Problem, acquisition_problems, describe
 from services.params import QueryError
-from services.plans import (
-    SETTLE_S,
-    AwaitMotionEnd,
-    CloseSession,
-    OpenSession,
-    PlanStep,
-    RunStep,
-    Settle,
-    SetZoom,
-    StartMotion,
-    run_plan,
-)
+from services.plans import SETTLE_S, Followed, OpenSession, PlanStep, RunStep, run_plan
 from services.recorder.core import SessionBook, session_end
 from services.recorder.store import SessionWriter, open_session
-from services.run_result import summarize_streams
+from services.run_result import RunError, RunResult, summarize_streams
 from services.runner import config_record
 from services.sessions import Stream
 from services.target_robot.core import CONTROL_RATE_HZ, MotionRefused, RobotCore, RobotLoop
@@ -231,29 +219,6 @@ class _Recording:
     started_s: float
 
 
-@dataclass
-class VirtualRun:
-    """One finished run: its session (None when not recorded), how it ended, what it
-    measured (the same summary as `fixlab run`'s, None when the motion never ran) and where
-    the runner's wall time went."""
-
-    session: SessionInfo | None
-    outcome: str
-    reason: str
-    timings: Timings = field(default_factory=Timings)
-    summary: RunSummary | None = None
-
-    @property
-    def lost(self) -> bool:
-        """The head stopped tracking during the experiment motion (its record says so)."""
-        return self.summary is not None and self.summary.lost
-
-    @property
-    def max_visual_error_deg(self) -> float:
-        """The largest visual error the head recorded during the experiment motion."""
-        return self.summary.max_visual_error_deg if self.summary is not None else 0.0
-
-
 class VirtualLab:
     """The whole lab in one process: each service's loop (its core's step, over a
     VirtualBus) scheduled at its rate on its own clock. `carry_out` interprets a run's plan
@@ -282,6 +247,8 @@ class VirtualLab:
         self._client = self.network.endpoint(ServiceClock(source=lambda: sched.now_s))
         self._focal_seen: float | None = None
         self._ended: MotionStatus | None = None
+        self._began_s = 0.0  # when the motion was asked for, on the time line
+        self._folder: Path | None = None  # where the run in progress is recorded
         self._vision_seen = self._client.take(keys.vision_error, VisionError,
                                               on_arrival=self._on_vision)
         self._status = self._client.take(keys.target_status, MotionStatus,
@@ -455,88 +422,76 @@ class VirtualLab:
             self.timings.lab_s += self.scheduler.now_s - lab0
             self.timings.events += self.scheduler.events - events0
 
-    def set_zoom(self, focal_mm: float) -> None:
-        """Zoom through head/zoom, and wait for a field at the new focal length."""
-        try:
-            self.network.query(self.keys.head_zoom, {"focal_mm": repr(focal_mm)})
-        except QueryError as exc:
-            raise MotionRefused(str(exc)) from None
-        if not self._run(lambda: self._focal_seen == focal_mm, self.scheduler.now_s + 3.0):
-            raise RuntimeError(f"the vision server never reported a {focal_mm:g} mm field")
-
     def run(self, params: Mapping[str, str], *, focal_mm: float, folder: Path | None,
-            name: str, frames: int = 0, settle_s: float = SETTLE_S) -> VirtualRun:
+            name: str, frames: int = 0, settle_s: float = SETTLE_S) -> RunResult:
         """One experiment (services.plans.run_plan); with `folder`, recorded there as a
         session. MotionRefused when the zoom or the motion is refused (nothing is recorded
         then)."""
         run = RunStep(name, dict(params), focal_mm)
-        return self.carry_out(run_plan(run, record=folder is not None, frames=frames,
-                                       settle_s=settle_s), folder=folder)
-
-    def carry_out(self, plan: Iterable[PlanStep], *, folder: Path | None) -> VirtualRun:
-        """Interpret a run's plan on the time line."""
-        before = Timings()
-        before.add(self.timings)
-        outcome, reason = "failed", ""
-        summary: RunSummary | None = None
-        info: SessionInfo | None = None
+        plan = run_plan(run, record=folder is not None, frames=frames, settle_s=settle_s)
         try:
-            for step in plan:
-                if isinstance(step, SetZoom):
-                    self.set_zoom(step.focal_mm)
-                    focal_mm = step.focal_mm
-                elif isinstance(step, Settle):
-                    self.advance(step.duration_s)
-                elif isinstance(step, OpenSession):
-                    if folder is not None:
-                        self._start_recording(folder, step.name, step.experiment, step.frames)
-                elif isinstance(step, StartMotion):
-                    motion = self._start_motion(step.params)
-                elif isinstance(step, AwaitMotionEnd):
-                    summary, problems = self._await_end(motion, focal_mm)
-                    outcome, reason = (("failed", describe(problems)) if problems
-                                       else ("completed", ""))
-                elif isinstance(step, CloseSession) and self._recording is not None:
-                    info = self._stop_recording(outcome, reason)
-        except MotionRefused as exc:
-            outcome, reason = "refused", str(exc)
+            return self.carry_out(plan, folder=folder)
+        except RunError as exc:
+            if exc.refused:
+                raise MotionRefused(str(exc), kind="busy" if exc.busy else "refused") from exc
             raise
-        except KeyboardInterrupt:
-            outcome, reason = "aborted", "interrupted (Ctrl-C)"
-            raise
+
+    def carry_out(self, plan: Iterable[PlanStep], *, folder: Path | None) -> RunResult:
+        """Interpret a run's plan on the time line (services.plans.carry_out), recorded in
+        `folder` when it opens a session."""
+        self._folder = folder
+        try:
+            return plans.carry_out(plan, self)
         finally:
             self._streams = None
-            if self._recording is not None and outcome == "refused":
-                refused = self._stop_recording("failed", f"motion refused: {reason}")
-                Path(refused.path).unlink(missing_ok=True)
-                Path(refused.path).with_suffix(".json").unlink(missing_ok=True)
-            elif self._recording is not None:
-                info = self._stop_recording(outcome, reason)
-        spent = Timings()
-        spent.add(self.timings)
-        spent.add(before, -1)
-        return VirtualRun(session=info, outcome=outcome, reason=reason, timings=spent,
-                          summary=summary)
 
-    def _start_motion(self, params: Mapping[str, str]) -> tuple[MotionPlan, float]:
-        plan = self.network.query(self.keys.target_motion, params)
+    # --- the steps of a plan (services.plans.Engine) ----------------------------------------
+
+    def set_zoom(self, focal_mm: float) -> None:
+        """Zoom through head/zoom, and wait for a field at the new focal length."""
+        self._ask(self.keys.head_zoom, {"focal_mm": repr(focal_mm)}, "zoom")
+        if not self._run(lambda: self._focal_seen == focal_mm, self.scheduler.now_s + 3.0):
+            raise RunError(f"the vision server never reported a {focal_mm:g} mm field", 1)
+
+    def settle(self, duration_s: float) -> None:
+        self.advance(duration_s)
+
+    def open_session(self, step: OpenSession) -> None:
+        if self._folder is not None:
+            self._start_recording(self._folder, step.name, step.experiment, step.frames)
+
+    def start_motion(self, params: dict[str, str]) -> MotionPlan:
+        plan = self._ask(self.keys.target_motion, params, "motion")
         assert isinstance(plan, MotionPlan)
         self._ended = None
         self._streams = (Stream(), Stream())
-        return plan, self.scheduler.now_s
+        self._began_s = self.scheduler.now_s
+        return plan
 
-    def _await_end(self, motion: tuple[MotionPlan, float], focal_mm: float
-                   ) -> tuple[RunSummary | None, list[Problem]]:
-        plan, began_s = motion
-        ended = self._run(lambda: self._ended is not None, began_s + plan.duration_s + 10.0)
+    def follow(self, plan: MotionPlan, focal_mm: float) -> Followed:
+        began_s = self._began_s
+        self._run(lambda: self._ended is not None, began_s + plan.duration_s + 10.0)
         self.advance(0.1)  # the last messages reach the recorder
         assert self._streams is not None
         truth, record = self._streams
         result = summarize_streams(plan, began_s, truth, record, self.config.model,
                                    "the lab's configuration", focal_mm)
-        problems = acquisition_problems(result.summary.acquired)
-        if not ended:
-            problems.append(Problem("motion", "the target robot never said the motion ended"))
-        elif self._ended is not None and self._ended.state == "aborted":
-            problems.append(Problem("motion", f"the motion was aborted: {self._ended.detail}"))
-        return result.summary, problems
+        return Followed(result, self._ended, [])  # virtual time never falls behind
+
+    def close_session(self, outcome: str, reason: str) -> SessionInfo | None:
+        if self._recording is None:
+            return None
+        if outcome == "refused":  # nothing of a refused run is kept
+            refused = self._stop_recording("failed", reason)
+            Path(refused.path).unlink(missing_ok=True)
+            Path(refused.path).with_suffix(".json").unlink(missing_ok=True)
+            return None
+        return self._stop_recording(outcome, reason)
+
+    def _ask(self, key: str, params: Mapping[str, str], what: str) -> Reply:
+        """A service's answer; RunError(refused) as `fixlab run` says it."""
+        try:
+            return self.network.query(key, params)
+        except QueryError as exc:
+            raise RunError(f"{what} refused: {exc}", 2, refused=True,
+                           busy=exc.kind == "busy") from None

@@ -370,7 +370,7 @@ class RobotCore:
         """Check a requested motion and begin it; MotionRefused says why not."""
         if self._motion is not None:
             raise MotionRefused("another motion is running; wait for it to end, or stop it "
-                                "with target/stop")
+                                "with target/stop", kind="busy")
         spec = parse_motion(params)
         start = self.position
         arm = self.arm(spec.radius_m)

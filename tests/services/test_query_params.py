@@ -35,9 +35,11 @@ def test_a_huge_value_is_not_echoed() -> None:
 
 
 def test_every_error_reply_has_parameter_and_allowed() -> None:
-    for exc in (QueryError("busy"), QueryError("bad", parameter="x", allowed="1 | 2")):
+    for exc in (QueryError("busy", kind="busy"),
+                QueryError("bad", parameter="x", allowed="1 | 2")):
         encoded = msgspec.json.decode(msgspec.json.encode(exc.reply()))
-        assert set(encoded) == {"error", "parameter", "allowed"}
+        assert set(encoded) == {"error", "parameter", "allowed", "kind"}
+        assert encoded["kind"] == exc.kind  # busy or refused: typed, not in the text
     assert msgspec.json.decode(msgspec.json.encode(ErrorReply(error="e")))["parameter"] == ""
 
 
