@@ -141,6 +141,28 @@ def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.Array
                     message=message)
 
 
+def fit_loop_delay(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.ArrayLike,
+                   known: FixationModel) -> tuple[float, float]:
+    """The loop delay T_V (s) that, with `known`'s other constants, best gives a measured
+    closed-loop response (complex residuals of the paper's G(s), one or more frequencies),
+    and its one-sigma. Near the resonance (~2 Hz) a few ms move the gain and phase well
+    beyond a run's noise; at 1 Hz 6 ms move the phase by only 0.3 deg."""
+    f = np.asarray(freq_hz, dtype=np.float64)
+    measured = np.asarray(gain, dtype=np.float64) * np.exp(
+        1j * np.radians(np.asarray(phase_deg, dtype=np.float64)))
+
+    def residual(p: FloatArray) -> FloatArray:
+        diff = closed_loop_response(msgspec.structs.replace(known, T_V_s=float(p[0])), f) \
+            - measured
+        return np.concatenate([diff.real, diff.imag])
+
+    result = least_squares(residual, [known.T_V_s], bounds=([0.0], [0.5]), x_scale="jac")
+    rss = float(np.sum(result.fun**2))
+    jtj = float((result.jac.T @ result.jac)[0, 0])
+    sigma = math.sqrt(rss / max(1, 2 * len(f) - 1) / jtj) if jtj > 0 else math.inf
+    return float(result.x[0]), sigma
+
+
 # --- one run's measurement --------------------------------------------------------------
 
 
