@@ -30,6 +30,7 @@ from typing import Any, Generic, TypeVar, cast
 
 import msgspec
 
+from protocol.backend import Exposure
 from protocol.clock import ServiceClock
 from protocol.codec import decode, encode
 from protocol.config import ServiceConfig, load_config
@@ -59,7 +60,7 @@ from services.world.core import WorldLoop
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
 from sim.scene import FixationScene
-from sim.world import Exposure, SimWorld
+from sim.world import SimWorld
 
 Deliver = Callable[[bytes, bytes | None], None]
 T = TypeVar("T")

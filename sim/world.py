@@ -1,19 +1,18 @@
 """The simulated world: the scene, the pan motor and the camera, stepped at 565 Hz.
 
 `SimWorld` is the core the world service runs (and the virtual-time runner will): it never
-reads a clock; its time is the count of physics steps. It implements protocol.backend.Backend.
+reads a clock; its time is the count of physics steps. It implements protocol.backend.SteppedBackend
+(the world service's whole view of a world).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
-import numpy.typing as npt
 
-from protocol.backend import CommandRefused, Field
+from protocol.backend import ArcGoal, CommandRefused, Exposure, Field, FloatArray, StepResult
 from protocol.config import WorldConfig
 from protocol.messages import Optics
 from sim.camera import Intrinsics, intrinsics
@@ -22,7 +21,6 @@ from sim.puma560 import JOINT_ACCEL_LIMITS_DPS2, JOINT_SPEED_LIMITS_DPS
 from sim.render import ProjectionRenderer, Renderer, SensorNoise, expose, load_texture
 from sim.scene import PHYSICS_RATE_HZ, FixationScene, ReachError, SceneLayout
 
-FloatArray = npt.NDArray[np.float64]
 EXTRAPOLATE_S = 0.02  # 5 setpoints of a 250 Hz stream
 # An arc setpoint may ask each joint to go at most as far as it turns in this time at its
 # speed limit (and to change its velocity by its acceleration limit times this), from where
@@ -39,37 +37,6 @@ ARC_CATCH_UP_S = 5.0
 MAX_ARC_DEG = 180.0
 MAX_ARC_VELOCITY_DPS = 1000.0  # beyond this a setpoint's velocity is absurd, whatever the arm
 VELOCITY_TOLERANCE = 1.02  # the setpoint's joint velocities may exceed the limits by 2 %
-
-
-@dataclass(frozen=True, slots=True)
-class Exposure:
-    """The poses (camera, target) at each physics step of one field's exposure."""
-
-    index: int
-    start_s: float
-    end_s: float
-    focal_mm: float
-    samples: list[tuple[FloatArray, FloatArray]]
-
-
-@dataclass(frozen=True, slots=True)
-class ArcGoal:
-    """An arc setpoint solved to the target arm's joints: where (rad) and how fast (rad/s)."""
-
-    arc_deg: float
-    radius_m: float
-    velocity_dps: float
-    q: FloatArray
-    qd: FloatArray
-    dq_per_deg: FloatArray
-
-
-@dataclass(slots=True)
-class StepResult:
-    time_s: float
-    pan_deg: float
-    exposure: Exposure | None = None
-    events: list[tuple[str, str]] = field(default_factory=list)
 
 
 class SimWorld:

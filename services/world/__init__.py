@@ -21,6 +21,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from protocol.backend import Exposure, SteppedBackend
 from protocol.config import ServiceConfig
 from services.realtime import make_current_thread_realtime
 from services.runner import ServiceContext, run_service, service_main, service_parser
@@ -35,7 +36,7 @@ from services.world.core import (
 )
 from sim.render import SapienRenderer
 from sim.render_cost import exposure_samples, field_costs_s, probe_sapien_cached
-from sim.world import Exposure, SimWorld
+from sim.world import SimWorld
 
 NAME = "world"
 # The loop gives up catching up (and counts a slip) when it falls this far behind.
@@ -113,9 +114,9 @@ def build_world(config: ServiceConfig, log: logging.Logger) -> tuple[SimWorld, R
 
 
 class WorldRunner:
-    """The threads and Zenoh I/O around one SimWorld."""
+    """The threads and Zenoh I/O around one world (a SteppedBackend)."""
 
-    def __init__(self, context: ServiceContext, world: SimWorld,
+    def __init__(self, context: ServiceContext, world: SteppedBackend,
                  choice: RendererChoice) -> None:
         self.context = context
         self.world = world

@@ -1,4 +1,5 @@
-"""What the world publishes, from the simulated world's state (sim.world.SimWorld); shared
+"""What the world publishes, from a world it steps (protocol.backend.SteppedBackend:
+sim.world.SimWorld in this lab); shared
 by the real-time world service and the virtual-time runner so both say the same thing."""
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 
-from protocol.backend import CommandRefused, Field
+from protocol.backend import CommandRefused, Exposure, Field, SteppedBackend, StepResult
 from protocol.codec import encode
 from protocol.keys import Keys
 from protocol.messages import (
@@ -26,20 +27,19 @@ from protocol.messages import (
 from services.bus import Bus, Sequences, messages
 from services.reporting import Throttle, shorten
 from sim.render_cost import SapienCost
-from sim.world import Exposure, SimWorld, StepResult
 
 # Ground truth every 5th step (113 Hz): enough to validate against, and a fifth of the load
 # it would put on the router, the recorder and every listener at 565 Hz.
 TRUTH_EVERY = 5
 
 
-def truth_sample(world: SimWorld, stamp_s: float, seq: int) -> TruthSample:
+def truth_sample(world: SteppedBackend, stamp_s: float, seq: int) -> TruthSample:
     target_deg, radius_m, pan_deg = world.truth()
     return TruthSample(stamp_s=stamp_s, seq=seq, target_deg=target_deg, pan_deg=pan_deg,
                        radius_m=radius_m)
 
 
-def field_meta(world: SimWorld, frame: Field, stamp: Callable[[float], float], seq: int,
+def field_meta(world: SteppedBackend, frame: Field, stamp: Callable[[float], float], seq: int,
                readout_s: float) -> CameraField:
     """A field's metadata; `stamp` maps world time to the world's clock."""
     return CameraField(stamp_s=stamp(frame.exposure_end_s), seq=seq,
@@ -58,7 +58,7 @@ class WorldLoop:
     field goes out through `publish_field`. `stamp` maps world time to the world's clock,
     `now_s` is the world's clock; `said` hears every event as it is published."""
 
-    def __init__(self, bus: Bus, keys: Keys, world: SimWorld, now_s: Callable[[], float], *,
+    def __init__(self, bus: Bus, keys: Keys, world: SteppedBackend, now_s: Callable[[], float], *,
                  said: Callable[[str, str], None] | None = None) -> None:
         self.bus, self.keys, self.world, self.now_s = bus, keys, world, now_s
         self.intake = CommandIntake(world)  # checks and rate-limits what the commands ask
@@ -187,7 +187,7 @@ class CommandIntake:
     count. `now_s` is the runner's clock (the monotonic clock live, the time line in the
     virtual runner): the rates are counted on it."""
 
-    def __init__(self, world: SimWorld) -> None:
+    def __init__(self, world: SteppedBackend) -> None:
         self.world = world
         self.refused = 0  # every refused command, reported or not
         self._gates = {"pan": _RateGate(world.dt_s), "arc": _RateGate(world.dt_s)}

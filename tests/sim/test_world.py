@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from protocol.backend import Backend, CommandRefused
+from protocol.backend import Backend, CommandRefused, SteppedBackend
 from protocol.config import WorldConfig
 from sim.world import SimWorld
 
@@ -24,6 +24,8 @@ def run(world: SimWorld, seconds: float) -> list[tuple[str, str]]:
 
 def test_it_is_a_backend(world: SimWorld) -> None:
     assert isinstance(world, Backend)
+    # ...and the whole of what the world service steps (services.world.core is typed on it)
+    assert isinstance(world, SteppedBackend)
 
 
 @pytest.mark.parametrize("command, words", [
