@@ -1,6 +1,8 @@
 """Real-time scheduling for the loops that are the plant (the world's physics, the head's
-control loop), as ros2_control does: SCHED_FIFO for the calling thread where the process is
-allowed it, else the plain policy and a log line that says why.
+control loop), as ros2_control does: SCHED_FIFO for the calling thread and locked memory
+where the process is allowed them, else the plain policy and a log line that says why; and a
+sleep that ends in a short spin, since a sleeping thread wakes up late by the kernel's timer
+slack and its wake-up latency.
 
 Measured on this 2-core machine with all seven services up: with the plain policy, a 1 deg,
 1 s sinusoid run saw the world at a real-time factor of 0.6-0.84 with 16-36 slips; with the
@@ -9,8 +11,44 @@ physics and control threads at SCHED_FIFO 50, at 1.0 with none.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import logging
 import os
+import time
+
+# The last part of a wait is spun, not slept: a thread woken from time.sleep starts 50-100 us
+# late on an idle machine and more on a busy one; a spin of this much absorbs it. Longer
+# spins hold the interpreter (and a core) from the process's other threads.
+SPIN_S = 0.0002
+# mlockall(2) flags (linux/mman.h).
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def sleep_until(deadline_s: float, spin_s: float = SPIN_S) -> None:
+    """Wait until time.monotonic() reaches `deadline_s`: sleep, then spin the last
+    `spin_s` (a deadline already past returns at once)."""
+    if (rest := deadline_s - time.monotonic() - spin_s) > 0:
+        time.sleep(rest)
+    while time.monotonic() < deadline_s:
+        pass
+
+
+def lock_memory(what: str, log: logging.Logger) -> bool:
+    """Lock the process's pages in RAM (mlockall, current and future), so that a loop never
+    waits for a page to come back from swap or be faulted in; True if they are."""
+    name = ctypes.util.find_library("c")
+    libc = ctypes.CDLL(name, use_errno=True) if name else None
+    if libc is None or not hasattr(libc, "mlockall"):
+        log.warning("%s: memory not locked (no mlockall on this platform)", what)
+        return False
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+        errno = ctypes.get_errno()
+        log.warning("%s: memory not locked (mlockall: %s; run as root, or grant "
+                    "CAP_IPC_LOCK or a memlock limit)", what, os.strerror(errno))
+        return False
+    log.info("%s: memory locked (mlockall)", what)
+    return True
 
 
 def make_current_thread_realtime(priority: int, what: str, log: logging.Logger) -> bool:

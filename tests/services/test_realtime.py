@@ -1,0 +1,45 @@
+"""services/realtime.py: the sleep that ends in a spin, and locked memory."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+from services.realtime import sleep_until
+from tests.conftest import REPO
+
+
+def test_sleep_until_never_returns_before_its_deadline() -> None:
+    for wait_s in (0.0, 0.0001, 0.0015, 0.004):
+        deadline = time.monotonic() + wait_s
+        sleep_until(deadline)
+        assert time.monotonic() >= deadline
+
+
+def test_a_deadline_already_past_returns_at_once() -> None:
+    before = time.monotonic()
+    sleep_until(before - 1.0)  # a second late: no sleep at all, so well under a second
+    assert time.monotonic() - before < 0.5
+
+
+def test_memory_is_locked_where_the_process_may_lock_it() -> None:
+    # In a child: mlockall(MCL_FUTURE) would stay on for the rest of the test session.
+    child = subprocess.run(
+        [sys.executable, "-c", "import logging, sys\n"
+         "logging.basicConfig(level=logging.INFO, stream=sys.stdout, format='%(message)s')\n"
+         "from services.realtime import lock_memory\n"
+         "locked = lock_memory('test', logging.getLogger())\n"
+         "print(*[l for l in open('/proc/self/status') if l.startswith('VmLck')])\n"
+         "sys.exit(0 if locked else 3)"],
+        cwd=REPO, capture_output=True, text=True, timeout=60)
+    if os.geteuid() == 0:
+        assert child.returncode == 0, child.stdout + child.stderr
+        assert "test: memory locked (mlockall)" in child.stdout
+        locked_kb = int(child.stdout.split("VmLck:")[1].split()[0])
+        assert locked_kb > 1000  # the interpreter's own pages at least
+    else:  # not permitted: the plain policy, and a line that says why
+        assert child.returncode in (0, 3), child.stderr
+        if child.returncode == 3:
+            assert "memory not locked (mlockall:" in child.stdout
