@@ -60,6 +60,11 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
     KeySpec("recorder_sessions", "recorder/sessions", "queryable",
             "JSON list of recorded sessions (SessionInfo)",
             "recorder", ("fixlab sessions",)),
+    KeySpec("recorder_fetch", "recorder/fetch", "queryable",
+            "`name`, optional `file` (mcap, summary), `offset`, `size` (bytes): a piece of a "
+            "recorded session's file (payload) with its SessionChunk (attachment: the file's "
+            "size and SHA-256)",
+            "recorder", ("fixlab sessions --fetch",)),
     KeySpec("recorder_start", "recorder/start", "queryable",
             "`name`, `experiment` (JSON), optional `frames` (0 none, 1 all, n every n-th), "
             "optional `client` (the id of a recorder/client token the caller holds): start "
@@ -218,6 +223,10 @@ class Keys:
     @property
     def recorder_sessions(self) -> str:
         return self._named("recorder_sessions")
+
+    @property
+    def recorder_fetch(self) -> str:
+        return self._named("recorder_fetch")
 
     @property
     def recorder_start(self) -> str:

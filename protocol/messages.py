@@ -9,7 +9,7 @@ number (`seq`).
 from __future__ import annotations
 
 import math
-from typing import Final, Literal
+from typing import Final
 
 import msgspec
 
@@ -310,7 +310,16 @@ class SessionInfo(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True)
     protocol_version: int = 1
 
 
-ErrorKind = Literal["refused", "busy", "internal"]
+class SessionChunk(msgspec.Struct, frozen=True, kw_only=True):
+    """The attachment of a `recorder/fetch` reply, whose payload is the piece's bytes: which
+    file of which session (`mcap` or `summary`), where the piece starts, and the whole
+    file's size and SHA-256 (hex), which the copy is checked against."""
+
+    name: str
+    file: str
+    offset: int
+    total_bytes: int
+    sha256: str
 
 
 class ErrorReply(msgspec.Struct, frozen=True, kw_only=True):
@@ -321,9 +330,6 @@ class ErrorReply(msgspec.Struct, frozen=True, kw_only=True):
     error: str
     parameter: str = ""
     allowed: str = ""
-    # "refused": the query cannot be carried out as asked; "busy": not now (the service is
-    # doing something else: asking again later may succeed); "internal": the service failed.
-    kind: ErrorKind = "refused"
 
 
 # The message type carried on each published key of protocol.keys.KEY_TABLE.

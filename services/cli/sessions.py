@@ -32,6 +32,8 @@ def cmd_sessions(args: argparse.Namespace) -> int:
     endpoint, prefix = endpoint_and_prefix(args)
     if args.close is not None:
         return _close_session(endpoint, prefix, args.close)
+    if args.fetch is not None:
+        return _fetch_session(endpoint, prefix, args.fetch, args.out)
     listed: list[SessionInfo] | None = None
     where = ""
     try:
@@ -86,6 +88,47 @@ def _close_session(endpoint: str, prefix: str, name: str) -> int:
     info = decode(answers[0].ok, SessionInfo)
     print(f"closed {info.name}: {info.state} ({info.reason}), {info.duration_s:.1f} s, "
           f"{sum(info.message_counts.values())} messages")
+    return 0
+
+
+def _fetch_session(endpoint: str, prefix: str, name: str, out: Path | None) -> int:
+    """`fixlab sessions --fetch NAME`: copy a session from the recorder over Zenoh (from
+    whichever host it runs on), checked by SHA-256, into this machine's sessions folder."""
+    from services.recorder.store import sessions_dir
+    from services.session_fetch import fetch_session
+    from services.sessions import SessionError
+
+    session = lab_client("sessions", endpoint)
+    if session is None:
+        return 2
+    key = Keys(prefix).recorder_fetch
+
+    def ask(params: str) -> tuple[bytes, bytes]:
+        for reply in session.get(f"{key}?{params}", timeout=30.0):
+            if reply.ok is not None and reply.ok.attachment is not None:
+                return reply.ok.payload.to_bytes(), reply.ok.attachment.to_bytes()
+            if reply.err is not None:
+                raise SessionError(f"the recorder refused: "
+                                   f"{error_text(reply.err.payload.to_bytes())}")
+        raise SessionError(f"no recorder answered on {key}")
+
+    def progress(done: int, total: int) -> None:
+        if sys.stderr.isatty():
+            print(f"\r{name}: {done / 1e6:.1f} of {total / 1e6:.1f} MB", end="",
+                  file=sys.stderr, flush=True)
+
+    folder = out or sessions_dir(lab.fixlab_home())
+    try:
+        path, sha256 = fetch_session(ask, name, folder, progress)
+    except (SessionError, OSError) as exc:
+        print(f"\nfixlab sessions: fetching {name}: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        session.close()
+    if sys.stderr.isatty():
+        print(file=sys.stderr)
+    print(f"fetched {name} to {path} ({path.stat().st_size / 1e6:.1f} MB, SHA-256 {sha256}, "
+          "the recorder's)")
     return 0
 
 
@@ -176,14 +219,19 @@ def cmd_repair(args: argparse.Namespace) -> int:
 def add_commands(sub: Subcommands) -> None:
     sessions = command(sub, "sessions", "list the recorded sessions",
                        "fixlab sessions", "fixlab sessions --json | jq -r '.[].name'",
-                       "fixlab sessions --close NAME",
+                       "fixlab sessions --close NAME", "fixlab sessions --fetch NAME",
                        details="The recorder answers when the lab is up; else the sessions "
-                       "folder of $FIXLAB_HOME is read.")
+                       "folder of $FIXLAB_HOME is read.\n--fetch copies a session from the "
+                       "recorder, wherever it runs, over Zenoh (checked by SHA-256).")
     client_flags(sessions)
     what = sessions.add_mutually_exclusive_group()
     what.add_argument("--json", action="store_true", help="print only the list, as JSON")
     what.add_argument("--close", metavar="NAME", help="end the session NAME the recorder "
                       "still records (it is marked failed, \"closed by hand\")")
+    what.add_argument("--fetch", metavar="NAME", help="copy the session NAME from the "
+                      "recorder over Zenoh into this machine's sessions folder (or --out)")
+    sessions.add_argument("--out", type=Path, metavar="DIR",
+                          help="with --fetch: the folder to copy into")
     sessions.set_defaults(run=cmd_sessions)
 
     analyze = command(sub, "analyze", "summarize a session, or identify the system from "

@@ -59,6 +59,7 @@ from services.runner import (
     service_main,
     service_parser,
 )
+from services.session_fetch import Checksums, answer_fetch
 
 NAME = "recorder"
 FLUSH_EVERY_S = 0.5  # a SIGKILL loses at most this much (and the chunk in progress)
@@ -106,6 +107,8 @@ class Recorder:
         context.declare_queryable(keys.recorder_start, self._on_start)
         context.declare_queryable(keys.recorder_stop, self._on_stop)
         context.declare_queryable(keys.recorder_sessions, self._on_sessions)
+        self._checksums = Checksums()
+        context.declare_queryable(keys.recorder_fetch, self._on_fetch)
         self._clients = context.session.liveliness().declare_subscriber(
             keys.recorder_client_all, self._on_client)
         # Subscribed only while a session records (nothing flows to an idle recorder); camera
@@ -356,6 +359,12 @@ class Recorder:
                 **current.book.tallies())
             listed = [s for s in listed if s.name != current.info.name] + [live]
         query.reply(self.context.keys.recorder_sessions, msgspec.json.encode(listed))
+
+    def _on_fetch(self, query: zenoh.Query) -> None:
+        current = self._session
+        data, chunk = answer_fetch(self.folder, query_params(query), self._checksums,
+                                   recording=current.info.name if current else None)
+        query.reply(self.context.keys.recorder_fetch, data, attachment=encode(chunk))
 
     def _shutdown(self) -> None:
         self._watchdog.join()  # context.stop is set: it ends within WATCH_EVERY_S
