@@ -17,6 +17,7 @@ import numpy.typing as npt
 from scipy.optimize import brentq
 
 from protocol.messages import FixationModel
+from protocol.paper import PAPER
 
 FloatArray = npt.NDArray[np.float64]
 ComplexArray = npt.NDArray[np.complex128]
@@ -123,11 +124,11 @@ class SampledLoop:
     holds its command for one cycle (`control_rate_hz`); the command reaches the motor and
     the encoder reading the controller (`plant_delay_s`, both transports together)."""
 
-    field_rate_hz: float = 59.94
-    exposure_s: float = 1 / 59.94
-    latency_s: float = 0.050
+    field_rate_hz: float = PAPER.field_rate_hz
+    exposure_s: float = 1 / PAPER.field_rate_hz
+    latency_s: float = PAPER.T_V_s
     vision_transport_s: float = 0.00025
-    control_rate_hz: float = 565.0
+    control_rate_hz: float = PAPER.encoder_rate_hz
     plant_delay_s: float = 0.0005
 
 

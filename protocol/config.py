@@ -27,8 +27,9 @@ import msgspec
 
 from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, Keys
 from protocol.messages import FixationModel, Optics
+from protocol.paper import PAPER
 
-PHYSICS_RATE_HZ = 565.0  # the world's physics step rate (the paper's encoder rate)
+PHYSICS_RATE_HZ = PAPER.encoder_rate_hz  # the world's physics step rate
 
 
 class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -36,8 +37,8 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     analysis's `[model]` is what the analysis believes about it."""
 
     renderer: str = "auto"  # "auto" (SAPIEN's where a Vulkan device exists), "projection", "sapien"
-    focal_mm: float = 24.5
-    field_rate_hz: float = 59.94
+    focal_mm: float = PAPER.focal_mm
+    field_rate_hz: float = PAPER.field_rate_hz
     exposure_s: float = 0.0167  # light integration per field, clamped to the field period
     noise_dn: float = 2.0  # sensor noise, standard deviation in grey levels
     seed: int = 0
@@ -52,7 +53,7 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     pan_limit_deg: float = 90.0  # mechanical stops of the pan axis
     max_pan_speed_dps: float = 300.0  # a pan command asking for more is refused
     dead_man_s: float = 0.2  # no pan command for this long: the motor is commanded to stop
-    radius_m: float = 1.34  # where the target starts on its arc
+    radius_m: float = PAPER.sinusoid_radius_m  # where the target starts on its arc
     # The target arm's joint limits (sim/puma560.py) times this: arc setpoints beyond them
     # are refused. 1 is the Puma's; more only for an idealized arm (a validation sweep's).
     arm_limit_scale: float = 1.0
@@ -74,7 +75,7 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
 class VisionConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """The vision server (`[vision]`)."""
 
-    latency_s: float = 0.050  # the paper's T_V, counted from the start of a field's exposure
+    latency_s: float = PAPER.T_V_s  # counted from the start of a field's exposure
     score_threshold: float = 0.5  # NCC peak below this: the target is lost
     search_margin_deg: float = 2.0  # the search window around the last position, each side
     # How far the target is from the lens's nodal point, which sets the template's size: the
@@ -96,8 +97,8 @@ class VisionConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fie
 class HeadConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """The head controller (`[head]`)."""
 
-    K_C: float = 0.2  # the paper's proportional gain
-    rate_hz: float = 565.0
+    K_C: float = PAPER.K_C  # the proportional gain
+    rate_hz: float = PAPER.encoder_rate_hz
     hold_after_s: float = 0.2  # no fresh visual error for this long: stop commanding
 
     def __post_init__(self) -> None:

@@ -9,9 +9,11 @@ number (`seq`).
 from __future__ import annotations
 
 import math
-from typing import Final
+from typing import Final, Literal
 
 import msgspec
+
+from protocol.paper import PAPER
 
 
 class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -179,18 +181,18 @@ class HeadEvent(Message, frozen=True, kw_only=True):
 class FixationModel(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Parameters of the paper's closed-loop model (section 4.1) and discrete model (5.1).
 
-    The defaults are the paper's: K_V = 0.9, K_C = 0.2, T_A = 0.025 s, K_A = 55,
-    T_V = 50 ms, field rate 59.94 Hz, and the discrete model's loop gain K = 0.2
+    The defaults are the paper's (protocol/paper.py): K_V = 0.9, K_C = 0.2, T_A = 0.025 s,
+    K_A = 55, T_V = 50 ms, field rate 59.94 Hz, and the discrete model's loop gain K = 0.2
     (the value the paper uses in sections 5.2-5.4).
     """
 
-    K_V: float = 0.9
-    K_C: float = 0.2
-    K_A: float = 55.0
-    T_A_s: float = 0.025
-    T_V_s: float = 0.050
-    field_rate_hz: float = 59.94
-    discrete_gain: float = 0.2
+    K_V: float = PAPER.K_V
+    K_C: float = PAPER.K_C
+    K_A: float = PAPER.K_A
+    T_A_s: float = PAPER.T_A_s
+    T_V_s: float = PAPER.T_V_s
+    field_rate_hz: float = PAPER.field_rate_hz
+    discrete_gain: float = PAPER.discrete_gain
     source: str = "paper defaults (Cahn von Seelen & Bajcsy 1997, sections 4.1 and 5.1)"
 
 

@@ -38,6 +38,7 @@ from analysis.summary import acquired
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.model_file import IdentifiedModel
+from protocol.paper import PAPER
 from services.sessions import SessionError, SessionStreams, recorded_config, session_streams
 from services.virtual_timing import VirtualTiming
 
@@ -221,8 +222,9 @@ def results_json(ident: Identification) -> dict[str, Any]:
                  "vision_transport_s": ident.loop.vision_transport_s,
                  "control_rate_hz": ident.loop.control_rate_hz,
                  "plant_delay_s": ident.loop.plant_delay_s},
-        "paper": {"T_A_s": 0.025, "K_A": 55.0, "gain_at_1hz": 1.15, "phase_at_1hz_deg": -37.0,
-                  "resonance_hz": 2.0, "ramp_slope_s": paper_ramp},
+        "paper": {"T_A_s": PAPER.T_A_s, "K_A": PAPER.K_A, "gain_at_1hz": PAPER.gain_at_1hz,
+                  "phase_at_1hz_deg": PAPER.phase_at_1hz_deg,
+                  "resonance_hz": PAPER.resonance_hz, "ramp_slope_s": paper_ramp},
         "discrete": {
             "critical_gain": critical_gain(), "stability_gain": stability_gain(),
             "ramp_error_per_velocity_s": paper_ramp,
@@ -299,8 +301,9 @@ def summary_table(ident: Identification) -> str:
                      f"{path.delay_s * 1e3:.2f} ms, T_A = {path.T_A_s:.4f} s, K_A = "
                      f"{path.K_A:.2f} 1/s, residual {path.residual_rms_deg:.4f} of "
                      f"{path.signal_rms_deg:.4f} deg")
-    lines.append(f"paper: T_A = 0.025 s, K_A = 55; discrete model: critical gain "
-                 f"{critical_gain():.4f} (4/27), stable up to {stability_gain():.4f}")
+    lines.append(f"paper: T_A = {PAPER.T_A_s:g} s, K_A = {PAPER.K_A:g}; discrete model: "
+                 f"critical gain {critical_gain():.4f} (4/27), stable up to "
+                 f"{stability_gain():.4f}")
     if ident.ramp_slopes:
         expected = ident.ramp_slope_expected_s()
         lines.append(f"ramp slopes (expected 1/(K_C K_A) = {expected:.4f} s; the paper's T/K = "
@@ -312,7 +315,7 @@ def summary_table(ident: Identification) -> str:
     return "\n".join(lines)
 
 
-def write_results(ident: Identification, folder: Path, *, focal_mm: float = 24.5,
+def write_results(ident: Identification, folder: Path, *, focal_mm: float = PAPER.focal_mm,
                   extra: dict[str, Any] | None = None) -> list[Path]:
     """results.json (with `extra` merged in) and the figures (PNG and SVG) in `folder`."""
     from analysis import figures  # matplotlib only here

@@ -33,10 +33,6 @@ ARM_LIMIT_SCALE = 4.0  # probes, as fractions of the predicted boundary
 BISECTIONS = 2
 MIN_FRACTION = 0.3  # the search gives up below this fraction of the prediction
 SINUSOID_MOTION_S = 4.0  # enough for the steady state after the start
-_LAB = ServiceConfig()
-K_V_OF_LAB = _LAB.model.K_V
-FIELD_RATE_HZ = _LAB.world.field_rate_hz
-SEARCH_MARGIN_DEG = _LAB.vision.search_margin_deg
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,6 +49,7 @@ class Line:
     freq_hz: float | None
     predicted: float  # the paper's boundary: max amplitude (deg) or velocity (deg/s)
     half_fov_deg: float
+    K_V: float  # the predicting model's: the image shows K_V times the angle E is about
     probes: list[Probe] = field(default_factory=list)
     simulated: float | None = None
     note: str = ""
@@ -68,7 +65,7 @@ class Line:
     def predicted_in_image(self) -> float:
         """Where the error in the image, K_V E for a sinusoid (v T/K already is one for a
         ramp), reaches FOV/2: the paper's E(w, A) is the angle about the pan axis."""
-        return self.predicted / K_V_OF_LAB if self.kind == "sinusoid" else self.predicted
+        return self.predicted / self.K_V if self.kind == "sinusoid" else self.predicted
 
 
 def predicted_boundary(model: FixationModel, config: ServiceConfig, focal_mm: float,
@@ -166,8 +163,9 @@ def ramp_error_per_velocity_s_of(line: Line) -> float:
     return line.half_fov_deg / line.predicted
 
 
-def explain(line: Line) -> str:
-    """Why the simulated boundary differs from the linear model's, where it does."""
+def explain(line: Line, lab: ServiceConfig) -> str:
+    """Why the simulated boundary differs from the linear model's, where it does (`lab`:
+    the simulated lab's configuration, its field rate and the matcher's search window)."""
     half_fov_deg = line.half_fov_deg
     if line.simulated is None:
         return line.note
@@ -183,9 +181,9 @@ def explain(line: Line) -> str:
     if line.kind == "sinusoid" and abs(in_image) <= 0.10:
         return (f"{against}: lost where the error in the image reaches FOV/2 (the largest kept "
                 f"was {peak:.2f} of {half_fov_deg:.2f} deg). The image shows the angle about "
-                "the lens's nodal point, K_V = 0.9 times the angle about the pan axis that "
-                "E(w, A) is, so the paper's bound, E < FOV/2, is "
-                f"{1 / K_V_OF_LAB - 1:.0%} conservative")
+                f"the lens's nodal point, K_V = {line.K_V:g} times the angle about the pan axis "
+                "that E(w, A) is, so the paper's bound, E < FOV/2, is "
+                f"{1 / line.K_V - 1:.0%} conservative")
     if line.kind == "ramp" and difference < -0.10:
         best = max(kept, key=lambda p: p.value)
         steady_deg = best.value * ramp_error_per_velocity_s_of(line)
@@ -197,11 +195,12 @@ def explain(line: Line) -> str:
                 "v T/K < FOV/2 leaves out (it holds for the steady state only)")
     if line.kind == "sinusoid" and line.freq_hz is not None and in_image < -0.10:
         # The image moves fastest as the error crosses zero: 2 pi f times its amplitude.
-        per_field_deg = 2 * math.pi * line.freq_hz * half_fov_deg / FIELD_RATE_HZ
-        if per_field_deg > SEARCH_MARGIN_DEG * 0.9:
+        per_field_deg = 2 * math.pi * line.freq_hz * half_fov_deg / lab.world.field_rate_hz
+        search_margin_deg = lab.vision.search_margin_deg
+        if per_field_deg > search_margin_deg * 0.9:
             return (f"{against}: near the bound the target moves {per_field_deg:.2f} deg in the"
                     " image from one field to the next, about the matcher's search window "
-                    f"(+-{SEARCH_MARGIN_DEG:g} deg around the last position), so it loses the "
+                    f"(+-{search_margin_deg:g} deg around the last position), so it loses the "
                     "target before its centre leaves the field: a limit of the vision, not of "
                     "the loop the model describes")
     if abs(difference) <= 0.10:
@@ -219,13 +218,14 @@ class Validation:
     half_fov_deg: float
     model_source: str
     lines: list[Line]
+    lab: ServiceConfig  # the simulated lab's configuration (not written to validation.json)
 
     def to_json(self) -> dict[str, Any]:
         return {"focal_mm": self.focal_mm, "half_fov_deg": self.half_fov_deg,
                 "model": self.model_source,
                 "lines": [{**asdict(line), "predicted_in_image": line.predicted_in_image,
                            "difference": line.difference(),
-                           "explanation": explain(line)}
+                           "explanation": explain(line, self.lab)}
                           for line in self.lines]}
 
     def table(self) -> str:
@@ -239,13 +239,26 @@ class Validation:
             rows.append(f"   {where:<8} {line.predicted:8.3f} {line.unit:<5} "
                         f"{line.predicted_in_image:8.3f} {line.unit:<5} {simulated} "
                         f"{f'{diff:+.1%}' if diff is not None else '-':>9}")
-            rows.append(f"            {explain(line)}")
+            rows.append(f"            {explain(line, self.lab)}")
         return "\n".join(rows)
 
 
+def line_for(model: FixationModel, config: ServiceConfig, focal_mm: float,
+             freq_hz: float | None) -> Line:
+    """The line to sweep: a sinusoid at freq_hz (None: the ramp), its boundary predicted by
+    `model` for the lab's optics (NaN and a note where the model tracks no such motion)."""
+    kind = "sinusoid" if freq_hz is not None else "ramp"
+    half_fov = fov_deg(focal_mm, config.optics.sensor_width_mm) / 2
+    try:
+        predicted = predicted_boundary(model, config, focal_mm, freq_hz)
+    except NotTrackable as exc:
+        return Line(kind, freq_hz, math.nan, half_fov, model.K_V, note=str(exc))
+    return Line(kind, freq_hz, predicted, half_fov, model.K_V)
+
+
 def validate(focal_mm: float, freqs_hz: list[float], *, ramps: bool, model: FixationModel,
-             probe: Probing, quiet: bool = False) -> Validation:
-    config = ServiceConfig()
+             config: ServiceConfig, probe: Probing, quiet: bool = False) -> Validation:
+    """Sweep each line across its predicted boundary (`model`'s, for `config`'s optics)."""
     half_fov = fov_deg(focal_mm, config.optics.sensor_width_mm) / 2
 
     def say(text: str) -> None:
@@ -254,15 +267,9 @@ def validate(focal_mm: float, freqs_hz: list[float], *, ramps: bool, model: Fixa
 
     lines = []
     for freq in [*freqs_hz, *([None] if ramps else [])]:
-        try:
-            predicted = predicted_boundary(model, config, focal_mm, freq)
-        except NotTrackable as exc:
-            lines.append(Line("sinusoid" if freq else "ramp", freq, math.nan, half_fov,
-                              note=str(exc)))
-            continue
-        lines.append(sweep(Line("sinusoid" if freq is not None else "ramp", freq, predicted,
-                                half_fov), probe, say))
-    return Validation(focal_mm, half_fov, model.source, lines)
+        line = line_for(model, config, focal_mm, freq)
+        lines.append(line if math.isnan(line.predicted) else sweep(line, probe, say))
+    return Validation(focal_mm, half_fov, model.source, lines, config)
 
 
 def figure(validation: Validation, model: FixationModel, stem: Path) -> list[Path]:

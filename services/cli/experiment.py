@@ -14,6 +14,7 @@ from protocol.codec import decode, to_builtins
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import BoundsReply, ZoomReply
+from protocol.paper import PAPER
 from services.analysis.core import AnalysisCore, QueryError
 from services.cli.common import (
     Subcommands,
@@ -47,8 +48,8 @@ def _ask(args: argparse.Namespace, what: str, params: dict[str, str],
                     raise QueryError(error_text(answer.error))
                 assert answer.ok is not None
                 return decode(answer.ok, reply_type), f"from the running lab at {endpoint}"
-    defaults = ServiceConfig()
-    core = AnalysisCore(defaults.model, defaults.optics)
+    lab = ServiceConfig()  # what the lab's analysis service would answer with by default
+    core = AnalysisCore(lab.model, lab.optics)
     answer_locally = core.bounds if what == "bounds" else core.zoom
     reason = "--local" if args.local else f"no analysis service answered at {endpoint}"
     return answer_locally(params, stamp_s=time.monotonic(), seq=0), f"computed locally ({reason})"
@@ -206,11 +207,13 @@ def add_commands(sub: Subcommands) -> None:
     ramp.add_argument("--arc-deg", type=float, default=20.0,
                       help="the arc it sweeps each way, in deg (default 20)")
     for motion_parser in (sine, ramp):
-        motion_parser.add_argument("--focal-mm", type=float, default=24.5,
-                                   help="focal length, in mm (default 24.5, the paper's)")
+        motion_parser.add_argument("--focal-mm", type=float, default=PAPER.focal_mm,
+                                   help=f"focal length, in mm (default {PAPER.focal_mm:g}, "
+                                        "the paper's)")
         motion_parser.add_argument("--radius-m", type=float,
-                                   help="radius of the target's circle, in m "
-                                        "(default 1.34 sinusoid, 1.37 ramp)")
+                                   help="radius of the target's circle, in m (default "
+                                        f"{PAPER.sinusoid_radius_m:g} sinusoid, "
+                                        f"{PAPER.ramp_radius_m:g} ramp)")
         motion_parser.add_argument("--frames", default="none",
                                    help="camera fields to record: none (default), all, or N "
                                         "(every N-th)")

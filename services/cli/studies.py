@@ -10,6 +10,7 @@ from pathlib import Path
 
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
+from protocol.paper import PAPER
 from services import campaign as campaigns
 from services import lab
 from services.cli.common import (
@@ -92,7 +93,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
     from services.analysis.core import QueryError, parse_model_file
     from services.validate import figure, validate, virtual_probe
 
-    model = ServiceConfig().model
+    config = ServiceConfig()  # the simulated lab's: its optics, field rate and matcher
+    model = config.model
     if args.model:
         path = Path(args.model)
         path = path / "model.json" if path.is_dir() else path
@@ -105,17 +107,16 @@ def cmd_validate(args: argparse.Namespace) -> int:
         except QueryError as exc:
             print(f"fixlab validate: {exc}", file=sys.stderr)
             return 2
-    optics = ServiceConfig().optics
-    if not optics.focal_min_mm <= args.focal_mm <= optics.focal_max_mm:
-        print(f"fixlab validate: --focal-mm {args.focal_mm:g} is outside the lens's "
-              f"{optics.focal_min_mm:g}-{optics.focal_max_mm:g} mm", file=sys.stderr)
+    if problem := config.optics.lens_problem(args.focal_mm):
+        print(f"fixlab validate: --focal-mm: {problem}", file=sys.stderr)
         return 2
     if any(not 0 < f <= 10 for f in args.freq_hz):
         print("fixlab validate: --freq-hz values must be in (0, 10] Hz", file=sys.stderr)
         return 2
     try:
         result = validate(args.focal_mm, args.freq_hz, ramps=not args.no_ramps, model=model,
-                          probe=virtual_probe(args.focal_mm, args.seed), quiet=args.quiet)
+                          config=config, probe=virtual_probe(args.focal_mm, args.seed),
+                          quiet=args.quiet)
     except KeyboardInterrupt:
         print("fixlab validate: interrupted", file=sys.stderr)
         return 130
@@ -148,8 +149,8 @@ def add_commands(sub: Subcommands) -> None:
     check = command(sub, "validate", "drive the simulated system across the predicted bounds, "
                     "in virtual time, and compare", "fixlab validate",
                     "fixlab validate --focal-mm 50 --freq-hz 0.5 1 --model runs/all/report")
-    check.add_argument("--focal-mm", type=float, default=24.5,
-                       help="focal length, in mm (default 24.5, the paper's)")
+    check.add_argument("--focal-mm", type=float, default=PAPER.focal_mm,
+                       help=f"focal length, in mm (default {PAPER.focal_mm:g}, the paper's)")
     check.add_argument("--freq-hz", type=float, nargs="*", default=[1.0, 2.0, 3.0],
                        help="the sinusoid lines' frequencies, in Hz (default 1 2 3)")
     check.add_argument("--no-ramps", action="store_true", help="no constant-velocity line")

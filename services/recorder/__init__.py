@@ -24,19 +24,18 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
-import zenoh
 
-from protocol.codec import encode
 from protocol.config import ServiceConfig
-from protocol.messages import ErrorReply, SessionInfo
+from protocol.messages import SessionInfo
+from services.bus import Declared, Sample
 from services.home import fixlab_home
+from services.params import QueryError, whole
 from services.params import only as only_params
-from services.params import whole
 from services.recorder.core import (
     CLIENT_ID,
     SessionBook,
@@ -51,14 +50,7 @@ from services.recorder.store import (
     open_session,
     sessions_dir,
 )
-from services.reporting import shorten
-from services.runner import (
-    ServiceContext,
-    query_params,
-    run_service,
-    service_main,
-    service_parser,
-)
+from services.runner import ServiceContext, run_service, service_main, service_parser
 from services.session_fetch import Checksums, answer_fetch
 
 NAME = "recorder"
@@ -66,15 +58,6 @@ FLUSH_EVERY_S = 0.5  # a SIGKILL loses at most this much (and the chunk in progr
 QUEUE_MESSAGES = 200_000
 WATCH_EVERY_S = 0.25
 ENDED_KEPT = 200  # ended sessions remembered for `recorder/stop?name=`
-
-
-@dataclass(frozen=True, slots=True)
-class _Sample:
-    key: str
-    payload: bytes
-    attachment: bytes | None
-    hlc: str | None
-    received_s: float
 
 
 class _Session:
@@ -87,7 +70,7 @@ class _Session:
         self.last_data = started  # monotonic: when the last sample of the lab arrived
         self.client = client
         self.client_gone = False
-        self.samples: queue.Queue[_Sample | None] = queue.Queue(maxsize=QUEUE_MESSAGES)
+        self.samples: queue.Queue[Sample | None] = queue.Queue(maxsize=QUEUE_MESSAGES)
         self.failure: str | None = None
         self.thread: threading.Thread | None = None
 
@@ -103,35 +86,27 @@ class Recorder:
         keys = context.keys
         # The recorder's own keys are recorded but are not the lab's data.
         self._own = keys.recorder_status.rsplit("/", 1)[0] + "/"
-        self._status = context.declare_publisher(keys.recorder_status)
-        context.declare_queryable(keys.recorder_start, self._on_start)
-        context.declare_queryable(keys.recorder_stop, self._on_stop)
-        context.declare_queryable(keys.recorder_sessions, self._on_sessions)
+        context.answer(keys.recorder_start, self._on_start)
+        context.answer(keys.recorder_stop, self._on_stop)
+        context.answer(keys.recorder_sessions, self._on_sessions)
         self._checksums = Checksums()
         context.declare_queryable(keys.recorder_fetch, self._on_fetch)
-        self._clients = context.session.liveliness().declare_subscriber(
-            keys.recorder_client_all, self._on_client)
-        # Subscribed only while a session records (nothing flows to an idle recorder); camera
+        self._clients = context.watch_liveliness(keys.recorder_client_all, self._on_client)
+        # Tapped only while a session records (nothing flows to an idle recorder); camera
         # fields, on a key `**` does not match, only when the session asks for them.
-        self._subscribers: list[zenoh.Subscriber[None]] = []
+        self._subscribers: list[Declared] = []
         self._watchdog = threading.Thread(target=self._watch, name="watchdog", daemon=True)
         self._watchdog.start()
         context.at_stop(self._shutdown)
 
     # --- samples ------------------------------------------------------------------------
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, item: Sample) -> None:
         session = self._session
         if session is None:
             return
-        received_s = self.context.clock.now_s()
-        key = str(sample.key_expr)
-        if not key.startswith(self._own):
+        if not item.key.startswith(self._own):
             session.last_data = time.monotonic()
-        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
-        item = _Sample(key, sample.payload.to_bytes(), attachment,
-                       str(sample.timestamp) if sample.timestamp is not None else None,
-                       received_s)
         try:  # back-pressure: a slow disk makes reliable publishers wait, not drop
             session.samples.put(item, timeout=1.0)
         except queue.Full:  # lost here: a gap (one with a sequence number shows as one)
@@ -156,7 +131,7 @@ class Recorder:
                 self._flush(session)
                 last_flush = time.monotonic()
 
-    def _record(self, session: _Session, item: _Sample) -> None:
+    def _record(self, session: _Session, item: Sample) -> None:
         if session.failure is not None:
             return  # drain after a failure
         writer = session.writer
@@ -192,29 +167,15 @@ class Recorder:
                 self.context.log.error("closing session %s: %s", session.info.name, reason)
                 self.close("failed", reason, only=session)
 
-    def _on_client(self, sample: zenoh.Sample) -> None:
+    def _on_client(self, key: str, alive: bool) -> None:
         session = self._session
-        if (sample.kind == zenoh.SampleKind.DELETE and session is not None
-                and session.client is not None
-                and str(sample.key_expr) == self.context.keys.recorder_client(session.client)):
+        if (not alive and session is not None and session.client is not None
+                and key == self.context.keys.recorder_client(session.client)):
             session.client_gone = True
 
-    def _client_alive(self, client: str) -> bool:
-        key = self.context.keys.recorder_client(client)
-        replies = self.context.session.liveliness().get(key, timeout=2.0)
-        return any(reply.ok is not None for reply in replies)
+    # --- queries (a refusal is a QueryError: the runner answers and logs it) --------------
 
-    # --- queries ------------------------------------------------------------------------
-
-    def _reply_error(self, query: zenoh.Query, message: str, parameter: str = "",
-                     allowed: str = "") -> None:
-        self.context.refusal(str(query.key_expr), f"{shorten(str(query.selector))}: "
-                                                  f"{shorten(message, 400)}")
-        query.reply_err(encode(ErrorReply(error=shorten(message, 400), parameter=parameter,
-                                          allowed=allowed)))
-
-    def _on_start(self, query: zenoh.Query) -> None:
-        params = query_params(query)
+    def _on_start(self, params: Mapping[str, str]) -> SessionInfo:
         only_params(params, ("name", "experiment", "frames", "client"))
         try:
             experiment = json.loads(params.get("experiment", "{}"))
@@ -222,36 +183,30 @@ class Recorder:
             if not isinstance(experiment, dict) or frames < 0:
                 raise ValueError
         except ValueError:
-            self._reply_error(query, "experiment must be a JSON object and frames a whole "
-                              "number >= 0 (0 none, 1 all, n every n-th)")
-            return
+            raise QueryError("experiment must be a JSON object and frames a whole number >= 0 "
+                             "(0 none, 1 all, n every n-th)") from None
         client = params.get("client")
         if client is not None:
             if not CLIENT_ID.fullmatch(client):
-                self._reply_error(query, "client must be 1-80 of A-Z a-z 0-9 . _ -")
-                return
-            if not self._client_alive(client):
-                self._reply_error(query, f"client={client}: declare the liveliness token "
-                                  f"{self.context.keys.recorder_client(client)} first")
-                return
+                raise QueryError("client must be 1-80 of A-Z a-z 0-9 . _ -")
+            if not self.context.is_alive(self.context.keys.recorder_client(client)):
+                raise QueryError(f"client={client}: declare the liveliness token "
+                                 f"{self.context.keys.recorder_client(client)} first")
         with self._lock:
             current = self._session
             if current is not None:
                 name = current.info.name
-                self._reply_error(query, f"a session is recording: {name} (for "
-                                  f"{time.monotonic() - current.started:.0f} s); close it "
-                                  f"with `fixlab sessions --close {name}`")
-                return
+                raise QueryError(f"a session is recording: {name} (for "
+                                 f"{time.monotonic() - current.started:.0f} s); close it "
+                                 f"with `fixlab sessions --close {name}`", kind="busy")
             try:
                 writer, info = open_session(self.folder, self.context.keys,
                                             params.get("name", "session"), experiment, frames)
             except FileExistsError as exc:
-                self._reply_error(query, str(exc))
-                return
+                raise QueryError(str(exc)) from None
             except OSError as exc:
-                self._reply_error(query, f"cannot create {exc.filename or self.folder}: "
-                                  f"{exc.strerror or exc}")
-                return
+                raise QueryError(f"cannot create {exc.filename or self.folder}: "
+                                 f"{exc.strerror or exc}") from None
             self._record_configs(writer)
             session = _Session(writer, info, SessionBook(self.context.keys, frames=frames),
                                time.monotonic(), client)
@@ -259,46 +214,38 @@ class Recorder:
                                               name="writer", daemon=True)
             session.thread.start()
             self._session = session
-            zs = self.context.session
-            self._subscribers = [zs.declare_subscriber(self.context.keys.all, self._on_sample)]
+            tap = self.context.tap
+            self._subscribers = [tap(self.context.keys.all, self._on_sample)]
             if frames:
-                self._subscribers.append(zs.declare_subscriber(self.context.keys.world_field,
-                                                               self._on_sample))
+                self._subscribers.append(tap(self.context.keys.world_field, self._on_sample))
         self.context.log.info("session %s started (%s)", info.name, info.path)
-        self._status.put(encode(info))
-        query.reply(self.context.keys.recorder_start, encode(info))
+        self.context.publish(self.context.keys.recorder_status, info)
+        return info
 
     def _record_configs(self, writer: SessionWriter) -> None:
-        for reply in self.context.session.get(self.context.keys.config_all,
-                                              target=zenoh.QueryTarget.ALL, timeout=2.0):
-            if reply.ok is None:
-                continue
+        for reply in self.context.ask_all(self.context.keys.config_all):
             try:
-                config = json.loads(reply.ok.payload.to_bytes())
+                config = json.loads(reply.payload)
                 writer.add_config(str(config.get("service")), config)
             except (ValueError, AttributeError):
-                self.context.log.warning("unreadable configuration from %s", reply.ok.key_expr)
+                self.context.log.warning("unreadable configuration from %s", reply.key)
 
-    def _on_stop(self, query: zenoh.Query) -> None:
-        params = query_params(query)
+    def _on_stop(self, params: Mapping[str, str]) -> SessionInfo:
         only_params(params, ("outcome", "reason", "name"))
         outcome = params.get("outcome") or "completed"
         if outcome not in ("completed", "failed", "aborted"):
-            self._reply_error(query, f"outcome={outcome}: completed, failed or aborted",
-                              "outcome", "completed | failed | aborted")
-            return
+            raise QueryError(f"outcome={outcome}: completed, failed or aborted",
+                             parameter="outcome", allowed="completed | failed | aborted")
         name = params.get("name")
         current = self._session
         if name is not None and (current is None or current.info.name != name):
-            self._reply_error(query, self._not_recording(name, current))
-            return
+            raise QueryError(self._not_recording(name, current))
         info = self.close(outcome, params.get("reason") or "",
                           only=current if name is not None else None)
         if info is None:
-            self._reply_error(query, "no session is recording" if name is None
-                              else self._not_recording(name, None))
-            return
-        query.reply(self.context.keys.recorder_stop, encode(info))
+            raise QueryError("no session is recording" if name is None
+                             else self._not_recording(name, None))
+        return info
 
     def _not_recording(self, name: str, current: _Session | None) -> str:
         """Why `name` cannot be stopped: how it ended, or that there is no such session."""
@@ -344,13 +291,13 @@ class Recorder:
                               info.name, info.state, sum(info.message_counts.values()), gaps,
                               resets, f" ({info.reason})" if info.reason else "")
         try:
-            self._status.put(encode(info))
-        except zenoh.ZError as exc:  # the session is closed and kept whatever happens here
+            self.context.publish(self.context.keys.recorder_status, info)
+        except Exception as exc:  # (any transport's failure) the session is closed and kept
             self.context.log.warning("could not publish the end of %s: %s", info.name, exc)
         return info
 
-    def _on_sessions(self, query: zenoh.Query) -> None:
-        only_params(query_params(query), ())
+    def _on_sessions(self, params: Mapping[str, str]) -> bytes:
+        only_params(params, ())
         listed = list_sessions(self.folder)
         current = self._session
         if current is not None:
@@ -358,7 +305,7 @@ class Recorder:
                 current.info, duration_s=time.monotonic() - current.started,
                 **current.book.tallies())
             listed = [s for s in listed if s.name != current.info.name] + [live]
-        query.reply(self.context.keys.recorder_sessions, msgspec.json.encode(listed))
+        return msgspec.json.encode(listed)
 
     def _on_fetch(self, query: zenoh.Query) -> None:
         current = self._session
