@@ -41,10 +41,14 @@ def stats_ms(seconds: list[float] | np.ndarray) -> str:
     return f"median {np.median(ms):.3f} ms, p99 {np.percentile(ms, 99):.3f} ms"
 
 
+# Table 2's focal lengths, and Table 1's 24.5 mm.
+FOCAL_LENGTHS_MM = (19.9, 24.5, 39.8, 60.6, 80.5, 100.8)
+
+
 def bench_ncc() -> None:
     world = SimWorld()
     world.set_target_arc(0.0, 1.34)
-    for focal in (24.5, 100.8):
+    for focal in FOCAL_LENGTHS_MM:
         world.set_zoom(focal)
         fields: list[np.ndarray] = []
         while len(fields) < 200:

@@ -3,9 +3,9 @@ cross-correlation, coarse to fine, and turn its position into a visual error in 
 
 OpenCV does the matching (`matchTemplate` with TM_CCOEFF_NORMED, `pyrDown`); what is ours is
 the strategy: search a window around the last position (the whole field when lost) at a
-pyramid level where the template is about 16-32 pixels, refine at full resolution around the
-coarse peak, and fit a parabola through the peak and its neighbours for the sub-pixel
-position.
+pyramid level where the template is about 16-32 pixels, refine level by level down to full
+resolution a few pixels around the peak found above (so the cost does not grow with the focal
+length), and fit a parabola through the peak and its neighbours for the sub-pixel position.
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ from sim.camera import Intrinsics, intrinsics
 Mono8 = npt.NDArray[np.uint8]
 CvImage = npt.NDArray[Any]  # what OpenCV's stubs return
 COARSE_TEMPLATE_PX = 16  # the coarse search's template is at least this big
-REFINE_MARGIN_PX = 3  # extra full-resolution pixels searched around the coarse peak
+REFINE_RADIUS_PX = 2  # pixels searched each way around the peak of the level above
+FINE_TEMPLATE_PX = 96  # the refinement stops at the level where the template is this big
 TEMPLATE_CACHE = 16  # templates kept (one per focal length): a zoom sweep, not a flood
 MAX_FIELD_TIME_S = 1e12  # a field's times beyond this (seconds on a clock) are absurd
 
@@ -161,25 +162,38 @@ class TargetTracker:
         # Coarse: the search region (plus the template) at the coarse level.
         rx0, ry0 = (x0 // step) * step, (y0 // step) * step
         region = image[ry0:min(height, y1 + size + step), rx0:min(width, x1 + size + step)]
-        coarse: CvImage = region
+        levels_of_region: list[CvImage] = [region]
         for _ in range(levels):
-            coarse = cv2.pyrDown(coarse)
-        small = pyramid[levels]
+            levels_of_region.append(cv2.pyrDown(levels_of_region[-1]))
+        coarse, small = levels_of_region[levels], pyramid[levels]
         if coarse.shape[0] < small.shape[0] or coarse.shape[1] < small.shape[1]:
             return self._lost(k)
         scores = cv2.matchTemplate(coarse, small, cv2.TM_CCOEFF_NORMED)
-        _, _, _, (cx, cy) = cv2.minMaxLoc(scores)
-        # Fine: full resolution around the coarse peak.
-        gx, gy = rx0 + cx * step, ry0 + cy * step
-        r = step + REFINE_MARGIN_PX
-        fx0, fy0 = max(0, gx - r), max(0, gy - r)
-        fx1, fy1 = min(width - size, gx + r), min(height - size, gy + r)
-        window = image[fy0:fy1 + size, fx0:fx1 + size]
-        fine = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED)
-        _, score, _, (bx, by) = cv2.minMaxLoc(fine)
-        sx, sy = _subpixel(fine, bx, by)
-        u = float(fx0 + sx + (size - 1) / 2.0)
-        v = float(fy0 + sy + (size - 1) / 2.0)
+        _, _, _, (bx, by) = cv2.minMaxLoc(scores)
+        # Fine: down the pyramid, a few pixels around the peak of the level above at each
+        # level, to the level where the template is at most FINE_TEMPLATE_PX: a pixel there
+        # spans about the angle a full-resolution pixel does at the shortest focal lengths, so
+        # the angular precision stays and the cost does not grow with the focal length.
+        finest = min(levels, max(0, math.ceil(math.log2(size / FINE_TEMPLATE_PX))))
+        fx0 = fy0 = 0
+        for level in range(levels - 1, finest - 1, -1):
+            at, template_l = levels_of_region[level], pyramid[level]
+            th, tw = template_l.shape
+            guess_x, guess_y = 2 * (fx0 + bx), 2 * (fy0 + by)
+            fx0 = max(0, guess_x - REFINE_RADIUS_PX)
+            fy0 = max(0, guess_y - REFINE_RADIUS_PX)
+            fx1 = min(at.shape[1] - tw, guess_x + REFINE_RADIUS_PX)
+            fy1 = min(at.shape[0] - th, guess_y + REFINE_RADIUS_PX)
+            if fx1 < fx0 or fy1 < fy0:
+                return self._lost(k)
+            scores = cv2.matchTemplate(at[fy0:fy1 + th, fx0:fx1 + tw], template_l,
+                                       cv2.TM_CCOEFF_NORMED)
+            _, _, _, (bx, by) = cv2.minMaxLoc(scores)
+        score = float(scores[by, bx])
+        sx, sy = _subpixel(scores, bx, by)
+        # A pixel of level `finest` is centred on full-resolution pixel 2^finest times its index.
+        u = float(rx0 + 2**finest * (fx0 + sx) + (size - 1) / 2.0)
+        v = float(ry0 + 2**finest * (fy0 + sy) + (size - 1) / 2.0)
         if score < self.score_threshold:
             return self._lost(k, score)
         return Detection(u_px=u, v_px=v, score=float(score), lost=False, visual_error_deg=0.0)
