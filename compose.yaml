@@ -122,7 +122,13 @@ services:
     restart: unless-stopped
 
 volumes:
-  sessions: {}
+  # The sessions on the host, in ./sessions beside this file (a bind mount: `mkdir -p sessions
+  # && sudo chown 10001 sessions` first), so that host-side tools open them with
+  # FIXLAB_SESSIONS_DIR=$PWD/sessions (README, "Sessions wherever the lab runs"). `fixlab up`
+  # keeps them in $FIXLAB_HOME/sessions instead.
+  sessions:
+    driver: local
+    driver_opts: {type: none, o: bind, device: "${PWD}/sessions"}
 
 # Made by `fixlab certs --out ./certs` (keys mode 0600; `--uid 10001` gives the services' keys
 # to the containers' user).

@@ -20,8 +20,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from services.home import fixlab_home
 from services.plans import RunStep, estimated_lab_s, run_plan
 from services.run_result import RunError, RunResult
+from services.sessions import openable_path, sessions_dir
+
+
+def local_sessions() -> Path:
+    """This machine's sessions folder (where a bind mount or `sessions --fetch` puts them)."""
+    return sessions_dir(fixlab_home())
+
 
 CAMPAIGN_FILE = "campaign.json"
 
@@ -49,13 +57,16 @@ class RunRecord:
         the message)."""
         if isinstance(ended, RunResult):
             self.state, self.reason = ended.outcome, ended.reason
-            self.session = ended.session.path if ended.session is not None else None
+            # The path this machine opens (a compose recorder's is the container's).
+            self.session = (openable_path(ended.session.path, local_sessions())
+                            if ended.session is not None else None)
             if self.session is None and not self.reason:
                 self.reason = "not recorded"
             return
         self.state, self.reason = ("refused" if ended.refused else "failed"), str(ended)
         failed = ended.result.session if ended.result is not None else None
-        self.session = failed.path if failed is not None else None
+        self.session = (openable_path(failed.path, local_sessions())
+                        if failed is not None else None)
 
 
 @dataclass
@@ -119,7 +130,8 @@ def campaign_sessions(folder: Path) -> list[Path]:
     path = folder / CAMPAIGN_FILE
     if path.exists():
         runs = json.loads(path.read_text(encoding="utf-8"))["runs"]
-        return [Path(r["session"]) for r in runs if r["state"] == "completed" and r["session"]]
+        return [Path(openable_path(r["session"], folder / "sessions", local_sessions()))
+                for r in runs if r["state"] == "completed" and r["session"]]
     return sorted((folder / "sessions").glob("*.mcap")) or sorted(folder.glob("*.mcap"))
 
 
@@ -220,11 +232,12 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
     return write(campaign)
 
 
-def virtual_executor(seed: int = 0) -> tuple[ExecuteRun, Any]:
-    """Runs on one VirtualLab (built once, kept across runs like the real lab)."""
+def virtual_executor(seed: int = 0, renderer: str = "projection") -> tuple[ExecuteRun, Any]:
+    """Runs on one VirtualLab (built once, kept across runs like the real lab), its fields
+    drawn by `renderer` (sim.renderers)."""
     from services.virtual import VirtualLab
 
-    lab = VirtualLab.started(seed=seed)
+    lab = VirtualLab.started(seed=seed, renderer=renderer)
 
     def execute(step: RunStep, folder: Path) -> RunResult:
         return lab.carry_out(run_plan(step), folder=folder)

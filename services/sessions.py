@@ -24,6 +24,7 @@ from __future__ import annotations
 import base64
 import collections
 import json
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,6 +80,26 @@ def hlc_epoch_ns(hlc: str | None) -> int | None:
     if not 0 <= ntp64 < 1 << 64:
         return None
     return (ntp64 >> 32) * 1_000_000_000 + ((ntp64 & 0xFFFFFFFF) * 1_000_000_000 >> 32)
+
+
+def sessions_dir(default_home: Path) -> Path:
+    """Where this machine's sessions are: $FIXLAB_SESSIONS_DIR, else <FIXLAB_HOME>/sessions
+    (compose's recorder writes into the bind mount ./sessions: README, "Sessions")."""
+    return Path(os.environ.get("FIXLAB_SESSIONS_DIR", default_home / "sessions"))
+
+
+def openable_path(recorded: str, *folders: Path) -> str:
+    """A session's path as this machine opens it: the recorder's path where that is a file
+    here (the recorder runs on this machine), else the same file name in the first of
+    `folders` that holds it (a bind mount, a fetched copy), else the recorder's path as it
+    was (`fixlab sessions --fetch NAME` brings it here)."""
+    if Path(recorded).is_file():
+        return recorded
+    name = Path(recorded).name
+    for folder in folders:
+        if (folder / name).is_file():
+            return str(folder / name)
+    return recorded
 
 
 def summary_path(path: Path) -> Path:

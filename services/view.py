@@ -401,11 +401,13 @@ class FoxgloveSink:
         self.server = foxglove.start_server(name="fixlab", host="127.0.0.1", port=port)
         self.url = f"ws://127.0.0.1:{port}"
         self.camera = RawImageChannel("/camera")
-        self.head = foxglove.Channel("/head", schema=_schema(
+        self.head = foxglove.Channel("/head", message_encoding="json", schema=_schema(
+            "fixlab.view.Head",
             {"pan_deg": "number", "visual_error_deg": "number", "fov_half_deg": "number"}))
-        self.target = foxglove.Channel("/target", schema=_schema({"target_deg": "number"}))
-        self.status = foxglove.Channel("/status", schema=_schema(
-            {"text": "string", "focal_mm": "number"}))
+        self.target = foxglove.Channel("/target", message_encoding="json", schema=_schema(
+            "fixlab.view.Target", {"target_deg": "number"}))
+        self.status = foxglove.Channel("/status", message_encoding="json", schema=_schema(
+            "fixlab.view.Status", {"text": "string", "focal_mm": "number"}))
         self._fov_half = math.nan
 
     def show(self, frame: Frame) -> None:
@@ -432,8 +434,12 @@ class FoxgloveSink:
         self.server.stop()
 
 
-def _schema(fields: dict[str, str]) -> dict[str, Any]:
-    return {"type": "object", "properties": {k: {"type": v} for k, v in fields.items()}}
+def _schema(name: str, fields: dict[str, str]) -> Any:
+    """A named JSON Schema for a foxglove-sdk channel."""
+    import foxglove
+
+    body = {"type": "object", "properties": {k: {"type": v} for k, v in fields.items()}}
+    return foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(body).encode())
 
 
 # --- running it -----------------------------------------------------------------------------

@@ -133,7 +133,7 @@ def _fetch_session(endpoint: str, prefix: str, name: str, out: Path | None) -> i
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from services.experiment import RunError, analyze_session, report
+    from services.run_result import RunError, analyze_session, report
     from services.identification import identify_sessions, summary_table, write_results
     from services.recorder.store import SessionError
 

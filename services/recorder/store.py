@@ -60,6 +60,7 @@ from services.sessions import SessionFile as SessionFile
 from services.sessions import list_sessions as list_sessions
 from services.sessions import read_session as read_session
 from services.sessions import resolve as resolve
+from services.sessions import sessions_dir as sessions_dir
 from services.sessions import summary_path as summary_path
 
 CHUNK_BYTES = 4 * 1024 * 1024
@@ -73,11 +74,6 @@ def describe_os_error(exc: BaseException) -> str:
     if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
         return f"disk full ({exc.strerror})"
     return (exc.strerror if isinstance(exc, OSError) and exc.strerror else None) or str(exc)
-
-
-def sessions_dir(default_home: Path) -> Path:
-    """$FIXLAB_SESSIONS_DIR, else <FIXLAB_HOME>/sessions."""
-    return Path(os.environ.get("FIXLAB_SESSIONS_DIR", default_home / "sessions"))
 
 
 class SessionWriter:

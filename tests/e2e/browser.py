@@ -92,7 +92,8 @@ class Browser:
                                  page=False)["sessionId"]
 
     def screenshot(self, path: Path) -> Path:
-        data = self.call("Page.captureScreenshot", {"format": "png"}, timeout_s=120)["data"]
+        # Chromium answers once it has drawn a frame: minutes, on a loaded CPU in software.
+        data = self.call("Page.captureScreenshot", {"format": "png"}, timeout_s=300)["data"]
         path.write_bytes(base64.b64decode(data))
         return path
 

@@ -20,10 +20,11 @@ from mcap.reader import make_reader
 from protocol.codec import decode, encode
 from protocol.keys import Keys
 from protocol.messages import CameraField, HeadRecord, RecordEnvelope, SessionInfo
+from services.campaign import campaign_sessions
 from services.recorder.store import SessionWriter
 from services.replay import plan_replay
 from services.run_result import analyze_session
-from services.sessions import hlc_epoch_ns, raw_image_data, read_session
+from services.sessions import hlc_epoch_ns, openable_path, raw_image_data, read_session
 
 KEYS = Keys()
 # Recorded by the recorder of the fixlab before the session format 2 (a virtual run: a 1 deg
@@ -147,3 +148,22 @@ print(json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in ("zenoh", "
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert json.loads(done.stdout.strip().splitlines()[-1]) == []
+
+
+def test_a_recorders_path_becomes_one_this_machine_opens(tmp_path: Path) -> None:
+    """A compose recorder records its container's path (/data/sessions/...); campaign.json
+    and the tools use the copy on this machine (the bind mount, a fetched copy)."""
+    here = tmp_path / "sessions"
+    here.mkdir()
+    (here / "a.mcap").write_bytes(b"x")
+    assert openable_path("/data/sessions/a.mcap", tmp_path / "none", here) == str(
+        here / "a.mcap")
+    assert openable_path(str(here / "a.mcap")) == str(here / "a.mcap")
+    assert openable_path("/data/sessions/b.mcap", here) == "/data/sessions/b.mcap"
+    folder = tmp_path / "campaign"
+    (folder / "sessions").mkdir(parents=True)
+    (folder / "sessions" / "a.mcap").write_bytes(b"x")
+    (folder / "campaign.json").write_text(json.dumps({"runs": [
+        {"state": "completed", "session": "/data/sessions/a.mcap"},
+        {"state": "failed", "session": "/data/sessions/b.mcap"}]}))
+    assert campaign_sessions(folder) == [folder / "sessions" / "a.mcap"]
