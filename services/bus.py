@@ -45,6 +45,23 @@ class Inbox(Protocol[T]):
         """The newest of what arrived since the last take (the rest is dropped)."""
 
 
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One message as a tap hears it, raw: its key, payload and attachment, the transport's
+    timestamp (Zenoh's HLC; None in virtual time), and its arrival on the receiver's clock."""
+
+    key: str
+    payload: bytes
+    attachment: bytes | None
+    hlc: str | None
+    received_s: float
+
+
+class Declared(Protocol):
+    def undeclare(self) -> None:
+        """Stop: nothing more arrives through it."""
+
+
 class Bus(Protocol):
     def publish(self, key: str, message: msgspec.Struct | bytes,
                 attachment: bytes | None = None) -> None:
@@ -61,6 +78,42 @@ class Bus(Protocol):
 
     def declare_liveliness(self, key: str) -> None:
         """Say this service is alive under `key` until it stops."""
+
+    # --- what a recorder needs beyond a service's own keys ---------------------------------
+
+    def tap(self, key_expr: str, on_sample: Callable[[Sample], None]) -> Declared:
+        """Every message on the keys `key_expr` matches (`*` one chunk, `**` any; a
+        verbatim `@` chunk only by name), raw, handed over as it arrives, until undeclared."""
+
+    def watch_liveliness(self, key_expr: str, on_change: Callable[[str, bool], None]
+                         ) -> Declared:
+        """Tokens matching `key_expr` as they are declared (True) and go (False)."""
+
+    def is_alive(self, key: str) -> bool:
+        """Whether a liveliness token `key` exists now."""
+
+    def ask_all(self, key_expr: str) -> list[Sample]:
+        """The replies of every service answering `key_expr` (refusals left out)."""
+
+
+def key_matches(key_expr: str, key: str) -> bool:
+    """Whether `key` is one of the keys `key_expr` names, as Zenoh matches them: `*` is one
+    chunk, `**` any number, and a chunk starting with `@` only by itself."""
+    return _chunks_match(key_expr.split("/"), key.split("/"))
+
+
+def _chunks_match(expr: list[str], key: list[str]) -> bool:
+    if not expr:
+        return not key
+    head, rest = expr[0], expr[1:]
+    if head == "**":
+        return any(_chunks_match(rest, key[i:]) for i in range(len(key) + 1)
+                   if not any(c.startswith("@") for c in key[:i]))
+    if not key:
+        return False
+    if head == "*":
+        return not key[0].startswith("@") and _chunks_match(rest, key[1:])
+    return head == key[0] and _chunks_match(rest, key[1:])
 
 
 def newest_of(received: list[Received[T]]) -> Received[T] | None:

@@ -32,7 +32,7 @@ from protocol.config import ConfigError, ServiceConfig, load_config
 from protocol.keys import Keys
 from protocol.messages import ErrorReply
 from services import security
-from services.bus import Answer, Inbox, Received, newest_of
+from services.bus import Answer, Declared, Inbox, Received, Sample, newest_of
 from services.params import QueryError, only
 from services.reporting import Throttle, shorten
 
@@ -201,6 +201,51 @@ class ServiceContext:
 
     def declare_liveliness(self, key: str) -> None:
         self._declared.append(self.session.liveliness().declare_token(key))
+
+    def tap(self, key_expr: str, on_sample: Callable[[Sample], None]) -> Declared:
+        """A subscriber on `key_expr` handing each sample over raw, with its HLC timestamp
+        and its arrival on this service's clock (undeclared by the caller, or at stop)."""
+
+        def arrived(sample: zenoh.Sample) -> None:
+            on_sample(Sample(
+                str(sample.key_expr), sample.payload.to_bytes(),
+                None if sample.attachment is None else sample.attachment.to_bytes(),
+                None if sample.timestamp is None else str(sample.timestamp),
+                self.clock.now_s()))
+
+        return self._held(self.session.declare_subscriber(key_expr, arrived))
+
+    def watch_liveliness(self, key_expr: str, on_change: Callable[[str, bool], None]
+                         ) -> Declared:
+        def changed(sample: zenoh.Sample) -> None:
+            on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        return self._held(self.session.liveliness().declare_subscriber(key_expr, changed))
+
+    def _held(self, entity: Any) -> Declared:
+        """`entity`, undeclared at stop unless its holder undeclares it first."""
+        self._declared.append(entity)
+        context = self
+
+        class Held:
+            def undeclare(self) -> None:
+                if entity in context._declared:
+                    context._declared.remove(entity)
+                    entity.undeclare()
+
+        return Held()
+
+    def is_alive(self, key: str) -> bool:
+        return any(reply.ok is not None
+                   for reply in self.session.liveliness().get(key, timeout=2.0))
+
+    def ask_all(self, key_expr: str) -> list[Sample]:
+        """Every queryable's reply (QueryTarget.ALL), within 2 s."""
+        return [Sample(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), None, None,
+                       self.clock.now_s())
+                for reply in self.session.get(key_expr, target=zenoh.QueryTarget.ALL,
+                                              timeout=2.0)
+                if reply.ok is not None]
 
     # --- Zenoh itself (for this module and the analysis service) -------------------------
 

@@ -44,7 +44,7 @@ from protocol.messages import (
     VisionError,
 )
 from services import plans
-from services.bus import Answer, Inbox, Received, Reply, newest_of
+from services.bus import Answer, Declared, Inbox, Received, Reply, Sample, key_matches, newest_of
 from services.head.core import HeadController, HeadLoop
 from services.params import QueryError
 from services.plans import SETTLE_S, Followed, OpenSession, PlanStep, RunStep, run_plan
@@ -59,8 +59,8 @@ from services.vision.core import TargetTracker, VisionLoop
 from services.world.core import WorldLoop
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
+from sim.renderers import sim_world, virtual_sapien
 from sim.scene import FixationScene
-from sim.world import SimWorld
 
 Deliver = Callable[[bytes, bytes | None], None]
 T = TypeVar("T")
@@ -126,6 +126,18 @@ class VirtualNetwork:
         self.answers: dict[str, Answer] = {}
         self.alive: set[str] = set()
         self.taps: list[Callable[[str, bytes, bytes | None, float], None]] = []
+        self.watchers: list[tuple[str, Callable[[str, bool], None]]] = []
+
+    def held(self, entries: list[T], entry: T) -> Declared:
+        """`entry` in `entries` until undeclared."""
+        entries.append(entry)
+
+        class Held:
+            def undeclare(self) -> None:
+                if entry in entries:
+                    entries.remove(entry)
+
+        return Held()
 
     def endpoint(self, clock: ServiceClock) -> VirtualBus:
         """One service's Bus, stamping arrivals on its clock."""
@@ -189,6 +201,44 @@ class VirtualBus:
 
     def declare_liveliness(self, key: str) -> None:
         self.network.alive.add(key)
+        for key_expr, on_change in self.network.watchers:
+            if key_matches(key_expr, key):
+                on_change(key, True)
+
+    def tap(self, key_expr: str, on_sample: Callable[[Sample], None]) -> Declared:
+        """Called at each publication it matches, with the sample's arrival (no event on
+        the time line: a tap only records)."""
+        clock, matches = self.clock, functools.lru_cache(maxsize=256)(
+            functools.partial(key_matches, key_expr))
+
+        def heard(key: str, payload: bytes, attachment: bytes | None, arrives_s: float) -> None:
+            if matches(key):
+                on_sample(Sample(key, payload, attachment, None, clock.reading_at(arrives_s)))
+
+        return self.network.held(self.network.taps, heard)
+
+    def watch_liveliness(self, key_expr: str, on_change: Callable[[str, bool], None]
+                         ) -> Declared:
+        for key in sorted(self.network.alive):  # the tokens already there, as Zenoh says them
+            if key_matches(key_expr, key):
+                on_change(key, True)
+        return self.network.held(self.network.watchers, (key_expr, on_change))
+
+    def is_alive(self, key: str) -> bool:
+        return key in self.network.alive
+
+    def ask_all(self, key_expr: str) -> list[Sample]:
+        replies = []
+        for key, handler in self.network.answers.items():
+            if key_matches(key_expr, key):
+                try:
+                    out = handler({})
+                except QueryError:
+                    continue
+                payload = (encode(out) if isinstance(out, msgspec.Struct)
+                           else out.encode() if isinstance(out, str) else out)
+                replies.append(Sample(key, payload, None, None, self.clock.now_s()))
+        return replies
 
 
 @dataclass
@@ -227,7 +277,7 @@ class VirtualLab:
 
     def __init__(self, config: ServiceConfig, *, timing: VirtualTiming | None = None,
                  clocks: Mapping[str, tuple[float, float]] = CLOCKS,
-                 arm_limit_scale: float = 1.0) -> None:
+                 arm_limit_scale: float = 1.0, renderer: str = "projection") -> None:
         self.config = config
         self.timing = timing = timing or VirtualTiming()
         self.keys = keys = Keys(config.prefix)
@@ -240,7 +290,7 @@ class VirtualLab:
         self.timings = Timings()
         self._recording: _Recording | None = None
         self.network.taps.append(self._record)
-        self._build_world(arm_limit_scale)
+        self._build_world(arm_limit_scale, renderer)
         self._build_vision()
         self._build_head()
         self._build_robot(arm_limit_scale)
@@ -259,23 +309,24 @@ class VirtualLab:
 
     @classmethod
     def started(cls, config: ServiceConfig | None = None, *, seed: int = 0,
-                arm_limit_scale: float = 1.0) -> VirtualLab:
+                arm_limit_scale: float = 1.0, renderer: str = "projection") -> VirtualLab:
         """A lab with this configuration (None: the lab's defaults, protocol.config
         .load_config) and world seed, run for a second so that the loop has locked on to
         the target."""
         config = config or load_config(None)
         lab = cls(msgspec.structs.replace(config, world=msgspec.structs.replace(
-            config.world, seed=seed)), arm_limit_scale=arm_limit_scale)
+            config.world, seed=seed)), arm_limit_scale=arm_limit_scale, renderer=renderer)
         lab.advance(1.0)
         return lab
 
     # --- the services: their cores' loops, at their rates ------------------------------------
 
-    def _build_world(self, arm_limit_scale: float) -> None:
+    def _build_world(self, arm_limit_scale: float, renderer: str) -> None:
         world_config = self.config.world
         world_config = msgspec.structs.replace(
             world_config, arm_limit_scale=world_config.arm_limit_scale * arm_limit_scale)
-        self.world = world = SimWorld(world_config, self.config.optics)
+        self.world = world = sim_world(world_config, self.config.optics, renderer,
+                                       virtual_sapien(self.config.vision.search_margin_deg))
         clock, sched, timings = self.clocks["world"], self.scheduler, self.timings
         self.world_loop = loop = WorldLoop(self.network.endpoint(clock), self.keys, world,
                                            clock.now_s)
@@ -364,6 +415,7 @@ class VirtualLab:
                 **dataclasses.asdict(self.timing), "plant_delay_s": self.timing.plant_delay_s}}
             if service == "world":
                 details.update(renderer=self.world.renderer.name,
+                               renderer_settings=self.world.renderer.settings(),
                                physics_rate_hz=1 / self.world.dt_s,
                                focal_mm=self.world.focal_mm)
             writer.add_config(service, config_record(service, "virtual", config, details))

@@ -25,11 +25,12 @@ import queue
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
+import zenoh
 
+from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import SessionInfo
 from services.bus import Declared, Sample
@@ -50,7 +51,13 @@ from services.recorder.store import (
     open_session,
     sessions_dir,
 )
-from services.runner import ServiceContext, run_service, service_main, service_parser
+from services.runner import (
+    ServiceContext,
+    query_params,
+    run_service,
+    service_main,
+    service_parser,
+)
 from services.session_fetch import Checksums, answer_fetch
 
 NAME = "recorder"
