@@ -79,8 +79,8 @@ def predicted_boundary(model: FixationModel, config: ServiceConfig, focal_mm: fl
 Probing = Callable[[str, float, float | None], Probe]
 
 
-def virtual_probe(focal_mm: float, seed: int = 0) -> Probing:
-    """One run per probe, each in a fresh virtual lab."""
+def virtual_probe(focal_mm: float, seed: int = 0, renderer: str = "projection") -> Probing:
+    """One run per probe, each in a fresh virtual lab drawing its fields with `renderer`."""
     from services.virtual import VirtualLab
 
     def probe(kind: str, value: float, freq_hz: float | None) -> Probe:
@@ -91,7 +91,7 @@ def virtual_probe(focal_mm: float, seed: int = 0) -> Probing:
                             cycles=max(3, math.ceil(SINUSOID_MOTION_S / period)))
         else:
             step = ramp(value, focal_mm)
-        lab = VirtualLab.started(seed=seed, arm_limit_scale=ARM_LIMIT_SCALE)
+        lab = VirtualLab.started(seed=seed, arm_limit_scale=ARM_LIMIT_SCALE, renderer=renderer)
         try:
             run = lab.run(step.params, focal_mm=focal_mm, folder=None, name=step.name)
         except MotionRefused as exc:

@@ -10,11 +10,14 @@
   is tested against; far too slow on a CPU for live fields (sim/render_cost.py measures it).
 
 `expose` renders the sub-steps of one exposure and averages them, so fast motion blurs as on
-a real CCD, then adds seeded sensor noise and quantizes to mono8.
+a real CCD, then adds seeded sensor noise and quantizes to mono8. A renderer whose sub-steps
+are costly (SAPIEN's on a CPU) may render them further apart (`blur_step_px`): each then
+stands for its share of the exposure, swept in the image along the target's motion over it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import subprocess
@@ -36,6 +39,7 @@ FloatArray = npt.NDArray[np.float64]
 Image = npt.NDArray[np.float32]
 Mono8 = npt.NDArray[np.uint8]
 BACKGROUND_LEVEL = 120.0
+RENDERERS = ("projection", "sapien")  # what a virtual world's fields can be drawn with
 
 
 class Renderer(Protocol):
@@ -43,9 +47,14 @@ class Renderer(Protocol):
     adding the image into `total` (so an exposure sums its sub-steps without copies)."""
 
     name: str
+    blur_step_px: float  # sub-steps this far apart in the image at most (see exposure_plan)
 
     def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
                     k: Intrinsics) -> None:
+        ...
+
+    def settings(self) -> dict[str, object]:
+        """What draws the fields (its name first), for a session's metadata."""
         ...
 
 
@@ -80,12 +89,16 @@ class ProjectionRenderer:
 
     def __init__(self, texture: Mono8, plate_size_m: float,
                  background_level: float = BACKGROUND_LEVEL) -> None:
+        self.blur_step_px = BLUR_STEP_PX
         self.plate_size_m = plate_size_m
         self.background_level = background_level
         self._pyramid: list[Any] = [texture]
         while min(self._pyramid[-1].shape) > 8:
             self._pyramid.append(cv2.pyrDown(self._pyramid[-1]))
         self._pyramid = [level.astype(np.float32) for level in self._pyramid]
+
+    def settings(self) -> dict[str, object]:
+        return {"renderer": self.name, "blur_step_px": self.blur_step_px}
 
     def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
                     k: Intrinsics) -> None:
@@ -159,7 +172,9 @@ class SapienRenderer:
     name = "sapien"
 
     def __init__(self, scene: FixationScene, width_px: int, height_px: int,
-                 background_level: float = BACKGROUND_LEVEL, shader: str = "default") -> None:
+                 background_level: float = BACKGROUND_LEVEL, shader: str = "default",
+                 blur_step_px: float | None = None, window_margin_deg: float | None = None
+                 ) -> None:
         import sapien
 
         if shader not in SAPIEN_SHADERS:
@@ -167,6 +182,14 @@ class SapienRenderer:
         self._sapien = sapien
         self._scene = scene.scene
         self.shader = shader
+        self.blur_step_px = BLUR_STEP_PX if blur_step_px is None else blur_step_px
+        # Render only a window about the plate (None: the whole field): the plate's own size
+        # plus this margin on each side, which covers what the matcher reads when it tracks
+        # (its search window about the last position: services/vision/core.py). The rest of
+        # the field is the backdrop's grey.
+        self.window_margin_deg = window_margin_deg
+        self.background_level = background_level
+        self._plate_size_m = scene.layout.plate_size_m
         # (a global setting of SAPIEN's, read when a camera is made)
         sapien.render.set_camera_shader_dir(shader)
         self._scene.set_ambient_light([1.0, 1.0, 1.0])
@@ -197,15 +220,47 @@ class SapienRenderer:
         self._backdrop = sapien.Entity()
         self._backdrop.add_component(backdrop)
         self._scene.add_entity(self._backdrop)
-        self._camera = sapien.render.RenderCameraComponent(width_px, height_px)
-        self._camera.near, self._camera.far = 0.05, 100.0
+        # One camera per picture size (SAPIEN's size is fixed when a camera is made).
+        self._cameras: dict[tuple[int, int], Any] = {}
         self._camera_entity = sapien.Entity()
-        self._camera_entity.add_component(self._camera)
         self._scene.add_entity(self._camera_entity)
+        self._camera_for(width_px, height_px)
         # Plate frame (x right, y up, z toward the camera) -> plane frame (normal +x).
         self._plate_to_plane = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0],
                                          [1.0, 0.0, 0.0, PLATE_FACE_M], [0.0, 0.0, 0.0, 1.0]])
         self._luma = np.array([0.299, 0.587, 0.114], np.float32)
+
+    def settings(self) -> dict[str, object]:
+        """What drew the fields, for a session's metadata."""
+        return {"renderer": self.name, "shader": self.shader, "blur_step_px": self.blur_step_px,
+                "window_margin_deg": self.window_margin_deg}
+
+    def _camera_for(self, width_px: int, height_px: int) -> Any:
+        camera = self._cameras.get((width_px, height_px))
+        if camera is None:
+            camera = self._sapien.render.RenderCameraComponent(width_px, height_px)
+            camera.near, camera.far = 0.05, 100.0
+            self._camera_entity.add_component(camera)
+            self._cameras[(width_px, height_px)] = camera
+        return camera
+
+    def window(self, camera_pose: FloatArray, target_pose: FloatArray, k: Intrinsics
+               ) -> tuple[int, int, int, int]:
+        """The part of the field rendered (x0, y0, width, height): all of it, or a window
+        about the plate's centre whose size depends only on the focal length and distance
+        (rounded up to 32 px, so that a run needs few camera sizes)."""
+        if self.window_margin_deg is None:
+            return 0, 0, k.width_px, k.height_px
+        distance_m = float(np.linalg.norm(target_pose[:3, 3] - camera_pose[:3, 3]))
+        half_px = (self._plate_size_m / distance_m * k.fx_px / 2.0
+                   + math.radians(self.window_margin_deg) * k.fx_px)
+        side = 32 * math.ceil(2.0 * half_px / 32)
+        width, height = min(side, k.width_px), min(side, k.height_px)
+        ahead = np.dot(target_pose[:3, 3] - camera_pose[:3, 3], camera_pose[:3, 0]) > 0
+        u, v = target_centre_px(target_pose, camera_pose, k) if ahead else (k.cx_px, k.cy_px)
+        x0 = int(np.clip(round(u - width / 2.0), 0, k.width_px - width))
+        y0 = int(np.clip(round(v - height / 2.0), 0, k.height_px - height))
+        return x0, y0, width, height
 
     def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
                     k: Intrinsics) -> None:
@@ -216,16 +271,24 @@ class SapienRenderer:
         behind[:3, 3] = camera_pose[:3, 3] + camera_pose[:3, 0] * 20.0
         self._backdrop.set_pose(pose(behind @ np.diag([-1.0, -1.0, 1.0, 1.0])))
         self._camera_entity.set_pose(pose(camera_pose))
-        self._camera.set_focal_lengths(k.fx_px, k.fy_px)
+        x0, y0, width, height = self.window(camera_pose, target_pose, k)
+        camera = self._camera_for(width, height)
+        camera.set_focal_lengths(k.fx_px, k.fy_px)
         # SAPIEN's principal point is in continuous image coordinates (pixel i spans [i, i+1),
         # its centre at i + 0.5); ours puts pixel centres at integers (sim/camera.py). Given
-        # ours unchanged, its image sat half a pixel up and left.
-        self._camera.set_principal_point(k.cx_px + 0.5, k.cy_px + 0.5)
+        # ours unchanged, its image sat half a pixel up and left. A window moves it by its
+        # corner.
+        camera.set_principal_point(k.cx_px + 0.5 - x0, k.cy_px + 0.5 - y0)
         self._scene.update_render()
-        self._camera.take_picture()
-        rgb = np.asarray(self._camera.get_picture("Color"), dtype=np.float32)[..., :3]
+        camera.take_picture()
+        rgb = np.asarray(camera.get_picture("Color"), dtype=np.float32)[..., :3]
         linear = np.power(np.clip(rgb, 0.0, 1.0), SAPIEN_GAMMA)
-        total += (linear @ self._luma) * 255.0
+        grey = (linear @ self._luma) * 255.0
+        if (width, height) == (k.width_px, k.height_px):
+            total += grey
+        else:
+            total += self.background_level
+            total[y0:y0 + height, x0:x0 + width] += grey - self.background_level
 
 
 class SensorNoise:
@@ -256,33 +319,86 @@ class SensorNoise:
 BLUR_STEP_PX = 1.0
 
 
-def blur_samples(samples: Sequence[tuple[FloatArray, FloatArray]], k: Intrinsics
-                 ) -> list[tuple[FloatArray, FloatArray]]:
-    """The sub-steps worth rendering: evenly spaced ones, as many as the target's motion in
-    the image over the exposure needs (one per BLUR_STEP_PX, all of them at most); a still
-    target is rendered once."""
+def blur_samples(samples: Sequence[tuple[FloatArray, FloatArray]], k: Intrinsics,
+                 step_px: float = BLUR_STEP_PX) -> list[int]:
+    """The indices of the sub-steps worth rendering: evenly spaced ones, one per `step_px`
+    the target moves in the image over the exposure (all of them at most); a still target is
+    rendered once."""
     first, last = samples[0], samples[-1]
     moved_px = float(np.linalg.norm(target_centre_px(last[1], last[0], k)
                                     - target_centre_px(first[1], first[0], k)))
-    count = min(len(samples), max(1, math.ceil(moved_px / BLUR_STEP_PX) + 1))
+    count = min(len(samples), max(1, math.ceil(moved_px / step_px) + 1))
     if count == len(samples):
-        return list(samples)
-    picks = np.rint(np.linspace(0, len(samples) - 1, count)).astype(int)
-    return [samples[i] for i in picks]
+        return list(range(len(samples)))
+    return [int(i) for i in np.rint(np.linspace(0, len(samples) - 1, count))]
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class SubStep:
+    """A sub-step rendered: the sample drawn, its share of the exposure, and the sweep that
+    spreads it over the samples it stands for (None: it stands for itself)."""
+
+    index: int
+    weight: float
+    sweep: Image | None = None
+    anchor: tuple[int, int] = (0, 0)  # the sweep kernel's origin, (x, y)
+
+
+def exposure_plan(samples: Sequence[tuple[FloatArray, FloatArray]], k: Intrinsics,
+                  step_px: float = BLUR_STEP_PX) -> list[SubStep]:
+    """What `expose` renders. Sub-steps up to BLUR_STEP_PX apart (blur_samples) are averaged
+    as they are. Further apart, the samples are split in runs of neighbours, each rendered at
+    its middle sample and swept (a kernel of the shifts, bilinear) to where the target is in
+    the image at each of its samples: exact where the run's motion in the image is a shift
+    (the head's pan, the target's arc over a few pixels)."""
+    picks = blur_samples(samples, k, max(step_px, BLUR_STEP_PX))
+    if step_px <= BLUR_STEP_PX or len(picks) == len(samples):
+        return [SubStep(i, 1.0 / len(picks)) for i in picks]
+    centres = np.array([target_centre_px(t, c, k) for c, t in samples])
+    plan = []
+    for run in np.array_split(np.arange(len(samples)), len(picks)):
+        middle = int(run[len(run) // 2])
+        shifts = centres[run] - centres[middle]
+        low = np.floor(shifts.min(axis=0)).astype(int)
+        high = np.floor(shifts.max(axis=0)).astype(int) + 1
+        size = high - low + 1
+        kernel = np.zeros((size[1], size[0]), np.float32)
+        for sx, sy in shifts:
+            fx, fy = sx - math.floor(sx), sy - math.floor(sy)
+            x, y = math.floor(sx) - low[0], math.floor(sy) - low[1]
+            kernel[y, x] += (1 - fx) * (1 - fy)
+            kernel[y, x + 1] += fx * (1 - fy)
+            kernel[y + 1, x] += (1 - fx) * fy
+            kernel[y + 1, x + 1] += fx * fy
+        kernel /= kernel.sum()
+        # cv2.filter2D correlates: out(p) = sum kernel(q) in(p + q - anchor); a shift s needs
+        # in(p - s), so the kernel is flipped about its origin.
+        flipped = np.ascontiguousarray(kernel[::-1, ::-1])
+        anchor = (int(high[0]), int(high[1]))
+        plan.append(SubStep(middle, len(run) / len(samples), flipped, anchor))
+    return plan
 
 
 def expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
            k: Intrinsics, *, noise_dn: float, noise: SensorNoise | None) -> Mono8:
     """One field: the mean of the sub-step renders over the exposure (as many as the motion
-    needs, see blur_samples), plus Gaussian sensor noise of `noise_dn` grey levels (seeded,
-    so a seed gives the same frames)."""
+    and the renderer's blur_step_px need, see exposure_plan), plus Gaussian sensor noise of
+    `noise_dn` grey levels (seeded, so a seed gives the same frames)."""
     if not samples:
         raise ValueError("an exposure needs at least one sub-step")
     total = np.zeros((k.height_px, k.width_px), np.float32)
-    rendered = blur_samples(samples, k)
-    for camera_pose, target_pose in rendered:
-        renderer.render_into(total, camera_pose, target_pose, k)
-    total /= len(rendered)
+    plan = exposure_plan(samples, k, renderer.blur_step_px)
+    swept = np.empty_like(total) if any(s.sweep is not None for s in plan) else None
+    for step in plan:
+        camera_pose, target_pose = samples[step.index]
+        if step.sweep is None or swept is None:
+            renderer.render_into(total, camera_pose, target_pose, k)
+            continue
+        swept.fill(0.0)
+        renderer.render_into(swept, camera_pose, target_pose, k)
+        total += cv2.filter2D(swept, -1, step.sweep, anchor=step.anchor,
+                              borderType=cv2.BORDER_REPLICATE) * (step.weight * len(plan))
+    total /= len(plan)
     if noise_dn > 0 and noise is not None:
         noise.add_to(total, noise_dn)
     np.clip(total, 0.0, 255.0, out=total)

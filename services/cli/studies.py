@@ -29,7 +29,7 @@ def _carry_out_campaign(campaign: campaigns.Campaign, args: argparse.Namespace) 
 
     t0 = time.monotonic()
     if args.virtual:
-        execute, virtual_lab = virtual_executor(args.seed)
+        execute, virtual_lab = virtual_executor(args.seed, args.renderer)
         carry_out(campaign, execute, progress=not args.quiet)
         t = virtual_lab.timings
         campaign.add_timings({"wall_s": time.monotonic() - t0, "lab_s": t.lab_s,
@@ -60,6 +60,10 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         steps = plan_named(args.plan)
     except PlanError as exc:
         print(f"fixlab campaign: {exc}", file=sys.stderr)
+        return 2
+    if args.renderer != "projection" and not args.virtual:
+        print("fixlab campaign: --renderer is for --virtual runs; the live lab's renderer is "
+              "world.renderer (see `fixlab doctor`)", file=sys.stderr)
         return 2
     stem = Path(args.plan).stem if args.plan.endswith(".toml") else args.plan
     out = Path(args.out) if args.out else lab.fixlab_home() / "campaigns" / (
@@ -115,11 +119,15 @@ def cmd_validate(args: argparse.Namespace) -> int:
         return 2
     try:
         result = validate(args.focal_mm, args.freq_hz, ramps=not args.no_ramps, model=model,
-                          config=config, probe=virtual_probe(args.focal_mm, args.seed),
+                          config=config,
+                          probe=virtual_probe(args.focal_mm, args.seed, args.renderer),
                           quiet=args.quiet)
     except KeyboardInterrupt:
         print("fixlab validate: interrupted", file=sys.stderr)
         return 130
+    except RuntimeError as exc:  # SAPIEN's renderer asked for where it cannot run
+        print(f"fixlab validate: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out) if args.out else lab.fixlab_home() / "validation" / f"{args.focal_mm:g}mm"
     out.mkdir(parents=True, exist_ok=True)
     (out / "validation.json").write_text(json.dumps(result.to_json(), indent=2))
@@ -143,6 +151,7 @@ def add_commands(sub: Subcommands) -> None:
     campaign.add_argument("--seed", type=int, default=0,
                           help="the virtual world's seed (default 0)")
     campaign.add_argument("--quiet", action="store_true", help="no progress display")
+    renderer_flag(campaign)
     serve_flags(campaign)
     campaign.set_defaults(run=cmd_campaign)
 
@@ -160,4 +169,14 @@ def add_commands(sub: Subcommands) -> None:
     check.add_argument("--out", metavar="DIR", help="where to write validation.json and the "
                        "figure (default $FIXLAB_HOME/validation/<F>mm)")
     check.add_argument("--quiet", action="store_true", help="no progress display")
+    renderer_flag(check)
     check.set_defaults(run=cmd_validate)
+
+
+def renderer_flag(parser: argparse.ArgumentParser) -> None:
+    from sim.render import RENDERERS
+
+    parser.add_argument("--renderer", choices=RENDERERS, default="projection",
+                        help="what draws the virtual camera's fields: fixlab's projection "
+                             "renderer (default, fast) or SAPIEN's (needs a Vulkan device, "
+                             "see `fixlab doctor`; slow on a CPU)")
