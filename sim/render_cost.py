@@ -1,9 +1,10 @@
 """What a field costs to render: the measurement behind the live world's choice of renderer.
 
 A field is the mean of the sub-step renders of its exposure (sim.render.expose); a target
-that moves renders every sub-step, so the cost that matters is that of all of them. Here a
-field is the head panning at 30 deg/s through one exposure at the physics rate, every
-sub-step rendered.
+that moves renders as many sub-steps as the renderer's blur_step_px asks, so the cost that
+matters is that of all of them. Here a field is the head panning at 30 deg/s through one
+exposure at the physics rate, rendered by `expose` (every sub-step at blur_step_px = 1;
+the virtual runner's SAPIEN settings render fewer, sim/renderers.py).
 
 SAPIEN's renderer is measured in a child process (`python -m sim.render_cost`): creating a
 render system where there is no usable device can abort the process that tried, and the
@@ -29,7 +30,14 @@ import numpy as np
 
 from protocol.messages import Optics
 from sim.camera import Intrinsics, intrinsics
-from sim.render import SAPIEN_SHADERS, FloatArray, Image, Renderer
+from sim.render import (
+    BLUR_STEP_PX,
+    SAPIEN_SHADERS,
+    FloatArray,
+    Renderer,
+    expose,
+    exposure_plan,
+)
 from sim.scene import FixationScene
 
 PAN_RATE_DPS = 30.0  # fast enough that every sub-step is worth rendering (blur_samples)
@@ -57,14 +65,12 @@ def exposure_samples(scene: FixationScene, exposure_s: float,
 def field_costs_s(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
                   k: Intrinsics, fields: int, *, give_up_above_s: float = math.inf
                   ) -> list[float]:
-    """Wall time of each of `fields` field renders (every sample of the exposure); stops
-    early after a field that took longer than `give_up_above_s`."""
-    total: Image = np.zeros((k.height_px, k.width_px), np.float32)
+    """Wall time of each of `fields` fields of this exposure (sim.render.expose, noiseless);
+    stops early after a field that took longer than `give_up_above_s`."""
     costs: list[float] = []
     for _ in range(fields):
         t0 = time.perf_counter()
-        for camera_pose, target_pose in samples:
-            renderer.render_into(total, camera_pose, target_pose, k)
+        expose(renderer, samples, k, noise_dn=0.0, noise=None)
         costs.append(time.perf_counter() - t0)
         if costs[-1] > give_up_above_s:
             break
@@ -78,7 +84,10 @@ class SapienCost:
     device: bool
     detail: str  # the device's name, or the error SAPIEN gave
     shader: str = ""
-    sub_steps: int = 0
+    sub_steps: int = 0  # physics steps in the exposure
+    renders: int = 0  # of them rendered per field (sim.render.exposure_plan)
+    blur_step_px: float = BLUR_STEP_PX
+    window_margin_deg: float | None = None  # None: the whole field rendered
     first_render_s: float = 0.0  # shader compilation, not counted in field_s
     field_s: list[float] = field(default_factory=list)
     timed_out_s: float = 0.0  # the probe was stopped after this long, before any field
@@ -86,12 +95,16 @@ class SapienCost:
 
 def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 24.5,
                  shader: str = "minimal", give_up_above_s: float = math.inf,
+                 blur_step_px: float = BLUR_STEP_PX, window_margin_deg: float | None = None,
                  timeout_s: float = PROBE_TIMEOUT_S, env: dict[str, str] | None = None
                  ) -> SapienCost:
     """Measure SAPIEN's renderer in a child process (see the module's docstring)."""
     command = [sys.executable, "-m", "sim.render_cost", "--fields", str(fields),
                "--exposure-s", repr(exposure_s), "--focal-mm", repr(focal_mm),
-               "--shader", shader, "--give-up-above-s", repr(give_up_above_s)]
+               "--shader", shader, "--give-up-above-s", repr(give_up_above_s),
+               "--blur-step-px", repr(blur_step_px)]
+    if window_margin_deg is not None:
+        command += ["--window-margin-deg", repr(window_margin_deg)]
     try:
         done = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s,
                               env=env)
@@ -100,7 +113,8 @@ def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 2
         out = late.stdout.decode() if isinstance(late.stdout, bytes) else (late.stdout or "")
         device = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
         name = str(device[0]["detail"]) if device else "a Vulkan device it had not named yet"
-        return SapienCost(device=True, detail=name, shader=shader, timed_out_s=timeout_s)
+        return SapienCost(device=True, detail=name, shader=shader, blur_step_px=blur_step_px,
+                          window_margin_deg=window_margin_deg, timed_out_s=timeout_s)
     except OSError as exc:
         return SapienCost(device=False, detail=f"could not run the SAPIEN probe: {exc}")
     lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
@@ -109,11 +123,7 @@ def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 2
         return SapienCost(device=False, detail=f"the SAPIEN probe failed "
                                                f"(exit {done.returncode}): {tail}")
     found = json.loads(lines[-1])
-    return SapienCost(device=bool(found["device"]), detail=str(found["detail"]),
-                      shader=str(found.get("shader", shader)),
-                      sub_steps=int(found.get("sub_steps", 0)),
-                      first_render_s=float(found.get("first_render_s", 0.0)),
-                      field_s=[float(v) for v in found.get("field_s", [])])
+    return SapienCost(**{**asdict(SapienCost(device=False, detail="")), **found})
 
 
 # A SAPIEN probe costs up to PROBE_TIMEOUT_S of a core at every world start, and its answer
@@ -173,7 +183,8 @@ def _device_name(sapien: object) -> str:
 
 
 def _probe(fields: int, exposure_s: float, focal_mm: float, shader: str,
-           give_up_above_s: float) -> SapienCost:
+           give_up_above_s: float, blur_step_px: float, window_margin_deg: float | None
+           ) -> SapienCost:
     import sapien
 
     from sim.render import SapienRenderer
@@ -186,7 +197,8 @@ def _probe(fields: int, exposure_s: float, focal_mm: float, shader: str,
     print(json.dumps({"device": True, "detail": name}), flush=True)
     optics = Optics()
     scene = FixationScene(render_system=system)
-    renderer = SapienRenderer(scene, optics.width_px, optics.height_px, shader=shader)
+    renderer = SapienRenderer(scene, optics.width_px, optics.height_px, shader=shader,
+                              blur_step_px=blur_step_px, window_margin_deg=window_margin_deg)
     k = intrinsics(optics, focal_mm)
     samples = exposure_samples(scene, exposure_s)
     t0 = time.perf_counter()
@@ -194,6 +206,8 @@ def _probe(fields: int, exposure_s: float, focal_mm: float, shader: str,
     first_s = time.perf_counter() - t0
     costs = field_costs_s(renderer, samples, k, fields, give_up_above_s=give_up_above_s)
     return SapienCost(device=True, detail=name, shader=shader, sub_steps=len(samples),
+                      renders=len(exposure_plan(samples, k, blur_step_px)),
+                      blur_step_px=blur_step_px, window_margin_deg=window_margin_deg,
                       first_render_s=first_s, field_s=costs)
 
 
@@ -204,9 +218,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--focal-mm", type=float, default=24.5)
     parser.add_argument("--shader", default="minimal", choices=SAPIEN_SHADERS)
     parser.add_argument("--give-up-above-s", type=float, default=math.inf)
+    parser.add_argument("--blur-step-px", type=float, default=BLUR_STEP_PX)
+    parser.add_argument("--window-margin-deg", type=float, default=None)
     args = parser.parse_args(argv)
     cost = _probe(args.fields, args.exposure_s, args.focal_mm, args.shader,
-                  args.give_up_above_s)
+                  args.give_up_above_s, args.blur_step_px, args.window_margin_deg)
     print(json.dumps(asdict(cost)), flush=True)
     # A process that failed to make a render system can abort in SAPIEN's exit handlers:
     # the answer is out, so leave without them.

@@ -1,12 +1,15 @@
-"""The lab itself: `fixlab up`, `down`, `status`, `certs` (the supervisor is services/lab.py)."""
+"""The lab itself: `fixlab up`, `down`, `status`, `certs`, `doctor` (the supervisor is
+services/lab.py)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import time
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, KEY_TABLE, Keys, markdown_table
 from services import lab, security
@@ -90,6 +93,106 @@ def cmd_view(args: argparse.Namespace) -> int:
         session.close()
 
 
+def _cost_ms(field_s: list[float]) -> dict[str, Any]:
+    from services.world.core import percentile
+
+    ms = [v * 1000.0 for v in field_s]
+    return {"fields": len(ms), "median_ms": round(percentile(ms, 0.5), 2) if ms else None,
+            "p99_ms": round(percentile(ms, 0.99), 2) if ms else None}
+
+
+def doctor_report(config_path: Path | None, fields: int, timeout_s: float) -> dict[str, Any]:
+    """What `fixlab doctor` says: SAPIEN's device (or why none), what a field costs with the
+    live lab's and the virtual runner's settings (sim.render_cost, cached a day), and the
+    renderer each will use (the live one by services.world.core.choose_renderer)."""
+    from protocol.config import load_config
+    from services.world import LIVE_SHADER
+    from services.world.core import choose_renderer
+    from sim.render_cost import exposure_samples, field_costs_s, probe_sapien_cached
+    from sim.renderers import virtual_sapien
+    from sim.world import SimWorld
+
+    config = load_config(config_path)
+    settings = config.world
+    exposure_s = min(settings.exposure_s, 1.0 / settings.field_rate_hz)
+    world = SimWorld(settings, config.optics)
+    projection_s = field_costs_s(world.renderer, exposure_samples(world.scene, exposure_s),
+                                 world.intrinsics, max(fields, 20))
+    common = {"exposure_s": exposure_s, "focal_mm": settings.focal_mm, "timeout_s": timeout_s}
+    live, live_from = probe_sapien_cached(fields, now_s=time.time(), shader=LIVE_SHADER,
+                                          **common)
+    chosen = virtual_sapien(config.vision.search_margin_deg)
+    virtual, virtual_from = (live, live_from) if not live.device else probe_sapien_cached(
+        fields, now_s=time.time(), shader=chosen.shader, blur_step_px=chosen.blur_step_px,
+        window_margin_deg=chosen.window_margin_deg, **common)
+    try:
+        choice: dict[str, Any] = choose_renderer(
+            settings.renderer, field_rate_hz=settings.field_rate_hz, projection_s=projection_s,
+            sapien=live).details()
+    except ValueError as exc:  # RendererRefused: world.renderer = sapien cannot run here
+        choice = {"renderer": None, "renderer_reason": f"the world would not start: {exc}"}
+
+    def sapien_cost(cost: Any, measured: str) -> dict[str, Any]:
+        return {"shader": cost.shader, "sub_steps": cost.sub_steps, "renders": cost.renders,
+                "blur_step_px": cost.blur_step_px, "window_margin_deg": cost.window_margin_deg,
+                "first_render_s": round(cost.first_render_s, 2),
+                "timed_out_s": cost.timed_out_s, "measured": measured, **_cost_ms(cost.field_s)}
+
+    return {
+        "sapien": {"device": live.device, "detail": live.detail},
+        "settings": {"focal_mm": settings.focal_mm, "exposure_s": exposure_s,
+                     "pan_rate_dps": 30.0, "width_px": config.optics.width_px,
+                     "height_px": config.optics.height_px,
+                     "field_rate_hz": settings.field_rate_hz},
+        "projection": _cost_ms(projection_s),
+        "live": {"asked": settings.renderer, **choice,
+                 "sapien_cost": sapien_cost(live, live_from) if live.device else None},
+        "virtual": {"default": "projection",
+                    "sapien": "available with --renderer sapien" if live.device
+                    else f"unavailable: {live.detail}",
+                    "sapien_cost": sapien_cost(virtual, virtual_from) if live.device else None},
+    }
+
+
+def cmd_doctor(args: argparse.Namespace) -> int:
+    if args.fresh:
+        from sim.render_cost import probe_cache_path
+
+        probe_cache_path().unlink(missing_ok=True)
+    report = doctor_report(args.config, args.fields, args.timeout_s)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+
+    def cost(c: dict[str, Any]) -> str:
+        if not c["fields"]:
+            return "no field measured"
+        return f"median {c['median_ms']:.1f} ms, p99 {c['p99_ms']:.1f} ms ({c['fields']} fields)"
+
+    def sapien_line(c: dict[str, Any]) -> str:
+        if c["timed_out_s"]:
+            return f"no field within {c['timed_out_s']:g} s (its first render compiles shaders)"
+        window = ("the whole field" if c["window_margin_deg"] is None
+                  else f"a window +-{c['window_margin_deg']:g} deg about the plate")
+        return (f"{cost(c)}; {c['shader']} shader, {c['renders']} of {c['sub_steps']} sub-steps "
+                f"rendered, {window}; first render {c['first_render_s']:.1f} s ({c['measured']})")
+
+    s, live, virtual = report["settings"], report["live"], report["virtual"]
+    device = report["sapien"]
+    print("SAPIEN's renderer: " + (f"yes, on {device['detail']}" if device["device"]
+                                   else f"no: {device['detail']}"))
+    print(f"a field: {s['width_px']}x{s['height_px']} px, {s['exposure_s'] * 1000:.1f} ms "
+          f"exposure, {s['focal_mm']:g} mm, the head panning at {s['pan_rate_dps']:g} deg/s")
+    print(f"  projection renderer:     {cost(report['projection'])}")
+    if live["sapien_cost"]:
+        print(f"  SAPIEN, live settings:   {sapien_line(live['sapien_cost'])}")
+        print(f"  SAPIEN, virtual runner:  {sapien_line(virtual['sapien_cost'])}")
+    print(f"live lab (world.renderer = {live['asked']}): {live['renderer'] or 'none'}: "
+          f"{live['renderer_reason']}")
+    print(f"virtual runner: projection unless --renderer sapien (SAPIEN: {virtual['sapien']})")
+    return 0
+
+
 def cmd_keys(args: argparse.Namespace) -> int:
     prefix = args.prefix or DEFAULT_PREFIX
     if args.markdown:
@@ -150,6 +253,24 @@ def add_commands(sub: Subcommands) -> None:
                      "fixlab status", "fixlab status --connect tcp/192.168.1.20:7447")
     client_flags(status)
     status.set_defaults(run=cmd_status)
+
+    doctor = command(sub, "doctor", "which renderer this machine has, what a field costs "
+                     "with it, and which the live lab and the virtual runner use",
+                     "fixlab doctor", "fixlab doctor --json", "fixlab doctor --fresh",
+                     details="SAPIEN's renderer is measured in a child process (sim/render_cost.py)"
+                     "; the figure is\nkept a day in ~/.cache/fixlab/sapien-probe.json per "
+                     "setting. The live lab's\nchoice is services.world.core.choose_renderer's "
+                     "on these measurements.")
+    doctor.add_argument("--config", type=Path, help="the lab's configuration TOML (default: "
+                        "the defaults)")
+    doctor.add_argument("--fields", type=int, default=20,
+                        help="fields measured per renderer and setting (default 20)")
+    doctor.add_argument("--timeout-s", type=float, default=180.0,
+                        help="how long SAPIEN's probe may take, its first render included, in "
+                             "s (default 180)")
+    doctor.add_argument("--fresh", action="store_true", help="measure again (drop the cache)")
+    doctor.add_argument("--json", action="store_true", help="print only JSON")
+    doctor.set_defaults(run=cmd_doctor)
 
     keys = command(sub, "keys", "the lab's key space: each key, who publishes it and who "
                    "subscribes", "fixlab keys", "fixlab keys --markdown > keys.md",
