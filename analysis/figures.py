@@ -8,6 +8,7 @@ this module imports nothing of services/.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Protocol
@@ -43,6 +44,17 @@ def _save(figure: Figure, stem: Path) -> list[Path]:
     return paths
 
 
+def with_sigma(value: object, sigma: object = None, digits: int = 4) -> str:
+    """`value ± sigma`, the value rounded where its sigma's second significant digit is;
+    the value alone to `digits` significant digits when there is no sigma; "-" for none."""
+    if not isinstance(value, int | float) or not math.isfinite(value):
+        return "-"
+    if not isinstance(sigma, int | float) or not math.isfinite(sigma) or sigma <= 0:
+        return f"{value:.{digits}g}"
+    decimals = max(0, 1 - math.floor(math.log10(sigma)))
+    return f"{value:.{decimals}f} ± {sigma:.{decimals}f}"
+
+
 def _log_frequency_axis(axes: Axes, low_hz: float, high_hz: float) -> None:
     """A log frequency axis labelled in plain numbers (0.1, 0.2, 0.5, 1, 2 ... Hz)."""
     axes.set_xscale("log")
@@ -56,8 +68,8 @@ def _log_frequency_axis(axes: Axes, low_hz: float, high_hz: float) -> None:
 
 def _fit_label(fit: ModelFit) -> str:
     name = "fitted G(s)" if fit.form == "paper" else "fitted sampled-data model"
-    return (f"{name}: T_A = {fit.T_A_s:.4f} ± {fit.sigma_T_A_s:.4f} s, "
-            f"K_A = {fit.K_A:.1f} ± {fit.sigma_K_A:.1f} 1/s")
+    return (f"{name}: T_A = {with_sigma(fit.T_A_s, fit.sigma_T_A_s)} s, "
+            f"K_A = {with_sigma(fit.K_A, fit.sigma_K_A)} 1/s")
 
 
 def _measured_phase_deg(points: Sequence[SinusoidPoint]) -> npt.NDArray[np.float64]:
@@ -240,7 +252,7 @@ def draw_figure7(ident: Identification) -> Figure:
             for sign in (1, -1):
                 axes.plot(speeds, sign * slope.slope_s * speeds + slope.intercept_deg, "-",
                           color="k", lw=0.8)
-            label = f"{focal:g} mm: slope {slope.slope_s:.4f} ± {slope.sigma_slope_s:.4f} s"
+            label = f"{focal:g} mm: slope {with_sigma(slope.slope_s, slope.sigma_slope_s)} s"
         else:
             label = f"{focal:g} mm: no slope (fewer than 2 velocities)"
         for sign in (1, -1):
@@ -265,8 +277,8 @@ def draw_figure7(ident: Identification) -> Figure:
                     f"{expected:.4f} s)", fontsize=10)
     # Above the panels, where it hides no point.
     figure.legend(handles=handles, fontsize=7, loc="upper center", ncols=4, frameon=False,
-                  bbox_to_anchor=(0.5, 1 - 0.3 / figure.get_figheight()))
-    figure.tight_layout(rect=(0, 0, 1, 1 - 0.55 / figure.get_figheight()))
+                  bbox_to_anchor=(0.5, 1 - 0.28 / figure.get_figheight()))
+    figure.tight_layout(rect=(0, 0, 1, 1 - 0.5 / figure.get_figheight()))
     return figure
 
 

@@ -12,7 +12,6 @@ campaign's folder rebuilds them.
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 import subprocess
@@ -28,6 +27,7 @@ import jinja2
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
+from analysis.figures import with_sigma
 from analysis.optics import fov_deg
 from protocol.config import ServiceConfig
 
@@ -50,17 +50,6 @@ _ENVIRONMENT = jinja2.Environment(
 
 
 # --- numbers ---------------------------------------------------------------------------
-
-
-def with_sigma(value: Any, sigma: Any = None, digits: int = 4) -> str:
-    """`value ± sigma`, the value rounded where its sigma's second significant digit is;
-    the value alone to `digits` significant digits when there is no sigma; "-" for none."""
-    if not isinstance(value, int | float) or not math.isfinite(value):
-        return "-"
-    if not isinstance(sigma, int | float) or not math.isfinite(sigma) or sigma <= 0:
-        return f"{value:.{digits}g}"
-    decimals = max(0, 1 - math.floor(math.log10(sigma)))
-    return f"{value:.{decimals}f} ± {sigma:.{decimals}f}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -328,8 +317,8 @@ def reproduce_command(campaign: Campaign, seeds: list[int]) -> str:
 def render_report(results: dict[str, Any], figures: Iterable[str], campaign: Campaign,
                   *, settings: RunSettings, made_with: Software, page_dir: Path) -> str:
     """The report page as HTML (every value escaped)."""
-    timings = [(name.replace("_s", " (s)"), f"{value:.1f}" if name.endswith("_s") else
-                f"{value:g}") for name, value in campaign.timings.items()]
+    timings = [(f"time: {name[:-2]} (s)", f"{value:.1f}") if name.endswith("_s") else
+               (name, f"{value:,.0f}") for name, value in campaign.timings.items()]
     runs = [{"number": r.index + 1, "name": r.name, "focal_mm": r.focal_mm, "state": r.state,
              "reason": r.reason, "wall_s": r.wall_s,
              "session": Path(r.session).name if r.session else None,
