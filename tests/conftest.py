@@ -22,6 +22,16 @@ from services.experiment import RunError, RunResult, run_experiment
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _interrupt(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # A suite ended by SIGTERM (a CI time limit, `timeout`) tears its fixtures down as on
+    # Ctrl-C, so that the labs they started do not outlive it.
+    signal.signal(signal.SIGTERM, _interrupt)
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
