@@ -30,6 +30,7 @@ from protocol.messages import FixationModel, Optics
 from protocol.paper import PAPER
 
 PHYSICS_RATE_HZ = PAPER.encoder_rate_hz  # the world's physics step rate
+HEAD_LAWS = ("p", "predictive")  # the head controller's control laws (head.law)
 
 
 class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -97,15 +98,43 @@ class VisionConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fie
 class HeadConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """The head controller (`[head]`)."""
 
+    law: str = "p"  # "p": the paper's u = K_C e; "predictive": services/head/laws.py
     K_C: float = PAPER.K_C  # the proportional gain
     rate_hz: float = PAPER.encoder_rate_hz
     hold_after_s: float = 0.2  # no fresh visual error for this long: stop commanding
+    # The predictive law (services/head/laws.py; its loop in analysis/predictive.py).
+    # An alpha-beta estimator on the reconstructed target, once per field. What limits the
+    # prediction is the estimator's lag, not noise (the NCC's sub-pixel noise is ~0.001 deg,
+    # so even beta / T = 72/s makes only ~0.07 deg/s of velocity noise): beta is well above
+    # the steady Kalman gain of a constant-velocity target (0.17 for alpha 0.5, Kalata's
+    # relation), so the velocity follows a 1 Hz target with a few degrees of lag.
+    # analysis/predictive.py: with K_P below, the error at 1 Hz is 0.28 of the amplitude
+    # (the P law's 0.70), the ramp's steady error ~0, at the price of a 5.7 dB gain peak at
+    # 3.7 Hz, where neither law tracks (analysis/predictive.py margins).
+    alpha: float = 0.5
+    beta: float = 1.2
+    # How hard the encoder's own loop (rate = v + K_P (target - pan)) pulls the pan to the
+    # predicted target, 1/s: damped at 1 / (2 sqrt(K_P T_A)) = 0.65 with the motor's
+    # T_A = 25 ms; more follows faster and raises the peak (20/s: 7.6 dB).
+    K_P_per_s: float = 12.0
+    # The age of a visual error when it arrives, to the middle of its exposure: the
+    # vision's T_V less half a field (the error is the exposure's mean).
+    predict_delay_s: float = PAPER.T_V_s - 0.5 / PAPER.field_rate_hz
+    lead_s: float = 0.0  # predict this far past now (0: the pan aims at the target now)
 
     def __post_init__(self) -> None:
-        for name in ("K_C", "rate_hz", "hold_after_s"):
+        if self.law not in HEAD_LAWS:
+            raise ValueError(f"head.law {self.law!r}: one of {', '.join(HEAD_LAWS)}")
+        for name in ("K_C", "rate_hz", "hold_after_s", "alpha", "beta", "K_P_per_s",
+                     "predict_delay_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"head.{name} must be a positive number, not {value!r}")
+        if not 2 * self.alpha + self.beta < 4:
+            raise ValueError("head: the alpha-beta estimator is stable only for "
+                             "2 alpha + beta < 4")
+        if not (math.isfinite(self.lead_s) and self.lead_s >= 0):
+            raise ValueError(f"head.lead_s must be >= 0, not {self.lead_s!r}")
 
 
 class RecorderConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):

@@ -32,6 +32,7 @@ from protocol.messages import (
     ZoomCommand,
 )
 from services.bus import Bus, Sequences, messages
+from services.head.laws import ControlLaw, ProportionalLaw, law_from_config
 from services.params import QueryError, number, only
 from services.reporting import Throttle, shorten
 from sim.camera import intrinsics
@@ -70,8 +71,9 @@ class Command:
 
 class HeadController:
     def __init__(self, *, K_C: float, hold_after_s: float,
-                 plausible: Plausible | None = None) -> None:
+                 plausible: Plausible | None = None, law: ControlLaw | None = None) -> None:
         self.K_C = K_C
+        self.law: ControlLaw = law or ProportionalLaw(K_C)
         self.hold_after_s = hold_after_s
         self.plausible = plausible or Plausible()
         self.pan_deg = 0.0
@@ -83,7 +85,7 @@ class HeadController:
     @classmethod
     def from_config(cls, config: ServiceConfig) -> HeadController:
         return cls(K_C=config.head.K_C, hold_after_s=config.head.hold_after_s,
-                   plausible=Plausible.from_config(config))
+                   plausible=Plausible.from_config(config), law=law_from_config(config))
 
     def on_encoder(self, pan_deg: float, now_s: float | None = None) -> None:
         self.pan_deg = pan_deg
@@ -141,7 +143,11 @@ class HeadController:
             event = ("tracking" if tracking else "holding", why)
             self._tracking = tracking
         value = error.visual_error_deg if error is not None and not error.lost else 0.0
-        return Command(increment_deg=self.K_C * value if tracking else 0.0, tracking=tracking,
+        if not tracking:
+            self.law.reset()
+        increment_deg = (self.law.command(now_s, self.pan_deg, value, self._error_received_s)
+                         if tracking else 0.0)
+        return Command(increment_deg=increment_deg, tracking=tracking,
                        visual_error_deg=value, visual_error_age_s=age_s if error else 0.0,
                        event=event)
 
