@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from analysis.identify import reconstruct_target
 from analysis.optics import fov_deg
 from protocol.messages import CameraField, HeadRecord, Optics, VisionError
 
@@ -146,6 +145,10 @@ class HeadHistory:
     def new_target(self, T_V_s: float, K_V: float) -> tuple[FloatArray, FloatArray]:
         """The reconstructed target, pan(t) + error(t + T_V) / K_V, at the stamps not yet
         returned (those at least T_V old: their later error has arrived)."""
+        # Imported here: the CLI reads ViewRates' defaults to build its parser, and
+        # analysis.identify brings scipy.signal (seconds to import on a loaded machine).
+        from analysis.identify import reconstruct_target
+
         if len(self._rows) < 2:
             return np.empty(0), np.empty(0)
         t, pan, error = (np.array(c) for c in zip(*self._rows, strict=True))

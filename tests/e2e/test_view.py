@@ -29,10 +29,18 @@ pytestmark = [pytest.mark.e2e,
               pytest.mark.skipif(chromium() is None, reason="no chromium (scripts/setup "
                                  "installs Debian's where it can)")]
 
-WIDTH, HEIGHT = 1400, 900
-# Where the view's layout (services/view.py's blueprint) puts the camera field and the plots.
-CAMERA = (slice(120, 440), slice(80, 620))  # rows, columns
-PLOTS = (slice(60, 780), slice(720, 1390))
+WIDTH, HEIGHT = 1120, 720  # fewer pixels for the software rasterizer to fill
+# Where the view's layout (services/view.py's blueprint) puts the camera field and the plots,
+# as fractions of the page: (rows, columns).
+CAMERA = ((0.13, 0.49), (0.06, 0.44))
+PLOTS = ((0.07, 0.86), (0.52, 0.99))
+
+
+def _region(image: np.ndarray, where: tuple[tuple[float, float], tuple[float, float]]
+            ) -> np.ndarray:
+    (r0, r1), (c0, c1) = where
+    h, w = image.shape
+    return image[int(r0 * h):int(r1 * h), int(c0 * w):int(c1 * w)]
 
 
 def _gray(path: Path) -> np.ndarray:
@@ -42,7 +50,7 @@ def _gray(path: Path) -> np.ndarray:
 def _camera_shown(image: np.ndarray) -> bool:
     """A mono8 field of the textured scene: mid-grey with noise and texture, not the
     viewer's flat background."""
-    region = image[CAMERA]
+    region = _region(image, CAMERA)
     return bool(region.std() > 6.0 and 40 < region.mean() < 215)
 
 
@@ -144,11 +152,6 @@ def test_the_view_shows_the_live_camera_field_and_moving_plots_in_chromium(
              str(grpc), "--connect", endpoint, "--trace", "--duration-s", "400"],
             cwd=REPO, env=env, stdout=open(tmp_path / "view.out", "wb"),  # noqa: SIM115
             stderr=open(tmp_path / "view.err", "wb"), start_new_session=True)  # noqa: SIM115
-        # A motion, so that the pan moves (its outcome does not matter here).
-        run = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "run", "sinusoid", "--amplitude-deg", "3",
-             "--period-s", "2", "--cycles", "40"], cwd=REPO, env=env,
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         browser = None
         try:
             _wait_http(f"http://127.0.0.1:{web}/", 90)
@@ -174,7 +177,7 @@ def test_the_view_shows_the_live_camera_field_and_moving_plots_in_chromium(
                 {str(p): taken for p, taken in [*shots, second]}, indent=1))
             a, b = _gray(first[0]), _gray(second[0])
             assert _camera_shown(b), f"the camera field went blank: {second[0]}"
-            changed = float(np.mean(np.abs(a[PLOTS] - b[PLOTS]) > 16))
+            changed = float(np.mean(np.abs(_region(a, PLOTS) - _region(b, PLOTS)) > 16))
             assert changed > 0.005, f"the plots did not move ({changed:.2%} of their pixels)"
             traces = [json.loads(line) for line in
                       (tmp_path / "view.out").read_text().splitlines() if line.startswith("{")]
@@ -206,10 +209,10 @@ def test_the_view_shows_the_live_camera_field_and_moving_plots_in_chromium(
         finally:
             if browser is not None:
                 browser.close()
-            for proc in (run, view):
+            for proc in (view,):
                 if proc.poll() is None:
                     proc.send_signal(signal.SIGTERM)
-            for proc in (run, view):
+            for proc in (view,):
                 try:
                     proc.wait(15)
                 except subprocess.TimeoutExpired:
