@@ -23,15 +23,18 @@ is closed (a Smith predictor's property).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from analysis.bounds import RampBound, SinusoidBound, limit_deg
 from analysis.model import PADE_ORDER, SampledLoop, _hold, pade_delay
+from analysis.optics import fov_deg
 from protocol.config import HeadConfig
-from protocol.messages import FixationModel
+from protocol.messages import FixationModel, Optics
 
 FloatArray = npt.NDArray[np.float64]
 ComplexArray = npt.NDArray[np.complex128]
@@ -286,3 +289,70 @@ def transfer_function(model: FixationModel, predictor: Predictor,
     from scipy.signal import TransferFunction
 
     return TransferFunction(*continuous_approximation(model, predictor, pade_order))
+
+
+# --- bounds ---------------------------------------------------------------------------------
+
+
+def model_loop(model: FixationModel) -> SampledLoop:
+    """The loop's timing as `model` states it: its field rate, a whole field's exposure and
+    its T_V as the vision's latency (the rest, transports, at SampledLoop's)."""
+    return SampledLoop(field_rate_hz=model.field_rate_hz, exposure_s=1.0 / model.field_rate_hz,
+                       latency_s=model.T_V_s)
+
+
+def sinusoid_bound(model: FixationModel, predictor: Predictor, optics: Optics, *,
+                   focal_mm: float, freq_hz: float, margin: float = 1.0,
+                   loop: SampledLoop | None = None) -> SinusoidBound:
+    """The largest amplitude at `freq_hz` whose error |1 - G| A stays within margin x FOV/2
+    (analysis.bounds.sinusoid_bound's, for this law's G)."""
+    g = complex(closed_loop_response(model, predictor, freq_hz, loop or model_loop(model)))
+    per_amplitude = abs(1.0 - g)
+    limit = limit_deg(focal_mm, optics, margin)
+    return SinusoidBound(focal_mm=focal_mm, fov_deg=fov_deg(focal_mm, optics.sensor_width_mm),
+                         limit_deg=limit, freq_hz=freq_hz, gain=abs(g),
+                         phase_deg=math.degrees(math.atan2(g.imag, g.real)),
+                         error_per_amplitude=per_amplitude,
+                         max_amplitude_deg=limit / per_amplitude)
+
+
+def velocity_step_error_s(model: FixationModel, predictor: Predictor,
+                          loop: SampledLoop | None = None, *, duration_s: float = 1.5,
+                          max_hz: float = 29.0) -> float:
+    """The largest error per unit velocity after the target starts at a constant velocity
+    from rest (a velocity step): the law leaves no steady error, so a ramp's error is this
+    start, while the estimator has not yet seen the motion. From the step response of G,
+    y(t) = (2 / pi) integral Re G(i w) sin(w t) / w dw (G causal) up to just below the
+    field's Nyquist frequency, where the fundamental model ends; the error per velocity is
+    the integral of 1 - y."""
+    loop = loop or model_loop(model)
+    w = np.linspace(1e-4, 2 * np.pi * max_hz, 12_000)
+    g = closed_loop_response(model, predictor, w / (2 * np.pi), loop)
+    t = np.linspace(0.0, duration_s, 751)
+    y = np.asarray((2 / np.pi) * np.trapezoid(np.sin(np.outer(t, w)) / w * g.real, w, axis=1))
+    per_velocity = np.concatenate([[0.0], np.cumsum((1.0 - (y[1:] + y[:-1]) / 2) * np.diff(t))])
+    return float(np.max(per_velocity))
+
+
+def ramp_bound(model: FixationModel, predictor: Predictor, optics: Optics, *,
+               focal_mm: float, margin: float = 1.0,
+               loop: SampledLoop | None = None) -> RampBound:
+    """The largest constant velocity whose error stays within the limit: the start's
+    (velocity_step_error_s), as the steady error is all but zero. A velocity step is the
+    worst start; an arm that accelerates gently gives less."""
+    limit = limit_deg(focal_mm, optics, margin)
+    return RampBound(focal_mm=focal_mm, fov_deg=fov_deg(focal_mm, optics.sensor_width_mm),
+                     limit_deg=limit,
+                     max_velocity_dps=limit / velocity_step_error_s(model, predictor, loop))
+
+
+def ramp_error_deg(model: FixationModel, predictor: Predictor, velocity_dps: float,
+                   loop: SampledLoop | None = None) -> float:
+    """The largest error of a ramp at this velocity: its start's (see ramp_bound)."""
+    return abs(velocity_dps) * velocity_step_error_s(model, predictor, loop)
+
+
+def sinusoid_error_deg(model: FixationModel, predictor: Predictor, freq_hz: float,
+                       amplitude_deg: float, loop: SampledLoop | None = None) -> float:
+    return abs(amplitude_deg) * error_per_amplitude(model, predictor, freq_hz,
+                                                    loop or model_loop(model))

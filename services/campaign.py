@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from protocol.config import ServiceConfig
 from services.home import fixlab_home
 from services.plans import RunStep, estimated_lab_s, run_plan
 from services.run_result import RunError, RunResult
@@ -232,12 +233,13 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
     return write(campaign)
 
 
-def virtual_executor(seed: int = 0, renderer: str = "projection") -> tuple[ExecuteRun, Any]:
-    """Runs on one VirtualLab (built once, kept across runs like the real lab), its fields
-    drawn by `renderer` (sim.renderers)."""
+def virtual_executor(seed: int = 0, renderer: str = "projection",
+                     config: ServiceConfig | None = None) -> tuple[ExecuteRun, Any]:
+    """Runs on one VirtualLab (built once, kept across runs like the real lab; `config`'s,
+    None: the lab's defaults), its fields drawn by `renderer` (sim.renderers)."""
     from services.virtual import VirtualLab
 
-    lab = VirtualLab.started(seed=seed, renderer=renderer)
+    lab = VirtualLab.started(config, seed=seed, renderer=renderer)
 
     def execute(step: RunStep, folder: Path) -> RunResult:
         return lab.carry_out(run_plan(step), folder=folder)

@@ -70,6 +70,16 @@ class Line:
 
 def predicted_boundary(model: FixationModel, config: ServiceConfig, focal_mm: float,
                        freq_hz: float | None) -> float:
+    """The boundary `model` predicts for the head's law (config.head.law)."""
+    if config.head.law == "predictive":
+        from analysis import predictive
+
+        law = predictive.Predictor.from_head(config.head)
+        if freq_hz is not None:
+            return predictive.sinusoid_bound(model, law, config.optics, focal_mm=focal_mm,
+                                             freq_hz=freq_hz).max_amplitude_deg
+        return predictive.ramp_bound(model, law, config.optics,
+                                     focal_mm=focal_mm).max_velocity_dps
     if freq_hz is not None:
         return sinusoid_bound(model, config.optics, focal_mm=focal_mm, freq_hz=freq_hz,
                               margin=1.0).max_amplitude_deg
@@ -79,8 +89,10 @@ def predicted_boundary(model: FixationModel, config: ServiceConfig, focal_mm: fl
 Probing = Callable[[str, float, float | None], Probe]
 
 
-def virtual_probe(focal_mm: float, seed: int = 0, renderer: str = "projection") -> Probing:
-    """One run per probe, each in a fresh virtual lab drawing its fields with `renderer`."""
+def virtual_probe(focal_mm: float, seed: int = 0, renderer: str = "projection",
+                  config: ServiceConfig | None = None) -> Probing:
+    """One run per probe, each in a fresh virtual lab (`config`'s, None: the lab's
+    defaults) drawing its fields with `renderer`."""
     from services.virtual import VirtualLab
 
     def probe(kind: str, value: float, freq_hz: float | None) -> Probe:
@@ -91,7 +103,8 @@ def virtual_probe(focal_mm: float, seed: int = 0, renderer: str = "projection") 
                             cycles=max(3, math.ceil(SINUSOID_MOTION_S / period)))
         else:
             step = ramp(value, focal_mm)
-        lab = VirtualLab.started(seed=seed, arm_limit_scale=ARM_LIMIT_SCALE, renderer=renderer)
+        lab = VirtualLab.started(config, seed=seed, arm_limit_scale=ARM_LIMIT_SCALE,
+                                 renderer=renderer)
         try:
             run = lab.run(step.params, focal_mm=focal_mm, folder=None, name=step.name)
         except MotionRefused as exc:
@@ -222,7 +235,7 @@ class Validation:
 
     def to_json(self) -> dict[str, Any]:
         return {"focal_mm": self.focal_mm, "half_fov_deg": self.half_fov_deg,
-                "model": self.model_source,
+                "model": self.model_source, "law": self.lab.head.law,
                 "lines": [{**asdict(line), "predicted_in_image": line.predicted_in_image,
                            "difference": line.difference(),
                            "explanation": explain(line, self.lab)}
@@ -230,7 +243,7 @@ class Validation:
 
     def table(self) -> str:
         rows = [f"bound validation at {self.focal_mm:g} mm (FOV/2 = {self.half_fov_deg:.2f} deg;"
-                f" predictions from {self.model_source})",
+                f" law {self.lab.head.law}; predictions from {self.model_source})",
                 "   line       paper's bound   K_V E = FOV/2   simulated   difference"]
         for line in self.lines:
             where = f"{line.freq_hz:g} Hz" if line.freq_hz is not None else "ramp"

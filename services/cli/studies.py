@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+import msgspec
+
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.paper import PAPER
@@ -29,7 +31,7 @@ def _carry_out_campaign(campaign: campaigns.Campaign, args: argparse.Namespace) 
 
     t0 = time.monotonic()
     if args.virtual:
-        execute, virtual_lab = virtual_executor(args.seed, args.renderer)
+        execute, virtual_lab = virtual_executor(args.seed, args.renderer, with_law(args.law))
         carry_out(campaign, execute, progress=not args.quiet)
         t = virtual_lab.timings
         campaign.add_timings({"wall_s": time.monotonic() - t0, "lab_s": t.lab_s,
@@ -97,7 +99,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     from services.analysis.core import QueryError, parse_model_file
     from services.validate import figure, validate, virtual_probe
 
-    config = ServiceConfig()  # the simulated lab's: its optics, field rate and matcher
+    config = with_law(args.law)  # the simulated lab's: its optics, field rate, matcher, law
     model = config.model
     if args.model:
         path = Path(args.model)
@@ -120,7 +122,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     try:
         result = validate(args.focal_mm, args.freq_hz, ramps=not args.no_ramps, model=model,
                           config=config,
-                          probe=virtual_probe(args.focal_mm, args.seed, args.renderer),
+                          probe=virtual_probe(args.focal_mm, args.seed, args.renderer, config),
                           quiet=args.quiet)
     except KeyboardInterrupt:
         print("fixlab validate: interrupted", file=sys.stderr)
@@ -152,6 +154,8 @@ def add_commands(sub: Subcommands) -> None:
                           help="the virtual world's seed (default 0)")
     campaign.add_argument("--quiet", action="store_true", help="no progress display")
     renderer_flag(campaign)
+    law_flag(campaign, "the head's control law in --virtual runs (the live lab's is its "
+                       "[head] law)")
     serve_flags(campaign)
     campaign.set_defaults(run=cmd_campaign)
 
@@ -170,7 +174,22 @@ def add_commands(sub: Subcommands) -> None:
                        "figure (default $FIXLAB_HOME/validation/<F>mm)")
     check.add_argument("--quiet", action="store_true", help="no progress display")
     renderer_flag(check)
+    law_flag(check, "the head's control law whose boundary is predicted and driven across")
     check.set_defaults(run=cmd_validate)
+
+
+def with_law(law: str) -> ServiceConfig:
+    """The lab's default configuration with the head running `law`."""
+    config = ServiceConfig()
+    return msgspec.structs.replace(config, head=msgspec.structs.replace(config.head, law=law))
+
+
+def law_flag(parser: argparse.ArgumentParser, what: str) -> None:
+    from protocol.config import HEAD_LAWS
+
+    parser.add_argument("--law", choices=HEAD_LAWS, default="p",
+                        help=f"{what}: p (the paper's u = K_C e, default) or predictive "
+                             "(services/head/laws.py)")
 
 
 def renderer_flag(parser: argparse.ArgumentParser) -> None:
