@@ -159,17 +159,20 @@ def _error_contours(axes: Axes, model: FixationModel, freq_hz: npt.NDArray[np.fl
 def _label_places(model: FixationModel, freq_hz: npt.NDArray[np.float64],
                   amplitude_deg: npt.NDArray[np.float64], levels_deg: npt.ArrayLike
                   ) -> list[tuple[float, float]]:
-    """One label per contour, all at one frequency on the lines' falling (right) branch,
-    where they are evenly spaced and inside the axes (matplotlib's own placement cuts some
-    at the top edge): the highest frequency at which the highest line is still in view."""
+    """One label per contour, inside the axes (matplotlib's own placement cuts some at the
+    top edge) and on the lines' falling (right) branch, where they are evenly spaced: near
+    the highest frequency, right of Table 1's runs, where a line crosses there below the
+    top; the highest lines at the highest frequency where they are still in view."""
     levels = np.atleast_1d(np.asarray(levels_deg, dtype=float))
     per_amplitude = np.array([error_per_amplitude(model, f) for f in freq_hz])
     top_deg = float(amplitude_deg[-1]) * 0.92
     peak = int(np.argmax(per_amplitude))
-    in_view = [i for i in range(peak, int(0.93 * (len(freq_hz) - 1)) + 1)
-               if levels.max() / per_amplitude[i] < top_deg]
-    at = in_view[-1] if in_view else peak
-    return [(float(freq_hz[at]), float(level / per_amplitude[at])) for level in levels]
+    right = int(0.93 * (len(freq_hz) - 1))
+    in_view = [i for i in range(peak, right + 1) if levels.max() / per_amplitude[i] < top_deg]
+    high = in_view[-1] if in_view else peak
+    return [(float(freq_hz[i]), float(level / per_amplitude[i]))
+            for level in levels
+            for i in [right if level / per_amplitude[right] < top_deg else high]]
 
 
 def _bound_contour(axes: Axes, model: FixationModel, freq_hz: npt.NDArray[np.float64],
