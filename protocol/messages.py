@@ -324,6 +324,9 @@ class SessionChunk(msgspec.Struct, frozen=True, kw_only=True):
     sha256: str
 
 
+ErrorKind = Literal["refused", "busy", "internal"]
+
+
 class ErrorReply(msgspec.Struct, frozen=True, kw_only=True):
     """Payload of a `reply_err`: what was wrong, with which parameter ("" when the query's
     parameters are not at fault, e.g. the service is busy), and what is allowed (or what to
@@ -332,6 +335,9 @@ class ErrorReply(msgspec.Struct, frozen=True, kw_only=True):
     error: str
     parameter: str = ""
     allowed: str = ""
+    # "refused": the query cannot be carried out as asked; "busy": not now (the service is
+    # doing something else: asking again later may succeed); "internal": the service failed.
+    kind: ErrorKind = "refused"
 
 
 # The message type carried on each published key of protocol.keys.KEY_TABLE.
