@@ -10,6 +10,7 @@ import contextlib
 import fcntl
 import json
 import os
+import select
 import shutil
 import subprocess
 import time
@@ -78,7 +79,8 @@ class Browser:
                         raise RuntimeError(f"{method}: {answer['error']}")
                     result: dict[str, Any] = answer.get("result", {})
                     return result
-            if time.monotonic() > deadline:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([self._from_browser], [], [], left)[0]:
                 raise TimeoutError(f"chromium did not answer {method} in {timeout_s:g} s")
             chunk = os.read(self._from_browser, 1 << 20)
             if not chunk:

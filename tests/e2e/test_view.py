@@ -149,7 +149,8 @@ def test_the_view_shows_the_live_camera_field_and_moving_plots_in_chromium(
         env = {**os.environ, "FIXLAB_HOME": str(home)}
         view = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "view", "--port", str(web), "--grpc-port",
-             str(grpc), "--connect", endpoint, "--trace", "--duration-s", "400"],
+             str(grpc), "--connect", endpoint, "--trace", "--duration-s", "600",
+             "--field-hz", "1"],  # light for a software-rendered viewer on a loaded CPU
             cwd=REPO, env=env, stdout=open(tmp_path / "view.out", "wb"),  # noqa: SIM115
             stderr=open(tmp_path / "view.err", "wb"), start_new_session=True)  # noqa: SIM115
         browser = None
