@@ -238,7 +238,8 @@ class BoundsReply(Message, frozen=True, kw_only=True, omit_defaults=True):
 
     Sinusoid queries fill `freq_hz`, `gain`, `phase_deg`, `error_per_amplitude` and
     `max_amplitude_deg`; constant-velocity queries fill `velocity_dps`, `max_velocity_dps`,
-    `predicted_error_deg` and `trackable`.
+    `predicted_error_deg` and `trackable` (for the predictive law, whose steady error is all
+    but zero, the largest error: the ramp's start, analysis/predictive.py ramp_bound).
     """
 
     motion: str  # "sinusoid" or "ramp"
@@ -247,6 +248,7 @@ class BoundsReply(Message, frozen=True, kw_only=True, omit_defaults=True):
     margin: float
     limit_deg: float  # margin x half the field of view
     model: FixationModel
+    law: str = ""  # the control law the answer is for: "p" or "predictive" ("": not said)
     freq_hz: float | None = None
     gain: float | None = None
     phase_deg: float | None = None
@@ -269,6 +271,7 @@ class ZoomReply(Message, frozen=True, kw_only=True, omit_defaults=True):
     limit_deg: float
     lens_limited: bool  # True when the lens's longest focal length is the limit, not the motion
     model: FixationModel
+    law: str = ""  # the control law the answer is for: "p" or "predictive" ("": not said)
     amplitude_deg: float | None = None
     freq_hz: float | None = None
     velocity_dps: float | None = None

@@ -90,9 +90,11 @@ Probing = Callable[[str, float, float | None], Probe]
 
 
 def virtual_probe(focal_mm: float, seed: int = 0, renderer: str = "projection",
-                  config: ServiceConfig | None = None) -> Probing:
+                  config: ServiceConfig | None = None, *,
+                  arm_limit_scale: float = ARM_LIMIT_SCALE) -> Probing:
     """One run per probe, each in a fresh virtual lab (`config`'s, None: the lab's
-    defaults) drawing its fields with `renderer`."""
+    defaults) drawing its fields with `renderer`, the target carried by an arm
+    `arm_limit_scale` times as fast as the Puma."""
     from services.virtual import VirtualLab
 
     def probe(kind: str, value: float, freq_hz: float | None) -> Probe:
@@ -103,7 +105,7 @@ def virtual_probe(focal_mm: float, seed: int = 0, renderer: str = "projection",
                             cycles=max(3, math.ceil(SINUSOID_MOTION_S / period)))
         else:
             step = ramp(value, focal_mm)
-        lab = VirtualLab.started(config, seed=seed, arm_limit_scale=ARM_LIMIT_SCALE,
+        lab = VirtualLab.started(config, seed=seed, arm_limit_scale=arm_limit_scale,
                                  renderer=renderer)
         try:
             run = lab.run(step.params, focal_mm=focal_mm, folder=None, name=step.name)

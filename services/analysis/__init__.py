@@ -21,6 +21,7 @@ from pathlib import Path
 import msgspec
 import zenoh
 
+from analysis.predictive import Predictor
 from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import FixationModel
@@ -43,7 +44,7 @@ Answer = Callable[..., msgspec.Struct]
 
 def main(config: ServiceConfig, log: logging.Logger) -> int:
     """Serve the analysis queryables until SIGTERM/SIGINT."""
-    core = AnalysisCore(config.model, config.optics)
+    core = AnalysisCore(config.model, config.optics, Predictor.from_head(config.head))
     home = fixlab_home()
     roots = model_roots(home, config.analysis.models_dir)
     max_bytes = config.analysis.max_model_bytes

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import msgspec
 from scipy.optimize import brentq
 
+from analysis import predictive
 from analysis.bounds import (
     NotTrackable,
     ramp_bound,
@@ -21,10 +22,11 @@ from analysis.bounds import (
     sinusoid_error_deg,
 )
 from analysis.model import critical_gain, loop_gain, low_frequency_delay_s, stability_gain
+from protocol.config import HEAD_LAWS, HeadConfig
 from protocol.messages import BoundsReply, FixationModel, ModelReply, Optics, ZoomReply
 from protocol.model_file import IdentifiedModel as IdentifiedModel
 from services.params import QueryError as QueryError  # (where the other modules found it)
-from services.params import number, only
+from services.params import choice, number, only
 
 # Accepted ranges of the query parameters. A sinusoid above the field rate's Nyquist frequency
 # cannot be seen by a 59.94 Hz vision system at all.
@@ -106,11 +108,14 @@ def model_problems(model: FixationModel) -> list[str]:
 
 
 class AnalysisCore:
-    """Answers bounds, zoom and model queries from one model and one lens."""
+    """Answers bounds, zoom and model queries from one model and one lens, for the head's
+    laws (`law=p`, the default, or `law=predictive` with `predictor`'s parameters)."""
 
-    def __init__(self, model: FixationModel, optics: Optics) -> None:
+    def __init__(self, model: FixationModel, optics: Optics,
+                 predictor: predictive.Predictor | None = None) -> None:
         self.model = model
         self.optics = optics
+        self.predictor = predictor or predictive.Predictor.from_head(HeadConfig())
         nyquist = model.field_rate_hz / 2.0
         self._ranges = {
             "focal_mm": _Range(optics.focal_min_mm, optics.focal_max_mm, low_inclusive=True),
@@ -136,6 +141,10 @@ class AnalysisCore:
         return self._number(params, "margin") if "margin" in params else 1.0
 
     @staticmethod
+    def _law(params: Mapping[str, str]) -> str:
+        return choice(params, "law", HEAD_LAWS) if "law" in params else "p"
+
+    @staticmethod
     def _one_of(params: Mapping[str, str], first: str, second: str) -> str:
         given = [name for name in (first, second) if name in params]
         if len(given) != 1:
@@ -149,44 +158,56 @@ class AnalysisCore:
     def bounds(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> BoundsReply:
         """What is trackable at `focal_mm`: the largest amplitude at `freq_hz`, or the largest
         constant velocity (and whether `velocity_dps` is within it)."""
-        only(params, {"focal_mm", "freq_hz", "velocity_dps", "margin"})
+        only(params, {"focal_mm", "freq_hz", "velocity_dps", "margin", "law"})
         focal_mm = self._number(params, "focal_mm")
         motion = self._one_of(params, "freq_hz", "velocity_dps")
         margin = self._margin(params)
+        law = self._law(params)
         if motion == "freq_hz":
             freq_hz = self._number(params, "freq_hz")
-            s = sinusoid_bound(self.model, self.optics, focal_mm=focal_mm, freq_hz=freq_hz,
-                               margin=margin)
+            s = (sinusoid_bound(self.model, self.optics, focal_mm=focal_mm, freq_hz=freq_hz,
+                                margin=margin) if law == "p" else
+                 predictive.sinusoid_bound(self.model, self.predictor, self.optics,
+                                           focal_mm=focal_mm, freq_hz=freq_hz, margin=margin))
             return BoundsReply(motion="sinusoid", fov_deg=s.fov_deg, limit_deg=s.limit_deg,
                                freq_hz=freq_hz, gain=s.gain, phase_deg=s.phase_deg,
                                error_per_amplitude=s.error_per_amplitude,
                                max_amplitude_deg=s.max_amplitude_deg, stamp_s=stamp_s, seq=seq,
-                               focal_mm=focal_mm, margin=margin, model=self.model)
+                               focal_mm=focal_mm, margin=margin, model=self.model, law=law)
         velocity_dps = self._number(params, "velocity_dps")
-        r = ramp_bound(self.model, self.optics, focal_mm=focal_mm, margin=margin)
-        error = ramp_error_deg(self.model, velocity_dps)
+        if law == "p":
+            r = ramp_bound(self.model, self.optics, focal_mm=focal_mm, margin=margin)
+            error = ramp_error_deg(self.model, velocity_dps)
+        else:
+            r = predictive.ramp_bound(self.model, self.predictor, self.optics,
+                                      focal_mm=focal_mm, margin=margin)
+            error = predictive.ramp_error_deg(self.model, self.predictor, velocity_dps)
         return BoundsReply(motion="ramp", fov_deg=r.fov_deg, limit_deg=r.limit_deg,
                            velocity_dps=velocity_dps, max_velocity_dps=r.max_velocity_dps,
                            predicted_error_deg=error, trackable=error < r.limit_deg,
                            stamp_s=stamp_s, seq=seq, focal_mm=focal_mm, margin=margin,
-                           model=self.model)
+                           model=self.model, law=law)
 
     def zoom(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> ZoomReply:
         """The longest focal length that keeps the motion within margin x FOV/2."""
-        only(params, {"amplitude_deg", "freq_hz", "velocity_dps", "margin"})
+        only(params, {"amplitude_deg", "freq_hz", "velocity_dps", "margin", "law"})
         motion = self._one_of(params, "freq_hz", "velocity_dps")
         margin = self._margin(params)
+        law = self._law(params)
         amplitude_deg = freq_hz = velocity_dps = None
         if motion == "freq_hz":
             freq_hz = self._number(params, "freq_hz")
             amplitude_deg = self._number(params, "amplitude_deg")
-            error = sinusoid_error_deg(self.model, freq_hz, amplitude_deg)
+            error = (sinusoid_error_deg(self.model, freq_hz, amplitude_deg) if law == "p" else
+                     predictive.sinusoid_error_deg(self.model, self.predictor, freq_hz,
+                                                   amplitude_deg))
         else:
             if "amplitude_deg" in params:
                 raise QueryError("amplitude_deg goes with freq_hz, not with velocity_dps",
                                  parameter="amplitude_deg", allowed="freq_hz + amplitude_deg")
             velocity_dps = self._number(params, "velocity_dps")
-            error = ramp_error_deg(self.model, velocity_dps)
+            error = (ramp_error_deg(self.model, velocity_dps) if law == "p" else
+                     predictive.ramp_error_deg(self.model, self.predictor, velocity_dps))
         try:
             choice = recommend_zoom(self.optics, predicted_error_deg=error, margin=margin)
         except NotTrackable as exc:
@@ -197,7 +218,7 @@ class AnalysisCore:
                          focal_mm=choice.focal_mm, fov_deg=choice.fov_deg, margin=margin,
                          predicted_error_deg=choice.predicted_error_deg,
                          limit_deg=choice.limit_deg, lens_limited=choice.lens_limited,
-                         model=self.model, amplitude_deg=amplitude_deg, freq_hz=freq_hz,
+                         model=self.model, law=law, amplitude_deg=amplitude_deg, freq_hz=freq_hz,
                          velocity_dps=velocity_dps)
 
     def model_info(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> ModelReply:

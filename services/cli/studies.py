@@ -122,7 +122,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
     try:
         result = validate(args.focal_mm, args.freq_hz, ramps=not args.no_ramps, model=model,
                           config=config,
-                          probe=virtual_probe(args.focal_mm, args.seed, args.renderer, config),
+                          probe=virtual_probe(args.focal_mm, args.seed, args.renderer, config,
+                                              arm_limit_scale=args.arm_limit_scale),
                           quiet=args.quiet)
     except KeyboardInterrupt:
         print("fixlab validate: interrupted", file=sys.stderr)
@@ -175,6 +176,10 @@ def add_commands(sub: Subcommands) -> None:
     check.add_argument("--quiet", action="store_true", help="no progress display")
     renderer_flag(check)
     law_flag(check, "the head's control law whose boundary is predicted and driven across")
+    check.add_argument("--arm-limit-scale", type=float, default=4.0,
+                       help="how many times as fast as the Puma the idealized arm that carries "
+                            "the target is (default 4, services.validate.ARM_LIMIT_SCALE; the "
+                            "predictive law's boundary at 1 Hz needs about 3 times that)")
     check.set_defaults(run=cmd_validate)
 
 
