@@ -179,6 +179,10 @@ class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # control loop) where the process may have it (root, CAP_SYS_NICE, an rtprio limit);
     # 0: the plain policy. Without it, on a loaded 2-core machine the world's steps slip.
     realtime_priority: int = 50
+    # Those processes' pages locked in RAM (mlockall, current and future, as ros2_control
+    # does) where permitted: no loop waits for a page fault or swap. It costs RAM: every
+    # thread's whole stack and malloc arena is resident (world ~0.95 GB, head ~0.85 GB).
+    lock_memory: bool = True
     model: FixationModel = msgspec.field(default_factory=FixationModel)
     optics: Optics = msgspec.field(default_factory=Optics)
     world: WorldConfig = msgspec.field(default_factory=WorldConfig)

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 from protocol.config import ServiceConfig
 from services.head.core import HeadController, HeadLoop
-from services.realtime import make_current_thread_realtime
+from services.realtime import lock_memory, make_current_thread_realtime, sleep_until
 from services.runner import ServiceContext, run_service, service_main, service_parser
 
 NAME = "head-controller"
@@ -66,7 +66,7 @@ class HeadService:
                 next_s += self.period_s
                 lag = next_s - time.monotonic()
                 if lag > 0:
-                    time.sleep(lag)
+                    sleep_until(next_s)
                 elif lag < -self.period_s:  # a whole cycle late: count it, do not burst
                     self.missed += int(-lag / self.period_s)
                     next_s = time.monotonic()
@@ -77,6 +77,9 @@ class HeadService:
 
 def main(config: ServiceConfig, log: logging.Logger) -> int:
     """Control the head until SIGTERM/SIGINT."""
+
+    if config.lock_memory:
+        lock_memory("head controller", log)
 
     def setup(context: ServiceContext) -> None:
         service = HeadService(context)

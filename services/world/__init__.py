@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 from protocol.backend import Exposure, SteppedBackend
 from protocol.config import ServiceConfig
-from services.realtime import make_current_thread_realtime
+from services.realtime import lock_memory, make_current_thread_realtime, sleep_until
 from services.runner import ServiceContext, run_service, service_main, service_parser
 from services.world.core import (
     RENDER_BUDGET_SHARE,
@@ -181,7 +181,7 @@ class WorldRunner:
                     next_s = time.monotonic()
                     self._epoch_s = self.context.clock.now_s() - world.time_s
                 elif lag < 0:
-                    time.sleep(-lag)
+                    sleep_until(next_s)
         except Exception:
             self.context.log.exception("physics loop failed; stopping the world")
             stop.set()
@@ -268,6 +268,8 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
     except (RendererRefused, RuntimeError, ValueError) as exc:
         log.error("cannot build the world: %s", exc)
         return 2
+    if config.lock_memory:
+        lock_memory("world", log)
     runners: list[WorldRunner] = []
 
     def setup(context: ServiceContext) -> None:
