@@ -23,6 +23,7 @@ is closed (a Smith predictor's property).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 from typing import Any
@@ -316,6 +317,7 @@ def sinusoid_bound(model: FixationModel, predictor: Predictor, optics: Optics, *
                          max_amplitude_deg=limit / per_amplitude)
 
 
+@functools.lru_cache(maxsize=64)  # a bounds or zoom query asks for it with the same loop
 def velocity_step_error_s(model: FixationModel, predictor: Predictor,
                           loop: SampledLoop | None = None, *, duration_s: float = 1.5,
                           max_hz: float = 29.0) -> float:
@@ -326,9 +328,10 @@ def velocity_step_error_s(model: FixationModel, predictor: Predictor,
     field's Nyquist frequency, where the fundamental model ends; the error per velocity is
     the integral of 1 - y."""
     loop = loop or model_loop(model)
-    w = np.linspace(1e-4, 2 * np.pi * max_hz, 12_000)
+    # 0.06 rad/s apart: far finer than pi / duration_s, which the step response needs.
+    w = np.linspace(1e-4, 2 * np.pi * max_hz, 3_000)
     g = closed_loop_response(model, predictor, w / (2 * np.pi), loop)
-    t = np.linspace(0.0, duration_s, 751)
+    t = np.linspace(0.0, duration_s, 301)
     y = np.asarray((2 / np.pi) * np.trapezoid(np.sin(np.outer(t, w)) / w * g.real, w, axis=1))
     per_velocity = np.concatenate([[0.0], np.cumsum((1.0 - (y[1:] + y[:-1]) / 2) * np.diff(t))])
     return float(np.max(per_velocity))
@@ -337,19 +340,22 @@ def velocity_step_error_s(model: FixationModel, predictor: Predictor,
 def ramp_bound(model: FixationModel, predictor: Predictor, optics: Optics, *,
                focal_mm: float, margin: float = 1.0,
                loop: SampledLoop | None = None) -> RampBound:
-    """The largest constant velocity whose error stays within the limit: the start's
-    (velocity_step_error_s), as the steady error is all but zero. A velocity step is the
-    worst start; an arm that accelerates gently gives less."""
+    """The largest constant velocity whose error stays within the limit. The steady error
+    is all but zero: a ramp's largest error is where it turns back, a velocity step of 2 v
+    from steady tracking (velocity_step_error_s). A step is the sharpest turn; an arm that
+    decelerates over a few fields gives less, so this bound is conservative."""
     limit = limit_deg(focal_mm, optics, margin)
     return RampBound(focal_mm=focal_mm, fov_deg=fov_deg(focal_mm, optics.sensor_width_mm),
                      limit_deg=limit,
-                     max_velocity_dps=limit / velocity_step_error_s(model, predictor, loop))
+                     max_velocity_dps=limit / (2 * velocity_step_error_s(model, predictor,
+                                                                         loop)))
 
 
 def ramp_error_deg(model: FixationModel, predictor: Predictor, velocity_dps: float,
                    loop: SampledLoop | None = None) -> float:
-    """The largest error of a ramp at this velocity: its start's (see ramp_bound)."""
-    return abs(velocity_dps) * velocity_step_error_s(model, predictor, loop)
+    """The largest error of a ramp at this velocity, forward and back: at its turn (see
+    ramp_bound)."""
+    return 2 * abs(velocity_dps) * velocity_step_error_s(model, predictor, loop)
 
 
 def sinusoid_error_deg(model: FixationModel, predictor: Predictor, freq_hz: float,

@@ -125,6 +125,10 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
     KeySpec("head_zoom", "head/zoom", "queryable",
             "`focal_mm`: set the zoom through the head (refused outside the lens)",
             "head-controller", RUN),
+    KeySpec("head_law", "head/law", "queryable",
+            "`law=p|predictive`: the head's control law from now on (its parameters the "
+            "head's [head] configuration)",
+            "head-controller", RUN),
     KeySpec("vision_error", "vision/error", "pub",
             "visual error per field: VisionError (vision clock)",
             "vision", ("head-controller", "recorder")),
@@ -305,6 +309,10 @@ class Keys:
     @property
     def head_zoom(self) -> str:
         return self._named("head_zoom")
+
+    @property
+    def head_law(self) -> str:
+        return self._named("head_law")
 
     @property
     def target_motion(self) -> str:

@@ -203,11 +203,12 @@ class RouterGone(RunError):
 
 def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *,
                    focal_mm: float, progress: bool = True, record: bool = True,
-                   frames: int = 0, limits: RunLimits = DEFAULT_LIMITS) -> RunResult:
+                   frames: int = 0, limits: RunLimits = DEFAULT_LIMITS,
+                   law: str | None = None) -> RunResult:
     """Run one motion, recording it as a session when a recorder runs, and summarize it:
     its plan (services.plans.run_plan; the live lab waits for the target in view instead
-    of settling), carried out over Zenoh."""
-    plan = run_plan(run_of(params, focal_mm), record=record, frames=frames, settle_s=0.0)
+    of settling), carried out over Zenoh, under `law` (None: the head's own)."""
+    plan = run_plan(run_of(params, focal_mm, law), record=record, frames=frames, settle_s=0.0)
     return carry_out(session, keys, plan, progress=progress, limits=limits)
 
 
@@ -251,6 +252,12 @@ class LiveEngine:
         self.model, self.model_source = _model(session, keys)
         self.recording: str | None = None
         self.started = 0.0
+
+    def set_law(self, law: str) -> None:
+        answers = query(self.session, f"{self.keys.head_law}?law={law}", timeout_s=2.0)
+        if not answers or answers[0].ok is None:
+            raise RunError(f"law refused: {error_text(answers[0].error if answers else None)}",
+                           2, refused=True)
 
     def set_zoom(self, focal_mm: float) -> None:
         _check_lab_ready(self.session, self.keys, self.collector, focal_mm, self.limits)

@@ -65,6 +65,7 @@ class RunStep:
     name: str
     params: dict[str, str]
     focal_mm: float
+    law: str | None = None  # the head's control law for the run (None: the one it runs)
 
     @property
     def kind(self) -> str:
@@ -73,7 +74,8 @@ class RunStep:
     @property
     def experiment(self) -> dict[str, str]:
         """What the run's session records of it."""
-        return {**self.params, "focal_mm": repr(self.focal_mm)}
+        return {**self.params, "focal_mm": repr(self.focal_mm),
+                **({"law": self.law} if self.law is not None else {})}
 
 
 def run_name(params: dict[str, str], focal_mm: float, suffix: str = "") -> str:
@@ -84,13 +86,21 @@ def run_name(params: dict[str, str], focal_mm: float, suffix: str = "") -> str:
     return f"ramp-{float(params['velocity_dps']):g}dps-{focal_mm:g}mm{suffix}"
 
 
-def run_of(params: dict[str, str], focal_mm: float) -> RunStep:
-    """The run a user asked for (`fixlab run`): these motion parameters at this zoom."""
-    return RunStep(run_name(params, focal_mm), dict(params), focal_mm)
+def run_of(params: dict[str, str], focal_mm: float, law: str | None = None) -> RunStep:
+    """The run a user asked for (`fixlab run`): these motion parameters at this zoom, under
+    `law` (None: the head's own)."""
+    return RunStep(run_name(params, focal_mm), dict(params), focal_mm, law)
 
 
 # --- one run as a plan of typed steps, which either engine carries out --------------------
 # (the live one over Zenoh, services.experiment; the virtual one, services.virtual)
+
+@dataclass(frozen=True, slots=True)
+class SetLaw:
+    """Have the head controller run this control law (head/law)."""
+
+    law: str
+
 
 @dataclass(frozen=True, slots=True)
 class SetZoom:
@@ -133,13 +143,15 @@ class CloseSession:
     session this way whatever happened, marked failed, refused or aborted)."""
 
 
-PlanStep = SetZoom | Settle | OpenSession | StartMotion | AwaitMotionEnd | CloseSession
+PlanStep = SetLaw | SetZoom | Settle | OpenSession | StartMotion | AwaitMotionEnd | CloseSession
 SETTLE_S = 0.5
 
 
 def run_plan(run: RunStep, *, record: bool = True, frames: int = 0,
              settle_s: float = SETTLE_S) -> Iterator[PlanStep]:
-    """One run, start to finish: zoom, settle, record, move, follow, close."""
+    """One run, start to finish: (law,) zoom, settle, record, move, follow, close."""
+    if run.law is not None:
+        yield SetLaw(run.law)
     yield SetZoom(run.focal_mm)
     yield Settle(settle_s)
     if record:
@@ -165,6 +177,9 @@ class Engine(Protocol):
     """What an engine does for each step of a run's plan: the live one over Zenoh
     (services.experiment), the virtual one on its time line (services.virtual). A step the
     lab refuses raises RunError(refused=True); one that fails, RunError."""
+
+    def set_law(self, law: str) -> None:
+        """Have the head run this control law."""
 
     def set_zoom(self, focal_mm: float) -> None:
         """Zoom, and wait for a field at the new focal length."""
@@ -199,7 +214,9 @@ def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
     failure: RunError | None = None
     try:
         for step in plan:
-            if isinstance(step, SetZoom):
+            if isinstance(step, SetLaw):
+                engine.set_law(step.law)
+            elif isinstance(step, SetZoom):
                 engine.set_zoom(step.focal_mm)
                 focal_mm = step.focal_mm
             elif isinstance(step, Settle):

@@ -500,6 +500,9 @@ class VirtualLab:
 
     # --- the steps of a plan (services.plans.Engine) ----------------------------------------
 
+    def set_law(self, law: str) -> None:
+        self._ask(self.keys.head_law, {"law": law}, "law")
+
     def set_zoom(self, focal_mm: float) -> None:
         """Zoom through head/zoom, and wait for a field at the new focal length."""
         self._ask(self.keys.head_zoom, {"focal_mm": repr(focal_mm)}, "zoom")

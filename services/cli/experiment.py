@@ -130,7 +130,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         result = run_experiment(session, Keys(prefix), params, focal_mm=args.focal_mm,
                                 progress=not args.quiet, record=not args.no_record,
-                                frames=frames)
+                                frames=frames, law=args.law)
     except RunError as exc:
         print(f"fixlab run: FAILED: {exc}" if exc.exit_code == 1 else f"fixlab run: {exc}",
               file=sys.stderr)
@@ -217,6 +217,10 @@ def add_commands(sub: Subcommands) -> None:
         motion_parser.add_argument("--frames", default="none",
                                    help="camera fields to record: none (default), all, or N "
                                         "(every N-th)")
+        motion_parser.add_argument("--law", choices=("p", "predictive"),
+                                   help="the head's control law for this run: p (the paper's "
+                                        "u = K_C e) or predictive (default: the one the head "
+                                        "runs, its [head] law); recorded in the session")
         motion_parser.add_argument("--no-record", action="store_true",
                                    help="do not record this run as a session")
         motion_parser.add_argument("--quiet", action="store_true", help="no progress display")

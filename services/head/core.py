@@ -20,7 +20,7 @@ import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
-from protocol.config import ServiceConfig
+from protocol.config import HEAD_LAWS, ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import (
     EncoderSample,
@@ -33,7 +33,7 @@ from protocol.messages import (
 )
 from services.bus import Bus, Sequences, messages
 from services.head.laws import ControlLaw, ProportionalLaw, law_from_config
-from services.params import QueryError, number, only
+from services.params import QueryError, choice, number, only
 from services.reporting import Throttle, shorten
 from sim.camera import intrinsics
 
@@ -74,6 +74,7 @@ class HeadController:
                  plausible: Plausible | None = None, law: ControlLaw | None = None) -> None:
         self.K_C = K_C
         self.law: ControlLaw = law or ProportionalLaw(K_C)
+        self.laws: dict[str, ControlLaw] = {self.law.name: self.law}  # what head/law may choose
         self.hold_after_s = hold_after_s
         self.plausible = plausible or Plausible()
         self.pan_deg = 0.0
@@ -84,8 +85,11 @@ class HeadController:
 
     @classmethod
     def from_config(cls, config: ServiceConfig) -> HeadController:
-        return cls(K_C=config.head.K_C, hold_after_s=config.head.hold_after_s,
-                   plausible=Plausible.from_config(config), law=law_from_config(config))
+        laws = {name: law_from_config(config, name) for name in HEAD_LAWS}
+        controller = cls(K_C=config.head.K_C, hold_after_s=config.head.hold_after_s,
+                         plausible=Plausible.from_config(config), law=laws[config.head.law])
+        controller.laws = laws
+        return controller
 
     def on_encoder(self, pan_deg: float, now_s: float | None = None) -> None:
         self.pan_deg = pan_deg
@@ -211,6 +215,7 @@ class HeadLoop:
         self._encoder = bus.take(keys.world_encoder, EncoderSample)
         self._errors = bus.take(keys.vision_error, VisionError)
         bus.answer(keys.head_zoom, self._zoom_query)
+        bus.answer(keys.head_law, self._law_query)
         self.cycles = 0
 
     def cycle(self, now_s: float) -> Command:
@@ -248,6 +253,15 @@ class HeadLoop:
         self.bus.publish(self.keys.world_cmd_zoom, ZoomCommand(
             stamp_s=now_s, seq=self._seq.next(self.keys.world_cmd_zoom), focal_mm=focal_mm))
         self.event("zoom", f"focal length set to {focal_mm:g} mm", now_s)
+
+    def _law_query(self, params: Mapping[str, str]) -> str:
+        only(params, ("law",))
+        name = choice(params, "law", self.controller.laws)
+        if name != self.controller.law.name:
+            self.controller.law = self.controller.laws[name]
+            self.controller.law.reset()
+            self.event("law", f"control law set to {name}", self.now_s())
+        return json.dumps({"law": name})
 
     def _zoom_query(self, params: Mapping[str, str]) -> str:
         only(params, ("focal_mm",))

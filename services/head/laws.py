@@ -173,8 +173,8 @@ class PredictiveLaw:
         self._received_s = -math.inf
 
 
-def law_from_config(config: ServiceConfig) -> ControlLaw:
-    """The law `head.law` names."""
-    if config.head.law == "predictive":
+def law_from_config(config: ServiceConfig, name: str | None = None) -> ControlLaw:
+    """The law `name` (None: the one `head.law` names) with the configuration's parameters."""
+    if (name or config.head.law) == "predictive":
         return PredictiveLaw.from_config(config)
     return ProportionalLaw(config.head.K_C)

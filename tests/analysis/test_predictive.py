@@ -99,8 +99,8 @@ def test_bounds_follow_the_response() -> None:
     assert b.max_amplitude_deg * b.error_per_amplitude == pytest.approx(b.limit_deg)
     r = pr.ramp_bound(MODEL, LAW, Optics(), focal_mm=24.5)
     assert pr.ramp_error_deg(MODEL, LAW, r.max_velocity_dps) == pytest.approx(r.limit_deg)
-    # The start of a ramp: the error grows as v t until the estimator sees the motion, so
-    # its peak is at least the vision's delay times v, and not much more.
+    # A velocity step: the error grows as v t until the estimator sees the motion, so its
+    # peak is at least the vision's delay times v, and not much more.
     assert MODEL.T_V_s < pr.velocity_step_error_s(MODEL, LAW) < 2 * MODEL.T_V_s
 
 

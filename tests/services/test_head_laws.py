@@ -143,3 +143,41 @@ def test_head_config_refuses_an_unknown_law_and_an_unstable_estimator() -> None:
         msgspec.convert({"head": {"law": "pid"}}, ServiceConfig)
     with pytest.raises(msgspec.ValidationError, match="2 alpha"):
         msgspec.convert({"head": {"alpha": 1.5, "beta": 1.2}}, ServiceConfig)
+
+
+def test_head_law_query_switches_the_law_and_says_so() -> None:
+    from protocol.clock import ServiceClock
+    from protocol.keys import Keys
+    from protocol.messages import HeadEvent
+    from services.head.core import HeadLoop
+    from services.params import QueryError
+    from services.virtual import Scheduler, VirtualNetwork
+
+    network = VirtualNetwork(Scheduler(), 0.0)
+    keys = Keys()
+    bus = network.endpoint(ServiceClock(source=lambda: 0.0))
+    events = bus.take(keys.head_events, HeadEvent)
+    loop = HeadLoop(bus, keys, HeadController.from_config(ServiceConfig()), lambda: 2.0)
+    assert loop.controller.law.name == "p"
+    assert network.query(keys.head_law, {"law": "predictive"}) == '{"law": "predictive"}'
+    assert isinstance(loop.controller.law, PredictiveLaw)
+    network.scheduler.run_until(lambda: False, 1.0)
+    said = [r.message for r in events.all()]
+    assert [(e.kind, e.detail) for e in said] == [("law", "control law set to predictive")]
+    with pytest.raises(QueryError) as raised:
+        network.query(keys.head_law, {"law": "pid"})
+    assert raised.value.parameter == "law" and raised.value.allowed == "p | predictive"
+    assert isinstance(loop.controller.law, PredictiveLaw)  # a refused query changes nothing
+
+
+def test_a_run_under_a_law_sets_it_first_and_records_it() -> None:
+    from services.plans import SetLaw, SetZoom, run_of, run_plan
+
+    run = run_of({"kind": "ramp", "velocity_dps": "10.0", "arc_deg": "20.0"}, 24.5,
+                 "predictive")
+    steps = list(run_plan(run))
+    assert steps[:2] == [SetLaw("predictive"), SetZoom(24.5)]
+    assert run.experiment["law"] == "predictive"
+    plain = run_of({"kind": "ramp", "velocity_dps": "10.0", "arc_deg": "20.0"}, 24.5)
+    assert not any(isinstance(s, SetLaw) for s in run_plan(plain))
+    assert "law" not in plain.experiment
