@@ -115,17 +115,23 @@ class ProjectionRenderer:
         x1, y1 = min(x1, k.width_px), min(y1, k.height_px)
         if x1 <= x0 or y1 <= y0:
             return  # outside the field of view
-        texture = self._level(dst)
-        n = texture.shape[0]
-        src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]],
-                       np.float32)
+        level = self._level(dst)
+        texture = self._pyramid[level]
+        # pyrDown centres a level's pixel j on pixel 2j of the level above, so the plate's
+        # edges (-0.5 and n - 0.5 in the full texture's pixels) lie at (-0.5) / 2^level and
+        # (n - 0.5) / 2^level in this level's (taking -0.5 and n_level - 0.5 drew a coarse
+        # level a fraction of a texel right of and below where SAPIEN's mipmaps put it).
+        scale = 2.0**level
+        n = self._pyramid[0].shape[0]
+        lo, hi = -0.5 / scale, (n - 0.5) / scale
+        src = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float32)
         h = cv2.getPerspectiveTransform(src, (dst - [x0, y0]).astype(np.float32))
         patch = np.full((y1 - y0, x1 - x0), self.background_level, np.float32)
         cv2.warpPerspective(texture, h, (x1 - x0, y1 - y0), dst=patch,
                             flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
         total[y0:y1, x0:x1] += patch - self.background_level
 
-    def _level(self, dst: FloatArray) -> Image:
+    def _level(self, dst: FloatArray) -> int:
         """The coarsest pyramid level that still has a texel for every image pixel (so the
         bilinear warp minifies by less than 2, and never magnifies a coarse level)."""
         edge_px = float(np.max(np.linalg.norm(np.roll(dst, -1, axis=0) - dst, axis=1)))
@@ -133,7 +139,7 @@ class ProjectionRenderer:
         while (level + 1 < len(self._pyramid)
                and self._pyramid[level + 1].shape[0] >= edge_px):
             level += 1
-        return np.asarray(self._pyramid[level], dtype=np.float32)
+        return level
 
 
 @functools.cache
@@ -190,8 +196,6 @@ class SapienRenderer:
         self.window_margin_deg = window_margin_deg
         self.background_level = background_level
         self._plate_size_m = scene.layout.plate_size_m
-        # (a global setting of SAPIEN's, read when a camera is made)
-        sapien.render.set_camera_shader_dir(shader)
         self._scene.set_ambient_light([1.0, 1.0, 1.0])
         for body in scene.target_entity().get_components():
             if isinstance(body, sapien.render.RenderBodyComponent):
@@ -238,6 +242,7 @@ class SapienRenderer:
     def _camera_for(self, width_px: int, height_px: int) -> Any:
         camera = self._cameras.get((width_px, height_px))
         if camera is None:
+            self._sapien.render.set_camera_shader_dir(self.shader)  # (another may have set it)
             camera = self._sapien.render.RenderCameraComponent(width_px, height_px)
             camera.near, camera.far = 0.05, 100.0
             self._camera_entity.add_component(camera)
