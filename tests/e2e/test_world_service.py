@@ -58,6 +58,9 @@ class Listener:
         meta = decode(sample.attachment.to_bytes(), CameraField)
         with self.lock:
             self.counts["field"] += 1
+            # On one host Zenoh carries payloads over 3 KB in shared memory (the default in
+            # the world, the router and here), with nothing in the services' code about it.
+            self.counts["field by shared memory"] += sample.payload.as_shm() is not None
             self.field = (meta, sample.payload.to_bytes())
 
     def _event(self, sample: zenoh.Sample) -> None:
@@ -92,6 +95,7 @@ def test_world_service(start_service: StartService, endpoint: str) -> None:
         assert counts["encoder"] == pytest.approx(2 * 565, rel=0.2)
         assert counts["truth"] == pytest.approx(counts["encoder"] / 5, rel=0.1)  # 113 Hz
         assert counts["field"] == pytest.approx(2 * 59.94, rel=0.2)
+        assert counts["field by shared memory"] == counts["field"]
         assert listener.field is not None and listener.encoder is not None
         meta, pixels = listener.field
         assert len(pixels) == meta.width_px * meta.height_px == 640 * 480
