@@ -26,7 +26,7 @@ from sim.render import RENDERERS, SapienRenderer, vulkan_device_available
 from sim.world import SimWorld
 
 # Sub-steps this far apart (px of the target's motion in the image) and swept between: at
-# 30 deg/s and 24.5 mm (19 px of blur) 3 renders instead of 10.
+# 30 deg/s and 24.5 mm (19 px of blur) 4 renders instead of 10.
 VIRTUAL_BLUR_STEP_PX: Final = 8.0
 VIRTUAL_SHADER: Final = "minimal"
 
