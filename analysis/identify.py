@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import msgspec
@@ -36,6 +37,8 @@ from analysis.summary import (
 from protocol.messages import FixationModel
 
 FloatArray = npt.NDArray[np.float64]
+# A law's closed-loop response for a plant model, at frequencies in Hz.
+Response = Callable[[FixationModel, FloatArray], npt.NDArray[np.complex128]]
 
 
 def reconstruct_target(t_s: npt.ArrayLike, pan_deg: npt.ArrayLike, error_deg: npt.ArrayLike,
@@ -71,9 +74,14 @@ class ModelFit:
     residual_rms: float  # of |G_measured - G_model|
     converged: bool
     message: str
+    # Another control law's closed loop (form "law"): the camera's response for a plant
+    # model (analysis/predictive.py fit).
+    law_response: Response | None = dataclasses.field(default=None, compare=False)
 
     def response(self, freq_hz: npt.ArrayLike) -> npt.NDArray[np.complex128]:
         """The fitted model's closed-loop response (the camera against the true target)."""
+        if self.law_response is not None:
+            return self.law_response(self.model, np.asarray(freq_hz, dtype=np.float64))
         if self.loop is None:
             return closed_loop_response(self.model, freq_hz)
         return sampled_closed_loop_response(self.model, self.loop, freq_hz)
@@ -86,11 +94,14 @@ MAX_RESIDUAL = 0.1
 
 def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.ArrayLike,
                known: FixationModel, *, fit_T_V: bool = False,
-               loop: SampledLoop | None = None) -> ModelFit:
+               loop: SampledLoop | None = None,
+               law: tuple[Response, Response] | None = None) -> ModelFit:
     """Fit a model to a measured frequency response (complex residuals, scipy
     least_squares), starting from `known`'s T_A and K_A. Without `loop`, the paper's G(s)
     (and T_V with fit_T_V); with it, the sampled-data model as the paper's reconstruction
-    measures it (reconstructed_response, T_V = known.T_V_s), the loop's timing known."""
+    measures it (reconstructed_response, T_V = known.T_V_s), the loop's timing known. With
+    `law` (its response as the reconstruction measures it, and the camera's), another
+    control law's model, for the plant's T_A and K_A (form "law")."""
     f = np.asarray(freq_hz, dtype=np.float64)
     measured = np.asarray(gain, dtype=np.float64) * np.exp(
         1j * np.radians(np.asarray(phase_deg, dtype=np.float64)))
@@ -107,7 +118,8 @@ def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.Array
 
     def residual(p: FloatArray) -> FloatArray:
         model, sampled = split(p)
-        g = (closed_loop_response(model, f) if sampled is None
+        g = (law[0](model, f) if law is not None
+             else closed_loop_response(model, f) if sampled is None
              else reconstructed_response(model, sampled, f, known.T_V_s))
         diff = g - measured
         return np.concatenate([diff.real, diff.imag])
@@ -132,7 +144,8 @@ def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.Array
     message = str(result.message) + (" (a parameter ended at its bound)" if at_bound else "") \
         + ("" if describes else f" (residual {residual_rms:.3f}: the model does not describe "
                                 "the data)")
-    return ModelFit(form="paper" if loop is None else "sampled", model=model, loop=sampled,
+    return ModelFit(form="law" if law is not None else "paper" if loop is None else "sampled",
+                    law_response=law[1] if law is not None else None, model=model, loop=sampled,
                     T_A_s=model.T_A_s, K_A=model.K_A,
                     delay_s=model.T_V_s,
                     sigma_T_A_s=float(sigma[0]), sigma_K_A=float(sigma[1]),

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -32,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from analysis.bounds import RampBound, SinusoidBound, limit_deg
+from analysis.identify import ModelFit, SinusoidPoint, fit_g_of_s
 from analysis.model import PADE_ORDER, SampledLoop, _hold, pade_delay
 from analysis.optics import fov_deg
 from protocol.config import HeadConfig
@@ -362,3 +364,24 @@ def sinusoid_error_deg(model: FixationModel, predictor: Predictor, freq_hz: floa
                        amplitude_deg: float, loop: SampledLoop | None = None) -> float:
     return abs(amplitude_deg) * error_per_amplitude(model, predictor, freq_hz,
                                                     loop or model_loop(model))
+
+
+# --- identification -------------------------------------------------------------------------
+
+
+def fit(points: Sequence[SinusoidPoint], known: FixationModel, predictor: Predictor,
+        loop: SampledLoop) -> ModelFit:
+    """The plant's T_A and K_A under this law (analysis.identify.fit_g_of_s, form "law"),
+    from the gain and phase per run as the paper's reconstruction measures them
+    (analysis.identify.measure_sinusoid: reconstructed_response here); `known` is what the
+    law believes (K_V, K_A) and the T_V the reconstruction assumes."""
+    used = [p for p in points if not p.problems]
+
+    def measured(plant: FixationModel, freq_hz: FloatArray) -> ComplexArray:
+        return reconstructed_response(known, predictor, freq_hz, known.T_V_s, loop, plant)
+
+    def camera(plant: FixationModel, freq_hz: FloatArray) -> ComplexArray:
+        return closed_loop_response(known, predictor, freq_hz, loop, plant)
+
+    return fit_g_of_s([p.freq_hz for p in used], [p.gain for p in used],
+                      [p.phase_deg for p in used], known, law=(measured, camera))

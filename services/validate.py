@@ -190,7 +190,8 @@ def explain(line: Line, lab: ServiceConfig) -> str:
     kept = [p for p in line.probes if not p.lost and not p.refused]
     peak = max((p.max_visual_error_deg for p in kept), default=0.0)
     in_image = line.simulated / line.predicted_in_image - 1.0
-    against = (f"{difference:+.0%} against the paper's bound"
+    bound = "the paper's bound" if lab.head.law == "p" else "the predictive law's model"
+    against = (f"{difference:+.0%} against {bound}"
                f"{' (within 10 %)' if abs(difference) <= 0.10 else ''}, {in_image:+.0%} against "
                "K_V E = FOV/2")
     if line.kind == "sinusoid" and abs(in_image) <= 0.10:
@@ -218,6 +219,10 @@ def explain(line: Line, lab: ServiceConfig) -> str:
                     f"(+-{search_margin_deg:g} deg around the last position), so it loses the "
                     "target before its centre leaves the field: a limit of the vision, not of "
                     "the loop the model describes")
+    if lab.head.law == "predictive":
+        reason = _predictive_reason(line, lab, difference, in_image, peak)
+        if reason is not None:
+            return f"{against}: {reason}"
     if abs(difference) <= 0.10:
         return (f"{against}; the largest error kept was {peak:.2f} deg (FOV/2 = "
                 f"{half_fov_deg:.2f} deg)")
@@ -225,6 +230,28 @@ def explain(line: Line, lab: ServiceConfig) -> str:
     return (f"{against}: at {first:.3g} {line.unit} the largest error kept was {peak:.2f} deg "
             f"of {half_fov_deg:.2f}: the start transient overshoots the steady state the model "
             "describes")
+
+
+def _predictive_reason(line: Line, lab: ServiceConfig, difference: float, in_image: float,
+                       peak_deg: float) -> str | None:
+    """Where the predictive law's simulated boundary departs from its model, why."""
+    if line.kind == "ramp" and difference > 0.10:
+        return ("kept beyond the prediction, which takes the ramp's turn back as a velocity "
+                "step of 2 v from steady tracking (its largest error): the arm decelerates "
+                "over several fields, a softer turn, so the model's bound is conservative")
+    if line.kind == "sinusoid" and line.freq_hz is not None and in_image < -0.10:
+        # The image moves at up to 2 pi f times the error's amplitude; over one exposure
+        # that smears the target across pixels and the NCC's peak falls.
+        speed_dps = 2 * math.pi * line.freq_hz * peak_deg
+        blur_deg = speed_dps * min(lab.world.exposure_s, 1.0 / lab.world.field_rate_hz)
+        px_per_deg = lab.optics.width_px / (2 * line.half_fov_deg)
+        return (f"lost with the error in the image at {peak_deg:.2f} of {line.half_fov_deg:.2f}"
+                f" deg: the target then moves up to {speed_dps:.0f} deg/s in the image, "
+                f"{blur_deg:.2f} deg (~{blur_deg * px_per_deg:.0f} px) within one exposure, and "
+                f"the blurred match scores under the vision's threshold "
+                f"({lab.vision.score_threshold:g}): a limit of the vision, not of the loop the "
+                "model describes")
+    return None
 
 
 @dataclass

@@ -126,3 +126,24 @@ def test_frequency_response_against_the_virtual_lab() -> None:
     g = complex(pr.closed_loop_response(config.model, LAW, 1.0, loop, plant))
     assert run.summary.gain == pytest.approx(abs(g), rel=0.03)
     assert run.summary.phase_deg == pytest.approx(math.degrees(np.angle(g)), abs=3.0)
+
+
+def test_fit_recovers_the_plant_from_reconstructed_gain_and_phase() -> None:
+    # Points as the paper's reconstruction measures this law's loop on the world's motor
+    # (T_A 22.3 ms, K_A 54.1), the law believing the paper's constants.
+    from analysis.identify import SinusoidPoint
+
+    loop = SampledLoop()
+    plant = msgspec.structs.replace(MODEL, T_A_s=0.0223, K_A=54.1)
+    freqs = [0.3, 0.5, 0.8, 1.0, 1.5, 2.0]
+    g = pr.reconstructed_response(MODEL, LAW, freqs, MODEL.T_V_s, loop, plant)
+    points = [SinusoidPoint(session=f"s{f}", freq_hz=f, amplitude_deg=1.0, focal_mm=24.5,
+                            gain=float(abs(x)), phase_deg=float(np.degrees(np.angle(x))),
+                            sigma_gain=0.01, sigma_phase_deg=0.5, cycles=4.0)
+              for f, x in zip(freqs, g, strict=True)]
+    fitted = pr.fit(points, MODEL, LAW, loop)
+    assert fitted.converged and fitted.form == "law"
+    assert fitted.T_A_s == pytest.approx(0.0223, rel=1e-4)
+    assert fitted.K_A == pytest.approx(54.1, rel=1e-4)
+    assert fitted.response([1.0]) == pytest.approx(
+        pr.closed_loop_response(MODEL, LAW, [1.0], loop, plant), rel=1e-6)
