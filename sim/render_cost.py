@@ -145,19 +145,25 @@ def probe_sapien_cached(fields: int, *, now_s: float, **settings: Any) -> tuple[
                      default=str)
     path = probe_cache_path()
     try:
-        kept = json.loads(path.read_text(encoding="utf-8"))
-        if kept["key"] == key and 0 <= now_s - float(kept["at_s"]) < PROBE_CACHE_S:
-            cost = SapienCost(**kept["cost"])
-            age_min = (now_s - float(kept["at_s"])) / 60
-            return cost, f"measured {age_min:.0f} min ago, kept in {path}"
+        entries = dict(json.loads(path.read_text(encoding="utf-8"))["entries"])
     except (OSError, ValueError, KeyError, TypeError):
-        pass  # none kept, or from another setting: measure
+        entries = {}  # none kept yet (or in an older layout): measure
+    kept = entries.get(key)
+    try:
+        if kept is not None and 0 <= now_s - float(kept["at_s"]) < PROBE_CACHE_S:
+            age_min = (now_s - float(kept["at_s"])) / 60
+            return SapienCost(**kept["cost"]), f"measured {age_min:.0f} min ago, kept in {path}"
+    except (ValueError, KeyError, TypeError):
+        pass  # a damaged entry: measure
     cost = probe_sapien(fields, **settings)
+    # One entry per setting (the world's, and doctor's for the live and virtual settings).
+    fresh = {k: v for k, v in entries.items() if isinstance(v, dict)
+             and 0 <= now_s - float(v.get("at_s", -math.inf)) < PROBE_CACHE_S}
+    fresh[key] = {"at_s": now_s, "cost": asdict(cost)}
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"key": key, "at_s": now_s, "cost": asdict(cost)}),
-                       encoding="utf-8")
+        tmp.write_text(json.dumps({"entries": fresh}), encoding="utf-8")
         tmp.replace(path)
     except OSError:
         pass  # a read-only home: measure again next time

@@ -72,3 +72,21 @@ def test_a_short_virtual_run_on_sapiens_camera_completes_and_tracks(tmp_path: Pa
                        .metadata["fixlab.config.world"]["json"])["details"]
     assert world["renderer"] == "sapien"
     assert world["renderer_settings"]["shader"] == "minimal"
+
+
+def test_the_probe_cache_keeps_each_setting(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                            ) -> None:
+    # The live world's probe and doctor's (live and virtual settings) do not evict each other.
+    from sim.render_cost import probe_sapien_cached
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setenv("VK_ICD_FILENAMES", NO_DEVICE["VK_ICD_FILENAMES"])
+    minimal, said = probe_sapien_cached(2, now_s=1000.0, shader="minimal", timeout_s=120.0)
+    assert said == "measured now" and not minimal.device
+    _, said = probe_sapien_cached(2, now_s=1001.0, shader="default", timeout_s=120.0)
+    assert said == "measured now"
+    again, said = probe_sapien_cached(2, now_s=1060.0, shader="minimal", timeout_s=120.0)
+    assert said.startswith("measured 1 min ago") and again == minimal
+    _, said = probe_sapien_cached(2, now_s=1000.0 + 25 * 3600, shader="minimal",
+                                  timeout_s=120.0)
+    assert said == "measured now"  # a day old: measured again
