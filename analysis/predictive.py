@@ -105,13 +105,13 @@ def paths(model: FixationModel, predictor: Predictor, loop: SampledLoop,
     field_s = 1.0 / loop.field_rate_hz
     control_s = 1.0 / loop.control_rate_hz
     exposure_s = min(loop.exposure_s, field_s)
-    # The head takes a new error up at its next cycle (on average half a cycle after it
-    # arrives), and its time then stands for the measurement's arrival.
+    # The head takes a new error up at its next cycle, on average half a cycle after it
+    # arrives; the law puts it back by that lateness (against the fastest recent transit).
     pickup_s = control_s / 2
     vision = (_hold(s, exposure_s) * np.exp(-s * (loop.latency_s - exposure_s
                                                   + loop.vision_transport_s + pickup_s)))
     encoder = np.exp(-s * loop.plant_delay_s / 2)
-    d_eff = predictor.delay_s - pickup_s  # the law's age of a measurement, from its arrival
+    d_eff = predictor.delay_s + pickup_s  # the measurement's age when the law takes it up
     pan_seen = encoder * np.exp(-s * d_eff)
     z = np.exp(s * field_s)
     hx, hv = estimator_response(predictor.alpha, predictor.beta, z, field_s)

@@ -23,9 +23,11 @@ from dataclasses import dataclass, field
 from protocol.config import HEAD_LAWS, ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import (
+    ClockSetting,
     EncoderSample,
     HeadEvent,
     HeadRecord,
+    HeadStatus,
     Optics,
     PanCommand,
     VisionError,
@@ -35,6 +37,7 @@ from services.bus import Bus, Sequences, messages
 from services.head.laws import ControlLaw, ProportionalLaw, law_from_config
 from services.params import QueryError, choice, number, only
 from services.reporting import Throttle, shorten
+from services.timing import DurationCounter
 from sim.camera import intrinsics
 
 # An encoder reading may be this much farther than the motor's top speed covers since the
@@ -149,7 +152,8 @@ class HeadController:
         value = error.visual_error_deg if error is not None and not error.lost else 0.0
         if not tracking:
             self.law.reset()
-        increment_deg = (self.law.command(now_s, self.pan_deg, value, self._error_received_s)
+        increment_deg = (self.law.command(now_s, self.pan_deg, value, self._error_received_s,
+                                          error.stamp_s if error is not None else None)
                          if tracking else 0.0)
         return Command(increment_deg=increment_deg, tracking=tracking,
                        visual_error_deg=value, visual_error_age_s=age_s if error else 0.0,
@@ -217,12 +221,20 @@ class HeadLoop:
         bus.answer(keys.head_zoom, self._zoom_query)
         bus.answer(keys.head_law, self._law_query)
         self.cycles = 0
+        # Timing (services/timing.py), said by `publish_status`: each visual error's age when
+        # a cycle takes it; the runner counts the loop's periods and missed cycles.
+        self.vision_to_head = DurationCounter()
+        self.period = DurationCounter()
+        self.missed = 0
 
     def cycle(self, now_s: float) -> Command:
         """One control cycle at `now_s` on the head's clock."""
         keys = self.keys
+        errors = self._errors.all()
+        for error in errors:
+            self.vision_to_head.add(now_s - error.message.stamp_s)
         for kind, detail in take_newest(self.controller, messages(self._encoder.all()),
-                                        messages(self._errors.all()), now_s, self._ignored):
+                                        messages(errors), now_s, self._ignored):
             self.event(kind, detail, now_s)
         command = self.controller.step(now_s)
         if command.event is not None:
@@ -234,6 +246,16 @@ class HeadLoop:
             command, self.controller.pan_deg, now_s, self._seq.next(keys.head_record)))
         self.cycles += 1
         return command
+
+    def status(self, now_s: float, clock: ClockSetting) -> HeadStatus:
+        """The head's timing since it started (the next HeadStatus of head/status)."""
+        return HeadStatus(
+            stamp_s=now_s, seq=self._seq.next(self.keys.head_status),
+            period=self.period.snapshot(), missed=self.missed, cycles=self.cycles,
+            vision_to_head=self.vision_to_head.snapshot(), clock=clock)
+
+    def publish_status(self, now_s: float, clock: ClockSetting) -> None:
+        self.bus.publish(self.keys.head_status, self.status(now_s, clock))
 
     def event(self, kind: str, detail: str, now_s: float) -> None:
         if self._said is not None:

@@ -4,7 +4,8 @@
 - PredictiveLaw: the paper's closing remark ("predictive tracking ... can extend the
   performance limits"). It reconstructs the target as the paper's identification does,
   pan + error / K_V, with the pan taken from its own history `delay_s` before the error
-  arrived (the error describes the middle of an exposure that long ago); an alpha-beta
+  arrived (the error describes the middle of an exposure that long ago; an error that
+  came later than the fastest recent one is put back by its lateness); an alpha-beta
   estimator follows that target's angle and velocity once per field; each cycle it
   extrapolates the angle to now (+ `lead_s`) and commands the rate
       v + K_P (target now - pan),
@@ -30,16 +31,19 @@ from protocol.config import ServiceConfig
 
 # The pan history the reconstruction reads back into: comfortably more than any delay_s.
 HISTORY_S = 0.5
+# The errors' fastest transit is the smallest over this long: many fields, and short
+# enough that the clocks' drift (at most a few hundred ppm) moves it by < 1 us.
+LATENESS_WINDOW_S = 2.0
 
 
 class ControlLaw(Protocol):
     name: str
 
     def command(self, now_s: float, pan_deg: float, error_deg: float,
-                error_received_s: float) -> float:
+                error_received_s: float, error_stamp_s: float | None = None) -> float:
         """The increment for this cycle, at `now_s` on the head's clock, from the newest
         pan reading and visual error (received at `error_received_s`: a new value of it is
-        a new measurement)."""
+        a new measurement; stamped `error_stamp_s` on the vision's clock)."""
 
     def reset(self) -> None:
         """Forget the target (the head stopped tracking)."""
@@ -51,7 +55,7 @@ class ProportionalLaw:
     name: str = "p"
 
     def command(self, now_s: float, pan_deg: float, error_deg: float,
-                error_received_s: float) -> float:
+                error_received_s: float, error_stamp_s: float | None = None) -> float:
         return self.K_C * error_deg
 
     def reset(self) -> None:
@@ -141,6 +145,7 @@ class PredictiveLaw:
         self.estimator = AlphaBeta(alpha=alpha, beta=beta, field_period_s=field_period_s)
         self.history = PanHistory()
         self._received_s = -math.inf
+        self._transits: deque[tuple[float, float]] = deque()  # (received, received - stamp)
 
     @classmethod
     def from_config(cls, config: ServiceConfig) -> PredictiveLaw:
@@ -155,17 +160,33 @@ class PredictiveLaw:
         return self.estimator.angle_at(now_s + self.lead_s)
 
     def command(self, now_s: float, pan_deg: float, error_deg: float,
-                error_received_s: float) -> float:
+                error_received_s: float, error_stamp_s: float | None = None) -> float:
         self.history.add(now_s, pan_deg)
         if error_received_s != self._received_s:
             self._received_s = error_received_s
-            measured_s = error_received_s - self.delay_s
+            measured_s = error_received_s - self.delay_s - self._lateness_s(
+                error_received_s, error_stamp_s)
             self.estimator.update(measured_s,
                                   self.history.at(measured_s) + error_deg / self.K_V)
         rate_dps = (self.estimator.velocity_dps
                     + self.K_P_per_s * (self.target_deg(now_s) - pan_deg))
         rate_dps = max(-self.max_rate_dps, min(self.max_rate_dps, rate_dps))
         return rate_dps / self.K_A
+
+    def _lateness_s(self, received_s: float, stamp_s: float | None) -> float:
+        """How much later than the fastest recent one this error reached the head: its
+        transit (received on the head's clock less stamped on the vision's, the clocks'
+        offset in both) above the smallest of the last LATENESS_WINDOW_S. The clocks
+        disagree, but not in their difference from one field to the next; so a late
+        message (a loaded machine's transports, the head's cycle) is still put at the
+        time it describes, and the reconstruction takes the pan of that time."""
+        if stamp_s is None:
+            return 0.0
+        transits = self._transits
+        transits.append((received_s, received_s - stamp_s))
+        while transits[0][0] < received_s - LATENESS_WINDOW_S:
+            transits.popleft()
+        return transits[-1][1] - min(transit for _, transit in transits)
 
     def reset(self) -> None:
         self.estimator.reset()

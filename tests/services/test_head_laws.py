@@ -181,3 +181,23 @@ def test_a_run_under_a_law_sets_it_first_and_records_it() -> None:
     plain = run_of({"kind": "ramp", "velocity_dps": "10.0", "arc_deg": "20.0"}, 24.5)
     assert not any(isinstance(s, SetLaw) for s in run_plan(plain))
     assert "law" not in plain.experiment
+
+
+def test_a_late_error_is_put_back_to_the_time_it_describes() -> None:
+    # Errors stamped once a field; one arrives 12 ms later than the others. Its lateness
+    # against the fastest transit is taken off, so the reconstruction reads the pan of the
+    # time the error describes and the estimate stays the target's.
+    law, delay = _law(), 0.0417
+    target, pan_rate = 10.0, 40.0  # deg/s: the pan moving fast makes a wrong pan time show
+    now = 0.0
+    for field in range(60):
+        stamp = field * FIELD_S + 0.050  # vision clock = head clock - 5 s here
+        late = 0.012 if field == 45 else 0.0
+        arrived = stamp - 5.0 + 0.0003 + late
+        seen = arrived - late - delay  # (delay_s counts the fastest transit in)
+        error = 0.9 * (target * seen - pan_rate * seen)
+        now = arrived
+        law.command(now, pan_rate * now, error, arrived, stamp)
+        if field == 45:
+            assert law.estimator.angle_deg == pytest.approx(target * seen, abs=1e-6)
+    assert law.estimator.velocity_dps == pytest.approx(target, rel=1e-6)
