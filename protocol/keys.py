@@ -105,8 +105,18 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
             "(chosen at start-up by measured cost), `render_ms_p50` (a field, all sub-steps, "
             "last second), `real_time_factor` (since start) and `window_real_time_factor` "
             "over `window_s`, `sim_time_s`, `steps`, `slips`, `fields`, `fields_dropped` "
-            "(since start), `step_late_ms_p99` (last second): WorldStatus",
+            "(since start), `step_late_ms_p99` (last second), `step_late` and each pan "
+            "command's age when taken (`head_to_world`, since start), its `clock`: WorldStatus",
             "world", ("recorder", *RUN)),
+    KeySpec("head_status", "head/status", "pub",
+            "the head's timing once a second (head clock), since start: its loop's `period` "
+            "and `missed` cycles, each visual error's age when taken (`vision_to_head`), its "
+            "`clock`: HeadStatus",
+            "head-controller", ("recorder", *RUN)),
+    KeySpec("vision_status", "vision/status", "pub",
+            "vision's timing once a second (vision clock), since start: each field's age at "
+            "arrival (`world_to_vision`), its `clock`: VisionStatus",
+            "vision", ("recorder", *RUN)),
     KeySpec("world_cmd_pan", "world/cmd/pan", "pub",
             "pan command to the world (the world subscribes): PanCommand",
             "head-controller", ("world", "recorder")),
@@ -281,6 +291,14 @@ class Keys:
     @property
     def world_status(self) -> str:
         return self._named("world_status")
+
+    @property
+    def head_status(self) -> str:
+        return self._named("head_status")
+
+    @property
+    def vision_status(self) -> str:
+        return self._named("vision_status")
 
     @property
     def recorder_status(self) -> str:

@@ -114,6 +114,23 @@ class WorldEvent(Message, frozen=True, kw_only=True):
     detail: str
 
 
+class Durations(msgspec.Struct, frozen=True, kw_only=True):
+    """Durations (a loop's periods, a hop's latencies) counted since the sender started, in
+    bins 1 % wide: bin i > 0 holds (1 us x 1.01**(i-1), 1 us x 1.01**i]; bin 0 everything up to
+    1 us (and below 0: clocks that do not relate). Cumulative, so that what happened between
+    two statuses is their difference (services/timing.py reads them)."""
+
+    counts: dict[int, int] = msgspec.field(default_factory=dict)
+
+
+class ClockSetting(msgspec.Struct, frozen=True, kw_only=True):
+    """A service's clock as configured: a hop from one clock to another is a latency only
+    where both are the same (by default every offset and drift is 0)."""
+
+    offset_s: float = 0.0
+    drift_ppm: float = 0.0
+
+
 class WorldStatus(Message, frozen=True, kw_only=True):
     """The world's health, once a second (world clock): whether it holds real time and the
     field rate, so that a run can fail when the world did not do what the run claims.
@@ -131,6 +148,70 @@ class WorldStatus(Message, frozen=True, kw_only=True):
     fields: int
     fields_dropped: int
     step_late_ms_p99: float  # how late steps started against their slot, last window
+    # Since start: how late steps started, and each pan command's age when a step took it
+    # (its stamp on the head's clock to the world's clock then).
+    step_late: Durations = msgspec.field(default_factory=Durations)
+    head_to_world: Durations = msgspec.field(default_factory=Durations)
+    clock: ClockSetting = msgspec.field(default_factory=ClockSetting)
+
+
+class HeadStatus(Message, frozen=True, kw_only=True):
+    """The head controller's timing once a second (head clock), counted since it started:
+    its control loop's periods (monotonic clock), the cycles it missed (a whole period late),
+    and each visual error's age when a cycle took it (its stamp on the vision clock to the
+    head's clock then)."""
+
+    period: Durations
+    missed: int
+    cycles: int
+    vision_to_head: Durations
+    clock: ClockSetting
+
+
+class VisionStatus(Message, frozen=True, kw_only=True):
+    """The vision server's timing once a second (vision clock), counted since it started:
+    each camera field's age when it arrived (its publication on the world's clock, the end
+    of exposure plus its stated readout, to the vision clock at arrival)."""
+
+    fields: int
+    world_to_vision: Durations
+    clock: ClockSetting
+
+
+class Spread(msgspec.Struct, frozen=True, kw_only=True):
+    """Percentiles of durations in a window (from Durations: within 1 %)."""
+
+    count: int
+    p50_ms: float
+    p99_ms: float
+    max_ms: float
+
+
+class HopTiming(msgspec.Struct, frozen=True, kw_only=True):
+    """One hop's latency from the sender's stamp to its receipt, in the run's motion.
+    `clocks` says which clocks it compares; `comparable` is False where their offsets or
+    drifts differ (then `latency` is None: the difference of two unrelated clocks is no
+    latency)."""
+
+    clocks: str
+    comparable: bool
+    latency: Spread | None
+
+
+class SessionTiming(msgspec.Struct, frozen=True, kw_only=True):
+    """The timing a run really had in its motion (the session's `fixlab.timing` record):
+    the head's control loop, the world's physics loop, and the three hops of the loop.
+    None where the service said nothing in the motion. `engine`: "live" or "virtual"."""
+
+    engine: str
+    head_period: Spread | None = None
+    head_missed: int | None = None
+    world_step_late: Spread | None = None
+    world_slips: int | None = None
+    real_time_factor: float | None = None
+    fields: int | None = None
+    fields_dropped: int | None = None
+    hops: dict[str, HopTiming] = msgspec.field(default_factory=dict)
 
 
 class TargetPose(Message, frozen=True, kw_only=True):

@@ -18,23 +18,26 @@ import sys
 import threading
 import time
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 
-from protocol.codec import DecodeError, decode
+from protocol.codec import DecodeError, decode, encode
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import (
     FixationModel,
     HeadEvent,
     HeadRecord,
+    HeadStatus,
     ModelReply,
     MotionPlan,
     MotionStatus,
     SessionInfo,
+    SessionTiming,
     TruthSample,
     VisionError,
+    VisionStatus,
     WorldStatus,
 )
 from services import plans
@@ -58,8 +61,10 @@ from services.sessions import SessionStreams as SessionStreams
 from services.sessions import Stream
 from services.sessions import recorded_config as recorded_config
 from services.sessions import session_streams as session_streams
+from services.timing import session_timing
 
 LOOP_SERVICES = ("world", "target-robot", "vision", "head-controller")
+StatusT = TypeVar("StatusT", WorldStatus, HeadStatus, VisionStatus)
 
 
 class _Stream(Stream):
@@ -80,6 +85,8 @@ class _Collector:
         self.head_events: list[HeadEvent] = []
         # The world's status messages with this client's receive times (monotonic).
         self.world_status: list[tuple[float, WorldStatus]] = []
+        self.head_status: list[tuple[float, HeadStatus]] = []
+        self.vision_status: list[tuple[float, VisionStatus]] = []
         self.sessions_ended: dict[str, SessionInfo] = {}  # recorder/status, by session
         self.malformed = 0
         self._subscribers = [
@@ -89,6 +96,8 @@ class _Collector:
             session.declare_subscriber(keys.target_status, self._on_status),
             session.declare_subscriber(keys.head_events, self._on_head_event),
             session.declare_subscriber(keys.world_status, self._on_world_status),
+            session.declare_subscriber(keys.head_status, self._on_head_status),
+            session.declare_subscriber(keys.vision_status, self._on_vision_status),
             session.declare_subscriber(keys.recorder_status, self._on_recorder_status),
         ]
 
@@ -136,6 +145,18 @@ class _Collector:
             with self.lock:
                 self.world_status.append((time.monotonic(), m))
 
+    def _on_head_status(self, sample: zenoh.Sample) -> None:
+        m = self._decode(sample, HeadStatus)
+        if m is not None:
+            with self.lock:
+                self.head_status.append((time.monotonic(), m))
+
+    def _on_vision_status(self, sample: zenoh.Sample) -> None:
+        m = self._decode(sample, VisionStatus)
+        if m is not None:
+            with self.lock:
+                self.vision_status.append((time.monotonic(), m))
+
     def _on_recorder_status(self, sample: zenoh.Sample) -> None:
         m = self._decode(sample, SessionInfo)
         if m is not None and m.state != "recording":
@@ -144,15 +165,31 @@ class _Collector:
 
     def world_status_after(self, after_s: float, timeout_s: float) -> WorldStatus | None:
         """The first world status received after `after_s` (monotonic), waiting for it."""
+        return self.status_after(self.world_status, after_s, timeout_s)
+
+    def status_after(self, received: list[tuple[float, StatusT]], after_s: float,
+                     timeout_s: float) -> StatusT | None:
+        """The first of a service's statuses received after `after_s` (monotonic), waiting
+        for it."""
         deadline = time.monotonic() + timeout_s
         while True:
             with self.lock:
-                for received_s, status in self.world_status:
+                for received_s, status in received:
                     if received_s >= after_s:
                         return status
             if time.monotonic() > deadline:
                 return None
             time.sleep(0.05)
+
+    def window(self, received: list[tuple[float, StatusT]], began_s: float, over_s: float,
+               timeout_s: float) -> tuple[StatusT, StatusT] | None:
+        """A service's first status after a motion began and first after it ended (None:
+        it said nothing between)."""
+        first = self.status_after(received, began_s, 0.0)
+        last = self.status_after(received, over_s, timeout_s)
+        if first is None or last is None or last.seq <= first.seq:
+            return None
+        return first, last
 
     def close(self) -> None:
         for subscriber in self._subscribers:
@@ -183,10 +220,13 @@ def _start_recording(session: zenoh.Session, keys: Keys, step: OpenSession, clie
     return decode(answers[0].ok, SessionInfo).name
 
 
-def _stop_recording(session: zenoh.Session, keys: Keys, name: str, outcome: str, reason: str
-                    ) -> SessionInfo | str:
-    """End the run's session: its SessionInfo, or why the recorder could not end it."""
+def _stop_recording(session: zenoh.Session, keys: Keys, name: str, outcome: str, reason: str,
+                    timing: SessionTiming | None = None) -> SessionInfo | str:
+    """End the run's session, with the timing its motion had (the session's fixlab.timing
+    record): its SessionInfo, or why the recorder could not end it."""
     selector = f"{keys.recorder_stop}?name={name};outcome={outcome}"
+    if timing is not None:  # JSON of names and numbers: no ';' or '=' in it
+        selector += ";timing=" + encode(timing).decode()
     if reason:
         selector += ";reason=" + reason.replace(";", ",").replace("=", ":")
     answers = query(session, selector, timeout_s=10.0)
@@ -252,6 +292,7 @@ class LiveEngine:
         self.model, self.model_source = _model(session, keys)
         self.recording: str | None = None
         self.started = 0.0
+        self.timing: SessionTiming | None = None  # what the motion's timing was, once over
 
     def set_law(self, law: str) -> None:
         answers = query(self.session, f"{self.keys.head_law}?law={law}", timeout_s=2.0)
@@ -295,17 +336,24 @@ class LiveEngine:
         with collector.lock:
             result = summarize_streams(plan, started, collector.truth, collector.record,
                                        self.model, self.model_source, focal_mm)
-        first = collector.world_status_after(started + plan.motion_start_s, 0.0)
-        last = collector.world_status_after(over, limits.status_max_age_s)
-        timing = (WorldTiming.between(first, last)
-                  if first is not None and last is not None and last.seq > first.seq else None)
+        began = started + plan.motion_start_s
+        world = collector.window(collector.world_status, began, over, limits.status_max_age_s)
+        timing = WorldTiming.between(*world) if world is not None else None
+        # The statuses come once a second: the last of them has come by now.
+        had = session_timing(
+            "live", world=world,
+            head=collector.window(collector.head_status, began, over, limits.status_max_age_s),
+            vision=collector.window(collector.vision_status, began, over,
+                                     limits.status_max_age_s))
+        self.timing = had
         observed = world_run_problems(timing, limits)
         if self.recording is not None:
             with collector.lock:
                 early = collector.sessions_ended.get(self.recording)
             observed += recording_problems(self.recording, early,
                                            recorder_alive="recorder" in self.watcher.alive)
-        return plans.Followed(dataclasses.replace(result, world=timing), ended, observed)
+        return plans.Followed(dataclasses.replace(result, world=timing, timing=had), ended,
+                              observed)
 
     def close_session(self, outcome: str, reason: str) -> SessionInfo | str | None:
         name, self.recording = self.recording, None
@@ -317,7 +365,8 @@ class LiveEngine:
             return early
         # (a refused run's session is kept, marked failed with the refusal)
         return _stop_recording(self.session, self.keys, name,
-                               "failed" if outcome == "refused" else outcome, reason)
+                               "failed" if outcome == "refused" else outcome, reason,
+                               self.timing)
 
 
 def _check_lab_ready(session: zenoh.Session, keys: Keys, collector: _Collector,

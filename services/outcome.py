@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from protocol.messages import MotionStatus, SessionInfo, WorldStatus
+from protocol.messages import MotionStatus, SessionInfo, SessionTiming, WorldStatus
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -29,6 +29,15 @@ class RunLimits:
     status_max_age_s: float = 2.5
     # How long a run waits for a world behind real time to catch up before refusing.
     catch_up_s: float = 5.0
+    # The timing the model assumes (a note when a run's left it, not a failure: the run
+    # measured the loop it had, and the note says how that loop differed). The head's cycle
+    # is 1/565 s; a p99 more than 0.5 ms longer is a control loop that no longer samples at
+    # the rate the discrete model has (issue 14's bound).
+    max_head_period_p99_s: float = 0.00227
+    # T_V (50 ms) holds 1.8 ms of transport, and the head takes a visual error up to one
+    # cycle (1.77 ms) after it came: a hop's p99 past 5 ms puts one error in a hundred
+    # a few ms later than the model's delay (the same bound for the command and the field).
+    max_hop_p99_s: float = 0.005
 
 
 DEFAULT_LIMITS = RunLimits()
@@ -75,6 +84,23 @@ class WorldTiming:
         return (f"renderer {self.renderer} ({self.renderer_reason}), real-time factor "
                 f"{self.real_time_factor:.3f}, {self.slips} slips, {self.fields_dropped} of "
                 f"{self.fields + self.fields_dropped} fields dropped")
+
+
+def timing_notes(timing: SessionTiming, limits: RunLimits = DEFAULT_LIMITS) -> list[str]:
+    """Where a run's timing (the session's fixlab.timing) left what the model assumes:
+    notes, never failures (world_run_problems fails a world that fell behind)."""
+    notes = []
+    period = timing.head_period
+    if period is not None and period.p99_ms > limits.max_head_period_p99_s * 1e3:
+        notes.append(f"the head's control period reached {period.p99_ms:.2f} ms at p99 (the "
+                     f"model assumes at most {limits.max_head_period_p99_s * 1e3:.2f} ms)")
+    if timing.head_missed:
+        notes.append(f"the head missed {timing.head_missed} control cycles")
+    for name, hop in timing.hops.items():
+        if hop.latency is not None and hop.latency.p99_ms > limits.max_hop_p99_s * 1e3:
+            notes.append(f"{name.replace('_', ' ')} took {hop.latency.p99_ms:.1f} ms at p99 "
+                         f"(the model assumes at most {limits.max_hop_p99_s * 1e3:g} ms)")
+    return notes
 
 
 def world_ready_problems(status: WorldStatus | None, limits: RunLimits = DEFAULT_LIMITS

@@ -16,9 +16,10 @@ from analysis.bounds import limit_deg, ramp_error_deg
 from analysis.model import closed_loop_response, ramp_error_per_velocity_s
 from analysis.summary import RunSummary, summarize_run
 from protocol.config import ServiceConfig
-from protocol.messages import FixationModel, MotionPlan, SessionInfo
-from services.outcome import Problem, WorldTiming
+from protocol.messages import FixationModel, MotionPlan, SessionInfo, SessionTiming
+from services.outcome import Problem, WorldTiming, timing_notes
 from services.sessions import Stream, recorded_config, session_streams, summary_path
+from services.timing import describe_timing
 
 
 class RunError(RuntimeError):
@@ -53,6 +54,7 @@ class RunResult:
     fov_limit_deg: float
     session: SessionInfo | None = None
     world: WorldTiming | None = None  # live runs: what the world's timing was in the motion
+    timing: SessionTiming | None = None  # the loops' and hops' timing in the motion
     outcome: str = "completed"
     reason: str = ""
     problems: tuple[Problem, ...] = ()
@@ -103,6 +105,7 @@ def analyze_session(path: Path) -> RunResult:
         model, source = config.model, "the analysis service's model when the session was recorded"
     result = summarize_streams(streams.plan, streams.started_s, streams.truth, streams.record,
                                model, source, streams.focal_mm)
+    result = dataclasses.replace(result, timing=streams.recorded.timing)
     summary = summary_path(path)
     if summary.exists():
         result = dataclasses.replace(result, session=msgspec.json.decode(
@@ -151,6 +154,9 @@ def report(result: RunResult) -> str:
     ]
     if result.world is not None:
         lines.append(f"  world during the motion           {result.world}")
+    if result.timing is not None:
+        lines.append(f"  timing                           {describe_timing(result.timing)}")
+        lines += [f"  NOTE: {note}" for note in timing_notes(result.timing)]
     if result.session is not None:
         info = result.session
         gaps = sum(info.gaps.values())

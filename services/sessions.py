@@ -37,7 +37,7 @@ from mcap.reader import make_reader
 from mcap.records import Message
 
 from protocol import PROTOCOL_VERSION
-from protocol.codec import decode
+from protocol.codec import DecodeError, decode
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import (
@@ -47,6 +47,7 @@ from protocol.messages import (
     MotionStatus,
     RecordEnvelope,
     SessionInfo,
+    SessionTiming,
     TruthSample,
 )
 
@@ -61,6 +62,8 @@ FIELD_ENCODING = "fixlab.mono8"  # format 1's camera fields: raw bytes, no schem
 SESSION_METADATA = "fixlab.session"
 CONFIG_METADATA = "fixlab.config."
 OUTCOME_METADATA = "fixlab.outcome"
+# The timing the run's motion really had ({"json": SessionTiming}), written at close.
+TIMING_METADATA = "fixlab.timing"
 
 
 class SessionError(ValueError):
@@ -171,6 +174,17 @@ class SessionFile:
     @property
     def format_version(self) -> int:
         return int(self.metadata.get(SESSION_METADATA, {}).get("format_version", "1"))
+
+    @property
+    def timing(self) -> SessionTiming | None:
+        """The timing the run's motion had (None: an older session, or no run's client)."""
+        entry = self.metadata.get(TIMING_METADATA)
+        if entry is None:
+            return None
+        try:
+            return decode(entry.get("json", "").encode(), SessionTiming)
+        except DecodeError:
+            return None
 
     def on(self, key: str) -> list[Recorded]:
         return [m for m in self.messages if m.key == key]

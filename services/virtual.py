@@ -37,11 +37,15 @@ from protocol.config import ServiceConfig, load_config
 from protocol.keys import Keys
 from protocol.messages import (
     HeadRecord,
+    HeadStatus,
     MotionPlan,
     MotionStatus,
     SessionInfo,
+    SessionTiming,
     TruthSample,
     VisionError,
+    VisionStatus,
+    WorldStatus,
 )
 from services import plans
 from services.bus import Answer, Declared, Inbox, Received, Reply, Sample, key_matches, newest_of
@@ -54,9 +58,10 @@ from services.run_result import RunError, RunResult, summarize_streams
 from services.runner import config_record
 from services.sessions import Stream
 from services.target_robot.core import CONTROL_RATE_HZ, MotionRefused, RobotCore, RobotLoop
+from services.timing import clock_setting, session_timing
 from services.virtual_timing import VirtualTiming as VirtualTiming
 from services.vision.core import TargetTracker, VisionLoop
-from services.world.core import WorldLoop
+from services.world.core import RendererChoice, WorldHealth, WorldLoop
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
 from sim.renderers import sim_world, virtual_sapien
@@ -299,6 +304,8 @@ class VirtualLab:
         self._focal_seen: float | None = None
         self._ended: MotionStatus | None = None
         self._began_s = 0.0  # when the motion was asked for, on the time line
+        self._timing_began: tuple[HeadStatus, VisionStatus, WorldStatus] | None = None
+        self._timing: SessionTiming | None = None  # the motion's, once followed
         self._folder: Path | None = None  # where the run in progress is recorded
         self._vision_seen = self._client.take(keys.vision_error, VisionError,
                                               on_arrival=self._on_vision)
@@ -348,6 +355,11 @@ class VirtualLab:
 
         # Physics step n happens at n dt, so the world's time is the time line's.
         sched.every(world.dt_s, world.dt_s, physics)
+        self._world_health = WorldHealth(RendererChoice(
+            renderer=world.renderer.name, reason="virtual time",
+            render_ms_p50=self.timing.render_s * 1e3, render_ms_p90=self.timing.render_s * 1e3,
+            budget_ms=1e3 / world_config.field_rate_hz), world.dt_s, 0.0)
+        self._world_steps_said = 0
 
     def _build_vision(self) -> None:
         v, clock, sched = self.config.vision, self.clocks["vision"], self.scheduler
@@ -375,9 +387,14 @@ class VirtualLab:
         clock = self.clocks["head-controller"]
         self.head_loop = loop = HeadLoop(self.network.endpoint(clock), self.keys,
                                          HeadController.from_config(self.config), clock.now_s)
+        last_s: list[float] = []  # the previous cycle on the time line (its period's start)
+
         # The head's period is on its own (drifting) clock.
         def cycle() -> None:
             loop.cycle(clock.now_s())
+            if last_s:
+                loop.period.add(self.scheduler.now_s - last_s[0])
+            last_s[:] = [self.scheduler.now_s]
 
         self.scheduler.every(clock.source_elapsed(1.0 / self.config.head.rate_hz),
                              self.timing.head_phase_s, cycle)
@@ -431,7 +448,23 @@ class VirtualLab:
         assert recording is not None
         return recording.writer.close(session_end(
             recording.info, recording.book, outcome=outcome, reason=reason,
-            duration_s=self.scheduler.now_s - recording.started_s))
+            duration_s=self.scheduler.now_s - recording.started_s), self._timing)
+
+    def _statuses(self) -> tuple[HeadStatus, VisionStatus, WorldStatus]:
+        """Each loop's timing now, as its status would say it (virtual time: steps start on
+        time, no field is dropped, every hop takes what VirtualTiming models)."""
+        now_s, loop = self.scheduler.now_s, self.world_loop
+        late_s = [0.0] * (loop.steps - self._world_steps_said)
+        self._world_steps_said = loop.steps
+        world_clock = self.clocks["world"]
+        world = self._world_health.report(
+            wall_s=now_s, steps=loop.steps, slips=0, fields=loop.fields, fields_dropped=0,
+            late_s=late_s, render_s=[], stamp_s=world_clock.now_s(), seq=0,
+            head_to_world=loop.head_to_world.snapshot(), clock=clock_setting(world_clock))
+        head_clock, vision_clock = self.clocks["head-controller"], self.clocks["vision"]
+        return (self.head_loop.status(head_clock.now_s(), clock_setting(head_clock)),
+                self.vision_loop.status(vision_clock.now_s(), clock_setting(vision_clock)),
+                world)
 
     # --- what the engine watches ------------------------------------------------------------
 
@@ -513,6 +546,7 @@ class VirtualLab:
         self.advance(duration_s)
 
     def open_session(self, step: OpenSession) -> None:
+        self._timing = None  # this run's, once its motion is followed
         if self._folder is not None:
             self._start_recording(self._folder, step.name, step.experiment, step.frames)
 
@@ -522,6 +556,7 @@ class VirtualLab:
         self._ended = None
         self._streams = (Stream(), Stream())
         self._began_s = self.scheduler.now_s
+        self._timing_began = self._statuses()
         return plan
 
     def follow(self, plan: MotionPlan, focal_mm: float) -> Followed:
@@ -532,6 +567,11 @@ class VirtualLab:
         truth, record = self._streams
         result = summarize_streams(plan, began_s, truth, record, self.config.model,
                                    "the lab's configuration", focal_mm)
+        assert self._timing_began is not None
+        (h0, v0, w0), (h1, v1, w1) = self._timing_began, self._statuses()
+        self._timing = session_timing("virtual", head=(h0, h1), vision=(v0, v1),
+                                      world=(w0, w1))
+        result = dataclasses.replace(result, timing=self._timing)
         return Followed(result, self._ended, [])  # virtual time never falls behind
 
     def close_session(self, outcome: str, reason: str) -> SessionInfo | None:

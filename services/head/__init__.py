@@ -20,6 +20,7 @@ from protocol.config import ServiceConfig
 from services.head.core import HeadController, HeadLoop
 from services.realtime import lock_memory, make_current_thread_realtime, sleep_until
 from services.runner import ServiceContext, run_service, service_main, service_parser
+from services.timing import STATUS_PERIOD_S, clock_setting
 
 NAME = "head-controller"
 
@@ -36,7 +37,7 @@ class HeadService:
         self.period_s = 1.0 / head.rate_hz
         # Loop timing, for the shutdown log and the benchmark: the last minute of periods.
         self.periods_s: deque[float] = deque(maxlen=round(head.rate_hz * 60))
-        self.missed = 0
+        self.clock = clock_setting(context.clock)
         self._thread = threading.Thread(target=self._loop, name="control", daemon=True)
 
     def start(self) -> None:
@@ -48,13 +49,14 @@ class HeadService:
             ms = sorted(p * 1e3 for p in self.periods_s)
             self.context.log.info("control loop period: median %.3f ms, p99 %.3f ms, %d cycles "
                                   "missed", ms[len(ms) // 2], ms[int(len(ms) * 0.99)],
-                                  self.missed)
+                                  self.loop.missed)
 
     def _loop(self) -> None:
         context, clock = self.context, self.context.clock
         make_current_thread_realtime(context.config.realtime_priority, "control loop",
                                      context.log)
         next_s = time.monotonic()
+        status_s = next_s + STATUS_PERIOD_S
         last_s = None
         try:
             while not context.stop.is_set():
@@ -62,13 +64,17 @@ class HeadService:
                 tick_s = time.monotonic()
                 if last_s is not None:
                     self.periods_s.append(tick_s - last_s)
+                    self.loop.period.add(tick_s - last_s)
                 last_s = tick_s
+                if tick_s >= status_s:  # said from this thread: no lock on the counters
+                    status_s += STATUS_PERIOD_S
+                    self.loop.publish_status(clock.now_s(), self.clock)
                 next_s += self.period_s
                 lag = next_s - time.monotonic()
                 if lag > 0:
                     sleep_until(next_s)
                 elif lag < -self.period_s:  # a whole cycle late: count it, do not burst
-                    self.missed += int(-lag / self.period_s)
+                    self.loop.missed += int(-lag / self.period_s)
                     next_s = time.monotonic()
         except Exception:
             context.log.exception("control loop failed; stopping")

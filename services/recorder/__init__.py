@@ -30,9 +30,9 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from protocol.codec import encode
+from protocol.codec import DecodeError, decode, encode
 from protocol.config import ServiceConfig
-from protocol.messages import SessionInfo
+from protocol.messages import SessionInfo, SessionTiming
 from services.bus import Declared, Sample
 from services.home import fixlab_home
 from services.params import QueryError, whole
@@ -238,17 +238,24 @@ class Recorder:
                 self.context.log.warning("unreadable configuration from %s", reply.key)
 
     def _on_stop(self, params: Mapping[str, str]) -> SessionInfo:
-        only_params(params, ("outcome", "reason", "name"))
+        only_params(params, ("outcome", "reason", "name", "timing"))
         outcome = params.get("outcome") or "completed"
         if outcome not in ("completed", "failed", "aborted"):
             raise QueryError(f"outcome={outcome}: completed, failed or aborted",
                              parameter="outcome", allowed="completed | failed | aborted")
+        timing = None
+        if params.get("timing"):
+            try:
+                timing = decode(params["timing"].encode(), SessionTiming)
+            except DecodeError as exc:
+                raise QueryError(f"timing: not a SessionTiming ({exc})", parameter="timing",
+                                 allowed="SessionTiming as JSON") from exc
         name = params.get("name")
         current = self._session
         if name is not None and (current is None or current.info.name != name):
             raise QueryError(self._not_recording(name, current))
         info = self.close(outcome, params.get("reason") or "",
-                          only=current if name is not None else None)
+                          only=current if name is not None else None, timing=timing)
         if info is None:
             raise QueryError("no session is recording" if name is None
                              else self._not_recording(name, None))
@@ -264,10 +271,11 @@ class Recorder:
         how = f"{ended.state} ({ended.reason})" if ended.reason else ended.state
         return f"session {name} already ended: {how}{now}"
 
-    def close(self, outcome: str, reason: str, *, only: _Session | None = None
-              ) -> SessionInfo | None:
-        """End the open session (only if it is still `only`, when given), write its file and
-        summary, and say so on recorder/status; None when there was none to end."""
+    def close(self, outcome: str, reason: str, *, only: _Session | None = None,
+              timing: SessionTiming | None = None) -> SessionInfo | None:
+        """End the open session (only if it is still `only`, when given), write its file
+        (with the run's `timing`, when its client gave it) and summary, and say so on
+        recorder/status; None when there was none to end."""
         with self._lock:
             session = self._session
             if session is None or (only is not None and session is not only):
@@ -283,7 +291,7 @@ class Recorder:
                            duration_s=time.monotonic() - session.started,
                            failure=session.failure)
         try:
-            info = session.writer.close(info)
+            info = session.writer.close(info, timing)
         except OSError as exc:  # not even the reserved summary could be written
             info = msgspec.structs.replace(
                 info, state="failed", reason=f"{reason + '; ' if reason else ''}writing the "

@@ -40,6 +40,7 @@ from protocol.messages import (
     EnvelopeBatch,
     RecordEnvelope,
     SessionInfo,
+    SessionTiming,
 )
 from services.recorder.core import SessionBook, sender_stamp, session_name
 from services.sessions import (
@@ -50,6 +51,7 @@ from services.sessions import (
     PROFILE,
     RAW_IMAGE_SCHEMA,
     SESSION_METADATA,
+    TIMING_METADATA,
     hlc_epoch_ns,
 )
 
@@ -192,14 +194,17 @@ class SessionWriter:
             self._write_envelopes(key)
         self._writer.flush()
 
-    def close(self, info: SessionInfo) -> SessionInfo:
-        """Finish the file and write the summary; returns the session as it really ended
-        (failed, with the first reason, when the file could not be finished). The summary
-        is written whatever happened to the file."""
+    def close(self, info: SessionInfo, timing: SessionTiming | None = None) -> SessionInfo:
+        """Finish the file (with the timing the run had, when given) and write the summary;
+        returns the session as it really ended (failed, with the first reason, when the file
+        could not be finished). The summary is written whatever happened to the file."""
         failure: BaseException | None = None
         try:
             for key in list(self._pending):
                 self._write_envelopes(key)
+            if timing is not None:
+                self._writer.add_metadata(TIMING_METADATA,
+                                          {"json": msgspec.json.encode(timing).decode()})
             self._writer.add_metadata(OUTCOME_METADATA, _outcome_metadata(info))
             self._writer.finish()
         except Exception as exc:  # OSError, or the writer's state after one

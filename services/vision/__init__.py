@@ -26,6 +26,7 @@ from protocol.messages import VisionError
 from services.bus import Received
 from services.reporting import Throttle, shorten
 from services.runner import ServiceContext, run_service, service_main, service_parser
+from services.timing import STATUS_PERIOD_S, clock_setting
 from services.vision.core import BadField, TargetTracker, VisionLoop
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
@@ -83,8 +84,13 @@ class VisionServer:
         # Fields that arrive while the matcher is behind wait in a short queue; beyond it
         # the oldest is skipped and counted.
         pending: deque[Received[bytes]] = deque()
+        clock = self.context.clock
+        status_s = clock.now_s() + STATUS_PERIOD_S
         try:
             while not stop.is_set():
+                if clock.now_s() >= status_s:  # said from this thread: no lock on the counts
+                    status_s += STATUS_PERIOD_S
+                    self.loop.publish_status(clock.now_s(), clock_setting(clock))
                 pending.extend(self.loop.fields.all())
                 while len(pending) > self.config.queue_fields:
                     pending.popleft()

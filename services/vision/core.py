@@ -22,9 +22,10 @@ import numpy.typing as npt
 
 from protocol.codec import DecodeError, decode
 from protocol.keys import Keys
-from protocol.messages import CameraField, Optics, VisionError
+from protocol.messages import CameraField, ClockSetting, Optics, VisionError, VisionStatus
 from services.bus import Bus, Received, Sequences
 from services.reporting import shorten
+from services.timing import DurationCounter
 from sim.camera import Intrinsics, intrinsics
 
 Mono8 = npt.NDArray[np.uint8]
@@ -245,9 +246,15 @@ class VisionLoop:
         self._seq = Sequences()
         self.processed = 0
         self.late = 0
+        # Each field's age at arrival (services/timing.py; `publish_status` says it).
+        self.world_to_vision = DurationCounter()
+        self.arrived = 0
 
     def find(self, received: Received[bytes]) -> Found:
         meta, image = read_field(received.message, received.attachment, self.tracker.optics)
+        # Published at the end of its exposure plus its readout (the world's clock).
+        self.world_to_vision.add(received.received_s - (meta.stamp_s + meta.readout_s))
+        self.arrived += 1
         detection = self.tracker.find(image, meta.focal_mm)
         self.processed += 1
         return Found(meta, detection, received.received_s)
@@ -255,6 +262,15 @@ class VisionLoop:
     def message(self, found: Found, processing_s: float) -> VisionError:
         return visual_error(found.detection, found.meta, found.arrived_s, processing_s,
                             self.latency_s)
+
+    def status(self, now_s: float, clock: ClockSetting) -> VisionStatus:
+        """Vision's timing since it started (the next VisionStatus of vision/status)."""
+        return VisionStatus(stamp_s=now_s, seq=self._seq.next(self.keys.vision_status),
+                            fields=self.arrived,
+                            world_to_vision=self.world_to_vision.snapshot(), clock=clock)
+
+    def publish_status(self, now_s: float, clock: ClockSetting) -> None:
+        self.bus.publish(self.keys.vision_status, self.status(now_s, clock))
 
     def publish(self, message: VisionError, now_s: float) -> None:
         if now_s - message.stamp_s > LATE_S:

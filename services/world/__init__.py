@@ -25,9 +25,9 @@ from protocol.backend import Exposure, SteppedBackend
 from protocol.config import ServiceConfig
 from services.realtime import lock_memory, make_current_thread_realtime, sleep_until
 from services.runner import ServiceContext, run_service, service_main, service_parser
+from services.timing import STATUS_PERIOD_S, clock_setting
 from services.world.core import (
     RENDER_BUDGET_SHARE,
-    STATUS_PERIOD_S,
     RendererChoice,
     RendererRefused,
     WorldHealth,
@@ -237,7 +237,8 @@ class WorldRunner:
                     wall_s=time.monotonic(), steps=stats.steps, slips=stats.slips,
                     fields=stats.fields, fields_dropped=stats.fields_dropped,
                     late_s=_drain(stats.window_late_s), render_s=_drain(stats.window_render_s),
-                    stamp_s=stamp_s, seq=seq)
+                    stamp_s=stamp_s, seq=seq, head_to_world=self.loop.head_to_world.snapshot(),
+                    clock=clock_setting(self.context.clock))
                 self.context.publish(keys.world_status, status)
                 # Said when it starts and when it ends, not every second.
                 now_behind = status.window_real_time_factor < 0.95

@@ -16,6 +16,8 @@ from protocol.keys import Keys
 from protocol.messages import (
     ArcSetpoint,
     CameraField,
+    ClockSetting,
+    Durations,
     EncoderSample,
     Message,
     PanCommand,
@@ -26,6 +28,7 @@ from protocol.messages import (
 )
 from services.bus import Bus, Sequences, messages
 from services.reporting import Throttle, shorten
+from services.timing import DurationCounter
 from sim.render_cost import SapienCost
 
 # Ground truth every 5th step (113 Hz): enough to validate against, and a fifth of the load
@@ -69,12 +72,19 @@ class WorldLoop:
         self._arcs = bus.take(keys.world_cmd_arc, ArcSetpoint)
         self.steps = 0
         self.fields = 0
+        # Each pan command's age when a step takes it (services/timing.py; WorldStatus says it).
+        self.head_to_world = DurationCounter()
 
     def take_commands(self, runner_s: float) -> None:
         """Apply what arrived since the last step (rates counted on the runner's clock)."""
+        pans = self._pans.all()
+        if pans:
+            taken_s = self.now_s()
+            for pan in pans:
+                self.head_to_world.add(taken_s - pan.message.stamp_s)
         for kind, detail in self.intake.apply(zooms=messages(self._zooms.all()),
                                               arcs=messages(self._arcs.all()),
-                                              pans=messages(self._pans.all()), now_s=runner_s):
+                                              pans=messages(pans), now_s=runner_s):
             self.event(kind, detail)
 
     def publish_step(self, result: StepResult, stamp: Callable[[float], float]
@@ -269,7 +279,6 @@ class CommandIntake:
 # share of the field period at the 90th percentile: the render thread shares the CPU with
 # the physics loop, Zenoh and the other services, and a field late by a period is dropped.
 RENDER_BUDGET_SHARE = 0.6
-STATUS_PERIOD_S = 1.0  # the world publishes its WorldStatus this often
 
 
 class RendererRefused(ValueError):
@@ -367,10 +376,14 @@ class WorldHealth:
         self._start_s = started_wall_s
         self._last_s, self._last_steps = started_wall_s, 0
         self._render_ms_p50 = choice.render_ms_p50
+        self._step_late = DurationCounter()
 
     def report(self, *, wall_s: float, steps: int, slips: int, fields: int,
                fields_dropped: int, late_s: Sequence[float], render_s: Sequence[float],
-               stamp_s: float, seq: int) -> WorldStatus:
+               stamp_s: float, seq: int, head_to_world: Durations | None = None,
+               clock: ClockSetting | None = None) -> WorldStatus:
+        for late in late_s:
+            self._step_late.add(late)
         window_s = wall_s - self._last_s
         window_steps = steps - self._last_steps
         self._last_s, self._last_steps = wall_s, steps
@@ -386,4 +399,6 @@ class WorldHealth:
             window_s=window_s, sim_time_s=steps * self.dt_s, steps=steps, slips=slips,
             fields=fields,
             fields_dropped=fields_dropped,
-            step_late_ms_p99=percentile(late_s, 0.99) * 1000.0 if late_s else 0.0)
+            step_late_ms_p99=percentile(late_s, 0.99) * 1000.0 if late_s else 0.0,
+            step_late=self._step_late.snapshot(), head_to_world=head_to_world or Durations(),
+            clock=clock or ClockSetting())
