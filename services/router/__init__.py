@@ -25,6 +25,10 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
     """Serve as the lab's router until SIGTERM/SIGINT."""
     if not config.listen:
         config = msgspec.structs.replace(config, listen=(DEFAULT_ROUTER_ENDPOINT,))
+    if itself := set(config.router_connect) & set(config.listen):
+        log.warning("not linking to %s: the router listens there itself", ", ".join(itself))
+        config = msgspec.structs.replace(config, router_connect=tuple(
+            e for e in config.router_connect if e not in itself))
 
     def setup(context: ServiceContext) -> None:
         context.log.info("router listening on %s (multicast scouting off)%s",

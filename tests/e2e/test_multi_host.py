@@ -29,6 +29,7 @@ import pytest
 from analysis.identify import SinusoidPoint, fit_loop_delay
 from protocol.config import load_config
 from services.identification import measure_session
+from services.sessions import read_session
 from tests.conftest import REPO, free_port, skip_if_timing_failed
 
 pytestmark = [
@@ -127,28 +128,37 @@ def wait_alive(hosts: Hosts, endpoint: str, services: set[str], timeout_s: float
         time.sleep(1)
 
 
-def run_sinusoid(hosts: Hosts, endpoint: str) -> SinusoidPoint:
+def run_sinusoid(hosts: Hosts, endpoint: str) -> tuple[SinusoidPoint, dict[str, float]]:
+    """The run's point, and the p50 latency (s) of each hop its session recorded."""
     run = hosts.run("a", "-m", "services.cli", "run", "sinusoid", "--amplitude-deg", "0.5",
                     "--period-s", "0.5", "--cycles", "16", "--quiet", "--connect", endpoint)
     skip_if_timing_failed(run)
     assert run.returncode == 0, run.stdout + run.stderr
     name = re.search(r"session (\S+) \(completed\)", run.stdout)
     assert name, run.stdout
-    point = measure_session(hosts.home / "sessions" / f"{name.group(1)}.mcap")
+    path = hosts.home / "sessions" / f"{name.group(1)}.mcap"
+    point = measure_session(path)
     assert isinstance(point, SinusoidPoint)
     assert not point.problems, point.problems
     assert point.truth_gain is not None and point.truth_phase_deg is not None
-    return point
+    timing = read_session(path).timing
+    assert timing is not None, "the session has no fixlab.timing record"
+    hops = {}
+    for hop, measured in timing.hops.items():
+        assert measured.comparable and measured.latency is not None, (hop, measured)
+        hops[hop] = measured.latency.p50_ms / 1000
+    return point, hops
 
 
+@pytest.mark.timeout(900)
 def test_a_lab_on_three_hosts_measures_the_delay_added_to_visions_link(tmp_path: Path) -> None:
     home = tmp_path / "home"
     home.mkdir()
     port, relay_0, relay_delayed = free_port(), free_port(), free_port()
     with three_hosts(home) as hosts:
-        hosts.service("a", "router", f"tcp/127.0.0.1:{port}", "--listen",
-                      f"tcp/127.0.0.1:{port}", "--listen", f"tcp/10.251.1.1:{port}",
-                      "--listen", f"tcp/10.251.2.1:{port}")
+        hosts.start("a", "router", "-m", "services.cli", "service", "router", "--listen",
+                    f"tcp/127.0.0.1:{port}", "--listen", f"tcp/10.251.1.1:{port}",
+                    "--listen", f"tcp/10.251.2.1:{port}")
         router_a = f"tcp/127.0.0.1:{port}"
         for label, relay, delay in (("relay-0", relay_0, "0"),
                                     ("relay-delayed", relay_delayed, str(DELAY_MS))):
@@ -161,20 +171,28 @@ def test_a_lab_on_three_hosts_measures_the_delay_added_to_visions_link(tmp_path:
         for name in ("world", "head-controller", "target-robot"):
             hosts.service("b", name, f"tcp/10.251.1.1:{port}")
         known = load_config(None).model
-        delays_s = []
+        delays_s, hops = [], []
         for relay in (relay_0, relay_delayed):
             hosts.service("c", "vision", f"tcp/10.251.2.1:{relay}")
             wait_alive(hosts, router_a, {"world", "head-controller", "target-robot", "vision",
                                          "recorder", "analysis"})
-            point = run_sinusoid(hosts, router_a)
+            point, hop_s = run_sinusoid(hosts, router_a)
+            hops.append(hop_s)
             assert point.truth_gain is not None and point.truth_phase_deg is not None
             delay_s, sigma_s = fit_loop_delay([point.freq_hz], [point.truth_gain],
                                               [point.truth_phase_deg], known)
             print(f"relay port {relay}: gain {point.truth_gain:.3f}, phase "
                   f"{point.truth_phase_deg:.1f} deg, T_V {delay_s * 1000:.2f} +- "
-                  f"{sigma_s * 1000:.2f} ms")
+                  f"{sigma_s * 1000:.2f} ms; hops p50 "
+                  + ", ".join(f"{k} {v * 1000:.2f} ms" for k, v in hop_s.items()))
             delays_s.append(delay_s)
             hosts.stop("vision")
+    # The session's own account of its timing: both hops through vision's link got the
+    # delay, the head's link to the world did not.
+    for hop in ("world_to_vision", "vision_to_head"):
+        grew_s = hops[1][hop] - hops[0][hop]
+        assert abs(grew_s - DELAY_MS / 1000) <= 0.2 * DELAY_MS / 1000, (hop, grew_s)
+    assert abs(hops[1]["head_to_world"] - hops[0]["head_to_world"]) < 0.001
     added_s = delays_s[1] - delays_s[0]
     # The field reaches vision, and the visual error the head, each DELAY_MS later.
     expected_s = 2 * DELAY_MS / 1000
