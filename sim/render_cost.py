@@ -109,12 +109,23 @@ def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 2
         done = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s,
                               env=env)
     except subprocess.TimeoutExpired as late:
-        # The child says which device it found before it renders.
+        # The child says which device it found before it renders, then what each render
+        # took as it goes: what it measured before the timeout is kept.
         out = late.stdout.decode() if isinstance(late.stdout, bytes) else (late.stdout or "")
-        device = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
-        name = str(device[0]["detail"]) if device else "a Vulkan device it had not named yet"
-        return SapienCost(device=True, detail=name, shader=shader, blur_step_px=blur_step_px,
-                          window_margin_deg=window_margin_deg, timed_out_s=timeout_s)
+        said: dict[str, Any] = {}
+        fields_s: list[float] = []
+        for line in out.splitlines():
+            if line.startswith("{"):
+                record = json.loads(line)
+                fields_s += record.pop("field_s", [])
+                said.update(record)
+        return SapienCost(device=True, detail=str(said.get("detail", "a Vulkan device it had "
+                                                                     "not named yet")),
+                          shader=shader, sub_steps=int(said.get("sub_steps", 0)),
+                          renders=int(said.get("renders", 0)), blur_step_px=blur_step_px,
+                          window_margin_deg=window_margin_deg,
+                          first_render_s=float(said.get("first_render_s", 0.0)),
+                          field_s=fields_s, timed_out_s=timeout_s)
     except OSError as exc:
         return SapienCost(device=False, detail=f"could not run the SAPIEN probe: {exc}")
     lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
@@ -210,11 +221,19 @@ def _probe(fields: int, exposure_s: float, focal_mm: float, shader: str,
     t0 = time.perf_counter()
     renderer.render_into(np.zeros((k.height_px, k.width_px), np.float32), *samples[0], k)
     first_s = time.perf_counter() - t0
-    costs = field_costs_s(renderer, samples, k, fields, give_up_above_s=give_up_above_s)
+    renders = len(exposure_plan(samples, k, blur_step_px))
+    print(json.dumps({"sub_steps": len(samples), "renders": renders,
+                      "first_render_s": first_s}), flush=True)
+    costs: list[float] = []
+    for _ in range(fields):  # one line a field: a parent that stops waiting keeps them
+        costs += field_costs_s(renderer, samples, k, 1)
+        print(json.dumps({"field_s": costs[-1:]}), flush=True)
+        if costs[-1] > give_up_above_s:
+            break
     return SapienCost(device=True, detail=name, shader=shader, sub_steps=len(samples),
-                      renders=len(exposure_plan(samples, k, blur_step_px)),
-                      blur_step_px=blur_step_px, window_margin_deg=window_margin_deg,
-                      first_render_s=first_s, field_s=costs)
+                      renders=renders, blur_step_px=blur_step_px,
+                      window_margin_deg=window_margin_deg, first_render_s=first_s,
+                      field_s=costs)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

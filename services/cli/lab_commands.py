@@ -170,12 +170,14 @@ def cmd_doctor(args: argparse.Namespace) -> int:
         return f"median {c['median_ms']:.1f} ms, p99 {c['p99_ms']:.1f} ms ({c['fields']} fields)"
 
     def sapien_line(c: dict[str, Any]) -> str:
-        if c["timed_out_s"]:
+        if c["timed_out_s"] and not c["fields"]:
             return f"no field within {c['timed_out_s']:g} s (its first render compiles shaders)"
         window = ("the whole field" if c["window_margin_deg"] is None
                   else f"a window +-{c['window_margin_deg']:g} deg about the plate")
         return (f"{cost(c)}; {c['shader']} shader, {c['renders']} of {c['sub_steps']} sub-steps "
-                f"rendered, {window}; first render {c['first_render_s']:.1f} s ({c['measured']})")
+                f"rendered, {window}; first render {c['first_render_s']:.1f} s ({c['measured']}"
+                + (f"; stopped at the {c['timed_out_s']:g} s timeout)" if c["timed_out_s"]
+                   else ")"))
 
     s, live, virtual = report["settings"], report["live"], report["virtual"]
     device = report["sapien"]
