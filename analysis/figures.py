@@ -9,7 +9,7 @@ this module imports nothing of services/.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Protocol
 
@@ -33,6 +33,7 @@ from protocol.messages import FixationModel, Optics
 PAPER_COLOUR = "C3"  # the paper's numbers are red in every figure
 # Figures 4 and 5 span the paper's Table 1 (0.1 to 3.3 Hz) with a margin on a log axis.
 FREQ_RANGE_HZ = (0.07, 5.0)
+PerAmplitude = Callable[[float], float]  # a control law's |1 - G(i 2 pi f)| at f in Hz
 
 
 def _save(figure: Figure, stem: Path) -> list[Path]:
@@ -144,11 +145,19 @@ def figure4(ident: Identification, stem: Path) -> list[Path]:
     return _save(draw_figure4(ident), stem)
 
 
+def _per_amplitude(model: FixationModel, freq_hz: npt.NDArray[np.float64],
+                   law: PerAmplitude | None) -> npt.NDArray[np.float64]:
+    """|1 - G(i w)| at each frequency: the P law's model's, or `law`'s."""
+    return np.array([law(f) if law is not None else error_per_amplitude(model, f)
+                     for f in freq_hz])
+
+
 def _error_contours(axes: Axes, model: FixationModel, freq_hz: npt.NDArray[np.float64],
                     amplitude_deg: npt.NDArray[np.float64], levels_deg: npt.ArrayLike,
-                    *, linewidth: float, alpha: float = 1.0, labels: bool) -> None:
+                    *, linewidth: float, alpha: float = 1.0, labels: bool,
+                    law: PerAmplitude | None = None) -> None:
     """Lines of constant visual error E(w, A) = A |1 - G(i w)| over (frequency, amplitude)."""
-    error = np.outer(amplitude_deg, [error_per_amplitude(model, f) for f in freq_hz])
+    error = np.outer(amplitude_deg, _per_amplitude(model, freq_hz, law))
     lines = axes.contour(freq_hz, amplitude_deg, error, levels=levels_deg, colors="C0",
                          linewidths=linewidth, alpha=alpha)
     if labels:
@@ -177,10 +186,11 @@ def _label_places(model: FixationModel, freq_hz: npt.NDArray[np.float64],
 
 def _bound_contour(axes: Axes, model: FixationModel, freq_hz: npt.NDArray[np.float64],
                    amplitude_deg: npt.NDArray[np.float64], half_fov_deg: float, *,
-                   scale: float = 1.0, style: str = "-", linewidth: float = 2.0) -> None:
+                   scale: float = 1.0, style: str = "-", linewidth: float = 2.0,
+                   law: PerAmplitude | None = None, colour: str = PAPER_COLOUR) -> None:
     """The line where `scale` E(w, A) reaches half the field of view."""
-    error = np.outer(amplitude_deg, [error_per_amplitude(model, f) for f in freq_hz]) * scale
-    axes.contour(freq_hz, amplitude_deg, error, levels=[half_fov_deg], colors=PAPER_COLOUR,
+    error = np.outer(amplitude_deg, _per_amplitude(model, freq_hz, law)) * scale
+    axes.contour(freq_hz, amplitude_deg, error, levels=[half_fov_deg], colors=colour,
                  linewidths=linewidth, linestyles=style)
 
 
@@ -327,9 +337,11 @@ class Sweep(Protocol):
     def lines(self) -> Sequence[SweepLine]: ...
 
 
-def draw_validation_figure(validation: Sweep, model: FixationModel) -> Figure:
+def draw_validation_figure(validation: Sweep, model: FixationModel, *,
+                           law: PerAmplitude | None = None, law_name: str = "") -> Figure:
     """The bound sweep on figure 5: the predicted boundary, the probes, the simulated
-    boundary; and the ramps' largest errors against velocity."""
+    boundary; and the ramps' largest errors against velocity. With `law` (another control
+    law's |1 - G|, named `law_name`), its boundary, and the P law's beside it."""
     sines = [line for line in validation.lines if line.kind == "sinusoid"]
     ramps = [line for line in validation.lines if line.kind == "ramp"]
     figure, panels = plt.subplots(1, 2 if ramps else 1, figsize=(12 if ramps else 7, 5.5),
@@ -340,10 +352,14 @@ def draw_validation_figure(validation: Sweep, model: FixationModel) -> Figure:
     freq = np.geomspace(0.1, highest_hz, 300)
     amplitude = np.linspace(0.05, top, 300)
     _error_contours(axes, model, freq, amplitude, np.arange(1, 30), linewidth=0.5, alpha=0.5,
-                    labels=False)
-    _bound_contour(axes, model, freq, amplitude, validation.half_fov_deg)
+                    labels=False, law=law)
+    _bound_contour(axes, model, freq, amplitude, validation.half_fov_deg, law=law)
     _bound_contour(axes, model, freq, amplitude, validation.half_fov_deg, scale=model.K_V,
-                   style="--", linewidth=1.0)
+                   style="--", linewidth=1.0, law=law)
+    if law is not None:  # the paper's law beside it: how far the other extends the bound
+        _bound_contour(axes, model, freq, amplitude, validation.half_fov_deg, colour="C7",
+                       style=":", linewidth=1.5)
+        axes.plot([], [], color="C7", lw=1.5, ls=":", label="the P law's E = FOV/2")
     axes.plot([], [], color=PAPER_COLOUR, lw=2,
               label=f"predicted: E = FOV/2 ({validation.half_fov_deg:.2f}°)")
     axes.plot([], [], color=PAPER_COLOUR, lw=1, ls="--",
@@ -362,14 +378,16 @@ def draw_validation_figure(validation: Sweep, model: FixationModel) -> Figure:
     _log_frequency_axis(axes, float(freq[0]), float(freq[-1]))
     axes.set_xlabel("target frequency (Hz)")
     axes.set_ylabel("target amplitude (°)")
-    axes.set_title(f"Sinusoid bound at {validation.focal_mm:g} mm, validated by simulation")
+    axes.set_title(f"Sinusoid bound at {validation.focal_mm:g} mm"
+                   f"{f', {law_name} law' if law is not None else ''}, validated by simulation")
     axes.grid(True, which="both", alpha=0.3)
     _legend_below(axes)
     if ramps:
         axes = panels[0, 1]
         for i, line in enumerate(ramps):
             axes.axvline(line.predicted, color=PAPER_COLOUR, lw=2,
-                         label="predicted: v T/K = FOV/2" if i == 0 else None)
+                         label=("predicted: v T/K = FOV/2" if law is None
+                                else "predicted: the turn's error = FOV/2") if i == 0 else None)
             for p in line.probes:
                 axes.plot(p.value, p.max_visual_error_deg, "x" if p.lost else "o",
                           color=PAPER_COLOUR if p.lost else "k", mfc="none")
@@ -380,7 +398,9 @@ def draw_validation_figure(validation: Sweep, model: FixationModel) -> Figure:
                 speeds = np.linspace(0, max(p.value for p in line.probes) * 1.1, 2)
                 # v T/K, with T/K the one that puts the predicted boundary at FOV/2.
                 axes.plot(speeds, speeds * line.half_fov_deg / line.predicted, "--",
-                          color="C0", label="the model's steady error v T/K" if i == 0 else None)
+                          color="C0", label=(("the model's steady error v T/K" if law is None
+                                              else "the model's largest error (the turn)")
+                                             if i == 0 else None))
         axes.axhline(validation.half_fov_deg, color="C7", ls=":", label="FOV/2")
         axes.plot([], [], "o", mfc="none", color="k", label="probe: target kept")
         axes.plot([], [], "x", color=PAPER_COLOUR, label="probe: target lost")
@@ -393,5 +413,6 @@ def draw_validation_figure(validation: Sweep, model: FixationModel) -> Figure:
     return figure
 
 
-def validation_figure(validation: Sweep, model: FixationModel, stem: Path) -> list[Path]:
-    return _save(draw_validation_figure(validation, model), stem)
+def validation_figure(validation: Sweep, model: FixationModel, stem: Path, *,
+                      law: PerAmplitude | None = None, law_name: str = "") -> list[Path]:
+    return _save(draw_validation_figure(validation, model, law=law, law_name=law_name), stem)

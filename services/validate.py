@@ -273,7 +273,9 @@ class Validation:
     def table(self) -> str:
         rows = [f"bound validation at {self.focal_mm:g} mm (FOV/2 = {self.half_fov_deg:.2f} deg;"
                 f" law {self.lab.head.law}; predictions from {self.model_source})",
-                "   line       paper's bound   K_V E = FOV/2   simulated   difference"]
+                "   line       paper's bound   K_V E = FOV/2   simulated   difference"
+                if self.lab.head.law == "p" else
+                "   line       model's bound   K_V E = FOV/2   simulated   difference"]
         for line in self.lines:
             where = f"{line.freq_hz:g} Hz" if line.freq_hz is not None else "ramp"
             simulated = f"{line.simulated:8.3f}" if line.simulated is not None else "       -"
@@ -315,7 +317,16 @@ def validate(focal_mm: float, freqs_hz: list[float], *, ramps: bool, model: Fixa
 
 
 def figure(validation: Validation, model: FixationModel, stem: Path) -> list[Path]:
-    """The sweep drawn on figure 5, as PNG and SVG (analysis.figures draws it)."""
+    """The sweep drawn on figure 5, as PNG and SVG (analysis.figures draws it); for the
+    predictive law, its boundary with the P law's beside it."""
     from analysis.figures import validation_figure  # matplotlib only when drawing
 
-    return validation_figure(validation, model, stem)
+    head = validation.lab.head
+    if head.law == "p":
+        return validation_figure(validation, model, stem)
+    from analysis import predictive
+
+    law, loop = predictive.Predictor.from_head(head), predictive.model_loop(model)
+    return validation_figure(
+        validation, model, stem, law_name=head.law,
+        law=lambda freq_hz: predictive.error_per_amplitude(model, law, freq_hz, loop))
