@@ -108,14 +108,14 @@ class HeadConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     # so even beta / T = 72/s makes only ~0.07 deg/s of velocity noise): beta is well above
     # the steady Kalman gain of a constant-velocity target (0.17 for alpha 0.5, Kalata's
     # relation), so the velocity follows a 1 Hz target with a few degrees of lag.
-    # analysis/predictive.py: with K_P below, the error at 1 Hz is 0.28 of the amplitude
-    # (the P law's 0.70), the ramp's steady error ~0, at the price of a 5.7 dB gain peak at
-    # 3.7 Hz, where neither law tracks (analysis/predictive.py margins).
+    # analysis/predictive.py: with K_P below, the error at 1 Hz is 0.29 of the amplitude
+    # (the P law's 0.70), the ramp's steady error ~0, at the price of a 5.2 dB gain peak at
+    # 3.5 Hz, above 3.2 Hz where neither law tracks (analysis/predictive.py margins).
     alpha: float = 0.5
     beta: float = 1.2
     # How hard the encoder's own loop (rate = v + K_P (target - pan)) pulls the pan to the
     # predicted target, 1/s: damped at 1 / (2 sqrt(K_P T_A)) = 0.65 with the motor's
-    # T_A = 25 ms; more follows faster and raises the peak (20/s: 7.6 dB).
+    # T_A = 25 ms; more follows faster and raises the peak (20/s: 7.5 dB).
     K_P_per_s: float = 12.0
     # The age of a visual error when it arrives, to the middle of its exposure: the
     # vision's T_V less half a field (the error is the exposure's mean).
