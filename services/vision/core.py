@@ -112,7 +112,13 @@ class TargetTracker:
                 del self._templates[next(iter(self._templates))]  # the oldest
             k = intrinsics(self.optics, focal_mm)
             size = max(8, round(self.plate_size_m / self.target_distance_m * k.fx_px))
-            full = cv2.resize(self.texture, (size, size), interpolation=cv2.INTER_AREA)
+            # Down the texture's own Gaussian pyramid first, as the renderers' mipmaps are
+            # built (sim/render.py), then the last step by area: the template is then filtered
+            # as the field's image of the plate is.
+            source = self.texture
+            while min(source.shape) >= 2 * size:
+                source = cv2.pyrDown(source)
+            full = cv2.resize(source, (size, size), interpolation=cv2.INTER_AREA)
             levels = max(0, int(math.log2(size / COARSE_TEMPLATE_PX)))
             pyramid = [full]
             for _ in range(levels):
