@@ -113,11 +113,11 @@ def fixlab(*args: str, home: Path, timeout_s: float = 90) -> subprocess.Complete
 def lab_up(home: Path) -> Iterator[tuple[Path, str]]:
     """The whole lab (`fixlab up` on a free port) in `home`, down again after: (home, endpoint)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    up = fixlab("up", "--router-endpoint", endpoint, home=home)
-    assert up.returncode == 0, up.stdout + up.stderr
     try:
+        up = fixlab("up", "--router-endpoint", endpoint, home=home)
+        assert up.returncode == 0, up.stdout + up.stderr
         yield home, endpoint
-    finally:
+    finally:  # also when `up` failed or timed out: what it started is stopped
         lab_down(home, endpoint)
 
 
