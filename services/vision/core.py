@@ -115,7 +115,7 @@ class TargetTracker:
             # Down the texture's own Gaussian pyramid first, as the renderers' mipmaps are
             # built (sim/render.py), then the last step by area: the template is then filtered
             # as the field's image of the plate is.
-            source = self.texture
+            source: CvImage = self.texture
             while min(source.shape) >= 2 * size:
                 source = cv2.pyrDown(source)
             full = cv2.resize(source, (size, size), interpolation=cv2.INTER_AREA)
