@@ -18,6 +18,7 @@ import contextlib
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -89,12 +90,15 @@ class Hosts:
                               text=True, capture_output=True, timeout=timeout_s)
 
     def stop(self, label: str) -> None:
+        """SIGTERM to the process's whole group (it has its own session), SIGKILL after 15 s."""
         proc = self.procs.pop(label)
-        proc.terminate()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
         try:
             proc.wait(15)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
 
     def remove(self) -> None:
