@@ -14,6 +14,8 @@ from tests.conftest import fixlab
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(900)]
 
 
+# Minutes of virtual runs each (up to 300 s here): out of the default suite.
+@pytest.mark.slow
 def test_the_sinusoid_bound_holds_within_10_percent_at_24_5_mm(tmp_path: Path) -> None:
     out = tmp_path / "validation"
     done = fixlab("validate", "--focal-mm", "24.5", "--freq-hz", "2", "--no-ramps", "--out",
@@ -38,6 +40,8 @@ def test_the_sinusoid_bound_holds_within_10_percent_at_24_5_mm(tmp_path: Path) -
     assert "K_V E = FOV/2" in done.stdout
 
 
+# Minutes of virtual runs each (up to 300 s here): out of the default suite.
+@pytest.mark.slow
 def test_the_ramp_bound_breaks_down_at_the_ramps_start_and_says_why(tmp_path: Path) -> None:
     out = tmp_path / "validation"
     done = fixlab("validate", "--focal-mm", "24.5", "--freq-hz", "--out", str(out),
