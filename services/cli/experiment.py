@@ -151,6 +151,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _motion_flags(parser: argparse.ArgumentParser) -> None:
+    """The motion a bounds or zoom question is about: a sinusoid's frequency or a velocity."""
+    motion = parser.add_mutually_exclusive_group(required=True)
+    motion.add_argument("--freq-hz", type=float, help="sinusoid frequency, in Hz")
+    motion.add_argument("--velocity-dps", type=float, help="constant velocity, in deg/s")
+
+
 def _query_flags(parser: argparse.ArgumentParser) -> None:
     client_flags(parser)
     parser.add_argument("--margin", type=float, help="the fraction of FOV/2 the visual error "
@@ -170,9 +177,7 @@ def add_commands(sub: Subcommands) -> None:
                      "the visual error\nwithin the margin of FOV/2 (the running lab's analysis "
                      "service answers, else\nit is computed here with the paper's model).")
     bounds.add_argument("--focal-mm", type=float, required=True, help="focal length, in mm")
-    motion = bounds.add_mutually_exclusive_group(required=True)
-    motion.add_argument("--freq-hz", type=float, help="sinusoid frequency, in Hz")
-    motion.add_argument("--velocity-dps", type=float, help="constant velocity, in deg/s")
+    _motion_flags(bounds)
     _query_flags(bounds)
     bounds.set_defaults(run=cmd_bounds)
 
@@ -181,9 +186,7 @@ def add_commands(sub: Subcommands) -> None:
                    "fixlab zoom --velocity-dps 30 --json")
     zoom.add_argument("--amplitude-deg", type=float,
                       help="sinusoid amplitude, in deg (with --freq-hz)")
-    zmotion = zoom.add_mutually_exclusive_group(required=True)
-    zmotion.add_argument("--freq-hz", type=float, help="sinusoid frequency, in Hz")
-    zmotion.add_argument("--velocity-dps", type=float, help="constant velocity, in deg/s")
+    _motion_flags(zoom)
     _query_flags(zoom)
     zoom.set_defaults(run=cmd_zoom)
 
