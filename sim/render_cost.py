@@ -18,8 +18,10 @@ import importlib.metadata
 import json
 import math
 import os
+import queue
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -45,6 +47,8 @@ PAN_RATE_DPS = 30.0  # fast enough that every sub-step is worth rendering (blur_
 # on lavapipe on this 2-core machine under load). A renderer that has not drawn a field by
 # then cannot hold any field rate: the world's start-up does not wait longer for it.
 PROBE_TIMEOUT_S = 6.0
+# Before that, importing SAPIEN and asking Vulkan for a device: seconds, more under load.
+STARTUP_TIMEOUT_S = 60.0
 
 
 def exposure_samples(scene: FixationScene, exposure_s: float,
@@ -105,36 +109,71 @@ def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 2
                "--blur-step-px", repr(blur_step_px)]
     if window_margin_deg is not None:
         command += ["--window-margin-deg", repr(window_margin_deg)]
-    try:
-        done = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s,
-                              env=env)
-    except subprocess.TimeoutExpired as late:
-        # The child says which device it found before it renders, then what each render
-        # took as it goes: what it measured before the timeout is kept.
-        out = late.stdout.decode() if isinstance(late.stdout, bytes) else (late.stdout or "")
-        said: dict[str, Any] = {}
-        fields_s: list[float] = []
-        for line in out.splitlines():
-            if line.startswith("{"):
-                record = json.loads(line)
-                fields_s += record.pop("field_s", [])
-                said.update(record)
-        return SapienCost(device=True, detail=str(said.get("detail", "a Vulkan device it had "
-                                                                     "not named yet")),
-                          shader=shader, sub_steps=int(said.get("sub_steps", 0)),
+    lines, stderr, code, late_s = _run_probe(command, env, timeout_s)
+    said: dict[str, Any] = {}
+    fields_s: list[float] = []
+    for line in lines:
+        record = json.loads(line)
+        fields_s += record.pop("field_s", [])
+        said.update(record)
+    if late_s is not None:
+        # The child names its device before it renders, then what each render took as it
+        # goes: what it measured before it was stopped is kept.
+        if not said.get("device"):
+            return SapienCost(device=False, detail=f"the SAPIEN probe named no device within "
+                                                   f"{late_s:.0f} s (stopped)")
+        return SapienCost(device=True, detail=str(said["detail"]), shader=shader,
+                          sub_steps=int(said.get("sub_steps", 0)),
                           renders=int(said.get("renders", 0)), blur_step_px=blur_step_px,
                           window_margin_deg=window_margin_deg,
                           first_render_s=float(said.get("first_render_s", 0.0)),
                           field_s=fields_s, timed_out_s=timeout_s)
-    except OSError as exc:
-        return SapienCost(device=False, detail=f"could not run the SAPIEN probe: {exc}")
-    lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
-    if not lines:
-        tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
-        return SapienCost(device=False, detail=f"the SAPIEN probe failed "
-                                               f"(exit {done.returncode}): {tail}")
+    if code is None or not lines or "shader" not in json.loads(lines[-1]):
+        tail = (stderr.strip().splitlines() or ["no output"])[-1]
+        return SapienCost(device=False, detail=f"the SAPIEN probe failed (exit {code}): {tail}")
     found = json.loads(lines[-1])
     return SapienCost(**{**asdict(SapienCost(device=False, detail="")), **found})
+
+
+def _run_probe(command: list[str], env: dict[str, str] | None, timeout_s: float
+               ) -> tuple[list[str], str, int | None, float | None]:
+    """Run the probe: its JSON lines, stderr, exit code, and how long it ran if it was
+    stopped. Importing SAPIEN and making a render system may take STARTUP_TIMEOUT_S on a
+    loaded machine; the renders, `timeout_s` from the moment the device is named."""
+    try:
+        proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, env=env)
+    except OSError as exc:
+        return [], f"could not run the SAPIEN probe: {exc}", None, None
+    assert proc.stdout is not None and proc.stderr is not None
+    said: queue.Queue[str | None] = queue.Queue()
+    errors: list[str] = []
+    stdout, stderr = proc.stdout, proc.stderr
+
+    def pump() -> None:
+        for line in stdout:
+            said.put(line)
+        said.put(None)
+
+    threading.Thread(target=pump, daemon=True).start()
+    threading.Thread(target=lambda: errors.extend(stderr), daemon=True).start()
+    start = time.monotonic()
+    deadline = start + STARTUP_TIMEOUT_S
+    lines: list[str] = []
+    while True:
+        try:
+            line = said.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            proc.kill()
+            proc.wait()
+            return lines, "".join(errors), None, time.monotonic() - start
+        if line is None:
+            break
+        if line.startswith("{"):
+            lines.append(line)
+            if '"device": true' in line:
+                deadline = time.monotonic() + timeout_s
+    return lines, "".join(errors), proc.wait(), None
 
 
 # A SAPIEN probe costs up to PROBE_TIMEOUT_S of a core at every world start, and its answer

@@ -90,3 +90,18 @@ def test_the_probe_cache_keeps_each_setting(tmp_path: Path, monkeypatch: pytest.
     _, said = probe_sapien_cached(2, now_s=1000.0 + 25 * 3600, shader="minimal",
                                   timeout_s=120.0)
     assert said == "measured now"  # a day old: measured again
+
+
+def test_a_probe_that_names_no_device_in_time_is_no_device(monkeypatch: pytest.MonkeyPatch
+                                                            ) -> None:
+    # A child slow to import SAPIEN (a loaded machine) is stopped; without a device named,
+    # the world must not count it as one that could not draw a field.
+    import sim.render_cost as render_cost
+
+    monkeypatch.setattr(render_cost, "STARTUP_TIMEOUT_S", 0.5)
+    lines, _, code, late_s = render_cost._run_probe(
+        [sys.executable, "-c", "import time; time.sleep(30)"], None, 6.0)
+    assert (lines, code) == ([], None) and late_s is not None and 0.5 <= late_s < 5
+    monkeypatch.setattr(render_cost.sys, "executable", "/bin/sleep")
+    cost = render_cost.probe_sapien(1)  # `sleep -m ...` fails at once: a failed probe
+    assert not cost.device and "the SAPIEN probe failed" in cost.detail
