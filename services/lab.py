@@ -307,29 +307,34 @@ def start_process(service: LocalService) -> RunningService:
 
 def stop_processes(services: Iterable[RunningService], grace_s: float = STOP_GRACE_S
                    ) -> dict[str, str]:
-    """Stop each in the order given: SIGTERM, then SIGKILL if it is still there after grace_s.
+    """Stop them all at once: SIGTERM, then SIGKILL for any still there after grace_s (so a
+    lab stops within twice grace_s however many services hang).
 
     Returns how each one ended: "stopped" (exited on SIGTERM), "killed", or "gone" (it had
     already exited).
     """
     outcome: dict[str, str] = {}
+    signalled: dict[str, psutil.Process] = {}
     for service in services:
         proc = service.process()
-        if proc is None:
-            outcome[service.name] = "gone"
-            continue
         try:
+            if proc is None:
+                raise psutil.NoSuchProcess(service.pid)
             proc.send_signal(signal.SIGTERM)
+            signalled[service.name] = proc
         except psutil.NoSuchProcess:
             outcome[service.name] = "gone"
-            continue
-        if _wait_exited(proc, grace_s):
-            outcome[service.name] = "stopped"
+    deadline = time.monotonic() + grace_s
+    for name, proc in signalled.items():
+        if _wait_exited(proc, deadline - time.monotonic()):
+            outcome[name] = "stopped"
             continue
         with contextlib.suppress(psutil.NoSuchProcess):
             proc.kill()
-        _wait_exited(proc, grace_s)
-        outcome[service.name] = "killed"
+        outcome[name] = "killed"
+    for name, proc in signalled.items():
+        if outcome[name] == "killed":
+            _wait_exited(proc, grace_s)
     return outcome
 
 
@@ -499,7 +504,10 @@ def down(home: Path, grace_s: float = STOP_GRACE_S) -> int:
         LabState.path(home).unlink(missing_ok=True)
         print("the lab is not up: nothing to stop")
         return 0
-    outcome = stop_processes(reversed(state.services), grace_s=grace_s)
+    # The router last: a service stopping flushes what it still has to say through it.
+    outcome = stop_processes([s for s in state.services if s.name != "router"], grace_s=grace_s)
+    outcome |= stop_processes([s for s in state.services if s.name == "router"],
+                              grace_s=grace_s)
     LabState.path(home).unlink(missing_ok=True)
     for name, how in outcome.items():
         print(f"  {name:<16} {how}")

@@ -26,10 +26,39 @@ def _interrupt(_signum: int, _frame: object) -> None:
     raise KeyboardInterrupt
 
 
+# Every process the suite starts inherits this mark, so that whatever a failed teardown left
+# running is found and killed when the suite ends (a lab left running starves the rest).
+RUN_MARK = "FIXLAB_TEST_RUN"
+
+
 def pytest_configure(config: pytest.Config) -> None:
     # A suite ended by SIGTERM (a CI time limit, `timeout`) tears its fixtures down as on
     # Ctrl-C, so that the labs they started do not outlive it.
     signal.signal(signal.SIGTERM, _interrupt)
+    os.environ[RUN_MARK] = str(os.getpid())
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    left = marked_processes()
+    for proc in left:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            proc.kill()
+    if left:
+        names = ", ".join(" ".join(p.info["cmdline"][-4:]) for p in left)
+        print(f"\nkilled {len(left)} processes the tests left running: {names}", file=sys.stderr)
+
+
+def marked_processes() -> list[psutil.Process]:
+    """Processes started by this test run (they carry RUN_MARK), still running."""
+    mark = os.environ.get(RUN_MARK)
+    found = []
+    for proc in psutil.process_iter(["cmdline"]):
+        if proc.pid == os.getpid():
+            continue
+        with contextlib.suppress(psutil.Error):
+            if proc.environ().get(RUN_MARK) == mark and proc.status() != psutil.STATUS_ZOMBIE:
+                found.append(proc)
+    return found
 
 
 def free_port() -> int:
@@ -122,10 +151,14 @@ def lab_up(home: Path) -> Iterator[tuple[Path, str]]:
 
 
 def lab_down(home: Path, endpoint: str) -> None:
-    """`fixlab down`, then kill whatever of the lab at `endpoint` is still running."""
-    fixlab("down", home=home)
-    for proc in fixlab_processes(endpoint):
-        proc.kill()
+    """`fixlab down`, then kill whatever of the lab at `endpoint` is still running (also when
+    `down` failed or timed out)."""
+    try:
+        fixlab("down", home=home)
+    finally:
+        for proc in fixlab_processes(endpoint):
+            with contextlib.suppress(psutil.NoSuchProcess):
+                proc.kill()
 
 
 @pytest.fixture(scope="module")
