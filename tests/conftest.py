@@ -114,21 +114,42 @@ class ServiceProcess:
 StartService = Callable[..., ServiceProcess]
 
 
-@pytest.fixture
-def start_service(tmp_path: Path) -> Iterator[StartService]:
-    """Start services as real processes; whatever a test leaves running is killed after it."""
+@contextlib.contextmanager
+def _services_in(log_dir: Path) -> Iterator[StartService]:
     started: list[ServiceProcess] = []
 
     def start(name: str, *args: str) -> ServiceProcess:
-        service = ServiceProcess(name, *args, log_dir=tmp_path)
+        service = ServiceProcess(name, *args, log_dir=log_dir)
         started.append(service)
         return service
 
-    yield start
-    for service in reversed(started):
-        if service.proc.poll() is None:
-            os.killpg(service.proc.pid, signal.SIGKILL)
-            service.proc.wait()
+    try:
+        yield start
+    finally:
+        for service in reversed(started):
+            if service.proc.poll() is None:
+                os.killpg(service.proc.pid, signal.SIGKILL)
+                service.proc.wait()
+
+
+@pytest.fixture
+def start_service(tmp_path: Path) -> Iterator[StartService]:
+    """Start services as real processes; whatever a test leaves running is killed after it."""
+    with _services_in(tmp_path) as start:
+        yield start
+
+
+@pytest.fixture(scope="module")
+def start_module_service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[StartService]:
+    """start_service for services shared by a module's tests (killed after the module)."""
+    with _services_in(tmp_path_factory.mktemp("services")) as start:
+        yield start
+
+
+@pytest.fixture(scope="module")
+def module_endpoint() -> str:
+    """A router endpoint on a free loopback port, for a module's shared services."""
+    return f"tcp/127.0.0.1:{free_port()}"
 
 
 def fixlab(*args: str, home: Path, timeout_s: float = 90) -> subprocess.CompletedProcess[str]:

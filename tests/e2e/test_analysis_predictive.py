@@ -20,11 +20,12 @@ KEYS = Keys()
 MODEL, LAW = FixationModel(), predictive.Predictor.from_head(HeadConfig())
 
 
-@pytest.fixture
-def client(start_service: StartService, endpoint: str) -> Iterator[zenoh.Session]:
-    start_service("router", "--listen", endpoint)
-    session = open_client(endpoint, timeout_s=15)
-    analysis = start_service("analysis", "--connect", endpoint)
+@pytest.fixture(scope="module")
+def client(start_module_service: StartService, module_endpoint: str
+           ) -> Iterator[zenoh.Session]:
+    start_module_service("router", "--listen", module_endpoint)
+    session = open_client(module_endpoint, timeout_s=15)
+    analysis = start_module_service("analysis", "--connect", module_endpoint)
     deadline = time.monotonic() + 15
     while alive_services(session, KEYS) != {"router", "analysis"}:
         assert time.monotonic() < deadline, analysis.log()
