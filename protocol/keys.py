@@ -8,6 +8,7 @@ table is generated from this one (`fixlab keys --markdown`; tests/protocol/test_
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Final, Literal
 
@@ -176,6 +177,12 @@ def markdown_table(prefix: str = DEFAULT_PREFIX) -> str:
 _SUFFIX_BY_NAME: Final = {spec.name: spec.suffix for spec in KEY_TABLE}
 
 
+@functools.cache
+def _named_key(prefix: str, name: str) -> str:
+    # Cached: the services' loops look their keys up on every message.
+    return f"{prefix}/{_SUFFIX_BY_NAME[name]}"
+
+
 @dataclass(frozen=True, slots=True)
 class Keys:
     """The concrete key expressions under one prefix (`fixlab` live, `fixlab-replay` replays)."""
@@ -192,7 +199,7 @@ class Keys:
         return f"{self.prefix}/{suffix}"
 
     def _named(self, name: str) -> str:
-        return self._key(_SUFFIX_BY_NAME[name])
+        return _named_key(self.prefix, name)
 
     def alive(self, service: str) -> str:
         """The liveliness token of one service."""
