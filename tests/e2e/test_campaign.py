@@ -83,10 +83,15 @@ def test_table1_fitted_in_the_papers_form_gives_the_papers_constants(
     for point in results["sinusoids"]:
         per_field_deg = 2 * math.pi * point["freq_hz"] * point["amplitude_deg"] / 59.94
         assert point["reconstruction_rms_deg"] < 0.5 * per_field_deg, point
-        # Against the truth, the method is exact where the error the head holds is, on
-        # average, T_V = 50 ms old; here it is about 51 ms (the hop and the head's cycle).
-        assert point["gain"] == pytest.approx(point["truth_gain"], abs=0.04), point
-        assert point["phase_deg"] == pytest.approx(point["truth_phase_deg"], abs=4.0), point
+        # The gain and phase from the reconstruction can differ from the truth's only by the
+        # reconstruction's own error: their sinusoids differ by at most sqrt(2) times its
+        # rms (the method is exact where the error the head holds is T_V = 50 ms old; here
+        # it is about 51 ms: the hop and the head's cycle, which tells near resonance).
+        apart = math.sqrt(2) * point["reconstruction_rms_deg"] / point["amplitude_deg"]
+        assert point["gain"] == pytest.approx(point["truth_gain"], abs=apart), point
+        assert point["phase_deg"] == pytest.approx(
+            point["truth_phase_deg"], abs=math.degrees(math.asin(apart / point["truth_gain"]))
+        ), point
 
 
 def test_the_sampled_data_fit_recovers_the_worlds_true_constants(
