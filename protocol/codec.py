@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import msgspec
 
 T = TypeVar("T")
 
 _ENCODER = msgspec.json.Encoder()
+# One decoder per type: building the type's decoder on every call took half the decode's time.
+_DECODERS: dict[Any, msgspec.json.Decoder[Any]] = {}
 
 
 class DecodeError(ValueError):
@@ -24,7 +26,10 @@ def encode(message: msgspec.Struct) -> bytes:
 def decode(payload: bytes | bytearray | memoryview, message_type: type[T]) -> T:
     """Parse and validate JSON bytes as `message_type`; raise DecodeError with the reason."""
     try:
-        return msgspec.json.decode(payload, type=message_type)
+        decoder = _DECODERS.get(message_type)
+        if decoder is None:
+            decoder = _DECODERS[message_type] = msgspec.json.Decoder(message_type)
+        return cast(T, decoder.decode(payload))
     except msgspec.DecodeError as exc:  # ValidationError is a subclass
         raise DecodeError(f"bad {message_type.__name__} payload: {exc}") from exc
 

@@ -105,16 +105,20 @@ class Scheduler:
     def run_until(self, done: Callable[[], bool], limit_s: float) -> bool:
         """Run events until `done()` (checked after each) or time reaches limit_s; whether
         `done()` came true."""
-        while self._queue:
-            if done():
-                return True
-            if self._queue[0][0] > limit_s:
-                self.now_s = limit_s
-                return False
-            self.now_s, _, action = heapq.heappop(self._queue)
-            action()
-            self.events += 1
-        return done()
+        queue, pop, events = self._queue, heapq.heappop, 0
+        try:
+            while queue:
+                if done():
+                    return True
+                if queue[0][0] > limit_s:
+                    self.now_s = limit_s
+                    return False
+                self.now_s, _, action = pop(queue)
+                action()
+                events += 1
+            return done()
+        finally:
+            self.events += events
 
 
 class VirtualNetwork:
@@ -152,10 +156,17 @@ class VirtualNetwork:
         self._subscribers[key].append(deliver)
 
     def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
-        arrives_s = self.scheduler.now_s + self.transport_s
+        scheduler = self.scheduler
+        arrives_s = scheduler.now_s + self.transport_s
         taken_s = arrives_s + self.later_s.get(key, 0.0)
+        decoded: dict[type, object] = {}  # a message to several inboxes is decoded once
         for deliver in self._subscribers.get(key, ()):
-            self.scheduler.at(taken_s, functools.partial(deliver, payload, attachment))
+            inbox = getattr(deliver, "__self__", None)
+            if isinstance(inbox, _VirtualInbox):
+                scheduler.at(taken_s, functools.partial(
+                    inbox.receive, inbox.decoded(payload, decoded), attachment))
+            else:
+                scheduler.at(taken_s, functools.partial(deliver, payload, attachment))
         for tap in self.taps:  # the recorder: written as it arrives, no event needed
             tap(key, payload, attachment, arrives_s)
 
@@ -171,8 +182,19 @@ class _VirtualInbox(Generic[T]):
         self._queue: list[Received[T]] = []
 
     def deliver(self, payload: bytes, attachment: bytes | None) -> None:
-        message = payload if self._type is bytes else decode(payload, self._type)
-        self._queue.append(Received(cast(T, message), self._clock.now_s(), attachment))
+        self.receive(self.decoded(payload, {}), attachment)
+
+    def decoded(self, payload: bytes, done: dict[type, object]) -> T:
+        """The payload as this inbox takes it (decoded, or kept in `done` by type)."""
+        if self._type is bytes:
+            return cast(T, payload)
+        message = done.get(self._type)
+        if message is None:
+            message = done[self._type] = decode(payload, self._type)
+        return cast(T, message)
+
+    def receive(self, message: T, attachment: bytes | None) -> None:
+        self._queue.append(Received(message, self._clock.now_s(), attachment))
         if self._on_arrival is not None:
             self._on_arrival()
 
@@ -294,6 +316,7 @@ class VirtualLab:
                        for name, (offset, drift) in clocks.items()}
         self.timings = Timings()
         self._recording: _Recording | None = None
+        self._field_key, self._recorder_clock = keys.world_field, self.clocks["recorder"]
         self.network.taps.append(self._record)
         self._build_world(arm_limit_scale, renderer)
         self._build_vision()
@@ -312,6 +335,7 @@ class VirtualLab:
         self._status = self._client.take(keys.target_status, MotionStatus,
                                          on_arrival=self._on_status)
         self._streams: tuple[Stream, Stream] | None = None  # (truth, record) while followed
+        self._record_key, self._truth_key = keys.head_record, keys.world_truth
         self.network.taps.append(self._follow)
 
     @classmethod
@@ -414,10 +438,10 @@ class VirtualLab:
     def _record(self, key: str, payload: bytes, attachment: bytes | None,
                 arrives_s: float) -> None:
         recording = self._recording
-        if recording is None or (key == self.keys.world_field and not recording.book.frames):
+        if recording is None or (key == self._field_key and not recording.book.frames):
             return
         t0 = time.perf_counter()
-        received_s = self.clocks["recorder"].reading_at(arrives_s)
+        received_s = self._recorder_clock.reading_at(arrives_s)
         recording.writer.record(recording.book, key, payload, attachment, received_s, None)
         self.timings.recording_s += time.perf_counter() - t0
 
@@ -485,11 +509,11 @@ class VirtualLab:
         if self._streams is None:
             return
         truth, record = self._streams
-        if key == self.keys.head_record:
+        if key == self._record_key:
             r = decode(payload, HeadRecord)
             record.add_received(r.stamp_s, arrives_s, r.pan_deg, r.visual_error_deg,
                                 r.tracking)
-        elif key == self.keys.world_truth:
+        elif key == self._truth_key:
             t = decode(payload, TruthSample)
             truth.add_received(t.stamp_s, arrives_s, t.target_deg, t.pan_deg)
 

@@ -33,6 +33,8 @@ from sim.puma560 import JOINT_LIMITS_DEG
 from sim.urdf import ASSETS, CAMERA_LINK, PAN_JOINT, TARGET_LINK
 
 FloatArray = npt.NDArray[np.float64]
+_ALL_JOINTS = np.ones(6, dtype=np.int32)  # the IK moves every joint of the target arm
+_LIMITS_DEG = np.array(JOINT_LIMITS_DEG, dtype=np.float64)
 
 
 class ReachError(ValueError):
@@ -67,6 +69,7 @@ class _Arms:
     target_link: Any
     pan_link: Any
     camera_q: FloatArray = field(default_factory=lambda: np.zeros(7))
+    target_joints: list[Any] = field(default_factory=list)  # looked up once: set every step
 
 
 def _load_urdf(loader: Any, path: Path, keep_visuals: bool) -> Any:
@@ -128,13 +131,15 @@ class FixationScene:
                        self.pan_axis_m[1], lay.target_arm_platform_m]
         target.set_root_pose(sapien.Pose(base))
         self._target_base = base
+        self._base_inverse = np.linalg.inv(base)  # each IK's goal is in the arm's base frame
         for joint in target.get_active_joints():
             joint.set_drive_property(lay.drive_stiffness, lay.drive_damping, force_limit=1e4)
         links = target.get_links()
         index = [link.name for link in links].index(TARGET_LINK)
         return _Arms(camera=camera, target=target, pinocchio=target.create_pinocchio_model(),
                      target_link_index=index, pan_index=pan_index, camera_link=cam_link,
-                     target_link=links[index], pan_link=pan_link, camera_q=camera_q)
+                     target_link=links[index], pan_link=pan_link, camera_q=camera_q,
+                     target_joints=list(target.get_active_joints()))
 
     def _initial_target_q(self) -> FloatArray:
         # A posture with the wrist bent well away from its singularity (joint 5 at -81 deg),
@@ -163,25 +168,25 @@ class FixationScene:
         """Joint angles that put the plate at the arc point (inverse kinematics, warm-started
         from `initial_q` or the current target); ReachError if out of reach or limits."""
         arms = self._arms
-        goal = np.linalg.inv(self._target_base) @ self.arc_pose(arc_deg, radius_m)
+        goal = self._base_inverse @ self.arc_pose(arc_deg, radius_m)
         start = self.target_q if initial_q is None else initial_q
         q, ok, _ = arms.pinocchio.compute_inverse_kinematics(
             arms.target_link_index, sapien.Pose(goal), initial_qpos=start,
-            active_qmask=np.ones(6, dtype=np.int32), eps=self.layout.ik_tolerance_m,
-            max_iterations=200)
+            active_qmask=_ALL_JOINTS, eps=self.layout.ik_tolerance_m, max_iterations=200)
         q = np.asarray(q, dtype=np.float64)
         arms.pinocchio.compute_forward_kinematics(q)
-        reached = arms.pinocchio.get_link_pose(arms.target_link_index).to_transformation_matrix()
-        miss_m = float(np.linalg.norm(reached[:3, 3] - goal[:3, 3]))
-        where = f"arc point {arc_deg:g} deg at {radius_m:g} m"
+        reached_m = arms.pinocchio.get_link_pose(arms.target_link_index).p
+        miss_m = float(np.linalg.norm(reached_m - goal[:3, 3]))
         if not ok or miss_m > 1e-4:
-            raise ReachError(f"{where} is out of the target arm's reach (misses by "
-                             f"{miss_m * 1000:.1f} mm)")
+            raise ReachError(f"arc point {arc_deg:g} deg at {radius_m:g} m is out of the "
+                             f"target arm's reach (misses by {miss_m * 1000:.1f} mm)")
         q_deg = np.degrees(q)
-        for i, (value, (lo, hi)) in enumerate(zip(q_deg, JOINT_LIMITS_DEG, strict=True), 1):
-            if not lo <= value <= hi:
-                raise ReachError(f"{where} needs joint {i} at {value:.1f} deg, outside its "
-                                 f"limits [{lo}, {hi}] deg")
+        if not np.all((_LIMITS_DEG[:, 0] <= q_deg) & (q_deg <= _LIMITS_DEG[:, 1])):
+            for i, (value, (lo, hi)) in enumerate(zip(q_deg, JOINT_LIMITS_DEG, strict=True), 1):
+                if not lo <= value <= hi:
+                    raise ReachError(f"arc point {arc_deg:g} deg at {radius_m:g} m needs joint "
+                                     f"{i} at {value:.1f} deg, outside its limits [{lo}, {hi}] "
+                                     "deg")
         return q
 
     def _set_target_joints(self, q: FloatArray, *, hard: bool = False,
@@ -190,10 +195,13 @@ class FixationScene:
         if hard:
             arm.set_qpos(q)
             arm.set_qvel(np.zeros(6))
-        for i, joint in enumerate(arm.get_active_joints()):
-            joint.set_drive_target(float(q[i]))
-            joint.set_drive_velocity_target(0.0 if qd is None else float(qd[i]))
-        self.target_q = np.asarray(q, dtype=np.float64)
+        q = np.asarray(q, dtype=np.float64)
+        velocities = [0.0] * 6 if qd is None else np.asarray(qd, dtype=np.float64).tolist()
+        for joint, angle, velocity in zip(self._arms.target_joints, q.tolist(), velocities,
+                                          strict=True):
+            joint.set_drive_target(angle)
+            joint.set_drive_velocity_target(velocity)
+        self.target_q = q
 
     def drive_target_arm(self, q: FloatArray, qd: FloatArray | None = None) -> None:
         """Set the target arm's joint drive targets (position and velocity feed-forward)."""

@@ -156,26 +156,25 @@ class SimWorld:
         qd_now = self._arc_qd  # the last setpoint's (a stream held back stops the drive)
         slack_s = ARC_SLACK_S + (since_accepted_s if since_accepted_s <= ARC_CATCH_UP_S
                                  else 0.0)
-        where = f"arc setpoint {goal.arc_deg:.6g} deg at {goal.radius_m:.6g} m"
         checks = (
             (np.abs(goal.qd), self._speed_rad_s * VELOCITY_TOLERANCE, "a velocity of",
-             "deg/s", f"its speed limit {{limit:.4g}} deg/s ({goal.velocity_dps:.6g} deg/s "
-                      "of arc asked)"),
+             "deg/s", "its speed limit {limit:.4g} deg/s ({velocity:.6g} deg/s of arc asked)"),
             (np.abs(goal.q - q_now), self._speed_rad_s * slack_s, "a step of", "deg",
-             f"the {{limit:.3g}} deg it turns in {slack_s * 1e3:.0f} ms"),
+             "the {limit:.3g} deg it turns in {slack_ms:.0f} ms"),
             (np.abs(goal.qd - qd_now), self._accel_rad_s2 * slack_s,
              "a velocity change of", "deg/s",
-             f"the {{limit:.4g}} deg/s its acceleration limit allows in "
-             f"{slack_s * 1e3:.0f} ms"),
+             "the {limit:.4g} deg/s its acceleration limit allows in {slack_ms:.0f} ms"),
         )
         for asked, limit, what, unit, beyond in checks:
             over = asked / limit
             joint = int(np.argmax(over))
-            if over[joint] > 1.0:
+            if over[joint] > 1.0:  # (the message only then: this runs at 250 Hz)
                 raise CommandRefused(
-                    f"{where} refused: joint {joint + 1} would need {what} "
+                    f"arc setpoint {goal.arc_deg:.6g} deg at {goal.radius_m:.6g} m refused: "
+                    f"joint {joint + 1} would need {what} "
                     f"{math.degrees(asked[joint]):.4g} {unit}, beyond "
-                    + beyond.format(limit=math.degrees(limit[joint])))
+                    + beyond.format(limit=math.degrees(limit[joint]),
+                                    velocity=goal.velocity_dps, slack_ms=slack_s * 1e3))
 
     def drive_arc(self, goal: ArcGoal) -> None:
         """Hold the target arm's drives on a solved setpoint, moving on at its velocity."""
@@ -230,7 +229,8 @@ class SimWorld:
         # The drives slew at most at the joints' speed limits, whatever they were sent (a
         # stream taken up again after a stall catches up within the arm's rates).
         reach = self._speed_rad_s * self.dt_s
-        q_slewed = self._q_drive + np.clip(q_drive - self._q_drive, -reach, reach)
+        # (np.minimum/np.maximum: np.clip's Python wrapper cost more than the clipping)
+        q_slewed = self._q_drive + np.minimum(np.maximum(q_drive - self._q_drive, -reach), reach)
         if not np.array_equal(q_slewed, q_drive):
             qd_drive, moving = (q_slewed - self._q_drive) / self.dt_s, True
         self._q_drive = q_slewed

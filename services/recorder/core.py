@@ -33,10 +33,13 @@ class _Stamped(msgspec.Struct):
     seq: int | None = None
 
 
+_STAMPED = msgspec.json.Decoder(_Stamped)
+
+
 def sender_stamp(payload: bytes) -> tuple[float | None, int | None]:
     """The sender's stamp and sequence number of a JSON message, if it has them."""
     try:
-        stamped = msgspec.json.decode(payload, type=_Stamped)
+        stamped = _STAMPED.decode(payload)
     except (msgspec.DecodeError, UnicodeDecodeError):
         return None, None
     return stamped.stamp_s, stamped.seq
