@@ -102,6 +102,7 @@ class FixationScene:
         keep = render_system is not None
         camera = _load_urdf(loader, ASSETS / "puma560_camera.urdf", keep)
         target = _load_urdf(loader, ASSETS / "puma560_target.urdf", keep)
+        self._target_pose: FloatArray | None = None  # read since the last step
         self._arms = self._place(camera, target)
         self.target_q = self._initial_target_q()
         self._set_target_joints(self.target_q, hard=True)
@@ -154,14 +155,13 @@ class FixationScene:
         """The target plate's pose at an arc point: at the camera's height, facing the pan
         axis, its texture upright as the camera sees it."""
         a = math.radians(arc_deg)
-        toward_axis = -np.array([math.cos(a), math.sin(a), 0.0])
-        right = np.array([math.sin(a), -math.cos(a), 0.0])  # the camera's right
-        up = np.array([0.0, 0.0, 1.0])
-        pose = np.eye(4)
-        pose[:3, :3] = np.column_stack([right, up, toward_axis])
-        pose[:3, 3] = [self.pan_axis_m[0] + radius_m * math.cos(a),
-                       self.pan_axis_m[1] + radius_m * math.sin(a), self.camera_height_m]
-        return pose
+        c, s = math.cos(a), math.sin(a)
+        # Columns: the camera's right, up, and toward the axis (as one literal: this runs
+        # for every 250 Hz setpoint; the centre is summed in the pan axis's float32, as it was).
+        return np.array([[s, 0.0, -c, self.pan_axis_m[0] + radius_m * c],
+                         [-c, 0.0, -s, self.pan_axis_m[1] + radius_m * s],
+                         [0.0, 1.0, -0.0, self.camera_height_m],
+                         [0.0, 0.0, 0.0, 1.0]])
 
     def solve_arc(self, arc_deg: float, radius_m: float,
                   initial_q: FloatArray | None = None) -> FloatArray:
@@ -176,7 +176,7 @@ class FixationScene:
         q = np.asarray(q, dtype=np.float64)
         arms.pinocchio.compute_forward_kinematics(q)
         reached_m = arms.pinocchio.get_link_pose(arms.target_link_index).p
-        miss_m = float(np.linalg.norm(reached_m - goal[:3, 3]))
+        miss_m = math.dist(reached_m.tolist(), goal[:3, 3].tolist())
         if not ok or miss_m > 1e-4:
             raise ReachError(f"arc point {arc_deg:g} deg at {radius_m:g} m is out of the "
                              f"target arm's reach (misses by {miss_m * 1000:.1f} mm)")
@@ -195,6 +195,7 @@ class FixationScene:
         if hard:
             arm.set_qpos(q)
             arm.set_qvel(np.zeros(6))
+            self._target_pose = None
         q = np.asarray(q, dtype=np.float64)
         velocities = [0.0] * 6 if qd is None else np.asarray(qd, dtype=np.float64).tolist()
         for joint, angle, velocity in zip(self._arms.target_joints, q.tolist(), velocities,
@@ -232,6 +233,7 @@ class FixationScene:
         target = self._arms.target
         target.set_qf(target.compute_passive_force(gravity=True, coriolis_and_centrifugal=True))
         self.scene.step()
+        self._target_pose = None
 
     def camera_pose(self) -> FloatArray:
         """The camera frame at the lens's nodal point (x forward, y left, z up): the pan link
@@ -244,7 +246,10 @@ class FixationScene:
 
     def target_pose(self) -> FloatArray:
         """The target plate's centre and orientation (x right, y up, z toward the head)."""
-        return np.asarray(self._arms.target_link.entity_pose.to_transformation_matrix())
+        if self._target_pose is None:  # read once per step (the exposure and the truth)
+            self._target_pose = np.asarray(
+                self._arms.target_link.entity_pose.to_transformation_matrix())
+        return self._target_pose
 
     def target_entity(self) -> Any:
         """The plate link's SAPIEN entity (its visual, where a renderer exists)."""

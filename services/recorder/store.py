@@ -16,6 +16,7 @@ import errno
 import json
 import os
 import shutil
+import struct
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +26,7 @@ import msgspec
 from foxglove.messages import RawImage, Timestamp
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -71,6 +72,61 @@ SUMMARY_RESERVE_BYTES = 16 * 1024  # a SessionInfo is a few kB
 CAMERA_FRAME = "camera"  # the frame_id of the camera fields' RawImage
 
 
+# An MCAP Message record's opcode, length and fixed fields (channel, sequence, log and
+# publish time), as mcap's records.Message.write puts them.
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_OPCODE, _MESSAGE_FIXED_BYTES = 0x05, 22
+
+
+class _MessageAdder:
+    """`Writer.add_message` for a chunked writer, with the same bytes, index and statistics
+    but one struct.pack instead of a dozen Python calls per message (a virtual run records
+    2,000 messages per lab second). Where the writer is not the mcap version this knows
+    (its private state is not there), the writer's own add_message."""
+
+    def __init__(self, writer: Writer) -> None:
+        self._writer = writer
+        self._stats = getattr(writer, "_Writer__statistics", None)
+        self._chunk = getattr(writer, "_Writer__chunk_builder", None)
+        self._chunk_bytes = getattr(writer, "_Writer__chunk_size", None)
+        self._finalize = getattr(writer, "_Writer__finalize_chunk", None)
+        self.fast = (self._stats is not None and self._chunk is not None
+                     and self._chunk_bytes is not None and self._finalize is not None
+                     and hasattr(self._chunk, "record_writer")
+                     and hasattr(self._chunk.record_writer, "_buffer"))
+
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
+            sequence: int) -> None:
+        if not self.fast:
+            self._writer.add_message(channel_id, log_time, data, publish_time, sequence)
+            return
+        stats, chunk = self._stats, self._chunk
+        assert stats is not None and chunk is not None and self._finalize is not None
+        if stats.message_count == 0 or log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        if chunk.num_messages == 0 or log_time < chunk.message_start_time:
+            chunk.message_start_time = log_time
+        if log_time > chunk.message_end_time:
+            chunk.message_end_time = log_time
+        index = chunk.message_indices.get(channel_id)
+        if index is None:
+            index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id,
+                                                                     records=[])
+        buffer = chunk.record_writer._buffer
+        offset = buffer.tell()
+        index.records.append((log_time, offset))
+        chunk.num_messages += 1
+        buffer.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_BYTES + len(data),
+                                        channel_id, sequence, log_time, publish_time))
+        buffer.write(data)
+        if offset + 31 + len(data) > self._chunk_bytes:  # (Writer.__maybe_finalize_chunk)
+            self._finalize()
+
+
 def describe_os_error(exc: BaseException) -> str:
     """An OSError as a reason a person reads ("disk full" first when it is that)."""
     if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
@@ -95,6 +151,7 @@ class SessionWriter:
         self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
                               compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="fixlab")
+        self._add_message = _MessageAdder(self._writer).add
         self._channels: dict[str, tuple[int, int]] = {}  # key -> (channel, envelope channel)
         self._schemas: dict[str, int] = {}
         self._writer.add_metadata(SESSION_METADATA, {
@@ -145,7 +202,7 @@ class SessionWriter:
     def _log_ns(self, envelope: RecordEnvelope) -> int:
         """The message's time on the epoch: its HLC timestamp, else the recorder's clock
         from the session's start (never before the epoch)."""
-        hlc = hlc_epoch_ns(envelope.hlc)
+        hlc = hlc_epoch_ns(envelope.hlc) if envelope.hlc else None
         if hlc is not None:
             return hlc
         if self._clock_start_s is None:
@@ -161,7 +218,7 @@ class SessionWriter:
         sequence = (envelope.sender_seq or 0) & 0xFFFFFFFF
         # publish_time: the senders' own stamps are on their own clocks (kept in the payload
         # and the envelope); MCAP asks for the log time where no other is known.
-        self._writer.add_message(channel, log_ns, payload, log_ns, sequence)
+        self._add_message(channel, log_ns, payload, log_ns, sequence)
         pending = self._pending.setdefault(key, [])
         pending.append((log_ns, log_ns, sequence, envelope))
         if len(pending) >= MAX_BATCH:
@@ -184,8 +241,8 @@ class SessionWriter:
         if pending:
             log_ns, publish_ns, sequence, _ = pending[0]
             batch = EnvelopeBatch(envelopes=[envelope for *_, envelope in pending])
-            self._writer.add_message(self._channels[key][1], log_ns, encode(batch), publish_ns,
-                                     sequence)
+            self._add_message(self._channels[key][1], log_ns, encode(batch), publish_ns,
+                              sequence)
 
     def flush(self) -> None:
         """Finish the chunk in progress, envelopes included, and hand it to the OS (it
