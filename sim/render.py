@@ -134,7 +134,11 @@ class ProjectionRenderer:
     def _level(self, dst: FloatArray) -> int:
         """The coarsest pyramid level that still has a texel for every image pixel (so the
         bilinear warp minifies by less than 2, and never magnifies a coarse level)."""
-        edge_px = float(np.max(np.linalg.norm(np.roll(dst, -1, axis=0) - dst, axis=1)))
+        # (in plain floats: as numpy's norm sums the squares, for a quarter of its cost)
+        corners = dst.tolist()
+        edge_px = max(math.sqrt((x1 - x0) * (x1 - x0) + (y1 - y0) * (y1 - y0))
+                      for (x0, y0), (x1, y1) in zip(corners, corners[1:] + corners[:1],
+                                                    strict=True))
         level = 0
         while (level + 1 < len(self._pyramid)
                and self._pyramid[level + 1].shape[0] >= edge_px):

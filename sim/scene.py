@@ -35,6 +35,8 @@ from sim.urdf import ASSETS, CAMERA_LINK, PAN_JOINT, TARGET_LINK
 FloatArray = npt.NDArray[np.float64]
 _ALL_JOINTS = np.ones(6, dtype=np.int32)  # the IK moves every joint of the target arm
 _LIMITS_DEG = np.array(JOINT_LIMITS_DEG, dtype=np.float64)
+NEWTON_ITERATIONS = 10  # a warm-started IK's full Newton steps, before it falls back to CLIK
+NEWTON_REACH_RAD = 0.1  # a Newton solve that moved a joint further took another branch
 
 
 class ReachError(ValueError):
@@ -170,10 +172,18 @@ class FixationScene:
         arms = self._arms
         goal = self._base_inverse @ self.arc_pose(arc_deg, radius_m)
         start = self.target_q if initial_q is None else initial_q
-        q, ok, _ = arms.pinocchio.compute_inverse_kinematics(
-            arms.target_link_index, sapien.Pose(goal), initial_qpos=start,
-            active_qmask=_ALL_JOINTS, eps=self.layout.ik_tolerance_m, max_iterations=200)
+        ik, pose, eps = arms.pinocchio.compute_inverse_kinematics, sapien.Pose(goal), \
+            self.layout.ik_tolerance_m
+        # From a start near the goal (each setpoint from the one before), full Newton steps
+        # reach the tolerance in 2-3 iterations where CLIK's default 0.1 steps take ~60 (5x
+        # the time); from afar, or where they do not converge, CLIK's small steps.
+        q, ok, _ = ik(arms.target_link_index, pose, initial_qpos=start, active_qmask=_ALL_JOINTS,
+                      eps=eps, max_iterations=NEWTON_ITERATIONS, dt=1.0)
         q = np.asarray(q, dtype=np.float64)
+        if not ok or float(np.max(np.abs(q - start))) > NEWTON_REACH_RAD:
+            q, ok, _ = ik(arms.target_link_index, pose, initial_qpos=start,
+                          active_qmask=_ALL_JOINTS, eps=eps, max_iterations=200)
+            q = np.asarray(q, dtype=np.float64)
         arms.pinocchio.compute_forward_kinematics(q)
         reached_m = arms.pinocchio.get_link_pose(arms.target_link_index).p
         miss_m = math.dist(reached_m.tolist(), goal[:3, 3].tolist())
