@@ -14,7 +14,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import brentq
 
 from protocol.messages import FixationModel
 from protocol.paper import PAPER
@@ -88,6 +87,8 @@ def discrete_discriminant(gain: float) -> float:
 
 def critical_gain() -> float:
     """The largest K with three real poles (critically damped): 4/27."""
+    from scipy.optimize import brentq  # (SciPy's import takes most of a second)
+
     return float(brentq(discrete_discriminant, 1e-3, 1.0, xtol=1e-15))
 
 
@@ -96,6 +97,8 @@ def stability_gain() -> float:
 
     def margin(gain: float) -> float:
         return float(np.max(np.abs(discrete_poles(gain)))) - 1.0
+
+    from scipy.optimize import brentq
 
     return float(brentq(margin, critical_gain(), 1.0, xtol=1e-15))
 

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import signal
 import sys
@@ -21,19 +22,28 @@ from collections.abc import Sequence
 from types import ModuleType
 
 from services import lab, security
-from services.analysis.core import QueryError
 from services.cli import experiment, lab_commands, sessions, studies
 from services.cli.common import command
+from services.params import QueryError
 
 GROUPS: tuple[ModuleType, ...] = (lab_commands, experiment, sessions, studies)
 
 
-def service_modules() -> dict[str, ModuleType]:
-    """Every service `fixlab service NAME` can run: a module with `parser()` and `cli(argv)`."""
-    from services import analysis, head, recorder, router, target_robot, vision, world
+# Every service `fixlab service NAME` can run: a module with `parser()` and `cli(argv)`,
+# imported only when it runs (the world's SAPIEN and the analysis's SciPy take seconds).
+SERVICE_MODULES: dict[str, str] = {
+    "router": "services.router", "analysis": "services.analysis", "world": "services.world",
+    "vision": "services.vision", "head-controller": "services.head",
+    "target-robot": "services.target_robot", "recorder": "services.recorder"}
 
-    return {"router": router, "analysis": analysis, "world": world, "vision": vision,
-            "head-controller": head, "target-robot": target_robot, "recorder": recorder}
+
+def service_module(name: str) -> ModuleType:
+    return importlib.import_module(SERVICE_MODULES[name])
+
+
+def service_modules() -> dict[str, ModuleType]:
+    """Every service's module, imported."""
+    return {name: service_module(name) for name in SERVICE_MODULES}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
                       "fixlab service world --help", add_help=False,
                       details="What `fixlab up` and compose run for each service; the "
                       "service's own flags follow\nits name.")
-    service.add_argument("name", choices=sorted(service_modules()), help="the service")
+    service.add_argument("name", choices=sorted(SERVICE_MODULES), help="the service")
     service.add_argument("service_args", nargs=argparse.REMAINDER,
                          help="the service's flags (`fixlab service NAME --help` lists them)")
     service.set_defaults(run=None)
@@ -72,7 +82,7 @@ def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "service":
-        service_code: int = service_modules()[args.name].cli(args.service_args)
+        service_code: int = service_module(args.name).cli(args.service_args)
         return service_code
     try:
         code: int = args.run(args)

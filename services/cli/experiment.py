@@ -15,7 +15,6 @@ from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import BoundsReply, ZoomReply
 from protocol.paper import PAPER
-from services.analysis.core import AnalysisCore, QueryError
 from services.cli.common import (
     Subcommands,
     client_flags,
@@ -24,6 +23,7 @@ from services.cli.common import (
     lab_client,
 )
 from services.client import NoRouter, error_text, open_client, query
+from services.params import QueryError
 
 
 def _ask(args: argparse.Namespace, what: str, params: dict[str, str],
@@ -48,6 +48,8 @@ def _ask(args: argparse.Namespace, what: str, params: dict[str, str],
                     raise QueryError(error_text(answer.error))
                 assert answer.ok is not None
                 return decode(answer.ok, reply_type), f"from the running lab at {endpoint}"
+    from services.analysis.core import AnalysisCore  # SciPy: only for an answer made here
+
     lab = ServiceConfig()  # what the lab's analysis service would answer with by default
     core = AnalysisCore(lab.model, lab.optics)
     answer_locally = core.bounds if what == "bounds" else core.zoom
