@@ -179,6 +179,7 @@ def _run_probe(command: list[str], env: dict[str, str] | None, timeout_s: float
 # A SAPIEN probe costs up to PROBE_TIMEOUT_S of a core at every world start, and its answer
 # changes only with the machine: it is kept this long, per machine and setting.
 PROBE_CACHE_S = 24 * 3600.0
+PROBE_VERSION = 2  # a kept answer from another version of the probe is measured again
 
 
 def probe_cache_path() -> Path:
@@ -191,8 +192,8 @@ def probe_sapien_cached(fields: int, *, now_s: float, **settings: Any) -> tuple[
     """probe_sapien, its answer kept for PROBE_CACHE_S (wall clock `now_s`) for the same
     settings, SAPIEN version and Vulkan device selection; and where the figure came from."""
     key = json.dumps({"fields": fields, **settings, "sapien": _sapien_version(),
-                      "icd": os.environ.get("VK_ICD_FILENAMES", "")}, sort_keys=True,
-                     default=str)
+                      "icd": os.environ.get("VK_ICD_FILENAMES", ""), "probe": PROBE_VERSION},
+                     sort_keys=True, default=str)
     path = probe_cache_path()
     try:
         entries = dict(json.loads(path.read_text(encoding="utf-8"))["entries"])
@@ -206,6 +207,8 @@ def probe_sapien_cached(fields: int, *, now_s: float, **settings: Any) -> tuple[
     except (ValueError, KeyError, TypeError):
         pass  # a damaged entry: measure
     cost = probe_sapien(fields, **settings)
+    if not cost.device and "(stopped)" in cost.detail:
+        return cost, "measured now (not kept: the probe was stopped before it named a device)"
     # One entry per setting (the world's, and doctor's for the live and virtual settings).
     fresh = {k: v for k, v in entries.items() if isinstance(v, dict)
              and 0 <= now_s - float(v.get("at_s", -math.inf)) < PROBE_CACHE_S}

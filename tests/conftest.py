@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -36,6 +38,15 @@ def pytest_configure(config: pytest.Config) -> None:
     # Ctrl-C, so that the labs they started do not outlive it.
     signal.signal(signal.SIGTERM, _interrupt)
     os.environ[RUN_MARK] = str(os.getpid())
+    # The run's own cache (the world's SAPIEN probe): what an earlier run measured, under
+    # another load or another version, does not decide this run's renderer.
+    # (Mesa's own shader cache, content-addressed, stays where it was: compiling lavapipe's
+    # shaders again costs a minute.)
+    user_cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    os.environ.setdefault("MESA_SHADER_CACHE_DIR", str(user_cache))  # (Mesa adds its folder)
+    cache = Path(tempfile.mkdtemp(prefix="fixlab-test-cache-"))
+    os.environ["XDG_CACHE_HOME"] = str(cache)
+    config.add_cleanup(lambda: shutil.rmtree(cache, ignore_errors=True))
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
