@@ -46,6 +46,7 @@ cycles = 3
 """
 
 
+@pytest.mark.slow  # a live campaign in real time: minutes
 def test_a_live_campaign_survives_a_service_dying(running_lab: tuple[Path, str],
                                                   tmp_path: Path) -> None:
     home, _ = running_lab

@@ -60,6 +60,7 @@ def test_sinusoid_1deg_1s_follows_g_of_s(session: zenoh.Session) -> None:
     assert not s.lost and s.max_visual_error_deg < 1.0
 
 
+@pytest.mark.slow  # a real-time run (the default suite keeps the 1 Hz sinusoid)
 def test_ramp_10dps_at_39_8mm_has_the_steady_error_v_t_over_k(session: zenoh.Session) -> None:
     result = live_run(session, KEYS, {"kind": "ramp", "velocity_dps": "10.0",
                                             "arc_deg": "20.0"},
@@ -73,6 +74,7 @@ def test_ramp_10dps_at_39_8mm_has_the_steady_error_v_t_over_k(session: zenoh.Ses
     assert not s.lost
 
 
+@pytest.mark.slow  # a real-time run (the default suite keeps the 1 Hz sinusoid)
 def test_the_virtual_runner_agrees_with_the_real_time_lab(session: zenoh.Session,
                                                           tmp_path: Path) -> None:
     params = {"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0", "cycles": "4"}
@@ -90,6 +92,7 @@ def test_the_virtual_runner_agrees_with_the_real_time_lab(session: zenoh.Session
     assert not virtual.lost and not live.lost
 
 
+@pytest.mark.slow  # a real-time run (the default suite keeps the 1 Hz sinusoid)
 def test_a_motion_beyond_the_bound_loses_the_target(session: zenoh.Session) -> None:
     # At 100.8 mm, FOV/2 = 1.82 deg; a 3 deg sinusoid at 1 Hz gives a visual error of
     # 0.70 x 3 = 2.1 deg.
@@ -116,6 +119,7 @@ def test_cli_run_prints_its_summary_and_refuses_what_the_arm_cannot(
     assert zoom.returncode == 2 and "outside the lens" in zoom.stderr
 
 
+@pytest.mark.slow  # a real-time run (the default suite keeps the 1 Hz sinusoid)
 def test_killing_vision_mid_run_fails_the_run_and_up_brings_it_back(
         running_lab: tuple[Path, str], session: zenoh.Session) -> None:
     home, _ = running_lab

@@ -153,6 +153,7 @@ def test_replay_delivers_the_same_bytes_in_order_with_the_recorded_timing(
     assert "recorded in" in fast.stdout
 
 
+@pytest.mark.slow  # a lab of its own and a real-time run
 def test_a_sigkilled_recorder_leaves_a_file_repair_makes_readable(
         running_lab: tuple[Path, str]) -> None:
     home, endpoint = running_lab

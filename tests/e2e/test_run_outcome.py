@@ -16,7 +16,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -51,31 +51,41 @@ def start_run(home: Path) -> subprocess.Popen[str]:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
-def after_motion_began(home: Path, seconds: float, action: object) -> threading.Thread:
-    """Do `action()` `seconds` after the motion starts (the robot's motion status)."""
-    from protocol.codec import decode
-    from protocol.messages import MotionStatus
+class Fault:
+    """`action()`, `seconds` after the motion starts (the robot's motion status), in a thread;
+    `done()` says it happened (a fault that never came tests nothing)."""
 
-    state = lab.LabState.load(home)
-    assert state is not None
-    began = threading.Event()
-    client = open_client(state.router_endpoint)
-    subscriber = client.declare_subscriber(Keys().target_status, lambda s: began.set() if (
-        decode(s.payload.to_bytes(), MotionStatus).state == "started") else None)
+    def __init__(self, home: Path, seconds: float, action: Callable[[], None]) -> None:
+        from protocol.codec import decode
+        from protocol.messages import MotionStatus
 
-    def later() -> None:
+        state = lab.LabState.load(home)
+        assert state is not None
+        self._began, self._acted = threading.Event(), threading.Event()
+        self._client = open_client(state.router_endpoint, timeout_s=15)
+        self._subscriber = self._client.declare_subscriber(
+            Keys().target_status, lambda s: self._began.set() if (
+                decode(s.payload.to_bytes(), MotionStatus).state == "started") else None)
+        # A round trip through the router after the declaration: the subscription is in
+        # place there before the run starts (else a loaded machine misses the start).
+        alive_services(self._client, Keys())
+        self._seconds, self._action = seconds, action
+        self._thread = threading.Thread(target=self._later, daemon=True)
+        self._thread.start()
+
+    def _later(self) -> None:
         try:
-            assert began.wait(60), "the motion never started"
-            time.sleep(seconds)
-            assert callable(action)
-            action()
+            if self._began.wait(90):
+                time.sleep(self._seconds)
+                self._action()
+                self._acted.set()
         finally:
-            subscriber.undeclare()
-            client.close()
+            self._subscriber.undeclare()
+            self._client.close()
 
-    thread = threading.Thread(target=later, daemon=True)
-    thread.start()
-    return thread
+    def done(self) -> bool:
+        self._thread.join(10)
+        return self._acted.is_set()
 
 
 def finished(run: subprocess.Popen[str], timeout_s: float = 120) -> tuple[int, str, str]:
@@ -107,9 +117,9 @@ def test_a_world_that_stalls_fails_the_run(running_lab: tuple[Path, str]) -> Non
         time.sleep(0.4)
         os.kill(world, signal.SIGCONT)
 
-    thread = after_motion_began(home, 1.5, stall)
+    fault = Fault(home, 1.5, stall)
     code, out, err = finished(start_run(home))
-    thread.join(5)
+    assert fault.done(), "the fault was never made: " + out + err
     assert code == 1, out + err
     first = err.strip().splitlines()[0]
     # (a machine that cannot hold the field rate fails the run on its dropped fields too)
@@ -131,9 +141,9 @@ def test_a_foreign_stop_of_the_recording_fails_the_run(running_lab: tuple[Path, 
         finally:
             client.close()
 
-    thread = after_motion_began(home, 1.0, foreign_stop)
+    fault = Fault(home, 1.0, foreign_stop)
     code, out, err = finished(start_run(home))
-    thread.join(5)
+    assert fault.done(), "the fault was never made: " + out + err
     assert code == 1, out + err
     first = err.splitlines()[0]
     assert first.startswith("fixlab run: FAILED:"), err
@@ -143,9 +153,9 @@ def test_a_foreign_stop_of_the_recording_fails_the_run(running_lab: tuple[Path, 
 def test_a_killed_recorder_fails_the_run(running_lab: tuple[Path, str]) -> None:
     home, _ = running_lab
     recorder = service_pid(home, "recorder")
-    thread = after_motion_began(home, 1.0, lambda: os.kill(recorder, signal.SIGKILL))
+    fault = Fault(home, 1.0, lambda: os.kill(recorder, signal.SIGKILL))
     code, out, err = finished(start_run(home))
-    thread.join(5)
+    assert fault.done(), "the fault was never made: " + out + err
     assert code == 1, out + err
     assert "the recorder stopped during the run" in err.splitlines()[0], err
     up = fixlab("up", home=home)  # the rest of the module's lab needs its recorder back
@@ -159,14 +169,15 @@ def own_lab(tmp_path: Path) -> Iterator[tuple[Path, str]]:
         yield running
 
 
+@pytest.mark.slow  # a lab of its own, taken down: minutes
 def test_a_killed_router_is_named_and_fails_the_run_quickly(own_lab: tuple[Path, str]
                                                             ) -> None:
     home, _ = own_lab
     router = service_pid(home, "router")
-    thread = after_motion_began(home, 1.0, lambda: os.kill(router, signal.SIGKILL))
+    fault = Fault(home, 1.0, lambda: os.kill(router, signal.SIGKILL))
     began = time.monotonic()
     code, out, err = finished(start_run(home))
-    thread.join(5)
+    assert fault.done(), "the fault was never made: " + out + err
     assert code == 1, out + err
     first = err.splitlines()[0]
     assert "the router went away" in first, err

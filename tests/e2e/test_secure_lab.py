@@ -197,6 +197,7 @@ def secure_home(fixlab_home: Path, tls_endpoint: str) -> Iterator[Path]:
     lab_down(fixlab_home, tls_endpoint)  # whatever a failed test left up
 
 
+@pytest.mark.slow  # a whole secure lab and a real-time run
 def test_a_sinusoid_run_over_tls_with_access_control(secure_home: Path,
                                                      tls_endpoint: str) -> None:
     home = secure_home

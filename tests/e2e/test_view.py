@@ -141,6 +141,7 @@ def _wait_http(url: str, timeout_s: float) -> None:
             time.sleep(0.5)
 
 
+@pytest.mark.slow  # a live lab, the Rerun viewer and Chromium: minutes
 @pytest.mark.timeout(900)
 def test_the_view_shows_the_live_camera_field_and_moving_plots_in_chromium(
         tmp_path: Path) -> None:

@@ -95,7 +95,9 @@ def test_world_service(start_service: StartService, endpoint: str) -> None:
         assert counts["encoder"] == pytest.approx(2 * 565, rel=0.2)
         assert counts["truth"] == pytest.approx(counts["encoder"] / 5, rel=0.1)  # 113 Hz
         assert counts["field"] == pytest.approx(2 * 59.94, rel=0.2)
-        assert counts["field by shared memory"] == counts["field"]
+        # (all of them on an idle machine; a field finding the shared-memory pool still full
+        # under load goes by the network: seen for 1 of 120)
+        assert counts["field by shared memory"] >= 0.95 * counts["field"], counts
         assert listener.field is not None and listener.encoder is not None
         meta, pixels = listener.field
         assert len(pixels) == meta.width_px * meta.height_px == 640 * 480

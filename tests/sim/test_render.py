@@ -121,6 +121,9 @@ needs_sapien = pytest.mark.skipif(
 # SAPIEN's first render compiles its shaders: 20-100 s on lavapipe on a loaded 2-core machine.
 sapien_time = pytest.mark.timeout(900)
 FOCAL_LENGTHS_MM = (19.9, 24.5, 39.8, 60.6, 80.5, 100.8)
+# Long focal lengths render a larger plate (23 s a case on lavapipe): the default suite keeps
+# the ends of the range, the rest run with -m slow.
+SLOW_ON_CPU = pytest.mark.slow
 PAN_RATE_DPS = 30.0
 
 
@@ -205,7 +208,8 @@ def blur_rows(world: SimWorld, camera: np.ndarray, target: np.ndarray, k: Intrin
 
 @needs_sapien
 @sapien_time
-@pytest.mark.parametrize("focal_mm", FOCAL_LENGTHS_MM)
+@pytest.mark.parametrize("focal_mm", [
+    f if f in (19.9, 100.8) else pytest.param(f, marks=SLOW_ON_CPU) for f in FOCAL_LENGTHS_MM])
 def test_sapien_and_projection_renderers_agree(sapien_world: SimWorld, focal_mm: float) -> None:
     # The same scene and pose, the same texture: the target lands on the same pixels
     # (centroid of the texture inside the plate's outline within 0.5 px), looks the same
@@ -243,7 +247,7 @@ def test_sapien_and_projection_renderers_agree(sapien_world: SimWorld, focal_mm:
 
 @needs_sapien
 @sapien_time
-@pytest.mark.parametrize("focal_mm", (24.5, 100.8))
+@pytest.mark.parametrize("focal_mm", (24.5, pytest.param(100.8, marks=SLOW_ON_CPU)))
 def test_virtual_sapien_settings_keep_the_blur(sapien_world: SimWorld, focal_mm: float) -> None:
     # The virtual runner's SAPIEN (minimal shader, sub-steps 8 px apart swept between, a
     # window about the plate) against the reference (default shader, every sub-step, the
