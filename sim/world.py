@@ -231,7 +231,7 @@ class SimWorld:
         reach = self._speed_rad_s * self.dt_s
         # (np.minimum/np.maximum: np.clip's Python wrapper cost more than the clipping)
         q_slewed = self._q_drive + np.minimum(np.maximum(q_drive - self._q_drive, -reach), reach)
-        if not np.array_equal(q_slewed, q_drive):
+        if not (q_slewed == q_drive).all():  # (np.array_equal, without its checks' cost)
             qd_drive, moving = (q_slewed - self._q_drive) / self.dt_s, True
         self._q_drive = q_slewed
         self.scene.drive_target_arm(q_slewed, qd_drive if moving else None)

@@ -216,6 +216,7 @@ class HeadLoop:
         self._seq = Sequences()
         self._ignored = Throttle()  # what the head ignores, said a few times a second
         # Polled each cycle: no callback thread competes with the loop for the interpreter.
+        self._pan_key, self._record_key = keys.world_cmd_pan, keys.head_record  # every cycle
         self._encoder = bus.take(keys.world_encoder, EncoderSample)
         self._errors = bus.take(keys.vision_error, VisionError)
         bus.answer(keys.head_zoom, self._zoom_query)
@@ -229,7 +230,7 @@ class HeadLoop:
 
     def cycle(self, now_s: float) -> Command:
         """One control cycle at `now_s` on the head's clock."""
-        keys = self.keys
+        pan_key, record_key = self._pan_key, self._record_key
         errors = self._errors.all()
         for error in errors:
             self.vision_to_head.add(now_s - error.message.stamp_s)
@@ -239,11 +240,10 @@ class HeadLoop:
         command = self.controller.step(now_s)
         if command.event is not None:
             self.event(*command.event, now_s)
-        self.bus.publish(keys.world_cmd_pan, PanCommand(
-            stamp_s=now_s, seq=self._seq.next(keys.world_cmd_pan),
-            increment_deg=command.increment_deg))
-        self.bus.publish(keys.head_record, head_record(
-            command, self.controller.pan_deg, now_s, self._seq.next(keys.head_record)))
+        self.bus.publish(pan_key, PanCommand(
+            stamp_s=now_s, seq=self._seq.next(pan_key), increment_deg=command.increment_deg))
+        self.bus.publish(record_key, head_record(
+            command, self.controller.pan_deg, now_s, self._seq.next(record_key)))
         self.cycles += 1
         return command
 

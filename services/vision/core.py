@@ -90,6 +90,15 @@ def _subpixel(scores: CvImage, x: int, y: int) -> tuple[float, float]:
     return x + dx, y + dy
 
 
+
+def _median_level(levels: Mono8) -> int:
+    """int(np.median(levels)), by a sort (np.median's machinery cost twice the sort)."""
+    ordered = np.sort(levels)
+    n = len(ordered)
+    if n % 2:
+        return int(ordered[n // 2])
+    return int((float(ordered[n // 2 - 1]) + float(ordered[n // 2])) / 2)
+
 class TargetTracker:
     """Finds one known planar target, field after field."""
 
@@ -134,7 +143,7 @@ class TargetTracker:
         # template on every side with the background's level (its border's median), so the
         # template fits as long as the target's centre is in the field.
         pad = size // 2
-        background = int(np.median(np.concatenate([image[0], image[-1]])))
+        background = _median_level(np.concatenate([image[0], image[-1]]))
         padded = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_CONSTANT,
                                     value=background)
         detection = self._find(padded, k, template, pyramid, levels)
