@@ -313,14 +313,17 @@ class SensorNoise:
         self.shape = (height_px, width_px)
         self._bank = rng.standard_normal(
             (self.FRAMES, height_px + self.PAD_PX, width_px + self.PAD_PX), dtype=np.float32)
-        self._scaled = np.empty(self.shape, np.float32)
+        # The bank times the noise level, made once per level: a field then adds its window
+        # in one pass (the same float32 products as scaling each window).
+        self._scaled: tuple[float, Image] | None = None
 
     def add_to(self, total: Image, noise_dn: float) -> None:
         frame = int(self.rng.integers(self.FRAMES))
         dy, dx = (int(v) for v in self.rng.integers(self.PAD_PX + 1, size=2))
         h, w = self.shape
-        np.multiply(self._bank[frame, dy:dy + h, dx:dx + w], noise_dn, out=self._scaled)
-        total += self._scaled
+        if self._scaled is None or self._scaled[0] != noise_dn:
+            self._scaled = (noise_dn, np.multiply(self._bank, noise_dn, dtype=np.float32))
+        total += self._scaled[1][frame, dy:dy + h, dx:dx + w]
 
 
 # The sub-steps of an exposure are rendered at least this close together in the image (in

@@ -57,9 +57,13 @@ class SessionBook:
     frames_skipped: int = 0
     _last_seq: dict[str, int] = field(default_factory=dict)
     _missing: dict[str, set[int]] = field(default_factory=dict)
+    _field_key: str = field(init=False, repr=False, compare=False)  # asked of every message
+
+    def __post_init__(self) -> None:
+        self._field_key = self.keys.world_field
 
     def is_field(self, key: str) -> bool:
-        return key == self.keys.world_field
+        return key == self._field_key
 
     def admit(self, key: str, seq: int | None) -> bool:
         """Whether to record this message; counts it, and the gaps in the sender's sequence

@@ -140,6 +140,7 @@ class SessionWriter:
     def __init__(self, path: Path, keys: Keys, info: SessionInfo) -> None:
         self.path = path
         self.keys = keys
+        self._field_key = keys.world_field  # asked of every message
         path.parent.mkdir(parents=True, exist_ok=True)
         self._file: IO[bytes] = open(path, "xb")  # noqa: SIM115 (closed in close())
         try:  # the summary's room, taken now: it must be writable on a full disk later
@@ -213,7 +214,7 @@ class SessionWriter:
     def write(self, key: str, payload: bytes, envelope: RecordEnvelope) -> None:
         channel, _ = self._channel(key, payload)
         log_ns = self._log_ns(envelope)
-        if key == self.keys.world_field:
+        if key == self._field_key:
             payload = _raw_image(payload, envelope, log_ns)
         sequence = (envelope.sender_seq or 0) & 0xFFFFFFFF
         # publish_time: the senders' own stamps are on their own clocks (kept in the payload
