@@ -34,7 +34,6 @@ from sim.urdf import ASSETS, CAMERA_LINK, PAN_JOINT, TARGET_LINK
 
 FloatArray = npt.NDArray[np.float64]
 _ALL_JOINTS = np.ones(6, dtype=np.int32)  # the IK moves every joint of the target arm
-_LIMITS_DEG = np.array(JOINT_LIMITS_DEG, dtype=np.float64)
 NEWTON_ITERATIONS = 10  # a warm-started IK's full Newton steps, before it falls back to CLIK
 NEWTON_REACH_RAD = 0.1  # a Newton solve that moved a joint further took another branch
 
@@ -180,7 +179,9 @@ class FixationScene:
         q, ok, _ = ik(arms.target_link_index, pose, initial_qpos=start, active_qmask=_ALL_JOINTS,
                       eps=eps, max_iterations=NEWTON_ITERATIONS, dt=1.0)
         q = np.asarray(q, dtype=np.float64)
-        if not ok or float(np.max(np.abs(q - start))) > NEWTON_REACH_RAD:
+        # (the checks in plain floats: numpy's overhead on 6 numbers was most of their cost)
+        if not ok or max(abs(a - b) for a, b in zip(q.tolist(), np.asarray(start).tolist(),
+                                                    strict=True)) > NEWTON_REACH_RAD:
             q, ok, _ = ik(arms.target_link_index, pose, initial_qpos=start,
                           active_qmask=_ALL_JOINTS, eps=eps, max_iterations=200)
             q = np.asarray(q, dtype=np.float64)
@@ -190,9 +191,10 @@ class FixationScene:
         if not ok or miss_m > 1e-4:
             raise ReachError(f"arc point {arc_deg:g} deg at {radius_m:g} m is out of the "
                              f"target arm's reach (misses by {miss_m * 1000:.1f} mm)")
-        q_deg = np.degrees(q)
-        if not np.all((_LIMITS_DEG[:, 0] <= q_deg) & (q_deg <= _LIMITS_DEG[:, 1])):
-            for i, (value, (lo, hi)) in enumerate(zip(q_deg, JOINT_LIMITS_DEG, strict=True), 1):
+        if not all(lo <= math.degrees(value) <= hi
+                   for value, (lo, hi) in zip(q.tolist(), JOINT_LIMITS_DEG, strict=True)):
+            for i, (value, (lo, hi)) in enumerate(zip(np.degrees(q), JOINT_LIMITS_DEG,
+                                                      strict=True), 1):
                 if not lo <= value <= hi:
                     raise ReachError(f"arc point {arc_deg:g} deg at {radius_m:g} m needs joint "
                                      f"{i} at {value:.1f} deg, outside its limits [{lo}, {hi}] "
