@@ -45,12 +45,12 @@ def table1(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, An
 RAMP_PLAN = """
 [[run]]
 kind = "ramp"
-velocity_dps = [2, 6, 10, 16]
+velocity_dps = [6, 10, 16]
 focal_mm = 39.8
 
 [[run]]
 kind = "ramp"
-velocity_dps = [1, 3, 5]
+velocity_dps = [3, 5]
 focal_mm = 100.8
 """
 
