@@ -37,8 +37,8 @@ def test_bounds_and_zoom_json_are_only_json(tmp_path: Path) -> None:
         reply = json.loads(done.stdout)  # the whole of stdout: no title line
         assert reply["source"] == "computed locally (--local)"
         assert reply["focal_mm"] > 0, args
-        text = fixlab(*args, "--local", home=tmp_path)
-        assert text.stdout.splitlines()[0].endswith(":")  # the title, without --json
+    text = fixlab(*args, "--local", home=tmp_path)
+    assert text.stdout.splitlines()[0].endswith(":")  # the title, without --json
 
 
 def test_a_reader_that_closes_early_ends_it_quietly(tmp_path: Path) -> None:
