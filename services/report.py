@@ -335,7 +335,7 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
     """Identify from the campaign's completed sessions and write report/ (results.json,
     model.json, the figures, report.html); returns the page and the printed summary."""
     from services.campaign import campaign_sessions
-    from services.identification import identify_sessions, summary_table, write_results
+    from services.session_analysis import identify_sessions, summary_table, write_results
 
     sessions = campaign_sessions(campaign.folder)
     ident = identify_sessions(sessions)

@@ -32,7 +32,8 @@ GROUPS: tuple[ModuleType, ...] = (lab_commands, experiment, sessions, studies)
 # Every service `fixlab service NAME` can run: a module with `parser()` and `cli(argv)`,
 # imported only when it runs (the world's SAPIEN and the analysis's SciPy take seconds).
 SERVICE_MODULES: dict[str, str] = {
-    "router": "services.router", "analysis": "services.analysis", "world": "services.world",
+    "router": "services.router", "analysis": "services.analysis_service",
+    "world": "services.world",
     "vision": "services.vision", "head-controller": "services.head",
     "target-robot": "services.target_robot", "recorder": "services.recorder"}
 

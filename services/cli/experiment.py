@@ -48,7 +48,7 @@ def _ask(args: argparse.Namespace, what: str, params: dict[str, str],
                     raise QueryError(error_text(answer.error))
                 assert answer.ok is not None
                 return decode(answer.ok, reply_type), f"from the running lab at {endpoint}"
-    from services.analysis.core import AnalysisCore  # SciPy: only for an answer made here
+    from services.analysis_service.core import AnalysisCore  # SciPy: only for an answer made here
 
     lab = ServiceConfig()  # what the lab's analysis service would answer with by default
     core = AnalysisCore(lab.model, lab.optics)

@@ -133,9 +133,9 @@ def _fetch_session(endpoint: str, prefix: str, name: str, out: Path | None) -> i
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from services.identification import identify_sessions, summary_table, write_results
     from services.recorder.store import SessionError
     from services.run_result import RunError, analyze_session, report
+    from services.session_analysis import identify_sessions, summary_table, write_results
 
     try:
         if args.campaign is None and len(args.sessions) == 1 and args.out is None:

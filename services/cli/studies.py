@@ -96,7 +96,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from services.analysis.core import QueryError, parse_model_file
+    from services.analysis_service.core import QueryError, parse_model_file
     from services.validate import figure, validate, virtual_probe
 
     config = with_law(args.law)  # the simulated lab's: its optics, field rate, matcher, law

@@ -29,7 +29,7 @@ import pytest
 
 from analysis.identify import SinusoidPoint, fit_loop_delay
 from protocol.config import load_config
-from services.identification import measure_session
+from services.session_analysis import measure_session
 from services.sessions import read_session
 from tests.conftest import REPO, free_port, skip_if_timing_failed
 

@@ -43,7 +43,7 @@ def test_the_defaults_are_the_papers() -> None:
 # Numbers that are the paper's and only the paper's (its lag, rates and focal length).
 PAPERS_OWN = {0.025, 59.94, 565.0, 24.5, 1.34, 1.37}
 CHECKED = ["protocol/config.py", "protocol/messages.py", "protocol/keys.py",
-           "analysis/model.py", "services/identification.py", "services/validate.py",
+           "analysis/model.py", "services/session_analysis.py", "services/validate.py",
            *sorted(str(p.relative_to(REPO)) for p in (REPO / "services/cli").glob("*.py"))]
 
 

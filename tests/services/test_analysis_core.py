@@ -2,7 +2,7 @@ import pytest
 
 from analysis.bounds import ramp_error_deg, sinusoid_error_deg
 from protocol.messages import FixationModel, Optics
-from services.analysis.core import AnalysisCore, QueryError
+from services.analysis_service.core import AnalysisCore, QueryError
 
 CORE = AnalysisCore(FixationModel(), Optics())
 

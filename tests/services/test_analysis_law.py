@@ -5,7 +5,7 @@ import pytest
 from analysis import predictive
 from protocol.config import HeadConfig
 from protocol.messages import FixationModel, Optics
-from services.analysis.core import AnalysisCore, QueryError
+from services.analysis_service.core import AnalysisCore, QueryError
 
 CORE = AnalysisCore(FixationModel(), Optics())
 LAW = predictive.Predictor.from_head(HeadConfig())

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from protocol.config import load_config
-from services.identification import identify_sessions
+from services.session_analysis import identify_sessions
 from services.virtual import VirtualLab
 from tests.conftest import fixlab
 

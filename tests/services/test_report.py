@@ -19,10 +19,10 @@ from analysis.figures import with_sigma
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from services.campaign import Campaign, RunRecord
-from services.identification import write_results
 from services.recorder.store import open_session
 from services.report import render_report, run_settings, session_link, software
 from services.runner import config_record
+from services.session_analysis import write_results
 from tests.analysis.test_figures import small_identification
 
 HOSTILE = "<script>alert('x')</script>"

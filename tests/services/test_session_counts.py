@@ -12,7 +12,7 @@ import pytest
 from protocol.codec import encode
 from protocol.keys import Keys
 from protocol.messages import FixationModel, HeadRecord, SessionInfo
-from services.analysis.core import QueryError, model_problems, parse_model_file
+from services.analysis_service.core import QueryError, model_problems, parse_model_file
 from services.recorder.core import SessionBook
 from services.recorder.store import (
     list_sessions,

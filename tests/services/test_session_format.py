@@ -138,7 +138,7 @@ def test_identification_and_analyze_load_neither_zenoh_nor_sapien() -> None:
     script = f"""
 import json, sys
 from pathlib import Path
-from services.identification import identify_sessions
+from services.session_analysis import identify_sessions
 from services.run_result import analyze_session, report
 report(analyze_session(Path({str(OLD_SESSION)!r})))
 identify_sessions([Path({str(OLD_SESSION)!r})])

@@ -102,6 +102,6 @@ def test_a_probe_that_names_no_device_in_time_is_no_device(monkeypatch: pytest.M
     lines, _, code, late_s = render_cost._run_probe(
         [sys.executable, "-c", "import time; time.sleep(30)"], None, 6.0)
     assert (lines, code) == ([], None) and late_s is not None and 0.5 <= late_s < 5
-    monkeypatch.setattr(render_cost.sys, "executable", "/bin/sleep")
+    monkeypatch.setattr(sys, "executable", "/bin/sleep")
     cost = render_cost.probe_sapien(1)  # `sleep -m ...` fails at once: a failed probe
     assert not cost.device and "the SAPIEN probe failed" in cost.detail

@@ -18,7 +18,7 @@ import stat
 import threading
 from pathlib import Path
 
-from services.analysis.core import QueryError
+from services.analysis_service.core import QueryError
 
 MODEL_FILE = "model.json"
 READ_TIMEOUT_S = 2.0

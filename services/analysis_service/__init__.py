@@ -7,7 +7,7 @@ overridable in the `[model]` table of the config file) until `analysis/load?path
 one identified from sessions (a model.json from `fixlab analyze` or `fixlab campaign`);
 `analysis/load?paper=1` goes back. Bounds and zoom answers name the model they used.
 `load` reads only model files under $FIXLAB_HOME or `[analysis] models_dir`
-(services/analysis/models.py), checks the model (a stable loop, positive constants), and
+(services/analysis_service/models.py), checks the model (a stable loop, positive constants), and
 remembers the choice in $FIXLAB_HOME, so that a restarted service answers from it again.
 """
 
@@ -25,8 +25,8 @@ from analysis.predictive import Predictor
 from protocol.codec import encode
 from protocol.config import ServiceConfig
 from protocol.messages import FixationModel
-from services.analysis.core import AnalysisCore, QueryError, parse_model_file
-from services.analysis.models import model_roots, read_model_file, save_choice, saved_choice
+from services.analysis_service.core import AnalysisCore, QueryError, parse_model_file
+from services.analysis_service.models import model_roots, read_model_file, save_choice, saved_choice
 from services.home import fixlab_home
 from services.params import only
 from services.runner import (

@@ -1,5 +1,0 @@
-import sys
-
-from services.analysis import cli
-
-sys.exit(cli())

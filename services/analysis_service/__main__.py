@@ -1,0 +1,5 @@
+import sys
+
+from services.analysis_service import cli
+
+sys.exit(cli())
