@@ -37,20 +37,31 @@ CAMPAIGN_FILE = "campaign.json"
 
 @dataclass
 class RunRecord:
-    """What campaign.json keeps of one run of the plan (its RunStep) and how it ended."""
+    """One run of the plan (its RunStep) and how it ended, as campaign.json keeps it."""
 
     index: int
-    name: str
-    params: dict[str, str]
-    focal_mm: float
+    step: RunStep
     state: str = "pending"  # "completed", "failed", "refused", "aborted"
     session: str | None = None
     reason: str = ""
     wall_s: float = 0.0
 
     @property
-    def step(self) -> RunStep:
-        return RunStep(self.name, self.params, self.focal_mm)
+    def name(self) -> str:
+        return self.step.name
+
+    def to_json(self) -> dict[str, Any]:
+        """campaign.json's record of the run: the step's fields beside the outcome."""
+        step = self.step
+        return {"index": self.index, "name": step.name, "params": step.params,
+                "focal_mm": step.focal_mm, "law": step.law, "state": self.state,
+                "session": self.session, "reason": self.reason, "wall_s": self.wall_s}
+
+    @classmethod
+    def from_json(cls, saved: dict[str, Any]) -> RunRecord:
+        step = RunStep(saved["name"], saved["params"], saved["focal_mm"], saved.get("law"))
+        return cls(saved["index"], step, saved["state"], saved["session"], saved["reason"],
+                   saved["wall_s"])
 
     def end(self, ended: RunResult | RunError) -> None:
         """Keep how the run ended: the run that went to its end (completed or failed), or
@@ -97,20 +108,19 @@ class Campaign:
         temporary = path.with_suffix(".tmp")
         temporary.write_text(json.dumps({
             "plan": self.plan, "runner": self.runner, "timings": self.timings,
-            "runs": [r.__dict__ for r in self.runs]}, indent=2), encoding="utf-8")
+            "runs": [r.to_json() for r in self.runs]}, indent=2), encoding="utf-8")
         os.replace(temporary, path)  # never a half-written campaign file
 
     @classmethod
     def open(cls, folder: Path, plan: str, steps: Sequence[RunStep], runner: str) -> Campaign:
         """A new campaign, or the one in `folder` if it has the same runs (to resume)."""
         folder.mkdir(parents=True, exist_ok=True)
-        runs = [RunRecord(i, s.name, s.params, s.focal_mm) for i, s in enumerate(steps)]
+        runs = [RunRecord(i, step) for i, step in enumerate(steps)]
         path = folder / CAMPAIGN_FILE
         if path.exists():
             saved = json.loads(path.read_text(encoding="utf-8"))
-            old = [RunRecord(**r) for r in saved["runs"]]
-            if [(r.name, r.params, r.focal_mm) for r in old] != [
-                    (r.name, r.params, r.focal_mm) for r in runs]:
+            old = [RunRecord.from_json(r) for r in saved["runs"]]
+            if [r.step for r in old] != [r.step for r in runs]:
                 raise ValueError(f"{folder} holds another campaign ({saved['plan']}, "
                                  f"{len(old)} runs): give another --out folder")
             runs = old
@@ -200,7 +210,7 @@ def _carry_out(campaign: Campaign, execute: ExecuteRun, progress: bool,
         if progress:
             eta = ""
             if lab_done_s > 0:
-                left_s = sum(estimated_lab_s(r.params) for r in todo[n - 1:])
+                left_s = sum(estimated_lab_s(r.step.params) for r in todo[n - 1:])
                 rate = (time.monotonic() - started) / lab_done_s
                 eta = f", ETA {left_s * rate / 60:.1f} min"
             print(f"[run {done_before + n} of {len(campaign.runs)}{eta}] {run.name}",
@@ -216,7 +226,7 @@ def _carry_out(campaign: Campaign, execute: ExecuteRun, progress: bool,
             raise
         finally:
             run.wall_s = time.monotonic() - t0
-            lab_done_s += estimated_lab_s(run.params)
+            lab_done_s += estimated_lab_s(run.step.params)
         if run.state != "completed" and progress:
             print(f"   {run.state}: {run.reason}", file=sys.stderr, flush=True)
         campaign.save()

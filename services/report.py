@@ -319,7 +319,7 @@ def render_report(results: dict[str, Any], figures: Iterable[str], campaign: Cam
     """The report page as HTML (every value escaped)."""
     timings = [(f"time: {name[:-2]} (s)", f"{value:.1f}") if name.endswith("_s") else
                (name, f"{value:,.0f}") for name, value in campaign.timings.items()]
-    runs = [{"number": r.index + 1, "name": r.name, "focal_mm": r.focal_mm, "state": r.state,
+    runs = [{"number": r.index + 1, "name": r.name, "focal_mm": r.step.focal_mm, "state": r.state,
              "reason": r.reason, "wall_s": r.wall_s,
              "session": Path(r.session).name if r.session else None,
              "href": session_link(r.session, page_dir)} for r in campaign.runs]

@@ -19,6 +19,7 @@ from analysis.figures import with_sigma
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from services.campaign import Campaign, RunRecord
+from services.plans import RunStep
 from services.recorder.store import open_session
 from services.report import render_report, run_settings, session_link, software
 from services.runner import config_record
@@ -78,11 +79,11 @@ def campaign(tmp_path_factory: pytest.TempPathFactory) -> tuple[Campaign, dict[s
     folder = tmp_path_factory.mktemp("campaign")
     inside = _session(folder / "sessions", "sinusoid-5deg-10s")
     outside = _session(tmp_path_factory.mktemp("elsewhere"), "ramp-10dps")
-    runs = [RunRecord(0, HOSTILE, {"kind": "sinusoid"}, 24.5, "completed", str(inside), "",
-                      30.0),
-            RunRecord(1, "ramp-10dps-39.8mm", {"kind": "ramp"}, 39.8, "completed", str(outside),
-                      "", 20.0),
-            RunRecord(2, "ramp-99dps", {"kind": "ramp"}, 39.8, "refused", None,
+    runs = [RunRecord(0, RunStep(HOSTILE, {"kind": "sinusoid"}, 24.5), "completed",
+                      str(inside), "", 30.0),
+            RunRecord(1, RunStep("ramp-10dps-39.8mm", {"kind": "ramp"}, 39.8), "completed",
+                      str(outside), "", 20.0),
+            RunRecord(2, RunStep("ramp-99dps", {"kind": "ramp"}, 39.8), "refused", None,
                       "<img src=x onerror=alert(1)> too fast", 0.0)]
     plan = f"plan{HOSTILE}.toml"
     about = Campaign(folder, plan, runs, "virtual", {"wall_s": 51.0})
