@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Generic, TypeVar, cast
 
+import cv2
 import msgspec
 
 from protocol.backend import Exposure
@@ -305,6 +306,10 @@ class VirtualLab:
     def __init__(self, config: ServiceConfig, *, timing: VirtualTiming | None = None,
                  clocks: Mapping[str, tuple[float, float]] = CLOCKS,
                  arm_limit_scale: float = 1.0, renderer: str = "projection") -> None:
+        # One core: OpenCV's worker threads (render, NCC) gained ~7 % of wall time here for
+        # ~25 % more CPU time, which parallel runs on the other cores need (results are the
+        # same bit for bit: each pixel is computed alone).
+        cv2.setNumThreads(1)
         self.config = config
         self.timing = timing = timing or VirtualTiming()
         self.keys = keys = Keys(config.prefix)
