@@ -16,7 +16,6 @@ import errno
 import json
 import os
 import shutil
-import struct
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +25,7 @@ import msgspec
 from foxglove.messages import RawImage, Timestamp
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, MessageIndex, Metadata, Schema
+from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -72,61 +71,6 @@ SUMMARY_RESERVE_BYTES = 16 * 1024  # a SessionInfo is a few kB
 CAMERA_FRAME = "camera"  # the frame_id of the camera fields' RawImage
 
 
-# An MCAP Message record's opcode, length and fixed fields (channel, sequence, log and
-# publish time), as mcap's records.Message.write puts them.
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
-_MESSAGE_OPCODE, _MESSAGE_FIXED_BYTES = 0x05, 22
-
-
-class _MessageAdder:
-    """`Writer.add_message` for a chunked writer, with the same bytes, index and statistics
-    but one struct.pack instead of a dozen Python calls per message (a virtual run records
-    2,000 messages per lab second). Where the writer is not the mcap version this knows
-    (its private state is not there), the writer's own add_message."""
-
-    def __init__(self, writer: Writer) -> None:
-        self._writer = writer
-        self._stats = getattr(writer, "_Writer__statistics", None)
-        self._chunk = getattr(writer, "_Writer__chunk_builder", None)
-        self._chunk_bytes = getattr(writer, "_Writer__chunk_size", None)
-        self._finalize = getattr(writer, "_Writer__finalize_chunk", None)
-        self.fast = (self._stats is not None and self._chunk is not None
-                     and self._chunk_bytes is not None and self._finalize is not None
-                     and hasattr(self._chunk, "record_writer")
-                     and hasattr(self._chunk.record_writer, "_buffer"))
-
-    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
-            sequence: int) -> None:
-        if not self.fast:
-            self._writer.add_message(channel_id, log_time, data, publish_time, sequence)
-            return
-        stats, chunk = self._stats, self._chunk
-        assert stats is not None and chunk is not None and self._finalize is not None
-        if stats.message_count == 0 or log_time < stats.message_start_time:
-            stats.message_start_time = log_time
-        if log_time > stats.message_end_time:
-            stats.message_end_time = log_time
-        stats.channel_message_counts[channel_id] += 1
-        stats.message_count += 1
-        if chunk.num_messages == 0 or log_time < chunk.message_start_time:
-            chunk.message_start_time = log_time
-        if log_time > chunk.message_end_time:
-            chunk.message_end_time = log_time
-        index = chunk.message_indices.get(channel_id)
-        if index is None:
-            index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id,
-                                                                     records=[])
-        buffer = chunk.record_writer._buffer
-        offset = buffer.tell()
-        index.records.append((log_time, offset))
-        chunk.num_messages += 1
-        buffer.write(_MESSAGE_HEAD.pack(_MESSAGE_OPCODE, _MESSAGE_FIXED_BYTES + len(data),
-                                        channel_id, sequence, log_time, publish_time))
-        buffer.write(data)
-        if offset + 31 + len(data) > self._chunk_bytes:  # (Writer.__maybe_finalize_chunk)
-            self._finalize()
-
-
 def describe_os_error(exc: BaseException) -> str:
     """An OSError as a reason a person reads ("disk full" first when it is that)."""
     if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
@@ -152,7 +96,7 @@ class SessionWriter:
         self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
                               compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="fixlab")
-        self._add_message = _MessageAdder(self._writer).add
+        self._add_message = self._writer.add_message
         self._channels: dict[str, tuple[int, int]] = {}  # key -> (channel, envelope channel)
         self._schemas: dict[str, int] = {}
         self._writer.add_metadata(SESSION_METADATA, {
