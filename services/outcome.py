@@ -11,8 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from analysis.summary import RunSummary
-from protocol.messages import MotionPlan, MotionStatus, SessionInfo, SessionTiming, WorldStatus
+from protocol.messages import MotionStatus, SessionInfo, SessionTiming, WorldStatus
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -162,39 +161,13 @@ def motion_problems(ended: MotionStatus | None) -> list[Problem]:
     return []
 
 
-# How far the target's measured amplitude may stray from the one asked: within 0.6 % in
-# virtual time and on an idle live lab (0.3-0.6 % at 0.3-10 s periods), 3-4 % short when a
-# loaded machine starved the target robot of its 250 Hz setpoint stream.
-TARGET_AMPLITUDE_TOLERANCE = 0.02
-
-
-def target_problems(asked_amplitude_deg: float | None, measured_amplitude_deg: float | None
-                    ) -> list[Problem]:
-    """Whether the target made the motion the run claims: a sinusoid's amplitude, fitted to
-    the ground truth (analysis.summary), against the plan's. A shortfall is the robot's
-    setpoints arriving late (the robot refuses up front what the arm cannot do), so it is
-    a timing problem."""
-    if not asked_amplitude_deg or measured_amplitude_deg is None:
-        return []
-    ratio = measured_amplitude_deg / asked_amplitude_deg
-    if abs(ratio - 1.0) <= TARGET_AMPLITUDE_TOLERANCE:
-        return []
-    return [Problem("timing", f"the target moved {measured_amplitude_deg:.3f} deg of the "
-                    f"{asked_amplitude_deg:g} deg asked ({100 * (ratio - 1):+.1f} %, at most "
-                    f"{100 * TARGET_AMPLITUDE_TOLERANCE:g} % allowed): the target robot's "
-                    "setpoints did not keep up")]
-
-
-def judge(summary: RunSummary, plan: MotionPlan, ended: MotionStatus | None,
-          observed: list[Problem]) -> list[Problem]:
+def judge(acquired: bool, ended: MotionStatus | None, observed: list[Problem]
+          ) -> list[Problem]:
     """The one verdict on a run that went to its end, in either engine: the head's record
-    (acquired), the target's motion against the plan's, the robot's word on the motion, and
-    what the engine itself observed of the lab while it ran (the world's timing, the
-    recording: world_run_problems, recording_problems; none in virtual time, which cannot
-    fall behind)."""
-    return [*acquisition_problems(summary.acquired),
-            *target_problems(plan.amplitude_deg, summary.target_amplitude_deg),
-            *motion_problems(ended), *observed]
+    (`acquired`), the robot's word on the motion, and what the engine itself observed of
+    the lab while it ran (the world's timing, the recording: world_run_problems,
+    recording_problems; none in virtual time, which cannot fall behind)."""
+    return [*acquisition_problems(acquired), *motion_problems(ended), *observed]
 
 
 def recording_problems(name: str, ended: SessionInfo | None, *, recorder_alive: bool

@@ -227,7 +227,7 @@ def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
                 motion = engine.start_motion(step.params)
             elif isinstance(step, AwaitMotionEnd):
                 followed = engine.follow(motion, focal_mm)
-                problems = judge(followed.result.summary, motion, followed.ended,
+                problems = judge(followed.result.summary.acquired, followed.ended,
                                  followed.observed)
                 outcome, reason = (("failed", describe(problems)) if problems
                                    else ("completed", ""))

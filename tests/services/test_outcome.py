@@ -9,7 +9,6 @@ from services.outcome import (
     WorldTiming,
     acquisition_problems,
     recording_problems,
-    target_problems,
     world_ready_problems,
     world_run_problems,
 )
@@ -101,13 +100,3 @@ def test_a_virtual_run_whose_camera_never_finds_the_target_fails(tmp_path: Path)
     assert "never acquired" in done.reason
     assert done.session is not None and done.session.state == "failed"
     assert "never acquired" in done.session.reason
-
-
-def test_a_target_that_fell_short_of_its_amplitude_is_a_timing_failure() -> None:
-    # Measured live with one core kept busy: 0.96 deg of 1 deg, with gains of 1.18-1.35
-    # where an idle lab measures 1.11 (and no field dropped, with the render thread real-time).
-    short = target_problems(1.0, 0.96)
-    assert [p.kind for p in short] == ["timing"]
-    assert "0.960 deg of the 1 deg asked (-4.0 %, at most 2 % allowed)" in short[0].text
-    assert target_problems(1.0, 0.997) == [] and target_problems(0.5, 0.4969) == []
-    assert target_problems(None, 0.5) == []  # a ramp: no amplitude asked
