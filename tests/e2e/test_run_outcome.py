@@ -128,7 +128,7 @@ def test_a_world_that_stalls_fails_the_run(running_lab: tuple[Path, str]) -> Non
     assert "fixlab run: failed checks: timing" in err
     assert "not a valid result" in out
     newest = sessions(home)[-1]
-    assert newest["state"] == "failed" and "the world " in str(newest["reason"])
+    assert newest["state"] == "failed" and "the world" in str(newest["reason"])
 
 
 def test_a_foreign_stop_of_the_recording_fails_the_run(running_lab: tuple[Path, str]) -> None:
