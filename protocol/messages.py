@@ -431,6 +431,8 @@ STREAM_TYPES: Final[dict[str, type[Message]]] = {
     "world_field": CameraField,
     "world_events": WorldEvent,
     "world_status": WorldStatus,
+    "head_status": HeadStatus,
+    "vision_status": VisionStatus,
     "world_cmd_pan": PanCommand,
     "world_cmd_zoom": ZoomCommand,
     "world_cmd_arc": ArcSetpoint,

@@ -55,3 +55,12 @@ def test_the_router_rules_follow_the_publishers() -> None:
     assert KEY_OWNERS == {s.name: s.publisher for s in KEY_TABLE if s.publisher != EVERY_SERVICE}
     assert re.search(r"\| `fixlab/world/cmd/pan` \| pub \| head-controller \| world, recorder \|",
                      readme_table())
+
+
+def test_every_published_key_has_a_message_type_for_the_recorder() -> None:
+    # A key without one is recorded with no schema (head/status and vision/status were).
+    from protocol.messages import STATUS_TYPES, STREAM_TYPES
+
+    untyped = [spec.suffix for spec in KEY_TABLE if spec.kind == "pub"
+               and spec.name not in STREAM_TYPES and spec.name not in STATUS_TYPES]
+    assert untyped == []
