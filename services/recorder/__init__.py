@@ -182,6 +182,17 @@ class Recorder:
 
     # --- queries (a refusal is a QueryError: the runner answers and logs it) --------------
 
+    def _token_seen(self, key: str, wait_s: float = 2.0) -> bool:
+        """Whether a client's liveliness token is here, waiting up to wait_s for it: a
+        client declares it just before it asks, and on a loaded machine the declaration can
+        reach this process after the query does."""
+        deadline = time.monotonic() + wait_s
+        while not self.context.is_alive(key):
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
     def _on_start(self, params: Mapping[str, str]) -> SessionInfo:
         only_params(params, ("name", "experiment", "frames", "client"))
         try:
@@ -196,7 +207,7 @@ class Recorder:
         if client is not None:
             if not CLIENT_ID.fullmatch(client):
                 raise QueryError("client must be 1-80 of A-Z a-z 0-9 . _ -")
-            if not self.context.is_alive(self.context.keys.recorder_client(client)):
+            if not self._token_seen(self.context.keys.recorder_client(client)):
                 raise QueryError(f"client={client}: declare the liveliness token "
                                  f"{self.context.keys.recorder_client(client)} first")
         with self._lock:

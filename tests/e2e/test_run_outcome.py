@@ -117,7 +117,7 @@ def test_a_world_that_stalls_fails_the_run(running_lab: tuple[Path, str]) -> Non
         time.sleep(0.4)
         os.kill(world, signal.SIGCONT)
 
-    fault = Fault(home, 1.5, stall)
+    fault = Fault(home, 2.5, stall)  # a second into the motion (after 1.5 s of positioning)
     code, out, err = finished(start_run(home))
     assert fault.done(), "the fault was never made: " + out + err
     assert code == 1, out + err

@@ -193,14 +193,17 @@ def test_forged_sequence_numbers_are_counted_as_resets(lab: Lab) -> None:
         ended = decode(answers[0].ok, SessionInfo)
     finally:
         loop.close()
-    assert ended.seq_resets.get(KEYS.head_record) == 2, ended
+    # Two resets (into the forged numbers and back), four where a real record landed
+    # between the forged pair (as under load).
+    resets = ended.seq_resets.get(KEYS.head_record)
+    assert resets in (2, 4), ended
     # The forged pair's own step (49) at most, not 999,995,083.
     assert ended.gaps.get(KEYS.head_record, 0) <= 49
     assert lab.summary(info.name).seq_resets == ended.seq_resets
     listed = fixlab("sessions", "--connect", lab.endpoint, home=lab.home)
     assert listed.returncode == 0
     line = next(row for row in listed.stdout.splitlines() if row.startswith(info.name))
-    assert "SEQUENCE RESETS 2" in line
+    assert f"SEQUENCE RESETS {resets}" in line
 
 
 def test_a_killed_router_leaves_no_session_open(lab: Lab) -> None:
