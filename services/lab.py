@@ -318,12 +318,13 @@ def stop_processes(services: Iterable[RunningService], grace_s: float = STOP_GRA
     for service in services:
         proc = service.process()
         try:
-            if proc is None:
-                raise psutil.NoSuchProcess(service.pid)
-            proc.send_signal(signal.SIGTERM)
-            signalled[service.name] = proc
+            if proc is not None:
+                proc.send_signal(signal.SIGTERM)
+                signalled[service.name] = proc
+                continue
         except psutil.NoSuchProcess:
-            outcome[service.name] = "gone"
+            pass
+        outcome[service.name] = "gone"
     deadline = time.monotonic() + grace_s
     for name, proc in signalled.items():
         if _wait_exited(proc, deadline - time.monotonic()):

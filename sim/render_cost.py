@@ -94,7 +94,8 @@ class SapienCost:
     window_margin_deg: float | None = None  # None: the whole field rendered
     first_render_s: float = 0.0  # shader compilation, not counted in field_s
     field_s: list[float] = field(default_factory=list)
-    timed_out_s: float = 0.0  # the probe was stopped after this long, before any field
+    timed_out_s: float = 0.0  # the probe was stopped after this long (before any field, or
+    # before it named a device)
 
 
 def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 24.5,
@@ -121,7 +122,8 @@ def probe_sapien(fields: int, *, exposure_s: float = 0.0167, focal_mm: float = 2
         # goes: what it measured before it was stopped is kept.
         if not said.get("device"):
             return SapienCost(device=False, detail=f"the SAPIEN probe named no device within "
-                                                   f"{late_s:.0f} s (stopped)")
+                                                   f"{late_s:.0f} s (stopped)",
+                              timed_out_s=late_s)
         return SapienCost(device=True, detail=str(said["detail"]), shader=shader,
                           sub_steps=int(said.get("sub_steps", 0)),
                           renders=int(said.get("renders", 0)), blur_step_px=blur_step_px,
@@ -207,7 +209,7 @@ def probe_sapien_cached(fields: int, *, now_s: float, **settings: Any) -> tuple[
     except (ValueError, KeyError, TypeError):
         pass  # a damaged entry: measure
     cost = probe_sapien(fields, **settings)
-    if not cost.device and "(stopped)" in cost.detail:
+    if not cost.device and cost.timed_out_s:
         return cost, "measured now (not kept: the probe was stopped before it named a device)"
     # One entry per setting (the world's, and doctor's for the live and virtual settings).
     fresh = {k: v for k, v in entries.items() if isinstance(v, dict)
