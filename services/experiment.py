@@ -17,7 +17,7 @@ import secrets
 import sys
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Any, TypeVar
 
 import zenoh
@@ -72,6 +72,26 @@ class _Stream(Stream):
 
     def add(self, stamp: float, *values: Any) -> None:
         self.add_received(stamp, time.monotonic(), *values)
+
+
+def status_window(received: Sequence[tuple[float, StatusT]], began_s: float, over_s: float
+                  ) -> tuple[StatusT, StatusT] | None:
+    """The statuses (received at monotonic times) whose counters bound a motion from
+    `began_s` to `over_s`: the last received before it began (a stall straddling the start
+    is counted: the status sent when the world resumes already holds its slip) and the
+    first after it ended. None when there is no such pair (then the timing is unknown)."""
+    before = [status for received_s, status in received if received_s <= began_s]
+    after = [status for received_s, status in received if received_s >= over_s]
+    if not after:
+        return None
+    if before:
+        first = before[-1]
+    else:  # no status before the motion: the first of them is the nearest bound there is
+        first = next(status for received_s, status in received if received_s > began_s)
+    last = after[0]
+    if last.seq <= first.seq:
+        return None
+    return first, last
 
 
 class _Collector:
@@ -183,13 +203,12 @@ class _Collector:
 
     def window(self, received: list[tuple[float, StatusT]], began_s: float, over_s: float,
                timeout_s: float) -> tuple[StatusT, StatusT] | None:
-        """A service's first status after a motion began and first after it ended (None:
-        it said nothing between)."""
-        first = self.status_after(received, began_s, 0.0)
-        last = self.status_after(received, over_s, timeout_s)
-        if first is None or last is None or last.seq <= first.seq:
+        """A service's statuses around a motion (status_window), waiting for the first
+        after it ended."""
+        if self.status_after(received, over_s, timeout_s) is None:
             return None
-        return first, last
+        with self.lock:
+            return status_window(received, began_s, over_s)
 
     def close(self) -> None:
         for subscriber in self._subscribers:

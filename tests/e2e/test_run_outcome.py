@@ -108,7 +108,12 @@ def test_a_good_run_completes(running_lab: tuple[Path, str]) -> None:
     assert "(completed)" in out and "FAILED" not in err
 
 
-def test_a_world_that_stalls_fails_the_run(running_lab: tuple[Path, str]) -> None:
+# The motion begins after 1.5 s of positioning: a stall from 1.3 to 1.7 s straddles its
+# start (the status the world sends on resuming already holds the slip), one at 2.5 s is a
+# second into it.
+@pytest.mark.parametrize("stall_at_s", [1.3, 2.5], ids=["straddling-the-start", "mid-motion"])
+def test_a_world_that_stalls_fails_the_run(running_lab: tuple[Path, str], stall_at_s: float
+                                           ) -> None:
     home, _ = running_lab
     world = service_pid(home, "world")
 
@@ -117,7 +122,7 @@ def test_a_world_that_stalls_fails_the_run(running_lab: tuple[Path, str]) -> Non
         time.sleep(0.4)
         os.kill(world, signal.SIGCONT)
 
-    fault = Fault(home, 2.5, stall)  # a second into the motion (after 1.5 s of positioning)
+    fault = Fault(home, stall_at_s, stall)
     code, out, err = finished(start_run(home))
     assert fault.done(), "the fault was never made: " + out + err
     assert code == 1, out + err

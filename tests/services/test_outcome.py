@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from protocol.messages import SessionInfo, WorldStatus
+from services.experiment import status_window
 from services.outcome import (
     WorldTiming,
     acquisition_problems,
@@ -17,8 +18,8 @@ DT_S = 1 / 565
 
 
 def status(stamp_s: float, *, steps: int, slips: int = 0, fields: int = 0, dropped: int = 0,
-           window_rtf: float = 1.0) -> WorldStatus:
-    return WorldStatus(stamp_s=stamp_s, seq=0, renderer="projection", renderer_reason="test",
+           window_rtf: float = 1.0, seq: int = 0) -> WorldStatus:
+    return WorldStatus(stamp_s=stamp_s, seq=seq, renderer="projection", renderer_reason="test",
                        render_ms_p50=4.0, real_time_factor=1.0,
                        window_real_time_factor=window_rtf, window_s=1.0,
                        sim_time_s=steps * DT_S, steps=steps, slips=slips, fields=fields,
@@ -54,6 +55,25 @@ def test_one_slip_or_three_percent_dropped_fails() -> None:
     assert [p.text for p in dropped] == [
         "the world dropped 18 of 600 camera fields during the run (3.0 %, at most 2 % "
         "allowed)"]
+
+
+def test_a_stall_straddling_the_motions_start_is_counted() -> None:
+    # The world stopped from 0.3 s before the motion began (at 10.0) to 0.2 s after: the
+    # status it sends on resuming, the first after the start, already holds the slip.
+    received = [(9.5, status(9.5, steps=5367, seq=9)),
+                (10.2, status(10.2, steps=5480, slips=1, seq=10)),
+                (11.2, status(11.2, steps=6045, slips=1, seq=11)),
+                (18.4, status(18.4, steps=10113, slips=1, seq=18))]
+    window = status_window(received, 10.0, 18.0)
+    assert window is not None and [s.seq for s in window] == [9, 18]
+    texts = [p.text for p in world_run_problems(WorldTiming.between(*window))]
+    assert any("slipped 1 times" in t for t in texts), texts
+    assert any("real-time factor 0.944" in t for t in texts), texts
+    # No status before the motion: the first after it is the nearest bound; none after
+    # its end (or only the same one): the timing is unknown.
+    assert [s.seq for s in status_window(received[1:], 10.0, 18.0) or ()] == [10, 18]
+    assert status_window(received[:3], 10.0, 18.0) is None
+    assert status_window(received[3:], 10.0, 18.0) is None
 
 
 def test_no_status_means_unknown_timing() -> None:
