@@ -2,29 +2,43 @@
 real time against the running lab or in virtual time (services.virtual), then identify
 the system from the sessions and write the report.
 
-The campaign's folder holds `sessions/` (one MCAP per run), `campaign.json` (the plan and
+The campaign's folder holds `sessions/` (one MCAP per run), `campaign.json` (the plan,
 each run's outcome, rewritten after every run, so an interrupted campaign resumes where it
-stopped) and `report/` (results.json, the figures, report.html).
+stopped, and how each sitting was run) and `report/` (results.json, the figures,
+report.html).
+
+Virtual runs are independent: each is carried out in a fresh lab built with the campaign's
+seed, so they can run in any order, in worker processes or on a Dask cluster
+(services.workpool), and give the same numbers as one after the other in one process.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from protocol.config import ServiceConfig
 from services.home import fixlab_home
 from services.plans import RunStep, estimated_lab_s, run_plan
 from services.run_result import RunError, RunResult
-from services.sessions import openable_path, sessions_dir
+from services.sessions import openable_path, sessions_dir, summary_path
+from services.workpool import Finished, InProcessPool, WorkPool, describe_execution
+
+if TYPE_CHECKING:
+    from services.virtual import Timings
 
 
 def local_sessions() -> Path:
@@ -33,6 +47,19 @@ def local_sessions() -> Path:
 
 
 CAMPAIGN_FILE = "campaign.json"
+
+
+@dataclass(frozen=True, slots=True)
+class Ended:
+    """How a run ended, as its task gives it back (from a worker: plain, picklable
+    values). `files`: the session's files, (name, bytes), when the worker's folder is not
+    this machine's; `timings`: where the run's wall time went (virtual runs)."""
+
+    state: str
+    reason: str
+    session: str | None
+    files: tuple[tuple[str, bytes], ...] = ()
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -56,6 +83,17 @@ class RunRecord:
         return {"index": self.index, "name": step.name, "params": step.params,
                 "focal_mm": step.focal_mm, "law": step.law, "state": self.state,
                 "session": self.session, "reason": self.reason, "wall_s": self.wall_s}
+
+    def take(self, ended: Ended, folder: Path) -> None:
+        """Keep what the run's task gave back; the session's files it carried are written
+        to `folder`."""
+        self.state, self.reason, self.session = ended.state, ended.reason, ended.session
+        if ended.files:
+            folder.mkdir(parents=True, exist_ok=True)
+            for name, data in ended.files:
+                (folder / name).write_bytes(data)
+            if self.session is not None:
+                self.session = str(folder / Path(self.session).name)
 
     @classmethod
     def from_json(cls, saved: dict[str, Any]) -> RunRecord:
@@ -90,6 +128,7 @@ class Campaign:
     runs: list[RunRecord]
     runner: str
     timings: dict[str, float] = field(default_factory=dict)  # summed over every sitting
+    sittings: list[dict[str, Any]] = field(default_factory=list)  # how each was run
 
     def add_timings(self, timings: dict[str, float]) -> None:
         for name, value in timings.items():
@@ -108,7 +147,8 @@ class Campaign:
         temporary = path.with_suffix(".tmp")
         temporary.write_text(json.dumps({
             "plan": self.plan, "runner": self.runner, "timings": self.timings,
-            "runs": [r.to_json() for r in self.runs]}, indent=2), encoding="utf-8")
+            "sittings": self.sittings, "runs": [r.to_json() for r in self.runs]}, indent=2),
+            encoding="utf-8")
         os.replace(temporary, path)  # never a half-written campaign file
 
     @classmethod
@@ -124,15 +164,19 @@ class Campaign:
                 raise ValueError(f"{folder} holds another campaign ({saved['plan']}, "
                                  f"{len(old)} runs): give another --out folder")
             runs = old
-            timings = saved.get("timings", {})
+            timings, sittings = saved.get("timings", {}), saved.get("sittings", [])
         else:
-            timings = {}
-        campaign = cls(folder, plan, runs, runner, timings)
+            timings, sittings = {}, []
+        campaign = cls(folder, plan, runs, runner, timings, sittings)
         campaign.save()
         return campaign
 
     def pending(self) -> list[RunRecord]:
         return [r for r in self.runs if r.state != "completed" and r.state != "refused"]
+
+    def how_run(self) -> list[str]:
+        """Each sitting's execution in a line (the report's)."""
+        return [describe_execution(s) for s in self.sittings]
 
 
 def campaign_sessions(folder: Path) -> list[Path]:
@@ -148,6 +192,33 @@ def campaign_sessions(folder: Path) -> list[Path]:
 
 # One run, recorded in the folder: the run that went to its end, or RunError.
 ExecuteRun = Callable[[RunStep, Path], RunResult]
+# One run as a pool's task: recorded in the folder (None: in a scratch folder, its files
+# given back), and how it ended.
+RunTask = Callable[[RunStep, "str | None"], Ended]
+
+
+def ended_of(execute: ExecuteRun, step: RunStep, folder: str | None) -> Ended:
+    """Carry out one run and say how it ended (never raising RunError: a failed or refused
+    run is an outcome; Ctrl-C ends it aborted, its session closed as such). With folder
+    None the session is recorded in a scratch folder and its files are given back."""
+    scratch = Path(tempfile.mkdtemp(prefix="fixlab-run-")) if folder is None else None
+    record = RunRecord(0, step)
+    try:
+        try:
+            record.end(execute(step, scratch or Path(folder or ".")))
+        except RunError as exc:
+            record.end(exc)
+        except KeyboardInterrupt:
+            record.state, record.reason = "aborted", "interrupted (Ctrl-C)"
+        files: tuple[tuple[str, bytes], ...] = ()
+        if scratch is not None and record.session is not None:
+            mcap = Path(record.session)
+            files = tuple((p.name, p.read_bytes()) for p in (mcap, summary_path(mcap))
+                          if p.is_file())
+        return Ended(record.state, record.reason, record.session, files)
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
 
 
 class PauseAtRunEnd:
@@ -192,47 +263,83 @@ class PauseAtRunEnd:
         print("fixlab campaign: going on", file=sys.stderr, flush=True)
 
 
-def carry_out(campaign: Campaign, execute: ExecuteRun, *, progress: bool = True) -> None:
-    """Run every run not yet completed, saving the campaign after each; Ctrl-C stops
-    after marking the run in progress aborted (its session is closed as such); Ctrl-Z
-    pauses between runs."""
+def carry_out(campaign: Campaign, task: RunTask, *, pool: WorkPool | None = None,
+              progress: bool = True, record_in: Path | None = None,
+              files_back: bool = False) -> None:
+    """Run every run not yet completed, as `pool`'s tasks (default: one after the other in
+    this process), saving the campaign after each. Ctrl-C stops after marking the runs in
+    progress aborted (their sessions closed as such); Ctrl-Z pauses once the runs in
+    progress have ended. The tasks record in `record_in` (default: the campaign's
+    sessions/), or, `files_back`, in their workers' scratch folders, the files given back
+    to sessions/."""
+    folder = None if files_back else str(record_in or campaign.sessions_dir)
     with PauseAtRunEnd() as pause:
-        _carry_out(campaign, execute, progress, pause)
+        _carry_out(campaign, task, pool or InProcessPool(), progress, pause, folder)
 
 
-def _carry_out(campaign: Campaign, execute: ExecuteRun, progress: bool,
-               pause: PauseAtRunEnd) -> None:
-    todo = campaign.pending()
-    done_before = len(campaign.runs) - len(todo)
+def _carry_out(campaign: Campaign, task: RunTask, pool: WorkPool, progress: bool,
+               pause: PauseAtRunEnd, folder: str | None) -> None:
+    todo = deque(campaign.pending())
+    total, done = len(campaign.runs), len(campaign.runs) - len(todo)
+    started_n = done
     started = time.monotonic()
     lab_done_s = 0.0  # estimated lab time of the runs done so far, for the ETA
-    for n, run in enumerate(todo, start=1):
-        if progress:
-            eta = ""
-            if lab_done_s > 0:
-                left_s = sum(estimated_lab_s(r.step.params) for r in todo[n - 1:])
-                rate = (time.monotonic() - started) / lab_done_s
-                eta = f", ETA {left_s * rate / 60:.1f} min"
-            print(f"[run {done_before + n} of {len(campaign.runs)}{eta}] {run.name}",
-                  file=sys.stderr, flush=True)
-        t0 = time.monotonic()
-        try:
-            run.end(execute(run.step, campaign.sessions_dir))
-        except RunError as exc:
-            run.end(exc)
-        except KeyboardInterrupt:
-            run.state, run.reason = "aborted", "interrupted (Ctrl-C)"
-            campaign.save()
-            raise
-        finally:
-            run.wall_s = time.monotonic() - t0
-            lab_done_s += estimated_lab_s(run.step.params)
+    running: dict[str, tuple[RunRecord, float]] = {}  # by task tag: the run, its start
+    campaign.sessions_dir.mkdir(parents=True, exist_ok=True)
+
+    def finish(run: RunRecord, t0: float, finished: Finished) -> None:
+        nonlocal lab_done_s, done
+        if finished.interrupted:
+            run.state, run.reason = "aborted", f"interrupted (Ctrl-C): {finished.lost}"
+        elif finished.lost:
+            run.state, run.reason = "failed", finished.lost
+        else:
+            ended: Ended = finished.value
+            run.take(ended, campaign.sessions_dir)
+            campaign.add_timings(ended.timings)
+        run.wall_s = time.monotonic() - t0
+        lab_done_s += estimated_lab_s(run.step.params)
+        done += 1
         if run.state != "completed" and progress:
-            print(f"   {run.state}: {run.reason}", file=sys.stderr, flush=True)
+            print(f"   {run.name}: {run.state}: {run.reason}" if pool.jobs > 1 else
+                  f"   {run.state}: {run.reason}", file=sys.stderr, flush=True)
         campaign.save()
-        if pause.interrupted:  # Ctrl-C came, but not through the run: stop here
-            raise KeyboardInterrupt
-        pause.pause_if_requested(done_before + n, len(campaign.runs))
+
+    try:
+        while todo or running:
+            while todo and len(running) < pool.jobs and not pause.requested:
+                run = todo.popleft()
+                started_n += 1
+                if progress:
+                    eta = ""
+                    if lab_done_s > 0:
+                        left_s = sum(estimated_lab_s(r.step.params)
+                                     for r in [*todo, run, *(r for r, _ in running.values())])
+                        rate = (time.monotonic() - started) / lab_done_s
+                        eta = f", ETA {left_s * rate / 60:.1f} min"
+                    print(f"[run {started_n} of {total}{eta}] {run.name}", file=sys.stderr,
+                          flush=True)
+                tag = f"run {run.index + 1} ({run.name})"
+                running[tag] = (run, time.monotonic())
+                pool.submit(tag, task, run.step, folder)
+            if running:
+                finished = pool.next_finished()
+                run, t0 = running.pop(str(finished.tag))
+                finish(run, t0, finished)
+                if run.state == "aborted" or pause.interrupted:
+                    raise KeyboardInterrupt  # Ctrl-C came, in the run or beside it
+            if not running:
+                pause.pause_if_requested(done, total)
+    except KeyboardInterrupt:
+        for finished in pool.interrupt():
+            if str(finished.tag) in running:
+                run, t0 = running.pop(str(finished.tag))
+                finish(run, t0, finished)
+        for run, t0 in running.values():  # none came back
+            run.state, run.reason, run.wall_s = ("aborted", "interrupted (Ctrl-C)",
+                                                 time.monotonic() - t0)
+        campaign.save()
+        raise
 
 
 def write_report(campaign: Campaign) -> tuple[Path, str]:
@@ -243,22 +350,62 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
     return write(campaign)
 
 
+def timing_totals(timings: Timings) -> dict[str, float]:
+    """A virtual lab's Timings as campaign.json sums them."""
+    return {"lab_s": timings.lab_s, "physics_s": timings.physics_s,
+            "render_s": timings.render_s, "ncc_s": timings.ncc_s,
+            "recording_s": timings.recording_s, "scheduling_s": timings.scheduling_s(),
+            "events": float(timings.events)}
+
+
+@dataclass
+class VirtualRuns:
+    """Virtual runs, each in a fresh VirtualLab (`config`'s, None: the lab's defaults) with
+    the world's `seed`, its fields drawn by `renderer` (sim.renderers): a run's numbers
+    depend on its step and the seed only, whichever process runs it and whatever ran
+    before. Picklable: a worker process or a Dask worker runs it as well as this one.
+    `timings`: summed over the runs carried out in this process."""
+
+    seed: int = 0
+    renderer: str = "projection"
+    config: ServiceConfig | None = None
+    timings: Timings | None = None
+    _last: Timings | None = field(default=None, init=False, repr=False)
+
+    def __call__(self, step: RunStep, folder: Path) -> RunResult:
+        from services.virtual import Timings, VirtualLab
+
+        lab = VirtualLab.started(self.config, seed=self.seed, renderer=self.renderer)
+        try:
+            return lab.carry_out(run_plan(step), folder=folder)
+        finally:
+            if self.timings is None:
+                self.timings = Timings()
+            self.timings.add(lab.timings)
+            self._last = lab.timings
+
+    def ended(self, step: RunStep, folder: str | None) -> Ended:
+        """The run as a pool's task (RunTask), with its lab's timings."""
+        self._last = None
+        ended = ended_of(self, step, folder)
+        if self._last is None:
+            return ended
+        return dataclasses.replace(ended, timings=timing_totals(self._last))
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"seed": self.seed, "renderer": self.renderer, "config": self.config,
+                "timings": None}
+
+
 def virtual_executor(seed: int = 0, renderer: str = "projection",
-                     config: ServiceConfig | None = None) -> tuple[ExecuteRun, Any]:
-    """Runs on one VirtualLab (built once, kept across runs like the real lab; `config`'s,
-    None: the lab's defaults), its fields drawn by `renderer` (sim.renderers)."""
-    from services.virtual import VirtualLab
-
-    lab = VirtualLab.started(config, seed=seed, renderer=renderer)
-
-    def execute(step: RunStep, folder: Path) -> RunResult:
-        return lab.carry_out(run_plan(step), folder=folder)
-
-    return execute, lab
+                     config: ServiceConfig | None = None) -> tuple[RunTask, VirtualRuns]:
+    """Virtual runs as a campaign's task, and what sums their timings in this process."""
+    runs = VirtualRuns(seed, renderer, config)
+    return runs.ended, runs
 
 
 def live_executor(session: Any, keys: Any, *, wait_s: float = 60.0, progress: bool = True
-                  ) -> ExecuteRun:
+                  ) -> RunTask:
     """Runs against the running lab over Zenoh. A run that fails because a service died
     is marked failed; the campaign then waits up to `wait_s` for the lab to be whole."""
     from services.client import AliveWatcher
@@ -299,4 +446,4 @@ def live_executor(session: Any, keys: Any, *, wait_s: float = 60.0, progress: bo
                                    f" did not come back within {wait_s:g} s") from exc
             raise
 
-    return execute
+    return functools.partial(ended_of, execute)

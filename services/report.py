@@ -13,12 +13,10 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import subprocess
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
@@ -30,13 +28,12 @@ from mcap.reader import make_reader
 from analysis.figures import with_sigma
 from analysis.optics import fov_deg
 from protocol.config import ServiceConfig
+from services.workpool import package_versions
 
 if TYPE_CHECKING:
     from services.campaign import Campaign
 
 FOCAL_MM_OF_TABLE1 = 24.5  # figures 4 and 5 are drawn at Table 1's focal length
-# What a result cited from this page was computed with.
-PACKAGES = ("fixlab", "numpy", "scipy", "sapien", "eclipse-zenoh", "matplotlib", "mcap")
 SERVICES = ("world", "vision", "head-controller", "target-robot", "recorder")
 CONFIG_METADATA = "fixlab.config."  # a session's recorded configuration, one per service
 
@@ -277,12 +274,7 @@ class Software:
 
 def software() -> Software:
     """The versions and the git commit of the software doing the identification."""
-    versions = {"python": platform.python_version()}
-    for name in PACKAGES:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = "not installed"
+    versions = package_versions()
     source = Path(__file__).resolve().parent.parent
     # Only the checkout this code runs from (an installed wheel may sit in another repository).
     commit = _git(source, "rev-parse", "HEAD") if (source / ".git").exists() else None
@@ -342,7 +334,7 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
     made_with = software()
     settings = run_settings(sessions)
     about = {"campaign": {"plan": campaign.plan, "runner": campaign.runner,
-                          "timings": campaign.timings,
+                          "timings": campaign.timings, "sittings": campaign.sittings,
                           "settings": settings.to_json(),
                           "software": made_with.to_json(),
                           "failed_runs": [r.name for r in campaign.runs

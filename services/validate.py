@@ -7,13 +7,17 @@ either keeps the target or loses it; the simulated boundary is the midpoint betw
 largest kept and the smallest lost probe, found by stepping across the predicted boundary
 and then bisecting. The predicted boundary is the paper's: E(w, A) or v T/K reaching half
 the field of view.
+
+A line's search is sequential (each probe decides the next), but the lines are independent:
+their probes run side by side on a WorkPool (services.workpool: worker processes or a Dask
+cluster), each in its own seeded lab, so the result is the same however many run at once.
 """
 
 from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +28,7 @@ from protocol.config import ServiceConfig
 from protocol.messages import FixationModel
 from services.plans import ramp, sinusoid
 from services.target_robot.core import MotionRefused
+from services.workpool import InProcessPool, WorkPool, describe_execution
 
 STEPS = (0.7, 0.85, 0.95, 1.05, 1.15, 1.3)
 # The sweep tests the camera's bound, not the arm's: the target is carried by an idealized
@@ -41,6 +46,7 @@ class Probe:
     lost: bool
     max_visual_error_deg: float
     refused: str = ""  # the arm could not make this motion
+    failed: str = ""  # the probe could not be run (its worker died): why
 
 
 @dataclass
@@ -89,48 +95,65 @@ def predicted_boundary(model: FixationModel, config: ServiceConfig, focal_mm: fl
 Probing = Callable[[str, float, float | None], Probe]
 
 
-def virtual_probe(focal_mm: float, seed: int = 0, renderer: str = "projection",
-                  config: ServiceConfig | None = None, *,
-                  arm_limit_scale: float = ARM_LIMIT_SCALE) -> Probing:
+@dataclass(frozen=True, slots=True)
+class VirtualProbe:
     """One run per probe, each in a fresh virtual lab (`config`'s, None: the lab's
     defaults) drawing its fields with `renderer`, the target carried by an arm
-    `arm_limit_scale` times as fast as the Puma."""
-    from services.virtual import VirtualLab
+    `arm_limit_scale` times as fast as the Puma. Picklable, for a pool's workers."""
 
-    def probe(kind: str, value: float, freq_hz: float | None) -> Probe:
+    focal_mm: float
+    seed: int = 0
+    renderer: str = "projection"
+    config: ServiceConfig | None = None
+    arm_limit_scale: float = ARM_LIMIT_SCALE
+
+    def __call__(self, kind: str, value: float, freq_hz: float | None) -> Probe:
+        from services.virtual import VirtualLab
+
         if kind == "sinusoid":
             assert freq_hz is not None
             period = 1.0 / freq_hz
-            step = sinusoid(value, period, focal_mm=focal_mm,
+            step = sinusoid(value, period, focal_mm=self.focal_mm,
                             cycles=max(3, math.ceil(SINUSOID_MOTION_S / period)))
         else:
-            step = ramp(value, focal_mm)
-        lab = VirtualLab.started(config, seed=seed, arm_limit_scale=arm_limit_scale,
-                                 renderer=renderer)
+            step = ramp(value, self.focal_mm)
+        lab = VirtualLab.started(self.config, seed=self.seed,
+                                 arm_limit_scale=self.arm_limit_scale, renderer=self.renderer)
         try:
-            run = lab.run(step.params, focal_mm=focal_mm, folder=None, name=step.name)
+            run = lab.run(step.params, focal_mm=self.focal_mm, folder=None, name=step.name)
         except MotionRefused as exc:
             return Probe(value, False, 0.0, refused=str(exc))
         return Probe(value, run.lost, run.max_visual_error_deg)
 
-    return probe
+
+def virtual_probe(focal_mm: float, seed: int = 0, renderer: str = "projection",
+                  config: ServiceConfig | None = None, *,
+                  arm_limit_scale: float = ARM_LIMIT_SCALE) -> VirtualProbe:
+    """The probes of a sweep at `focal_mm`, in virtual time (VirtualProbe)."""
+    return VirtualProbe(focal_mm, seed, renderer, config, arm_limit_scale)
 
 
-def sweep(line: Line, probe: Probing, progress: Callable[[str], None]) -> Line:
+# A line's search: yields each value to probe, is sent the probe's result.
+Search = Generator[float, Probe, None]
+
+
+def search(line: Line) -> Search:
     """Step across the predicted boundary, then bisect between the last kept and the first
-    lost probe."""
+    lost probe; `line` gets the probes, the simulated boundary and the note."""
     kept: float | None = None
     lost: float | None = None
 
-    def run(value: float) -> Probe:
-        result = probe(line.kind, value, line.freq_hz)
+    def run(value: float) -> Generator[float, Probe, Probe]:
+        result = yield value
         line.probes.append(result)
-        progress(_probe_text(line, result))
         return result
 
     for fraction in STEPS:
         value = line.predicted * fraction
-        result = run(value)
+        result = yield from run(value)
+        if result.failed:
+            line.note = f"the probe at {value:.3g} {line.unit} failed: {result.failed}"
+            return
         if result.refused:
             line.note = f"the arm refuses {value:.3g} {line.unit}: {result.refused}"
             break
@@ -142,15 +165,19 @@ def sweep(line: Line, probe: Probing, progress: Callable[[str], None]) -> Line:
     while lost is not None and kept is None and fraction > MIN_FRACTION:
         fraction *= 0.85  # lost from the first probe on: step down until it is kept
         value = line.predicted * fraction
-        if run(value).lost:
+        result = yield from run(value)
+        if result.failed:
+            line.note = f"the probe at {value:.3g} {line.unit} failed: {result.failed}"
+            return
+        if result.lost:
             lost = value
         else:
             kept = value
     if lost is not None and kept is not None:
         for _ in range(BISECTIONS):
             value = (kept + lost) / 2
-            result = run(value)
-            if result.refused:
+            result = yield from run(value)
+            if result.refused or result.failed:
                 break
             if result.lost:
                 lost = value
@@ -162,11 +189,12 @@ def sweep(line: Line, probe: Probing, progress: Callable[[str], None]) -> Line:
                      f"{fraction:.0%} of the predicted boundary")
     elif not line.note:
         line.note = f"kept up to {kept:.3g} {line.unit}, {STEPS[-1]:.0%} of the prediction"
-    return line
 
 
 def _probe_text(line: Line, p: Probe) -> str:
     where = f"{line.freq_hz:g} Hz" if line.freq_hz is not None else "ramp"
+    if p.failed:
+        return f"  {where:>8}  {p.value:7.3f} {line.unit:<5} failed: {p.failed}"
     state = "refused" if p.refused else "LOST" if p.lost else "kept"
     return (f"  {where:>8}  {p.value:7.3f} {line.unit:<5} {state:<7} largest error "
             f"{p.max_visual_error_deg:.2f} deg")
@@ -261,10 +289,12 @@ class Validation:
     model_source: str
     lines: list[Line]
     lab: ServiceConfig  # the simulated lab's configuration (not written to validation.json)
+    execution: dict[str, Any] = field(default_factory=dict)  # how it was run: jobs, where
 
     def to_json(self) -> dict[str, Any]:
         return {"focal_mm": self.focal_mm, "half_fov_deg": self.half_fov_deg,
                 "model": self.model_source, "law": self.lab.head.law,
+                "execution": self.execution,
                 "lines": [{**asdict(line), "predicted_in_image": line.predicted_in_image,
                            "difference": line.difference(),
                            "explanation": explain(line, self.lab)}
@@ -284,6 +314,8 @@ class Validation:
                         f"{line.predicted_in_image:8.3f} {line.unit:<5} {simulated} "
                         f"{f'{diff:+.1%}' if diff is not None else '-':>9}")
             rows.append(f"            {explain(line, self.lab)}")
+        if self.execution:
+            rows.append(f"   run {describe_execution(self.execution)}")
         return "\n".join(rows)
 
 
@@ -301,18 +333,39 @@ def line_for(model: FixationModel, config: ServiceConfig, focal_mm: float,
 
 
 def validate(focal_mm: float, freqs_hz: list[float], *, ramps: bool, model: FixationModel,
-             config: ServiceConfig, probe: Probing, quiet: bool = False) -> Validation:
-    """Sweep each line across its predicted boundary (`model`'s, for `config`'s optics)."""
+             config: ServiceConfig, probe: Probing, pool: WorkPool | None = None,
+             quiet: bool = False) -> Validation:
+    """Sweep each line across its predicted boundary (`model`'s, for `config`'s optics),
+    the lines' probes run on `pool` (default: one after the other in this process)."""
     half_fov = fov_deg(focal_mm, config.optics.sensor_width_mm) / 2
+    pool = pool or InProcessPool()
+    lines = [line_for(model, config, focal_mm, freq)
+             for freq in [*freqs_hz, *([None] if ramps else [])]]
+    searches: dict[int, Search] = {}
+    asked: dict[str, tuple[int, float]] = {}  # by task tag: the line and the value
 
-    def say(text: str) -> None:
-        if not quiet:
-            print(text, file=sys.stderr, flush=True)
+    def ask(index: int, value: float) -> None:
+        line = lines[index]
+        tag = f"line {index + 1} probe {len(line.probes) + 1} ({value:.6g} {line.unit})"
+        asked[tag] = (index, value)
+        pool.submit(tag, probe, line.kind, value, line.freq_hz)
 
-    lines = []
-    for freq in [*freqs_hz, *([None] if ramps else [])]:
-        line = line_for(model, config, focal_mm, freq)
-        lines.append(line if math.isnan(line.predicted) else sweep(line, probe, say))
+    for index, line in enumerate(lines):
+        if not math.isnan(line.predicted):
+            searches[index] = search(line)
+            ask(index, next(searches[index]))
+    while pool.pending():
+        finished = pool.next_finished()
+        index, value = asked.pop(str(finished.tag))
+        result: Probe = (finished.value if not finished.lost else
+                         Probe(value, False, math.nan, failed=finished.lost))
+        try:
+            ask(index, searches[index].send(result))
+        except StopIteration:
+            pass
+        finally:
+            if not quiet:
+                print(_probe_text(lines[index], result), file=sys.stderr, flush=True)
     return Validation(focal_mm, half_fov, model.source, lines, config)
 
 

@@ -28,27 +28,30 @@ from services.cli.common import (
 def _carry_out_campaign(campaign: campaigns.Campaign, args: argparse.Namespace) -> int:
     """Run what is left of a campaign (virtual or live); 2 when the lab is down."""
     from services.campaign import carry_out, live_executor, virtual_executor
+    from services.workpool import InProcessPool, open_pool
 
     t0 = time.monotonic()
     if args.virtual:
-        execute, virtual_lab = virtual_executor(args.seed, args.renderer, with_law(args.law))
-        carry_out(campaign, execute, progress=not args.quiet)
-        t = virtual_lab.timings
-        campaign.add_timings({"wall_s": time.monotonic() - t0, "lab_s": t.lab_s,
-                              "physics_s": t.physics_s, "render_s": t.render_s,
-                              "ncc_s": t.ncc_s, "recording_s": t.recording_s,
-                              "scheduling_s": t.scheduling_s(), "events": t.events})
+        task, _ = virtual_executor(args.seed, args.renderer, with_law(args.law))
+        with open_pool(args.jobs, args.cluster) as pool:
+            campaign.sittings.append({**pool.execution(), "seed": args.seed,
+                                      "renderer": args.renderer, "law": args.law})
+            campaign.save()
+            carry_out(campaign, task, pool=pool, progress=not args.quiet,
+                      record_in=Path(args.sessions_dir) if args.sessions_dir else None,
+                      files_back=bool(args.cluster) and not args.sessions_dir)
     else:
         endpoint, prefix = endpoint_and_prefix(args)
         session = lab_client("campaign", endpoint, ", or add --virtual")
         if session is None:
             return 2
+        campaign.sittings.append({**InProcessPool().execution(), "cluster": endpoint})
         try:
             carry_out(campaign, live_executor(session, Keys(prefix), progress=not args.quiet),
                       progress=not args.quiet)
         finally:
             session.close()
-        campaign.add_timings({"wall_s": time.monotonic() - t0})
+    campaign.add_timings({"wall_s": time.monotonic() - t0})
     campaign.save()
     return 0
 
@@ -66,6 +69,13 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     if args.renderer != "projection" and not args.virtual:
         print("fixlab campaign: --renderer is for --virtual runs; the live lab's renderer is "
               "world.renderer (see `fixlab doctor`)", file=sys.stderr)
+        return 2
+    if not args.virtual and (args.jobs is not None or args.cluster or args.sessions_dir):
+        print("fixlab campaign: --jobs, --cluster and --sessions-dir are for --virtual runs "
+              "(the live lab runs one motion at a time)", file=sys.stderr)
+        return 2
+    if problem := pool_problem(args):
+        print(f"fixlab campaign: {problem}", file=sys.stderr)
         return 2
     stem = Path(args.plan).stem if args.plan.endswith(".toml") else args.plan
     out = Path(args.out) if args.out else lab.fixlab_home() / "campaigns" / (
@@ -85,7 +95,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         print(f"fixlab campaign: interrupted; finished sessions are kept in {out}; run the "
               "same command again to resume", file=sys.stderr)
         return 130
-    except (RuntimeError, SessionError, ValueError) as exc:
+    except (RuntimeError, SessionError, ValueError, OSError) as exc:
         print(f"fixlab campaign: {exc}", file=sys.stderr)
         return 1
     print(summary)
@@ -119,16 +129,24 @@ def cmd_validate(args: argparse.Namespace) -> int:
     if any(not 0 < f <= 10 for f in args.freq_hz):
         print("fixlab validate: --freq-hz values must be in (0, 10] Hz", file=sys.stderr)
         return 2
+    if problem := pool_problem(args):
+        print(f"fixlab validate: {problem}", file=sys.stderr)
+        return 2
+    from services.workpool import open_pool
+
     try:
-        result = validate(args.focal_mm, args.freq_hz, ramps=not args.no_ramps, model=model,
-                          config=config,
-                          probe=virtual_probe(args.focal_mm, args.seed, args.renderer, config,
-                                              arm_limit_scale=args.arm_limit_scale),
-                          quiet=args.quiet)
+        with open_pool(args.jobs, args.cluster) as pool:
+            execution = {**pool.execution(), "seed": args.seed, "renderer": args.renderer}
+            result = validate(args.focal_mm, args.freq_hz, ramps=not args.no_ramps,
+                              model=model, config=config,
+                              probe=virtual_probe(args.focal_mm, args.seed, args.renderer,
+                                                  config, arm_limit_scale=args.arm_limit_scale),
+                              pool=pool, quiet=args.quiet)
+        result.execution = execution
     except KeyboardInterrupt:
         print("fixlab validate: interrupted", file=sys.stderr)
         return 130
-    except RuntimeError as exc:  # SAPIEN's renderer asked for where it cannot run
+    except (RuntimeError, OSError) as exc:  # a renderer that cannot run here, no cluster
         print(f"fixlab validate: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else lab.fixlab_home() / "validation" / f"{args.focal_mm:g}mm"
@@ -154,6 +172,11 @@ def add_commands(sub: Subcommands) -> None:
     campaign.add_argument("--seed", type=int, default=0,
                           help="the virtual world's seed (default 0)")
     campaign.add_argument("--quiet", action="store_true", help="no progress display")
+    pool_flags(campaign, "--virtual runs")
+    campaign.add_argument("--sessions-dir", metavar="DIR",
+                          help="with --cluster: a folder every worker and this machine see at "
+                               "the same path, where the workers record (default: each session "
+                               "comes back to the campaign's sessions/)")
     renderer_flag(campaign)
     law_flag(campaign, "the head's control law in --virtual runs (the live lab's is its "
                        "[head] law)")
@@ -174,6 +197,7 @@ def add_commands(sub: Subcommands) -> None:
     check.add_argument("--out", metavar="DIR", help="where to write validation.json and the "
                        "figure (default $FIXLAB_HOME/validation/<F>mm)")
     check.add_argument("--quiet", action="store_true", help="no progress display")
+    pool_flags(check, "probes")
     renderer_flag(check)
     law_flag(check, "the head's control law whose boundary is predicted and driven across")
     check.add_argument("--arm-limit-scale", type=float, default=4.0,
@@ -187,6 +211,31 @@ def with_law(law: str) -> ServiceConfig:
     """The lab's default configuration with the head running `law`."""
     config = ServiceConfig()
     return msgspec.structs.replace(config, head=msgspec.structs.replace(config.head, law=law))
+
+
+def pool_flags(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--jobs", type=int, metavar="N",
+                        help=f"how many {what} at once, each in its own worker process "
+                             "(default: this machine's cores; 1: in this process; with "
+                             "--cluster: every worker thread of the cluster)")
+    parser.add_argument("--cluster", metavar="tcp://HOST:8786",
+                        help=f"send the {what} to a Dask scheduler and its workers (README, "
+                             "\"Sweeps on a cluster\"; default: worker processes here)")
+
+
+def pool_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with --jobs/--cluster/--sessions-dir, if anything."""
+    if args.jobs is not None and args.jobs < 1:
+        return f"--jobs must be at least 1, not {args.jobs}"
+    if getattr(args, "sessions_dir", None) and not args.cluster:
+        return "--sessions-dir is for --cluster (local workers record in the campaign folder)"
+    if args.cluster:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            return ("--cluster needs Dask's distributed package: "
+                    "pip install 'dask[distributed]'")
+    return None
 
 
 def law_flag(parser: argparse.ArgumentParser, what: str) -> None:
