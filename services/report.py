@@ -330,7 +330,7 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
     from services.session_analysis import identify_sessions, summary_table, write_results
 
     sessions = campaign_sessions(campaign.folder)
-    ident = identify_sessions(sessions)
+    ident = identify_sessions(sessions, in_order=True)
     made_with = software()
     settings = run_settings(sessions)
     about = {"campaign": {"plan": campaign.plan, "runner": campaign.runner,

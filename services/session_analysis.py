@@ -114,8 +114,10 @@ def _plant_path(streams: SessionStreams, name: str) -> PlantPathFit | None:
         return None
 
 
-def identify_sessions(paths: Sequence[Path]) -> Identification:
-    """Measure every session and fit; a session that is not a run is a warning."""
+def identify_sessions(paths: Sequence[Path], *, in_order: bool = False) -> Identification:
+    """Measure every session and fit; a session that is not a run is a warning. The
+    sessions are taken by file name (their start time), or `in_order` as given (a
+    campaign's plan order: its runs' numbers then do not depend on which started first)."""
     if not paths:
         raise SessionError("no sessions given")
     sinusoids: list[SinusoidPoint] = []
@@ -125,7 +127,7 @@ def identify_sessions(paths: Sequence[Path]) -> Identification:
     world: ServiceConfig | None = None
     transport, plant_delay = DEFAULT_TRANSPORT_S, None
     plant_paths: list[PlantPathFit] = []
-    for path in sorted(paths):
+    for path in (paths if in_order else sorted(paths)):
         try:
             streams = session_streams(path)
         except SessionError as exc:

@@ -1,5 +1,6 @@
 """A campaign as a user drives it from a terminal: Ctrl-Z pauses between runs, Ctrl-C
-aborts with every session closed and marked, and the same command resumes."""
+aborts with every session closed and marked, and the same command resumes (one run at a
+time, `--jobs 1`; tests/services/test_workpool.py does Ctrl-C with runs side by side)."""
 
 from __future__ import annotations
 
@@ -35,9 +36,9 @@ cycles = 40
 
 def _start(home: Path, plan: Path, out: Path) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "campaign", str(plan), "--virtual", "--out",
-         str(out)], cwd=REPO, env={**os.environ, "FIXLAB_HOME": str(home)}, text=True,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        [sys.executable, "-m", "services.cli", "campaign", str(plan), "--virtual", "--jobs",
+         "1", "--out", str(out)], cwd=REPO, env={**os.environ, "FIXLAB_HOME": str(home)},
+        text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
 def _wait_for(proc: subprocess.Popen[str], text: str, timeout_s: float = 120) -> list[str]:
@@ -101,9 +102,9 @@ def test_ctrl_c_marks_the_session_aborted_and_the_campaign_resumes(tmp_path: Pat
     aborted = read_session(sessions[1])  # a whole, readable file, marked so
     assert aborted.metadata["fixlab.outcome"]["state"] == "aborted"
     resumed = subprocess.run(
-        [sys.executable, "-m", "services.cli", "campaign", str(plan), "--virtual", "--out",
-         str(out)], cwd=REPO, env={**os.environ, "FIXLAB_HOME": str(tmp_path)}, text=True,
-        capture_output=True, timeout=300)
+        [sys.executable, "-m", "services.cli", "campaign", str(plan), "--virtual", "--jobs",
+         "1", "--out", str(out)], cwd=REPO, env={**os.environ, "FIXLAB_HOME": str(tmp_path)},
+        text=True, capture_output=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     assert "(1 to do)" in resumed.stderr
     campaign = json.loads((out / "campaign.json").read_text())
