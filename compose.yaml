@@ -121,6 +121,43 @@ services:
       - router
     restart: unless-stopped
 
+  # Sweeps on a cluster (README): `docker compose --profile cluster up dask-scheduler
+  # dask-worker-1 dask-worker-2`, then `fixlab campaign all --virtual --cluster
+  # tcp://127.0.0.1:8786` (or `fixlab validate ... --cluster ...`). The workers run virtual
+  # labs only and never join the lab's router; `docker compose up` without the profile starts
+  # none of this, nor does `fixlab up`. One thread per worker: a virtual run keeps one core
+  # busy. A task whose worker dies is run once more, then reported lost (as --jobs does).
+  dask-scheduler:
+    build: .
+    image: fixlab:latest
+    profiles: [cluster]
+    command: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+    ports:
+      - "127.0.0.1:8786:8786"  # plain TCP: only on the host's loopback
+    environment:
+      DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES: "1"
+    restart: unless-stopped
+
+  dask-worker-1:
+    build: .
+    image: fixlab:latest
+    profiles: [cluster]
+    command: ["dask", "worker", "tcp://dask-scheduler:8786", "--nthreads", "1",
+              "--no-dashboard", "--local-directory", "/tmp/dask"]
+    depends_on:
+      - dask-scheduler
+    restart: unless-stopped
+
+  dask-worker-2:
+    build: .
+    image: fixlab:latest
+    profiles: [cluster]
+    command: ["dask", "worker", "tcp://dask-scheduler:8786", "--nthreads", "1",
+              "--no-dashboard", "--local-directory", "/tmp/dask"]
+    depends_on:
+      - dask-scheduler
+    restart: unless-stopped
+
 volumes:
   # The sessions on the host, in ./sessions beside this file (a bind mount: `mkdir -p sessions
   # && sudo chown 10001 sessions` first), so that host-side tools open them with

@@ -81,6 +81,13 @@ def load_compose(path: Path) -> dict[str, Any]:
     return data
 
 
+def lab_services(compose: Mapping[str, Any]) -> dict[str, Any]:
+    """The compose services that make the lab: those `docker compose up` starts without a
+    `--profile` (a service with `profiles`, the Dask cluster's, is not the lab's)."""
+    return {name: spec for name, spec in compose["services"].items()
+            if not (spec or {}).get("profiles")}
+
+
 def plan_local_services(
     compose: Mapping[str, Any], *, home: Path, router_endpoint: str = DEFAULT_ROUTER_ENDPOINT,
     python: str = sys.executable, certs: Path | None = None,
@@ -99,7 +106,7 @@ def plan_local_services(
     - a named volume `NAME:/path` becomes the folder `home/NAME`, in arguments and values;
     - the environment is this process's, with the service's `environment` laid over it.
     """
-    services: Mapping[str, Any] = compose["services"]
+    services: Mapping[str, Any] = lab_services(compose)
     router_host, router_port = _endpoint_host_port(router_endpoint)
     router_proto = router_endpoint.split("/", 1)[0]
     compose_router_port = _router_port(services)

@@ -31,7 +31,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     endpoint, prefix = endpoint_and_prefix(args)
     state = lab.LabState.load(lab.fixlab_home())
     compose_file = Path(state.compose_file if state else lab.default_compose_file())
-    expected = list(lab.load_compose(compose_file)["services"])
+    expected = list(lab.lab_services(lab.load_compose(compose_file)))
     try:
         session = open_client(endpoint)
     except NoRouter:

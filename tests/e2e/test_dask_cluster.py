@@ -19,7 +19,9 @@ from typing import Any
 
 import psutil
 import pytest
+import yaml
 
+from services import lab
 from tests.conftest import REPO, fixlab
 from tests.services.test_workpool import PLAN, numbers
 
@@ -54,9 +56,10 @@ def _kill(proc: subprocess.Popen[bytes]) -> None:
 
 
 def _workers_seen(address: str) -> int:
-    from distributed import Client
+    import distributed
 
-    with Client(address, timeout="10s") as client:
+    dask: Any = distributed  # untyped where this uses it
+    with dask.Client(address, timeout="10s") as client:
         return len(client.nthreads())
 
 
@@ -93,6 +96,23 @@ def cluster(tmp_path: Path) -> Iterator[Cluster]:
         left = [p for p in psutil.process_iter(["pid"]) if p.pid in {s.pid for s in started}
                 and p.status() != psutil.STATUS_ZOMBIE]
         assert not left, f"still running: {left}"
+
+
+def test_the_compose_cluster_profile_runs_these_commands_from_the_labs_image() -> None:
+    compose = yaml.safe_load((REPO / "compose.yaml").read_text())
+    cluster = {name: spec for name, spec in compose["services"].items()
+               if "cluster" in spec.get("profiles", [])}
+    scheduler = cluster.pop("dask-scheduler")
+    assert scheduler["command"][:2] == ["dask", "scheduler"]
+    assert scheduler["ports"] == ["127.0.0.1:8786:8786"]
+    assert len(cluster) == 2
+    for spec in cluster.values():
+        assert spec["command"][:3] == ["dask", "worker", "tcp://dask-scheduler:8786"]
+        assert spec["command"][spec["command"].index("--nthreads") + 1] == "1"
+    image = compose["services"]["world"]["image"]
+    assert {s["image"] for s in [scheduler, *cluster.values()]} == {image}
+    # Neither `docker compose up` without the profile nor `fixlab up` starts them.
+    assert not set(lab.lab_services(compose)) & {"dask-scheduler", *cluster}
 
 
 def _campaign_numbers(out: Path) -> dict[str, float]:

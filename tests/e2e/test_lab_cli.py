@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from services import lab
 from services.client import open_client
 from tests.conftest import REPO, StartService, fixlab, fixlab_processes, lab_down
 
@@ -21,7 +22,7 @@ def home(fixlab_home: Path, endpoint: str) -> Iterator[Path]:
 def test_up_status_query_down(home: Path, endpoint: str) -> None:
     up = fixlab("up", "--router-endpoint", endpoint, home=home)
     assert up.returncode == 0, up.stdout + up.stderr
-    services = list(yaml.safe_load((REPO / "compose.yaml").read_text())["services"])
+    services = list(lab.lab_services(yaml.safe_load((REPO / "compose.yaml").read_text())))
     assert f"{len(services)} services alive" in up.stdout
     assert (home / "logs" / "router.log").exists() and (home / "logs" / "analysis.log").exists()
     assert (home / "sessions").is_dir()  # the compose volume, as a local folder

@@ -35,7 +35,7 @@ def test_docker_compose_config_accepts_the_file() -> None:
 
 def test_compose_has_sessions_volume_and_tls_router_endpoints() -> None:
     data = yaml.safe_load(COMPOSE.read_text())
-    services = data["services"]
+    services = lab.lab_services(data)
     assert "sessions" in data["volumes"]
     router = services["router"]["command"]
     assert router[router.index("--listen") + 1] == "tls/0.0.0.0:7447"
@@ -49,7 +49,7 @@ def test_plan_runs_every_compose_command_locally(tmp_path: Path) -> None:
     plan = lab.plan_local_services(lab.load_compose(COMPOSE), home=tmp_path,
                                    router_endpoint="tcp/127.0.0.1:17001")
     assert plan[0].name == "router"
-    assert {s.name for s in plan} == set(yaml.safe_load(COMPOSE.read_text())["services"])
+    assert {s.name for s in plan} == set(lab.lab_services(yaml.safe_load(COMPOSE.read_text())))
     modules = service_modules()
     for service in plan:
         assert service.argv[:3] == (sys.executable, "-m", "services.cli")

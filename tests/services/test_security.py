@@ -138,7 +138,7 @@ def test_the_secure_plan_keeps_tls_and_the_plain_plan_drops_it(tmp_path: Path) -
 
 def test_compose_is_tls_only_with_each_service_given_only_its_own_key() -> None:
     data = yaml.safe_load(COMPOSE.read_text())
-    for name, spec in data["services"].items():
+    for name, spec in lab.lab_services(data).items():
         command = spec["command"]
         assert command[command.index("--tls-dir") + 1] == lab.SECRETS_PATH, name
         assert not any(re.match(r"(tcp|udp)/", str(a)) for a in command), name
