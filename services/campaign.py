@@ -358,29 +358,33 @@ def timing_totals(timings: Timings) -> dict[str, float]:
             "events": float(timings.events)}
 
 
+def _no_timings() -> Timings:
+    from services.virtual import Timings
+
+    return Timings()
+
+
 @dataclass
 class VirtualRuns:
     """Virtual runs, each in a fresh VirtualLab (`config`'s, None: the lab's defaults) with
     the world's `seed`, its fields drawn by `renderer` (sim.renderers): a run's numbers
     depend on its step and the seed only, whichever process runs it and whatever ran
     before. Picklable: a worker process or a Dask worker runs it as well as this one.
-    `timings`: summed over the runs carried out in this process."""
+    `timings`: summed over the runs carried out by this copy."""
 
     seed: int = 0
     renderer: str = "projection"
     config: ServiceConfig | None = None
-    timings: Timings | None = None
+    timings: Timings = field(default_factory=_no_timings)
     _last: Timings | None = field(default=None, init=False, repr=False)
 
     def __call__(self, step: RunStep, folder: Path) -> RunResult:
-        from services.virtual import Timings, VirtualLab
+        from services.virtual import VirtualLab
 
         lab = VirtualLab.started(self.config, seed=self.seed, renderer=self.renderer)
         try:
             return lab.carry_out(run_plan(step), folder=folder)
         finally:
-            if self.timings is None:
-                self.timings = Timings()
             self.timings.add(lab.timings)
             self._last = lab.timings
 
@@ -391,10 +395,6 @@ class VirtualRuns:
         if self._last is None:
             return ended
         return dataclasses.replace(ended, timings=timing_totals(self._last))
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {"seed": self.seed, "renderer": self.renderer, "config": self.config,
-                "timings": None}
 
 
 def virtual_executor(seed: int = 0, renderer: str = "projection",

@@ -256,26 +256,21 @@ class ProcessPool:
         except BrokenProcessPool:
             self._replace(slot, task)
             return
-        except BaseException:
-            self._replace(slot, None)  # the worker is fine, but the study will stop
-            raise
         self._ready.append(Finished(task.tag, value, attempts=task.attempts))
 
-    def _replace(self, slot: _Slot, task: _Task | None) -> None:
+    def _replace(self, slot: _Slot, task: _Task) -> None:
         """A new worker in the slot; the dead worker's task runs again, or is given up."""
-        index = self._slots.index(slot)
-        if task is not None:
-            pid = slot.pid.result() if slot.pid.done() and not slot.pid.exception() else None
-            died = f"its worker process{f' (pid {pid})' if pid else ''} died"
-            slot.executor.shutdown(wait=False, cancel_futures=True)
-            self._slots[index] = self._slot()
-            if task.attempts < ATTEMPTS:
-                print(f"fixlab: {died}; running {task.tag} again", file=sys.stderr, flush=True)
-                self._queue.appendleft(task)
-            else:
-                self._ready.append(Finished(
-                    task.tag, lost=f"{died}, {task.attempts} times (killed, or out of memory)",
-                    attempts=task.attempts))
+        pid = slot.pid.result() if slot.pid.done() and not slot.pid.exception() else None
+        died = f"its worker process{f' (pid {pid})' if pid else ''} died"
+        slot.executor.shutdown(wait=False, cancel_futures=True)
+        self._slots[self._slots.index(slot)] = self._slot()
+        if task.attempts < ATTEMPTS:
+            print(f"fixlab: {task.tag}: {died}; running it again", file=sys.stderr, flush=True)
+            self._queue.appendleft(task)
+        else:
+            self._ready.append(Finished(
+                task.tag, lost=f"{died}, {task.attempts} times (killed, or out of memory)",
+                attempts=task.attempts))
 
     def interrupt(self) -> list[Finished]:
         self._queue.clear()
