@@ -198,8 +198,8 @@ class Engine(Protocol):
 
     def close_session(self, outcome: str, reason: str) -> SessionInfo | str | None:
         """End the run's session if one is open: its SessionInfo, why it could not be
-        closed, or None (none open, or dropped: a refused run's). `outcome` is the run's:
-        completed, failed, refused or aborted."""
+        closed, or None (none open). `outcome` is the run's: completed, failed, refused or
+        aborted (a refused run's session is kept, marked failed)."""
 
 
 def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:

@@ -32,7 +32,7 @@ from protocol.config import ConfigError, ServiceConfig, load_config
 from protocol.keys import Keys
 from protocol.messages import ErrorReply
 from services import security
-from services.bus import Answer, Declared, Inbox, Received, Sample, newest_of
+from services.bus import Answer, Bus, Declared, Inbox, Received, Sample, newest_of
 from services.params import QueryError, only
 from services.reporting import Throttle, shorten
 
@@ -398,12 +398,7 @@ def run_service(
                              stamper=Stamper(clock), log=log, stop=stop)
     token = None
     try:
-        # (replies on its own key: a query for config/* gets one reply per service)
-        def answer_config(params: Mapping[str, str]) -> str:
-            only(params, ())
-            return json.dumps(config_record(name, mode, config, context.details))
-
-        context.answer(keys.config(name), answer_config)
+        answer_config(context, keys, name, mode, config, context.details)
         setup(context)
         token = session.liveliness().declare_token(keys.alive(name))
         log.info("%s up (%s mode, prefix %r, clock offset %g s, drift %g ppm)", name, mode,
@@ -430,6 +425,18 @@ def config_record(name: str, mode: str, config: ServiceConfig, details: dict[str
     """What `config/<service>` answers, and what a session records of each service."""
     return {"service": name, "mode": mode, "config": msgspec.to_builtins(config),
             "details": details}
+
+
+def answer_config(bus: Bus, keys: Keys, name: str, mode: str, config: ServiceConfig,
+                  details: dict[str, Any]) -> None:
+    """Answer `config/<name>` with the service's config_record (on its own key: a query
+    for config/* gets one reply per service, which the recorder records per session);
+    `details` is read at each query (what the service chose at start-up goes in later)."""
+    def answer(params: Mapping[str, str]) -> str:
+        only(params, ())
+        return json.dumps(config_record(name, mode, config, details))
+
+    bus.answer(keys.config(name), answer)
 
 
 def _stop_on_signals(stop: threading.Event) -> None:

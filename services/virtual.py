@@ -10,7 +10,8 @@ done here with events on one time line:
   the configured latency has passed since the exposure began (services.vision.core);
 - head: HeadController runs at 565 Hz on its own clock and publishes its record;
 - target robot: RobotCore streams setpoints at 250 Hz and logs poses at 50 Hz;
-- recorder: a SessionWriter and SessionBook record every message as it arrives.
+- recorder: the recorder's own behaviour (services.recorder.recording) records every
+  message as it arrives, opened and closed by queries as `fixlab run` does.
 Every message is encoded and decoded as on the wire, and reaches each subscriber
 `transport_s` after it was published (one hop through a router on loopback).
 """
@@ -21,6 +22,8 @@ import dataclasses
 import functools
 import heapq
 import itertools
+import json
+import logging
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Mapping
@@ -51,12 +54,12 @@ from protocol.messages import (
 from services import plans
 from services.bus import Answer, Declared, Inbox, Received, Reply, Sample, key_matches, newest_of
 from services.head.core import HeadController, HeadLoop
+from services.outcome import recording_problems
 from services.params import QueryError
 from services.plans import SETTLE_S, Followed, OpenSession, PlanStep, RunStep, run_plan
-from services.recorder.core import SessionBook, session_end
-from services.recorder.store import SessionWriter, open_session
+from services.recorder.recording import Recording, SessionRecorder
 from services.run_result import RunError, RunResult, summarize_streams
-from services.runner import config_record
+from services.runner import answer_config
 from services.sessions import Stream
 from services.target_robot.core import CONTROL_RATE_HZ, MotionRefused, RobotCore, RobotLoop
 from services.timing import clock_setting, session_timing
@@ -69,6 +72,7 @@ from sim.renderers import sim_world, virtual_sapien
 from sim.scene import FixationScene
 
 Deliver = Callable[[bytes, bytes | None], None]
+CLIENT = "virtual-engine"  # the engine's recorder/client token
 T = TypeVar("T")
 
 
@@ -290,12 +294,15 @@ class Timings:
         return self.total_s - self.physics_s - self.render_s - self.ncc_s - self.recording_s
 
 
-@dataclass
-class _Recording:
-    writer: SessionWriter
-    book: SessionBook
-    info: SessionInfo
-    started_s: float
+class _TimedRecorder(SessionRecorder):
+    """The recorder, its writing time counted (Timings.recording_s)."""
+
+    timings: Timings
+
+    def accept(self, session: Recording, sample: Sample) -> None:
+        t0 = time.perf_counter()
+        super().accept(session, sample)
+        self.timings.recording_s += time.perf_counter() - t0
 
 
 class VirtualLab:
@@ -320,15 +327,18 @@ class VirtualLab:
                                           source=lambda: sched.now_s)
                        for name, (offset, drift) in clocks.items()}
         self.timings = Timings()
-        self._recording: _Recording | None = None
-        self._field_key, self._recorder_clock = keys.world_field, self.clocks["recorder"]
-        self.network.taps.append(self._record)
         self._build_world(arm_limit_scale, renderer)
         self._build_vision()
         self._build_head()
         self._build_robot(arm_limit_scale)
         # What the engine itself watches, as `fixlab run` does (on the time line's clock).
         self._client = self.network.endpoint(ServiceClock(source=lambda: sched.now_s))
+        self._build_recorder()
+        self._client.declare_liveliness(keys.recorder_client(CLIENT))
+        self._sessions_ended: dict[str, SessionInfo] = {}  # as recorder/status says them
+        self._recorder_status = self._client.take(keys.recorder_status, SessionInfo,
+                                                  on_arrival=self._on_recorder_status)
+        self._session: str | None = None  # the run's session while it records
         self._focal_seen: float | None = None
         self._ended: MotionStatus | None = None
         self._began_s = 0.0  # when the motion was asked for, on the time line
@@ -438,46 +448,32 @@ class VirtualLab:
         self.scheduler.every(clock.source_elapsed(1.0 / CONTROL_RATE_HZ),
                              self.timing.robot_phase_s, lambda: loop.cycle(clock.now_s()))
 
-    # --- the recorder ---------------------------------------------------------------------
+    # --- the recorder, and what each service says of its configuration -------------------
 
-    def _record(self, key: str, payload: bytes, attachment: bytes | None,
-                arrives_s: float) -> None:
-        recording = self._recording
-        if recording is None or (key == self._field_key and not recording.book.frames):
-            return
-        t0 = time.perf_counter()
-        received_s = self._recorder_clock.reading_at(arrives_s)
-        recording.writer.record(recording.book, key, payload, attachment, received_s, None)
-        self.timings.recording_s += time.perf_counter() - t0
-
-    def _start_recording(self, folder: Path, name: str, experiment: dict[str, str],
-                         frames: int) -> _Recording:
-        writer, info = open_session(folder, self.keys, name, experiment, frames)
-        for service in CLOCKS:
-            offset, drift = self.clocks[service].offset_s, self.clocks[service].drift_ppm
-            config = msgspec.structs.replace(self.config, clock_offset_s=offset,
-                                             clock_drift_ppm=drift)
-            details: dict[str, Any] = {"runner": "virtual", "timing": {
-                **dataclasses.asdict(self.timing), "plant_delay_s": self.timing.plant_delay_s}}
+    def _build_recorder(self) -> None:
+        clock, sched = self.clocks["recorder"], self.scheduler
+        self.recorder = recorder = _TimedRecorder(
+            self.network.endpoint(clock), self.keys, Path("sessions"),  # (carry_out's folder)
+            now_s=lambda: sched.now_s,
+            log=logging.getLogger("fixlab.virtual.recorder"),
+            idle_close_s=self.config.recorder.idle_close_s)
+        recorder.timings = self.timings
+        timing: dict[str, Any] = {"runner": "virtual", "timing": {
+            **dataclasses.asdict(self.timing), "plant_delay_s": self.timing.plant_delay_s}}
+        world = self.world
+        for service in CLOCKS:  # each answers config/<service>, as a live service does
+            service_clock = self.clocks[service]
+            config = msgspec.structs.replace(self.config, clock_offset_s=service_clock.offset_s,
+                                             clock_drift_ppm=service_clock.drift_ppm)
+            details = dict(timing)
             if service == "world":
-                details.update(renderer=self.world.renderer.name,
-                               renderer_settings=self.world.renderer.settings(),
-                               physics_rate_hz=1 / self.world.dt_s,
-                               focal_mm=self.world.focal_mm)
-            writer.add_config(service, config_record(service, "virtual", config, details))
-        writer.add_config("analysis", config_record("analysis", "virtual", self.config,
-                                                    {"runner": "virtual"}))
-        recording = _Recording(writer, SessionBook(self.keys, frames=frames), info,
-                               self.scheduler.now_s)
-        self._recording = recording
-        return recording
-
-    def _stop_recording(self, outcome: str, reason: str) -> SessionInfo:
-        recording, self._recording = self._recording, None
-        assert recording is not None
-        return recording.writer.close(session_end(
-            recording.info, recording.book, outcome=outcome, reason=reason,
-            duration_s=self.scheduler.now_s - recording.started_s), self._timing)
+                details.update(renderer=world.renderer.name,
+                               renderer_settings=world.renderer.settings(),
+                               physics_rate_hz=1 / world.dt_s, focal_mm=world.focal_mm)
+            answer_config(self.network.endpoint(service_clock), self.keys, service, "virtual",
+                          config, details)
+        answer_config(self._client, self.keys, "analysis", "virtual", self.config,
+                      {"runner": "virtual"})
 
     def _statuses(self) -> tuple[HeadStatus, VisionStatus, WorldStatus]:
         """Each loop's timing now, as its status would say it (virtual time: steps start on
@@ -555,6 +551,8 @@ class VirtualLab:
         """Interpret a run's plan on the time line (services.plans.carry_out), recorded in
         `folder` when it opens a session."""
         self._folder = folder
+        if folder is not None:
+            self.recorder.folder = folder
         try:
             return plans.carry_out(plan, self)
         finally:
@@ -577,7 +575,12 @@ class VirtualLab:
     def open_session(self, step: OpenSession) -> None:
         self._timing = None  # this run's, once its motion is followed
         if self._folder is not None:
-            self._start_recording(self._folder, step.name, step.experiment, step.frames)
+            info = self._ask(self.keys.recorder_start, {
+                "name": step.name, "frames": str(step.frames), "client": CLIENT,
+                "experiment": json.dumps(step.experiment, separators=(",", ":"))},
+                "recording")
+            assert isinstance(info, SessionInfo)
+            self._session = info.name
 
     def start_motion(self, params: dict[str, str]) -> MotionPlan:
         plan = self._ask(self.keys.target_motion, params, "motion")
@@ -601,17 +604,38 @@ class VirtualLab:
         self._timing = session_timing("virtual", head=(h0, h1), vision=(v0, v1),
                                       world=(w0, w1))
         result = dataclasses.replace(result, timing=self._timing)
-        return Followed(result, self._ended, [])  # virtual time never falls behind
+        # (virtual time never falls behind: the recording is all the engine checks)
+        observed = [] if self._session is None else recording_problems(
+            self._session, self._ended_early(self._session), recorder_alive=True)
+        return Followed(result, self._ended, observed)
 
-    def close_session(self, outcome: str, reason: str) -> SessionInfo | None:
-        if self._recording is None:
+    def _on_recorder_status(self) -> None:
+        for received in self._recorder_status.all():
+            if received.message.state != "recording":
+                self._sessions_ended[received.message.name] = received.message
+
+    def _ended_early(self, name: str) -> SessionInfo | None:
+        """The recorder's word that it ended session `name` itself (recorder/status)."""
+        return self._sessions_ended.get(name)
+
+    def close_session(self, outcome: str, reason: str) -> SessionInfo | str | None:
+        name, self._session = self._session, None
+        if name is None:
             return None
-        if outcome == "refused":  # nothing of a refused run is kept
-            refused = self._stop_recording("failed", reason)
-            Path(refused.path).unlink(missing_ok=True)
-            Path(refused.path).with_suffix(".json").unlink(missing_ok=True)
-            return None
-        return self._stop_recording(outcome, reason)
+        early = self._ended_early(name)
+        if early is not None:  # the recorder ended it first: how, it said then
+            return early
+        # (a refused run's session is kept, marked failed with the refusal)
+        params = {"name": name, "outcome": "failed" if outcome == "refused" else outcome,
+                  "reason": reason}
+        if self._timing is not None:
+            params["timing"] = encode(self._timing).decode()
+        try:
+            info = self.network.query(self.keys.recorder_stop, params)
+        except QueryError as exc:
+            return f"the recorder could not close session {name}: {exc}"
+        assert isinstance(info, SessionInfo)
+        return info
 
     def _ask(self, key: str, params: Mapping[str, str], what: str) -> Reply:
         """A service's answer; RunError(refused) as `fixlab run` says it."""
