@@ -151,7 +151,7 @@ def test_head_law_query_switches_the_law_and_says_so() -> None:
     from protocol.messages import HeadEvent
     from services.head.core import HeadLoop
     from services.params import QueryError
-    from services.virtual import Scheduler, VirtualNetwork
+    from services.virtual_bus import Scheduler, VirtualNetwork
 
     network = VirtualNetwork(Scheduler(), 0.0)
     keys = Keys()

@@ -30,7 +30,7 @@ from services.timing import (
     session_timing,
     spread,
 )
-from services.virtual import Scheduler, VirtualNetwork
+from services.virtual_bus import Scheduler, VirtualNetwork
 
 SAME = ClockSetting()
 

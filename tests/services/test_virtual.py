@@ -11,7 +11,8 @@ from analysis.identify import fit_plant_path
 from protocol.codec import decode
 from protocol.messages import FixationModel, HeadRecord, VisionError
 from services.recorder.store import read_session
-from services.virtual import Scheduler, VirtualLab, VirtualTiming
+from services.virtual import VirtualLab, VirtualTiming
+from services.virtual_bus import Scheduler
 from sim.scene import PHYSICS_RATE_HZ
 
 SHORT = {"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0", "cycles": "2"}
