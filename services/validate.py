@@ -15,6 +15,7 @@ cluster), each in its own seeded lab, so the result is the same however many run
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 from collections.abc import Callable, Generator
@@ -38,6 +39,8 @@ ARM_LIMIT_SCALE = 4.0  # probes, as fractions of the predicted boundary
 BISECTIONS = 2
 MIN_FRACTION = 0.3  # the search gives up below this fraction of the prediction
 SINUSOID_MOTION_S = 4.0  # enough for the steady state after the start
+# `validate --grid`: Table 2's focal lengths, each at these frequencies (0.25-3 Hz) and the ramp.
+GRID_FREQS_HZ = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,16 +140,38 @@ def virtual_probe(focal_mm: float, seed: int = 0, renderer: str = "projection",
 Search = Generator[float, Probe, None]
 
 
-def search(line: Line) -> Search:
+class _OutOfProbes(Exception):
+    """The line's share of the probe budget is spent."""
+
+
+def search(line: Line, max_probes: int | None = None) -> Search:
     """Step across the predicted boundary, then bisect between the last kept and the first
-    lost probe; `line` gets the probes, the simulated boundary and the note."""
-    kept: float | None = None
-    lost: float | None = None
+    lost probe, in at most `max_probes` probes; `line` gets the probes, the simulated
+    boundary and the note."""
 
     def run(value: float) -> Generator[float, Probe, Probe]:
+        if max_probes is not None and len(line.probes) >= max_probes:
+            raise _OutOfProbes
         result = yield value
         line.probes.append(result)
         return result
+
+    try:
+        yield from _search(line, run)
+    except _OutOfProbes:
+        kept = max((p.value for p in line.probes if not p.lost and not p.refused
+                    and not p.failed), default=None)
+        lost = min((p.value for p in line.probes if p.lost), default=None)
+        if kept is not None and lost is not None and kept < lost:
+            line.simulated = (kept + lost) / 2
+        line.note = (f"the probe budget ({max_probes} for this line) ran out"
+                     + (f" between {kept:.3g} and {lost:.3g} {line.unit}"
+                        if line.simulated is not None else ""))
+
+
+def _search(line: Line, run: Callable[[float], Generator[float, Probe, Probe]]) -> Search:
+    kept: float | None = None
+    lost: float | None = None
 
     for fraction in STEPS:
         value = line.predicted * fraction
@@ -332,31 +357,43 @@ def line_for(model: FixationModel, config: ServiceConfig, focal_mm: float,
     return Line(kind, freq_hz, predicted, half_fov, model.K_V)
 
 
-def validate(focal_mm: float, freqs_hz: list[float], *, ramps: bool, model: FixationModel,
-             config: ServiceConfig, probe: Probing, pool: WorkPool | None = None,
-             quiet: bool = False) -> Validation:
-    """Sweep each line across its predicted boundary (`model`'s, for `config`'s optics),
-    the lines' probes run on `pool` (default: one after the other in this process)."""
-    half_fov = fov_deg(focal_mm, config.optics.sensor_width_mm) / 2
+def validations(focals_mm: list[float], freqs_hz: list[float], *, ramps: bool,
+                model: FixationModel, config: ServiceConfig,
+                probe_at: Callable[[float], Probing], pool: WorkPool | None = None,
+                quiet: bool = False, probes: int | None = None) -> list[Validation]:
+    """Sweep each line (`freqs_hz`, and the ramp) at each focal length across its predicted
+    boundary (`model`'s, for `config`'s optics), with `probe_at(focal_mm)`'s probes; every
+    line's probes run side by side on `pool` (default: one after the other in this process).
+    `probes`: at most this many in all, shared evenly by the lines (None: as many as each
+    search takes)."""
     pool = pool or InProcessPool()
-    lines = [line_for(model, config, focal_mm, freq)
-             for freq in [*freqs_hz, *([None] if ramps else [])]]
-    searches: dict[int, Search] = {}
-    asked: dict[str, tuple[int, float]] = {}  # by task tag: the line and the value
+    found: list[Validation] = []
+    searched: list[tuple[Line, Probing, str]] = []  # the line, its probe, its label
+    for focal_mm in focals_mm:
+        half_fov = fov_deg(focal_mm, config.optics.sensor_width_mm) / 2
+        lines = [line_for(model, config, focal_mm, freq)
+                 for freq in [*freqs_hz, *([None] if ramps else [])]]
+        found.append(Validation(focal_mm, half_fov, model.source, lines, config))
+        label = f"{focal_mm:g} mm " if len(focals_mm) > 1 else ""
+        searched += [(line, probe_at(focal_mm), label) for line in lines
+                     if not math.isnan(line.predicted)]
+    share = None if probes is None else max(2, probes // max(1, len(searched)))
+    searches = [search(line, share) for line, _, _ in searched]
+    asked: dict[str, tuple[int, float]] = {}  # by task tag: the search and the value
 
     def ask(index: int, value: float) -> None:
-        line = lines[index]
-        tag = f"line {index + 1} probe {len(line.probes) + 1} ({value:.6g} {line.unit})"
+        line, probe, label = searched[index]
+        tag = f"{label}line {index + 1} probe {len(line.probes) + 1} ({value:.6g} {line.unit})"
         asked[tag] = (index, value)
         pool.submit(tag, probe, line.kind, value, line.freq_hz)
 
-    for index, line in enumerate(lines):
-        if not math.isnan(line.predicted):
-            searches[index] = search(line)
-            ask(index, next(searches[index]))
+    for index, started in enumerate(searches):
+        with contextlib.suppress(StopIteration):  # a search that asks for no probe
+            ask(index, next(started))
     while pool.pending():
         finished = pool.next_finished()
         index, value = asked.pop(str(finished.tag))
+        line, _, label = searched[index]
         result: Probe = (finished.value if not finished.lost else
                          Probe(value, False, math.nan, failed=finished.lost))
         try:
@@ -365,8 +402,30 @@ def validate(focal_mm: float, freqs_hz: list[float], *, ramps: bool, model: Fixa
             pass
         finally:
             if not quiet:
-                print(_probe_text(lines[index], result), file=sys.stderr, flush=True)
-    return Validation(focal_mm, half_fov, model.source, lines, config)
+                print(f"{label}{_probe_text(line, result)}", file=sys.stderr, flush=True)
+    return found
+
+
+def grid_table(found: list[Validation]) -> str:
+    """One table for a grid: each line's predicted and simulated boundary, and why they
+    differ where they do."""
+    law = found[0].lab.head.law if found else "p"
+    rows = [f"bound validation grid (law {law}; predictions from "
+            f"{found[0].model_source if found else '-'})",
+            "   focal mm  line        predicted         simulated  difference"]
+    for validation in found:
+        for line in validation.lines:
+            where = f"{line.freq_hz:g} Hz" if line.freq_hz is not None else "ramp"
+            simulated = f"{line.simulated:8.3f}" if line.simulated is not None else "       -"
+            diff = line.difference()
+            rows.append(f"   {validation.focal_mm:8g}  {where:<8} {line.predicted:8.3f} "
+                        f"{line.unit:<5}   {simulated} {line.unit:<5} "
+                        f"{f'{diff:+.1%}' if diff is not None else '-':>9}")
+            if diff is None or abs(diff) > 0.10:
+                rows.append(f"             {explain(line, validation.lab)}")
+    if found and found[0].execution:
+        rows.append(f"   run {describe_execution(found[0].execution)}")
+    return "\n".join(rows)
 
 
 def figure(validation: Validation, model: FixationModel, stem: Path) -> list[Path]:

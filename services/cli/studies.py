@@ -107,7 +107,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
 def cmd_validate(args: argparse.Namespace) -> int:
     from services.analysis_service.core import QueryError, parse_model_file
-    from services.validate import figure, validate, virtual_probe
+    from services.plans import TABLE2
+    from services.validate import GRID_FREQS_HZ, figure, grid_table, validations, virtual_probe
 
     config = with_law(args.law)  # the simulated lab's: its optics, field rate, matcher, law
     model = config.model
@@ -123,11 +124,18 @@ def cmd_validate(args: argparse.Namespace) -> int:
         except QueryError as exc:
             print(f"fixlab validate: {exc}", file=sys.stderr)
             return 2
-    if problem := config.optics.lens_problem(args.focal_mm):
-        print(f"fixlab validate: --focal-mm: {problem}", file=sys.stderr)
-        return 2
-    if any(not 0 < f <= 10 for f in args.freq_hz):
+    focals_mm = [focal for focal, _ in TABLE2] if args.grid else [args.focal_mm]
+    freqs_hz = list(args.freq_hz if args.freq_hz is not None else
+                    GRID_FREQS_HZ if args.grid else (1.0, 2.0, 3.0))
+    for focal_mm in focals_mm:
+        if problem := config.optics.lens_problem(focal_mm):
+            print(f"fixlab validate: --focal-mm: {problem}", file=sys.stderr)
+            return 2
+    if any(not 0 < f <= 10 for f in freqs_hz):
         print("fixlab validate: --freq-hz values must be in (0, 10] Hz", file=sys.stderr)
+        return 2
+    if args.probes is not None and args.probes < 1:
+        print("fixlab validate: --probes must be at least 1", file=sys.stderr)
         return 2
     if problem := pool_problem(args):
         print(f"fixlab validate: {problem}", file=sys.stderr)
@@ -137,24 +145,40 @@ def cmd_validate(args: argparse.Namespace) -> int:
     try:
         with open_pool(args.jobs, args.cluster) as pool:
             execution = {**pool.execution(), "seed": args.seed, "renderer": args.renderer}
-            result = validate(args.focal_mm, args.freq_hz, ramps=not args.no_ramps,
-                              model=model, config=config,
-                              probe=virtual_probe(args.focal_mm, args.seed, args.renderer,
-                                                  config, arm_limit_scale=args.arm_limit_scale),
-                              pool=pool, quiet=args.quiet)
-        result.execution = execution
+            found = validations(
+                focals_mm, freqs_hz, ramps=not args.no_ramps, model=model, config=config,
+                probe_at=lambda focal_mm: virtual_probe(
+                    focal_mm, args.seed, args.renderer, config,
+                    arm_limit_scale=args.arm_limit_scale),
+                pool=pool, quiet=args.quiet, probes=args.probes)
     except KeyboardInterrupt:
         print("fixlab validate: interrupted", file=sys.stderr)
         return 130
     except (RuntimeError, OSError) as exc:  # a renderer that cannot run here, no cluster
         print(f"fixlab validate: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else lab.fixlab_home() / "validation" / f"{args.focal_mm:g}mm"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "validation.json").write_text(json.dumps(result.to_json(), indent=2))
-    written = figure(result, model, out / "validation")
-    print(result.table())
-    print(f"wrote {out / 'validation.json'}, " + ", ".join(str(p) for p in written))
+    home = lab.fixlab_home() / "validation"
+    out = Path(args.out) if args.out else home / ("grid" if args.grid else
+                                                  f"{args.focal_mm:g}mm")
+    written: list[Path] = []
+    for result in found:
+        result.execution = execution
+        folder = out / f"{result.focal_mm:g}mm" if args.grid else out
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "validation.json").write_text(json.dumps(result.to_json(), indent=2))
+        written += [folder / "validation.json", *figure(result, model, folder / "validation")]
+    if args.grid:
+        table = grid_table(found)
+        (out / "grid.json").write_text(json.dumps(
+            {"execution": execution, "probes": args.probes, "freqs_hz": freqs_hz,
+             "focals_mm": focals_mm, "validations": [r.to_json() for r in found]}, indent=2))
+        (out / "summary.txt").write_text(table + "\n")
+        print(table)
+        print(f"wrote {out / 'grid.json'}, {out / 'summary.txt'} and, per focal length, "
+              f"{out}/<F>mm/validation.json and its figure")
+    else:
+        print(found[0].table())
+        print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
 
@@ -188,14 +212,21 @@ def add_commands(sub: Subcommands) -> None:
                     "fixlab validate --focal-mm 50 --freq-hz 0.5 1 --model runs/all/report")
     check.add_argument("--focal-mm", type=float, default=PAPER.focal_mm,
                        help=f"focal length, in mm (default {PAPER.focal_mm:g}, the paper's)")
-    check.add_argument("--freq-hz", type=float, nargs="*", default=[1.0, 2.0, 3.0],
-                       help="the sinusoid lines' frequencies, in Hz (default 1 2 3)")
+    check.add_argument("--freq-hz", type=float, nargs="*",
+                       help="the sinusoid lines' frequencies, in Hz (default 1 2 3; with "
+                            "--grid, 0.25 0.5 0.75 1 1.5 2 2.5 3)")
+    check.add_argument("--grid", action="store_true",
+                       help="every focal length of Table 2 (19.9-100.8 mm), each with its "
+                            "lines, one figure per focal length and one summary table")
+    check.add_argument("--probes", type=int, metavar="N",
+                       help="at most N probes in all, shared evenly by the lines (default: "
+                            "as many as each line's search takes, about 8)")
     check.add_argument("--no-ramps", action="store_true", help="no constant-velocity line")
     check.add_argument("--model", metavar="MODEL_JSON", help="predict with an identified model "
                        "(a model.json or its folder; default: the paper's)")
     check.add_argument("--seed", type=int, default=0, help="the virtual world's seed (default 0)")
     check.add_argument("--out", metavar="DIR", help="where to write validation.json and the "
-                       "figure (default $FIXLAB_HOME/validation/<F>mm)")
+                       "figure (default $FIXLAB_HOME/validation/<F>mm, or .../grid)")
     check.add_argument("--quiet", action="store_true", help="no progress display")
     pool_flags(check, "probes")
     renderer_flag(check)

@@ -1,0 +1,40 @@
+"""`fixlab validate --grid`: every focal length of Table 2, each line's probes side by side
+on the worker processes, within a `--probes` budget; one figure per focal length and one
+summary table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from services.plans import TABLE2
+from services.validate import GRID_FREQS_HZ
+from tests.conftest import fixlab
+
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(300)]
+
+
+def test_the_grid_covers_table_2s_focal_lengths_within_the_probe_budget(tmp_path: Path) -> None:
+    out = tmp_path / "grid"
+    done = fixlab("validate", "--grid", "--freq-hz", "2.5", "--no-ramps", "--probes", "10",
+                  "--jobs", "2", "--out", str(out), home=tmp_path, timeout_s=280)
+    assert done.returncode == 0, done.stderr
+    grid = json.loads((out / "grid.json").read_text())
+    focals = [focal for focal, _ in TABLE2]
+    assert grid["focals_mm"] == focals and grid["freqs_hz"] == [2.5]
+    assert grid["execution"]["jobs"] == 2 and grid["execution"]["cluster"] == "local"
+    for focal, validation in zip(focals, grid["validations"], strict=True):
+        assert validation["focal_mm"] == focal
+        (line,) = validation["lines"]
+        assert 1 <= len(line["probes"]) <= 2  # the budget, shared by the 5 lines
+        if line["simulated"] is None:
+            assert "probe budget" in line["explanation"]
+        assert (out / f"{focal:g}mm" / "validation.png").stat().st_size > 10_000
+        assert json.loads((out / f"{focal:g}mm" / "validation.json").read_text()) == validation
+    summary = (out / "summary.txt").read_text()
+    assert summary == done.stdout.split("wrote ")[0]
+    assert all(f"{focal:8g}  2.5 Hz" in summary for focal in focals)
+    # Without --freq-hz the grid's lines: at least 8 frequencies across 0.25-3 Hz.
+    assert len(GRID_FREQS_HZ) >= 8 and min(GRID_FREQS_HZ) == 0.25 and max(GRID_FREQS_HZ) == 3
