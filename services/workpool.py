@@ -151,22 +151,25 @@ def _on_interrupt(_signum: int, _frame: object) -> None:
         raise KeyboardInterrupt
 
 
-def _worker_started() -> None:
+def _worker_started(study_pid: int) -> None:
     """A worker's start: out of the terminal's process group (Ctrl-C and Ctrl-Z go to the
     study, which decides what its workers do), and gone when the study is."""
+    import psutil
+
     os.setpgrp()
     signal.signal(signal.SIGINT, _on_interrupt)
     if hasattr(signal, "SIGTSTP"):
         signal.signal(signal.SIGTSTP, signal.SIG_IGN)
+    study = psutil.Process(study_pid)
 
     def watch() -> None:
-        # The study's process (or the forkserver it started) gone: this worker is orphaned.
-        parent = os.getppid()
-        while os.getppid() == parent:
+        # Not the parent (the forkserver, which lives as long as its children do): the
+        # study itself, by pid and start time.
+        while study.is_running() and study.status() != psutil.STATUS_ZOMBIE:
             threading.Event().wait(1.0)
         os._exit(1)
 
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    threading.Thread(target=watch, name="study-watch", daemon=True).start()
 
 
 def _run_task(fn: Callable[..., Any], args: tuple[Any, ...]) -> Any:
@@ -219,7 +222,8 @@ class ProcessPool:
 
     def _slot(self) -> _Slot:
         executor = ProcessPoolExecutor(max_workers=1, mp_context=_context(),
-                                       initializer=_worker_started)
+                                       initializer=_worker_started,
+                                       initargs=(os.getpid(),))
         return _Slot(executor, executor.submit(os.getpid))
 
     def submit(self, tag: Hashable, fn: Callable[..., Any], *args: Any) -> None:

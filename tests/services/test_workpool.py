@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import psutil
 import pytest
 
 from services.campaign import Campaign, Ended, VirtualRuns, carry_out
@@ -172,3 +173,29 @@ def test_ctrl_c_with_two_runs_in_flight_aborts_both_and_the_campaign_resumes(
     campaign = json.loads((out / "campaign.json").read_text())
     assert [r["state"] for r in campaign["runs"]] == ["completed"] * 3
     assert len(campaign["sittings"]) == 2
+
+
+def test_the_workers_of_a_killed_campaign_do_not_outlive_it(tmp_path: Path) -> None:
+    plan = tmp_path / "plan.toml"
+    plan.write_text(LONG_PLAN)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "campaign", str(plan), "--virtual", "--jobs",
+         "2", "--out", str(tmp_path / "c")], cwd=REPO, text=True,
+        env={**os.environ, "FIXLAB_HOME": str(tmp_path)}, stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE)
+    try:
+        assert proc.stderr is not None
+        assert "[run 2 of 3" in proc.stderr.readline() + proc.stderr.readline() + \
+            proc.stderr.readline()
+        deadline = time.monotonic() + 20
+        started: list[psutil.Process] = []
+        while len(started) < 3 and time.monotonic() < deadline:  # resource tracker, 2 workers
+            started = psutil.Process(proc.pid).children(recursive=True)
+            time.sleep(0.2)
+        assert len(started) >= 3, started
+        proc.kill()  # no chance to stop them
+        proc.wait(timeout=10)
+        _, alive = psutil.wait_procs(started, timeout=10)
+        assert not alive, alive
+    finally:
+        proc.kill()
