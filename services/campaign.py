@@ -231,6 +231,7 @@ class PauseAtRunEnd:
     def __init__(self) -> None:
         self.requested = False
         self.interrupted = False
+        self.at_once = 1  # runs in progress side by side: what the pause waits for
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> PauseAtRunEnd:
@@ -246,7 +247,8 @@ class PauseAtRunEnd:
 
     def _request(self, _signum: int, _frame: object) -> None:
         self.requested = True
-        print("\nfixlab campaign: pausing when this run ends (Ctrl-C aborts)", file=sys.stderr,
+        which = "this run ends" if self.at_once == 1 else "the runs in progress end"
+        print(f"\nfixlab campaign: pausing when {which} (Ctrl-C aborts)", file=sys.stderr,
               flush=True)
 
     def _interrupt(self, _signum: int, _frame: object) -> None:
@@ -286,6 +288,7 @@ def _carry_out(campaign: Campaign, task: RunTask, pool: WorkPool, progress: bool
     lab_done_s = 0.0  # estimated lab time of the runs done so far, for the ETA
     running: dict[str, tuple[RunRecord, float]] = {}  # by task tag: the run, its start
     campaign.sessions_dir.mkdir(parents=True, exist_ok=True)
+    pause.at_once = pool.jobs
 
     def finish(run: RunRecord, t0: float, finished: Finished) -> None:
         nonlocal lab_done_s, done
@@ -328,7 +331,7 @@ def _carry_out(campaign: Campaign, task: RunTask, pool: WorkPool, progress: bool
                 finish(run, t0, finished)
                 if run.state == "aborted" or pause.interrupted:
                     raise KeyboardInterrupt  # Ctrl-C came, in the run or beside it
-            if not running:
+            if not running and todo:  # nothing left: no pause to ask for
                 pause.pause_if_requested(done, total)
     except KeyboardInterrupt:
         for finished in pool.interrupt():

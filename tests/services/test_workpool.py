@@ -199,3 +199,34 @@ def test_the_workers_of_a_killed_campaign_do_not_outlive_it(tmp_path: Path) -> N
         assert not alive, alive
     finally:
         proc.kill()
+
+
+def test_ctrl_z_with_two_runs_in_flight_pauses_once_both_have_ended(tmp_path: Path) -> None:
+    plan = tmp_path / "plan.toml"
+    plan.write_text(LONG_PLAN)
+    out = tmp_path / "c"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "campaign", str(plan), "--virtual", "--jobs",
+         "2", "--out", str(out)], cwd=REPO, text=True,
+        env={**os.environ, "FIXLAB_HOME": str(tmp_path)}, stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE)
+    try:
+        assert proc.stderr is not None
+        said = [proc.stderr.readline() for _ in range(3)]
+        assert "[run 2 of 3" in said[-1], said  # runs 1 and 2 in flight
+        proc.send_signal(signal.SIGTSTP)
+        while not said[-1].startswith("fixlab campaign: paused"):
+            said.append(proc.stderr.readline())
+            assert said[-1], said
+        assert "pausing when the runs in progress end" in "".join(said)
+        assert "paused after run 2 of 3" in said[-1]
+        time.sleep(0.5)
+        assert Path(f"/proc/{proc.pid}/stat").read_text().split()[2] == "T"  # stopped
+        states = [r["state"] for r in json.loads((out / "campaign.json").read_text())["runs"]]
+        assert states == ["completed", "completed", "pending"]
+        proc.send_signal(signal.SIGCONT)
+        assert proc.wait(timeout=180) == 0
+    finally:
+        proc.kill()
+    states = [r["state"] for r in json.loads((out / "campaign.json").read_text())["runs"]]
+    assert states == ["completed"] * 3
