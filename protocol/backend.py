@@ -83,6 +83,7 @@ class StepResult:
     pan_deg: float
     exposure: Exposure | None = None
     events: list[tuple[str, str]] = field(default_factory=list)
+    pan_saturated: bool = False  # a motor limit held the pan back in this step
 
 
 class Named(Protocol):

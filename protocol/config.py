@@ -26,7 +26,12 @@ from pathlib import Path
 import msgspec
 
 from protocol.keys import DEFAULT_PREFIX, DEFAULT_ROUTER_ENDPOINT, Keys
-from protocol.messages import FixationModel, Optics
+from protocol.messages import (
+    PAN_MAX_ACCELERATION_DPS2,
+    PAN_MAX_VELOCITY_DPS,
+    FixationModel,
+    Optics,
+)
 from protocol.paper import PAPER
 
 PHYSICS_RATE_HZ = PAPER.encoder_rate_hz  # the world's physics step rate
@@ -53,6 +58,10 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     K_A: float = 54.1  # pan motor gain, 1/s
     pan_limit_deg: float = 90.0  # mechanical stops of the pan axis
     max_pan_speed_dps: float = 300.0  # a pan command asking for more is refused
+    # The motor's own limits: a command within max_pan_speed_dps is taken, and the motor
+    # clips (sim/motor.py), said on world/events.
+    pan_max_velocity_dps: float = PAN_MAX_VELOCITY_DPS
+    pan_max_acceleration_dps2: float = PAN_MAX_ACCELERATION_DPS2
     dead_man_s: float = 0.2  # no pan command for this long: the motor is commanded to stop
     radius_m: float = PAPER.sinusoid_radius_m  # where the target starts on its arc
     # The target arm's joint limits (sim/puma560.py) times this: arc setpoints beyond them
@@ -64,7 +73,8 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
         if self.renderer not in ("auto", "projection", "sapien"):
             raise ValueError(f"world.renderer {self.renderer!r}: auto, projection or sapien")
         positive = ("field_rate_hz", "exposure_s", "T_A_s", "K_A", "pan_limit_deg",
-                    "max_pan_speed_dps", "dead_man_s", "radius_m", "arm_limit_scale")
+                    "max_pan_speed_dps", "pan_max_velocity_dps", "pan_max_acceleration_dps2",
+                    "dead_man_s", "radius_m", "arm_limit_scale")
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):

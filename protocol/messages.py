@@ -147,6 +147,7 @@ class WorldStatus(Message, frozen=True, kw_only=True):
     slips: int  # times the physics loop fell more than 50 ms behind and resumed from now
     fields: int
     fields_dropped: int
+    pan_saturated_steps: int = 0  # physics steps in which a pan motor limit held the pan back
     step_late_ms_p99: float  # how late steps started against their slot, last window
     # Since start: how late steps started, and each pan command's age when a step took it
     # (its stamp on the head's clock to the world's clock then).
@@ -211,6 +212,9 @@ class SessionTiming(msgspec.Struct, frozen=True, kw_only=True):
     real_time_factor: float | None = None
     fields: int | None = None
     fields_dropped: int | None = None
+    # How long a pan motor limit held the pan back in the motion (the linear model, and
+    # the bounds from it, describe a motor that never saturates).
+    pan_saturated_s: float | None = None
     hops: dict[str, HopTiming] = msgspec.field(default_factory=dict)
 
 
@@ -259,6 +263,15 @@ class HeadEvent(Message, frozen=True, kw_only=True):
 # --- the model and the analysis replies ------------------------------------------------
 
 
+# The pan motor's limits (not in the paper, which leaves the motors' saturation as future
+# work): chosen so that none of the paper's Tables 1 and 2 saturates, while larger motions
+# within the lens's range do: at 19.9-39.8 mm the motor binds before the field of view
+# (its velocity below about 1.2 Hz, its acceleration above), at 100.8 mm the field of view
+# binds first (README, "The pan motor's limits"; analysis/saturation.py).
+PAN_MAX_VELOCITY_DPS: Final = 60.0
+PAN_MAX_ACCELERATION_DPS2: Final = 600.0
+
+
 class FixationModel(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """Parameters of the paper's closed-loop model (section 4.1) and discrete model (5.1).
 
@@ -274,6 +287,10 @@ class FixationModel(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     T_V_s: float = PAPER.T_V_s
     field_rate_hz: float = PAPER.field_rate_hz
     discrete_gain: float = PAPER.discrete_gain
+    # The pan motor's limits (what the analysis believes of the plant's; the saturation
+    # bound, analysis/saturation.py).
+    pan_max_velocity_dps: float = PAN_MAX_VELOCITY_DPS
+    pan_max_acceleration_dps2: float = PAN_MAX_ACCELERATION_DPS2
     source: str = "paper defaults (Cahn von Seelen & Bajcsy 1997, sections 4.1 and 5.1)"
 
 
@@ -321,6 +338,10 @@ class BoundsReply(Message, frozen=True, kw_only=True, omit_defaults=True):
     `max_amplitude_deg`; constant-velocity queries fill `velocity_dps`, `max_velocity_dps`,
     `predicted_error_deg` and `trackable` (for the predictive law, whose steady error is all
     but zero, the largest error: the ramp's start, analysis/predictive.py ramp_bound).
+    Those maxima are the field of view's; the pan motor's own (analysis/saturation.py, the
+    proportional law) are `motor_max_amplitude_deg` / `motor_max_velocity_dps`, and
+    `binding` says which is the smaller: "field of view", "motor velocity" or "motor
+    acceleration" (for the predictive law the motor's are not derived, and it is "").
     """
 
     motion: str  # "sinusoid" or "ramp"
@@ -339,10 +360,17 @@ class BoundsReply(Message, frozen=True, kw_only=True, omit_defaults=True):
     max_velocity_dps: float | None = None
     predicted_error_deg: float | None = None
     trackable: bool | None = None
+    motor_max_amplitude_deg: float | None = None
+    motor_max_velocity_dps: float | None = None
+    binding: str = ""
 
 
 class ZoomReply(Message, frozen=True, kw_only=True, omit_defaults=True):
-    """Answer of `analysis/zoom`: the longest focal length that keeps a motion in view."""
+    """Answer of `analysis/zoom`: the longest focal length that keeps a motion in view.
+    `binding` says what limits it: "field of view", "lens" (its longest focal length), or
+    "motor": the motion is beyond what the pan motor follows within its limits (with
+    `motor_max_amplitude_deg` / `motor_max_velocity_dps`), so no focal length makes the
+    linear prediction hold ("" for the predictive law, whose motor bound is not derived)."""
 
     motion: str  # "sinusoid" or "ramp"
     focal_mm: float
@@ -356,6 +384,9 @@ class ZoomReply(Message, frozen=True, kw_only=True, omit_defaults=True):
     amplitude_deg: float | None = None
     freq_hz: float | None = None
     velocity_dps: float | None = None
+    motor_max_amplitude_deg: float | None = None
+    motor_max_velocity_dps: float | None = None
+    binding: str = ""
 
 
 class RecordEnvelope(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):

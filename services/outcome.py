@@ -96,6 +96,10 @@ def timing_notes(timing: SessionTiming, limits: RunLimits = DEFAULT_LIMITS) -> l
                      f"model assumes at most {limits.max_head_period_p99_s * 1e3:.2f} ms)")
     if timing.head_missed:
         notes.append(f"the head missed {timing.head_missed} control cycles")
+    if timing.pan_saturated_s:
+        notes.append(f"the pan motor was at its velocity or acceleration limit for "
+                     f"{timing.pan_saturated_s * 1e3:.0f} ms of the motion (the linear model "
+                     "describes a motor that never saturates)")
     for name, hop in timing.hops.items():
         if hop.latency is not None and hop.latency.p99_ms > limits.max_hop_p99_s * 1e3:
             notes.append(f"{name.replace('_', ' ')} took {hop.latency.p99_ms:.1f} ms at p99 "

@@ -122,7 +122,9 @@ def session_timing(engine: str, *,
             timing, world_step_late=spread(difference(w0.step_late, w1.step_late)),
             world_slips=w1.slips - w0.slips,
             real_time_factor=(w1.sim_time_s - w0.sim_time_s) / wall_s if wall_s > 0 else 0.0,
-            fields=w1.fields - w0.fields, fields_dropped=w1.fields_dropped - w0.fields_dropped)
+            fields=w1.fields - w0.fields, fields_dropped=w1.fields_dropped - w0.fields_dropped,
+            pan_saturated_s=(w1.pan_saturated_steps - w0.pan_saturated_steps)
+            * (w1.sim_time_s / w1.steps if w1.steps else 0.0))
     if world is not None and vision is not None:
         hops["world_to_vision"] = hop("world", "vision", world[1].clock, vision[1].clock,
                                       difference(vision[0].world_to_vision,

@@ -291,7 +291,8 @@ class VirtualLab:
         world = self._world_health.report(
             wall_s=now_s, steps=loop.steps, slips=0, fields=loop.fields, fields_dropped=0,
             late_s=late_s, render_s=[], stamp_s=world_clock.now_s(), seq=0,
-            head_to_world=loop.head_to_world.snapshot(), clock=clock_setting(world_clock))
+            head_to_world=loop.head_to_world.snapshot(), clock=clock_setting(world_clock),
+            pan_saturated_steps=loop.pan_saturated_steps)
         head_clock, vision_clock = self.clocks["head-controller"], self.clocks["vision"]
         return (self.head_loop.status(head_clock.now_s(), clock_setting(head_clock)),
                 self.vision_loop.status(vision_clock.now_s(), clock_setting(vision_clock)),

@@ -37,6 +37,7 @@ ARC_CATCH_UP_S = 5.0
 MAX_ARC_DEG = 180.0
 MAX_ARC_VELOCITY_DPS = 1000.0  # beyond this a setpoint's velocity is absurd, whatever the arm
 VELOCITY_TOLERANCE = 1.02  # the setpoint's joint velocities may exceed the limits by 2 %
+SATURATION_QUIET_S = 0.1  # a saturation has ended when no limit held the pan for this long
 
 
 class SimWorld:
@@ -55,7 +56,13 @@ class SimWorld:
         self.renderer: Renderer = (
             renderer_factory(self.scene) if renderer_factory
             else ProjectionRenderer(load_texture(), self.scene.layout.plate_size_m))
-        self.motor = PanMotor(MotorParams(T_A_s=s.T_A_s, K_A=s.K_A, pan_limit_deg=s.pan_limit_deg))
+        self.motor = PanMotor(MotorParams(
+            T_A_s=s.T_A_s, K_A=s.K_A, pan_limit_deg=s.pan_limit_deg,
+            max_velocity_dps=s.pan_max_velocity_dps,
+            max_acceleration_dps2=s.pan_max_acceleration_dps2))
+        # The saturation in progress: its start, its steps at each limit, and the last
+        # step a limit held (it ends after SATURATION_QUIET_S without one).
+        self._saturation: tuple[float, int, int, float] | None = None
         self.noise = SensorNoise(np.random.default_rng(s.seed), self.optics.height_px,
                                  self.optics.width_px)
         self.tick = 0
@@ -202,6 +209,30 @@ class SimWorld:
 
     # --- stepping ---------------------------------------------------------------------------
 
+    def _saturation_events(self, s: WorldConfig) -> list[tuple[str, str]]:
+        """The motor's saturation as events: when it starts, and when it has ended (no limit
+        held the pan for SATURATION_QUIET_S: an acceleration limit that holds a few steps
+        after each new visual error is one saturation, not one per field)."""
+        velocity, acceleration = self.motor.velocity_limited, self.motor.acceleration_limited
+        now, events = self.time_s, []
+        if velocity or acceleration:
+            if self._saturation is None:
+                held = " and ".join(n for n, h in (("velocity", velocity),
+                                                   ("acceleration", acceleration)) if h)
+                events.append(("motor_saturated", f"pan motor at its {held} limit (at most "
+                               f"{s.pan_max_velocity_dps:g} deg/s, "
+                               f"{s.pan_max_acceleration_dps2:g} deg/s^2)"))
+                self._saturation = (now, 0, 0, now)
+            began, v_steps, a_steps, _ = self._saturation
+            self._saturation = (began, v_steps + velocity, a_steps + acceleration, now)
+        elif self._saturation is not None and now - self._saturation[3] > SATURATION_QUIET_S:
+            began, v_steps, a_steps, last = self._saturation
+            events.append(("motor_unsaturated", f"pan motor within its limits again after "
+                           f"{(last - began) * 1e3:.0f} ms ({v_steps} steps at the velocity "
+                           f"limit, {a_steps} at the acceleration limit)"))
+            self._saturation = None
+        return events
+
     def step(self, *, render_inline: bool = True) -> StepResult:
         """Advance one physics step. An exposure that ends in this step is returned; with
         `render_inline` it is also rendered now and kept for `grab_field`."""
@@ -219,6 +250,8 @@ class SimWorld:
         self.motor.step(self._increment_deg, self.dt_s)
         if self.motor.at_stop and not was_at_stop:
             result.events.append(("pan_stop", f"pan axis at its stop ({self.motor.pan_deg:g} deg)"))
+        result.pan_saturated = self.motor.velocity_limited or self.motor.acceleration_limited
+        result.events.extend(self._saturation_events(s))
         self.scene.set_pan(self.motor.pan_deg)
         if self._render_system is not None:
             self.scene.sync_head()

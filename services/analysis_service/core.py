@@ -22,6 +22,7 @@ from analysis.bounds import (
     sinusoid_error_deg,
 )
 from analysis.model import critical_gain, loop_gain, low_frequency_delay_s, stability_gain
+from analysis.saturation import SinusoidMotorBound, ramp_motor_bound_dps, sinusoid_motor_bound
 from protocol.config import HEAD_LAWS, HeadConfig
 from protocol.messages import BoundsReply, FixationModel, ModelReply, Optics, ZoomReply
 from protocol.model_file import IdentifiedModel as IdentifiedModel
@@ -90,7 +91,8 @@ def continuous_gain_margin(model: FixationModel) -> float:
 def model_problems(model: FixationModel) -> list[str]:
     """What makes a model unusable for bounds and zoom (an empty list: nothing)."""
     problems = [f"{name} = {getattr(model, name)!r} must be positive and finite"
-                for name in ("K_V", "K_C", "K_A", "T_A_s", "field_rate_hz")
+                for name in ("K_V", "K_C", "K_A", "T_A_s", "field_rate_hz",
+                             "pan_max_velocity_dps", "pan_max_acceleration_dps2")
                 if not (math.isfinite(getattr(model, name)) and getattr(model, name) > 0)]
     if not (math.isfinite(model.T_V_s) and model.T_V_s >= 0):
         problems.append(f"T_V_s = {model.T_V_s!r} must be >= 0 and finite")
@@ -169,11 +171,18 @@ class AnalysisCore:
                                 margin=margin) if law == "p" else
                  predictive.sinusoid_bound(self.model, self.predictor, self.optics,
                                            focal_mm=focal_mm, freq_hz=freq_hz, margin=margin))
+            motor = self._motor_sinusoid(law, freq_hz)
+            binding = "" if motor is None else (
+                "field of view" if s.max_amplitude_deg <= motor.max_amplitude_deg
+                else f"motor {motor.binding}")
             return BoundsReply(motion="sinusoid", fov_deg=s.fov_deg, limit_deg=s.limit_deg,
                                freq_hz=freq_hz, gain=s.gain, phase_deg=s.phase_deg,
                                error_per_amplitude=s.error_per_amplitude,
                                max_amplitude_deg=s.max_amplitude_deg, stamp_s=stamp_s, seq=seq,
-                               focal_mm=focal_mm, margin=margin, model=self.model, law=law)
+                               focal_mm=focal_mm, margin=margin, model=self.model, law=law,
+                               motor_max_amplitude_deg=(None if motor is None
+                                                        else motor.max_amplitude_deg),
+                               binding=binding)
         velocity_dps = self._number(params, "velocity_dps")
         if law == "p":
             r = ramp_bound(self.model, self.optics, focal_mm=focal_mm, margin=margin)
@@ -182,11 +191,26 @@ class AnalysisCore:
             r = predictive.ramp_bound(self.model, self.predictor, self.optics,
                                       focal_mm=focal_mm, margin=margin)
             error = predictive.ramp_error_deg(self.model, self.predictor, velocity_dps)
+        motor_dps = ramp_motor_bound_dps(self.model) if law == "p" else None
+        binding = "" if motor_dps is None else (
+            "field of view" if r.max_velocity_dps <= motor_dps else "motor velocity")
         return BoundsReply(motion="ramp", fov_deg=r.fov_deg, limit_deg=r.limit_deg,
                            velocity_dps=velocity_dps, max_velocity_dps=r.max_velocity_dps,
-                           predicted_error_deg=error, trackable=error < r.limit_deg,
+                           predicted_error_deg=error,
+                           trackable=error < r.limit_deg and (
+                               motor_dps is None or abs(velocity_dps) <= motor_dps),
                            stamp_s=stamp_s, seq=seq, focal_mm=focal_mm, margin=margin,
-                           model=self.model, law=law)
+                           model=self.model, law=law, motor_max_velocity_dps=motor_dps,
+                           binding=binding)
+
+    def _motor_sinusoid(self, law: str, freq_hz: float) -> SinusoidMotorBound | None:
+        """The motor's bound at `freq_hz` (the proportional law's: None for another)."""
+        if law != "p":
+            return None
+        try:
+            return sinusoid_motor_bound(self.model, freq_hz)
+        except ValueError as exc:
+            raise QueryError(str(exc), parameter="freq_hz", allowed="a number > 0") from None
 
     def zoom(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> ZoomReply:
         """The longest focal length that keeps the motion within margin x FOV/2."""
@@ -208,6 +232,15 @@ class AnalysisCore:
             velocity_dps = self._number(params, "velocity_dps")
             error = (ramp_error_deg(self.model, velocity_dps) if law == "p" else
                      predictive.ramp_error_deg(self.model, self.predictor, velocity_dps))
+        motor_deg = motor_dps = None
+        beyond = False
+        if law == "p" and freq_hz is not None and amplitude_deg is not None:
+            motor = self._motor_sinusoid(law, freq_hz)
+            motor_deg = motor.max_amplitude_deg if motor is not None else None
+            beyond = motor_deg is not None and abs(amplitude_deg) > motor_deg
+        elif law == "p" and velocity_dps is not None:
+            motor_dps = ramp_motor_bound_dps(self.model)
+            beyond = abs(velocity_dps) > motor_dps
         try:
             choice = recommend_zoom(self.optics, predicted_error_deg=error, margin=margin)
         except NotTrackable as exc:
@@ -219,7 +252,10 @@ class AnalysisCore:
                          predicted_error_deg=choice.predicted_error_deg,
                          limit_deg=choice.limit_deg, lens_limited=choice.lens_limited,
                          model=self.model, law=law, amplitude_deg=amplitude_deg, freq_hz=freq_hz,
-                         velocity_dps=velocity_dps)
+                         velocity_dps=velocity_dps, motor_max_amplitude_deg=motor_deg,
+                         motor_max_velocity_dps=motor_dps,
+                         binding="" if law != "p" else "motor" if beyond else
+                         "lens" if choice.lens_limited else "field of view")
 
     def model_info(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> ModelReply:
         """The model in use, where it came from, and the figures derived from it."""

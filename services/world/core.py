@@ -72,6 +72,7 @@ class WorldLoop:
         self._arcs = bus.take(keys.world_cmd_arc, ArcSetpoint)
         self.steps = 0
         self.fields = 0
+        self.pan_saturated_steps = 0  # steps a motor limit held the pan back (sim/motor.py)
         # Each pan command's age when a step takes it (services/timing.py; WorldStatus says it).
         self.head_to_world = DurationCounter()
 
@@ -99,6 +100,7 @@ class WorldLoop:
         for kind, detail in result.events:
             self.event(kind, detail)
         self.steps += 1
+        self.pan_saturated_steps += result.pan_saturated
         return result.exposure
 
     def publish_field(self, frame: Field, stamp: Callable[[float], float]) -> None:
@@ -381,7 +383,8 @@ class WorldHealth:
     def report(self, *, wall_s: float, steps: int, slips: int, fields: int,
                fields_dropped: int, late_s: Sequence[float], render_s: Sequence[float],
                stamp_s: float, seq: int, head_to_world: Durations | None = None,
-               clock: ClockSetting | None = None) -> WorldStatus:
+               clock: ClockSetting | None = None, pan_saturated_steps: int = 0
+               ) -> WorldStatus:
         for late in late_s:
             self._step_late.add(late)
         window_s = wall_s - self._last_s
@@ -398,7 +401,7 @@ class WorldHealth:
                                      else 0.0),
             window_s=window_s, sim_time_s=steps * self.dt_s, steps=steps, slips=slips,
             fields=fields,
-            fields_dropped=fields_dropped,
+            fields_dropped=fields_dropped, pan_saturated_steps=pan_saturated_steps,
             step_late_ms_p99=percentile(late_s, 0.99) * 1000.0 if late_s else 0.0,
             step_late=self._step_late.snapshot(), head_to_world=head_to_world or Durations(),
             clock=clock or ClockSetting())

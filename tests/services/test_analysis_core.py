@@ -73,3 +73,24 @@ def test_bad_bounds_queries(params: dict[str, str], parameter: str, words: str) 
 def test_bad_zoom_queries(params: dict[str, str], words: str) -> None:
     with pytest.raises(QueryError, match=words):
         CORE.zoom(params, stamp_s=0.0, seq=0)
+
+
+def test_bounds_and_zoom_say_which_limit_binds() -> None:
+    # At 24.5 mm the motor's acceleration binds before the field of view at 2 Hz; at
+    # 100.8 mm the field of view is the tighter.
+    wide = CORE.bounds({"focal_mm": "24.5", "freq_hz": "2"}, stamp_s=0.0, seq=0)
+    assert wide.binding == "motor acceleration"
+    assert wide.motor_max_amplitude_deg is not None and wide.max_amplitude_deg is not None
+    assert wide.motor_max_amplitude_deg < wide.max_amplitude_deg
+    narrow = CORE.bounds({"focal_mm": "100.8", "freq_hz": "2"}, stamp_s=0.0, seq=0)
+    assert narrow.binding == "field of view"
+    assert narrow.motor_max_amplitude_deg == wide.motor_max_amplitude_deg  # not optical
+    ramp = CORE.bounds({"focal_mm": "19.9", "velocity_dps": "70"}, stamp_s=0.0, seq=0)
+    assert ramp.binding == "motor velocity" and ramp.motor_max_velocity_dps == 60.0
+    assert ramp.trackable is False  # within the field of view's 109 deg/s, not the motor's
+    beyond = CORE.zoom({"amplitude_deg": "3", "freq_hz": "2"}, stamp_s=0.0, seq=0)
+    assert beyond.binding == "motor" and beyond.motor_max_amplitude_deg is not None
+    within = CORE.zoom({"amplitude_deg": "5", "freq_hz": "1"}, stamp_s=0.0, seq=0)
+    assert within.binding == "field of view"
+    assert CORE.bounds({"focal_mm": "24.5", "freq_hz": "1", "law": "predictive"},
+                       stamp_s=0.0, seq=0).binding == ""

@@ -44,3 +44,44 @@ def test_mechanical_stop() -> None:
 def test_bad_motor_parameters(kwargs: dict[str, float]) -> None:
     with pytest.raises(ValueError):
         MotorParams(**kwargs)
+
+
+LIMITED = MotorParams(T_A_s=0.0223, K_A=54.1, max_velocity_dps=60.0, max_acceleration_dps2=600.0)
+
+
+def test_the_velocity_limit_clips_the_commanded_velocity() -> None:
+    motor = PanMotor(LIMITED)
+    for _ in range(1000):  # 1 s of a command asking for 108 deg/s (short of the stop)
+        motor.step(2.0, 0.001)
+        assert abs(motor.velocity_dps) <= 60.0 + 1e-9
+    assert motor.velocity_dps == pytest.approx(60.0) and motor.velocity_limited
+    motor.step(0.5, 0.001)  # 27 deg/s: within the limit
+    assert not motor.velocity_limited
+
+
+def test_the_acceleration_limit_ramps_then_the_lag_takes_over() -> None:
+    motor = PanMotor(LIMITED)
+    # 0.5 deg asks for 27 deg/s: the lag's 1211 deg/s^2 at rest is over the limit, so the
+    # velocity ramps at 600 deg/s^2 until the lag asks for less (27 - v = 600 x T_A).
+    ramp_end_s = (27.05 - 600.0 * LIMITED.T_A_s) / 600.0
+    t = 0.0
+    while t + 0.0005 <= ramp_end_s:
+        motor.step(0.5, 0.0005)
+        t += 0.0005
+        assert motor.velocity_dps == pytest.approx(600.0 * t) and motor.acceleration_limited
+    for _ in range(400):
+        motor.step(0.5, 0.0005)
+    assert not motor.acceleration_limited
+    assert motor.velocity_dps == pytest.approx(27.05, rel=1e-3)
+
+
+@pytest.mark.parametrize("command_deg", [0.5, 2.0, -3.0])
+def test_a_limited_step_is_exact_at_any_rate(command_deg: float) -> None:
+    # The piecewise solution does not depend on how the time is cut.
+    coarse, fine = PanMotor(LIMITED), PanMotor(LIMITED)
+    for _ in range(50):
+        coarse.step(command_deg, 0.004)
+        for _ in range(8):
+            fine.step(command_deg, 0.0005)
+    assert coarse.pan_deg == pytest.approx(fine.pan_deg, rel=1e-9, abs=1e-12)
+    assert coarse.velocity_dps == pytest.approx(fine.velocity_dps, rel=1e-9, abs=1e-12)

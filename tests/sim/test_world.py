@@ -87,3 +87,25 @@ def test_grab_field_hands_each_field_once(world: SimWorld) -> None:
     assert len(fields) == 4  # 40 steps of 1/565 s hold 4 fields of 1/59.94 s
     assert fields[0].image.shape == (480, 640) and fields[0].image.dtype.name == "uint8"
     assert world.grab_field() is None
+
+
+def test_the_motor_saturates_and_says_so_once(world: SimWorld) -> None:
+    # A 2 deg increment asks for 108 deg/s, within what a command may ask (300) but over
+    # the motor's 60 deg/s: it is taken, the motor clips, and the world says so.
+    def commanded(increment_deg: float, seconds: float) -> list[tuple[str, str]]:
+        events = []
+        for _ in range(round(seconds / world.dt_s)):  # (a command each step: no dead man)
+            world.set_pan_command(increment_deg)
+            events += world.step(render_inline=False).events
+        return [e for e in events if e[0] != "resumed"]
+
+    events = commanded(2.0, 0.3)
+    assert [kind for kind, _ in events] == ["motor_saturated"]
+    assert "velocity and acceleration limit" in events[0][1]
+    assert world.motor.velocity_dps == pytest.approx(60.0, rel=1e-3)
+    # 5.4 deg/s: the velocity comes down at the acceleration limit, then within the limits
+    events = commanded(0.1, 0.5)
+    assert [kind for kind, _ in events] == ["motor_unsaturated"]
+    assert "steps at the velocity limit" in events[0][1]
+    world.set_pan_command(0.1)
+    assert world.step(render_inline=False).pan_saturated is False
