@@ -62,6 +62,9 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     # clips (sim/motor.py), said on world/events.
     pan_max_velocity_dps: float = PAN_MAX_VELOCITY_DPS
     pan_max_acceleration_dps2: float = PAN_MAX_ACCELERATION_DPS2
+    # The motorized zoom's time across the lens's whole range (12.5-125 mm), at a constant
+    # rate of log focal length: 1 s, as a broadcast-style motorized zoom (not a data sheet).
+    zoom_range_s: float = 1.0
     dead_man_s: float = 0.2  # no pan command for this long: the motor is commanded to stop
     radius_m: float = PAPER.sinusoid_radius_m  # where the target starts on its arc
     # The target arm's joint limits (sim/puma560.py) times this: arc setpoints beyond them
@@ -74,7 +77,7 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
             raise ValueError(f"world.renderer {self.renderer!r}: auto, projection or sapien")
         positive = ("field_rate_hz", "exposure_s", "T_A_s", "K_A", "pan_limit_deg",
                     "max_pan_speed_dps", "pan_max_velocity_dps", "pan_max_acceleration_dps2",
-                    "dead_man_s", "radius_m", "arm_limit_scale")
+                    "dead_man_s", "radius_m", "arm_limit_scale", "zoom_range_s")
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):

@@ -66,8 +66,10 @@ class SimWorld:
         self.noise = SensorNoise(np.random.default_rng(s.seed), self.optics.height_px,
                                  self.optics.width_px)
         self.tick = 0
-        self.focal_mm = self._checked_focal(s.focal_mm)
+        self.focal_mm = self._focal_goal_mm = self._checked_focal(s.focal_mm)
         self._k = intrinsics(self.optics, self.focal_mm)
+        self._zoom_log_per_field = (math.log(self.optics.focal_max_mm / self.optics.focal_min_mm)
+                                    / s.zoom_range_s / s.field_rate_hz)
         self._increment_deg = 0.0
         self._last_command_s = -math.inf
         self._dead_man = True
@@ -110,7 +112,19 @@ class SimWorld:
         self._last_command_s = self.time_s
 
     def set_zoom(self, focal_mm: float) -> None:
-        self.focal_mm = self._checked_focal(focal_mm)
+        """Drive the zoom to `focal_mm`: the lens moves there at its speed (zoom_range_s
+        for its whole range, at a constant rate of the focal length's logarithm: a zoom
+        motor turns the cam at one speed), one step per field."""
+        self._focal_goal_mm = self._checked_focal(focal_mm)
+
+    def _move_zoom(self) -> None:
+        """The lens's move over one field period toward its goal."""
+        goal, now = self._focal_goal_mm, self.focal_mm
+        if goal == now:
+            return
+        step = self._zoom_log_per_field
+        moved = now * math.exp(math.copysign(step, goal - now))
+        self.focal_mm = goal if abs(math.log(goal / now)) <= step else moved
         self._k = intrinsics(self.optics, self.focal_mm)
 
     def set_target_arc(self, arc_deg: float, radius_m: float, velocity_dps: float = 0.0
@@ -283,6 +297,7 @@ class SimWorld:
                     self._pending_field = self.render(result.exposure)
             self._samples = []
             self._field_index += 1
+            self._move_zoom()  # (between exposures: each field at one focal length)
         return result
 
     def render(self, exposure: Exposure) -> Field:

@@ -19,7 +19,7 @@ from protocol.codec import decode
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import SessionInfo
-from services.client import open_client, query
+from services.client import alive_services, open_client, query
 from services.head import HeadService
 from services.head.core import HeadLoop
 from services.recorder import Recorder
@@ -153,10 +153,11 @@ def test_both_engines_record_through_the_recorders_own_behaviour(
     keys = Keys("one-core")
     try:
         deadline = time.monotonic() + 15
-        while not (answers := query(client, f"{keys.recorder_start}?name=live;experiment="
-                                    + json.dumps({"kind": "test"}), timeout_s=2)):
-            assert time.monotonic() < deadline, "the recorder never answered"
-        assert answers[0].ok is not None
+        while "recorder" not in alive_services(client, keys):  # (one start: a second is busy)
+            assert time.monotonic() < deadline, "the recorder never came up"
+        answers = query(client, f"{keys.recorder_start}?name=live;experiment="
+                        + json.dumps({"kind": "test"}), timeout_s=10)
+        assert answers and answers[0].ok is not None
         for seq in range(20):  # anything under the prefix is recorded
             client.put(keys.head_record, json.dumps({"stamp_s": 0.0, "seq": seq}))
         time.sleep(0.5)

@@ -44,9 +44,25 @@ def test_bad_commands_are_refused_and_the_last_valid_one_held(world: SimWorld, c
     world.set_target_arc(2.0, 1.34)
     with pytest.raises(CommandRefused, match=words):
         command(world)
-    assert world._increment_deg == 0.01 and world.focal_mm == 39.8
+    assert world._increment_deg == 0.01 and world._focal_goal_mm == 39.8
     run(world, 1.0)
-    assert world.truth()[0] == pytest.approx(2.0, abs=0.01)
+    assert world.truth()[0] == pytest.approx(2.0, abs=0.01) and world.focal_mm == 39.8
+
+
+def test_the_zoom_moves_at_its_speed_one_step_a_field(world: SimWorld) -> None:
+    # 24.5 -> 100.8 mm is ln(4.11) / ln(10) = 61 % of the lens's range: 0.61 s at 1 s a range.
+    world.set_zoom(100.8)
+    seen = []
+    for _ in range(round(1.0 / world.dt_s)):
+        exposure = world.step(render_inline=False).exposure
+        if exposure is not None:
+            seen.append((exposure.end_s, exposure.focal_mm))
+    arrived_s = next(end_s for end_s, focal_mm in seen if focal_mm == 100.8)
+    assert arrived_s == pytest.approx(0.614, abs=2 / 59.94)
+    focals = [focal_mm for _, focal_mm in seen]
+    assert focals == sorted(focals)  # monotonic, each field at one focal length
+    steps = [b / a for a, b in itertools.pairwise(focals) if b != a]
+    assert max(steps) == pytest.approx(10 ** (1 / 59.94), rel=1e-9)
 
 
 def test_dead_man_stop_after_200_ms(world: SimWorld) -> None:
