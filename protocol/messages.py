@@ -226,9 +226,15 @@ class TargetPose(Message, frozen=True, kw_only=True):
 
 
 class MotionPlan(Message, frozen=True, kw_only=True, omit_defaults=True):
-    """A motion the target robot accepted (the reply to `target/motion`)."""
+    """A motion the target robot accepted (the reply to `target/motion`). Each kind fills
+    its own parameters and leaves the others out (so sessions recorded before a field
+    existed read the same): sinusoid (amplitude_deg, period_s, cycles), ramp (velocity_dps,
+    arc_deg), and the kinds that change during the run (CHANGING_KINDS): steps
+    (amplitudes_deg, period_s, cycles per amplitude), chirp (amplitude_deg, f0_hz, f1_hz,
+    reference_s), ramps (velocities_dps, one leg of the arc each, arc_deg) and manoeuvre
+    (seed, amplitude_deg, reference_s, frequencies_hz)."""
 
-    kind: str  # "sinusoid" or "ramp"
+    kind: str  # one of MOTION_KINDS
     radius_m: float
     duration_s: float
     motion_start_s: float  # from the start: when the experiment motion begins (after moving
@@ -242,6 +248,20 @@ class MotionPlan(Message, frozen=True, kw_only=True, omit_defaults=True):
     cycles: int | None = None
     velocity_dps: float | None = None
     arc_deg: float | None = None
+    amplitudes_deg: list[float] | None = None  # steps: in turn
+    velocities_dps: list[float] | None = None  # ramps: one per leg
+    f0_hz: float | None = None  # chirp: from f0 to f1
+    f1_hz: float | None = None
+    # chirp and manoeuvre: the motion's length (a chirp's rounded to whole cycles)
+    reference_s: float | None = None
+    seed: int | None = None  # manoeuvre: its seed, and the frequencies it drew
+    frequencies_hz: list[float] | None = None
+
+
+# The target robot's kinds of motion; the changing ones have no single frequency or
+# velocity to fit a gain, phase or steady error to.
+MOTION_KINDS: Final = ("sinusoid", "ramp", "steps", "chirp", "ramps", "manoeuvre")
+CHANGING_KINDS: Final = ("steps", "chirp", "ramps", "manoeuvre")
 
 
 class MotionStatus(Message, frozen=True, kw_only=True, omit_defaults=True):

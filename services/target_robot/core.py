@@ -1,19 +1,25 @@
-"""The target robot's pure core: the paper's two motion classes as arc trajectories.
+"""The target robot's pure core: the paper's two motion classes, and motions whose
+parameters change during the run, as arc trajectories.
 
 Every control cycle ruckig (online, jerk-limited trajectory generation) moves the arc
-setpoint toward its target: for a sinusoid, the reference -A cos(w t) (position, velocity
-and acceleration, so it is followed without lag), which starts and ends at rest at -A; for
-a constant-velocity run, the far end of the arc at a velocity limit of v, and back. Around
-these the robot moves to the radius and the start, and back to 0. A motion is checked
-before it starts, by running the same generator dry and mapping the arc motion to the
-arm's joints through its kinematics: one that would exceed a joint's velocity or
-acceleration is refused with the figure and by how much, never clipped.
+setpoint toward its target. A sinusoid follows the reference -A cos(w t) (position,
+velocity and acceleration, so it is followed without lag), which starts and ends at rest
+at -A; a constant-velocity run goes to the far end of the arc at a velocity limit of v, and
+back. The changing motions are the same two mechanisms with a changing reference (see
+`reference`): amplitude steps and a frequency chirp (references of the -A cos form), a
+seeded manoeuvre (a faded sum of sinusoids), and ramps at a new velocity on each leg of
+the arc. Around these the robot moves to the radius and the start, settles, and goes back
+to 0 after the motion. A motion is checked before it starts: the reference's own velocity,
+acceleration and jerk against the arm's arc limits, then the same generator run dry and
+mapped to the arm's joints through its kinematics: one that would exceed a joint's
+velocity or acceleration is refused with the figure and by how much, never clipped.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import random
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, replace
@@ -21,7 +27,14 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+from ruckig import (
+    ControlInterface,
+    InputParameter,
+    OutputParameter,
+    Result,
+    Ruckig,
+    Trajectory,
+)
 
 from protocol.keys import Keys
 from protocol.messages import ArcSetpoint, MotionPlan, MotionStatus, TargetPose
@@ -46,6 +59,16 @@ POSITIONING_MAX_DPS2 = 20.0
 SETTLE_S = 1.0  # rest at the start before the experiment motion, so the camera settles
 # The radius changes (1.34 m for sinusoids, 1.37 m for ramps) before the arc motion starts.
 RADIUS_LIMITS = (0.05, 0.2, 2.0)  # m/s, m/s^2, m/s^3
+# A manoeuvre: this many sinusoids, their frequencies drawn from this band (Hz), faded in
+# from rest and out to rest over this long (or a quarter of the motion, if shorter).
+MANOEUVRE_COMPONENTS = 3
+MANOEUVRE_BAND_HZ = (0.2, 1.5)
+MANOEUVRE_FADE_S = 1.5
+MOST_VALUES = 20  # the longest list of amplitudes or velocities a motion takes
+# Which arc velocity, acceleration, jerk a refusal suggests lowering, per kind.
+_LOWER = {"sinusoid": "amplitude or frequency", "steps": "amplitudes or frequency",
+          "chirp": "amplitude or the higher frequency", "manoeuvre": "amplitude",
+          "ramp": "velocity", "ramps": "velocities"}
 
 
 class MotionRefused(QueryError):
@@ -54,13 +77,19 @@ class MotionRefused(QueryError):
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class MotionSpec:
-    kind: str  # "sinusoid" or "ramp"
+    kind: str  # "sinusoid", "ramp", "steps", "chirp", "ramps" or "manoeuvre"
     radius_m: float
-    amplitude_deg: float = 0.0
-    period_s: float = 0.0
-    cycles: int = 4
-    velocity_dps: float = 0.0
-    arc_deg: float = 20.0
+    amplitude_deg: float = 0.0  # sinusoid, chirp, manoeuvre (its peak)
+    period_s: float = 0.0  # sinusoid, steps
+    cycles: int = 4  # sinusoid; steps: per amplitude
+    velocity_dps: float = 0.0  # ramp
+    arc_deg: float = 20.0  # ramp, ramps
+    amplitudes_deg: tuple[float, ...] = ()  # steps
+    velocities_dps: tuple[float, ...] = ()  # ramps: one leg of the arc each
+    f0_hz: float = 0.0  # chirp: from f0 to f1
+    f1_hz: float = 0.0
+    duration_s: float = 0.0  # chirp, manoeuvre: the motion's length
+    seed: int = 0  # manoeuvre
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +99,177 @@ class Setpoint:
     acceleration_dps2: float
     phase: str  # "to_radius", "to_start", "settle", "motion", "stop", "return", "brake"
     radius_m: float = 0.0
+
+
+States = tuple[FloatArray, FloatArray, FloatArray]
+
+
+@dataclass(frozen=True, slots=True)
+class Reference:
+    """What ruckig follows during the motion: position, velocity and acceleration (deg,
+    deg/s, deg/s^2) at times from the motion's start, for `duration_s`. It begins at rest
+    (or at a turning point) at `start_deg`, never leaves +-`span_deg`, and ends at
+    `end_deg` (from where the robot comes to rest)."""
+
+    duration_s: float
+    start_deg: float
+    end_deg: float
+    span_deg: float
+    states: Callable[[FloatArray], States]
+
+
+def _smoothstep(u: FloatArray) -> States:
+    """The quintic 0-to-1 step over u in [0, 1] (held outside), with its first and second
+    derivatives in u: position, velocity and acceleration stay continuous through it."""
+    u = np.clip(u, 0.0, 1.0)
+    return (u**3 * (10 - 15 * u + 6 * u**2), 30 * u**2 * (1 - u) ** 2,
+            60 * u * (1 - u) * (1 - 2 * u))
+
+
+def _cosine(amplitude: FloatArray, d_amplitude: FloatArray, dd_amplitude: FloatArray,
+            phase: FloatArray, d_phase: FloatArray | float, dd_phase: FloatArray | float
+            ) -> States:
+    """-a(t) cos(phi(t)) and its first two derivatives (the product and chain rules)."""
+    c, s = np.cos(phase), np.sin(phase)
+    position = -amplitude * c
+    velocity = -d_amplitude * c + amplitude * s * d_phase
+    acceleration = (-dd_amplitude * c + 2 * d_amplitude * s * d_phase
+                    + amplitude * (c * d_phase**2 + s * dd_phase))
+    return position, velocity, acceleration
+
+
+def step_amplitudes(spec: MotionSpec) -> Reference:
+    """Amplitude steps: -a(t) cos(w t) at one period, `cycles` whole cycles at each
+    amplitude in turn. The amplitude changes smoothly over one cycle between them (a
+    quintic step), so position, velocity and acceleration stay continuous; the motion
+    starts and ends at rest at -a like a sinusoid."""
+    amps = np.array(spec.amplitudes_deg)
+    period, hold = spec.period_s, spec.cycles
+    w = 2 * math.pi / period
+    block = hold + 1  # cycles per amplitude: held, then the change to the next
+
+    def states(t: FloatArray) -> States:
+        k = t / period
+        i = np.minimum((k // block).astype(int), len(amps) - 1)
+        nxt = np.minimum(i + 1, len(amps) - 1)
+        u = np.where(i == len(amps) - 1, 0.0, k - i * block - hold)
+        s, ds, dds = _smoothstep(u)
+        jump = amps[nxt] - amps[i]
+        return _cosine(amps[i] + jump * s, jump * ds / period, jump * dds / period**2,
+                       w * t, w, 0.0)
+
+    return Reference(duration_s=(len(amps) * block - 1) * period, start_deg=-float(amps[0]),
+                     end_deg=-float(amps[-1]), span_deg=float(np.max(amps)), states=states)
+
+
+def chirp_cycles(spec: MotionSpec) -> int:
+    """The whole cycles a chirp makes: its length is rounded to them, so that it ends at
+    rest at -A like a sinusoid (the phase, integrated, is then a multiple of 2 pi)."""
+    return max(1, round((spec.f0_hz + spec.f1_hz) / 2 * spec.duration_s))
+
+
+def chirp(spec: MotionSpec) -> Reference:
+    """A linear frequency chirp -A cos(phi(t)), the frequency going from f0 to f1: phi is
+    the integrated frequency 2 pi (f0 t + (f1 - f0) t^2 / 2D), with analytic velocity and
+    acceleration; D is `duration_s` rounded to whole cycles (chirp_cycles)."""
+    f0, f1 = spec.f0_hz, spec.f1_hz
+    length = chirp_cycles(spec) / ((f0 + f1) / 2)
+    rate = (f1 - f0) / length  # Hz per s
+    a = spec.amplitude_deg
+
+    def states(t: FloatArray) -> States:
+        phase = 2 * math.pi * (f0 * t + rate * t**2 / 2)
+        ones = np.ones_like(t)
+        return _cosine(a * ones, 0 * ones, 0 * ones, phase, 2 * math.pi * (f0 + rate * t),
+                       2 * math.pi * rate)
+
+    return Reference(duration_s=length, start_deg=-a, end_deg=-a, span_deg=a, states=states)
+
+
+def manoeuvre_components(seed: int) -> list[tuple[float, float, float]]:
+    """A manoeuvre's sinusoids as (frequency Hz, phase rad, weight), the weights summing to
+    1: drawn from Python's seeded generator, whose stream is stable across versions (same
+    seed, same trajectory). Weights fall as 1/f, so each carries a like share of velocity."""
+    draw = random.Random(seed)
+    low, high = MANOEUVRE_BAND_HZ
+    parts = [(draw.uniform(low, high), draw.uniform(0, 2 * math.pi), draw.uniform(0.5, 1.0))
+             for _ in range(MANOEUVRE_COMPONENTS)]
+    total = sum(share / f for f, _, share in parts)
+    return [(f, phase, share / f / total) for f, phase, share in parts]
+
+
+def manoeuvre(spec: MotionSpec) -> Reference:
+    """A random-but-seeded manoeuvring target: e(t) sum_k A c_k sin(w_k t + p_k), the
+    envelope e fading it in from rest and out to rest at 0 (quintic steps over
+    MANOEUVRE_FADE_S, or a quarter of the motion). Never beyond +-A: the weights sum to 1."""
+    parts = manoeuvre_components(spec.seed)
+    length, a = spec.duration_s, spec.amplitude_deg
+    fade = min(MANOEUVRE_FADE_S, length / 4)
+
+    def states(t: FloatArray) -> States:
+        x = v = acc = np.zeros_like(t)
+        for f, phase, weight in parts:
+            w = 2 * math.pi * f
+            s, c = np.sin(w * t + phase), np.cos(w * t + phase)
+            x, v, acc = x + a * weight * s, v + a * weight * w * c, acc - a * weight * w * w * s
+        rise, d_rise, dd_rise = _smoothstep(t / fade)
+        fall, d_fall, dd_fall = _smoothstep((length - t) / fade)
+        e = rise * fall
+        de = (d_rise * fall - rise * d_fall) / fade
+        dde = (dd_rise * fall - 2 * d_rise * d_fall + rise * dd_fall) / fade**2
+        return e * x, de * x + e * v, dde * x + 2 * de * v + e * acc
+
+    return Reference(duration_s=length, start_deg=0.0, end_deg=0.0, span_deg=a, states=states)
+
+
+def sinusoid(spec: MotionSpec) -> Reference:
+    """The paper's sinusoid -A cos(w t), `cycles` whole periods."""
+    w, a = 2 * math.pi / spec.period_s, spec.amplitude_deg
+
+    def states(t: FloatArray) -> States:
+        ones = np.ones_like(t)
+        return _cosine(a * ones, 0 * ones, 0 * ones, w * t, w, 0.0)
+
+    return Reference(duration_s=spec.cycles * spec.period_s, start_deg=-a, end_deg=-a,
+                     span_deg=a, states=states)
+
+
+_REFERENCES: dict[str, Callable[[MotionSpec], Reference]] = {
+    "sinusoid": sinusoid, "steps": step_amplitudes, "chirp": chirp, "manoeuvre": manoeuvre}
+
+
+def reference(spec: MotionSpec) -> Reference | None:
+    """The reference a motion follows (None for ramps: those move leg by leg, `legs`)."""
+    make = _REFERENCES.get(spec.kind)
+    return make(spec) if make is not None else None
+
+
+def legs(spec: MotionSpec) -> tuple[float, ...]:
+    """A ramp's (or ramps') velocity on each leg of the arc, forward then back in turn."""
+    return (spec.velocity_dps,) * 2 if spec.kind == "ramp" else spec.velocities_dps
+
+
+def _reference_times(duration_s: float, dt_s: float, chunk: int = 2048) -> Iterator[FloatArray]:
+    """The control cycles' times 1 dt, 2 dt, ... through the motion, a chunk at a time."""
+    steps = round(duration_s / dt_s)
+    for first in range(1, steps + 1, chunk):
+        yield np.arange(first, min(first + chunk, steps + 1)) * dt_s
+
+
+def reference_needs(ref: Reference, dt_s: float) -> tuple[float, float, float]:
+    """The largest arc velocity, acceleration and jerk the reference asks for at the
+    control cycles (the jerk from one cycle's change of its acceleration)."""
+    peak_v = peak_a = peak_j = 0.0
+    previous: float | None = None
+    for t in _reference_times(ref.duration_s, dt_s):
+        _, v, a = ref.states(np.concatenate([[0.0], t]) if previous is None else t)
+        joined = a if previous is None else np.concatenate([[previous], a])
+        peak_v = max(peak_v, float(np.max(np.abs(v))))
+        peak_a = max(peak_a, float(np.max(np.abs(a))))
+        if joined.size > 1:
+            peak_j = max(peak_j, float(np.max(np.abs(np.diff(joined)))) / dt_s)
+        previous = float(a[-1])
+    return peak_v, peak_a, peak_j
 
 
 class ArmKinematics:
@@ -117,6 +317,7 @@ class ArmKinematics:
                 float(np.min(self.jerk_limits_dps3 / worst)))
 
 
+
 def parse_motion(params: Mapping[str, str]) -> MotionSpec:
     """A motion request from query parameters; MotionRefused names what is wrong."""
 
@@ -132,19 +333,53 @@ def _parse_motion(params: Mapping[str, str]) -> MotionSpec:
     def number(name: str, low: float, high: float) -> float:
         return query_number(params, name, allowed=f"({low:g}, {high:g}]", within=(low, high))
 
+    def numbers(name: str, low: float, high: float) -> tuple[float, ...]:
+        """A comma-separated list of plain numbers, each in (low, high]."""
+        allowed = f"1 to {MOST_VALUES} numbers in ({low:g}, {high:g}], separated by commas"
+        pieces = params.get(name, "").split(",")
+        if len(pieces) > MOST_VALUES:
+            raise QueryError(f"parameter {name} has {len(pieces)} values; allowed {allowed}",
+                             parameter=name, allowed=allowed)
+        return tuple(query_number({name: piece}, name, allowed=allowed, within=(low, high))
+                     for piece in pieces)
+
+    def cycles() -> int:
+        return whole(params, "cycles", within=(1, 100)) if "cycles" in params else 4
+
+    arc = {"arc_deg", "radius_m"}
     allowed = {"sinusoid": {"kind", "amplitude_deg", "period_s", "cycles", "radius_m"},
-               "ramp": {"kind", "velocity_dps", "arc_deg", "radius_m"}}
+               "ramp": {"kind", "velocity_dps", *arc},
+               "steps": {"kind", "amplitudes_deg", "period_s", "cycles", "radius_m"},
+               "chirp": {"kind", "amplitude_deg", "f0_hz", "f1_hz", "duration_s", "radius_m"},
+               "ramps": {"kind", "velocities_dps", *arc},
+               "manoeuvre": {"kind", "seed", "duration_s", "amplitude_deg", "radius_m"}}
     kind = choice(params, "kind", allowed)
     only(params, allowed[kind])
-    default_radius = SINUSOID_RADIUS_M if kind == "sinusoid" else RAMP_RADIUS_M
+    default_radius = RAMP_RADIUS_M if kind in ("ramp", "ramps") else SINUSOID_RADIUS_M
     radius = number("radius_m", 0.0, 5.0) if "radius_m" in params else default_radius
+    arc_deg = number("arc_deg", 0.0, 40.0) if "arc_deg" in params else 20.0
     if kind == "sinusoid":
-        cycles = whole(params, "cycles", within=(1, 100)) if "cycles" in params else 4
         return MotionSpec(kind=kind, radius_m=radius,
                           amplitude_deg=number("amplitude_deg", 0.0, 20.0),
-                          period_s=number("period_s", 0.0, 60.0), cycles=cycles)
-    return MotionSpec(kind=kind, radius_m=radius, velocity_dps=number("velocity_dps", 0.0, 200.0),
-                      arc_deg=number("arc_deg", 0.0, 40.0) if "arc_deg" in params else 20.0)
+                          period_s=number("period_s", 0.0, 60.0), cycles=cycles())
+    if kind == "ramp":
+        return MotionSpec(kind=kind, radius_m=radius,
+                          velocity_dps=number("velocity_dps", 0.0, 200.0), arc_deg=arc_deg)
+    if kind == "steps":
+        return MotionSpec(kind=kind, radius_m=radius,
+                          amplitudes_deg=numbers("amplitudes_deg", 0.0, 20.0),
+                          period_s=number("period_s", 0.0, 60.0), cycles=cycles())
+    if kind == "chirp":
+        return MotionSpec(kind=kind, radius_m=radius,
+                          amplitude_deg=number("amplitude_deg", 0.0, 20.0),
+                          f0_hz=number("f0_hz", 0.0, 10.0), f1_hz=number("f1_hz", 0.0, 10.0),
+                          duration_s=number("duration_s", 0.0, 600.0))
+    if kind == "ramps":
+        return MotionSpec(kind=kind, radius_m=radius,
+                          velocities_dps=numbers("velocities_dps", 0.0, 200.0), arc_deg=arc_deg)
+    return MotionSpec(kind=kind, radius_m=radius, seed=whole(params, "seed", within=(0, 2**31)),
+                      duration_s=number("duration_s", 0.0, 600.0),
+                      amplitude_deg=number("amplitude_deg", 0.0, 20.0))
 
 
 class MotionGenerator:
@@ -156,10 +391,13 @@ class MotionGenerator:
         self.dt_s = dt_s
         self.start_deg = start_deg
         self.start_radius_m = spec.radius_m if start_radius_m is None else start_radius_m
-        if spec.kind == "sinusoid":
-            lo, hi = -spec.amplitude_deg, spec.amplitude_deg
+        self.reference = reference(spec)
+        if self.reference is not None:
+            lo, hi = -self.reference.span_deg, self.reference.span_deg
+            self.begin_deg = self.reference.start_deg
         else:
             lo, hi = -spec.arc_deg / 2, spec.arc_deg / 2
+            self.begin_deg = lo
         lo, hi = min(lo, start_deg), max(hi, start_deg)
         self.velocity_limit, self.acceleration_limit, self.jerk_limit = arm.arc_limits(lo, hi)
 
@@ -206,39 +444,55 @@ class MotionGenerator:
         inp.max_acceleration = [min(inp.max_acceleration[0], POSITIONING_MAX_DPS2)]
         inp.current_position, inp.current_velocity, inp.current_acceleration = (
             [self.start_deg], [0.0], [0.0])
-        begin = -s.amplitude_deg if s.kind == "sinusoid" else -s.arc_deg / 2
+        begin = self.begin_deg
         yield from self._move(otg, inp, out, begin, "to_start")
         for _ in range(round(SETTLE_S / self.dt_s)):
             yield Setpoint(begin, 0.0, 0.0, "settle")
         motion_otg, motion_inp, motion_out = self.otg(1.0)
         motion_inp.current_position = [begin]
         motion_inp.current_velocity, motion_inp.current_acceleration = [0.0], [0.0]
-        if s.kind == "sinusoid":
-            yield from self._sinusoid(motion_otg, motion_inp, motion_out)
+        if self.reference is not None:
+            yield from self._follow(self.reference, motion_otg, motion_inp, motion_out)
         else:
-            motion_inp.max_velocity = [s.velocity_dps]
-            yield from self._move(motion_otg, motion_inp, motion_out, s.arc_deg / 2, "motion")
-            yield from self._move(motion_otg, motion_inp, motion_out, -s.arc_deg / 2, "motion")
+            for leg, velocity in enumerate(legs(s)):  # forward, back, forward, ...
+                motion_inp.max_velocity = [velocity]
+                end = s.arc_deg / 2 if leg % 2 == 0 else -s.arc_deg / 2
+                yield from self._move(motion_otg, motion_inp, motion_out, end, "motion")
         inp.current_position = [motion_inp.current_position[0]]
         inp.current_velocity, inp.current_acceleration = [0.0], [0.0]
         yield from self._move(otg, inp, out, 0.0, "return")
 
-    def _sinusoid(self, otg: Ruckig, inp: InputParameter, out: OutputParameter
-                  ) -> Iterator[Setpoint]:
-        s = self.spec
-        w = 2 * math.pi / s.period_s
-        a = s.amplitude_deg
-        steps = round(s.cycles * s.period_s / self.dt_s)
+    def _follow(self, ref: Reference, otg: Ruckig, inp: InputParameter, out: OutputParameter
+                ) -> Iterator[Setpoint]:
+        """Onto the reference from rest, then along it. Ruckig plans one jerk-limited move
+        that meets the reference's state at the first control cycle it can; from there the
+        reference itself is the setpoint (check_motion holds it within the arm's limits).
+        Ruckig chasing the moving reference anew every cycle made detours where the
+        reference's acceleration changes sign (up to 0.9 deg off a 0.5 deg, 3.3 Hz sinusoid)."""
+        dt = self.dt_s
+        steps = round(ref.duration_s / dt)
+        meet, trajectory = 0, Trajectory(1)
         for n in range(1, steps + 1):
-            t = n * self.dt_s
-            inp.target_position = [-a * math.cos(w * t)]
-            inp.target_velocity = [a * w * math.sin(w * t)]
-            inp.target_acceleration = [a * w * w * math.cos(w * t)]
-            otg.update(inp, out)
-            out.pass_to_input(inp)
-            yield Setpoint(inp.current_position[0], inp.current_velocity[0],
-                           inp.current_acceleration[0], "motion")
-        yield from self._move(otg, inp, out, -a, "stop")
+            x, v, a = (float(values[0]) for values in ref.states(np.array([n * dt])))
+            inp.target_position, inp.target_velocity, inp.target_acceleration = [x], [v], [a]
+            inp.minimum_duration = n * dt
+            if otg.calculate(inp, trajectory) == Result.Working and \
+                    trajectory.duration <= n * dt + 1e-9:
+                meet = n
+                break
+        inp.minimum_duration = None
+        state = (inp.current_position[0], inp.current_velocity[0], inp.current_acceleration[0])
+        for n in range(1, meet + 1):
+            position, velocity, acceleration = trajectory.at_time(n * dt)
+            state = (position[0], velocity[0], acceleration[0])
+            yield Setpoint(*state, "motion")
+        for t in _reference_times(ref.duration_s, dt):
+            for x, v, a in zip(*ref.states(t[t > meet * dt + dt / 2]), strict=True):
+                state = (float(x), float(v), float(a))
+                yield Setpoint(*state, "motion")
+        inp.current_position, inp.current_velocity, inp.current_acceleration = (
+            [state[0]], [state[1]], [state[2]])
+        yield from self._move(otg, inp, out, ref.end_deg, "stop")
 
 
 def brake(setpoint: Setpoint, generator: MotionGenerator) -> Iterator[Setpoint]:
@@ -269,30 +523,34 @@ class CheckedMotion:
     cruise_s: list[tuple[float, float]]  # constant-velocity stretches of a ramp
 
 
+def _span(spec: MotionSpec, ref: Reference | None) -> str:
+    return f"+-{ref.span_deg:g} deg" if ref is not None else f"a {spec.arc_deg:g} deg arc"
+
+
 def check_motion(spec: MotionSpec, arm: ArmKinematics, *, start_deg: float = 0.0,
                  start_radius_m: float | None = None,
                  dt_s: float = 1 / CONTROL_RATE_HZ) -> CheckedMotion:
-    """Run the generator dry; refuse what the arm cannot do, saying by how much."""
-    if spec.kind == "sinusoid":
-        w = 2 * math.pi / spec.period_s
-        needs = {"velocity": (spec.amplitude_deg * w, "deg/s"),
-                 "acceleration": (spec.amplitude_deg * w * w, "deg/s^2"),
-                 "jerk": (spec.amplitude_deg * w**3, "deg/s^3")}
-    else:
-        needs = {"velocity": (spec.velocity_dps, "deg/s")}
+    """Run the generator dry; refuse what the arm cannot do, saying by how much: first
+    the reference's own needs (for a ramp, its fastest leg) against the arc limits, then
+    every joint along the dry run."""
     generator = MotionGenerator(spec, arm, dt_s=dt_s, start_deg=start_deg,
                                 start_radius_m=start_radius_m)
+    ref = generator.reference
+    if ref is not None:
+        velocity, acceleration, jerk = reference_needs(ref, dt_s)
+        needs = {"velocity": (velocity, "deg/s"), "acceleration": (acceleration, "deg/s^2"),
+                 "jerk": (jerk, "deg/s^3")}
+    else:
+        needs = {"velocity": (max(legs(spec)), "deg/s")}
     limits = {"velocity": generator.velocity_limit, "acceleration": generator.acceleration_limit,
               "jerk": generator.jerk_limit}
-    span = (f"+-{spec.amplitude_deg:g} deg" if spec.kind == "sinusoid"
-            else f"a {spec.arc_deg:g} deg arc")
     for what, (need, unit) in needs.items():
         if need > limits[what]:
             raise MotionRefused(
                 f"this {spec.kind} needs an arc {what} of {need:.3g} {unit}; the arm allows "
-                f"{limits[what]:.3g} {unit} over {span} at {spec.radius_m:g} m "
+                f"{limits[what]:.3g} {unit} over {_span(spec, ref)} at {spec.radius_m:g} m "
                 f"({100 * (need / limits[what] - 1):.0f} % too much): lower the "
-                f"{'amplitude or frequency' if spec.kind == 'sinusoid' else 'velocity'}")
+                f"{_LOWER[spec.kind]}")
     points = list(generator)
     arc = np.array([p.arc_deg for p in points])
     vel = np.array([p.velocity_dps for p in points])
@@ -310,9 +568,11 @@ def check_motion(spec: MotionSpec, arm: ArmKinematics, *, start_deg: float = 0.0
     phases = [p.phase for p in points]
     first, last = phases.index("motion"), len(phases) - 1 - phases[::-1].index("motion")
     cruise: list[tuple[float, float]] = []
-    if spec.kind == "ramp":
+    if ref is None:  # the stretches of each leg at its velocity
         moving = np.array([p.phase == "motion" for p in points])
-        at_speed = moving & (np.abs(np.abs(vel) - spec.velocity_dps) < 1e-6 * spec.velocity_dps)
+        speeds = np.array(legs(spec))
+        at_speed = moving & np.any(
+            np.abs(np.abs(vel)[:, None] - speeds[None, :]) < 1e-6 * speeds[None, :], axis=1)
         edges = np.flatnonzero(np.diff(np.concatenate([[0], at_speed.astype(int), [0]])))
         cruise = [(float(b * dt_s), float(e * dt_s)) for b, e in zip(edges[::2], edges[1::2],
                                                                      strict=True)]
@@ -324,18 +584,36 @@ def check_motion(spec: MotionSpec, arm: ArmKinematics, *, start_deg: float = 0.0
 
 
 def motion_plan(checked: CheckedMotion, stamp_s: float, seq: int) -> MotionPlan:
-    """The plan the robot announces (and replies with) when a motion starts."""
+    """The plan the robot announces (and replies with) when a motion starts: the timing,
+    and the parameters of its kind (the others left out)."""
     s = checked.spec
-    sine = s.kind == "sinusoid"
-    return MotionPlan(stamp_s=stamp_s, seq=seq, kind=s.kind, radius_m=s.radius_m,
+    kind = s.kind
+    ref = reference(s)
+    given: dict[str, Any] = {}
+    if kind in ("sinusoid", "chirp", "manoeuvre"):
+        given["amplitude_deg"] = s.amplitude_deg
+    if kind in ("sinusoid", "steps"):
+        given.update(period_s=s.period_s, cycles=s.cycles)
+    if kind in ("ramp", "ramps"):
+        given["arc_deg"] = s.arc_deg
+    if kind == "ramp":
+        given["velocity_dps"] = s.velocity_dps
+    elif kind == "ramps":
+        given["velocities_dps"] = list(s.velocities_dps)
+    elif kind == "steps":
+        given["amplitudes_deg"] = list(s.amplitudes_deg)
+    elif kind == "chirp":
+        given.update(f0_hz=s.f0_hz, f1_hz=s.f1_hz)
+    elif kind == "manoeuvre":
+        given.update(seed=s.seed, frequencies_hz=[f for f, _, _ in manoeuvre_components(s.seed)])
+    if kind in ("chirp", "manoeuvre"):
+        assert ref is not None
+        given["reference_s"] = ref.duration_s
+    return MotionPlan(stamp_s=stamp_s, seq=seq, kind=kind, radius_m=s.radius_m,
                       duration_s=checked.duration_s, motion_start_s=checked.motion_start_s,
                       motion_end_s=checked.motion_end_s, cruise_s=checked.cruise_s,
                       peak_velocity_dps=checked.peak_velocity_dps,
-                      peak_acceleration_dps2=checked.peak_acceleration_dps2,
-                      amplitude_deg=s.amplitude_deg if sine else None,
-                      period_s=s.period_s if sine else None, cycles=s.cycles if sine else None,
-                      velocity_dps=None if sine else s.velocity_dps,
-                      arc_deg=None if sine else s.arc_deg)
+                      peak_acceleration_dps2=checked.peak_acceleration_dps2, **given)
 
 
 class RobotCore:
