@@ -1,5 +1,7 @@
 """What a single run showed: the camera's gain and phase against the target for a sinusoid,
-and the steady-state visual error for a constant-velocity run. Pure numerics."""
+the steady-state visual error for a constant-velocity run, and for a motion that changes
+during the run (CHANGING_KINDS) only what holds for any motion: the largest visual error,
+whether and when the target was lost, and whether it was acquired. Pure numerics."""
 
 from __future__ import annotations
 
@@ -8,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
+from protocol.messages import CHANGING_KINDS
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -125,13 +129,17 @@ def summarize_run(*, kind: str, freq_hz: float | None, velocity_dps: float | Non
     """Summarize a run from the world's ground truth (gain and phase, on the world clock)
     and the head's record (visual errors and tracking, on the head clock). Each window is the
     experiment motion (or, for a ramp, its constant-velocity stretches) on that series' own
-    clock."""
+    clock. `freq_hz` is a sinusoid's, `velocity_dps` a ramp's; neither is used for the
+    changing kinds."""
     in_record = (record_t_s >= motion_window_record_s[0]) & (
         record_t_s <= motion_window_record_s[1])
     errors = record_error_deg[in_record]
     max_error = float(np.max(np.abs(errors))) if errors.size else math.nan
     lost_at = lost_at_s(record_t_s, record_tracking, motion_window_record_s)
     seen = acquired(record_t_s, record_tracking, motion_window_record_s)
+    if kind in CHANGING_KINDS:  # no one frequency or velocity to fit against
+        return RunSummary(kind=kind, max_visual_error_deg=max_error, lost=lost_at is not None,
+                          lost_at_s=lost_at, acquired=seen)
     if kind == "sinusoid":
         assert freq_hz is not None
         # Skip the first cycle: the steady state is what the frequency response describes.

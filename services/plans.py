@@ -18,6 +18,34 @@ every combination of its lists, repeated `repeat` times:
     focal_mm = [19.9, 39.8]
     arc_deg = 20          # optional
     repeat = 2
+
+Motions that change during the run take their own keys (services.target_robot.core says
+what each does). For `steps` and `ramps` the list is the motion's sequence itself (a list
+of lists stands for several runs):
+
+    [[run]]
+    kind = "steps"        # amplitude steps at one period
+    amplitudes_deg = [1, 3, 1.5]
+    period_s = 1.0
+    cycles = 2            # optional: per amplitude (default 4)
+
+    [[run]]
+    kind = "chirp"        # the frequency swept from f0 to f1
+    amplitude_deg = 1.0
+    f0_hz = 0.2
+    f1_hz = 1.0
+    duration_s = 8
+
+    [[run]]
+    kind = "ramps"        # one leg of the arc per velocity, back and forth
+    velocities_dps = [5, 15, 8]
+    arc_deg = 20          # optional
+
+    [[run]]
+    kind = "manoeuvre"    # a seeded sum of sinusoids, faded in from rest
+    seed = [1, 2]
+    duration_s = 8
+    amplitude_deg = 2.0
 """
 
 from __future__ import annotations
@@ -80,10 +108,18 @@ class RunStep:
 
 def run_name(params: dict[str, str], focal_mm: float, suffix: str = "") -> str:
     """A run's name (and its session's): the motion and the focal length."""
-    if params["kind"] == "sinusoid":
-        return (f"sinusoid-{float(params['amplitude_deg']):g}deg-"
-                f"{float(params['period_s']):g}s-{focal_mm:g}mm{suffix}")
-    return f"ramp-{float(params['velocity_dps']):g}dps-{focal_mm:g}mm{suffix}"
+    def g(name: str) -> str:
+        return "_".join(f"{float(v):g}" for v in params[name].split(","))
+
+    motion = {
+        "sinusoid": lambda: f"{g('amplitude_deg')}deg-{g('period_s')}s",
+        "ramp": lambda: f"{g('velocity_dps')}dps",
+        "steps": lambda: f"{g('amplitudes_deg')}deg-{g('period_s')}s",
+        "chirp": lambda: f"{g('amplitude_deg')}deg-{g('f0_hz')}-{g('f1_hz')}hz-{g('duration_s')}s",
+        "ramps": lambda: f"{g('velocities_dps')}dps",
+        "manoeuvre": lambda: f"{params['seed']}-{g('amplitude_deg')}deg-{g('duration_s')}s",
+    }[params["kind"]]()
+    return f"{params['kind']}-{motion}-{focal_mm:g}mm{suffix}"
 
 
 def run_of(params: dict[str, str], focal_mm: float, law: str | None = None) -> RunStep:
@@ -288,12 +324,37 @@ def ramp(velocity_dps: float, focal_mm: float, *, arc_deg: float = 20.0, suffix:
     return RunStep(run_name(params, focal_mm, suffix), params, focal_mm)
 
 
+def changing(kind: str, values: dict[str, Any], *, focal_mm: float = SINUSOID_FOCAL_MM,
+             suffix: str = "") -> RunStep:
+    """A run of a motion that changes during the run (steps, chirp, ramps, manoeuvre), its
+    parameters as numbers (a sequence as a list)."""
+    def text(value: Any) -> str:
+        if isinstance(value, list):
+            return ",".join(repr(float(v)) for v in value)
+        return str(value) if isinstance(value, int) and not isinstance(value, bool) else repr(
+            float(value))
+
+    whole_numbers = {"seed", "cycles"}
+    params = {"kind": kind, **{name: str(int(v)) if name in whole_numbers else text(v)
+                               for name, v in sorted(values.items())}}
+    return RunStep(run_name(params, focal_mm, suffix), params, focal_mm)
+
+
 def estimated_lab_s(params: dict[str, str]) -> float:
     """About how long a run takes in the lab: the motion, plus positioning and settling
     (for a progress display's ETA)."""
-    if params["kind"] == "sinusoid":
+    kind = params["kind"]
+    arc = float(params.get("arc_deg", "20"))
+    if kind == "sinusoid":
         return float(params.get("cycles", "4")) * float(params["period_s"]) + 4.0
-    return 2.0 * float(params.get("arc_deg", "20")) / float(params["velocity_dps"]) + 5.0
+    if kind == "ramp":
+        return 2.0 * arc / float(params["velocity_dps"]) + 5.0
+    if kind == "steps":  # each amplitude's cycles, and one cycle for each change
+        count, cycles = len(params["amplitudes_deg"].split(",")), int(params.get("cycles", "4"))
+        return (count * (cycles + 1) - 1) * float(params["period_s"]) + 4.0
+    if kind == "ramps":
+        return sum(arc / float(v) for v in params["velocities_dps"].split(",")) + 5.0
+    return float(params["duration_s"]) + 4.0  # chirp, manoeuvre
 
 
 def table1() -> Iterator[RunStep]:
@@ -311,46 +372,76 @@ def table2() -> Iterator[RunStep]:
 
 
 _KEYS = {"sinusoid": {"kind", "amplitude_deg", "period_s", "focal_mm", "cycles", "repeat"},
-         "ramp": {"kind", "velocity_dps", "focal_mm", "arc_deg", "repeat"}}
+         "ramp": {"kind", "velocity_dps", "focal_mm", "arc_deg", "repeat"},
+         "steps": {"kind", "amplitudes_deg", "period_s", "cycles", "focal_mm", "repeat"},
+         "chirp": {"kind", "amplitude_deg", "f0_hz", "f1_hz", "duration_s", "focal_mm",
+                   "repeat"},
+         "ramps": {"kind", "velocities_dps", "arc_deg", "focal_mm", "repeat"},
+         "manoeuvre": {"kind", "seed", "duration_s", "amplitude_deg", "focal_mm", "repeat"}}
+_NEEDED = {"sinusoid": ("amplitude_deg", "period_s"), "ramp": ("velocity_dps",),
+           "steps": ("amplitudes_deg", "period_s"),
+           "chirp": ("amplitude_deg", "f0_hz", "f1_hz", "duration_s"),
+           "ramps": ("velocities_dps",), "manoeuvre": ("seed", "duration_s", "amplitude_deg")}
+_SEQUENCES = {"amplitudes_deg", "velocities_dps"}  # one motion's list of values
+
+
+def _choices(name: str, value: Any, where: str) -> list[Any]:
+    """The values a key takes, one per run (a sequence key: a list, or a list of lists)."""
+    if name in _SEQUENCES:
+        if not isinstance(value, list) or not value:
+            raise PlanError(f"{where}: {name} must be a list of numbers (or of lists)")
+        choices = value if all(isinstance(v, list) for v in value) else [value]
+        for sequence in choices:
+            if not sequence:
+                raise PlanError(f"{where}: {name} must not be empty")
+            for v in sequence:
+                _check_number(name, v, where)
+        return choices
+    choices = value if isinstance(value, list) else [value]
+    for v in choices:
+        if name == "seed":
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise PlanError(f"{where}: seed must be whole numbers >= 0, not {v!r}")
+        else:
+            _check_number(name, v, where)
+    return choices
+
+
+def _check_number(name: str, v: Any, where: str) -> None:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+        raise PlanError(f"{where}: {name} must be positive numbers, not {v!r}")
 
 
 def _expand(table: dict[str, Any], where: str) -> Iterator[RunStep]:
     kind = table.get("kind")
     if kind not in _KEYS:
-        raise PlanError(f"{where}: kind must be \"sinusoid\" or \"ramp\", not {kind!r}")
+        raise PlanError(f"{where}: kind must be one of {', '.join(_KEYS)}, not {kind!r}")
     unknown = sorted(set(table) - _KEYS[kind])
     if unknown:
         raise PlanError(f"{where}: unknown key {unknown[0]!r} for a {kind} (it takes "
                         f"{', '.join(sorted(_KEYS[kind]))})")
-    needed = ("amplitude_deg", "period_s") if kind == "sinusoid" else ("velocity_dps",)
-    for name in needed:
+    for name in _NEEDED[kind]:
         if name not in table:
             raise PlanError(f"{where}: a {kind} needs {name}")
     repeat = table.get("repeat", 1)
     if not isinstance(repeat, int) or repeat < 1:
         raise PlanError(f"{where}: repeat must be a whole number >= 1")
     names = sorted(set(table) - {"kind", "repeat"})
-    lists = []
-    for name in names:
-        value = table[name]
-        choices = value if isinstance(value, list) else [value]
-        for v in choices:
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                    or v <= 0:
-                raise PlanError(f"{where}: {name} must be positive numbers, not {v!r}")
-        lists.append(choices)
+    lists = [_choices(name, table[name], where) for name in names]
     for combination in itertools.product(*lists):
         values: dict[str, Any] = dict(zip(names, combination, strict=True))
+        focal_mm = values.pop("focal_mm", SINUSOID_FOCAL_MM)
         for n in range(repeat):
             suffix = f"-r{n + 1}" if repeat > 1 else ""
             if kind == "sinusoid":
                 cycles = values.get("cycles")
-                yield sinusoid(values["amplitude_deg"], values["period_s"],
-                               focal_mm=values.get("focal_mm", SINUSOID_FOCAL_MM),
+                yield sinusoid(values["amplitude_deg"], values["period_s"], focal_mm=focal_mm,
                                cycles=int(cycles) if cycles else None, suffix=suffix)
-            else:
-                yield ramp(values["velocity_dps"], values.get("focal_mm", SINUSOID_FOCAL_MM),
+            elif kind == "ramp":
+                yield ramp(values["velocity_dps"], focal_mm,
                            arc_deg=values.get("arc_deg", 20.0), suffix=suffix)
+            else:
+                yield changing(kind, values, focal_mm=focal_mm, suffix=suffix)
 
 
 def from_toml(path: Path) -> list[RunStep]:

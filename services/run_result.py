@@ -16,7 +16,13 @@ from analysis.bounds import limit_deg, ramp_error_deg
 from analysis.model import closed_loop_response, ramp_error_per_velocity_s
 from analysis.summary import RunSummary, summarize_run
 from protocol.config import ServiceConfig
-from protocol.messages import FixationModel, MotionPlan, SessionInfo, SessionTiming
+from protocol.messages import (
+    CHANGING_KINDS,
+    FixationModel,
+    MotionPlan,
+    SessionInfo,
+    SessionTiming,
+)
 from services.outcome import Problem, WorldTiming, timing_notes
 from services.sessions import Stream, recorded_config, session_streams, summary_path
 from services.timing import describe_timing
@@ -113,11 +119,35 @@ def analyze_session(path: Path) -> RunResult:
     return result
 
 
+def _listed(values: list[float] | None) -> str:
+    return ", ".join(f"{v:g}" for v in values or [])
+
+
+def changing_motion(plan: MotionPlan) -> str:
+    """A motion that changes during the run, as its plan describes it."""
+    p = plan
+    if p.kind == "steps":
+        return (f"amplitude steps {_listed(p.amplitudes_deg)} deg at a period of {p.period_s:g} "
+                f"s, {p.cycles} cycle{'' if p.cycles == 1 else 's'} each")
+    if p.kind == "chirp":
+        return (f"chirp {p.amplitude_deg:g} deg from {p.f0_hz:g} to {p.f1_hz:g} Hz over "
+                f"{p.reference_s or 0:.2f} s")
+    if p.kind == "ramps":
+        return (f"ramps at {_listed(p.velocities_dps)} deg/s, one {p.arc_deg:g} deg leg each, "
+                "back and forth")
+    frequencies = [round(f, 3) for f in p.frequencies_hz or []]
+    return (f"manoeuvre (seed {p.seed}) within {p.amplitude_deg:g} deg over "
+            f"{p.reference_s or 0:.2f} s, at {_listed(frequencies)} Hz")
+
+
 def report(result: RunResult) -> str:
     """The summary as a user reads it."""
     p, s, m = result.plan, result.summary, result.model
     lines = []
-    if p.kind == "sinusoid" and (s.gain is None or s.phase_deg is None):
+    if p.kind in CHANGING_KINDS:
+        lines += [f"{changing_motion(p)}, at {result.focal_mm:g} mm and {p.radius_m:g} m",
+                  "  (a motion that changes during the run: no gain, phase or steady error)"]
+    elif p.kind == "sinusoid" and (s.gain is None or s.phase_deg is None):
         lines.append(f"sinusoid {p.amplitude_deg:g} deg, period {p.period_s:g} s: no gain or "
                      "phase (the ground truth gives none)")
     elif p.kind == "sinusoid":

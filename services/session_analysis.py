@@ -37,6 +37,7 @@ from analysis.model import (
 from analysis.summary import acquired
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
+from protocol.messages import CHANGING_KINDS
 from protocol.model_file import IdentifiedModel
 from protocol.paper import PAPER
 from services.sessions import SessionError, SessionStreams, recorded_config, session_streams
@@ -61,6 +62,9 @@ def _measure(streams: SessionStreams, name: str) -> SinusoidPoint | RampPoint:
     pan, error, tracking = streams.record.columns()
     state = recorded.metadata.get("fixlab.outcome", {}).get("state", "unclosed")
     config = recorded_config(recorded, "analysis") or ServiceConfig()
+    if plan.kind in CHANGING_KINDS:
+        raise ValueError(f"a {plan.kind} changes during the run: no frequency response or "
+                         "ramp slope to fit")
     if plan.kind == "sinusoid":
         assert plan.period_s is not None and plan.amplitude_deg is not None
         truth = None

@@ -116,12 +116,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from services.experiment import RunError, report, run_experiment
 
     endpoint, prefix = endpoint_and_prefix(args)
-    if args.motion == "sinusoid":
-        params = {"kind": "sinusoid", "amplitude_deg": repr(args.amplitude_deg),
-                  "period_s": repr(args.period_s), "cycles": str(args.cycles)}
-    else:
-        params = {"kind": "ramp", "velocity_dps": repr(args.velocity_dps),
-                  "arc_deg": repr(args.arc_deg)}
+    params = {"kind": args.motion}
+    for name in _MOTION_PARAMS[args.motion]:
+        value = getattr(args, name)
+        params[name] = (",".join(repr(v) for v in value) if isinstance(value, list)
+                        else str(value) if isinstance(value, int) else repr(value))
     if args.radius_m is not None:
         params["radius_m"] = repr(args.radius_m)
     session = lab_client("run", endpoint)
@@ -151,6 +150,24 @@ def cmd_run(args: argparse.Namespace) -> int:
         session.close()
     print(report(result))
     return 0
+
+
+# The target robot's parameters each motion of `fixlab run` passes (as its flags' names).
+_MOTION_PARAMS = {"sinusoid": ("amplitude_deg", "period_s", "cycles"),
+                  "ramp": ("velocity_dps", "arc_deg"),
+                  "steps": ("amplitudes_deg", "period_s", "cycles"),
+                  "chirp": ("amplitude_deg", "f0_hz", "f1_hz", "duration_s"),
+                  "ramps": ("velocities_dps", "arc_deg"),
+                  "manoeuvre": ("seed", "duration_s", "amplitude_deg")}
+
+
+def _numbers(text: str) -> list[float]:
+    """A comma-separated list of numbers, such as 1,3,1.5 (the target robot checks them)."""
+    try:
+        return [float(piece) for piece in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give numbers separated by commas, "
+                                         "such as 1,3,1.5") from None
 
 
 def _motion_flags(parser: argparse.ArgumentParser) -> None:
@@ -195,8 +212,11 @@ def add_commands(sub: Subcommands) -> None:
     run = command(sub, "run", "run one experiment against the running lab",
                   "fixlab run sinusoid --amplitude-deg 5 --period-s 1",
                   "fixlab run ramp --velocity-dps 20 --frames 4",
+                  "fixlab run chirp --amplitude-deg 1 --f0-hz 0.2 --f1-hz 1 --duration-s 8",
                   details="The target robot moves the target, the recorder records the run "
-                  "as a session, and\nthe run's summary (visual error, gain, phase) is printed.")
+                  "as a session, and\nthe run's summary (visual error, gain, phase) is printed."
+                  "\nsteps, chirp, ramps and manoeuvre change during the run: for them the "
+                  "largest\nvisual error and whether the target was lost are printed.")
     motions = run.add_subparsers(dest="motion", required=True, metavar="MOTION")
     sine = command(motions, "sinusoid", "a sinusoidal target motion (section 4)",
                    "fixlab run sinusoid --amplitude-deg 5 --period-s 1 --cycles 6")
@@ -211,14 +231,43 @@ def add_commands(sub: Subcommands) -> None:
                       help="the target's angular velocity, in deg/s")
     ramp.add_argument("--arc-deg", type=float, default=20.0,
                       help="the arc it sweeps each way, in deg (default 20)")
-    for motion_parser in (sine, ramp):
+    steps = command(motions, "steps", "a sinusoid whose amplitude steps during the run",
+                    "fixlab run steps --amplitudes-deg 1,3,1.5 --period-s 1 --cycles 2")
+    steps.add_argument("--amplitudes-deg", type=_numbers, required=True,
+                       help="the amplitudes in turn, in deg, separated by commas")
+    steps.add_argument("--period-s", type=float, required=True, help="period, in s")
+    steps.add_argument("--cycles", type=int, default=4,
+                       help="periods at each amplitude (default 4; each change takes one more)")
+    chirp = command(motions, "chirp", "a sinusoid whose frequency sweeps from f0 to f1",
+                    "fixlab run chirp --amplitude-deg 1 --f0-hz 0.2 --f1-hz 1 --duration-s 8")
+    chirp.add_argument("--amplitude-deg", type=float, required=True,
+                       help="amplitude of the target's angle, in deg")
+    chirp.add_argument("--f0-hz", type=float, required=True, help="the starting frequency")
+    chirp.add_argument("--f1-hz", type=float, required=True, help="the final frequency")
+    chirp.add_argument("--duration-s", type=float, required=True,
+                       help="how long the sweep lasts, in s (rounded to whole cycles)")
+    ramps = command(motions, "ramps", "constant velocity, a new one on each leg of the arc",
+                    "fixlab run ramps --velocities-dps 5,15,8 --arc-deg 20")
+    ramps.add_argument("--velocities-dps", type=_numbers, required=True,
+                       help="one velocity per leg, in deg/s, separated by commas")
+    ramps.add_argument("--arc-deg", type=float, default=20.0,
+                       help="the arc each leg sweeps, in deg (default 20)")
+    manoeuvre = command(motions, "manoeuvre", "a random-but-seeded manoeuvring target",
+                        "fixlab run manoeuvre --seed 3 --duration-s 8 --amplitude-deg 2")
+    manoeuvre.add_argument("--seed", type=int, required=True,
+                           help="the seed (same seed, same trajectory)")
+    manoeuvre.add_argument("--duration-s", type=float, required=True,
+                           help="how long the motion lasts, in s (faded in and out)")
+    manoeuvre.add_argument("--amplitude-deg", type=float, required=True,
+                           help="the furthest the target goes from 0, in deg")
+    for motion_parser in (sine, ramp, steps, chirp, ramps, manoeuvre):
         motion_parser.add_argument("--focal-mm", type=float, default=PAPER.focal_mm,
                                    help=f"focal length, in mm (default {PAPER.focal_mm:g}, "
                                         "the paper's)")
         motion_parser.add_argument("--radius-m", type=float,
                                    help="radius of the target's circle, in m (default "
                                         f"{PAPER.sinusoid_radius_m:g} sinusoid, "
-                                        f"{PAPER.ramp_radius_m:g} ramp)")
+                                        f"{PAPER.ramp_radius_m:g} ramp and ramps)")
         motion_parser.add_argument("--frames", default="none",
                                    help="camera fields to record: none (default), all, or N "
                                         "(every N-th)")

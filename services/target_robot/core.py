@@ -253,7 +253,7 @@ def _reference_times(duration_s: float, dt_s: float, chunk: int = 2048) -> Itera
     """The control cycles' times 1 dt, 2 dt, ... through the motion, a chunk at a time."""
     steps = round(duration_s / dt_s)
     for first in range(1, steps + 1, chunk):
-        yield np.arange(first, min(first + chunk, steps + 1)) * dt_s
+        yield np.arange(first, min(first + chunk, steps + 1), dtype=np.float64) * dt_s
 
 
 def reference_needs(ref: Reference, dt_s: float) -> tuple[float, float, float]:
