@@ -196,7 +196,7 @@ def test_the_motion_is_the_reference_once_met(arms: dict[float, ArmKinematics],
     ref = reference(spec)
     assert ref is not None
     motion = [p for p in points(spec, arms[1.34]) if p.phase == "motion"]
-    t = (np.arange(len(motion)) + 1) * DT
+    t = (np.arange(len(motion), dtype=np.float64) + 1) * DT
     x, v, _ = ref.states(t)
     off = np.abs(np.array([p.arc_deg for p in motion]) - x)
     met = int(np.argmax(off < 1e-9))
