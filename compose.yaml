@@ -73,6 +73,21 @@ services:
       - router
     restart: unless-stopped
 
+  zoom-controller:
+    build: .
+    image: fixlab:latest
+    command: ["fixlab", "service", "zoom-controller", "--connect", "tls/router:7447",
+              "--tls-dir", "/run/secrets"]
+    environment:
+      RUST_LOG: "warn"
+    secrets:
+      - {source: ca, target: ca.crt}
+      - {source: zoom-controller-crt, target: zoom-controller.crt}
+      - {source: zoom-controller-key, target: zoom-controller.key}
+    depends_on:
+      - router
+    restart: unless-stopped
+
   vision:
     build: .
     image: fixlab:latest
@@ -177,6 +192,8 @@ secrets:
   analysis-key: {file: ./certs/analysis.key}
   world-crt: {file: ./certs/world.crt}
   world-key: {file: ./certs/world.key}
+  zoom-controller-crt: {file: ./certs/zoom-controller.crt}
+  zoom-controller-key: {file: ./certs/zoom-controller.key}
   target-robot-crt: {file: ./certs/target-robot.crt}
   target-robot-key: {file: ./certs/target-robot.key}
   vision-crt: {file: ./certs/vision.crt}

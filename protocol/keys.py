@@ -129,17 +129,24 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
             "target-robot", ("world", "recorder")),
     KeySpec("head_record", "head/record", "pub",
             "the paper's 565 Hz data record: HeadRecord (head clock)",
-            "head-controller", ("recorder", *RUN)),
+            "head-controller", ("recorder", "zoom-controller", *RUN)),
     KeySpec("head_events", "head/events", "pub",
             "the head stops or resumes commanding, and why: HeadEvent",
             "head-controller", ("recorder", *RUN)),
     KeySpec("head_zoom", "head/zoom", "queryable",
             "`focal_mm`: set the zoom through the head (refused outside the lens)",
-            "head-controller", RUN),
+            "head-controller", (*RUN, "zoom-controller")),
     KeySpec("head_law", "head/law", "queryable",
             "`law=p|predictive`: the head's control law from now on (its parameters the "
             "head's [head] configuration)",
             "head-controller", RUN),
+    KeySpec("zoom_auto", "zoom/auto", "queryable",
+            "`margin` (0, 1] [`focal_mm` to start from]: the zoom controller zooms from now "
+            "on (`off=1`: it stops) -> ZoomControlStatus JSON",
+            "zoom-controller", RUN),
+    KeySpec("zoom_status", "zoom/status", "pub",
+            "the zoom controller's estimate and decision, 10 Hz while active: "
+            "ZoomControlStatus", "zoom-controller", ("recorder", *RUN)),
     KeySpec("vision_error", "vision/error", "pub",
             "visual error per field: VisionError (vision clock)",
             "vision", ("head-controller", "recorder")),
@@ -334,6 +341,14 @@ class Keys:
     @property
     def head_zoom(self) -> str:
         return self._named("head_zoom")
+
+    @property
+    def zoom_auto(self) -> str:
+        return self._named("zoom_auto")
+
+    @property
+    def zoom_status(self) -> str:
+        return self._named("zoom_status")
 
     @property
     def head_law(self) -> str:

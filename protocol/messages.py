@@ -409,6 +409,22 @@ class ZoomReply(Message, frozen=True, kw_only=True, omit_defaults=True):
     binding: str = ""
 
 
+class ZoomControlStatus(Message, frozen=True, kw_only=True, omit_defaults=True):
+    """The zoom controller's decision (zoom/status, ten times a second while active; also
+    the reply to zoom/auto): the motion it estimated over its window, the focal length that
+    motion allows (`goal_focal_mm`), the one in use, and how many zooms it commanded."""
+
+    active: bool
+    margin: float
+    focal_mm: float
+    zooms: int
+    goal_focal_mm: float | None = None
+    amplitude_deg: float | None = None
+    freq_hz: float | None = None
+    velocity_dps: float | None = None
+    seen_error_deg: float | None = None
+
+
 class RecordEnvelope(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
     """What the recorder keeps beside each recorded message (on the channel
     `fixlab-recorder/envelope/<key>`, in EnvelopeBatch records, in the same order): the
@@ -492,6 +508,7 @@ STREAM_TYPES: Final[dict[str, type[Message]]] = {
     "head_record": HeadRecord,
     "vision_error": VisionError,
     "target_pose": TargetPose,
+    "zoom_status": ZoomControlStatus,
 }
 
 # Published keys that carry a struct that is not a Message (no stamp or seq of a sender).
@@ -505,4 +522,5 @@ REPLY_TYPES: Final[dict[str, type[msgspec.Struct]]] = {
     "analysis_bounds": BoundsReply,
     "analysis_zoom": ZoomReply,
     "analysis_model": ModelReply,
+    "zoom_auto": ZoomControlStatus,
 }

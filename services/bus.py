@@ -95,6 +95,12 @@ class Bus(Protocol):
     def ask_all(self, key_expr: str) -> list[Sample]:
         """The replies of every service answering `key_expr` (refusals left out)."""
 
+    # --- what a service that commands another needs -----------------------------------------
+
+    def ask(self, key: str, params: Mapping[str, str]) -> bytes:
+        """The reply of the service answering `key` to `params`; QueryError with what it
+        said when it refuses, or when nobody answers."""
+
 
 def key_matches(key_expr: str, key: str) -> bool:
     """Whether `key` is one of the keys `key_expr` names, as Zenoh matches them: `*` is one

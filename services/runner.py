@@ -247,6 +247,23 @@ class ServiceContext:
                                               timeout=2.0)
                 if reply.ok is not None]
 
+    def ask(self, key: str, params: Mapping[str, str]) -> bytes:
+        """The first reply within 2 s (values may hold no ';' or '=': plain numbers do)."""
+        selector = key + ("?" + ";".join(f"{k}={v}" for k, v in params.items())
+                          if params else "")
+        for reply in self.session.get(selector, timeout=2.0):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            if reply.err is not None:
+                payload = reply.err.payload.to_bytes()
+                try:
+                    refused = decode(payload, ErrorReply)
+                except DecodeError:
+                    refused = ErrorReply(error=payload.decode(errors="replace"))
+                raise QueryError(refused.error, parameter=refused.parameter,
+                                 allowed=refused.allowed, kind=refused.kind)
+        raise QueryError(f"nobody answered {key}")
+
     # --- Zenoh itself (for this module and the analysis service) -------------------------
 
     def declare_queryable(

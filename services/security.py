@@ -34,7 +34,7 @@ from services.home import fixlab_home
 ROUTER: Final = "router"
 # Every identity the lab's CA signs: the services compose.yaml runs, and the CLI's.
 SERVICES: Final = ("router", "world", "target-robot", "vision", "head-controller",
-                   "recorder", "analysis")
+                   "recorder", "analysis", "zoom-controller")
 IDENTITIES: Final = (*SERVICES, ADMIN)
 CA_NAME: Final = "ca"
 # Names a client may dial the router by: loopback, and its compose host name.
@@ -274,6 +274,9 @@ def identity_rules(prefix: str) -> dict[str, list[Rule]]:
     commands = [_key_expr(prefix, spec.suffix) for spec in rows
                 if spec.kind == "queryable" and spec.name not in READ_ONLY_QUERIES]
     rules[ADMIN].append(Rule("admin-commands", ("query",), ("ingress",), tuple(commands)))
+    # The zoom controller zooms through the head, as a run does (and commands nothing else).
+    rules["zoom-controller"].append(Rule("zoom-controller-zooms", ("query",), ("ingress",),
+                                         (keys.head_zoom,)))
     # The CLI replays sessions under the replay prefix (never the live one unless --live,
     # which the rules above then still limit to what admin may send).
     rules[ADMIN].append(Rule("admin-replays", ("put", "delete"), ("ingress",),

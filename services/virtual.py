@@ -64,6 +64,7 @@ from services.virtual_bus import Scheduler, VirtualNetwork
 from services.virtual_timing import VirtualTiming as VirtualTiming
 from services.vision.core import TargetTracker, VisionLoop
 from services.world.core import RendererChoice, WorldHealth, WorldLoop
+from services.zoom_control.core import CYCLE_S, ZoomLoop
 from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
 from sim.renderers import sim_world, virtual_sapien
@@ -76,6 +77,7 @@ CLIENT = "virtual-engine"  # the engine's recorder/client token
 CLOCKS: Mapping[str, tuple[float, float]] = {  # service -> (offset_s, drift_ppm)
     "world": (0.0, 0.0), "vision": (-250.0, -20.0), "head-controller": (1000.0, 150.0),
     "target-robot": (42.0, 50.0), "recorder": (7.0, -10.0),
+    "zoom-controller": (-3.0, 30.0),
 }
 
 
@@ -137,6 +139,7 @@ class VirtualLab:
         self._build_vision()
         self._build_head()
         self._build_robot(arm_limit_scale)
+        self._build_zoom_controller()
         # What the engine itself watches, as `fixlab run` does (on the time line's clock).
         self._client = self.network.endpoint(ServiceClock(source=lambda: sched.now_s))
         self._build_recorder()
@@ -253,6 +256,14 @@ class VirtualLab:
                                            self.robot, clock.now_s)
         self.scheduler.every(clock.source_elapsed(1.0 / CONTROL_RATE_HZ),
                              self.timing.robot_phase_s, lambda: loop.cycle(clock.now_s()))
+
+    def _build_zoom_controller(self) -> None:
+        clock = self.clocks["zoom-controller"]
+        self.zoom_loop = loop = ZoomLoop(self.network.endpoint(clock), self.keys,
+                                         self.config.model, self.config.optics,
+                                         self.world.focal_mm)
+        self.scheduler.every(clock.source_elapsed(CYCLE_S), CYCLE_S,
+                             lambda: loop.cycle(clock.now_s()))
 
     # --- the recorder, and what each service says of its configuration -------------------
 

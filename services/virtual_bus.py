@@ -199,6 +199,14 @@ class VirtualBus:
     def is_alive(self, key: str) -> bool:
         return key in self.network.alive
 
+    def ask(self, key: str, params: Mapping[str, str]) -> bytes:
+        handler = self.network.answers.get(key)
+        if handler is None:
+            raise QueryError(f"nobody answered {key}")
+        out = handler(params)
+        return (encode(out) if isinstance(out, msgspec.Struct)
+                else out.encode() if isinstance(out, str) else out)
+
     def ask_all(self, key_expr: str) -> list[Sample]:
         replies = []
         for key, handler in self.network.answers.items():

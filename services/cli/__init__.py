@@ -35,7 +35,8 @@ SERVICE_MODULES: dict[str, str] = {
     "router": "services.router", "analysis": "services.analysis_service",
     "world": "services.world",
     "vision": "services.vision", "head-controller": "services.head",
-    "target-robot": "services.target_robot", "recorder": "services.recorder"}
+    "target-robot": "services.target_robot", "recorder": "services.recorder",
+    "zoom-controller": "services.zoom_control"}
 
 
 def service_module(name: str) -> ModuleType:

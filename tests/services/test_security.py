@@ -99,9 +99,14 @@ def test_only_the_owners_may_command() -> None:
         may = {i for i in security.IDENTITIES if key in _allowed(acl, i, "put", "ingress")}
         assert may == owners, key
     for key in (KEYS.analysis_load, KEYS.recorder_stop, KEYS.recorder_start,
-                KEYS.target_motion, KEYS.head_zoom):
+                KEYS.target_motion, KEYS.zoom_auto):
         may = {i for i in security.IDENTITIES if key in _allowed(acl, i, "query", "ingress")}
         assert may == {"admin"}, key
+    # The zoom controller zooms through the head, and commands nothing else.
+    assert {i for i in security.IDENTITIES
+            if KEYS.head_zoom in _allowed(acl, i, "query", "ingress")} == {
+        "admin", "zoom-controller"}
+    assert _allowed(acl, "zoom-controller", "put", "ingress") == {KEYS.zoom_status}
     for key in (KEYS.analysis_bounds, KEYS.recorder_sessions, KEYS.config_all):
         assert all(key in _allowed(acl, i, "query", "ingress") for i in security.IDENTITIES)
     # Each service may declare only its own liveliness token.

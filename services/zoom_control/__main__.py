@@ -1,0 +1,5 @@
+import sys
+
+from services.zoom_control import cli
+
+sys.exit(cli())

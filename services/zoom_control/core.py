@@ -1,0 +1,212 @@
+"""The zoom controller's pure core: the paper's section 6 done online.
+
+"The zoom control can be done dynamically, responding to changes in the target motion and
+assuring that the motion is always safely contained in the resulting field of view."
+
+From the head's record it reconstructs the target as the paper does (the target at t is
+the pan at t plus the visual error reported T_V later, over K_V), and over a sliding window
+fits it with a sinusoid plus a constant velocity (least squares over a grid of
+frequencies). Under the analysis model that motion gives a visual error of A |1 - G(w)|
+plus v T / K (both at once: the sum bounds it); the longest focal length whose margin x
+FOV/2 holds that error (analysis.bounds.recommend_zoom) is the goal. A motion beyond the
+pan motor's limits (analysis/saturation.py) is one the linear prediction does not describe:
+the goal is then the widest focal length. The visual error actually seen in the window is
+a floor on the prediction (the model can be wrong; the record cannot).
+
+It zooms out at once when the goal falls below the focal length in use, and in slowly when
+it rises: only after the goal has stayed above for HOLD_IN_S, and by at most ZOOM_IN_PER_S a
+second.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from analysis.bounds import NotTrackable, ramp_error_deg, recommend_zoom, sinusoid_error_deg
+from analysis.saturation import ramp_motor_bound_dps, sinusoid_motor_bound
+from protocol.keys import Keys
+from protocol.messages import FixationModel, HeadRecord, Optics, ZoomControlStatus
+from services.bus import Bus, Sequences, messages
+from services.params import QueryError, number, only
+
+WINDOW_S = 3.0  # the motion is estimated over this much of the record
+MIN_WINDOW_S = 1.0  # ... and not before this much of it has come
+SAMPLE_EVERY_S = 1.0 / 60.0  # the record is thinned to about the field rate
+FREQUENCIES_HZ = np.geomspace(0.1, 5.0, 80)  # the sinusoid fit's grid
+HOLD_IN_S = 1.0
+ZOOM_IN_PER_S = 0.25  # at most +25 % of focal length a second when zooming in
+MIN_CHANGE = 0.01  # a goal within 1 % of the focal length in use changes nothing
+DEFAULT_MARGIN = 0.7
+CYCLE_S = 0.1  # the controller decides ten times a second
+
+
+@dataclass(frozen=True, slots=True)
+class MotionEstimate:
+    """The target motion over the window: a sinusoid (amplitude, frequency) on top of a
+    constant velocity, and the largest visual error the record saw."""
+
+    amplitude_deg: float
+    freq_hz: float
+    velocity_dps: float
+    seen_error_deg: float
+
+
+def estimate_motion(t_s: np.ndarray, target_deg: np.ndarray, seen_error_deg: float
+                    ) -> MotionEstimate:
+    """Least squares of target = a sin(wt) + b cos(wt) + v t + c over FREQUENCIES_HZ: the
+    frequency with the smallest residual, its amplitude and the velocity."""
+    t = t_s - t_s[0]
+    best: tuple[float, float, float, float] | None = None  # (residual, A, f, v)
+    ones = np.ones_like(t)
+    for freq_hz in FREQUENCIES_HZ:
+        w = 2.0 * math.pi * freq_hz
+        basis = np.column_stack((np.sin(w * t), np.cos(w * t), t, ones))
+        coef, residual, _, _ = np.linalg.lstsq(basis, target_deg, rcond=None)
+        r = float(residual[0]) if residual.size else float(
+            np.sum((basis @ coef - target_deg) ** 2))
+        if best is None or r < best[0]:
+            best = (r, float(math.hypot(coef[0], coef[1])), float(freq_hz), float(coef[2]))
+    assert best is not None
+    return MotionEstimate(amplitude_deg=best[1], freq_hz=best[2], velocity_dps=best[3],
+                          seen_error_deg=seen_error_deg)
+
+
+def predicted_error_deg(model: FixationModel, motion: MotionEstimate) -> float:
+    """The visual error the model predicts for the motion, never less than the one seen;
+    infinite for a motion beyond the motor's limits (no focal length is then safe)."""
+    motor = sinusoid_motor_bound(model, motion.freq_hz)
+    if (motion.amplitude_deg > motor.max_amplitude_deg
+            or abs(motion.velocity_dps) > ramp_motor_bound_dps(model)):
+        return math.inf
+    error = (sinusoid_error_deg(model, motion.freq_hz, motion.amplitude_deg)
+             + ramp_error_deg(model, motion.velocity_dps))
+    return max(error, motion.seen_error_deg)
+
+
+def goal_focal_mm(optics: Optics, error_deg: float, margin: float) -> float:
+    """The longest focal length whose margin x FOV/2 holds `error_deg` (the widest when
+    none does)."""
+    if not math.isfinite(error_deg):
+        return optics.focal_min_mm
+    try:
+        return recommend_zoom(optics, predicted_error_deg=error_deg, margin=margin).focal_mm
+    except NotTrackable:
+        return optics.focal_min_mm
+
+
+@dataclass
+class ZoomPolicy:
+    """Out at once, in slowly (module docstring)."""
+
+    optics: Optics
+    margin: float = DEFAULT_MARGIN
+    _above_since_s: float | None = None
+
+    def next_focal_mm(self, goal_mm: float, current_mm: float, now_s: float,
+                      elapsed_s: float) -> float | None:
+        """The focal length to command now (None: keep the one in use)."""
+        if goal_mm < current_mm * (1 - MIN_CHANGE):
+            self._above_since_s = None
+            return goal_mm
+        if goal_mm <= current_mm * (1 + MIN_CHANGE):
+            self._above_since_s = None
+            return None
+        if self._above_since_s is None:
+            self._above_since_s = now_s
+        if now_s - self._above_since_s < HOLD_IN_S:
+            return None
+        return min(goal_mm, current_mm * (1 + ZOOM_IN_PER_S * elapsed_s), self.optics.focal_max_mm)
+
+
+class ZoomLoop:
+    """The zoom controller over a Bus, the same in both engines: it takes the head's
+    record, and while a run has asked for it (`zoom/auto?margin=M`, `zoom/auto?off=1`)
+    `cycle(now_s)` every CYCLE_S estimates the motion and zooms through head/zoom. It
+    publishes what it decided on zoom/status."""
+
+    def __init__(self, bus: Bus, keys: Keys, model: FixationModel, optics: Optics,
+                 focal_mm: float) -> None:
+        self.bus, self.keys, self.model, self.optics = bus, keys, model, optics
+        self.focal_mm = focal_mm  # what it last commanded (or the lab's start)
+        self._seq = Sequences()
+        self._records = bus.take(keys.head_record, HeadRecord)
+        self._samples: deque[tuple[float, float, float]] = deque()  # (t, pan, error)
+        self.policy: ZoomPolicy | None = None  # None: idle
+        self._last_cycle_s: float | None = None
+        self.zooms = 0
+        self.estimate: MotionEstimate | None = None
+        bus.answer(keys.zoom_auto, self._auto_query)
+
+    def _auto_query(self, params: Mapping[str, str]) -> ZoomControlStatus:
+        only(params, ("margin", "off", "focal_mm"))
+        if "off" in params:
+            self.policy = None
+        else:
+            margin = (number(params, "margin", allowed="(0, 1]", within=(0.0, 1.0))
+                      if "margin" in params else DEFAULT_MARGIN)
+            if margin <= 0:
+                raise QueryError("margin must be in (0, 1]", parameter="margin",
+                                 allowed="(0, 1]")
+            if "focal_mm" in params:  # the focal length the run starts at
+                self.focal_mm = number(params, "focal_mm", allowed=self.optics.lens_range,
+                                       within=(self.optics.focal_min_mm,
+                                               self.optics.focal_max_mm))
+            self.policy = ZoomPolicy(self.optics, margin)
+            self._samples.clear()
+            self.estimate = None
+        return self.status(self._last_cycle_s or 0.0)
+
+    def status(self, now_s: float, goal_mm: float | None = None) -> ZoomControlStatus:
+        e = self.estimate
+        return ZoomControlStatus(
+            stamp_s=now_s, seq=self._seq.next(self.keys.zoom_status),
+            active=self.policy is not None,
+            margin=self.policy.margin if self.policy is not None else 0.0,
+            focal_mm=self.focal_mm, goal_focal_mm=goal_mm, zooms=self.zooms,
+            amplitude_deg=e.amplitude_deg if e else None, freq_hz=e.freq_hz if e else None,
+            velocity_dps=e.velocity_dps if e else None,
+            seen_error_deg=e.seen_error_deg if e else None)
+
+    def cycle(self, now_s: float) -> None:
+        """Take the record that came, and (when active) decide and zoom."""
+        elapsed_s = CYCLE_S if self._last_cycle_s is None else now_s - self._last_cycle_s
+        self._last_cycle_s = now_s
+        last_t = self._samples[-1][0] if self._samples else -math.inf
+        for record in messages(self._records.all()):
+            if record.tracking and record.stamp_s - last_t >= SAMPLE_EVERY_S:
+                self._samples.append((record.stamp_s, record.pan_deg, record.visual_error_deg))
+                last_t = record.stamp_s
+        # (on the head's clock, which the record is stamped on: not this service's)
+        while self._samples and self._samples[0][0] < self._samples[-1][0] - WINDOW_S:
+            self._samples.popleft()
+        if self.policy is None:
+            return
+        goal = self._goal(now_s)
+        if goal is not None:
+            focal = self.policy.next_focal_mm(goal, self.focal_mm, now_s, elapsed_s)
+            if focal is not None:
+                self.bus.ask(self.keys.head_zoom, {"focal_mm": repr(round(focal, 3))})
+                self.focal_mm = round(focal, 3)
+                self.zooms += 1
+        self.bus.publish(self.keys.zoom_status, self.status(now_s, goal))
+
+    def _goal(self, now_s: float) -> float | None:
+        """The focal length the motion in the window allows (None: too little record)."""
+        if not self._samples or self._samples[-1][0] - self._samples[0][0] < MIN_WINDOW_S:
+            return None
+        t, pan, error = (np.array(column) for column in zip(*self._samples, strict=True))
+        # The paper's reconstruction: the target at t - T_V is the pan then plus the error
+        # reported at t (over K_V).
+        exposure_t = t - self.model.T_V_s
+        target = np.interp(exposure_t, t, pan) + error / self.model.K_V
+        keep = exposure_t >= t[0]
+        self.estimate = estimate_motion(exposure_t[keep], target[keep],
+                                        float(np.max(np.abs(error))) / self.model.K_V)
+        assert self.policy is not None
+        return goal_focal_mm(self.optics, predicted_error_deg(self.model, self.estimate),
+                             self.policy.margin)

@@ -1,0 +1,92 @@
+"""The zoom controller (services/zoom_control/core.py): its estimate of the target motion,
+its policy (out at once, in slowly), and whole virtual runs with it on: no loss, the zoom
+changed, and the settled focal length the one `analysis/zoom` recommends."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from analysis.bounds import recommend_zoom, sinusoid_error_deg
+from protocol.codec import decode
+from protocol.messages import FixationModel, Optics, ZoomControlStatus
+from services.params import QueryError
+from services.virtual import VirtualLab
+from services.zoom_control.core import (
+    HOLD_IN_S,
+    ZOOM_IN_PER_S,
+    ZoomPolicy,
+    estimate_motion,
+    goal_focal_mm,
+    predicted_error_deg,
+)
+
+MODEL = FixationModel()
+OPTICS = Optics()
+
+
+def test_the_estimate_finds_amplitude_frequency_and_velocity() -> None:
+    t = np.arange(0.0, 3.0, 1 / 60)
+    target = 2.0 * np.sin(2 * math.pi * 0.8 * t + 0.3) + 5.0 * t - 1.0
+    estimate = estimate_motion(t, target, seen_error_deg=0.5)
+    assert estimate.amplitude_deg == pytest.approx(2.0, rel=0.03)
+    assert estimate.freq_hz == pytest.approx(0.8, rel=0.04)
+    assert estimate.velocity_dps == pytest.approx(5.0, rel=0.03)
+
+
+def test_the_prediction_is_the_models_floored_by_what_was_seen_and_the_motor() -> None:
+    t = np.arange(0.0, 3.0, 1 / 60)
+    estimate = estimate_motion(t, 3.0 * np.sin(2 * math.pi * 1.0 * t), seen_error_deg=0.1)
+    assert predicted_error_deg(MODEL, estimate) == pytest.approx(  # (+ a velocity of ~0)
+        sinusoid_error_deg(MODEL, estimate.freq_hz, estimate.amplitude_deg), rel=1e-3)
+    floored = estimate_motion(t, 0.1 * np.sin(2 * math.pi * 1.0 * t), seen_error_deg=1.5)
+    assert predicted_error_deg(MODEL, floored) == 1.5
+    # 3 deg at 2 Hz is beyond the motor's acceleration: the widest focal length.
+    beyond = estimate_motion(t, 3.0 * np.sin(2 * math.pi * 2.0 * t), seen_error_deg=0.1)
+    assert predicted_error_deg(MODEL, beyond) == math.inf
+    assert goal_focal_mm(OPTICS, math.inf, 0.7) == OPTICS.focal_min_mm
+
+
+def test_out_at_once_in_slowly() -> None:
+    policy = ZoomPolicy(OPTICS, 0.7)
+    assert policy.next_focal_mm(30.0, 60.0, now_s=0.0, elapsed_s=0.1) == 30.0
+    assert policy.next_focal_mm(100.0, 30.0, now_s=1.0, elapsed_s=0.1) is None  # held
+    assert policy.next_focal_mm(100.0, 30.0, now_s=1.0 + HOLD_IN_S / 2, elapsed_s=0.1) is None
+    step = policy.next_focal_mm(100.0, 30.0, now_s=1.0 + HOLD_IN_S, elapsed_s=0.1)
+    assert step == pytest.approx(30.0 * (1 + ZOOM_IN_PER_S * 0.1))
+    assert policy.next_focal_mm(30.1, 30.0, now_s=3.0, elapsed_s=0.1) is None  # within 1 %
+
+
+def _auto_run(lab: VirtualLab, params: dict[str, str], margin: float = 0.7
+              ) -> tuple[bool, list[ZoomControlStatus]]:
+    statuses = lab._client.take(lab.keys.zoom_status, ZoomControlStatus)
+    lab.network.query(lab.keys.zoom_auto, {"margin": repr(margin), "focal_mm": "24.5"})
+    result = lab.run(params, focal_mm=24.5, folder=None, name="auto")
+    lab.network.query(lab.keys.zoom_auto, {"off": "1"})
+    return result.summary.lost, [m.message for m in statuses.all()]
+
+
+def test_a_constant_sinusoid_settles_where_analysis_zoom_says() -> None:
+    lab = VirtualLab.started()
+    lost, statuses = _auto_run(lab, {"kind": "sinusoid", "amplitude_deg": "4.0",
+                                     "period_s": "2.0", "cycles": "6"})
+    assert not lost
+    assert lab.zoom_loop.zooms >= 2
+    recommended = recommend_zoom(OPTICS, predicted_error_deg=sinusoid_error_deg(
+        lab.config.model, 0.5, 4.0), margin=0.7).focal_mm
+    settled = statuses[-1].focal_mm
+    assert settled == pytest.approx(recommended, rel=0.10)
+
+
+def test_bad_margins_get_clear_errors() -> None:
+    lab = VirtualLab(VirtualLab.started().config)
+    for margin in ("0", "1.5", "-0.2", "nan", "0x1"):
+        with pytest.raises(QueryError) as refused:
+            lab.network.query(lab.keys.zoom_auto, {"margin": margin})
+        assert refused.value.parameter == "margin" and refused.value.allowed == "(0, 1]"
+    with pytest.raises(QueryError, match="unknown"):
+        lab.network.query(lab.keys.zoom_auto, {"speed": "1"})
+    reply = lab._client.ask(lab.keys.zoom_auto, {"off": "1"})
+    assert decode(reply, ZoomControlStatus).active is False
