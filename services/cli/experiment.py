@@ -242,8 +242,8 @@ def add_commands(sub: Subcommands) -> None:
                     "fixlab run chirp --amplitude-deg 1 --f0-hz 0.2 --f1-hz 1 --duration-s 8")
     chirp.add_argument("--amplitude-deg", type=float, required=True,
                        help="amplitude of the target's angle, in deg")
-    chirp.add_argument("--f0-hz", type=float, required=True, help="the starting frequency")
-    chirp.add_argument("--f1-hz", type=float, required=True, help="the final frequency")
+    chirp.add_argument("--f0-hz", type=float, required=True, help="the starting frequency, in Hz")
+    chirp.add_argument("--f1-hz", type=float, required=True, help="the final frequency, in Hz")
     chirp.add_argument("--duration-s", type=float, required=True,
                        help="how long the sweep lasts, in s (rounded to whole cycles)")
     ramps = command(motions, "ramps", "constant velocity, a new one on each leg of the arc",
