@@ -23,7 +23,9 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Mapping
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -130,8 +132,10 @@ class ZoomLoop:
     publishes what it decided on zoom/status."""
 
     def __init__(self, bus: Bus, keys: Keys, model: FixationModel, optics: Optics,
-                 focal_mm: float) -> None:
+                 focal_mm: float, *, lock: AbstractContextManager[Any] | None = None) -> None:
         self.bus, self.keys, self.model, self.optics = bus, keys, model, optics
+        # (live: queries come on Zenoh's threads while the loop's thread cycles)
+        self._lock = lock or nullcontext()
         self.focal_mm = focal_mm  # what it last commanded (or the lab's start)
         self._seq = Sequences()
         self._records = bus.take(keys.head_record, HeadRecord)
@@ -143,6 +147,10 @@ class ZoomLoop:
         bus.answer(keys.zoom_auto, self._auto_query)
 
     def _auto_query(self, params: Mapping[str, str]) -> ZoomControlStatus:
+        with self._lock:
+            return self._auto(params)
+
+    def _auto(self, params: Mapping[str, str]) -> ZoomControlStatus:
         only(params, ("margin", "off", "focal_mm"))
         if "off" in params:
             self.policy = None
@@ -174,6 +182,10 @@ class ZoomLoop:
 
     def cycle(self, now_s: float) -> None:
         """Take the record that came, and (when active) decide and zoom."""
+        with self._lock:
+            self._cycle(now_s)
+
+    def _cycle(self, now_s: float) -> None:
         elapsed_s = CYCLE_S if self._last_cycle_s is None else now_s - self._last_cycle_s
         self._last_cycle_s = now_s
         last_t = self._samples[-1][0] if self._samples else -math.inf
