@@ -263,11 +263,13 @@ class RouterGone(RunError):
 def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *,
                    focal_mm: float, progress: bool = True, record: bool = True,
                    frames: int = 0, limits: RunLimits = DEFAULT_LIMITS,
-                   law: str | None = None) -> RunResult:
+                   law: str | None = None, zoom_margin: float | None = None) -> RunResult:
     """Run one motion, recording it as a session when a recorder runs, and summarize it:
     its plan (services.plans.run_plan; the live lab waits for the target in view instead
-    of settling), carried out over Zenoh, under `law` (None: the head's own)."""
-    plan = run_plan(run_of(params, focal_mm, law), record=record, frames=frames, settle_s=0.0)
+    of settling), carried out over Zenoh, under `law` (None: the head's own), zoomed by the
+    zoom controller with `zoom_margin` (None: at focal_mm throughout)."""
+    plan = run_plan(run_of(params, focal_mm, law, zoom_margin), record=record, frames=frames,
+                    settle_s=0.0)
     return carry_out(session, keys, plan, progress=progress, limits=limits)
 
 
@@ -324,6 +326,19 @@ class LiveEngine:
 
     def settle(self, duration_s: float) -> None:
         time.sleep(duration_s)
+
+    def auto_zoom(self, margin: float | None, focal_mm: float) -> None:
+        selector = (f"{self.keys.zoom_auto}?off=1" if margin is None else
+                    f"{self.keys.zoom_auto}?margin={margin!r};focal_mm={focal_mm!r}")
+        answers = query(self.session, selector, timeout_s=5.0)
+        if margin is None:
+            return  # (stopping: whatever it answers, the run's outcome stands)
+        if not answers:
+            raise RunError("no zoom controller answers zoom/auto: is it running "
+                           "(`fixlab status`)?", 2, refused=True)
+        if answers[0].ok is None:
+            raise RunError(f"auto zoom refused: {error_text(answers[0].error)}", 2,
+                           refused=True)
 
     def open_session(self, step: OpenSession) -> None:
         if "recorder" in self.watcher.alive:

@@ -94,6 +94,9 @@ class RunStep:
     params: dict[str, str]
     focal_mm: float
     law: str | None = None  # the head's control law for the run (None: the one it runs)
+    # The zoom controller's margin when it zooms during the run (None: the zoom stays at
+    # focal_mm, where an auto-zoomed run starts).
+    zoom_margin: float | None = None
 
     @property
     def kind(self) -> str:
@@ -103,7 +106,9 @@ class RunStep:
     def experiment(self) -> dict[str, str]:
         """What the run's session records of it."""
         return {**self.params, "focal_mm": repr(self.focal_mm),
-                **({"law": self.law} if self.law is not None else {})}
+                **({"law": self.law} if self.law is not None else {}),
+                **({"zoom": "auto", "zoom_margin": repr(self.zoom_margin)}
+                   if self.zoom_margin is not None else {})}
 
 
 def run_name(params: dict[str, str], focal_mm: float, suffix: str = "") -> str:
@@ -122,10 +127,14 @@ def run_name(params: dict[str, str], focal_mm: float, suffix: str = "") -> str:
     return f"{params['kind']}-{motion}-{focal_mm:g}mm{suffix}"
 
 
-def run_of(params: dict[str, str], focal_mm: float, law: str | None = None) -> RunStep:
+def run_of(params: dict[str, str], focal_mm: float, law: str | None = None,
+           zoom_margin: float | None = None) -> RunStep:
     """The run a user asked for (`fixlab run`): these motion parameters at this zoom, under
-    `law` (None: the head's own)."""
-    return RunStep(run_name(params, focal_mm), dict(params), focal_mm, law)
+    `law` (None: the head's own), zoomed by the zoom controller with `zoom_margin` (None:
+    the zoom stays)."""
+    suffix = "" if zoom_margin is None else "-autozoom"
+    return RunStep(run_name(params, focal_mm, suffix), dict(params), focal_mm, law,
+                   zoom_margin)
 
 
 # --- one run as a plan of typed steps, which either engine carries out --------------------
@@ -143,6 +152,15 @@ class SetZoom:
     """Zoom through the head controller and wait for a field at the new focal length."""
 
     focal_mm: float
+
+
+@dataclass(frozen=True, slots=True)
+class AutoZoom:
+    """Have the zoom controller zoom from now on, from `focal_mm` with `margin` (None: it
+    stops, and the zoom stays where it is)."""
+
+    margin: float | None
+    focal_mm: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,7 +197,8 @@ class CloseSession:
     session this way whatever happened, marked failed, refused or aborted)."""
 
 
-PlanStep = SetLaw | SetZoom | Settle | OpenSession | StartMotion | AwaitMotionEnd | CloseSession
+PlanStep = (SetLaw | SetZoom | AutoZoom | Settle | OpenSession | StartMotion | AwaitMotionEnd
+            | CloseSession)
 SETTLE_S = 0.5
 
 
@@ -192,8 +211,12 @@ def run_plan(run: RunStep, *, record: bool = True, frames: int = 0,
     yield Settle(settle_s)
     if record:
         yield OpenSession(run.name, run.experiment, frames)
+    if run.zoom_margin is not None:
+        yield AutoZoom(run.zoom_margin, run.focal_mm)
     yield StartMotion(run.params)
     yield AwaitMotionEnd()
+    if run.zoom_margin is not None:
+        yield AutoZoom(None)
     if record:
         yield CloseSession()
 
@@ -223,6 +246,9 @@ class Engine(Protocol):
     def settle(self, duration_s: float) -> None:
         """Let the loop run this long."""
 
+    def auto_zoom(self, margin: float | None, focal_mm: float) -> None:
+        """Start the zoom controller from `focal_mm` with `margin`, or stop it (None)."""
+
     def open_session(self, step: OpenSession) -> None:
         """Start the run's session (or say why the run is not recorded)."""
 
@@ -248,6 +274,7 @@ def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
     outcome, reason = "failed", ""
     result: RunResult | None = None
     failure: RunError | None = None
+    zooming = False  # the zoom controller is on: it is stopped whatever happens
     try:
         for step in plan:
             if isinstance(step, SetLaw):
@@ -257,6 +284,9 @@ def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
                 focal_mm = step.focal_mm
             elif isinstance(step, Settle):
                 engine.settle(step.duration_s)
+            elif isinstance(step, AutoZoom):
+                engine.auto_zoom(step.margin, step.focal_mm)
+                zooming = step.margin is not None
             elif isinstance(step, OpenSession):
                 engine.open_session(step)
             elif isinstance(step, StartMotion):
@@ -278,6 +308,8 @@ def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
         outcome, reason = "aborted", "interrupted (Ctrl-C)"
         raise
     finally:
+        if zooming:
+            engine.auto_zoom(None, 0.0)
         result = _close(engine, outcome, reason, result, failure)
     assert result is not None, "a plan ends with AwaitMotionEnd"
     return result

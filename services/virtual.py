@@ -352,11 +352,12 @@ class VirtualLab:
             self.timings.events += self.scheduler.events - events0
 
     def run(self, params: Mapping[str, str], *, focal_mm: float, folder: Path | None,
-            name: str, frames: int = 0, settle_s: float = SETTLE_S) -> RunResult:
+            name: str, frames: int = 0, settle_s: float = SETTLE_S,
+            zoom_margin: float | None = None) -> RunResult:
         """One experiment (services.plans.run_plan); with `folder`, recorded there as a
         session. MotionRefused when the zoom or the motion is refused (nothing is recorded
         then)."""
-        run = RunStep(name, dict(params), focal_mm)
+        run = RunStep(name, dict(params), focal_mm, zoom_margin=zoom_margin)
         plan = run_plan(run, record=folder is not None, frames=frames, settle_s=settle_s)
         try:
             return self.carry_out(plan, folder=folder)
@@ -389,6 +390,10 @@ class VirtualLab:
 
     def settle(self, duration_s: float) -> None:
         self.advance(duration_s)
+
+    def auto_zoom(self, margin: float | None, focal_mm: float) -> None:
+        self._ask(self.keys.zoom_auto, {"off": "1"} if margin is None else
+                  {"margin": repr(margin), "focal_mm": repr(focal_mm)}, "auto zoom")
 
     def open_session(self, step: OpenSession) -> None:
         self._timing = None  # this run's, once its motion is followed

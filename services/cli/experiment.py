@@ -131,7 +131,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         result = run_experiment(session, Keys(prefix), params, focal_mm=args.focal_mm,
                                 progress=not args.quiet, record=not args.no_record,
-                                frames=frames, law=args.law)
+                                frames=frames, law=args.law,
+                                zoom_margin=None if args.zoom != "auto" else args.margin)
     except RunError as exc:
         print(f"fixlab run: FAILED: {exc}" if exc.exit_code == 1 else f"fixlab run: {exc}",
               file=sys.stderr)
@@ -150,6 +151,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         session.close()
     print(report(result))
     return 0
+
+
+def _margin(text: str) -> float:
+    """A margin in (0, 1] (argparse says what is wrong)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text} is not in (0, 1]")
+    return value
 
 
 # The target robot's parameters each motion of `fixlab run` passes (as its flags' names).
@@ -275,6 +287,14 @@ def add_commands(sub: Subcommands) -> None:
                                    help="the head's control law for this run: p (the paper's "
                                         "u = K_C e) or predictive (default: the one the head "
                                         "runs, its [head] law); recorded in the session")
+        motion_parser.add_argument("--zoom", choices=("fixed", "auto"), default="fixed",
+                                   help="fixed (default): the whole run at --focal-mm; auto: "
+                                        "the zoom controller zooms during the motion, from "
+                                        "--focal-mm, keeping the visual error within --margin "
+                                        "x FOV/2")
+        motion_parser.add_argument("--margin", type=_margin, default=0.7,
+                                   help="with --zoom auto: the fraction of FOV/2 the predicted "
+                                        "visual error may use, in (0, 1] (default 0.7)")
         motion_parser.add_argument("--no-record", action="store_true",
                                    help="do not record this run as a session")
         motion_parser.add_argument("--quiet", action="store_true", help="no progress display")

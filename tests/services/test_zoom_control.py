@@ -62,9 +62,8 @@ def test_out_at_once_in_slowly() -> None:
 def _auto_run(lab: VirtualLab, params: dict[str, str], margin: float = 0.7
               ) -> tuple[bool, list[ZoomControlStatus]]:
     statuses = lab._client.take(lab.keys.zoom_status, ZoomControlStatus)
-    lab.network.query(lab.keys.zoom_auto, {"margin": repr(margin), "focal_mm": "24.5"})
-    result = lab.run(params, focal_mm=24.5, folder=None, name="auto")
-    lab.network.query(lab.keys.zoom_auto, {"off": "1"})
+    result = lab.run(params, focal_mm=24.5, folder=None, name="auto", zoom_margin=margin)
+    assert not lab.zoom_loop.policy, "the plan stops the zoom controller at the motion's end"
     return result.summary.lost, [m.message for m in statuses.all()]
 
 
@@ -78,6 +77,29 @@ def test_a_constant_sinusoid_settles_where_analysis_zoom_says() -> None:
         lab.config.model, 0.5, 4.0), margin=0.7).focal_mm
     settled = statuses[-1].focal_mm
     assert settled == pytest.approx(recommended, rel=0.10)
+
+
+def test_an_amplitude_step_zooms_out_at_once_and_never_loses_the_target() -> None:
+    lab = VirtualLab.started()
+    lost, statuses = _auto_run(lab, {"kind": "steps", "amplitudes_deg": "0.5,3,0.5",
+                                     "period_s": "1.0", "cycles": "4"})
+    assert not lost
+    focal = [s.focal_mm for s in statuses]
+    drops = [later / max(focal[:i + 1]) for i, later in enumerate(focal)]
+    assert min(drops) < 0.95, focal[::10]  # zoomed in for 0.5 deg, out for the 3 deg
+    assert lab.zoom_loop.zooms >= 2
+
+
+def test_plans_start_and_stop_the_zoom_controller() -> None:
+    from services.plans import AutoZoom, AwaitMotionEnd, StartMotion, run_of, run_plan
+
+    run = run_of({"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0"}, 24.5,
+                 zoom_margin=0.6)
+    steps = list(run_plan(run))
+    start = steps.index(AutoZoom(0.6, 24.5))
+    assert isinstance(steps[start + 1], StartMotion)
+    assert steps[steps.index(AwaitMotionEnd()) + 1] == AutoZoom(None)
+    assert run.name.endswith("-autozoom") and run.experiment["zoom"] == "auto"
 
 
 def test_bad_margins_get_clear_errors() -> None:
