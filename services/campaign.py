@@ -81,7 +81,8 @@ class RunRecord:
         """campaign.json's record of the run: the step's fields beside the outcome."""
         step = self.step
         return {"index": self.index, "name": step.name, "params": step.params,
-                "focal_mm": step.focal_mm, "law": step.law, "state": self.state,
+                "focal_mm": step.focal_mm, "law": step.law, "zoom_margin": step.zoom_margin,
+                "state": self.state,
                 "session": self.session, "reason": self.reason, "wall_s": self.wall_s}
 
     def take(self, ended: Ended, folder: Path) -> None:
@@ -97,7 +98,8 @@ class RunRecord:
 
     @classmethod
     def from_json(cls, saved: dict[str, Any]) -> RunRecord:
-        step = RunStep(saved["name"], saved["params"], saved["focal_mm"], saved.get("law"))
+        step = RunStep(saved["name"], saved["params"], saved["focal_mm"], saved.get("law"),
+                       saved.get("zoom_margin"))
         return cls(saved["index"], step, saved["state"], saved["session"], saved["reason"],
                    saved["wall_s"])
 

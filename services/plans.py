@@ -403,13 +403,13 @@ def table2() -> Iterator[RunStep]:
             yield ramp(velocity, focal)
 
 
-_KEYS = {"sinusoid": {"kind", "amplitude_deg", "period_s", "focal_mm", "cycles", "repeat"},
-         "ramp": {"kind", "velocity_dps", "focal_mm", "arc_deg", "repeat"},
-         "steps": {"kind", "amplitudes_deg", "period_s", "cycles", "focal_mm", "repeat"},
-         "chirp": {"kind", "amplitude_deg", "f0_hz", "f1_hz", "duration_s", "focal_mm",
-                   "repeat"},
-         "ramps": {"kind", "velocities_dps", "arc_deg", "focal_mm", "repeat"},
-         "manoeuvre": {"kind", "seed", "duration_s", "amplitude_deg", "focal_mm", "repeat"}}
+_RUN_KEYS = {"kind", "focal_mm", "repeat", "zoom", "zoom_margin"}  # every kind's
+_KEYS = {"sinusoid": _RUN_KEYS | {"amplitude_deg", "period_s", "cycles"},
+         "ramp": _RUN_KEYS | {"velocity_dps", "arc_deg"},
+         "steps": _RUN_KEYS | {"amplitudes_deg", "period_s", "cycles"},
+         "chirp": _RUN_KEYS | {"amplitude_deg", "f0_hz", "f1_hz", "duration_s"},
+         "ramps": _RUN_KEYS | {"velocities_dps", "arc_deg"},
+         "manoeuvre": _RUN_KEYS | {"seed", "duration_s", "amplitude_deg"}}
 _NEEDED = {"sinusoid": ("amplitude_deg", "period_s"), "ramp": ("velocity_dps",),
            "steps": ("amplitudes_deg", "period_s"),
            "chirp": ("amplitude_deg", "f0_hz", "f1_hz", "duration_s"),
@@ -458,7 +458,19 @@ def _expand(table: dict[str, Any], where: str) -> Iterator[RunStep]:
     repeat = table.get("repeat", 1)
     if not isinstance(repeat, int) or repeat < 1:
         raise PlanError(f"{where}: repeat must be a whole number >= 1")
-    names = sorted(set(table) - {"kind", "repeat"})
+    zoom, margin = table.get("zoom", "fixed"), table.get("zoom_margin", 0.7)
+    if zoom not in ("fixed", "auto"):
+        raise PlanError(f"{where}: zoom must be \"fixed\" or \"auto\", not {zoom!r}")
+    if isinstance(margin, bool) or not isinstance(margin, int | float) or not 0 < margin <= 1:
+        raise PlanError(f"{where}: zoom_margin must be a number in (0, 1], not {margin!r}")
+    for step in _expand_motions(kind, table, repeat, where):
+        yield step if zoom == "fixed" else dataclasses.replace(
+            step, name=step.name + "-autozoom", zoom_margin=float(margin))
+
+
+def _expand_motions(kind: str, table: dict[str, Any], repeat: int, where: str
+                    ) -> Iterator[RunStep]:
+    names = sorted(set(table) - {"kind", "repeat", "zoom", "zoom_margin"})
     lists = [_choices(name, table[name], where) for name in names]
     for combination in itertools.product(*lists):
         values: dict[str, Any] = dict(zip(names, combination, strict=True))

@@ -377,6 +377,12 @@ class VirtualLab:
         finally:
             self._streams = None
 
+    @property
+    def motion_asked_s(self) -> float:
+        """When the run's motion was asked for, on the time line (its MotionPlan's times
+        count from there)."""
+        return self._began_s
+
     # --- the steps of a plan (services.plans.Engine) ----------------------------------------
 
     def set_law(self, law: str) -> None:

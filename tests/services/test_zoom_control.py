@@ -5,6 +5,7 @@ changed, and the settled focal length the one `analysis/zoom` recommends."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from services.zoom_control.core import (
     goal_focal_mm,
     predicted_error_deg,
 )
+from tests.conftest import REPO
 
 MODEL = FixationModel()
 OPTICS = Optics()
@@ -112,3 +114,19 @@ def test_bad_margins_get_clear_errors() -> None:
         lab.network.query(lab.keys.zoom_auto, {"speed": "1"})
     reply = lab._client.ask(lab.keys.zoom_auto, {"off": "1"})
     assert decode(reply, ZoomControlStatus).active is False
+
+
+def test_the_shipped_plan_zooms_every_run_and_bad_zoom_keys_are_refused(tmp_path: Path
+                                                                        ) -> None:
+    from services.plans import PlanError, from_toml, plan_named
+
+    runs = plan_named(str(REPO / "plans" / "zoom-auto.toml"))
+    assert len(runs) == 8 and all(r.zoom_margin == 0.7 for r in runs)
+    assert {r.kind for r in runs} == {"sinusoid", "ramp", "steps", "chirp", "ramps",
+                                      "manoeuvre"}
+    bad = tmp_path / "bad.toml"
+    for line, words in (('zoom = "sometimes"', "zoom must be"),
+                        ('zoom = "auto"\nzoom_margin = 1.5', "zoom_margin must be")):
+        bad.write_text(f'[[run]]\nkind = "ramp"\nvelocity_dps = 5.0\n{line}\n')
+        with pytest.raises(PlanError, match=words):
+            from_toml(bad)
