@@ -70,6 +70,13 @@ class Line:
     def difference(self) -> float | None:
         return None if self.simulated is None else self.simulated / self.predicted - 1.0
 
+    def cells(self) -> tuple[str, str, str]:
+        """The line's name, its simulated boundary and its difference, as a table shows them."""
+        diff = self.difference()
+        return (f"{self.freq_hz:g} Hz" if self.freq_hz is not None else "ramp",
+                f"{self.simulated:8.3f}" if self.simulated is not None else "       -",
+                f"{diff:+.1%}" if diff is not None else "-")
+
     @property
     def predicted_in_image(self) -> float:
         """Where the error in the image, K_V E for a sinusoid (v T/K already is one for a
@@ -332,12 +339,10 @@ class Validation:
                 if self.lab.head.law == "p" else
                 "   line       model's bound   K_V E = FOV/2   simulated   difference"]
         for line in self.lines:
-            where = f"{line.freq_hz:g} Hz" if line.freq_hz is not None else "ramp"
-            simulated = f"{line.simulated:8.3f}" if line.simulated is not None else "       -"
-            diff = line.difference()
+            where, simulated, diff = line.cells()
             rows.append(f"   {where:<8} {line.predicted:8.3f} {line.unit:<5} "
                         f"{line.predicted_in_image:8.3f} {line.unit:<5} {simulated} "
-                        f"{f'{diff:+.1%}' if diff is not None else '-':>9}")
+                        f"{diff:>9}")
             rows.append(f"            {explain(line, self.lab)}")
         if self.execution:
             rows.append(f"   run {describe_execution(self.execution)}")
@@ -415,12 +420,10 @@ def grid_table(found: list[Validation]) -> str:
             "   focal mm  line        predicted         simulated  difference"]
     for validation in found:
         for line in validation.lines:
-            where = f"{line.freq_hz:g} Hz" if line.freq_hz is not None else "ramp"
-            simulated = f"{line.simulated:8.3f}" if line.simulated is not None else "       -"
-            diff = line.difference()
+            where, simulated, diff_text = line.cells()
             rows.append(f"   {validation.focal_mm:8g}  {where:<8} {line.predicted:8.3f} "
-                        f"{line.unit:<5}   {simulated} {line.unit:<5} "
-                        f"{f'{diff:+.1%}' if diff is not None else '-':>9}")
+                        f"{line.unit:<5}   {simulated} {line.unit:<5} {diff_text:>9}")
+            diff = line.difference()
             if diff is None or abs(diff) > 0.10:
                 rows.append(f"             {explain(line, validation.lab)}")
     if found and found[0].execution:

@@ -33,6 +33,7 @@ from ruckig import (
     OutputParameter,
     Result,
     Ruckig,
+    RuckigError,
     Trajectory,
 )
 
@@ -430,7 +431,16 @@ class MotionGenerator:
               phase: str) -> Iterator[Setpoint]:
         inp.target_position, inp.target_velocity, inp.target_acceleration = [target], [0.0], [0.0]
         while True:
-            result = otg.update(inp, out)
+            try:
+                result = otg.update(inp, out)
+            except RuckigError:
+                # A move of almost nothing under very large limits (an idealized arm's) is
+                # one ruckig cannot solve: the same move under a lower jerk (always within
+                # the arm's limits) it can.
+                if inp.max_jerk[0] < 1e-3:
+                    raise
+                inp.max_jerk = [inp.max_jerk[0] / 8]
+                continue
             out.pass_to_input(inp)
             yield Setpoint(inp.current_position[0], inp.current_velocity[0],
                            inp.current_acceleration[0], phase)

@@ -120,6 +120,7 @@ def _campaign_numbers(out: Path) -> dict[str, float]:
     return numbers({k: v for k, v in results.items() if k != "campaign"})
 
 
+@pytest.mark.slow  # (minutes: `pytest -m slow`)
 def test_a_campaign_on_the_cluster_gives_the_local_numbers_and_its_sessions_back(
         tmp_path: Path, cluster: Cluster) -> None:
     plan = tmp_path / "plan.toml"
@@ -149,6 +150,7 @@ def _lines(out: Path) -> list[dict[str, Any]]:
     return lines
 
 
+@pytest.mark.slow  # (minutes: `pytest -m slow`)
 def test_a_validation_on_the_cluster_gives_the_local_boundary(
         tmp_path: Path, cluster: Cluster) -> None:
     local, remote = tmp_path / "local", tmp_path / "cluster"
@@ -171,6 +173,7 @@ cycles = 10
 """
 
 
+@pytest.mark.slow  # (minutes: `pytest -m slow`)
 def test_a_worker_killed_mid_plan_leaves_every_run_completed_or_failed_with_a_reason(
         tmp_path: Path, cluster: Cluster) -> None:
     plan = tmp_path / "plan.toml"

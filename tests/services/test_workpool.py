@@ -136,6 +136,7 @@ cycles = 30
 """
 
 
+@pytest.mark.slow  # (minutes: `pytest -m slow`)
 def test_ctrl_c_with_two_runs_in_flight_aborts_both_and_the_campaign_resumes(
         tmp_path: Path) -> None:
     plan = tmp_path / "plan.toml"
@@ -175,6 +176,7 @@ def test_ctrl_c_with_two_runs_in_flight_aborts_both_and_the_campaign_resumes(
     assert len(campaign["sittings"]) == 2
 
 
+@pytest.mark.slow  # (minutes: `pytest -m slow`)
 def test_the_workers_of_a_killed_campaign_do_not_outlive_it(tmp_path: Path) -> None:
     plan = tmp_path / "plan.toml"
     plan.write_text(LONG_PLAN)
@@ -201,6 +203,7 @@ def test_the_workers_of_a_killed_campaign_do_not_outlive_it(tmp_path: Path) -> N
         proc.kill()
 
 
+@pytest.mark.slow  # (minutes: `pytest -m slow`)
 def test_ctrl_z_with_two_runs_in_flight_pauses_once_both_have_ended(tmp_path: Path) -> None:
     plan = tmp_path / "plan.toml"
     plan.write_text(LONG_PLAN)
