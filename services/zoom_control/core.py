@@ -5,13 +5,15 @@ assuring that the motion is always safely contained in the resulting field of vi
 
 From the head's record it reconstructs the target as the paper does (the target at t is
 the pan at t plus the visual error reported T_V later, over K_V), and over a sliding window
-fits it with a sinusoid plus a constant velocity (least squares over a grid of
-frequencies). Under the analysis model that motion gives a visual error of A |1 - G(w)|
-plus v T / K (both at once: the sum bounds it); the longest focal length whose margin x
-FOV/2 holds that error (analysis.bounds.recommend_zoom) is the goal. A motion beyond the
-pan motor's limits (analysis/saturation.py) is one the linear prediction does not describe:
-the goal is then the widest focal length. The visual error actually seen in the window is
-a floor on the prediction (the model can be wrong; the record cannot).
+fits it with a sinusoid plus a constant velocity (least squares over a grid of frequencies
+whose periods the window holds). Under the analysis model that motion gives a visual error
+of A |1 - G(w)| plus v T / K (both at once: the sum bounds it); the longest focal length
+whose margin x FOV/2 holds that error (analysis.bounds.recommend_zoom) is the goal. A window
+the fit does not explain (a ramp's turn, a manoeuvre: R^2 < MIN_EXPLAINED) is predicted by
+the error it showed. A motion beyond the pan motor's limits (analysis/saturation.py) is one
+the linear prediction does not describe: the goal is then the widest focal length. The
+visual error actually seen in the window is a floor on the prediction (the model can be
+wrong; the record cannot).
 
 It zooms out at once when the goal falls below the focal length in use, and in slowly when
 it rises: only after the goal has stayed above for HOLD_IN_S, and by at most ZOOM_IN_PER_S a
@@ -39,7 +41,12 @@ from services.params import QueryError, number, only
 WINDOW_S = 3.0  # the motion is estimated over this much of the record
 MIN_WINDOW_S = 1.0  # ... and not before this much of it has come
 SAMPLE_EVERY_S = 1.0 / 60.0  # the record is thinned to about the field rate
-FREQUENCIES_HZ = np.geomspace(0.1, 5.0, 80)  # the sinusoid fit's grid
+# The sinusoid fit's grid: a period the window holds at least once (a slower sinusoid is,
+# within the window, a ramp: fitting one with both is ill-posed: huge opposite terms).
+FREQUENCIES_HZ = np.geomspace(1.0 / WINDOW_S, 5.0, 60)
+# A fit that explains less of the window's motion than this (a ramp's turn, a manoeuvre) does
+# not predict it: the error seen stands in for the prediction.
+MIN_EXPLAINED = 0.98
 HOLD_IN_S = 1.0
 ZOOM_IN_PER_S = 0.25  # at most +25 % of focal length a second when zooming in
 MIN_CHANGE = 0.01  # a goal within 1 % of the focal length in use changes nothing
@@ -56,6 +63,7 @@ class MotionEstimate:
     freq_hz: float
     velocity_dps: float
     seen_error_deg: float
+    explained: float = 1.0  # the share of the target's variance the fit explains (R^2)
 
 
 def estimate_motion(t_s: np.ndarray, target_deg: np.ndarray, seen_error_deg: float
@@ -74,8 +82,10 @@ def estimate_motion(t_s: np.ndarray, target_deg: np.ndarray, seen_error_deg: flo
         if best is None or r < best[0]:
             best = (r, float(math.hypot(coef[0], coef[1])), float(freq_hz), float(coef[2]))
     assert best is not None
+    spread = float(np.sum((target_deg - np.mean(target_deg)) ** 2))
     return MotionEstimate(amplitude_deg=best[1], freq_hz=best[2], velocity_dps=best[3],
-                          seen_error_deg=seen_error_deg)
+                          seen_error_deg=seen_error_deg,
+                          explained=1.0 - best[0] / spread if spread > 0 else 1.0)
 
 
 def predicted_error_deg(model: FixationModel, motion: MotionEstimate) -> float:
@@ -85,6 +95,8 @@ def predicted_error_deg(model: FixationModel, motion: MotionEstimate) -> float:
     if (motion.amplitude_deg > motor.max_amplitude_deg
             or abs(motion.velocity_dps) > ramp_motor_bound_dps(model)):
         return math.inf
+    if motion.explained < MIN_EXPLAINED:  # neither a sinusoid nor a ramp: what was seen
+        return motion.seen_error_deg
     error = (sinusoid_error_deg(model, motion.freq_hz, motion.amplitude_deg)
              + ramp_error_deg(model, motion.velocity_dps))
     return max(error, motion.seen_error_deg)

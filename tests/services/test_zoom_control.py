@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analysis.bounds import recommend_zoom, sinusoid_error_deg
+from analysis.bounds import ramp_error_deg, recommend_zoom, sinusoid_error_deg
 from protocol.codec import decode
 from protocol.messages import FixationModel, Optics, ZoomControlStatus
 from services.params import QueryError
@@ -49,6 +49,20 @@ def test_the_prediction_is_the_models_floored_by_what_was_seen_and_the_motor() -
     beyond = estimate_motion(t, 3.0 * np.sin(2 * math.pi * 2.0 * t), seen_error_deg=0.1)
     assert predicted_error_deg(MODEL, beyond) == math.inf
     assert goal_focal_mm(OPTICS, math.inf, 0.7) == OPTICS.focal_min_mm
+
+
+def test_a_ramps_turn_is_not_taken_for_a_large_slow_sinusoid() -> None:
+    # 8 deg/s out and back within the window (its steady error v T/K is 0.67 deg): a
+    # sinusoid slower than the window holds, with an opposite ramp, fits it too, and
+    # predicted 2 deg; the grid holds only periods the window does.
+    t = np.arange(0.0, 3.0, 1 / 60)
+    estimate = estimate_motion(t, 8.0 * np.minimum(t, 3.0 - t), seen_error_deg=0.7)
+    assert estimate.freq_hz >= 1 / 3.0
+    assert predicted_error_deg(MODEL, estimate) < 1.6 * ramp_error_deg(MODEL, 8.0)
+    # A window the fit does not explain is predicted by the error it showed.
+    jumps = estimate_motion(t, np.sign(np.sin(2 * math.pi * 0.7 * t)), seen_error_deg=0.7)
+    assert jumps.explained < 0.98
+    assert predicted_error_deg(MODEL, jumps) == 0.7
 
 
 def test_out_at_once_in_slowly() -> None:
