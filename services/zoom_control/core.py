@@ -35,7 +35,7 @@ from analysis.bounds import NotTrackable, ramp_error_deg, recommend_zoom, sinuso
 from analysis.saturation import ramp_motor_bound_dps, sinusoid_motor_bound
 from protocol.keys import Keys
 from protocol.messages import FixationModel, HeadRecord, Optics, ZoomControlStatus
-from services.bus import Bus, Sequences, messages
+from services.bus import Bus, Inbox, Sequences, messages
 from services.params import QueryError, number, only
 
 WINDOW_S = 3.0  # the motion is estimated over this much of the record
@@ -150,7 +150,9 @@ class ZoomLoop:
         self._lock = lock or nullcontext()
         self.focal_mm = focal_mm  # what it last commanded (or the lab's start)
         self._seq = Sequences()
-        self._records = bus.take(keys.head_record, HeadRecord)
+        # The head's record (565 Hz) is taken from the first time a run asks on: a lab
+        # that never zooms automatically pays nothing for the controller.
+        self._records: Inbox[HeadRecord] | None = None
         self._samples: deque[tuple[float, float, float]] = deque()  # (t, pan, error)
         self.policy: ZoomPolicy | None = None  # None: idle
         self._last_cycle_s: float | None = None
@@ -177,6 +179,8 @@ class ZoomLoop:
                                        within=(self.optics.focal_min_mm,
                                                self.optics.focal_max_mm))
             self.policy = ZoomPolicy(self.optics, margin)
+            if self._records is None:
+                self._records = self.bus.take(self.keys.head_record, HeadRecord)
             self._samples.clear()
             self.estimate = None
         return self.status(self._last_cycle_s or 0.0)
@@ -201,6 +205,8 @@ class ZoomLoop:
         elapsed_s = CYCLE_S if self._last_cycle_s is None else now_s - self._last_cycle_s
         self._last_cycle_s = now_s
         last_t = self._samples[-1][0] if self._samples else -math.inf
+        if self._records is None:
+            return
         for record in messages(self._records.all()):
             if record.tracking and record.stamp_s - last_t >= SAMPLE_EVERY_S:
                 self._samples.append((record.stamp_s, record.pan_deg, record.visual_error_deg))
