@@ -15,9 +15,9 @@ the linear prediction does not describe: the goal is then the widest focal lengt
 visual error actually seen in the window is a floor on the prediction (the model can be
 wrong; the record cannot).
 
-It zooms out at once when the goal falls below the focal length in use, and in slowly when
-it rises: only after the goal has stayed above for HOLD_IN_S, and by at most ZOOM_IN_PER_S a
-second.
+It zooms out at once when the goal falls below the focal length in use (to the widest when
+the head has lost the target), and in slowly when it rises: only after the goal has stayed
+above for HOLD_IN_S, and by at most ZOOM_IN_PER_S a second.
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ ZOOM_IN_PER_S = 0.25  # at most +25 % of focal length a second when zooming in
 MIN_CHANGE = 0.01  # a goal within 1 % of the focal length in use changes nothing
 DEFAULT_MARGIN = 0.7
 CYCLE_S = 0.1  # the controller decides ten times a second
+LOST_AFTER_S = 0.1  # the head's record not tracking for this long: the target is lost
 
 
 @dataclass(frozen=True, slots=True)
@@ -157,6 +158,9 @@ class ZoomLoop:
         self.policy: ZoomPolicy | None = None  # None: idle
         self._last_cycle_s: float | None = None
         self.zooms = 0
+        # The newest record's stamp, and the newest tracking one's (None: none since asked).
+        self._newest_s: float | None = None
+        self._tracking_s: float | None = None
         self.estimate: MotionEstimate | None = None
         bus.answer(keys.zoom_auto, self._auto_query)
 
@@ -183,6 +187,7 @@ class ZoomLoop:
                 self._records = self.bus.take(self.keys.head_record, HeadRecord)
             self._samples.clear()
             self.estimate = None
+            self._newest_s = self._tracking_s = None
         return self.status(self._last_cycle_s or 0.0)
 
     def status(self, now_s: float, goal_mm: float | None = None) -> ZoomControlStatus:
@@ -208,6 +213,9 @@ class ZoomLoop:
         if self._records is None:
             return
         for record in messages(self._records.all()):
+            self._newest_s = record.stamp_s
+            if record.tracking:
+                self._tracking_s = record.stamp_s
             if record.tracking and record.stamp_s - last_t >= SAMPLE_EVERY_S:
                 self._samples.append((record.stamp_s, record.pan_deg, record.visual_error_deg))
                 last_t = record.stamp_s
@@ -216,7 +224,12 @@ class ZoomLoop:
             self._samples.popleft()
         if self.policy is None:
             return
-        goal = self._goal(now_s)
+        # A target the head has lost is looked for at the widest focal length, at once.
+        lost = (self._newest_s is not None and self._tracking_s is not None
+                and self._newest_s - self._tracking_s > LOST_AFTER_S)
+        goal = self.optics.focal_min_mm if lost else self._goal(now_s)
+        if lost:
+            self._samples.clear()  # (what comes after is a new motion to estimate)
         if goal is not None:
             focal = self.policy.next_focal_mm(goal, self.focal_mm, now_s, elapsed_s)
             if focal is not None:
