@@ -35,7 +35,7 @@ from services.runner import LOG_FILE_ENV
 LOCAL_COMMAND_KEY = "x-fixlab-local"
 # How long `fixlab up` waits for every token at most (it returns as soon as all are seen):
 # the world first measures its renderers (SAPIEN's, where a Vulkan device exists, for up to
-# 6 s), and a loaded 2-core machine takes 20-30 s to start seven Python services.
+# 6 s), and a loaded 2-core machine takes 20-30 s to start eight Python services.
 ALIVE_TIMEOUT_S = 60.0
 STOP_GRACE_S = 5.0
 _ENDPOINT = re.compile(r"\b(tcp|udp|tls)/([A-Za-z0-9_.\-]+):(\d+)")
