@@ -18,7 +18,7 @@ from services.recorder.store import read_session
 from tests.conftest import REPO
 
 # Whole campaigns: minutes, not the default 120 s per test.
-pytestmark = [pytest.mark.e2e, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.e2e, pytest.mark.slow, pytest.mark.timeout(900)]
 PLAN = """
 [[run]]
 kind = "sinusoid"
