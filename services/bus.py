@@ -17,12 +17,21 @@ from typing import Generic, Protocol, TypeVar
 
 import msgspec
 
+from protocol.codec import encode
+
 T = TypeVar("T")
 T_co = TypeVar("T_co", covariant=True)
 
 # A reply: a message (encoded as JSON on the wire) or JSON text already made.
 Reply = msgspec.Struct | str | bytes
 Answer = Callable[[Mapping[str, str]], Reply]
+
+
+def reply_payload(reply: Reply) -> bytes:
+    """What a handler's reply carries on the wire (a message as JSON, text as UTF-8)."""
+    if isinstance(reply, msgspec.Struct):
+        return encode(reply)
+    return reply.encode() if isinstance(reply, str) else reply
 
 
 @dataclass(frozen=True, slots=True)

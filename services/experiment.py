@@ -397,10 +397,7 @@ class LiveEngine:
             early = self.collector.sessions_ended.get(name)
         if early is not None:  # the recorder ended it first: how, it said then
             return early
-        # (a refused run's session is kept, marked failed with the refusal)
-        return _stop_recording(self.session, self.keys, name,
-                               "failed" if outcome == "refused" else outcome, reason,
-                               self.timing)
+        return _stop_recording(self.session, self.keys, name, outcome, reason, self.timing)
 
 
 def _check_lab_ready(session: zenoh.Session, keys: Keys, collector: _Collector,

@@ -260,8 +260,8 @@ class Engine(Protocol):
 
     def close_session(self, outcome: str, reason: str) -> SessionInfo | str | None:
         """End the run's session if one is open: its SessionInfo, why it could not be
-        closed, or None (none open). `outcome` is the run's: completed, failed, refused or
-        aborted (a refused run's session is kept, marked failed)."""
+        closed, or None (none open). `outcome` is how the session ends: completed, failed
+        or aborted."""
 
 
 def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
@@ -317,7 +317,9 @@ def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
 
 def _close(engine: Engine, outcome: str, reason: str, result: RunResult | None,
            failure: RunError | None) -> RunResult | None:
-    closed = engine.close_session(outcome, reason)
+    # A refused run's session is kept, marked failed with the refusal (the recorder ends a
+    # session completed, failed or aborted).
+    closed = engine.close_session("failed" if outcome == "refused" else outcome, reason)
     if closed is None:
         return result
     if isinstance(closed, str):

@@ -32,7 +32,7 @@ from protocol.config import ConfigError, ServiceConfig, load_config
 from protocol.keys import Keys
 from protocol.messages import ErrorReply
 from services import security
-from services.bus import Answer, Bus, Declared, Inbox, Received, Sample, newest_of
+from services.bus import Answer, Bus, Declared, Inbox, Received, Sample, newest_of, reply_payload
 from services.params import QueryError, only
 from services.reporting import Throttle, shorten
 
@@ -194,8 +194,7 @@ class ServiceContext:
         the query's parameters; its errors are logged and answered, never fatal."""
 
         def reply(query: zenoh.Query) -> None:
-            out = handler(query_params(query))
-            query.reply(key, encode(out) if isinstance(out, msgspec.Struct) else out)
+            query.reply(key, reply_payload(handler(query_params(query))))
 
         self.declare_queryable(key, reply)
 

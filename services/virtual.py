@@ -454,9 +454,7 @@ class VirtualLab:
         early = self._ended_early(name)
         if early is not None:  # the recorder ended it first: how, it said then
             return early
-        # (a refused run's session is kept, marked failed with the refusal)
-        params = {"name": name, "outcome": "failed" if outcome == "refused" else outcome,
-                  "reason": reason}
+        params = {"name": name, "outcome": outcome, "reason": reason}
         if self._timing is not None:
             params["timing"] = encode(self._timing).decode()
         try:

@@ -16,7 +16,17 @@ import msgspec
 
 from protocol.clock import ServiceClock
 from protocol.codec import decode, encode
-from services.bus import Answer, Declared, Inbox, Received, Reply, Sample, key_matches, newest_of
+from services.bus import (
+    Answer,
+    Declared,
+    Inbox,
+    Received,
+    Reply,
+    Sample,
+    key_matches,
+    newest_of,
+    reply_payload,
+)
 from services.params import QueryError
 
 Deliver = Callable[[bytes, bytes | None], None]
@@ -203,9 +213,7 @@ class VirtualBus:
         handler = self.network.answers.get(key)
         if handler is None:
             raise QueryError(f"nobody answered {key}")
-        out = handler(params)
-        return (encode(out) if isinstance(out, msgspec.Struct)
-                else out.encode() if isinstance(out, str) else out)
+        return reply_payload(handler(params))
 
     def ask_all(self, key_expr: str) -> list[Sample]:
         replies = []
@@ -215,7 +223,5 @@ class VirtualBus:
                     out = handler({})
                 except QueryError:
                     continue
-                payload = (encode(out) if isinstance(out, msgspec.Struct)
-                           else out.encode() if isinstance(out, str) else out)
-                replies.append(Sample(key, payload, None, None, self.clock.now_s()))
+                replies.append(Sample(key, reply_payload(out), None, None, self.clock.now_s()))
         return replies
