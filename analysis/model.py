@@ -135,6 +135,13 @@ class SampledLoop:
     plant_delay_s: float = 0.0005
 
 
+def model_loop(model: FixationModel) -> SampledLoop:
+    """The loop's timing as `model` states it: its field rate, a whole field's exposure and
+    its T_V as the vision's latency (the rest, transports, at SampledLoop's)."""
+    return SampledLoop(field_rate_hz=model.field_rate_hz, exposure_s=1.0 / model.field_rate_hz,
+                       latency_s=model.T_V_s)
+
+
 def _hold(s: ComplexArray, period_s: float) -> ComplexArray:
     """A zero-order hold's fundamental response (unit DC gain): (1 - e^(-sT)) / (sT)."""
     return np.asarray((1.0 - np.exp(-s * period_s)) / (s * period_s), dtype=np.complex128)

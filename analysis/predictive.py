@@ -34,7 +34,7 @@ import numpy.typing as npt
 
 from analysis.bounds import RampBound, SinusoidBound, limit_deg
 from analysis.identify import ModelFit, SinusoidPoint, fit_g_of_s
-from analysis.model import PADE_ORDER, SampledLoop, _hold, pade_delay
+from analysis.model import PADE_ORDER, SampledLoop, _hold, model_loop, pade_delay
 from analysis.optics import fov_deg
 from protocol.config import HeadConfig
 from protocol.messages import FixationModel, Optics
@@ -295,13 +295,6 @@ def transfer_function(model: FixationModel, predictor: Predictor,
 
 
 # --- bounds ---------------------------------------------------------------------------------
-
-
-def model_loop(model: FixationModel) -> SampledLoop:
-    """The loop's timing as `model` states it: its field rate, a whole field's exposure and
-    its T_V as the vision's latency (the rest, transports, at SampledLoop's)."""
-    return SampledLoop(field_rate_hz=model.field_rate_hz, exposure_s=1.0 / model.field_rate_hz,
-                       latency_s=model.T_V_s)
 
 
 def sinusoid_bound(model: FixationModel, predictor: Predictor, optics: Optics, *,

@@ -27,7 +27,7 @@ import functools
 import math
 from dataclasses import dataclass
 
-from analysis.model import SampledLoop
+from analysis.model import SampledLoop, model_loop
 from protocol.messages import FixationModel
 
 SETTLE_PERIODS = 4  # periods run before the peaks are taken (the loop settles in < 0.5 s)
@@ -48,13 +48,6 @@ class SinusoidMotorBound:
     binding: str  # "velocity" or "acceleration"
 
 
-def loop_of(model: FixationModel) -> SampledLoop:
-    """The sampled loop as `model` states its timing (its field rate, a whole field's
-    exposure, T_V as the vision latency)."""
-    return SampledLoop(field_rate_hz=model.field_rate_hz, exposure_s=1.0 / model.field_rate_hz,
-                       latency_s=model.T_V_s)
-
-
 @functools.lru_cache(maxsize=256)
 def sinusoid_motor_bound(model: FixationModel, freq_hz: float,
                          loop: SampledLoop | None = None) -> SinusoidMotorBound:
@@ -62,7 +55,7 @@ def sinusoid_motor_bound(model: FixationModel, freq_hz: float,
     limits, under the proportional law (module docstring)."""
     if not (math.isfinite(freq_hz) and freq_hz > 0):
         raise ValueError(f"freq_hz must be a positive number, not {freq_hz!r}")
-    loop = loop or loop_of(model)
+    loop = loop or model_loop(model)
     velocity, acceleration = _peaks_per_amplitude(model, loop, freq_hz)
     by_velocity = model.pan_max_velocity_dps / velocity
     by_acceleration = model.pan_max_acceleration_dps2 / acceleration

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from analysis.bounds import NotTrackable, ramp_bound, sinusoid_bound
+from analysis.model import model_loop
 from analysis.optics import fov_deg
 from protocol.config import ServiceConfig
 from protocol.messages import FixationModel
@@ -441,7 +442,7 @@ def figure(validation: Validation, model: FixationModel, stem: Path) -> list[Pat
         return validation_figure(validation, model, stem)
     from analysis import predictive
 
-    law, loop = predictive.Predictor.from_head(head), predictive.model_loop(model)
+    law, loop = predictive.Predictor.from_head(head), model_loop(model)
     return validation_figure(
         validation, model, stem, law_name=head.law,
         law=lambda freq_hz: predictive.error_per_amplitude(model, law, freq_hz, loop))

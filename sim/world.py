@@ -265,7 +265,8 @@ class SimWorld:
         if self.motor.at_stop and not was_at_stop:
             result.events.append(("pan_stop", f"pan axis at its stop ({self.motor.pan_deg:g} deg)"))
         result.pan_saturated = self.motor.velocity_limited or self.motor.acceleration_limited
-        result.events.extend(self._saturation_events(s))
+        if result.pan_saturated or self._saturation is not None:  # (the physics' hot path)
+            result.events.extend(self._saturation_events(s))
         self.scene.set_pan(self.motor.pan_deg)
         if self._render_system is not None:
             self.scene.sync_head()

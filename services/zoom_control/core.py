@@ -175,13 +175,14 @@ class ZoomLoop:
         else:
             margin = (number(params, "margin", allowed="(0, 1]", within=(0.0, 1.0))
                       if "margin" in params else DEFAULT_MARGIN)
-            if margin <= 0:
-                raise QueryError("margin must be in (0, 1]", parameter="margin",
-                                 allowed="(0, 1]")
             if "focal_mm" in params:  # the focal length the run starts at
-                self.focal_mm = number(params, "focal_mm", allowed=self.optics.lens_range,
-                                       within=(self.optics.focal_min_mm,
-                                               self.optics.focal_max_mm))
+                focal_mm = number(params, "focal_mm", allowed=self.optics.lens_range,
+                                  within=(-math.inf, math.inf))
+                lens = self.optics.lens_problem(focal_mm)  # (the one focal-range check)
+                if lens is not None:
+                    raise QueryError(f"focal_mm: {lens}", parameter="focal_mm",
+                                     allowed=self.optics.lens_range)
+                self.focal_mm = focal_mm
             self.policy = ZoomPolicy(self.optics, margin)
             if self._records is None:
                 self._records = self.bus.take(self.keys.head_record, HeadRecord)

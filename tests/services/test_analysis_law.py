@@ -3,6 +3,7 @@
 import pytest
 
 from analysis import predictive
+from analysis.model import model_loop
 from protocol.config import HeadConfig
 from protocol.messages import FixationModel, Optics
 from services.analysis_service.core import AnalysisCore, QueryError
@@ -20,7 +21,7 @@ def test_the_reply_says_its_law_and_p_is_unchanged() -> None:
     assert q.law == "predictive"
     assert q.error_per_amplitude == pytest.approx(
         predictive.error_per_amplitude(FixationModel(), LAW, 1.0,
-                                       predictive.model_loop(FixationModel())))
+                                       model_loop(FixationModel())))
     zoom = CORE.zoom({"velocity_dps": "10", "law": "predictive"}, stamp_s=0.0, seq=0)
     assert zoom.law == "predictive"
     assert zoom.predicted_error_deg == pytest.approx(

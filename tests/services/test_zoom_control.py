@@ -124,6 +124,9 @@ def test_bad_margins_get_clear_errors() -> None:
         with pytest.raises(QueryError) as refused:
             lab.network.query(lab.keys.zoom_auto, {"margin": margin})
         assert refused.value.parameter == "margin" and refused.value.allowed == "(0, 1]"
+    with pytest.raises(QueryError) as refused:  # the lens's own range check
+        lab.network.query(lab.keys.zoom_auto, {"margin": "0.7", "focal_mm": "500"})
+    assert refused.value.parameter == "focal_mm" and "12.5" in refused.value.allowed
     with pytest.raises(QueryError, match="unknown"):
         lab.network.query(lab.keys.zoom_auto, {"speed": "1"})
     reply = lab._client.ask(lab.keys.zoom_auto, {"off": "1"})
