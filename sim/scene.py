@@ -104,6 +104,7 @@ class FixationScene:
         camera = _load_urdf(loader, ASSETS / "puma560_camera.urdf", keep)
         target = _load_urdf(loader, ASSETS / "puma560_target.urdf", keep)
         self._target_pose: FloatArray | None = None  # read since the last step
+        self._velocity_targets: list[float] = []  # the target arm's drives', as last set
         self._arms = self._place(camera, target)
         self.target_q = self._initial_target_q()
         self._set_target_joints(self.target_q, hard=True)
@@ -123,7 +124,10 @@ class FixationScene:
         if abs(axis[2, 2] - 1.0) > 1e-6:
             raise ValueError("the camera arm's configuration does not hold the pan axis vertical")
         self.pan_axis_m = axis[:3, 3].copy()
-        self._pan_zero = np.asarray(axis, dtype=np.float64)
+        # The pan link's pose at pan 0: its rotation's rows, and its x and y (camera_pose).
+        pan_zero = np.asarray(axis, dtype=np.float64)
+        self._pan_zero_rows = (*(tuple(row) for row in pan_zero[:3, :3].tolist()),
+                               tuple(pan_zero[:2, 3].tolist()))
         cam_link = camera.find_link_by_name(CAMERA_LINK)
         self.camera_height_m = float(cam_link.entity_pose.p[2])
         # The target arm: base beyond the arc on the +x side, facing back at the head.
@@ -209,11 +213,14 @@ class FixationScene:
             arm.set_qvel(np.zeros(6))
             self._target_pose = None
         q = np.asarray(q, dtype=np.float64)
-        velocities = [0.0] * 6 if qd is None else np.asarray(qd, dtype=np.float64).tolist()
-        for joint, angle, velocity in zip(self._arms.target_joints, q.tolist(), velocities,
-                                          strict=True):
+        joints = self._arms.target_joints
+        for joint, angle in zip(joints, q.tolist(), strict=True):
             joint.set_drive_target(angle)
-            joint.set_drive_velocity_target(velocity)
+        velocities = [0.0] * 6 if qd is None else np.asarray(qd, dtype=np.float64).tolist()
+        if hard or velocities != self._velocity_targets:  # (it changes at the setpoints' rate)
+            for joint, velocity in zip(joints, velocities, strict=True):
+                joint.set_drive_velocity_target(velocity)
+            self._velocity_targets = velocities
         self.target_q = q
 
     def drive_target_arm(self, q: FloatArray, qd: FloatArray | None = None) -> None:
@@ -250,11 +257,16 @@ class FixationScene:
     def camera_pose(self) -> FloatArray:
         """The camera frame at the lens's nodal point (x forward, y left, z up): the pan link
         at pan 0, turned by the pan angle about its (vertical) z axis."""
-        pose = self._pan_zero.copy()
-        pose[:3, :3] = self._pan_zero[:3, :3] @ _rot_z(math.radians(self.pan_deg))
-        pose[:3, 3] = self._pan_zero[:3, 3] + pose[:3, 0] * self.layout.nodal_offset_m
-        pose[2, 3] = self.camera_height_m
-        return pose
+        # (in plain floats: called at every physics step of an exposure, where numpy's
+        # small-matrix calls cost four times the arithmetic)
+        c, s = math.cos(math.radians(self.pan_deg)), math.sin(math.radians(self.pan_deg))
+        (a0, a1, a2), (b0, b1, b2), (g0, g1, g2), (tx, ty) = self._pan_zero_rows
+        x0, x1, x2 = a0 * c + a1 * s, b0 * c + b1 * s, g0 * c + g1 * s  # the new x axis
+        nodal = self.layout.nodal_offset_m
+        return np.array([[x0, a1 * c - a0 * s, a2, tx + x0 * nodal],
+                         [x1, b1 * c - b0 * s, b2, ty + x1 * nodal],
+                         [x2, g1 * c - g0 * s, g2, self.camera_height_m],
+                         [0.0, 0.0, 0.0, 1.0]])
 
     def target_pose(self) -> FloatArray:
         """The target plate's centre and orientation (x right, y up, z toward the head)."""
