@@ -413,8 +413,9 @@ def expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
     total /= len(plan)
     if noise_dn > 0 and noise is not None:
         noise.add_to(total, noise_dn)
-    np.clip(total, 0.0, 255.0, out=total)
-    # OpenCV rounds to nearest and saturates in one pass, 15x faster than numpy's rint+cast.
+    # OpenCV rounds to nearest and saturates at 255 in one pass, 15x faster than numpy's
+    # rint+cast; it takes absolute values, so negatives are clipped to 0 first.
+    np.maximum(total, 0.0, out=total)
     return np.asarray(cv2.convertScaleAbs(total), dtype=np.uint8)
 
 
