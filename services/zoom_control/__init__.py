@@ -34,7 +34,8 @@ class ZoomController:
         self.context = context
         config = context.config
         self.loop = ZoomLoop(context, context.keys, config.model, config.optics,
-                             config.world.focal_mm, lock=threading.Lock())
+                             config.world.focal_mm, lock=threading.Lock(),
+                             zoom_range_s=config.world.zoom_range_s)
         self._thread = threading.Thread(target=self._run, name="zoom", daemon=True)
         self._model_asked_s = -MODEL_EVERY_S
 

@@ -6,25 +6,35 @@ assuring that the motion is always safely contained in the resulting field of vi
 From the head's record it reconstructs the target as the paper does (the target at t is
 the pan at t plus the visual error reported T_V later, over K_V), and over a sliding window
 fits it with a sinusoid plus a constant velocity (least squares over a grid of frequencies
-whose periods the window holds). Under the analysis model that motion gives a visual error
-of A |1 - G(w)| plus v T / K (both at once: the sum bounds it); the longest focal length
-whose margin x FOV/2 holds that error (analysis.bounds.recommend_zoom) is the goal. A window
-the fit does not explain (a ramp's turn, a manoeuvre: R^2 < MIN_EXPLAINED) is predicted by
-the error it showed. A motion beyond the pan motor's limits (analysis/saturation.py) is one
-the linear prediction does not describe: the goal is then the widest focal length. The
-visual error actually seen in the window is a floor on the prediction (the model can be
-wrong; the record cannot).
+whose periods the window holds). The amplitude and velocity are then fitted again at that
+frequency over the newest period only (the motion now, not the window's average). Under the
+analysis model that motion gives a visual error of A |1 - G(w)| plus v T / K (both at once:
+the sum bounds it); the longest focal length whose margin x FOV/2 holds that error
+(analysis.bounds.recommend_zoom) is the goal. A span the fit does not explain (a ramp's
+turn, a manoeuvre: R^2 < MIN_EXPLAINED) is predicted by the error it showed. A motion beyond
+the pan motor's limits (analysis/saturation.py) is one the linear prediction does not
+describe: the goal is then the widest focal length. The visual error actually seen over the
+newest period is a floor on the prediction (the model can be wrong; the record cannot).
+
+Growth is met before it arrives: the lens needs time to widen the field (`lead_s`: a
+decision cycle, the vision's delay and the lens's slew across the margin's headroom), so
+the error's envelope (|e| and |de/dt| / w together: a sinusoid's amplitude at every sample,
+not only at its peaks) is extrapolated along its newest trend over that lead, and the
+prediction is never below it. After the motion has grown past what was predicted (a
+change), the controller keeps a tighter margin for a while (VIGILANT_S): a motion that has
+just changed may change again.
 
 It zooms out at once when the goal falls below the focal length in use (to the widest when
 the head has lost the target), and in slowly when it rises: only after the goal has stayed
-above for HOLD_IN_S, and by at most ZOOM_IN_PER_S a second.
+above for HOLD_IN_S, and by at most ZOOM_IN_LOG_PER_S of log focal length a second.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any
@@ -32,7 +42,9 @@ from typing import Any
 import numpy as np
 
 from analysis.bounds import NotTrackable, ramp_error_deg, recommend_zoom, sinusoid_error_deg
+from analysis.optics import fov_deg
 from analysis.saturation import ramp_motor_bound_dps, sinusoid_motor_bound
+from protocol.config import WorldConfig
 from protocol.keys import Keys
 from protocol.messages import FixationModel, HeadRecord, Optics, ZoomControlStatus
 from services.bus import Bus, Inbox, Sequences, messages
@@ -40,6 +52,10 @@ from services.params import QueryError, number, only
 
 WINDOW_S = 3.0  # the motion is estimated over this much of the record
 MIN_WINDOW_S = 1.0  # ... and not before this much of it has come
+# The amplitude, velocity and seen error are those of the newest period (at least this
+# long): short enough that a step up or down shows within a second, long enough to hold a
+# sinusoid's two peaks at 1 Hz.
+MIN_RECENT_S = 1.0
 SAMPLE_EVERY_S = 1.0 / 60.0  # the record is thinned to about the field rate
 # The sinusoid fit's grid: a period the window holds at least once (a slower sinusoid is,
 # within the window, a ramp: fitting one with both is ill-posed: huge opposite terms).
@@ -47,12 +63,35 @@ FREQUENCIES_HZ = np.geomspace(1.0 / WINDOW_S, 5.0, 60)
 # A fit that explains less of the window's motion than this (a ramp's turn, a manoeuvre) does
 # not predict it: the error seen stands in for the prediction.
 MIN_EXPLAINED = 0.98
-HOLD_IN_S = 1.0
-ZOOM_IN_PER_S = 0.25  # at most +25 % of focal length a second when zooming in
+# The error's envelope trend: a line through the envelope's newest half period (at least
+# TREND_S: 18 field-rate samples), over which the envelope's own ripple (the held, sampled
+# error is not a pure sinusoid: it ripples at twice the frequency) averages out; the
+# envelope's derivative taken over +-DERIVATIVE_SAMPLES (+-50 ms: across three fields, so
+# one field's step is not a spike).
+TREND_S = 0.3
+DERIVATIVE_SAMPLES = 3
+# A change: the error's envelope past half the headroom the margin left at the zoom in use
+# (0.85 x FOV/2 for a 0.7 margin: the motion outgrew the prediction by more than a model's
+# error or the envelope's ripple, a few per cent, and more than a growth the lead met). The
+# margin is then multiplied by VIGILANT_FACTOR for VIGILANT_S:
+# 0.6 x 0.7 = 0.42 covers a motion that grows 2.4x at once (a ramp's velocity doubling at a
+# turn, with the loop's overshoot), one that was just seen changing. 5 s: a few of a plan's
+# legs or steps.
+VIGILANT_FACTOR = 0.6
+VIGILANT_S = 5.0
+# In slowly: the goal must stay above the focal length in use for HOLD_IN_S (five decisions:
+# one cycle's high goal is noise), then the lens narrows by at most ZOOM_IN_LOG_PER_S of log
+# focal length a second: within the lead (~0.3 s at the default lens and margin) the field
+# narrows by at most e^(0.5 x 0.3) = 16 %, less than the 30 % headroom a 0.7 margin leaves.
+HOLD_IN_S = 0.5
+ZOOM_IN_LOG_PER_S = 0.5
 MIN_CHANGE = 0.01  # a goal within 1 % of the focal length in use changes nothing
 DEFAULT_MARGIN = 0.7
 CYCLE_S = 0.1  # the controller decides ten times a second
 LOST_AFTER_S = 0.1  # the head's record not tracking for this long: the target is lost
+# The lens's time across its whole range when the configuration does not say (the world's
+# default, [world] zoom_range_s).
+DEFAULT_ZOOM_RANGE_S = WorldConfig().zoom_range_s
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,14 +106,15 @@ class MotionEstimate:
     explained: float = 1.0  # the share of the target's variance the fit explains (R^2)
 
 
-def estimate_motion(t_s: np.ndarray, target_deg: np.ndarray, seen_error_deg: float
+def estimate_motion(t_s: np.ndarray, target_deg: np.ndarray, seen_error_deg: float, *,
+                    frequencies_hz: Sequence[float] | np.ndarray = FREQUENCIES_HZ
                     ) -> MotionEstimate:
-    """Least squares of target = a sin(wt) + b cos(wt) + v t + c over FREQUENCIES_HZ: the
-    frequency with the smallest residual, its amplitude and the velocity."""
+    """Least squares of target = a sin(wt) + b cos(wt) + v t + c over `frequencies_hz`:
+    the frequency with the smallest residual, its amplitude and the velocity."""
     t = t_s - t_s[0]
     best: tuple[float, float, float, float] | None = None  # (residual, A, f, v)
     ones = np.ones_like(t)
-    for freq_hz in FREQUENCIES_HZ:
+    for freq_hz in frequencies_hz:
         w = 2.0 * math.pi * freq_hz
         basis = np.column_stack((np.sin(w * t), np.cos(w * t), t, ones))
         coef, residual, _, _ = np.linalg.lstsq(basis, target_deg, rcond=None)
@@ -103,6 +143,36 @@ def predicted_error_deg(model: FixationModel, motion: MotionEstimate) -> float:
     return max(error, motion.seen_error_deg)
 
 
+def envelope_trend(t_s: np.ndarray, error_deg: np.ndarray, freq_hz: float | None
+                   ) -> tuple[float, float]:
+    """The error's envelope at the newest sample it can be taken at, and its slope (deg/s,
+    a line through the newest TREND_S). The envelope is sqrt(e^2 + (de/dt / w)^2), a
+    sinusoid's amplitude at every sample; with no sinusoid (`freq_hz` None) it is |e|."""
+    k = DERIVATIVE_SAMPLES
+    if len(t_s) < 2 * k + 2:
+        return (float(np.abs(error_deg[-1])) if len(error_deg) else 0.0), 0.0
+    e = error_deg[k:-k]
+    t = t_s[k:-k]
+    if freq_hz is None:
+        envelope = np.abs(e)
+    else:
+        rate = (error_deg[2 * k:] - error_deg[:-2 * k]) / (t_s[2 * k:] - t_s[:-2 * k])
+        envelope = np.hypot(e, rate / (2.0 * math.pi * freq_hz))
+    newest = t >= t[-1] - (TREND_S if freq_hz is None else max(TREND_S, 0.5 / freq_hz))
+    if np.count_nonzero(newest) < 4:
+        return float(envelope[-1]), 0.0
+    slope = float(np.polyfit(t[newest] - t[-1], envelope[newest], 1)[0])
+    return float(envelope[-1]), slope
+
+
+def lead_s(model: FixationModel, optics: Optics, margin: float, zoom_range_s: float) -> float:
+    """How far ahead growth must be met: a decision cycle, the vision's delay (the error
+    seen is that old), and the lens's time to widen the field by the margin's headroom
+    (1/margin), at its constant rate of log focal length."""
+    log_per_s = math.log(optics.focal_max_mm / optics.focal_min_mm) / zoom_range_s
+    return CYCLE_S + model.T_V_s + math.log(1.0 / margin) / log_per_s
+
+
 def goal_focal_mm(optics: Optics, error_deg: float, margin: float) -> float:
     """The longest focal length whose margin x FOV/2 holds `error_deg` (the widest when
     none does)."""
@@ -121,6 +191,15 @@ class ZoomPolicy:
     optics: Optics
     margin: float = DEFAULT_MARGIN
     _above_since_s: float | None = None
+    _vigilant_until_s: float = -math.inf
+
+    def changed(self, now_s: float) -> None:
+        """The motion has grown past what was predicted: a tighter margin for VIGILANT_S."""
+        self._vigilant_until_s = now_s + VIGILANT_S
+
+    def margin_at(self, now_s: float) -> float:
+        """The margin in force now (tighter for a while after a change)."""
+        return self.margin * (VIGILANT_FACTOR if now_s < self._vigilant_until_s else 1.0)
 
     def next_focal_mm(self, goal_mm: float, current_mm: float, now_s: float,
                       elapsed_s: float) -> float | None:
@@ -135,7 +214,8 @@ class ZoomPolicy:
             self._above_since_s = now_s
         if now_s - self._above_since_s < HOLD_IN_S:
             return None
-        return min(goal_mm, current_mm * (1 + ZOOM_IN_PER_S * elapsed_s), self.optics.focal_max_mm)
+        return min(goal_mm, current_mm * math.exp(ZOOM_IN_LOG_PER_S * elapsed_s),
+                   self.optics.focal_max_mm)
 
 
 class ZoomLoop:
@@ -145,8 +225,10 @@ class ZoomLoop:
     publishes what it decided on zoom/status."""
 
     def __init__(self, bus: Bus, keys: Keys, model: FixationModel, optics: Optics,
-                 focal_mm: float, *, lock: AbstractContextManager[Any] | None = None) -> None:
+                 focal_mm: float, *, lock: AbstractContextManager[Any] | None = None,
+                 zoom_range_s: float = DEFAULT_ZOOM_RANGE_S) -> None:
         self.bus, self.keys, self.model, self.optics = bus, keys, model, optics
+        self.zoom_range_s = zoom_range_s  # the lens's time across its range (its slew)
         # (live: queries come on Zenoh's threads while the loop's thread cycles)
         self._lock = lock or nullcontext()
         self.focal_mm = focal_mm  # what it last commanded (or the lab's start)
@@ -240,17 +322,39 @@ class ZoomLoop:
         self.bus.publish(self.keys.zoom_status, self.status(now_s, goal))
 
     def _goal(self, now_s: float) -> float | None:
-        """The focal length the motion in the window allows (None: too little record)."""
+        """The focal length the motion allows (None: too little record): the model's
+        prediction for the newest period's motion, floored by the error seen in it and by
+        the error's envelope extrapolated over the lead (module docstring)."""
         if not self._samples or self._samples[-1][0] - self._samples[0][0] < MIN_WINDOW_S:
             return None
         t, pan, error = (np.array(column) for column in zip(*self._samples, strict=True))
         # The paper's reconstruction: the target at t - T_V is the pan then plus the error
         # reported at t (over K_V).
         exposure_t = t - self.model.T_V_s
-        target = np.interp(exposure_t, t, pan) + error / self.model.K_V
+        error = error / self.model.K_V
+        target = np.interp(exposure_t, t, pan) + error
         keep = exposure_t >= t[0]
-        self.estimate = estimate_motion(exposure_t[keep], target[keep],
-                                        float(np.max(np.abs(error))) / self.model.K_V)
+        window = estimate_motion(exposure_t[keep], target[keep], 0.0)
+        recent_s = max(MIN_RECENT_S, 1.0 / window.freq_hz)
+        newest = keep & (exposure_t >= exposure_t[-1] - recent_s)
+        seen = float(np.max(np.abs(error[t >= t[-1] - recent_s])))
+        self.estimate = estimate_motion(exposure_t[newest], target[newest], seen,
+                                        frequencies_hz=(window.freq_hz,))
+        if window.explained < MIN_EXPLAINED:  # (the window's fit, not the newest period's)
+            self.estimate = dataclasses.replace(self.estimate, explained=window.explained)
+        predicted = predicted_error_deg(self.model, self.estimate)
+        # The envelope of a sinusoid's error (a sinusoid that carries the prediction); of
+        # anything else (a ramp, a turn, what the fit does not explain), |e|.
+        sinusoid = (self.estimate.explained >= MIN_EXPLAINED
+                    and sinusoid_error_deg(self.model, window.freq_hz,
+                                           self.estimate.amplitude_deg)
+                    >= ramp_error_deg(self.model, self.estimate.velocity_dps))
+        envelope, slope = envelope_trend(t, error, window.freq_hz if sinusoid else None)
         assert self.policy is not None
-        return goal_focal_mm(self.optics, predicted_error_deg(self.model, self.estimate),
-                             self.policy.margin)
+        ahead_s = lead_s(self.model, self.optics, self.policy.margin, self.zoom_range_s)
+        anticipated = envelope + max(0.0, slope) * ahead_s
+        if envelope > (1.0 + self.policy.margin) / 2 * fov_deg(
+                self.focal_mm, self.optics.sensor_width_mm) / 2:
+            self.policy.changed(now_s)
+        return goal_focal_mm(self.optics, max(predicted, anticipated),
+                             self.policy.margin_at(now_s))

@@ -17,8 +17,11 @@ from services.params import QueryError
 from services.virtual import VirtualLab
 from services.zoom_control.core import (
     HOLD_IN_S,
-    ZOOM_IN_PER_S,
+    VIGILANT_FACTOR,
+    VIGILANT_S,
+    ZOOM_IN_LOG_PER_S,
     ZoomPolicy,
+    envelope_trend,
     estimate_motion,
     goal_focal_mm,
     predicted_error_deg,
@@ -71,8 +74,27 @@ def test_out_at_once_in_slowly() -> None:
     assert policy.next_focal_mm(100.0, 30.0, now_s=1.0, elapsed_s=0.1) is None  # held
     assert policy.next_focal_mm(100.0, 30.0, now_s=1.0 + HOLD_IN_S / 2, elapsed_s=0.1) is None
     step = policy.next_focal_mm(100.0, 30.0, now_s=1.0 + HOLD_IN_S, elapsed_s=0.1)
-    assert step == pytest.approx(30.0 * (1 + ZOOM_IN_PER_S * 0.1))
+    assert step == pytest.approx(30.0 * math.exp(ZOOM_IN_LOG_PER_S * 0.1))
     assert policy.next_focal_mm(30.1, 30.0, now_s=3.0, elapsed_s=0.1) is None  # within 1 %
+
+
+def test_after_a_change_the_margin_is_tighter_for_a_while() -> None:
+    policy = ZoomPolicy(OPTICS, 0.7)
+    assert policy.margin_at(10.0) == 0.7
+    policy.changed(10.0)
+    assert policy.margin_at(10.0 + VIGILANT_S / 2) == pytest.approx(0.7 * VIGILANT_FACTOR)
+    assert policy.margin_at(10.0 + VIGILANT_S) == 0.7
+
+
+def test_the_envelope_is_a_sinusoids_amplitude_and_its_trend_its_growth() -> None:
+    t = np.arange(0.0, 3.0, 1 / 60)
+    steady, slope = envelope_trend(t, 0.8 * np.sin(2 * math.pi * t), 1.0)
+    assert steady == pytest.approx(0.8, rel=0.03) and abs(slope) < 0.05
+    growing, slope = envelope_trend(t, (0.5 + 0.4 * t) * np.sin(2 * math.pi * t), 1.0)
+    assert growing == pytest.approx(0.5 + 0.4 * t[-4], rel=0.05)
+    assert slope == pytest.approx(0.4, rel=0.15)
+    ramp, slope = envelope_trend(t, np.full_like(t, -0.6), None)  # no sinusoid: |e|
+    assert ramp == pytest.approx(0.6) and slope == pytest.approx(0.0, abs=1e-9)
 
 
 def _auto_run(lab: VirtualLab, params: dict[str, str], margin: float = 0.7
