@@ -1,5 +1,6 @@
 """Every figure fixlab draws, as PNG and SVG (matplotlib): the paper's figures 4, 5 and 7
-from an identification, and `fixlab validate`'s sweep drawn on figure 5.
+from an identification, `fixlab validate`'s sweep drawn on figure 5, and an auto-zoomed
+run's focal length and visual error (analysis/zoom_run.py).
 
 Only drawing lives here; the numerics never import this module. The sweep is typed by
 the small Protocols below (services.validate's Line and Validation satisfy them), so that
@@ -28,6 +29,7 @@ from analysis.bounds import error_per_amplitude
 from analysis.identify import Identification, ModelFit, SinusoidPoint
 from analysis.model import closed_loop_response, ramp_error_per_velocity_s
 from analysis.optics import fov_deg
+from analysis.zoom_run import ZoomTrace
 from protocol.messages import FixationModel, Optics
 
 PAPER_COLOUR = "C3"  # the paper's numbers are red in every figure
@@ -416,3 +418,27 @@ def draw_validation_figure(validation: Sweep, model: FixationModel, *,
 def validation_figure(validation: Sweep, model: FixationModel, stem: Path, *,
                       law: PerAmplitude | None = None, law_name: str = "") -> list[Path]:
     return _save(draw_validation_figure(validation, model, law=law, law_name=law_name), stem)
+
+
+def draw_zoom_run(trace: ZoomTrace, title: str) -> Figure:
+    """An auto-zoomed run: the focal length in use (top) and the visual error against the
+    +-FOV/2 band of that moment (bottom), over time in the motion."""
+    figure, (focal, error) = plt.subplots(2, 1, sharex=True, figsize=(8, 5))
+    focal.plot(trace.t_s, trace.focal_mm, color="C0", lw=1.2)
+    focal.set_ylabel("focal length (mm)")
+    focal.set_title(title, fontsize=10)
+    error.fill_between(trace.t_s, -trace.half_fov_deg, trace.half_fov_deg, color="C2",
+                       alpha=0.18, label="±FOV/2 at the focal length in use")
+    error.plot(trace.t_s, trace.error_deg, color=PAPER_COLOUR, lw=0.8, label="visual error")
+    if not trace.tracking.all():
+        lost = np.where(trace.tracking, np.nan, trace.error_deg)
+        error.plot(trace.t_s, lost, color="k", lw=2.0, label="head not tracking")
+    error.set_ylabel("visual error (°)")
+    error.set_xlabel("time in the motion (s)")
+    error.legend(loc="upper right", fontsize=8)
+    figure.tight_layout()
+    return figure
+
+
+def zoom_run_figure(trace: ZoomTrace, stem: Path, title: str) -> list[Path]:
+    return _save(draw_zoom_run(trace, title), stem)

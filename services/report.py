@@ -15,19 +15,25 @@ import json
 import os
 import subprocess
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
 import jinja2
+import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from analysis.figures import with_sigma
+from analysis.figures import with_sigma, zoom_run_figure
 from analysis.optics import fov_deg
+from analysis.zoom_run import ZoomSummary, summarize, zoom_trace
+from protocol.codec import DecodeError, decode
 from protocol.config import ServiceConfig
+from protocol.keys import Keys
+from protocol.messages import ZoomControlStatus
+from services.sessions import SessionError, recorded_config, recorded_prefix, session_streams
 from services.workpool import package_versions
 
 if TYPE_CHECKING:
@@ -175,6 +181,77 @@ def figure_entries(figures: Iterable[str], results: dict[str, Any]) -> list[Figu
             for stem in sorted({Path(name).stem for name in names if name.endswith(".png")})]
 
 
+# --- auto-zoomed runs ------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ZoomRun:
+    """A run the zoom controller zoomed: its numbers and its figure."""
+
+    name: str
+    margin: float
+    summary: ZoomSummary
+    figure: FigureEntry
+
+    def to_json(self) -> dict[str, Any]:
+        s = self.summary
+        return {"name": self.name, "margin": self.margin, "mean_focal_mm": s.mean_focal_mm,
+                "settled_focal_mm": s.settled_focal_mm, "losses": s.losses,
+                "largest_error_deg": s.largest_error_deg,
+                "largest_error_fraction": s.largest_error_fraction,
+                "fixed_best_mm": s.fixed_best_mm}
+
+
+def zoom_runs(sessions: Iterable[Path], report_dir: Path) -> list[ZoomRun]:
+    """Each session of a run with `zoom = auto`: its focal length (zoom/status) and visual
+    error (the head's record) over the motion, both on the recorder's clock; the figure
+    drawn into report_dir as zoom-N.png/.svg. A session that cannot be read is left out."""
+    found: list[ZoomRun] = []
+    for path in sessions:
+        try:
+            streams = session_streams(path)
+        except SessionError:
+            continue
+        recorded = streams.recorded
+        if recorded.experiment.get("zoom") != "auto":
+            continue
+        keys = Keys(recorded_prefix(recorded))
+        focal_t, focal = [], []
+        for m in recorded.on(keys.zoom_status):
+            try:
+                status = decode(m.payload, ZoomControlStatus)
+            except DecodeError:
+                continue
+            if status.active:
+                focal_t.append(m.envelope.received_s)
+                focal.append(status.focal_mm)
+        config = recorded_config(recorded, "zoom-controller") or ServiceConfig()
+        plan, start = streams.plan, streams.started_s
+        _, error, tracking = streams.record.columns()
+        trace = zoom_trace(np.array(streams.record.received), error, tracking,
+                           np.array(focal_t), np.array(focal),
+                           (start + plan.motion_start_s, start + plan.motion_end_s),
+                           config.optics)
+        if not len(trace.t_s) or not focal:
+            continue
+        name = path.stem
+        margin = float(recorded.experiment.get("zoom_margin", "nan"))
+        stem = f"zoom-{len(found) + 1}"
+        zoom_run_figure(trace, report_dir / stem, f"{name}: auto zoom, margin {margin:g}")
+        summary = summarize(trace, config.optics)
+        caption = (
+            f"Run {name}, zoomed by the zoom controller (margin {margin:g}): the focal length "
+            "it set (top) and the head's visual error against ± half the field of view at "
+            "the focal length of the moment (bottom, green), over the motion; stretches the "
+            f"head was not tracking in black. Mean focal length "
+            f"{summary.mean_focal_mm:.1f} mm, settled {summary.settled_focal_mm:.1f} mm, "
+            f"{summary.losses} losses, largest error {summary.largest_error_fraction:.2f} of "
+            "FOV/2.")
+        found.append(ZoomRun(name, margin, summary,
+                             FigureEntry(f"{stem}.png", f"{stem}.svg", caption)))
+    return found
+
+
 # --- how it was run --------------------------------------------------------------------
 
 
@@ -307,7 +384,8 @@ def reproduce_command(campaign: Campaign, seeds: list[int]) -> str:
 
 
 def render_report(results: dict[str, Any], figures: Iterable[str], campaign: Campaign,
-                  *, settings: RunSettings, made_with: Software, page_dir: Path) -> str:
+                  *, settings: RunSettings, made_with: Software, page_dir: Path,
+                  zoomed: Sequence[ZoomRun] = ()) -> str:
     """The report page as HTML (every value escaped)."""
     timings = [(f"time: {name[:-2]} (s)", f"{value:.1f}") if name.endswith("_s") else
                (name, f"{value:,.0f}") for name, value in campaign.timings.items()]
@@ -320,6 +398,7 @@ def render_report(results: dict[str, Any], figures: Iterable[str], campaign: Cam
         rows=result_rows(results), figures=figure_entries(figures, results),
         warnings=results.get("warnings", []), settings=settings, timings=timings,
         software=made_with, reproduce=reproduce_command(campaign, settings.seeds), runs=runs,
+        zoomed=zoomed,
         written_at=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()))
 
 
@@ -341,9 +420,14 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
                                           if r.state != "completed"]}}
     written = write_results(ident, campaign.report_dir, focal_mm=FOCAL_MM_OF_TABLE1,
                             extra=about)
+    zoomed = zoom_runs(sessions, campaign.report_dir)
     results = json.loads(written[0].read_text(encoding="utf-8"))
+    if zoomed:  # (results.json says them too)
+        results["zoom_runs"] = [z.to_json() for z in zoomed]
+        written[0].write_text(json.dumps(results, indent=2), encoding="utf-8")
     page = campaign.report_dir / "report.html"
     page.write_text(render_report(results, [p.name for p in written], campaign,
                                   settings=settings, made_with=made_with,
-                                  page_dir=campaign.report_dir), encoding="utf-8")
+                                  page_dir=campaign.report_dir, zoomed=zoomed),
+                    encoding="utf-8")
     return page, summary_table(ident)

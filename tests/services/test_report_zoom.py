@@ -1,0 +1,94 @@
+"""An auto-zoomed run in the campaign report: its session read back gives the focal length
+and visual error over the motion, a figure with the +-FOV/2 band, and a row of the summary
+table (services/report.py zoom_runs, analysis/zoom_run.py)."""
+
+from __future__ import annotations
+
+import json
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analysis.zoom_run import count_losses
+from services.campaign import Campaign, RunRecord
+from services.plans import RunStep
+from services.report import render_report, run_settings, software, zoom_runs
+from services.session_analysis import write_results
+from services.virtual import VirtualLab
+from tests.analysis.test_figures import small_identification
+
+
+class Cells(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.cells: list[str] = []
+        self.images: list[str] = []
+        self._in_cell = False
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        self._in_cell = tag == "td"
+        if tag == "td":
+            self.cells.append("")
+        if tag == "img":
+            self.images.append(str(dict(attrs).get("src")))
+
+    def handle_data(self, data: str) -> None:
+        if self._in_cell:
+            self.cells[-1] += data
+
+
+def test_losses_are_stretches_not_tracking_longer_than_the_limit() -> None:
+    t = np.arange(0.0, 2.0, 0.01)
+    tracking = np.ones_like(t, dtype=bool)
+    tracking[20:25] = False  # 0.05 s: not a loss
+    tracking[50:80] = False  # 0.3 s: one
+    tracking[150:] = False  # to the end, 0.5 s: another
+    assert count_losses(t, tracking) == 2
+
+
+@pytest.fixture(scope="module")
+def zoomed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    folder = tmp_path_factory.mktemp("campaign")
+    lab = VirtualLab.started()
+    result = lab.run({"kind": "steps", "amplitudes_deg": "0.5,2.5,0.5", "period_s": "1.0",
+                      "cycles": "2"}, focal_mm=24.5, folder=folder / "sessions",
+                     name="steps-autozoom", zoom_margin=0.7)
+    assert result.session is not None
+    session = Path(result.session.path)
+    runs = [RunRecord(0, RunStep("steps-autozoom", {"kind": "steps"}, 24.5, zoom_margin=0.7),
+                      "completed", str(session), "", 20.0)]
+    about = Campaign(folder, "zoom.toml", runs, "virtual", {"wall_s": 20.0})
+    written = write_results(small_identification(), about.report_dir)
+    results = json.loads(written[0].read_text(encoding="utf-8"))
+    found = zoom_runs([session], about.report_dir)
+    page = render_report(results, [p.name for p in written], about,
+                         settings=run_settings([session]), made_with=software(),
+                         page_dir=about.report_dir, zoomed=found)
+    assert len(found) == 1
+    return about.report_dir, page
+
+
+def test_the_page_has_the_runs_figure_and_summary_row(zoomed: tuple[Path, str]) -> None:
+    report_dir, page = zoomed
+    parsed = Cells()
+    parsed.feed(page)
+    assert "zoom-1.png" in parsed.images and (report_dir / "zoom-1.png").stat().st_size > 0
+    cells = parsed.cells
+    start = next(i for i, c in enumerate(cells)  # (the zoom table's row: name, then margin)
+                 if "steps-autozoom" in c and cells[i + 1] == "0.7")
+    row = cells[start:start + 8]
+    fixed, mean, ratio, settled, losses, fraction = (float(x) for x in row[2:8])
+    assert 12.5 <= mean <= 125.0 and 12.5 <= settled <= 125.0 and 12.5 <= fixed <= 125.0
+    assert ratio == pytest.approx(mean / fixed, abs=0.01)
+    assert losses == 0  # (the virtual run said it was not lost)
+    assert 0 < fraction < 1
+
+
+def test_a_session_without_auto_zoom_gives_no_row(tmp_path: Path) -> None:
+    lab = VirtualLab.started()
+    result = lab.run({"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0",
+                      "cycles": "2"}, focal_mm=24.5, folder=tmp_path, name="fixed")
+    assert result.session is not None
+    assert zoom_runs([Path(result.session.path)], tmp_path) == []
