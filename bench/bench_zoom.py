@@ -91,7 +91,8 @@ def recommended_mm(lab_step: RunStep, margin: float) -> float | None:
 
 
 def figure(step: RunStep, m: Measured, out: Path) -> None:
-    zoom_run_figure(m.trace, out / step.name, f"{step.name}: auto zoom, margin "
+    # (a name holds dots, "24.5mm": the stem is given its suffixes whole, not replaced)
+    zoom_run_figure(m.trace, out / f"{step.name}.x", f"{step.name}: auto zoom, margin "
                     f"{step.zoom_margin:g}")
 
 
