@@ -327,9 +327,10 @@ class LiveEngine:
     def settle(self, duration_s: float) -> None:
         time.sleep(duration_s)
 
-    def auto_zoom(self, margin: float | None, focal_mm: float) -> None:
+    def auto_zoom(self, margin: float | None, focal_mm: float, hold_s: float = 0.0) -> None:
         selector = (f"{self.keys.zoom_auto}?off=1" if margin is None else
-                    f"{self.keys.zoom_auto}?margin={margin!r};focal_mm={focal_mm!r}")
+                    f"{self.keys.zoom_auto}?margin={margin!r};focal_mm={focal_mm!r};"
+                    f"hold_s={hold_s:.6f}")
         answers = query(self.session, selector, timeout_s=5.0)
         if margin is None:
             return  # (stopping: whatever it answers, the run's outcome stands)

@@ -156,8 +156,9 @@ class SetZoom:
 
 @dataclass(frozen=True, slots=True)
 class AutoZoom:
-    """Have the zoom controller zoom from now on, from `focal_mm` with `margin` (None: it
-    stops, and the zoom stays where it is)."""
+    """Have the zoom controller zoom from `focal_mm` with `margin` once the motion proper
+    begins (the robot's move to its start point is not the motion to estimate), or stop
+    it (None: the zoom stays where it is)."""
 
     margin: float | None
     focal_mm: float = 0.0
@@ -211,9 +212,9 @@ def run_plan(run: RunStep, *, record: bool = True, frames: int = 0,
     yield Settle(settle_s)
     if record:
         yield OpenSession(run.name, run.experiment, frames)
+    yield StartMotion(run.params)
     if run.zoom_margin is not None:
         yield AutoZoom(run.zoom_margin, run.focal_mm)
-    yield StartMotion(run.params)
     yield AwaitMotionEnd()
     if run.zoom_margin is not None:
         yield AutoZoom(None)
@@ -246,8 +247,9 @@ class Engine(Protocol):
     def settle(self, duration_s: float) -> None:
         """Let the loop run this long."""
 
-    def auto_zoom(self, margin: float | None, focal_mm: float) -> None:
-        """Start the zoom controller from `focal_mm` with `margin`, or stop it (None)."""
+    def auto_zoom(self, margin: float | None, focal_mm: float, hold_s: float = 0.0) -> None:
+        """Start the zoom controller from `focal_mm` with `margin`, holding that focal
+        length for `hold_s` first, or stop it (None)."""
 
     def open_session(self, step: OpenSession) -> None:
         """Start the run's session (or say why the run is not recorded)."""
@@ -275,6 +277,7 @@ def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
     result: RunResult | None = None
     failure: RunError | None = None
     zooming = False  # the zoom controller is on: it is stopped whatever happens
+    motion: MotionPlan | None = None
     try:
         for step in plan:
             if isinstance(step, SetLaw):
@@ -285,13 +288,16 @@ def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
             elif isinstance(step, Settle):
                 engine.settle(step.duration_s)
             elif isinstance(step, AutoZoom):
-                engine.auto_zoom(step.margin, step.focal_mm)
+                # (held until the motion proper begins, when the motion was asked for first)
+                engine.auto_zoom(step.margin, step.focal_mm,
+                                 motion.motion_start_s if motion is not None else 0.0)
                 zooming = step.margin is not None
             elif isinstance(step, OpenSession):
                 engine.open_session(step)
             elif isinstance(step, StartMotion):
                 motion = engine.start_motion(step.params)
             elif isinstance(step, AwaitMotionEnd):
+                assert motion is not None, "a plan starts its motion before following it"
                 followed = engine.follow(motion, focal_mm)
                 problems = judge(followed.result.summary.acquired, followed.ended,
                                  followed.observed)

@@ -261,7 +261,8 @@ class VirtualLab:
         clock = self.clocks["zoom-controller"]
         self.zoom_loop = loop = ZoomLoop(self.network.endpoint(clock), self.keys,
                                          self.config.model, self.config.optics,
-                                         self.world.focal_mm)
+                                         self.world.focal_mm,
+                                         zoom_range_s=self.config.world.zoom_range_s)
         self.scheduler.every(clock.source_elapsed(CYCLE_S), CYCLE_S,
                              lambda: loop.cycle(clock.now_s()))
 
@@ -397,9 +398,10 @@ class VirtualLab:
     def settle(self, duration_s: float) -> None:
         self.advance(duration_s)
 
-    def auto_zoom(self, margin: float | None, focal_mm: float) -> None:
+    def auto_zoom(self, margin: float | None, focal_mm: float, hold_s: float = 0.0) -> None:
         self._ask(self.keys.zoom_auto, {"off": "1"} if margin is None else
-                  {"margin": repr(margin), "focal_mm": repr(focal_mm)}, "auto zoom")
+                  {"margin": repr(margin), "focal_mm": repr(focal_mm), "hold_s": f"{hold_s:.6f}"},
+                  "auto zoom")
 
     def open_session(self, step: OpenSession) -> None:
         self._timing = None  # this run's, once its motion is followed

@@ -244,6 +244,8 @@ class ZoomLoop:
         self._newest_s: float | None = None
         self._tracking_s: float | None = None
         self.estimate: MotionEstimate | None = None
+        self._hold_s = 0.0  # asked for with zoom/auto: counted from the next cycle
+        self._hold_until_s: float | None = None  # on this service's clock
         bus.answer(keys.zoom_auto, self._auto_query)
 
     def _auto_query(self, params: Mapping[str, str]) -> ZoomControlStatus:
@@ -251,7 +253,7 @@ class ZoomLoop:
             return self._auto(params)
 
     def _auto(self, params: Mapping[str, str]) -> ZoomControlStatus:
-        only(params, ("margin", "off", "focal_mm"))
+        only(params, ("margin", "off", "focal_mm", "hold_s"))
         if "off" in params:
             self.policy = None
         else:
@@ -265,6 +267,12 @@ class ZoomLoop:
                     raise QueryError(f"focal_mm: {lens}", parameter="focal_mm",
                                      allowed=self.optics.lens_range)
                 self.focal_mm = focal_mm
+            # Held at the start's focal length (the record not taken) this long first: the
+            # robot's move to its start point is not the motion the zoom is for.
+            self._hold_s = (number(params, "hold_s", allowed="0-3600 s",
+                                   within=(0.0, 3600.0), low_inclusive=True)
+                            if "hold_s" in params else 0.0)
+            self._hold_until_s = None
             self.policy = ZoomPolicy(self.optics, margin)
             if self._records is None:
                 self._records = self.bus.take(self.keys.head_record, HeadRecord)
@@ -306,6 +314,13 @@ class ZoomLoop:
         while self._samples and self._samples[0][0] < self._samples[-1][0] - WINDOW_S:
             self._samples.popleft()
         if self.policy is None:
+            return
+        if self._hold_until_s is None:
+            self._hold_until_s = now_s + self._hold_s
+        if now_s < self._hold_until_s:
+            self._samples.clear()
+            self._newest_s = self._tracking_s = None
+            self.bus.publish(self.keys.zoom_status, self.status(now_s))
             return
         # A target the head has lost is looked for at the widest focal length, at once.
         lost = (self._newest_s is not None and self._tracking_s is not None

@@ -135,7 +135,7 @@ def test_plans_start_and_stop_the_zoom_controller() -> None:
                  zoom_margin=0.6)
     steps = list(run_plan(run))
     start = steps.index(AutoZoom(0.6, 24.5))
-    assert isinstance(steps[start + 1], StartMotion)
+    assert isinstance(steps[start - 1], StartMotion)  # (held until the motion proper)
     assert steps[steps.index(AwaitMotionEnd()) + 1] == AutoZoom(None)
     assert run.name.endswith("-autozoom") and run.experiment["zoom"] == "auto"
 
@@ -151,8 +151,23 @@ def test_bad_margins_get_clear_errors() -> None:
     assert refused.value.parameter == "focal_mm" and "12.5" in refused.value.allowed
     with pytest.raises(QueryError, match="unknown"):
         lab.network.query(lab.keys.zoom_auto, {"speed": "1"})
+    with pytest.raises(QueryError) as refused:
+        lab.network.query(lab.keys.zoom_auto, {"margin": "0.7", "hold_s": "-1"})
+    assert refused.value.parameter == "hold_s"
     reply = lab._client.ask(lab.keys.zoom_auto, {"off": "1"})
     assert decode(reply, ZoomControlStatus).active is False
+
+
+def test_the_zoom_is_held_until_the_motion_proper_begins() -> None:
+    """Started with hold_s (a run's move to its start point), the controller keeps the
+    start's focal length that long, then zooms in on the target at rest."""
+    lab = VirtualLab.started()
+    lab.network.query(lab.keys.zoom_auto, {"margin": "0.7", "focal_mm": "24.5",
+                                           "hold_s": "4.0"})
+    lab.advance(3.9)
+    assert lab.zoom_loop.zooms == 0 and lab.world.focal_mm == 24.5
+    lab.advance(6.0)
+    assert lab.zoom_loop.zooms > 0 and lab.world.focal_mm > 24.5
 
 
 def test_the_shipped_plan_zooms_every_run_and_bad_zoom_keys_are_refused(tmp_path: Path
