@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import msgspec
@@ -442,8 +442,22 @@ def median_plant_path(fits: list[PlantPathFit]) -> PlantPathFit | None:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class LawModel:
+    """A control law other than the paper's P law, as identification needs it: its name,
+    its model's fit to the usable sinusoid runs, and its steady ramp error per velocity
+    for a plant (analysis/predictive.py law_model builds the predictive law's)."""
+
+    name: str
+    parameters: dict[str, float]  # the law's own parameters, as the runs had them
+    fit: Callable[[Sequence[SinusoidPoint]], ModelFit]
+    ramp_slope_s: Callable[[FixationModel], float]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class Identification:
-    """Everything identified from a set of runs, with what was left out and why."""
+    """Everything identified from a set of runs, with what was left out and why. The runs
+    ran under one control law, `law`: for the P law the paper's two fits; for another, its
+    own model's fit (law_fit) and neither of the P law's, which do not describe its loop."""
 
     known: FixationModel  # K_V, K_C, T_V and the field rate the fits hold fixed
     loop: SampledLoop
@@ -456,19 +470,28 @@ class Identification:
     plant: dict[str, float] | None = None  # the simulated plant's true constants, if known
     plant_paths: list[PlantPathFit] = dataclasses.field(default_factory=list)
     plant_path: PlantPathFit | None = None  # the runs' median (median_plant_path)
+    law: str = "p"  # the control law the runs ran under
+    law_parameters: dict[str, float] = dataclasses.field(default_factory=dict)  # (LawModel's)
+    law_fit: ModelFit | None = None  # that law's own model fitted (form "law"); None for p
+    law_ramp_slope_s: float | None = None  # its steady ramp error per velocity at the fit
 
     def used_sinusoids(self) -> list[SinusoidPoint]:
         return [p for p in self.sinusoids if not p.problems]
 
+    @property
+    def fit(self) -> ModelFit | None:
+        """The fit of the runs' own law's model: the paper's G(s) for the P law."""
+        return self.paper_fit if self.law == "p" else self.law_fit
+
     def model(self, source: str) -> FixationModel:
         """The identified model in the paper's form (what bounds and zoom use). Its
-        discrete gain K is T over the mean ramp slope where ramps were run, else the
-        identified loop's own T K_C K_A."""
-        fit = self.paper_fit
+        discrete gain K is T over the mean ramp slope where P-law ramps were run, else the
+        identified loop's own T K_C K_A (another law's ramps do not measure the P loop's)."""
+        fit = self.fit
         if fit is None or not fit.converged:
             raise ValueError("no converged fit of G(s): nothing identified")
         field_s = 1.0 / self.known.field_rate_hz
-        if self.ramp_slopes:
+        if self.ramp_slopes and self.law == "p":
             slope = float(np.mean([s.slope_s for s in self.ramp_slopes.values()]))
         else:
             slope = 1.0 / (self.known.K_C * fit.K_A)
@@ -476,28 +499,36 @@ class Identification:
 
     def ramp_slope_expected_s(self) -> float:
         """T/K of the discrete model with K the identified loop's own gain per field,
-        T K_C K_A (the axis moving K_A x increment per second): 1 / (K_C K_A)."""
+        T K_C K_A (the axis moving K_A x increment per second): 1 / (K_C K_A). Another
+        law's: its model's steady error per velocity (law_ramp_slope_s)."""
+        if self.law_ramp_slope_s is not None:
+            return self.law_ramp_slope_s
         k_a = self.paper_fit.K_A if self.paper_fit is not None else self.known.K_A
         return 1.0 / (self.known.K_C * k_a)
 
 
 def identify(sinusoids: list[SinusoidPoint], ramps: list[RampPoint], known: FixationModel,
              loop: SampledLoop, *, plant: dict[str, float] | None = None,
-             plant_paths: list[PlantPathFit] | None = None) -> Identification:
-    """Fit both models to the usable sinusoid runs and a slope per focal length to the
-    ramps. Runs with problems are left out, each with a warning naming its session."""
+             plant_paths: list[PlantPathFit] | None = None,
+             law: LawModel | None = None) -> Identification:
+    """Fit both models to the usable sinusoid runs (or, for runs under another `law`, that
+    law's model alone) and a slope per focal length to the ramps. Runs with problems are
+    left out, each with a warning naming its session."""
     runs: list[SinusoidPoint | RampPoint] = [*sinusoids, *ramps]
     warnings = [f"{p.session}: left out ({'; '.join(p.problems)})" for p in runs if p.problems]
     used = [p for p in sinusoids if not p.problems]
-    paper = sampled = None
+    paper = sampled = law_fit = None
     if len({round(p.freq_hz, 6) for p in used}) >= 3:
         f = [p.freq_hz for p in used]
         g = [p.gain for p in used]
         ph = [p.phase_deg for p in used]
-        paper = fit_g_of_s(f, g, ph, known)
-        sampled = fit_g_of_s(f, g, ph, known, loop=loop)
-        for fit in (paper, sampled):
-            if not fit.converged:
+        if law is None:
+            paper = fit_g_of_s(f, g, ph, known)
+            sampled = fit_g_of_s(f, g, ph, known, loop=loop)
+        else:
+            law_fit = law.fit(used)
+        for fit in (paper, sampled, law_fit):
+            if fit is not None and not fit.converged:
                 warnings.append(f"the {fit.form}-form fit did not converge ({fit.message}): "
                                 "its numbers are not estimates")
     elif sinusoids:
@@ -512,7 +543,13 @@ def identify(sinusoids: list[SinusoidPoint], ramps: list[RampPoint], known: Fixa
     slopes = fit_ramp_slopes(ramps)
     for focal in sorted({p.focal_mm for p in ramps if not p.problems} - set(slopes)):
         warnings.append(f"{focal:g} mm: fewer than 2 usable velocities, no slope")
+    law_slope = None
+    if law is not None:  # at the fitted plant where there is one, else at the known
+        law_slope = law.ramp_slope_s(law_fit.model if law_fit is not None and law_fit.converged
+                                     else known)
     return Identification(known=known, loop=loop, sinusoids=sinusoids, ramps=ramps,
                           paper_fit=paper, sampled_fit=sampled, ramp_slopes=slopes,
                           warnings=warnings, plant=plant, plant_paths=plant_paths or [],
-                          plant_path=path)
+                          plant_path=path, law=law.name if law is not None else "p",
+                          law_parameters=dict(law.parameters) if law is not None else {},
+                          law_fit=law_fit, law_ramp_slope_s=law_slope)

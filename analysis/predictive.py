@@ -26,14 +26,14 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from analysis.bounds import RampBound, SinusoidBound, limit_deg
-from analysis.identify import ModelFit, SinusoidPoint, fit_g_of_s
+from analysis.identify import LawModel, ModelFit, SinusoidPoint, fit_g_of_s
 from analysis.model import PADE_ORDER, SampledLoop, _hold, model_loop, pade_delay
 from analysis.optics import fov_deg
 from protocol.config import HeadConfig
@@ -378,3 +378,12 @@ def fit(points: Sequence[SinusoidPoint], known: FixationModel, predictor: Predic
 
     return fit_g_of_s([p.freq_hz for p in used], [p.gain for p in used],
                       [p.phase_deg for p in used], known, law=(measured, camera))
+
+
+def law_model(known: FixationModel, predictor: Predictor, loop: SampledLoop) -> LawModel:
+    """This law as analysis.identify.identify takes it: `fit` above, and its steady ramp
+    error per velocity on a plant (the fitted one)."""
+    return LawModel(
+        name="predictive", parameters=asdict(predictor),
+        fit=lambda points: fit(points, known, predictor, loop),
+        ramp_slope_s=lambda plant: ramp_error_per_velocity_s(known, predictor, loop, plant))

@@ -1,6 +1,13 @@
 """Identification from recorded sessions: each session measured from the head's record
 (analysis.identify), the models fitted, and the results written as JSON and figures.
-`fixlab analyze SESSION... | --campaign DIR` and the campaigns' reports use this."""
+`fixlab analyze SESSION... | --campaign DIR` and the campaigns' reports use this.
+
+Each session's run ran under one control law (session_law). The sessions are grouped by
+law and each group is fitted with its own law's model: the P law with the paper's G(s)
+and the sampled-data model, the predictive law with analysis/predictive.py's, its
+estimator's parameters as the head recorded them. Runs of different laws are never fitted
+together: one law's model does not describe the other's loop.
+"""
 
 from __future__ import annotations
 
@@ -13,9 +20,14 @@ from typing import Any
 
 import msgspec
 import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
 
+from analysis import predictive
+from analysis.bounds import ramp_bound, sinusoid_bound
 from analysis.identify import (
     Identification,
+    LawModel,
     ModelFit,
     PlantPathFit,
     RampPoint,
@@ -27,6 +39,7 @@ from analysis.identify import (
 )
 from analysis.model import (
     SampledLoop,
+    closed_loop_response,
     critical_gain,
     discrete_poles,
     low_frequency_delay_s,
@@ -34,13 +47,22 @@ from analysis.model import (
     ramp_error_per_velocity_s,
     stability_gain,
 )
+from analysis.predictive import Predictor
+from analysis.saturation import ramp_motor_bound_dps, sinusoid_motor_bound
 from analysis.summary import acquired
-from protocol.config import ServiceConfig
+from protocol.config import HEAD_LAWS, ServiceConfig
 from protocol.keys import Keys
 from protocol.messages import CHANGING_KINDS
 from protocol.model_file import IdentifiedModel
 from protocol.paper import PAPER
-from services.sessions import SessionError, SessionStreams, recorded_config, session_streams
+from services.plans import TABLE2
+from services.sessions import (
+    SessionError,
+    SessionFile,
+    SessionStreams,
+    recorded_config,
+    session_streams,
+)
 from services.virtual_timing import VirtualTiming
 
 # One hop through the router on loopback (FIELD-NOTES: 0.33-0.42 ms round trip), where the
@@ -118,25 +140,98 @@ def _plant_path(streams: SessionStreams, name: str) -> PlantPathFit | None:
         return None
 
 
-def identify_sessions(paths: Sequence[Path], *, in_order: bool = False) -> Identification:
-    """Measure every session and fit; a session that is not a run is a warning. The
-    sessions are taken by file name (their start time), or `in_order` as given (a
-    campaign's plan order: its runs' numbers then do not depend on which started first)."""
+def session_law(recorded: SessionFile) -> str:
+    """The control law a session's run ran under: the one the run asked the head for (its
+    experiment's `law`), else the head's recorded `head.law`, else the P law (a session
+    from before there were two)."""
+    asked = recorded.experiment.get("law")
+    if asked is not None:
+        return asked
+    head = recorded_config(recorded, "head-controller")
+    return head.head.law if head is not None else "p"
+
+
+def recorded_law(path: Path) -> str:
+    """session_law from the session's metadata alone, its messages unread (SessionError:
+    not a readable MCAP file)."""
+    try:
+        with open(path, "rb") as stream:
+            metadata = {m.name: dict(m.metadata) for m in make_reader(stream).iter_metadata()}
+    except (OSError, McapError, ValueError) as exc:
+        raise SessionError(f"{path}: not a readable session ({exc})") from exc
+    return session_law(SessionFile(path, metadata, []))
+
+
+def law_predictor(recorded: SessionFile) -> Predictor:
+    """The predictive law's estimator and gains as the session's head controller recorded
+    them (its defaults where it recorded no configuration)."""
+    head = recorded_config(recorded, "head-controller") or ServiceConfig()
+    return Predictor.from_head(head.head)
+
+
+def identify_by_law(paths: Sequence[Path], *, in_order: bool = False
+                    ) -> list[Identification]:
+    """Measure every session and fit, one identification per control law the sessions
+    ran under (in HEAD_LAWS' order: the P law first); a session that is not a run is a
+    warning. The sessions are taken by file name (their start time), or `in_order` as
+    given (a campaign's plan order: its runs' numbers then do not depend on which started
+    first)."""
     if not paths:
         raise SessionError("no sessions given")
-    sinusoids: list[SinusoidPoint] = []
-    ramps: list[RampPoint] = []
-    unreadable = []
-    config: ServiceConfig | None = None
-    world: ServiceConfig | None = None
-    transport, plant_delay = DEFAULT_TRANSPORT_S, None
-    plant_paths: list[PlantPathFit] = []
+    unreadable: list[str] = []
+    groups: dict[str, list[tuple[Path, SessionStreams]]] = {}
     for path in (paths if in_order else sorted(paths)):
         try:
             streams = session_streams(path)
         except SessionError as exc:
             unreadable.append(f"{path.name}: not used ({exc})")
             continue
+        groups.setdefault(session_law(streams.recorded), []).append((path, streams))
+    found: list[Identification] = []
+    for law in sorted(groups, key=lambda name: (name not in HEAD_LAWS, name)):
+        try:
+            found.append(_identify_law(law, groups[law], unreadable))
+        except SessionError as exc:  # none of this law's sessions holds a usable run
+            if len(groups) == 1:
+                raise
+            unreadable.append(f"the {law} law's sessions: {exc}")
+    if not found:
+        raise SessionError("none of the sessions holds a run: " + "; ".join(unreadable))
+    return found
+
+
+def identify_sessions(paths: Sequence[Path], *, in_order: bool = False) -> Identification:
+    """identify_by_law for sessions of one control law (SessionError when they ran under
+    several: each law's runs are identified apart)."""
+    found = identify_by_law(paths, in_order=in_order)
+    if len(found) > 1:
+        raise SessionError("the sessions ran under different control laws ("
+                           + ", ".join(f"{i.law}: {len(i.sinusoids) + len(i.ramps)} runs"
+                                       for i in found)
+                           + "): each law's runs are fitted with its own model, apart")
+    return found[0]
+
+
+def _identify_law(law: str, sessions: list[tuple[Path, SessionStreams]],
+                  unreadable: list[str]) -> Identification:
+    """One law's sessions measured and fitted with that law's model."""
+    sinusoids: list[SinusoidPoint] = []
+    ramps: list[RampPoint] = []
+    unreadable = list(unreadable)
+    config: ServiceConfig | None = None
+    world: ServiceConfig | None = None
+    transport, plant_delay = DEFAULT_TRANSPORT_S, None
+    plant_paths: list[PlantPathFit] = []
+    predictor: Predictor | None = None
+    for path, streams in sessions:
+        if law == "predictive":  # one estimator's runs only: another's is another model
+            recorded_predictor = law_predictor(streams.recorded)
+            if predictor is not None and recorded_predictor != predictor:
+                unreadable.append(f"{path.stem}: left out (its head ran the predictive law "
+                                  f"with {recorded_predictor}, not the first session's "
+                                  f"{predictor})")
+                continue
+            predictor = recorded_predictor
         record_window = streams.windows()[0]
         if not acquired(np.array(streams.record.stamps),
                         streams.record.columns()[2].astype(bool), record_window):
@@ -148,7 +243,9 @@ def identify_sessions(paths: Sequence[Path], *, in_order: bool = False) -> Ident
         except ValueError as exc:  # a record the fits cannot use (a target that did not move)
             unreadable.append(f"{path.stem}: left out ({exc})")
             continue
-        if (plant_path := _plant_path(streams, path.stem)) is not None:
+        # The plant path takes the head's increments to be K_C x its visual error: the P
+        # law's alone (the predictive law's are not in the record).
+        if law == "p" and (plant_path := _plant_path(streams, path.stem)) is not None:
             plant_paths.append(plant_path)
         if config is None:  # the loop's configuration, from the first session
             recorded = streams.recorded
@@ -178,10 +275,21 @@ def identify_sessions(paths: Sequence[Path], *, in_order: bool = False) -> Ident
     plant = None
     if world is not None:
         plant = {"T_A_s": world.world.T_A_s, "K_A": world.world.K_A}
-    result = identify(sinusoids, ramps, known, loop, plant=plant, plant_paths=plant_paths)
+    law_model: LawModel | None = None
+    if law == "predictive":
+        assert predictor is not None
+        law_model = predictive.law_model(known, predictor, loop)
+    elif law != "p":
+        raise SessionError(f"the sessions ran under a control law fixlab has no model of "
+                           f"({law!r}; it knows {', '.join(HEAD_LAWS)})")
+    result = identify(sinusoids, ramps, known, loop, plant=plant, plant_paths=plant_paths,
+                      law=law_model)
     result.warnings.extend(unreadable)
     if not sinusoids:
         result.warnings.append("no sinusoid sessions: no fit of G(s), no figures 4 and 5")
+    if law != "p":
+        result.warnings.append(f"no plant path: under the {law} law the head's commands are "
+                               "not K_C x its visual error, and the record does not hold them")
     if not ramps:
         result.warnings.append("no ramp sessions: no ramp slopes, no figure 7")
     if ramps and len(focals) == 1:
@@ -192,12 +300,12 @@ def identify_sessions(paths: Sequence[Path], *, in_order: bool = False) -> Ident
 # --- results ---------------------------------------------------------------------------------
 
 
-def _fit_json(fit: ModelFit | None) -> dict[str, Any] | None:
+def _fit_json(fit: ModelFit | None, law: str) -> dict[str, Any] | None:
     if fit is None:
         return None
     at_1hz = complex(fit.response(1.0))
     return {
-        "form": fit.form, "converged": fit.converged, "message": fit.message,
+        "law": law, "form": fit.form, "converged": fit.converged, "message": fit.message,
         "T_A_s": fit.T_A_s, "sigma_T_A_s": fit.sigma_T_A_s,
         "K_A": fit.K_A, "sigma_K_A": fit.sigma_K_A,
         "delay_s": fit.delay_s, "sigma_delay_s": fit.sigma_delay_s,
@@ -217,8 +325,12 @@ def results_json(ident: Identification) -> dict[str, Any]:
     paper_ramp = ramp_error_per_velocity_s(known)
     gains = np.linspace(0.01, 0.7, 70)
     return {
-        "fit": _fit_json(ident.paper_fit),
-        "fit_sampled": _fit_json(ident.sampled_fit),
+        "law": ident.law,  # the control law of every run here, and of every fit
+        "law_parameters": ident.law_parameters,
+        "fit": _fit_json(ident.paper_fit, "p"),
+        "fit_sampled": _fit_json(ident.sampled_fit, "p"),
+        "fit_law": _fit_json(ident.law_fit, ident.law),
+        "extension": extension_json(ident),
         "plant": ident.plant,
         "plant_path": _plant_path_json(ident),
         "known": {"K_V": known.K_V, "K_C": known.K_C, "T_V_s": known.T_V_s,
@@ -241,7 +353,10 @@ def results_json(ident: Identification) -> dict[str, Any]:
             "slope_s": {f"{f:g}": s.slope_s for f, s in ident.ramp_slopes.items()},
             "sigma_slope_s": {f"{f:g}": s.sigma_slope_s for f, s in ident.ramp_slopes.items()},
             "expected_slope_s": expected,
-            "expected_from": "1/(K_C K_A) with the fitted K_A: T/K for K = T K_C K_A",
+            "expected_from": ("1/(K_C K_A) with the fitted K_A: T/K for K = T K_C K_A"
+                              if ident.law == "p" else
+                              f"the {ident.law} law's model at the fitted plant: its steady "
+                              "error per velocity, lim (1 - G(s)) / s"),
             "paper_slope_s": paper_ramp,
         },
         "sinusoids": [_point_json(p) for p in ident.sinusoids],
@@ -264,6 +379,65 @@ def _plant_path_json(ident: Identification) -> dict[str, Any] | None:
                      for f in ident.plant_paths]}
 
 
+# The extension table: Table 1's focal length, the validated frequencies and a little
+# beyond, Table 2's focal lengths, and the issue's ramp velocity.
+EXTENSION_FREQS_HZ = (0.2, 0.5, 1.0, 2.0, 3.0)
+EXTENSION_VELOCITY_DPS = 10.0
+
+
+def extension_json(ident: Identification, *, focal_mm: float = PAPER.focal_mm
+                   ) -> dict[str, Any] | None:
+    """For runs under another law than P: what it tracks against the P law at the same
+    plant (the identified one, where its fit converged), from the functions `fixlab
+    bounds` answers with for each law: the largest amplitude per frequency at `focal_mm`
+    (the P law's motor bound beside), the largest ramp velocity per focal length, the
+    ramp's steady error and the gain peak. None for the P law's runs."""
+    if ident.law != "predictive":
+        return None
+    fit = ident.law_fit
+    identified = fit is not None and fit.converged
+    model = (ident.model("identified under the predictive law") if identified
+             else ident.known)
+    predictor = Predictor(**ident.law_parameters)
+    optics = ServiceConfig().optics
+    sinusoid = []
+    for freq in EXTENSION_FREQS_HZ:
+        p = sinusoid_bound(model, optics, focal_mm=focal_mm, freq_hz=freq)
+        q = predictive.sinusoid_bound(model, predictor, optics, focal_mm=focal_mm, freq_hz=freq)
+        sinusoid.append({"freq_hz": freq, "p_max_amplitude_deg": p.max_amplitude_deg,
+                         "p_motor_max_amplitude_deg":
+                         sinusoid_motor_bound(model, freq).max_amplitude_deg,
+                         "law_max_amplitude_deg": q.max_amplitude_deg,
+                         "ratio": q.max_amplitude_deg / p.max_amplitude_deg})
+    ramp = []
+    for focal, _ in TABLE2:
+        pr = ramp_bound(model, optics, focal_mm=focal)
+        qr = predictive.ramp_bound(model, predictor, optics, focal_mm=focal)
+        ramp.append({"focal_mm": focal, "p_max_velocity_dps": pr.max_velocity_dps,
+                     "law_max_velocity_dps": qr.max_velocity_dps,
+                     "ratio": qr.max_velocity_dps / pr.max_velocity_dps})
+    p_steady = ramp_error_per_velocity_s(model) * EXTENSION_VELOCITY_DPS
+    law_steady = predictive.ramp_error_per_velocity_s(model, predictor) * EXTENSION_VELOCITY_DPS
+    p_peak_hz = peak_hz(lambda f: closed_loop_response(model, f))
+    law_peak_hz, law_peak_db = predictive.peak(model, predictor)
+    return {
+        "law": ident.law, "focal_mm": focal_mm,
+        "model": {"T_A_s": model.T_A_s, "K_A": model.K_A, "discrete_gain": model.discrete_gain,
+                  "from": ("the plant identified under the predictive law's model"
+                           if identified else "the lab's configured model (no converged fit)")},
+        "sinusoid": sinusoid, "ramp": ramp,
+        "p_motor_max_velocity_dps": ramp_motor_bound_dps(model),
+        "ramp_steady_error": {"velocity_dps": EXTENSION_VELOCITY_DPS,
+                              "p_deg": p_steady, "law_deg": law_steady,
+                              "ratio": law_steady / p_steady},
+        "peak": {"p_hz": p_peak_hz,
+                 "p_db": 20 * math.log10(abs(complex(closed_loop_response(model, p_peak_hz)))),
+                 "law_hz": law_peak_hz, "law_db": law_peak_db},
+        "computed_as": "as fixlab bounds answers with this model for law=p and law="
+                       + ident.law + " (half the field of view, margin 1)",
+    }
+
+
 def _point_json(p: SinusoidPoint) -> dict[str, Any]:
     return {"session": p.session, "freq_hz": p.freq_hz, "amplitude_deg": p.amplitude_deg,
             "gain": p.gain, "phase_deg": p.phase_deg, "sigma_gain": p.sigma_gain,
@@ -274,7 +448,10 @@ def _point_json(p: SinusoidPoint) -> dict[str, Any]:
 
 def summary_table(ident: Identification) -> str:
     """The identification as a user reads it."""
-    lines = []
+    lines = [f"control law: {ident.law}" + (
+        "" if ident.law == "p" else " (" + ", ".join(
+            f"{name} {value:g}" for name, value in ident.law_parameters.items())
+        + "; its runs fitted with its own model)")]
     used = ident.used_sinusoids()
     if ident.sinusoids:
         lines.append(f"sinusoid runs: {len(used)} of {len(ident.sinusoids)} used")
@@ -290,7 +467,9 @@ def summary_table(ident: Identification) -> str:
                          f"{p.sigma_gain:6.3f}  {p.phase_deg:9.1f} {p.sigma_phase_deg:5.1f}"
                          f"     ({truth}){flag}")
     for fit, title in ((ident.paper_fit, "paper's G(s), T_V fixed"),
-                       (ident.sampled_fit, "sampled-data model: the loop's holds and delays")):
+                       (ident.sampled_fit, "sampled-data model: the loop's holds and delays"),
+                       (ident.law_fit, f"the {ident.law} law's sampled-data model, the "
+                                       "plant's T_A and K_A")):
         if fit is None:
             continue
         g = complex(fit.response(1.0))
@@ -312,13 +491,43 @@ def summary_table(ident: Identification) -> str:
                  f"{stability_gain():.4f}")
     if ident.ramp_slopes:
         expected = ident.ramp_slope_expected_s()
-        lines.append(f"ramp slopes (expected 1/(K_C K_A) = {expected:.4f} s; the paper's T/K = "
+        how = "1/(K_C K_A)" if ident.law == "p" else "by its model"
+        lines.append(f"ramp slopes (expected {how} = {expected:.4f} s; the paper's T/K = "
                      f"{ramp_error_per_velocity_s(ident.known):.4f} s):")
+        paper_slope = ramp_error_per_velocity_s(ident.known)
         for focal, slope in ident.ramp_slopes.items():
+            # (another law's expected slope is near 0: against it a percentage says nothing)
+            against = (f"{100 * slope.relative_to(expected):+.1f} %" if ident.law == "p" else
+                       f"{100 * slope.slope_s / paper_slope:.1f} % of the paper's T/K")
             lines.append(f"   {focal:6.1f} mm  {slope.slope_s:.4f} +- {slope.sigma_slope_s:.4f} s"
-                         f"  ({100 * slope.relative_to(expected):+.1f} %, {slope.points} points)")
+                         f"  ({against}, {slope.points} points)")
+    if (ext := extension_json(ident)) is not None:
+        lines += _extension_lines(ext)
     lines += [f"warning: {w}" for w in ident.warnings]
     return "\n".join(lines)
+
+
+def _extension_lines(ext: dict[str, Any]) -> list[str]:
+    law = ext["law"]
+    lines = [f"the {law} law against the P law at the same plant (T_A = "
+             f"{ext['model']['T_A_s']:.4f} s, K_A = {ext['model']['K_A']:.2f} 1/s: "
+             f"{ext['model']['from']}):",
+             f"   trackable amplitude at {ext['focal_mm']:g} mm:   freq Hz     P deg  {law} deg"
+             "   ratio"]
+    lines += [f"   {'':34}{row['freq_hz']:7.2f}  {row['p_max_amplitude_deg']:8.2f}  "
+              f"{row['law_max_amplitude_deg']:{len(law) + 4}.2f}  {row['ratio']:6.2f}"
+              for row in ext["sinusoid"]]
+    lines.append(f"   ramp max velocity:   focal mm    P deg/s  {law} deg/s   ratio")
+    lines += [f"   {'':18}{row['focal_mm']:9.1f}  {row['p_max_velocity_dps']:9.2f}  "
+              f"{row['law_max_velocity_dps']:{len(law) + 6}.2f}  {row['ratio']:6.2f}"
+              for row in ext["ramp"]]
+    steady, peak = ext["ramp_steady_error"], ext["peak"]
+    lines.append(f"   steady ramp error at {steady['velocity_dps']:g} deg/s: P "
+                 f"{steady['p_deg']:.3f} deg, {law} {steady['law_deg']:.4f} deg "
+                 f"({100 * steady['ratio']:.1f} % of P)")
+    lines.append(f"   gain peak: P {peak['p_db']:.2f} dB at {peak['p_hz']:.2f} Hz, {law} "
+                 f"{peak['law_db']:.2f} dB at {peak['law_hz']:.2f} Hz")
+    return lines
 
 
 def write_results(ident: Identification, folder: Path, *, focal_mm: float = PAPER.focal_mm,
@@ -330,11 +539,13 @@ def write_results(ident: Identification, folder: Path, *, focal_mm: float = PAPE
     written = [folder / "results.json"]
     written[0].write_text(json.dumps({**results_json(ident), **(extra or {})}, indent=2),
                           encoding="utf-8")
-    if ident.paper_fit is not None and ident.paper_fit.converged:
+    if ident.fit is not None and ident.fit.converged:
         used = len(ident.used_sinusoids())
+        form = ("paper's G(s) form" if ident.law == "p" else
+                f"the plant's T_A and K_A under the {ident.law} law's model")
         model = ident.model(f"identified from {used} sinusoid and {len(ident.ramps)} ramp "
-                            f"sessions ({folder.resolve()}), paper's G(s) form, T_V = "
-                            f"{ident.known.T_V_s * 1e3:g} ms")
+                            f"sessions of the {ident.law} law ({folder.resolve()}), {form}, "
+                            f"T_V = {ident.known.T_V_s * 1e3:g} ms")
         (folder / "model.json").write_bytes(msgspec.json.format(
             msgspec.json.encode(IdentifiedModel(model=model))))
         written.append(folder / "model.json")

@@ -135,16 +135,23 @@ def _fetch_session(endpoint: str, prefix: str, name: str, out: Path | None) -> i
 def cmd_analyze(args: argparse.Namespace) -> int:
     from services.recorder.store import SessionError
     from services.run_result import RunError, analyze_session, report
-    from services.session_analysis import identify_sessions, summary_table, write_results
+    from services.session_analysis import (
+        identify_by_law,
+        recorded_law,
+        summary_table,
+        write_results,
+    )
 
     try:
         if args.campaign is None and len(args.sessions) == 1 and args.out is None:
-            result = analyze_session(session_path(args.sessions[0]))
+            path = session_path(args.sessions[0])
+            result = analyze_session(path)
             if not result.summary.acquired:  # nothing it could print measured tracking
                 print(f"fixlab analyze: {args.sessions[0]}: the target was never acquired "
                       "(the head did not track it at any time during the motion)",
                       file=sys.stderr)
                 return 1
+            print(f"control law: {recorded_law(path)}")
             print(report(result))
             return 0
         if args.campaign is not None:
@@ -156,13 +163,22 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         else:
             print("fixlab analyze: give sessions or --campaign DIR", file=sys.stderr)
             return 2
-        ident = identify_sessions(paths)
-        written = write_results(ident, out)
+        found = identify_by_law(paths)
+        # Runs of several laws: each law's results in a folder of its own.
+        outs = [out] if len(found) == 1 else [out / ident.law for ident in found]
+        written = [write_results(ident, folder) for ident, folder in zip(found, outs,
+                                                                         strict=True)]
     except (SessionError, RunError, ValueError) as exc:
         print(f"fixlab analyze: {exc}", file=sys.stderr)
         return 1
-    print(summary_table(ident))
-    print(f"wrote {len(written)} files to {out}: " + ", ".join(p.name for p in written))
+    for ident, folder, files in zip(found, outs, written, strict=True):
+        print(summary_table(ident))
+        print(f"wrote {len(files)} files to {folder}: " + ", ".join(p.name for p in files))
+    if args.serve and len(found) > 1:
+        print(f"fixlab analyze: --serve takes one model; these sessions hold one per law "
+              f"({', '.join(str(f) for f in outs)}): serve one folder with --campaign or "
+              "analyze each law's sessions apart", file=sys.stderr)
+        return 2
     return serve_model(args, out) if args.serve else 0
 
 
