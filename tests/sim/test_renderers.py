@@ -51,7 +51,8 @@ def test_doctor_says_there_is_no_device_and_what_the_lab_uses_instead(tmp_path: 
     assert report["projection"]["fields"] >= 3 and report["projection"]["median_ms"] > 0
 
 
-@pytest.mark.slow  # SAPIEN's first render compiles shaders (20-100 s here), then ~6 s of lab
+# In the default suite (issue 16's test): 26 s here once the renderer comparisons have
+# compiled SAPIEN's shaders (a first render compiles them: 20-100 s on lavapipe).
 @pytest.mark.timeout(1800)
 @pytest.mark.skipif(not vulkan_device_available(), reason="no Vulkan device for SAPIEN's "
                     "renderer here (scripts/setup installs Mesa >= 25's lavapipe where it can)")
