@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import matplotlib
 
@@ -36,6 +36,8 @@ PAPER_COLOUR = "C3"  # the paper's numbers are red in every figure
 # Figures 4 and 5 span the paper's Table 1 (0.1 to 3.3 Hz) with a margin on a log axis.
 FREQ_RANGE_HZ = (0.07, 5.0)
 PerAmplitude = Callable[[float], float]  # a control law's |1 - G(i 2 pi f)| at f in Hz
+AmplitudeBound = Callable[[float], float]  # the largest amplitude (deg) at f in Hz
+MOTOR_COLOUR = "C1"  # the motor's bound and its probes
 
 
 def _save(figure: Figure, stem: Path) -> list[Path]:
@@ -313,11 +315,13 @@ class SweepProbe(Protocol):
     def max_visual_error_deg(self) -> float: ...
     @property
     def refused(self) -> str: ...
+    @property
+    def saturated_share(self) -> float: ...  # of the motion, at a motor limit
 
 
 class SweepLine(Protocol):
     @property
-    def kind(self) -> str: ...  # "sinusoid" or "ramp"
+    def kind(self) -> str: ...  # "sinusoid", "ramp" or "saturation"
     @property
     def freq_hz(self) -> float | None: ...
     @property
@@ -328,6 +332,7 @@ class SweepLine(Protocol):
     def probes(self) -> Sequence[SweepProbe]: ...
     @property
     def simulated(self) -> float | None: ...
+    def crossed(self, probe: Any) -> bool: ...  # a SweepProbe beyond the line's boundary
 
 
 class Sweep(Protocol):
@@ -340,17 +345,23 @@ class Sweep(Protocol):
 
 
 def draw_validation_figure(validation: Sweep, model: FixationModel, *,
-                           law: PerAmplitude | None = None, law_name: str = "") -> Figure:
+                           law: PerAmplitude | None = None, law_name: str = "",
+                           motor: AmplitudeBound | None = None, motor_label: str = ""
+                           ) -> Figure:
     """The bound sweep on figure 5: the predicted boundary, the probes, the simulated
     boundary; and the ramps' largest errors against velocity. With `law` (another control
-    law's |1 - G|, named `law_name`), its boundary, and the P law's beside it."""
-    sines = [line for line in validation.lines if line.kind == "sinusoid"]
-    ramps = [line for line in validation.lines if line.kind == "ramp"]
+    law's |1 - G|, named `law_name`), its boundary, and the P law's beside it. With `motor`
+    (the motor's bound, its onset as `motor_label` says), that bound, and the saturation
+    lines' probes and simulated onsets."""
+    lines = validation.lines
+    sines = [line for line in lines if line.kind == "sinusoid"]
+    motors = [line for line in lines if line.kind == "saturation"]
+    ramps = [line for line in lines if line.kind == "ramp"]
     figure, panels = plt.subplots(1, 2 if ramps else 1, figsize=(12 if ramps else 7, 5.5),
                                   squeeze=False)
     axes = panels[0, 0]
-    top = max([p.value for line in sines for p in line.probes] + [5.0]) * 1.2
-    highest_hz = max([line.freq_hz or 0.0 for line in sines] + [3.0]) * 1.3
+    top = max([p.value for line in [*sines, *motors] for p in line.probes] + [5.0]) * 1.2
+    highest_hz = max([line.freq_hz or 0.0 for line in [*sines, *motors]] + [3.0]) * 1.3
     freq = np.geomspace(0.1, highest_hz, 300)
     amplitude = np.linspace(0.05, top, 300)
     _error_contours(axes, model, freq, amplitude, np.arange(1, 30), linewidth=0.5, alpha=0.5,
@@ -377,11 +388,14 @@ def draw_validation_figure(validation: Sweep, model: FixationModel, *,
     axes.plot([], [], "o", mfc="none", color="k", label="probe: target kept")
     axes.plot([], [], "x", color=PAPER_COLOUR, label="probe: target lost")
     axes.plot([], [], "D", color="C2", label="simulated boundary")
+    if motor is not None:
+        _motor_bound(axes, motors, motor, motor_label, float(freq[0]), float(freq[-1]), top)
     _log_frequency_axis(axes, float(freq[0]), float(freq[-1]))
     axes.set_xlabel("target frequency (Hz)")
     axes.set_ylabel("target amplitude (°)")
     axes.set_title(f"Sinusoid bound at {validation.focal_mm:g} mm"
-                   f"{f', {law_name} law' if law is not None else ''}, validated by simulation")
+                   f"{f', {law_name} law' if law is not None else ''}"
+                   f"{' (field of view and motor)' if motors else ''}, validated by simulation")
     axes.grid(True, which="both", alpha=0.3)
     _legend_below(axes)
     if ramps:
@@ -415,9 +429,35 @@ def draw_validation_figure(validation: Sweep, model: FixationModel, *,
     return figure
 
 
+def _motor_bound(axes: Axes, motors: Sequence[SweepLine], motor: AmplitudeBound, label: str,
+                 low_hz: float, high_hz: float, top_deg: float) -> None:
+    """The motor's predicted bound across the frequencies (from 0.3 Hz: below, its velocity
+    bound is far above the field of view's), the saturation lines' probes and onsets."""
+    freq = np.geomspace(max(low_hz, 0.3), high_hz, 40)
+    bound = np.array([motor(float(f)) for f in freq])
+    axes.plot(freq, np.where(bound <= top_deg, bound, np.nan), color=MOTOR_COLOUR, lw=2,
+              label=label or "predicted: the motor's bound")
+    for line in motors:
+        f = line.freq_hz or math.nan
+        within = [p.value for p in line.probes if not line.crossed(p) and not p.refused]
+        beyond = [p.value for p in line.probes if line.crossed(p)]
+        axes.plot([f] * len(within), within, "s", mfc="none", color=MOTOR_COLOUR, ms=6)
+        axes.plot([f] * len(beyond), beyond, "s", color=MOTOR_COLOUR, ms=6)
+        if line.simulated is not None:
+            axes.plot([f], [line.simulated], "*", color=MOTOR_COLOUR, mec="k", ms=13)
+    if motors:
+        axes.plot([], [], "s", mfc="none", color=MOTOR_COLOUR, label="probe: motor within limits")
+        axes.plot([], [], "s", color=MOTOR_COLOUR, label="probe: motor saturated")
+        axes.plot([], [], "*", color=MOTOR_COLOUR, mec="k", ms=13,
+                  label="simulated onset of saturation")
+
+
 def validation_figure(validation: Sweep, model: FixationModel, stem: Path, *,
-                      law: PerAmplitude | None = None, law_name: str = "") -> list[Path]:
-    return _save(draw_validation_figure(validation, model, law=law, law_name=law_name), stem)
+                      law: PerAmplitude | None = None, law_name: str = "",
+                      motor: AmplitudeBound | None = None, motor_label: str = ""
+                      ) -> list[Path]:
+    return _save(draw_validation_figure(validation, model, law=law, law_name=law_name,
+                                        motor=motor, motor_label=motor_label), stem)
 
 
 def draw_zoom_run(trace: ZoomTrace, title: str) -> Figure:

@@ -8,6 +8,12 @@ largest kept and the smallest lost probe, found by stepping across the predicted
 and then bisecting. The predicted boundary is the paper's: E(w, A) or v T/K reaching half
 the field of view.
 
+Where the pan motor's limits bind before the field of view (the proportional law, at short
+focal lengths), a saturation line sweeps the sinusoid's amplitude across the motor's bound
+(analysis.saturation): a probe saturates when a motor limit held the pan back for at least
+ONSET_SHARE (1 %) of the motion, as the world counts its steps, and the simulated onset is
+the midpoint between the largest probe within the limits and the smallest saturated one.
+
 A line's search is sequential (each probe decides the next), but the lines are independent:
 their probes run side by side on a WorkPool (services.workpool: worker processes or a Dask
 cluster), each in its own seeded lab, so the result is the same however many run at once.
@@ -24,12 +30,14 @@ from pathlib import Path
 from typing import Any
 
 from analysis.bounds import NotTrackable, ramp_bound, sinusoid_bound
-from analysis.model import model_loop
+from analysis.model import SampledLoop, model_loop
 from analysis.optics import fov_deg
+from analysis.saturation import ONSET_SHARE, sinusoid_motor_bound
 from protocol.config import ServiceConfig
 from protocol.messages import FixationModel
 from services.plans import ramp, sinusoid
 from services.target_robot.core import MotionRefused
+from services.virtual_timing import VirtualTiming
 from services.workpool import InProcessPool, WorkPool, describe_execution
 
 STEPS = (0.7, 0.85, 0.95, 1.05, 1.15, 1.3)
@@ -42,6 +50,9 @@ MIN_FRACTION = 0.3  # the search gives up below this fraction of the prediction
 SINUSOID_MOTION_S = 4.0  # enough for the steady state after the start
 # `validate --grid`: Table 2's focal lengths, each at these frequencies (0.25-3 Hz) and the ramp.
 GRID_FREQS_HZ = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 2.5, 3.0)
+SATURATION_BOUNDARY = (f"the smallest amplitude at which a motor limit (velocity or "
+                       f"acceleration) holds the pan back for at least {ONSET_SHARE:.0%} of "
+                       "the motion")
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,11 +62,12 @@ class Probe:
     max_visual_error_deg: float
     refused: str = ""  # the arm could not make this motion
     failed: str = ""  # the probe could not be run (its worker died): why
+    saturated_share: float = 0.0  # of the motion, a motor limit held the pan back
 
 
 @dataclass
 class Line:
-    kind: str  # "sinusoid" or "ramp"
+    kind: str  # "sinusoid", "ramp" or "saturation" (a sinusoid against the motor's bound)
     freq_hz: float | None
     predicted: float  # the paper's boundary: max amplitude (deg) or velocity (deg/s)
     half_fov_deg: float
@@ -63,25 +75,44 @@ class Line:
     probes: list[Probe] = field(default_factory=list)
     simulated: float | None = None
     note: str = ""
+    binding: str = ""  # a saturation line's: the limit the prediction says binds
 
     @property
     def unit(self) -> str:
-        return "deg" if self.kind == "sinusoid" else "deg/s"
+        return "deg/s" if self.kind == "ramp" else "deg"
+
+    @property
+    def crossing(self) -> str:
+        """What a probe beyond the boundary does."""
+        return "saturated" if self.kind == "saturation" else "lost"
+
+    def crossed(self, probe: Probe) -> bool:
+        """Whether `probe` is beyond the line's boundary: the target lost, or for a
+        saturation line the motor at a limit for ONSET_SHARE of the motion (or lost)."""
+        return probe.lost or (self.kind == "saturation"
+                              and probe.saturated_share >= ONSET_SHARE)
 
     def difference(self) -> float | None:
         return None if self.simulated is None else self.simulated / self.predicted - 1.0
 
+    @property
+    def name(self) -> str:
+        if self.freq_hz is None:
+            return "ramp"
+        return f"{self.freq_hz:g} Hz" + (" motor" if self.kind == "saturation" else "")
+
     def cells(self) -> tuple[str, str, str]:
         """The line's name, its simulated boundary and its difference, as a table shows them."""
         diff = self.difference()
-        return (f"{self.freq_hz:g} Hz" if self.freq_hz is not None else "ramp",
+        return (self.name,
                 f"{self.simulated:8.3f}" if self.simulated is not None else "       -",
                 f"{diff:+.1%}" if diff is not None else "-")
 
     @property
     def predicted_in_image(self) -> float:
         """Where the error in the image, K_V E for a sinusoid (v T/K already is one for a
-        ramp), reaches FOV/2: the paper's E(w, A) is the angle about the pan axis."""
+        ramp), reaches FOV/2: the paper's E(w, A) is the angle about the pan axis. (A
+        saturation line's boundary is the motor's, whatever the image shows.)"""
         return self.predicted / self.K_V if self.kind == "sinusoid" else self.predicted
 
 
@@ -121,11 +152,13 @@ class VirtualProbe:
     def __call__(self, kind: str, value: float, freq_hz: float | None) -> Probe:
         from services.virtual import VirtualLab
 
-        if kind == "sinusoid":
+        motion_s = math.nan
+        if kind in ("sinusoid", "saturation"):
             assert freq_hz is not None
             period = 1.0 / freq_hz
-            step = sinusoid(value, period, focal_mm=self.focal_mm,
-                            cycles=max(3, math.ceil(SINUSOID_MOTION_S / period)))
+            cycles = max(3, math.ceil(SINUSOID_MOTION_S / period))
+            step = sinusoid(value, period, focal_mm=self.focal_mm, cycles=cycles)
+            motion_s = cycles * period
         else:
             step = ramp(value, self.focal_mm)
         lab = VirtualLab.started(self.config, seed=self.seed,
@@ -134,7 +167,10 @@ class VirtualProbe:
             run = lab.run(step.params, focal_mm=self.focal_mm, folder=None, name=step.name)
         except MotionRefused as exc:
             return Probe(value, False, 0.0, refused=str(exc))
-        return Probe(value, run.lost, run.max_visual_error_deg)
+        saturated_s = run.timing.pan_saturated_s if run.timing is not None else None
+        share = (saturated_s / motion_s if saturated_s is not None and motion_s > 0
+                 else 0.0)
+        return Probe(value, run.lost, run.max_visual_error_deg, saturated_share=share)
 
 
 def virtual_probe(focal_mm: float, seed: int = 0, renderer: str = "projection",
@@ -167,9 +203,9 @@ def search(line: Line, max_probes: int | None = None) -> Search:
     try:
         yield from _search(line, run)
     except _OutOfProbes:
-        kept = max((p.value for p in line.probes if not p.lost and not p.refused
+        kept = max((p.value for p in line.probes if not line.crossed(p) and not p.refused
                     and not p.failed), default=None)
-        lost = min((p.value for p in line.probes if p.lost), default=None)
+        lost = min((p.value for p in line.probes if line.crossed(p)), default=None)
         if kept is not None and lost is not None and kept < lost:
             line.simulated = (kept + lost) / 2
         line.note = (f"the probe budget ({max_probes} for this line) ran out"
@@ -190,7 +226,7 @@ def _search(line: Line, run: Callable[[float], Generator[float, Probe, Probe]]) 
         if result.refused:
             line.note = f"the arm refuses {value:.3g} {line.unit}: {result.refused}"
             break
-        if result.lost:
+        if line.crossed(result):
             lost = value
             break
         kept = value
@@ -202,7 +238,7 @@ def _search(line: Line, run: Callable[[float], Generator[float, Probe, Probe]]) 
         if result.failed:
             line.note = f"the probe at {value:.3g} {line.unit} failed: {result.failed}"
             return
-        if result.lost:
+        if line.crossed(result):
             lost = value
         else:
             kept = value
@@ -212,24 +248,28 @@ def _search(line: Line, run: Callable[[float], Generator[float, Probe, Probe]]) 
             result = yield from run(value)
             if result.refused or result.failed:
                 break
-            if result.lost:
+            if line.crossed(result):
                 lost = value
             else:
                 kept = value
         line.simulated = (kept + lost) / 2
     elif lost is not None:
-        line.note = (f"lost already at {lost:.3g} {line.unit}, "
+        line.note = (f"{line.crossing} already at {lost:.3g} {line.unit}, "
                      f"{fraction:.0%} of the predicted boundary")
     elif not line.note:
         line.note = f"kept up to {kept:.3g} {line.unit}, {STEPS[-1]:.0%} of the prediction"
 
 
 def _probe_text(line: Line, p: Probe) -> str:
-    where = f"{line.freq_hz:g} Hz" if line.freq_hz is not None else "ramp"
+    where = line.name
     if p.failed:
-        return f"  {where:>8}  {p.value:7.3f} {line.unit:<5} failed: {p.failed}"
+        return f"  {where:>10}  {p.value:7.3f} {line.unit:<5} failed: {p.failed}"
+    if line.kind == "saturation" and not p.refused:
+        state = "LOST" if p.lost else "SATURATED" if line.crossed(p) else "within"
+        return (f"  {where:>10}  {p.value:7.3f} {line.unit:<5} {state:<9} at a motor limit "
+                f"{p.saturated_share:.1%} of the motion")
     state = "refused" if p.refused else "LOST" if p.lost else "kept"
-    return (f"  {where:>8}  {p.value:7.3f} {line.unit:<5} {state:<7} largest error "
+    return (f"  {where:>10}  {p.value:7.3f} {line.unit:<5} {state:<7} largest error "
             f"{p.max_visual_error_deg:.2f} deg")
 
 
@@ -247,6 +287,8 @@ def explain(line: Line, lab: ServiceConfig) -> str:
         return line.note
     difference = line.difference()
     assert difference is not None
+    if line.kind == "saturation":
+        return _saturation_reason(line, lab, difference)
     lost = [p for p in line.probes if p.lost]
     kept = [p for p in line.probes if not p.lost and not p.refused]
     peak = max((p.max_visual_error_deg for p in kept), default=0.0)
@@ -293,6 +335,21 @@ def explain(line: Line, lab: ServiceConfig) -> str:
             "describes")
 
 
+def _saturation_reason(line: Line, lab: ServiceConfig, difference: float) -> str:
+    """A saturation line's simulated onset against the motor's predicted bound."""
+    within = (f" (within {'5' if abs(difference) <= 0.05 else '10'} %)"
+              if abs(difference) <= 0.10 else "")
+    text = (f"{difference:+.0%} against the motor's bound{within}: the {line.binding} limit "
+            f"binds first ({lab.world.pan_max_velocity_dps:g} deg/s, "
+            f"{lab.world.pan_max_acceleration_dps2:g} deg/s^2 in the simulated world), before "
+            "the field of view")
+    if difference < -0.05:
+        text += (". The vision places a motion-blurred target to within about a tenth of its"
+                 " blur, and each field's scatter is a step of the command the linear bound "
+                 "leaves out: the acceleration reaches its limit earlier")
+    return text
+
+
 def _predictive_reason(line: Line, lab: ServiceConfig, difference: float, in_image: float,
                        peak_deg: float) -> str | None:
     """Where the predictive law's simulated boundary departs from its model, why."""
@@ -328,23 +385,29 @@ class Validation:
         return {"focal_mm": self.focal_mm, "half_fov_deg": self.half_fov_deg,
                 "model": self.model_source, "law": self.lab.head.law,
                 "execution": self.execution,
+                "saturation_boundary": SATURATION_BOUNDARY,
                 "lines": [{**asdict(line), "predicted_in_image": line.predicted_in_image,
                            "difference": line.difference(),
+                           "ratio": (None if line.simulated is None
+                                     else line.simulated / line.predicted),
                            "explanation": explain(line, self.lab)}
                           for line in self.lines]}
 
     def table(self) -> str:
         rows = [f"bound validation at {self.focal_mm:g} mm (FOV/2 = {self.half_fov_deg:.2f} deg;"
                 f" law {self.lab.head.law}; predictions from {self.model_source})",
-                "   line       paper's bound   K_V E = FOV/2   simulated   difference"
+                "   line         paper's bound   K_V E = FOV/2   simulated   difference"
                 if self.lab.head.law == "p" else
-                "   line       model's bound   K_V E = FOV/2   simulated   difference"]
+                "   line         model's bound   K_V E = FOV/2   simulated   difference"]
         for line in self.lines:
             where, simulated, diff = line.cells()
-            rows.append(f"   {where:<8} {line.predicted:8.3f} {line.unit:<5} "
-                        f"{line.predicted_in_image:8.3f} {line.unit:<5} {simulated} "
-                        f"{diff:>9}")
+            in_image = (f"{line.predicted_in_image:8.3f} {line.unit:<5}"
+                        if line.kind != "saturation" else f"{'(motor)':>14}")
+            rows.append(f"   {where:<10} {line.predicted:8.3f} {line.unit:<5} "
+                        f"{in_image} {simulated} {diff:>9}")
             rows.append(f"            {explain(line, self.lab)}")
+        if any(line.kind == "saturation" for line in self.lines):
+            rows.append(f"   motor lines: the onset is {SATURATION_BOUNDARY}")
         if self.execution:
             rows.append(f"   run {describe_execution(self.execution)}")
         return "\n".join(rows)
@@ -363,22 +426,51 @@ def line_for(model: FixationModel, config: ServiceConfig, focal_mm: float,
     return Line(kind, freq_hz, predicted, half_fov, model.K_V)
 
 
+def lab_loop(config: ServiceConfig) -> SampledLoop:
+    """How the simulated lab closes the loop: its field rate, exposure, vision latency and
+    head rate, and the virtual runner's hops (services.virtual_timing)."""
+    timing = VirtualTiming()
+    return SampledLoop(field_rate_hz=config.world.field_rate_hz,
+                       exposure_s=config.world.exposure_s, latency_s=config.vision.latency_s,
+                       vision_transport_s=timing.transport_s, control_rate_hz=config.head.rate_hz,
+                       plant_delay_s=timing.plant_delay_s)
+
+
+def saturation_line(model: FixationModel, config: ServiceConfig, view: Line) -> Line | None:
+    """The motor's line at the frequency of `view` (a sinusoid's field-of-view line), where
+    the motor binds first: `model`'s motor bound in the lab's loop (lab_loop) below the
+    field of view's. None where the field of view binds first, or for a law other than the
+    proportional one (the motor bound is the P law's)."""
+    if config.head.law != "p" or view.freq_hz is None or math.isnan(view.predicted):
+        return None
+    motor = sinusoid_motor_bound(model, view.freq_hz, lab_loop(config))
+    if motor.max_amplitude_deg >= view.predicted:
+        return None
+    return Line("saturation", view.freq_hz, motor.max_amplitude_deg, view.half_fov_deg,
+                model.K_V, binding=motor.binding)
+
+
 def validations(focals_mm: list[float], freqs_hz: list[float], *, ramps: bool,
                 model: FixationModel, config: ServiceConfig,
                 probe_at: Callable[[float], Probing], pool: WorkPool | None = None,
-                quiet: bool = False, probes: int | None = None) -> list[Validation]:
+                quiet: bool = False, probes: int | None = None, view: bool = True,
+                saturation: bool = True) -> list[Validation]:
     """Sweep each line (`freqs_hz`, and the ramp) at each focal length across its predicted
     boundary (`model`'s, for `config`'s optics), with `probe_at(focal_mm)`'s probes; every
     line's probes run side by side on `pool` (default: one after the other in this process).
-    `probes`: at most this many in all, shared evenly by the lines (None: as many as each
-    search takes)."""
+    `view`: the field of view's lines; `saturation`: the motor's, at the frequencies where
+    it binds first (saturation_line). `probes`: at most this many in all, shared evenly by
+    the lines (None: as many as each search takes)."""
     pool = pool or InProcessPool()
     found: list[Validation] = []
     searched: list[tuple[Line, Probing, str]] = []  # the line, its probe, its label
     for focal_mm in focals_mm:
         half_fov = fov_deg(focal_mm, config.optics.sensor_width_mm) / 2
-        lines = [line_for(model, config, focal_mm, freq)
-                 for freq in [*freqs_hz, *([None] if ramps else [])]]
+        sines = [line_for(model, config, focal_mm, freq) for freq in freqs_hz]
+        motors = [line for line in (saturation_line(model, config, sine) for sine in sines)
+                  if line is not None] if saturation else []
+        lines = [*(sines if view else []), *motors,
+                 *([line_for(model, config, focal_mm, None)] if ramps and view else [])]
         found.append(Validation(focal_mm, half_fov, model.source, lines, config))
         label = f"{focal_mm:g} mm " if len(focals_mm) > 1 else ""
         searched += [(line, probe_at(focal_mm), label) for line in lines
@@ -433,13 +525,19 @@ def grid_table(found: list[Validation]) -> str:
 
 
 def figure(validation: Validation, model: FixationModel, stem: Path) -> list[Path]:
-    """The sweep drawn on figure 5, as PNG and SVG (analysis.figures draws it); for the
+    """The sweep drawn on figure 5, as PNG and SVG (analysis.figures draws it): for the P
+    law with the motor's bound (in the lab's loop) and the saturation lines; for the
     predictive law, its boundary with the P law's beside it."""
     from analysis.figures import validation_figure  # matplotlib only when drawing
 
     head = validation.lab.head
     if head.law == "p":
-        return validation_figure(validation, model, stem)
+        loop = lab_loop(validation.lab)
+        return validation_figure(
+            validation, model, stem,
+            motor=lambda freq_hz: sinusoid_motor_bound(model, freq_hz, loop).max_amplitude_deg,
+            motor_label=(f"predicted: the motor's onset (a limit holds the pan back for "
+                         f"{ONSET_SHARE:.0%} of the motion)"))
     from analysis import predictive
 
     law, loop = predictive.Predictor.from_head(head), model_loop(model)

@@ -150,7 +150,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
                 probe_at=lambda focal_mm: virtual_probe(
                     focal_mm, args.seed, args.renderer, config,
                     arm_limit_scale=args.arm_limit_scale),
-                pool=pool, quiet=args.quiet, probes=args.probes)
+                pool=pool, quiet=args.quiet, probes=args.probes,
+                saturation=not args.no_saturation)
     except KeyboardInterrupt:
         print("fixlab validate: interrupted", file=sys.stderr)
         return 130
@@ -222,6 +223,9 @@ def add_commands(sub: Subcommands) -> None:
                        help="at most N probes in all, shared evenly by the lines (default: "
                             "as many as each line's search takes, about 8)")
     check.add_argument("--no-ramps", action="store_true", help="no constant-velocity line")
+    check.add_argument("--no-saturation", action="store_true",
+                       help="no motor line (by default, at each frequency where the pan "
+                            "motor's limits bind before the field of view, the P law only)")
     check.add_argument("--model", metavar="MODEL_JSON", help="predict with an identified model "
                        "(a model.json or its folder; default: the paper's)")
     check.add_argument("--seed", type=int, default=0, help="the virtual world's seed (default 0)")

@@ -23,7 +23,9 @@ def test_the_sinusoid_bound_holds_within_10_percent_at_24_5_mm(tmp_path: Path) -
     assert done.returncode == 0, done.stderr
     assert "LOST" in done.stderr and "kept" in done.stderr  # the probes, as they run
     result = json.loads((out / "validation.json").read_text())
-    (line,) = result["lines"]
+    line, motor = result["lines"]  # the motor binds first at 2 Hz here: its line too
+    assert motor["kind"] == "saturation" and motor["predicted"] < line["predicted"]
+    assert motor["ratio"] == pytest.approx(1.0, abs=0.10), motor["explanation"]
     assert line["predicted"] == pytest.approx(4.449, abs=1e-3)
     # The target leaves the field where the error in the image, K_V E, reaches FOV/2; the
     # paper's bound compares E itself, and is 1/K_V - 1 = 11 % conservative (explained).

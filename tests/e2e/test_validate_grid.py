@@ -27,10 +27,14 @@ def test_the_grid_covers_table_2s_focal_lengths_within_the_probe_budget(tmp_path
     assert grid["execution"]["jobs"] == 2 and grid["execution"]["cluster"] == "local"
     for focal, validation in zip(focals, grid["validations"], strict=True):
         assert validation["focal_mm"] == focal
-        (line,) = validation["lines"]
-        assert 1 <= len(line["probes"]) <= 2  # the budget, shared by the 5 lines
-        if line["simulated"] is None:
-            assert "probe budget" in line["explanation"]
+        line, *motors = validation["lines"]
+        assert line["kind"] == "sinusoid"
+        # The motor's line where its limits bind before the field of view (short focal).
+        assert [m["kind"] for m in motors] == (["saturation"] if focal < 80 else [])
+        for each in (line, *motors):
+            assert 1 <= len(each["probes"]) <= 2  # the budget, shared by the 8 lines
+            if each["simulated"] is None:
+                assert "probe budget" in each["explanation"]
         assert (out / f"{focal:g}mm" / "validation.png").stat().st_size > 10_000
         assert json.loads((out / f"{focal:g}mm" / "validation.json").read_text()) == validation
     summary = (out / "summary.txt").read_text()
