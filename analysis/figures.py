@@ -71,8 +71,12 @@ def _log_frequency_axis(axes: Axes, low_hz: float, high_hz: float) -> None:
     axes.xaxis.set_minor_formatter(NullFormatter())
 
 
-def _fit_label(fit: ModelFit) -> str:
-    name = "fitted G(s)" if fit.form == "paper" else "fitted sampled-data model"
+P_LAW_COLOUR = "C7"  # the P law, drawn beside another law's curves
+
+
+def _fit_label(fit: ModelFit, law: str = "p") -> str:
+    name = ("fitted G(s)" if fit.form == "paper" else "fitted sampled-data model"
+            if fit.form == "sampled" else f"fitted {law}-law model")
     return (f"{name}: T_A = {with_sigma(fit.T_A_s, fit.sigma_T_A_s)} s, "
             f"K_A = {with_sigma(fit.K_A, fit.sigma_K_A)} 1/s")
 
@@ -85,29 +89,39 @@ def _measured_phase_deg(points: Sequence[SinusoidPoint]) -> npt.NDArray[np.float
 def draw_figure4(ident: Identification) -> Figure:
     """Frequency response: the measured points, the fitted models, the paper's G(s) drawn
     over them (dashed, so that it shows where a fit lies on it), and the measured points'
-    residuals against each fit."""
+    residuals against each fit. Runs under another law than P: that law's fitted model,
+    and the P law's G(s) at the same fitted plant beside it (dashed), for comparison."""
     used = ident.used_sinusoids()
     freq = np.geomspace(*FREQ_RANGE_HZ, 400)
     figure, (top, bottom, gain_res, phase_res) = plt.subplots(
         4, 1, sharex=True, figsize=(7.5, 9.0), height_ratios=[3, 3, 1.3, 1.3])
-    fits = [(fit, colour) for fit, colour in ((ident.paper_fit, "C0"), (ident.sampled_fit, "C2"))
-            if fit is not None and fit.converged]
+    candidates = (((ident.paper_fit, "C0"), (ident.sampled_fit, "C2")) if ident.law == "p"
+                  else ((ident.law_fit, "C0"),))
+    fits = [(fit, colour) for fit, colour in candidates if fit is not None and fit.converged]
     for (fit, colour), width in zip(fits, (4.0, 1.8), strict=False):
         # Wide and light for the first fit, narrower for the second: both show where they agree.
         g = fit.response(freq)
         top.semilogx(freq, 20 * np.log10(np.abs(g)), "-", color=colour, lw=width, alpha=0.6,
-                     label=_fit_label(fit))
+                     label=_fit_label(fit, ident.law))
         bottom.semilogx(freq, np.degrees(np.unwrap(np.angle(g))), "-", color=colour, lw=width,
                         alpha=0.6)
-    # The paper's curve last and on top: thin and dashed, the fits show through its gaps.
-    paper = closed_loop_response(FixationModel(), freq)
-    top.semilogx(freq, 20 * np.log10(np.abs(paper)), "--", color=PAPER_COLOUR, lw=1.3,
-                 zorder=4, label="paper's G(s): T_A = 0.025 s, K_A = 55 1/s")
-    bottom.semilogx(freq, np.degrees(np.unwrap(np.angle(paper))), "--", color=PAPER_COLOUR,
-                    lw=1.3, zorder=4)
-    top.plot([1.0], [20 * np.log10(1.15)], "x", color=PAPER_COLOUR, ms=9, mew=2, zorder=6,
-             label="paper at 1 Hz: +15 % (1.2 dB), -37°")
-    bottom.plot([1.0], [-37.0], "x", color=PAPER_COLOUR, ms=9, mew=2, zorder=6)
+    if ident.law == "p":
+        # The paper's curve last and on top: thin and dashed, the fits show through its gaps.
+        paper = closed_loop_response(FixationModel(), freq)
+        top.semilogx(freq, 20 * np.log10(np.abs(paper)), "--", color=PAPER_COLOUR, lw=1.3,
+                     zorder=4, label="paper's G(s): T_A = 0.025 s, K_A = 55 1/s")
+        bottom.semilogx(freq, np.degrees(np.unwrap(np.angle(paper))), "--", color=PAPER_COLOUR,
+                        lw=1.3, zorder=4)
+        top.plot([1.0], [20 * np.log10(1.15)], "x", color=PAPER_COLOUR, ms=9, mew=2, zorder=6,
+                 label="paper at 1 Hz: +15 % (1.2 dB), -37°")
+        bottom.plot([1.0], [-37.0], "x", color=PAPER_COLOUR, ms=9, mew=2, zorder=6)
+    else:  # the P law on the same motor: what the other law changes
+        plant = fits[0][0].model if fits else ident.known
+        p_law = closed_loop_response(plant, freq)
+        top.semilogx(freq, 20 * np.log10(np.abs(p_law)), "--", color=P_LAW_COLOUR, lw=1.3,
+                     zorder=4, label="the P law's G(s) at the same plant")
+        bottom.semilogx(freq, np.degrees(np.unwrap(np.angle(p_law))), "--", color=P_LAW_COLOUR,
+                        lw=1.3, zorder=4)
     if used:
         f = np.array([p.freq_hz for p in used])
         gain = np.array([p.gain for p in used])
@@ -134,7 +148,8 @@ def draw_figure4(ident: Identification) -> Figure:
     gain_res.set_ylabel("gain resid.\n(dB)")
     phase_res.set_ylabel("phase resid.\n(°)")
     phase_res.set_xlabel("target frequency (Hz)")
-    top.set_title("Figure 4: frequency response of the fixating system (24.5 mm, 1.34 m)")
+    top.set_title("Figure 4: frequency response of the fixating system (24.5 mm, 1.34 m)"
+                  + ("" if ident.law == "p" else f",\n{ident.law} law"))
     gain_res.set_title("measured - fitted (in the colour of the fit)", fontsize=8, loc="left")
     top.legend(fontsize=7, loc="lower left")
     for axes in (top, bottom, gain_res, phase_res):
@@ -166,20 +181,29 @@ def _error_contours(axes: Axes, model: FixationModel, freq_hz: npt.NDArray[np.fl
                          linewidths=linewidth, alpha=alpha)
     if labels:
         axes.clabel(lines, fmt="%d°", fontsize=7,
-                    manual=_label_places(model, freq_hz, amplitude_deg, levels_deg))
+                    manual=_label_places(model, freq_hz, amplitude_deg, levels_deg, law))
 
 
 def _label_places(model: FixationModel, freq_hz: npt.NDArray[np.float64],
-                  amplitude_deg: npt.NDArray[np.float64], levels_deg: npt.ArrayLike
-                  ) -> list[tuple[float, float]]:
+                  amplitude_deg: npt.NDArray[np.float64], levels_deg: npt.ArrayLike,
+                  law: PerAmplitude | None = None) -> list[tuple[float, float]]:
     """One label per contour, inside the axes (matplotlib's own placement cuts some at the
     top edge) and on the lines' falling (right) branch, where they are evenly spaced: near
     the highest frequency, right of Table 1's runs, where a line crosses there below the
     top; the highest lines at the highest frequency where they are still in view."""
     levels = np.atleast_1d(np.asarray(levels_deg, dtype=float))
-    per_amplitude = np.array([error_per_amplitude(model, f) for f in freq_hz])
+    per_amplitude = _per_amplitude(model, freq_hz, law)
     top_deg = float(amplitude_deg[-1]) * 0.92
     peak = int(np.argmax(per_amplitude))
+    if law is not None:
+        # Another law's lines still climb at the right edge, crowded there: its labels go
+        # on a diagonal instead, each where its line reaches a higher amplitude.
+        places = []
+        for k, level in enumerate(levels):
+            want_deg = top_deg * (0.12 + 0.8 * k / max(1, len(levels) - 1))
+            i = min(range(peak + 1), key=lambda j: abs(level / per_amplitude[j] - want_deg))
+            places.append((float(freq_hz[i]), float(level / per_amplitude[i])))
+        return places
     right = int(0.93 * (len(freq_hz) - 1))
     in_view = [i for i in range(peak, right + 1) if levels.max() / per_amplitude[i] < top_deg]
     high = in_view[-1] if in_view else peak
@@ -205,27 +229,39 @@ def _legend_below(axes: Axes, columns: int = 2) -> None:
 
 
 def draw_figure5(ident: Identification, *, focal_mm: float = 24.5,
-            optics: Optics | None = None) -> Figure:
+            optics: Optics | None = None, law: PerAmplitude | None = None) -> Figure:
     """Lines of constant visual error over (frequency, amplitude), 1° apart, the
-    half-field-of-view bound, and the runs that were made."""
+    half-field-of-view bound, and the runs that were made. For runs under another law than
+    P, `law` is its |1 - G| at the identified plant: its lines and bound, and the P law's
+    bound at the same plant beside it (dotted), on an amplitude axis tall enough for both."""
     optics = optics or Optics()
-    fit = ident.paper_fit
+    fit = ident.fit
     identified = fit is not None and fit.converged
-    model = fit.model if fit is not None and identified else FixationModel()
+    model = fit.model if fit is not None and identified else (
+        FixationModel() if ident.law == "p" else ident.known)
+    other = ident.law != "p" and law is not None
     freq = np.geomspace(*FREQ_RANGE_HZ, 300)
-    amplitude = np.linspace(0.05, 10.0, 300)
+    amplitude = np.linspace(0.05, 30.0 if other else 10.0, 300)
     half_fov = fov_deg(focal_mm, optics.sensor_width_mm) / 2
     figure, axes = plt.subplots(figsize=(7, 6))
-    _error_contours(axes, model, freq, amplitude, np.arange(1, 16), linewidth=0.8, labels=True)
-    _bound_contour(axes, model, freq, amplitude, half_fov)
-    axes.plot([], [], color=PAPER_COLOUR, lw=2, label=f"visual error = FOV/2 at {focal_mm:g} mm "
-                                                       f"({half_fov:.2f}°)")
+    _error_contours(axes, model, freq, amplitude, np.arange(1, 16), linewidth=0.8, labels=True,
+                    law=law if other else None)
+    _bound_contour(axes, model, freq, amplitude, half_fov, law=law if other else None)
+    name = f"the {ident.law} law's " if other else ""
+    axes.plot([], [], color=PAPER_COLOUR, lw=2, label=f"{name}visual error = FOV/2 at "
+                                                       f"{focal_mm:g} mm ({half_fov:.2f}°)")
+    if other:  # the P law beside it: how far the other extends the bound
+        _bound_contour(axes, model, freq, amplitude, half_fov, colour=P_LAW_COLOUR, style=":",
+                       linewidth=1.8)
+        axes.plot([], [], color=P_LAW_COLOUR, lw=1.8, ls=":",
+                  label="the P law's E = FOV/2 at the same plant")
     axes.plot([], [], color="C0", lw=0.8, label="visual error 1°, 2°, 3° …")
     if ident.sinusoids:
         used = [p for p in ident.sinusoids if not p.problems]
         left = [p for p in ident.sinusoids if p.problems]
         axes.plot([p.freq_hz for p in used], [p.amplitude_deg for p in used], "o", mfc="white",
-                  color="k", zorder=5, label="runs used (Table 1)")
+                  color="k", zorder=5,
+                  label="runs used" + (" (Table 1)" if ident.law == "p" else ""))
         if left:
             axes.plot([p.freq_hz for p in left], [p.amplitude_deg for p in left], "x",
                       color=PAPER_COLOUR, mew=2, zorder=5, label="runs left out")
@@ -233,7 +269,9 @@ def draw_figure5(ident: Identification, *, focal_mm: float = 24.5,
     axes.set_xlabel("target frequency (Hz)")
     axes.set_ylabel("target amplitude (°)")
     axes.set_title("Figure 5: lines of constant visual error ("
-                   + ("identified model" if identified else "paper's model") + ")")
+                   + (f"{ident.law} law, " if ident.law != "p" else "")
+                   + ("identified model" if identified else
+                      "paper's model" if ident.law == "p" else "configured model") + ")")
     axes.grid(True, which="both", alpha=0.3)
     _legend_below(axes)
     figure.tight_layout()
@@ -241,14 +279,15 @@ def draw_figure5(ident: Identification, *, focal_mm: float = 24.5,
 
 
 def figure5(ident: Identification, stem: Path, *, focal_mm: float = 24.5,
-            optics: Optics | None = None) -> list[Path]:
-    return _save(draw_figure5(ident, focal_mm=focal_mm, optics=optics), stem)
+            optics: Optics | None = None, law: PerAmplitude | None = None) -> list[Path]:
+    return _save(draw_figure5(ident, focal_mm=focal_mm, optics=optics, law=law), stem)
 
 
 def draw_figure7(ident: Identification) -> Figure:
     """Steady-state ramp error against velocity, one panel per focal length: forward runs
     below zero, backward above (as in the paper), the least-squares lines and the paper's
-    T/K."""
+    T/K; for runs under another law than P, also that law's own steady error per velocity
+    (about 0 for the predictive law), dashed."""
     focals = sorted({p.focal_mm for p in ident.ramps})
     # Each panel on its own velocity range: Table 2 goes slower at the longer focal lengths.
     figure, panels = plt.subplots(len(focals), 1, figsize=(7, 1.8 * len(focals) + 1.2),
@@ -274,6 +313,8 @@ def draw_figure7(ident: Identification) -> Figure:
             label = f"{focal:g} mm: no slope (fewer than 2 velocities)"
         for sign in (1, -1):
             axes.plot(speeds, sign * paper * speeds, ":", color=PAPER_COLOUR, lw=1.0)
+            if ident.law != "p":
+                axes.plot(speeds, sign * expected * speeds, "--", color="C2", lw=1.2)
         # The panel's label sits at the upper left, where the lines are near zero: the y
         # range is made symmetric and wide enough that the label clears both lines there.
         reach = max([abs(e) for p in runs for e in p.steady_errors_deg] + [paper * top]) * 1.25
@@ -290,8 +331,13 @@ def draw_figure7(ident: Identification) -> Figure:
         panels[0, 0].plot([], [], "-", color="k", lw=0.8, label="least-squares fit")[0],
         panels[0, 0].plot([], [], ":", color=PAPER_COLOUR, label=f"paper's T/K = {paper:.4f} s")[0],
     ]
-    figure.suptitle(f"Figure 7: steady-state ramp error (expected slope 1/(K_C K_A) = "
-                    f"{expected:.4f} s)", fontsize=10)
+    if ident.law == "p":
+        title = f"expected slope 1/(K_C K_A) = {expected:.4f} s"
+    else:
+        handles.append(panels[0, 0].plot([], [], "--", color="C2", lw=1.2,
+                                         label=f"{ident.law} law's model")[0])
+        title = f"{ident.law} law; its model's slope {expected:.4f} s"
+    figure.suptitle(f"Figure 7: steady-state ramp error ({title})", fontsize=10)
     # Above the panels, where it hides no point.
     figure.legend(handles=handles, fontsize=7, loc="upper center", ncols=4, frameon=False,
                   bbox_to_anchor=(0.5, 1 - 0.28 / figure.get_figheight()))

@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +43,7 @@ from analysis.model import (
     critical_gain,
     discrete_poles,
     low_frequency_delay_s,
+    model_loop,
     peak_hz,
     ramp_error_per_velocity_s,
     stability_gain,
@@ -52,7 +53,7 @@ from analysis.saturation import ramp_motor_bound_dps, sinusoid_motor_bound
 from analysis.summary import acquired
 from protocol.config import HEAD_LAWS, ServiceConfig
 from protocol.keys import Keys
-from protocol.messages import CHANGING_KINDS
+from protocol.messages import CHANGING_KINDS, FixationModel
 from protocol.model_file import IdentifiedModel
 from protocol.paper import PAPER
 from services.plans import TABLE2
@@ -396,8 +397,7 @@ def extension_json(ident: Identification, *, focal_mm: float = PAPER.focal_mm
         return None
     fit = ident.law_fit
     identified = fit is not None and fit.converged
-    model = (ident.model("identified under the predictive law") if identified
-             else ident.known)
+    model = _extension_model(ident)
     predictor = Predictor(**ident.law_parameters)
     optics = ServiceConfig().optics
     sinusoid = []
@@ -436,6 +436,25 @@ def extension_json(ident: Identification, *, focal_mm: float = PAPER.focal_mm
         "computed_as": "as fixlab bounds answers with this model for law=p and law="
                        + ident.law + " (half the field of view, margin 1)",
     }
+
+
+def _extension_model(ident: Identification) -> FixationModel:
+    """The plant the extension compares the laws at: the identified one where the law's
+    fit converged, else the lab's configured model."""
+    fit = ident.law_fit
+    if fit is not None and fit.converged:
+        return ident.model(f"identified under the {ident.law} law")
+    return ident.known
+
+
+def law_error_per_amplitude(ident: Identification) -> Callable[[float], float] | None:
+    """For runs under the predictive law, its |1 - G(i 2 pi f)| at the extension's plant,
+    as its bounds take it (figure 5 draws its boundary with it); None for the P law."""
+    if ident.law != "predictive":
+        return None
+    model, predictor = _extension_model(ident), Predictor(**ident.law_parameters)
+    loop = model_loop(model)
+    return lambda freq_hz: predictive.error_per_amplitude(model, predictor, freq_hz, loop)
 
 
 def _point_json(p: SinusoidPoint) -> dict[str, Any]:
@@ -551,7 +570,8 @@ def write_results(ident: Identification, folder: Path, *, focal_mm: float = PAPE
         written.append(folder / "model.json")
     if ident.sinusoids:
         written += figures.figure4(ident, folder / "figure4")
-        written += figures.figure5(ident, folder / "figure5", focal_mm=focal_mm)
+        written += figures.figure5(ident, folder / "figure5", focal_mm=focal_mm,
+                                   law=law_error_per_amplitude(ident))
     if ident.ramps:
         written += figures.figure7(ident, folder / "figure7")
     return written
