@@ -64,9 +64,22 @@ class Row:
     reference: str  # the simulated plant's true constant, or the expected value
 
 
+def result_columns(results: dict[str, Any]) -> tuple[str, str, str, str]:
+    """The heads of result_rows' four value columns."""
+    law = results.get("law", "p")
+    if law == "p":
+        return ("fit, paper's G(s) (T_V = 50 ms)", "fit, sampled-data model", "paper",
+                "simulated plant / expected")
+    return (f"fit, the {law} law's sampled-data model", "the P law's G(s) at the same plant",
+            "paper (P law)", "simulated plant / expected")
+
+
 def result_rows(results: dict[str, Any]) -> list[Row]:
     """The identified numbers beside the paper's, each with its one-sigma uncertainty
-    where the fit gives one."""
+    where the fit gives one (for another law than P: its fit beside the P law's model at
+    the same plant)."""
+    if results.get("law", "p") != "p":
+        return _law_rows(results)
     fit = results.get("fit") or {}
     sampled = results.get("fit_sampled") or {}
     paper = results["paper"]
@@ -113,6 +126,72 @@ def result_rows(results: dict[str, Any]) -> list[Row]:
     return rows
 
 
+def _law_rows(results: dict[str, Any]) -> list[Row]:
+    fit = results.get("fit_law") or {}
+    p_law = (results.get("extension") or {}).get("p_at_plant", {})
+    peak = (results.get("extension") or {}).get("peak", {})
+    paper = results["paper"]
+    plant = results.get("plant") or {}
+
+    def fitted(name: str) -> str:
+        return with_sigma(fit.get(name), fit.get(f"sigma_{name}"))
+
+    rows = [
+        Row("T_A (s)", fitted("T_A_s"), "-", with_sigma(paper["T_A_s"]),
+            with_sigma(plant.get("T_A_s"))),
+        Row("K_A (1/s)", fitted("K_A"), "-", with_sigma(paper["K_A"]),
+            with_sigma(plant.get("K_A"))),
+    ]
+    rows += [Row(quantity, with_sigma(fit.get(name)), with_sigma(p_law.get(name)),
+                 with_sigma(paper[name]), "-")
+             for quantity, name in (("gain at 1 Hz", "gain_at_1hz"),
+                                    ("phase at 1 Hz (deg)", "phase_at_1hz_deg"),
+                                    ("resonance (Hz)", "resonance_hz"))]
+    rows += [Row("gain peak (dB)", with_sigma(fit.get("peak_db")), with_sigma(peak.get("p_db")),
+                 "-", "-"),
+             Row("residual rms of |G| (fit)", with_sigma(fit.get("residual_rms")), "-", "-", "-")]
+    ramp = results["ramp"]
+    sigmas = ramp.get("sigma_slope_s", {})
+    for focal, slope in ramp["slope_s"].items():
+        rows.append(Row(f"ramp slope at {focal} mm (s)", with_sigma(slope, sigmas.get(focal)),
+                        "-", with_sigma(paper["ramp_slope_s"]),
+                        with_sigma(ramp["expected_slope_s"])))
+    return rows
+
+
+@dataclass(frozen=True, slots=True)
+class Extension:
+    """Another law against the P law at the same plant, as the page's tables show it."""
+
+    law: str
+    focal_mm: float
+    plant: str  # where the plant's constants come from
+    sinusoid: list[tuple[str, str, str, str, str]]  # freq, P, law, ratio, P's motor bound
+    ramp: list[tuple[str, str, str, str]]  # focal, P, law, ratio
+    steady: tuple[str, str, str, str]  # velocity, P, law, law / P
+    peak: tuple[str, str]  # P, law: "x dB at f Hz"
+
+
+def extension(results: dict[str, Any]) -> Extension | None:
+    ext = results.get("extension")
+    if not ext:
+        return None
+    model = ext["model"]
+    steady, peak = ext["ramp_steady_error"], ext["peak"]
+    return Extension(
+        law=ext["law"], focal_mm=ext["focal_mm"],
+        plant=f"T_A = {model['T_A_s']:.4f} s, K_A = {model['K_A']:.2f} 1/s ({model['from']})",
+        sinusoid=[(f"{r['freq_hz']:g}", f"{r['p_max_amplitude_deg']:.2f}",
+                   f"{r['law_max_amplitude_deg']:.2f}", f"{r['ratio']:.2f}",
+                   f"{r['p_motor_max_amplitude_deg']:.2f}") for r in ext["sinusoid"]],
+        ramp=[(f"{r['focal_mm']:g}", f"{r['p_max_velocity_dps']:.2f}",
+               f"{r['law_max_velocity_dps']:.2f}", f"{r['ratio']:.2f}") for r in ext["ramp"]],
+        steady=(f"{steady['velocity_dps']:g}", f"{steady['p_deg']:.3f}", f"{steady['law_deg']:.4f}",
+                f"{100 * steady['ratio']:.1f} %"),
+        peak=(f"{peak['p_db']:.2f} dB at {peak['p_hz']:.2f} Hz",
+              f"{peak['law_db']:.2f} dB at {peak['law_hz']:.2f} Hz"))
+
+
 # --- figures ---------------------------------------------------------------------------
 
 
@@ -132,6 +211,8 @@ def _fitted_text(fit: dict[str, Any] | None) -> str:
 
 def figure_captions(results: dict[str, Any]) -> dict[str, str]:
     """What each figure shows, in words and with the numbers drawn in it."""
+    if results.get("law", "p") != "p":
+        return _law_captions(results)
     sinusoids = results.get("sinusoids", [])
     used = [p for p in sinusoids if not p["problems"]]
     left = len(sinusoids) - len(used)
@@ -170,6 +251,55 @@ def figure_captions(results: dict[str, Any]) -> dict[str, str]:
             f"{with_sigma(ramp['paper_slope_s'])} s (dotted red). The expected slope with "
             f"the identified K_A is 1/(K_C K_A) = {with_sigma(ramp['expected_slope_s'])} s; "
             "the paper found its slopes within 5 % of T/K."),
+    }
+
+
+def _law_captions(results: dict[str, Any]) -> dict[str, str]:
+    """figure_captions for runs under another law than P."""
+    law = results["law"]
+    sinusoids = results.get("sinusoids", [])
+    used = [p for p in sinusoids if not p["problems"]]
+    left = len(sinusoids) - len(used)
+    left_text = f"; {left} left out, see the warnings" if left else ""
+    half_fov = fov_deg(FOCAL_MM_OF_TABLE1, ServiceConfig().optics.sensor_width_mm) / 2
+    fit = results.get("fit_law")
+    identified = bool(fit and fit.get("converged"))
+    ramp = results["ramp"]
+    slopes = "; ".join(
+        f"{focal} mm: {with_sigma(s, ramp.get('sigma_slope_s', {}).get(focal))} s"
+        for focal, s in ramp["slope_s"].items())
+    one_hz = next((r for r in (results.get("extension") or {}).get("sinusoid", [])
+                   if r["freq_hz"] == 1.0), None)
+    at_one_hz = (f" At 1 Hz it keeps {one_hz['law_max_amplitude_deg']:.1f}° in view against "
+                 f"the P law's {one_hz['p_max_amplitude_deg']:.1f}° "
+                 f"({one_hz['ratio']:.2f} times)." if one_hz else "")
+    return {
+        "figure4": (
+            f"Figure 4. Frequency response of the fixating system under the {law} law (focal "
+            f"length {FOCAL_MM_OF_TABLE1:g} mm, target at 1.34 m): gain and phase of the "
+            "camera's pan against the target reconstructed from the head controller's record, "
+            f"for the {len(used)} sinusoid runs used (circles, ± 1 sigma{left_text}). "
+            f"Overlaid: the {law} law's sampled-data model with the plant's T_A and K_A "
+            f"fitted ({_fitted_text(fit)}; blue), and the P law's G(s) on the same plant "
+            "(dashed grey), for comparison: the paper's own curve and 1 Hz point are the P "
+            "law's and are not drawn. The two lower panels are the measured points minus "
+            "the fit, in gain (dB) and phase (°)."),
+        "figure5": (
+            "Figure 5. Lines of constant visual error E(ω, A) = A |1 - G(iω)|, 1° apart, over "
+            f"the target's frequency (log scale) and amplitude, for the {law} law's "
+            + ("identified" if identified else "configured") + " model. The thick red line "
+            f"is where its error reaches half the field of view at {FOCAL_MM_OF_TABLE1:g} mm "
+            f"({half_fov:.2f}°): motions below it keep the target in view; the dotted grey "
+            "line is the same boundary for the P law on the same plant." + at_one_hz
+            + f" Circles: the sinusoid runs made{', crosses: those left out' if left else ''}."),
+        "figure7": (
+            "Figure 7. Steady-state visual error of the constant-velocity runs under the "
+            f"{law} law against the target's velocity, one panel per focal length: forward "
+            "stretches (circles) and backward (squares), the least-squares lines through both "
+            f"(slopes {slopes}), the {law} law's own steady error per velocity by its model, "
+            f"{with_sigma(ramp['expected_slope_s'])} s (dashed green: about zero, since it "
+            "estimates the target's velocity and feeds it forward), and the P law's T/K = "
+            f"{with_sigma(ramp['paper_slope_s'])} s (dotted red), for comparison."),
     }
 
 
@@ -395,7 +525,10 @@ def render_report(results: dict[str, Any], figures: Iterable[str], campaign: Cam
              "href": session_link(r.session, page_dir)} for r in campaign.runs]
     return _ENVIRONMENT.get_template("report.html").render(
         campaign=campaign, completed=sum(r.state == "completed" for r in campaign.runs),
-        rows=result_rows(results), figures=figure_entries(figures, results),
+        rows=result_rows(results), columns=result_columns(results),
+        law=results.get("law", "p"), extension=extension(results),
+        other_laws=results.get("other_laws", {}),
+        figures=figure_entries(figures, results),
         warnings=results.get("warnings", []), settings=settings, timings=timings,
         software=made_with, reproduce=reproduce_command(campaign, settings.seeds), runs=runs,
         zoomed=zoomed,
@@ -406,10 +539,12 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
     """Identify from the campaign's completed sessions and write report/ (results.json,
     model.json, the figures, report.html); returns the page and the printed summary."""
     from services.campaign import campaign_sessions
-    from services.session_analysis import identify_sessions, summary_table, write_results
+    from services.session_analysis import identify_by_law, summary_table, write_results
 
     sessions = campaign_sessions(campaign.folder)
-    ident = identify_sessions(sessions, in_order=True)
+    # A plan may run some runs under another law: each law's runs are identified apart,
+    # the first law's on the page, the others' in a folder of their own beside it.
+    ident, *others = identify_by_law(sessions, in_order=True)
     made_with = software()
     settings = run_settings(sessions)
     about = {"campaign": {"plan": campaign.plan, "runner": campaign.runner,
@@ -418,8 +553,13 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
                           "software": made_with.to_json(),
                           "failed_runs": [r.name for r in campaign.runs
                                           if r.state != "completed"]}}
+    other_laws = {}
+    for other in others:
+        write_results(other, campaign.report_dir / other.law, focal_mm=FOCAL_MM_OF_TABLE1)
+        other_laws[other.law] = {"results": f"{other.law}/results.json",
+                                 "runs": len(other.sinusoids) + len(other.ramps)}
     written = write_results(ident, campaign.report_dir, focal_mm=FOCAL_MM_OF_TABLE1,
-                            extra=about)
+                            extra={**about, **({"other_laws": other_laws} if others else {})})
     zoomed = zoom_runs(sessions, campaign.report_dir)
     results = json.loads(written[0].read_text(encoding="utf-8"))
     if zoomed:  # (results.json says them too)
@@ -430,4 +570,4 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
                                   settings=settings, made_with=made_with,
                                   page_dir=campaign.report_dir, zoomed=zoomed),
                     encoding="utf-8")
-    return page, summary_table(ident)
+    return page, "\n".join(summary_table(i) for i in (ident, *others))

@@ -301,10 +301,17 @@ def _identify_law(law: str, sessions: list[tuple[Path, SessionStreams]],
 # --- results ---------------------------------------------------------------------------------
 
 
+# The predictive law's sampled-data model rises again towards a sixth of the field rate
+# (10 Hz), far past where either law tracks: its resonance is the peak below this.
+LAW_PEAK_MAX_HZ = 6.0
+
+
 def _fit_json(fit: ModelFit | None, law: str) -> dict[str, Any] | None:
     if fit is None:
         return None
     at_1hz = complex(fit.response(1.0))
+    resonance_hz = peak_hz(fit.response, **({"max_hz": LAW_PEAK_MAX_HZ}
+                                            if fit.form == "law" else {}))
     return {
         "law": law, "form": fit.form, "converged": fit.converged, "message": fit.message,
         "T_A_s": fit.T_A_s, "sigma_T_A_s": fit.sigma_T_A_s,
@@ -313,7 +320,8 @@ def _fit_json(fit: ModelFit | None, law: str) -> dict[str, Any] | None:
         "residual_rms": fit.residual_rms,
         "gain_at_1hz": abs(at_1hz),
         "phase_at_1hz_deg": math.degrees(math.atan2(at_1hz.imag, at_1hz.real)),
-        "resonance_hz": peak_hz(fit.response),
+        "resonance_hz": resonance_hz,
+        "peak_db": 20 * math.log10(abs(complex(fit.response(resonance_hz)))),
         "low_frequency_delay_s": (low_frequency_delay_s(fit.model) if fit.form == "paper"
                                   else None),
     }
@@ -420,6 +428,7 @@ def extension_json(ident: Identification, *, focal_mm: float = PAPER.focal_mm
     law_steady = predictive.ramp_error_per_velocity_s(model, predictor) * EXTENSION_VELOCITY_DPS
     p_peak_hz = peak_hz(lambda f: closed_loop_response(model, f))
     law_peak_hz, law_peak_db = predictive.peak(model, predictor)
+    p_at_1hz = complex(closed_loop_response(model, 1.0))
     return {
         "law": ident.law, "focal_mm": focal_mm,
         "model": {"T_A_s": model.T_A_s, "K_A": model.K_A, "discrete_gain": model.discrete_gain,
@@ -430,6 +439,9 @@ def extension_json(ident: Identification, *, focal_mm: float = PAPER.focal_mm
         "ramp_steady_error": {"velocity_dps": EXTENSION_VELOCITY_DPS,
                               "p_deg": p_steady, "law_deg": law_steady,
                               "ratio": law_steady / p_steady},
+        "p_at_plant": {"gain_at_1hz": abs(p_at_1hz),
+                       "phase_at_1hz_deg": math.degrees(math.atan2(p_at_1hz.imag, p_at_1hz.real)),
+                       "resonance_hz": p_peak_hz},
         "peak": {"p_hz": p_peak_hz,
                  "p_db": 20 * math.log10(abs(complex(closed_loop_response(model, p_peak_hz)))),
                  "law_hz": law_peak_hz, "law_db": law_peak_db},

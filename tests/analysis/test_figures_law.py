@@ -30,8 +30,7 @@ LAW = pr.Predictor.from_head(HeadConfig())
 FREQS_HZ = (0.25, 0.5, 1.0, 1.5, 2.0, 2.5)
 
 
-@pytest.fixture(scope="module")
-def ident() -> Identification:
+def predictive_identification() -> Identification:
     """Runs as the paper's reconstruction measures this law's loop on PLANT, and ramps
     whose steady error is the small one such runs show (0.002 s x v)."""
     loop = SampledLoop()
@@ -43,6 +42,11 @@ def ident() -> Identification:
     ramps = [RampPoint(session=f"r{v:g}", focal_mm=39.8, velocity_dps=v,
                        steady_errors_deg=(0.002 * v, -0.002 * v)) for v in (5.0, 10.0)]
     return identify(sinusoids, ramps, KNOWN, loop, law=pr.law_model(KNOWN, LAW, loop))
+
+
+@pytest.fixture(scope="module")
+def ident() -> Identification:
+    return predictive_identification()
 
 
 def _amplitude_at(contours: QuadContourSet, freq_hz: float) -> float:
