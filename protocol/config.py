@@ -191,6 +191,7 @@ class ServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fi
     # SCHED_FIFO priority of the loops that are the plant (the world's physics, the head's
     # control loop) where the process may have it (root, CAP_SYS_NICE, an rtprio limit);
     # 0: the plain policy. Without it, on a loaded 2-core machine the world's steps slip.
+    # The world's render thread (the camera's readout) runs RENDER_PRIORITY_BELOW under it.
     realtime_priority: int = 50
     # Those processes' pages locked in RAM (mlockall, current and future, as ros2_control
     # does) where permitted: no loop waits for a page fault or swap. It costs RAM: every

@@ -51,6 +51,18 @@ def lock_memory(what: str, log: logging.Logger) -> bool:
     return True
 
 
+# The world's render thread is the camera's readout, part of the plant: below the loops (a
+# field costs milliseconds, a physics step must not wait for one) but above the lab's plain
+# threads. On the plain policy, at 100.8 mm a field took 13-20 ms (3-5 ms alone) and the
+# world dropped 5-20 % of its fields on this 2-core machine; at SCHED_FIFO 40, none.
+RENDER_PRIORITY_BELOW = 10
+
+
+def render_priority(realtime_priority: int) -> int:
+    """The render thread's SCHED_FIFO priority for the loops' (0: the plain policy)."""
+    return max(1, realtime_priority - RENDER_PRIORITY_BELOW) if realtime_priority > 0 else 0
+
+
 def make_current_thread_realtime(priority: int, what: str, log: logging.Logger) -> bool:
     """Put the calling thread on SCHED_FIFO at `priority` (0: leave it); True if it is."""
     if priority <= 0:

@@ -23,7 +23,12 @@ from dataclasses import dataclass, field
 
 from protocol.backend import Exposure, SteppedBackend
 from protocol.config import ServiceConfig
-from services.realtime import lock_memory, make_current_thread_realtime, sleep_until
+from services.realtime import (
+    lock_memory,
+    make_current_thread_realtime,
+    render_priority,
+    sleep_until,
+)
 from services.runner import ServiceContext, run_service, service_main, service_parser
 from services.timing import STATUS_PERIOD_S, clock_setting
 from services.world.core import (
@@ -203,6 +208,8 @@ class WorldRunner:
 
     def _render(self) -> None:
         stop = self.context.stop
+        make_current_thread_realtime(render_priority(self.context.config.realtime_priority),
+                                     "render thread", self.context.log)
         try:
             while not stop.is_set():
                 try:

@@ -7,7 +7,7 @@ import subprocess
 import sys
 import time
 
-from services.realtime import sleep_until
+from services.realtime import render_priority, sleep_until
 from tests.conftest import REPO
 
 
@@ -43,3 +43,9 @@ def test_memory_is_locked_where_the_process_may_lock_it() -> None:
         assert child.returncode in (0, 3), child.stderr
         if child.returncode == 3:
             assert "memory not locked (mlockall:" in child.stdout
+
+
+def test_the_render_thread_runs_below_the_loops_and_only_when_they_are_realtime() -> None:
+    assert render_priority(50) == 40
+    assert render_priority(5) == 1  # still above the plain threads
+    assert render_priority(0) == 0  # the plain policy, as the loops
