@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from analysis.bounds import NotTrackable, ramp_error_deg, recommend_zoom, sinusoid_error_deg
+from analysis.identify import reconstruct_target
 from analysis.optics import fov_deg
 from analysis.saturation import ramp_motor_bound_dps, sinusoid_motor_bound
 from protocol.config import WorldConfig
@@ -343,15 +344,13 @@ class ZoomLoop:
         if not self._samples or self._samples[-1][0] - self._samples[0][0] < MIN_WINDOW_S:
             return None
         t, pan, error = (np.array(column) for column in zip(*self._samples, strict=True))
-        # The paper's reconstruction: the target at t - T_V is the pan then plus the error
-        # reported at t (over K_V).
-        exposure_t = t - self.model.T_V_s
+        # The paper's reconstruction (analysis.identify, as the identification makes it).
+        exposure_t, target = reconstruct_target(t, pan, error, self.model.T_V_s,
+                                                self.model.K_V)
         error = error / self.model.K_V
-        target = np.interp(exposure_t, t, pan) + error
-        keep = exposure_t >= t[0]
-        window = estimate_motion(exposure_t[keep], target[keep], 0.0)
+        window = estimate_motion(exposure_t, target, 0.0)
         recent_s = max(MIN_RECENT_S, 1.0 / window.freq_hz)
-        newest = keep & (exposure_t >= exposure_t[-1] - recent_s)
+        newest = exposure_t >= exposure_t[-1] - recent_s
         seen = float(np.max(np.abs(error[t >= t[-1] - recent_s])))
         self.estimate = estimate_motion(exposure_t[newest], target[newest], seen,
                                         frequencies_hz=(window.freq_hz,))

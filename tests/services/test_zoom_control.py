@@ -184,3 +184,55 @@ def test_the_shipped_plan_zooms_every_run_and_bad_zoom_keys_are_refused(tmp_path
         bad.write_text(f'[[run]]\nkind = "ramp"\nvelocity_dps = 5.0\n{line}\n')
         with pytest.raises(PlanError, match=words):
             from_toml(bad)
+
+
+@pytest.mark.parametrize(("params", "focal_mm"), [
+    ({"kind": "sinusoid", "amplitude_deg": "2.0", "period_s": "1.25", "cycles": "5"}, 24.5),
+    ({"kind": "ramp", "velocity_dps": "6.0", "arc_deg": "30.0"}, 39.8),
+])
+def test_the_estimate_from_a_recorded_session(tmp_path: Path, params: dict[str, str],
+                                             focal_mm: float) -> None:
+    """The controller's estimator on a session the recorder wrote: the head's record, taken
+    as the controller takes it (tracking samples at about the field rate, a WINDOW_S
+    window), reconstructed the paper's way, gives the motion the robot made."""
+    from analysis.identify import reconstruct_target
+    from services.sessions import session_streams
+    from services.zoom_control.core import SAMPLE_EVERY_S, WINDOW_S
+
+    lab = VirtualLab.started()
+    result = lab.run(params, focal_mm=focal_mm, folder=tmp_path, name="estimated")
+    assert result.session is not None
+    streams = session_streams(Path(result.session.path))
+    plan, record = streams.plan, streams.record
+    stamps, received = np.array(record.stamps), np.array(record.received)
+    pan, error, tracking = record.columns()
+    if plan.kind == "ramp":  # the window inside the first stretch at constant velocity
+        start_s, end_s = plan.cruise_s[0]
+    else:
+        start_s, end_s = plan.motion_start_s + 1.0, plan.motion_end_s
+    start_s, end_s = streams.started_s + start_s, streams.started_s + end_s
+    chosen = np.flatnonzero((received >= max(start_s, end_s - WINDOW_S)) & (received <= end_s)
+                            & tracking.astype(bool))
+    thinned = [chosen[0]]
+    for i in chosen[1:]:
+        if stamps[i] - stamps[thinned[-1]] >= SAMPLE_EVERY_S:
+            thinned.append(i)
+    t, target = reconstruct_target(stamps[thinned], pan[thinned], error[thinned],
+                                   MODEL.T_V_s, MODEL.K_V)
+    estimate = estimate_motion(t, target, 0.0)
+    # The world's ground truth over the same window, fitted alike.
+    truth_received = np.array(streams.truth.received)
+    truth_t = np.array(streams.truth.stamps)
+    true_target, _ = streams.truth.columns()
+    within = (truth_received >= received[thinned[0]]) & (truth_received <= received[thinned[-1]])
+    truth = estimate_motion(truth_t[within], true_target[within], 0.0)
+    if plan.kind == "ramp":
+        assert estimate.velocity_dps == pytest.approx(truth.velocity_dps, rel=0.03)
+        assert abs(truth.velocity_dps) == pytest.approx(6.0, rel=0.05)
+    else:
+        # 3.5 % high here (2.074 against 2.003 deg): each error reaches the record a few ms
+        # after T_V (transport, the head's cycle), which the paper's reconstruction does not
+        # know, and at 0.8 Hz the error is 0.6 of the amplitude.
+        assert estimate.amplitude_deg == pytest.approx(truth.amplitude_deg, rel=0.05)
+        assert estimate.freq_hz == pytest.approx(0.8, rel=0.03)
+        assert abs(estimate.velocity_dps) < 0.1
