@@ -58,6 +58,7 @@ from protocol.model_file import IdentifiedModel
 from protocol.paper import PAPER
 from services.plans import TABLE2
 from services.sessions import (
+    CONFIG_METADATA,
     SessionError,
     SessionFile,
     SessionStreams,
@@ -143,11 +144,16 @@ def _plant_path(streams: SessionStreams, name: str) -> PlantPathFit | None:
 
 def session_law(recorded: SessionFile) -> str:
     """The control law a session's run ran under: the one the run asked the head for (its
-    experiment's `law`), else the head's recorded `head.law`, else the P law (a session
-    from before there were two)."""
+    experiment's `law`), else the one the head said it ran when the session opened (its
+    recorded config's details: an earlier run may have switched it), else its configured
+    `head.law`, else the P law (a session from before there were two)."""
     asked = recorded.experiment.get("law")
     if asked is not None:
         return asked
+    entry = recorded.metadata.get(f"{CONFIG_METADATA}head-controller")
+    running = json.loads(entry["json"]).get("details", {}).get("law") if entry else None
+    if isinstance(running, str):
+        return running
     head = recorded_config(recorded, "head-controller")
     return head.head.law if head is not None else "p"
 

@@ -284,6 +284,9 @@ class VirtualLab:
             config = msgspec.structs.replace(self.config, clock_offset_s=service_clock.offset_s,
                                              clock_drift_ppm=service_clock.drift_ppm)
             details = dict(timing)
+            if service == "head-controller":  # (the head's own, which says its law now)
+                details = self.head_loop.details
+                details.update(timing)
             if service == "world":
                 details.update(renderer=world.renderer.name,
                                renderer_settings=world.renderer.settings(),

@@ -33,7 +33,8 @@ class HeadService:
         head = context.config.head
         self.loop = HeadLoop(context, context.keys, HeadController.from_config(context.config),
                              context.clock.now_s,
-                             said=lambda kind, detail: context.log.info("%s: %s", kind, detail))
+                             said=lambda kind, detail: context.log.info("%s: %s", kind, detail),
+                             details=context.details)
         self.period_s = 1.0 / head.rate_hz
         # Loop timing, for the shutdown log and the benchmark: the last minute of periods.
         self.periods_s: deque[float] = deque(maxlen=round(head.rate_hz * 60))

@@ -19,6 +19,7 @@ import json
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 from protocol.config import HEAD_LAWS, ServiceConfig
 from protocol.keys import Keys
@@ -209,8 +210,13 @@ class HeadLoop:
 
     def __init__(self, bus: Bus, keys: Keys, controller: HeadController,
                  now_s: Callable[[], float], *,
-                 said: Callable[[str, str], None] | None = None) -> None:
+                 said: Callable[[str, str], None] | None = None,
+                 details: dict[str, Any] | None = None) -> None:
         self.bus, self.keys, self.controller = bus, keys, controller
+        # What config/head-controller says beside the configuration (read at each query):
+        # the law the head runs now, which a run's head/law may have changed since start-up.
+        self.details = details if details is not None else {}
+        self.details["law"] = controller.law.name
         self.now_s = now_s  # the head's clock, for when a query comes
         self._said = said
         self._seq = Sequences()
@@ -282,6 +288,7 @@ class HeadLoop:
         if name != self.controller.law.name:
             self.controller.law = self.controller.laws[name]
             self.controller.law.reset()
+            self.details["law"] = name
             self.event("law", f"control law set to {name}", self.now_s())
         return json.dumps({"law": name})
 

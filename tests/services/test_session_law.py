@@ -14,6 +14,7 @@ import pytest
 from analysis.identify import fit_g_of_s
 from analysis.predictive import Predictor
 from protocol.config import HeadConfig, ServiceConfig, load_config
+from services.plans import run_plan
 from services.session_analysis import (
     _fit_json,
     identify_by_law,
@@ -146,3 +147,18 @@ def test_analyze_prints_the_law_and_writes_each_laws_results_apart(
         results = json.loads((out / law / "results.json").read_text())
         assert results["law"] == law
         assert (out / law / "figure4.png").exists()
+
+
+def test_a_run_without_a_law_after_a_switch_is_the_law_the_head_ran(tmp_path: Path) -> None:
+    """The head keeps the law a run switched it to; the next run, asking none, ran under
+    that law, and its session says so (the head's config details say the law it runs)."""
+    from services.plans import run_of
+
+    lab = _lab("p")
+    params = {"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0", "cycles": "2"}
+    switched = lab.carry_out(run_plan(run_of(params, 24.5, law="predictive")), folder=tmp_path)
+    unasked = lab.run(params, focal_mm=24.5, folder=tmp_path, name="unasked")
+    assert switched.session is not None and unasked.session is not None
+    assert "law" not in read_session(Path(unasked.session.path)).experiment
+    assert recorded_law(Path(unasked.session.path)) == "predictive"
+    assert recorded_law(Path(switched.session.path)) == "predictive"
