@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
 import jinja2
+import msgspec
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -32,8 +33,14 @@ from analysis.zoom_run import ZoomSummary, summarize, zoom_trace
 from protocol.codec import DecodeError, decode
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
-from protocol.messages import ZoomControlStatus
-from services.sessions import SessionError, recorded_config, recorded_prefix, session_streams
+from protocol.messages import SessionInfo, ZoomControlStatus
+from services.sessions import (
+    SessionError,
+    recorded_config,
+    recorded_prefix,
+    session_streams,
+    summary_path,
+)
 from services.workpool import package_versions
 
 if TYPE_CHECKING:
@@ -332,12 +339,24 @@ class ZoomRun:
                 "fixed_best_mm": s.fixed_best_mm}
 
 
+def _may_be_auto_zoomed(path: Path) -> bool:
+    """False when the session's summary says its run was not auto-zoomed; True when it says
+    it was, or cannot say (no summary, unreadable: the session itself is read then)."""
+    try:
+        info = msgspec.json.decode(summary_path(path).read_bytes(), type=SessionInfo)
+    except (OSError, msgspec.DecodeError):
+        return True
+    return info.experiment.get("zoom") == "auto"
+
+
 def zoom_runs(sessions: Iterable[Path], report_dir: Path) -> list[ZoomRun]:
     """Each session of a run with `zoom = auto`: its focal length (zoom/status) and visual
     error (the head's record) over the motion, both on the recorder's clock; the figure
     drawn into report_dir as zoom-N.png/.svg. A session that cannot be read is left out."""
     found: list[ZoomRun] = []
     for path in sessions:
+        if not _may_be_auto_zoomed(path):
+            continue  # (its summary says so: reading every stream of it would take seconds)
         try:
             streams = session_streams(path)
         except SessionError:
