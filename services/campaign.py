@@ -414,7 +414,7 @@ def live_executor(session: Any, keys: Any, *, wait_s: float = 60.0, progress: bo
     """Runs against the running lab over Zenoh. A run that fails because a service died
     is marked failed; the campaign then waits up to `wait_s` for the lab to be whole."""
     from services.client import AliveWatcher
-    from services.experiment import LOOP_SERVICES, run_experiment
+    from services.experiment import LOOP_SERVICES, carry_out
 
     def attempt(step: RunStep) -> RunResult:
         # After a failed run the robot may still be braking: wait for it, a while.
@@ -422,8 +422,10 @@ def live_executor(session: Any, keys: Any, *, wait_s: float = 60.0, progress: bo
         retried = False
         while True:
             try:
-                return run_experiment(session, keys, step.params, focal_mm=step.focal_mm,
-                                      progress=progress, record=True)
+                # The campaign's own step, whole (its name, law and zoom with it; the live
+                # lab waits for the target in view instead of settling).
+                return carry_out(session, keys, run_plan(step, settle_s=0.0),
+                                 progress=progress)
             except RunError as exc:
                 # A world that fell behind real time once (a loaded machine) is worth one
                 # more try; its failed session stays, marked so.

@@ -42,3 +42,27 @@ def test_a_bad_margin_is_refused_before_the_lab_is_asked(running_lab: tuple[Path
     run = fixlab("run", "sinusoid", "--amplitude-deg", "1", "--period-s", "1", "--zoom",
                  "auto", "--margin", "1.5", home=home)
     assert run.returncode == 2 and "not in (0, 1]" in run.stderr
+
+
+def test_a_live_campaign_runs_each_step_as_its_plan_says(running_lab: tuple[Path, str],
+                                                         tmp_path: Path) -> None:
+    """A live campaign carries out the campaign's own steps whole: a plan's `zoom = "auto"`
+    reaches the lab (the live executor once dropped it, and a step's law, and ran every
+    step at its fixed focal length, in sessions named as if it had not)."""
+    home, _ = running_lab
+    plan = tmp_path / "plan.toml"
+    plan.write_text('[[run]]\nkind = "sinusoid"\namplitude_deg = 1.0\nperiod_s = 1.0\n'
+                    'cycles = 4\nzoom = "auto"\n')
+    run = fixlab("campaign", str(plan), "--quiet", "--out", str(tmp_path / "campaign"),
+                 home=home, timeout_s=180)
+    campaign = json.loads((tmp_path / "campaign" / "campaign.json").read_text())
+    (step,) = campaign["runs"]
+    if step["state"] == "failed" and "fields" in (step["reason"] or ""):
+        pytest.skip(f"the run failed on timing: {step['reason']}")
+    assert run.returncode == 0 and step["state"] == "completed", run.stdout + run.stderr
+    recorded = read_session(Path(step["session"]))
+    assert recorded.experiment["zoom"] == "auto"
+    assert Path(step["session"]).stem.endswith("-autozoom")
+    decisions = [json.loads(m.payload) for m in recorded.messages
+                 if m.key == "fixlab/zoom/status"]
+    assert decisions and all(d["active"] for d in decisions)
