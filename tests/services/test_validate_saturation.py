@@ -40,6 +40,7 @@ def test_a_saturation_line_only_where_the_motor_binds_first() -> None:
 
 
 # About 30 s of virtual runs (12 probes at about 2.6 s each).
+@pytest.mark.slow  # 36 s of probes; the default suite's grid test draws motor lines too
 def test_the_simulated_onset_is_within_10_percent_of_the_prediction(tmp_path: Path) -> None:
     (found,) = validations([24.5], [1.0, 2.0], ramps=False, model=MODEL, config=CONFIG,
                            probe_at=lambda focal_mm: virtual_probe(focal_mm, 0, "projection",

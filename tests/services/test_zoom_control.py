@@ -188,7 +188,8 @@ def test_the_shipped_plan_zooms_every_run_and_bad_zoom_keys_are_refused(tmp_path
 
 @pytest.mark.parametrize(("params", "focal_mm"), [
     ({"kind": "sinusoid", "amplitude_deg": "2.0", "period_s": "1.25", "cycles": "5"}, 24.5),
-    ({"kind": "ramp", "velocity_dps": "6.0", "arc_deg": "30.0"}, 39.8),
+    pytest.param({"kind": "ramp", "velocity_dps": "6.0", "arc_deg": "30.0"}, 39.8,
+                 marks=pytest.mark.slow),  # (10 s; the sinusoid's case is the default's)
 ])
 def test_the_estimate_from_a_recorded_session(tmp_path: Path, params: dict[str, str],
                                              focal_mm: float) -> None:
