@@ -124,13 +124,16 @@ def result_rows(results: dict[str, Any]) -> list[Row]:
             Row("plant path: delay (ms)", with_sigma(path["delay_s"] * 1e3),
                 with_sigma(results["loop"]["plant_delay_s"] * 1e3), "-", "-"),
         ]
-    ramp = results["ramp"]
+    return rows + _ramp_rows(results)
+
+
+def _ramp_rows(results: dict[str, Any]) -> list[Row]:
+    """A row per focal length's ramp slope (every law's table ends with them)."""
+    ramp, paper = results["ramp"], results["paper"]
     sigmas = ramp.get("sigma_slope_s", {})
-    for focal, slope in ramp["slope_s"].items():
-        rows.append(Row(f"ramp slope at {focal} mm (s)", with_sigma(slope, sigmas.get(focal)),
-                        "-", with_sigma(paper["ramp_slope_s"]),
-                        with_sigma(ramp["expected_slope_s"])))
-    return rows
+    return [Row(f"ramp slope at {focal} mm (s)", with_sigma(slope, sigmas.get(focal)), "-",
+                with_sigma(paper["ramp_slope_s"]), with_sigma(ramp["expected_slope_s"]))
+            for focal, slope in ramp["slope_s"].items()]
 
 
 def _law_rows(results: dict[str, Any]) -> list[Row]:
@@ -157,13 +160,7 @@ def _law_rows(results: dict[str, Any]) -> list[Row]:
     rows += [Row("gain peak (dB)", with_sigma(fit.get("peak_db")), with_sigma(peak.get("p_db")),
                  "-", "-"),
              Row("residual rms of |G| (fit)", with_sigma(fit.get("residual_rms")), "-", "-", "-")]
-    ramp = results["ramp"]
-    sigmas = ramp.get("sigma_slope_s", {})
-    for focal, slope in ramp["slope_s"].items():
-        rows.append(Row(f"ramp slope at {focal} mm (s)", with_sigma(slope, sigmas.get(focal)),
-                        "-", with_sigma(paper["ramp_slope_s"]),
-                        with_sigma(ramp["expected_slope_s"])))
-    return rows
+    return rows + _ramp_rows(results)
 
 
 @dataclass(frozen=True, slots=True)
@@ -216,21 +213,42 @@ def _fitted_text(fit: dict[str, Any] | None) -> str:
             f"K_A = {with_sigma(fit['K_A'], fit['sigma_K_A'])} 1/s")
 
 
+@dataclass(frozen=True)
+class _CaptionFacts:
+    """What every law's captions say of the runs: the sinusoids used and left out, half
+    the field of view at Table 1's focal length, the fit, and the ramp slopes."""
+
+    used: list[dict[str, Any]]
+    left: int
+    left_text: str
+    half_fov: float
+    fit: dict[str, Any] | None
+    identified: bool
+    ramp: dict[str, Any]
+    slopes: str
+
+
+def _caption_facts(results: dict[str, Any], fit_key: str) -> _CaptionFacts:
+    sinusoids = results.get("sinusoids", [])
+    used = [p for p in sinusoids if not p["problems"]]
+    left = len(sinusoids) - len(used)
+    fit = results.get(fit_key)
+    ramp = results["ramp"]
+    return _CaptionFacts(
+        used, left, f"; {left} left out, see the warnings" if left else "",
+        fov_deg(FOCAL_MM_OF_TABLE1, ServiceConfig().optics.sensor_width_mm) / 2, fit,
+        bool(fit and fit.get("converged")), ramp,
+        "; ".join(f"{focal} mm: {with_sigma(s, ramp.get('sigma_slope_s', {}).get(focal))} s"
+                  for focal, s in ramp["slope_s"].items()))
+
+
 def figure_captions(results: dict[str, Any]) -> dict[str, str]:
     """What each figure shows, in words and with the numbers drawn in it."""
     if results.get("law", "p") != "p":
         return _law_captions(results)
-    sinusoids = results.get("sinusoids", [])
-    used = [p for p in sinusoids if not p["problems"]]
-    left = len(sinusoids) - len(used)
-    left_text = f"; {left} left out, see the warnings" if left else ""
-    half_fov = fov_deg(FOCAL_MM_OF_TABLE1, ServiceConfig().optics.sensor_width_mm) / 2
-    fit = results.get("fit")
-    identified = bool(fit and fit.get("converged"))
-    ramp = results["ramp"]
-    slopes = "; ".join(
-        f"{focal} mm: {with_sigma(s, ramp.get('sigma_slope_s', {}).get(focal))} s"
-        for focal, s in ramp["slope_s"].items())
+    facts = _caption_facts(results, "fit")
+    used, left, left_text, half_fov = facts.used, facts.left, facts.left_text, facts.half_fov
+    fit, identified, ramp, slopes = facts.fit, facts.identified, facts.ramp, facts.slopes
     return {
         "figure4": (
             f"Figure 4. Frequency response of the fixating system (focal length "
@@ -264,17 +282,9 @@ def figure_captions(results: dict[str, Any]) -> dict[str, str]:
 def _law_captions(results: dict[str, Any]) -> dict[str, str]:
     """figure_captions for runs under another law than P."""
     law = results["law"]
-    sinusoids = results.get("sinusoids", [])
-    used = [p for p in sinusoids if not p["problems"]]
-    left = len(sinusoids) - len(used)
-    left_text = f"; {left} left out, see the warnings" if left else ""
-    half_fov = fov_deg(FOCAL_MM_OF_TABLE1, ServiceConfig().optics.sensor_width_mm) / 2
-    fit = results.get("fit_law")
-    identified = bool(fit and fit.get("converged"))
-    ramp = results["ramp"]
-    slopes = "; ".join(
-        f"{focal} mm: {with_sigma(s, ramp.get('sigma_slope_s', {}).get(focal))} s"
-        for focal, s in ramp["slope_s"].items())
+    facts = _caption_facts(results, "fit_law")
+    used, left, left_text, half_fov = facts.used, facts.left, facts.left_text, facts.half_fov
+    fit, identified, ramp, slopes = facts.fit, facts.identified, facts.ramp, facts.slopes
     one_hz = next((r for r in (results.get("extension") or {}).get("sinusoid", [])
                    if r["freq_hz"] == 1.0), None)
     at_one_hz = (f" At 1 Hz it keeps {one_hz['law_max_amplitude_deg']:.1f}° in view against "
