@@ -248,10 +248,14 @@ def test_a_full_disk_fails_the_session_and_repair_changes_nothing_until_there_is
             rng = np.random.default_rng(0)
             publisher = lab.client.declare_publisher(
                 KEYS.target_pose, congestion_control=zenoh.CongestionControl.BLOCK)
-            for i in range(60):  # 60 x 64 kB of random hex (32 kB compressed) into 0.8 MB
+            # 60 x 64 kB of random hex (32 kB compressed) into 0.8 MB, 25 a second: the
+            # recorder's first flush (FLUSH_EVERY_S, 0.5 s) holds about 12 of them, which fit;
+            # at 50 a second it held about 25, as much as the room, and the file now and then
+            # kept nothing.
+            for i in range(60):
                 noise = rng.integers(0, 256, 32_000, dtype=np.uint8).tobytes().hex().encode()
                 publisher.put(b'{"stamp_s": %d, "seq": %d, "x": "%s"}' % (i, i, noise))
-                time.sleep(0.02)
+                time.sleep(0.04)
             ended = lab.ended(info.name)  # the recorder ends it itself
         finally:
             lab.client.close()

@@ -15,6 +15,7 @@ from tests.conftest import fixlab, skip_if_timing_failed
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(240)]
 
 
+@pytest.mark.slow  # (30 s live; the campaign test below zooms live in the default suite)
 def test_auto_zoom_on_an_amplitude_step_keeps_the_target(running_lab: tuple[Path, str]
                                                           ) -> None:
     home, _ = running_lab
@@ -66,3 +67,6 @@ def test_a_live_campaign_runs_each_step_as_its_plan_says(running_lab: tuple[Path
     decisions = [json.loads(m.payload) for m in recorded.messages
                  if m.key == "fixlab/zoom/status"]
     assert decisions and all(d["active"] for d in decisions)
+    zooms = [m for m in recorded.messages if m.key == "fixlab/head/events"
+             and json.loads(m.payload)["kind"] == "zoom"]
+    assert len(zooms) >= 2 and max(d["focal_mm"] for d in decisions) > 24.5 * 1.2
