@@ -58,11 +58,11 @@ from protocol.model_file import IdentifiedModel
 from protocol.paper import PAPER
 from services.plans import TABLE2
 from services.sessions import (
-    CONFIG_METADATA,
     SessionError,
     SessionFile,
     SessionStreams,
     recorded_config,
+    recorded_details,
     session_streams,
 )
 from services.virtual_timing import VirtualTiming
@@ -123,8 +123,7 @@ def _recorded_gaps(metadata: dict[str, dict[str, str]], key: str) -> int:
 def _recorded_timing(metadata: dict[str, dict[str, str]]) -> tuple[float, float | None]:
     """(transport, plant-path delay) of the loop a session ran in, as a virtual session
     records them; a live one records neither (one hop through the router; no delay)."""
-    entry = metadata.get("fixlab.config.world")
-    timing = json.loads(entry["json"]).get("details", {}).get("timing", {}) if entry else {}
+    timing = recorded_details(metadata, "world").get("timing", {})
     plant = timing.get("plant_delay_s")
     return float(timing.get("transport_s", DEFAULT_TRANSPORT_S)), (
         None if plant is None else float(plant))
@@ -150,8 +149,7 @@ def session_law(recorded: SessionFile) -> str:
     asked = recorded.experiment.get("law")
     if asked is not None:
         return asked
-    entry = recorded.metadata.get(f"{CONFIG_METADATA}head-controller")
-    running = json.loads(entry["json"]).get("details", {}).get("law") if entry else None
+    running = recorded_details(recorded.metadata, "head-controller").get("law")
     if isinstance(running, str):
         return running
     head = recorded_config(recorded, "head-controller")

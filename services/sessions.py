@@ -365,6 +365,15 @@ def recorded_config(recorded: SessionFile, service: str) -> ServiceConfig | None
     return msgspec.convert(json.loads(entry["json"])["config"], ServiceConfig)
 
 
+def recorded_details(metadata: dict[str, dict[str, str]], service: str) -> dict[str, Any]:
+    """What a service said of itself beside its configuration when the session opened (its
+    config record's `details`: the renderer, the virtual timing, the head's law; empty when
+    the session did not record it)."""
+    entry = metadata.get(f"{CONFIG_METADATA}{service}")
+    details = json.loads(entry["json"]).get("details", {}) if entry else {}
+    return details if isinstance(details, dict) else {}
+
+
 def recorded_prefix(recorded: SessionFile) -> str:
     """The key prefix the session was recorded under (`fixlab` unless the lab was told
     otherwise)."""
