@@ -6,7 +6,10 @@ The latency compares the vision clock's publication stamp with the head clock's 
 stamp: this benchmark runs every service with clock offset 0 and drift 0, so both are this
 machine's monotonic clock.
 
-    .venv/bin/python bench/bench_loop.py [--seconds 60]
+    .venv/bin/python bench/bench_loop.py [--seconds 60] [--no-peer-links] [--no-ncc]
+
+`--no-peer-links` runs the lab with every link through the router, for the before/after of
+the loop's direct (peer) links.
 """
 
 from __future__ import annotations
@@ -73,7 +76,7 @@ def bench_ncc() -> None:
               f"{stats_ms(whole)}; windowed (+-2 deg) {stats_ms(windowed)}")
 
 
-def bench_live(seconds: float) -> None:
+def bench_live(seconds: float, peer_links: bool) -> None:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
@@ -85,7 +88,7 @@ def bench_live(seconds: float) -> None:
             return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO,
                                   env=env, text=True, capture_output=True, check=True).stdout
 
-        fixlab("up", "--router-endpoint", endpoint)
+        fixlab("up", "--router-endpoint", endpoint, *(() if peer_links else ("--no-peer-links",)))
         try:
             session = open_client(endpoint)
             lock = threading.Lock()
@@ -120,6 +123,8 @@ def bench_live(seconds: float) -> None:
     periods = np.diff(stamps)
     nominal = 1 / 565
     missed = int(np.sum(np.maximum(np.round(periods / nominal) - 1, 0)))
+    print("links: " + ("vision, head and world linked directly (Zenoh peers)" if peer_links
+                       else "every link through the router"))
     print(f"head loop over {seconds:g} s, all services up and a 5 deg / 5 s sinusoid running: "
           f"{len(stamps)} records; period p50 {np.median(periods) * 1e3:.3f} ms, p99 "
           f"{np.percentile(periods, 99) * 1e3:.3f} ms, max {periods.max() * 1e3:.2f} ms; "
@@ -143,9 +148,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--no-peer-links", action="store_true",
+                        help="every link through the router (fixlab up --no-peer-links)")
+    parser.add_argument("--no-ncc", action="store_true", help="skip the NCC timing")
     args = parser.parse_args()
-    bench_ncc()
-    bench_live(args.seconds)
+    if not args.no_ncc:
+        bench_ncc()
+    bench_live(args.seconds, peer_links=not args.no_peer_links)
 
 
 if __name__ == "__main__":

@@ -43,6 +43,11 @@ _ENDPOINT = re.compile(r"\b(tcp|udp|tls)/([A-Za-z0-9_.\-]+):(\d+)")
 # that points a service at them (services/runner.py).
 SECRETS_PATH = "/run/secrets"
 TLS_FLAG = "--tls-dir"
+# The loop's services (vision -> head -> world), linked to each other directly on this host
+# (Zenoh peers) rather than through the router: it shortens each hop (bench/bench_loop.py).
+# A secure lab keeps every link through the router, where its access rules are enforced.
+PEER_LINKED = ("world", "vision", "head-controller")
+PEER_LISTEN = "tcp/127.0.0.1:0"
 
 
 class LabError(RuntimeError):
@@ -90,7 +95,7 @@ def lab_services(compose: Mapping[str, Any]) -> dict[str, Any]:
 
 def plan_local_services(
     compose: Mapping[str, Any], *, home: Path, router_endpoint: str = DEFAULT_ROUTER_ENDPOINT,
-    python: str = sys.executable, certs: Path | None = None,
+    python: str = sys.executable, certs: Path | None = None, peer_links: bool = True,
 ) -> list[LocalService]:
     """The local processes that stand for the compose services, in start order.
 
@@ -103,6 +108,8 @@ def plan_local_services(
     - secure (`certs`, a `fixlab certs` folder): compose's secrets folder /run/secrets is
       `certs`, and every service must have `--tls-dir`; plain: `--tls-dir` is dropped and
       tls/ endpoints become tcp/ (the loopback lab of `fixlab up`);
+    - plain and with `peer_links`, the loop's services (PEER_LINKED) also listen on a free
+      loopback port, so they run as Zenoh peers linked directly to each other;
     - a named volume `NAME:/path` becomes the folder `home/NAME`, in arguments and values;
     - the environment is this process's, with the service's `environment` laid over it.
     """
@@ -136,6 +143,8 @@ def plan_local_services(
         argv = _secured(name, argv, certs)
         mapped = {**volumes, SECRETS_PATH: certs} if certs is not None else volumes
         argv = [_local_value(a, mapped, local_endpoint) for a in argv]
+        if peer_links and certs is None and name in PEER_LINKED and "--listen" not in argv:
+            argv += ["--listen", PEER_LISTEN]
         env = {str(k): _local_value(str(v), volumes, local_endpoint)
                for k, v in _environment(spec.get("environment")).items()}
         planned.append(LocalService(
@@ -264,6 +273,8 @@ class LabState:
     services: list[RunningService] = field(default_factory=list)
     # Mutual TLS and access control (`fixlab up --secure`): the CLI connects as admin.
     secure: bool = False
+    # The loop's services linked directly (PEER_LINKED; `fixlab up --no-peer-links`: not).
+    peer_links: bool = True
 
     @staticmethod
     def path(home: Path) -> Path:
@@ -372,7 +383,7 @@ def tail(path: str, lines: int = 8) -> str:
 
 
 def up(home: Path, *, compose_file: Path | None, router_endpoint: str, prefix: str,
-       timeout_s: float, secure: bool) -> int:
+       timeout_s: float, secure: bool, peer_links: bool = True) -> int:
     """`fixlab up`: start the compose file's services (or, if the lab is up, those of them
     that are not running) and wait for their liveliness tokens; the exit code."""
     state = LabState.load(home)
@@ -381,7 +392,7 @@ def up(home: Path, *, compose_file: Path | None, router_endpoint: str, prefix: s
     endpoint, certs = _secure_endpoint(router_endpoint, secure)
     compose_file = compose_file or default_compose_file()
     plan = plan_local_services(load_compose(compose_file), home=home,
-                               router_endpoint=endpoint, certs=certs)
+                               router_endpoint=endpoint, certs=certs, peer_links=peer_links)
     for probe in dict.fromkeys((endpoint, "tcp/" + endpoint.split("/", 1)[1])):
         try:
             open_client(probe).close()
@@ -390,7 +401,8 @@ def up(home: Path, *, compose_file: Path | None, router_endpoint: str, prefix: s
         raise LabError(f"a Zenoh router already answers at {endpoint} (another "
                        "lab?): stop it, or give --router-endpoint another port")
     state = LabState(router_endpoint=endpoint, prefix=prefix, compose_file=str(compose_file),
-                     started_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"), secure=secure)
+                     started_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"), secure=secure,
+                     peer_links=peer_links)
     t0 = time.monotonic()
     print(f"starting {len(plan)} services from {compose_file} (logs in {home / 'logs'})")
     try:
@@ -440,7 +452,8 @@ def _bring_back(state: LabState, home: Path, timeout_s: float) -> int:
     running = {s.name for s in state.running()}
     plan = plan_local_services(load_compose(Path(state.compose_file)), home=home,
                                router_endpoint=state.router_endpoint,
-                               certs=_secure_endpoint(state.router_endpoint, state.secure)[1])
+                               certs=_secure_endpoint(state.router_endpoint, state.secure)[1],
+                               peer_links=state.peer_links)
     missing = [s for s in plan if s.name not in running]
     if not missing:
         print(f"the lab is already up ({', '.join(sorted(running))}; router "

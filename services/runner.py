@@ -47,8 +47,10 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags every service takes."""
     parser.add_argument("--connect", "-e", action="append", metavar="ENDPOINT", help=(
                         "Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)"))
-    parser.add_argument("--listen", "-l", action="append", metavar="ENDPOINT",
-                        help="Zenoh endpoint to listen on (repeatable)")
+    parser.add_argument("--listen", "-l", action="append", metavar="ENDPOINT", help=(
+                        "Zenoh endpoint to listen on (repeatable); a service that listens "
+                        "runs as a Zenoh peer and links directly to the other peers it hears "
+                        "of through the router (tcp/127.0.0.1:0: any free port)"))
     parser.add_argument("--config", "-c", type=Path, metavar="FILE",
                         help="TOML configuration file (see protocol/config.py)")
     parser.add_argument("--tls-dir", metavar="DIR", help=(
@@ -398,6 +400,10 @@ def run_service(
     """
     log = log or logging.getLogger(f"fixlab.{name}")
     stop = stop or threading.Event()
+    if mode == "client" and config.listen:
+        # A listening service is a peer: messages to the other peers it learns of from the
+        # router's gossip (vision -> head -> world) skip the router's hop.
+        mode = "peer"
     _stop_on_signals(stop)
     keys = Keys(config.prefix)
     clock = ServiceClock(offset_s=config.clock_offset_s, drift_ppm=config.clock_drift_ppm)

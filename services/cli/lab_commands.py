@@ -20,7 +20,8 @@ from services.client import NoRouter, alive_services, open_client
 def cmd_up(args: argparse.Namespace) -> int:
     return lab.up(lab.fixlab_home(), compose_file=args.compose,
                   router_endpoint=args.router_endpoint, prefix=args.prefix,
-                  timeout_s=args.timeout_s, secure=args.secure)
+                  timeout_s=args.timeout_s, secure=args.secure,
+                  peer_links=not args.no_peer_links)
 
 
 def cmd_down(args: argparse.Namespace) -> int:
@@ -230,6 +231,10 @@ def add_commands(sub: Subcommands) -> None:
     up.add_argument("--secure", action="store_true",
                     help="every link mutual TLS, the router's access rules on (certificates "
                          "from $FIXLAB_HOME/certs, made if missing); the CLI connects as admin")
+    up.add_argument("--no-peer-links", action="store_true",
+                    help="every link through the router (by default world, vision and the "
+                         "head controller of a plain lab link to each other directly, as "
+                         "Zenoh peers: shorter hops)")
     up.set_defaults(run=cmd_up)
 
     certs = command(sub, "certs", "make the lab CA and a certificate per service and for "

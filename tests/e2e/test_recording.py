@@ -23,7 +23,7 @@ from protocol.keys import REPLAY_PREFIX, Keys
 from protocol.messages import SessionInfo
 from services import lab
 from services.client import alive_services, error_text, open_client, query
-from services.sessions import ENVELOPE_PREFIX, RAW_IMAGE_SCHEMA
+from services.sessions import CONFIG_METADATA, ENVELOPE_PREFIX, RAW_IMAGE_SCHEMA, read_session
 from tests.conftest import StartService, fixlab, free_port, live_run
 
 pytestmark = pytest.mark.e2e
@@ -252,3 +252,14 @@ def test_a_full_disk_fails_the_session_not_the_recorder(
     finally:
         subprocess.run(["umount", "-l", str(disk)])
 
+
+
+def test_the_loop_ran_on_direct_links_and_the_session_says_so(
+        recorded_run: tuple[SessionInfo, Path]) -> None:
+    """A plain `fixlab up` links world, vision and the head controller to each other as
+    Zenoh peers (PEER_LINKED); the rest reach the lab through the router, as clients."""
+    metadata = read_session(recorded_run[1]).metadata
+    modes = {name: json.loads(metadata[f"{CONFIG_METADATA}{name}"]["json"])["mode"]
+             for name in ("world", "vision", "head-controller", "target-robot", "recorder")}
+    assert modes == {name: "peer" if name in lab.PEER_LINKED else "client" for name in modes}
+    assert set(lab.PEER_LINKED) <= set(modes)

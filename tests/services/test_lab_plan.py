@@ -118,3 +118,14 @@ def test_unreadable_compose_files(tmp_path: Path) -> None:
     bad.write_text("volumes: {}\n")
     with pytest.raises(lab.LabError, match="no `services`"):
         lab.load_compose(bad)
+
+
+def test_a_plain_lab_links_the_loop_directly_unless_told_not_to(tmp_path: Path) -> None:
+    compose = lab.load_compose(COMPOSE)
+    for peer_links in (True, False):
+        plan = lab.plan_local_services(compose, home=tmp_path, peer_links=peer_links)
+        listening = {s.name for s in plan if s.name != "router" and "--listen" in s.argv}
+        assert listening == (set(lab.PEER_LINKED) if peer_links else set())
+        for service in plan:
+            if service.name in listening:
+                assert service.argv[service.argv.index("--listen") + 1] == lab.PEER_LISTEN
