@@ -95,11 +95,13 @@ MAX_RESIDUAL = 0.1
 def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.ArrayLike,
                known: FixationModel, *, fit_T_V: bool = False,
                loop: SampledLoop | None = None,
+               point_loops: Sequence[SampledLoop] | None = None,
                law: tuple[Response, Response] | None = None) -> ModelFit:
     """Fit a model to a measured frequency response (complex residuals, scipy
     least_squares), starting from `known`'s T_A and K_A. Without `loop`, the paper's G(s)
     (and T_V with fit_T_V); with it, the sampled-data model as the paper's reconstruction
-    measures it (reconstructed_response, T_V = known.T_V_s), the loop's timing known. With
+    measures it (reconstructed_response, T_V = known.T_V_s), the loop's timing known: each
+    point's own from `point_loops` (the timing its run had), else `loop`'s. With
     `law` (its response as the reconstruction measures it, and the camera's), another
     control law's model, for the plant's T_A and K_A (form "law")."""
     f = np.asarray(freq_hz, dtype=np.float64)
@@ -116,11 +118,26 @@ def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.Array
             return (msgspec.structs.replace(model, T_V_s=float(p[2])) if third else model), None
         return model, loop
 
+    if point_loops is not None and len(point_loops) != len(f):
+        raise ValueError(f"{len(point_loops)} loops for {len(f)} frequencies")
+    # The points of each distinct loop together (one array call each).
+    by_loop: dict[SampledLoop, npt.NDArray[np.intp]] = {}
+    if loop is not None:
+        owners = list(point_loops) if point_loops is not None else [loop] * len(f)
+        for each in dict.fromkeys(owners):
+            by_loop[each] = np.array([i for i, o in enumerate(owners) if o == each])
+
+    def sampled_response(model: FixationModel) -> npt.NDArray[np.complex128]:
+        g = np.empty(len(f), dtype=np.complex128)
+        for each, index in by_loop.items():
+            g[index] = reconstructed_response(model, each, f[index], known.T_V_s)
+        return g
+
     def residual(p: FloatArray) -> FloatArray:
         model, sampled = split(p)
         g = (law[0](model, f) if law is not None
              else closed_loop_response(model, f) if sampled is None
-             else reconstructed_response(model, sampled, f, known.T_V_s))
+             else sampled_response(model))
         diff = g - measured
         return np.concatenate([diff.real, diff.imag])
 
@@ -180,6 +197,28 @@ def fit_loop_delay(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.A
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class LoopTiming:
+    """The loop timing a run had, as the sampled-data fit takes it: `source` "measured" (its
+    plant delay from the session's recorded timing) or "modelled" (from the lab's model of
+    its timing); `detail` says from what, for the user."""
+
+    loop: SampledLoop
+    source: str
+    detail: str
+
+
+def median_loop(timings: Sequence[LoopTiming], default: SampledLoop) -> SampledLoop:
+    """One loop for runs that each had their own: the median of each delay (`default`
+    without runs). What draws a fit's response and what another law's model takes."""
+    if not timings:
+        return default
+    first = timings[0].loop
+    return dataclasses.replace(first, **{
+        name: float(np.median([getattr(t.loop, name) for t in timings]))
+        for name in ("latency_s", "vision_transport_s", "plant_delay_s")})
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class SinusoidPoint:
     """One sinusoid run's point of the frequency response, measured the paper's way, with
     an approximate one-sigma uncertainty (from the fits' residuals, counting one independent
@@ -198,6 +237,9 @@ class SinusoidPoint:
     truth_gain: float | None = None
     truth_phase_deg: float | None = None
     problems: tuple[str, ...] = ()  # why it is left out of the fits (empty: used)
+    # The loop's timing in this run, as the sampled-data fit takes it for this point (None:
+    # the identification's loop).
+    timing: LoopTiming | None = None
 
 
 MIN_CYCLES = 2.0  # after the skipped start
@@ -524,7 +566,8 @@ def identify(sinusoids: list[SinusoidPoint], ramps: list[RampPoint], known: Fixa
         ph = [p.phase_deg for p in used]
         if law is None:
             paper = fit_g_of_s(f, g, ph, known)
-            sampled = fit_g_of_s(f, g, ph, known, loop=loop)
+            sampled = fit_g_of_s(f, g, ph, known, loop=loop, point_loops=[
+                p.timing.loop if p.timing is not None else loop for p in used])
         else:
             law_fit = law.fit(used)
         for fit in (paper, sampled, law_fit):

@@ -28,6 +28,7 @@ from analysis.bounds import ramp_bound, sinusoid_bound
 from analysis.identify import (
     Identification,
     LawModel,
+    LoopTiming,
     ModelFit,
     PlantPathFit,
     RampPoint,
@@ -36,6 +37,7 @@ from analysis.identify import (
     identify,
     measure_ramp,
     measure_sinusoid,
+    median_loop,
 )
 from analysis.model import (
     SampledLoop,
@@ -51,9 +53,10 @@ from analysis.model import (
 from analysis.predictive import Predictor
 from analysis.saturation import ramp_motor_bound_dps, sinusoid_motor_bound
 from analysis.summary import acquired
-from protocol.config import HEAD_LAWS, ServiceConfig
+from protocol.codec import decode
+from protocol.config import HEAD_LAWS, PHYSICS_RATE_HZ, ServiceConfig
 from protocol.keys import Keys
-from protocol.messages import CHANGING_KINDS, FixationModel
+from protocol.messages import CHANGING_KINDS, EncoderSample, FixationModel
 from protocol.model_file import IdentifiedModel
 from protocol.paper import PAPER
 from services.plans import TABLE2
@@ -63,13 +66,10 @@ from services.sessions import (
     SessionStreams,
     recorded_config,
     recorded_details,
+    recorded_prefix,
     session_streams,
 )
 from services.virtual_timing import VirtualTiming
-
-# One hop through the router on loopback (FIELD-NOTES: 0.33-0.42 ms round trip), where the
-# session does not say (the virtual runner records its own).
-DEFAULT_TRANSPORT_S = 0.00025
 
 
 def measure_session(path: Path) -> SinusoidPoint | RampPoint:
@@ -120,13 +120,84 @@ def _recorded_gaps(metadata: dict[str, dict[str, str]], key: str) -> int:
     return int(gaps.get(key, 0))
 
 
-def _recorded_timing(metadata: dict[str, dict[str, str]]) -> tuple[float, float | None]:
-    """(transport, plant-path delay) of the loop a session ran in, as a virtual session
-    records them; a live one records neither (one hop through the router; no delay)."""
-    timing = recorded_details(metadata, "world").get("timing", {})
-    plant = timing.get("plant_delay_s")
-    return float(timing.get("transport_s", DEFAULT_TRANSPORT_S)), (
-        None if plant is None else float(plant))
+def session_loop(streams: SessionStreams) -> LoopTiming:
+    """The loop timing a session's run had, as the sampled-data fit takes it: the one place
+    that says which delays the model assumes for a run.
+
+    Measured where the session's recorded timing (fixlab.timing) has the hops between clocks
+    that relate: the plant delay is a pan command's delay in world time (its median age when
+    the world took it, head -> world; less one physics step in virtual time, whose world
+    steps from (n - 1) dt at n dt, where the live world steps from its slot's start) plus the
+    encoder's age in the head's record (the median of each reading's first record stamp less
+    its encoder stamp, from the session's own messages: no status counts it). Vision's delays
+    (they cancel in the reconstructed response, and shape only the drawn one): its latency
+    plus the field's way to it (the frame grabber dates the exposure from the field's
+    arrival), and the visual error's way to the head less half a head cycle (the controller's
+    hold holds the other half). Modelled otherwise (a session from before fixlab.timing, or
+    clocks that differ, as the virtual runner's do): the virtual runner's timing as the
+    session recorded it, else services.virtual_timing's, which models this machine's lab."""
+    recorded = streams.recorded
+    config = recorded_config(recorded, "analysis") or ServiceConfig()
+    world = recorded_config(recorded, "world") or config
+    modelled_timing = recorded_details(recorded.metadata, "world").get("timing", {})
+    default = VirtualTiming()
+    base = SampledLoop(
+        field_rate_hz=world.world.field_rate_hz, exposure_s=world.world.exposure_s,
+        latency_s=config.vision.latency_s,
+        vision_transport_s=float(modelled_timing.get("transport_s", default.transport_s)),
+        control_rate_hz=config.head.rate_hz,
+        plant_delay_s=float(modelled_timing.get("plant_delay_s", default.plant_delay_s)))
+    modelled_from = ("the virtual runner's timing, as the session recorded it"
+                     if modelled_timing else "fixlab's model of this machine's lab "
+                     "(services/virtual_timing.py)")
+    timing = recorded.timing
+    if timing is None:
+        return LoopTiming(loop=base, source="modelled",
+                          detail=f"no recorded timing: {modelled_from}")
+    median_s = {name: hop.latency.p50_ms / 1e3 for name, hop in timing.hops.items()
+                if hop.latency is not None}
+    command_s = median_s.get("head_to_world")
+    encoder_s = _encoder_age_s(streams) if command_s is not None else None
+    if command_s is None or encoder_s is None:
+        why = ("the head and world clocks differ" if command_s is None else
+               "no encoder reading matched in the head's record")
+        return LoopTiming(loop=base, source="modelled",
+                          detail=f"{timing.engine} timing recorded, but {why}: {modelled_from}")
+    step_s = 1.0 / PHYSICS_RATE_HZ if timing.engine == "virtual" else 0.0
+    loop = dataclasses.replace(base, plant_delay_s=command_s - step_s + encoder_s)
+    parts = [f"head -> world {command_s * 1e3:.2f} ms, encoder's age {encoder_s * 1e3:.2f} ms"]
+    if (field_s := median_s.get("world_to_vision")) is not None:
+        loop = dataclasses.replace(loop, latency_s=config.vision.latency_s + field_s)
+        parts.append(f"world -> vision {field_s * 1e3:.2f} ms")
+    if (error_s := median_s.get("vision_to_head")) is not None:
+        loop = dataclasses.replace(loop, vision_transport_s=max(
+            0.0, error_s - 0.5 / config.head.rate_hz))
+        parts.append(f"vision -> head {error_s * 1e3:.2f} ms")
+    return LoopTiming(loop=loop, source="measured",
+                      detail=f"{timing.engine} timing, medians: " + ", ".join(parts))
+
+
+def _encoder_age_s(streams: SessionStreams) -> float | None:
+    """The median age of an encoder reading when the head first records it, in the motion
+    (head clock less world clock: the caller knows they relate). Each reading is known by
+    its pan angle; angles the world sent more than once are left out (None: none left)."""
+    keys = Keys(recorded_prefix(streams.recorded))
+    stamps: dict[float, float] = {}
+    repeated: set[float] = set()
+    for m in streams.recorded.on(keys.world_encoder):
+        sample = decode(m.payload, EncoderSample)
+        if sample.pan_deg in stamps:
+            repeated.add(sample.pan_deg)
+        stamps[sample.pan_deg] = sample.stamp_s
+    begin, end = streams.windows()[0]
+    pan = streams.record.columns()[0] if streams.record.values else np.array([])
+    ages, seen = [], set()
+    for stamp_s, pan_deg in zip(streams.record.stamps, pan.tolist(), strict=True):
+        if begin <= stamp_s <= end and pan_deg in stamps and pan_deg not in repeated \
+                and pan_deg not in seen:
+            seen.add(pan_deg)
+            ages.append(stamp_s - stamps[pan_deg])
+    return float(np.median(ages)) if ages else None
 
 
 def _plant_path(streams: SessionStreams, name: str) -> PlantPathFit | None:
@@ -225,7 +296,7 @@ def _identify_law(law: str, sessions: list[tuple[Path, SessionStreams]],
     unreadable = list(unreadable)
     config: ServiceConfig | None = None
     world: ServiceConfig | None = None
-    transport, plant_delay = DEFAULT_TRANSPORT_S, None
+    timings: list[LoopTiming] = []
     plant_paths: list[PlantPathFit] = []
     predictor: Predictor | None = None
     for path, streams in sessions:
@@ -256,8 +327,11 @@ def _identify_law(law: str, sessions: list[tuple[Path, SessionStreams]],
             recorded = streams.recorded
             config = recorded_config(recorded, "analysis")
             world = recorded_config(recorded, "world")
-            transport, plant_delay = _recorded_timing(recorded.metadata)
         if isinstance(point, SinusoidPoint):
+            point = dataclasses.replace(point, timing=session_loop(streams))
+            if not point.problems:
+                assert point.timing is not None
+                timings.append(point.timing)
             sinusoids.append(point)
         else:
             ramps.append(point)
@@ -265,12 +339,8 @@ def _identify_law(law: str, sessions: list[tuple[Path, SessionStreams]],
         raise SessionError("none of the sessions holds a run: " + "; ".join(unreadable))
     config = config or ServiceConfig()
     known = config.model
-    if plant_delay is None:  # a live lab's, as the virtual runner models it on this machine
-        plant_delay = VirtualTiming().plant_delay_s
-    loop = SampledLoop(field_rate_hz=(world or config).world.field_rate_hz,
-                       exposure_s=(world or config).world.exposure_s,
-                       latency_s=config.vision.latency_s, vision_transport_s=transport,
-                       control_rate_hz=config.head.rate_hz, plant_delay_s=plant_delay)
+    # The runs' loop in one (each run's own is in its point, for the sampled-data fit).
+    loop = median_loop(timings, session_loop(sessions[0][1]).loop)
     focals = {round(p.focal_mm, 3) for p in ramps}
     sine_focals = sorted({round(p.focal_mm, 3) for p in sinusoids})
     if len(sine_focals) > 1:
@@ -352,7 +422,10 @@ def results_json(ident: Identification) -> dict[str, Any]:
                  "latency_s": ident.loop.latency_s,
                  "vision_transport_s": ident.loop.vision_transport_s,
                  "control_rate_hz": ident.loop.control_rate_hz,
-                 "plant_delay_s": ident.loop.plant_delay_s},
+                 "plant_delay_s": ident.loop.plant_delay_s,
+                 # the runs' median: the P law's sampled-data fit takes each run's own
+                 # (sinusoids[].timing), another law's fit this median
+                 "delays": delays_used(ident)},
         "paper": {"T_A_s": PAPER.T_A_s, "K_A": PAPER.K_A, "gain_at_1hz": PAPER.gain_at_1hz,
                   "phase_at_1hz_deg": PAPER.phase_at_1hz_deg,
                   "resonance_hz": PAPER.resonance_hz, "ramp_slope_s": paper_ramp},
@@ -478,7 +551,32 @@ def _point_json(p: SinusoidPoint) -> dict[str, Any]:
             "gain": p.gain, "phase_deg": p.phase_deg, "sigma_gain": p.sigma_gain,
             "sigma_phase_deg": p.sigma_phase_deg, "cycles": p.cycles,
             "reconstruction_rms_deg": p.reconstruction_rms_deg, "truth_gain": p.truth_gain,
-            "truth_phase_deg": p.truth_phase_deg, "problems": list(p.problems)}
+            "truth_phase_deg": p.truth_phase_deg, "problems": list(p.problems),
+            "timing": _timing_json(p.timing)}
+
+
+def _timing_json(timing: LoopTiming | None) -> dict[str, Any] | None:
+    if timing is None:
+        return None
+    loop = timing.loop
+    return {"source": timing.source, "detail": timing.detail,
+            "plant_delay_s": loop.plant_delay_s, "vision_latency_s": loop.latency_s,
+            "vision_transport_s": loop.vision_transport_s}
+
+
+def delays_used(ident: Identification) -> str:
+    """Which delays the sampled-data fit took: measured or modelled, in how many runs."""
+    used = [p.timing for p in ident.used_sinusoids() if p.timing is not None]
+    if not used:
+        return "no sinusoid run used: the lab's modelled delays"
+    measured = [t for t in used if t.source == "measured"]
+    plant_ms = [t.loop.plant_delay_s * 1e3 for t in used]
+    spread = (f"{min(plant_ms):.2f} ms" if max(plant_ms) - min(plant_ms) < 0.005 else
+              f"{min(plant_ms):.2f}-{max(plant_ms):.2f} ms")
+    whose = "each run's own" if ident.law == "p" else "the runs' median"
+    return (f"{whose}: measured in {len(measured)} of {len(used)} runs, modelled in "
+            f"{len(used) - len(measured)} (plant delay {spread}, median "
+            f"{ident.loop.plant_delay_s * 1e3:.2f} ms)")
 
 
 def summary_table(ident: Identification) -> str:
@@ -513,6 +611,8 @@ def summary_table(ident: Identification) -> str:
                      f"{fit.residual_rms:.4f}{'' if fit.converged else '  (NOT CONVERGED)'}")
         lines.append(f"   at 1 Hz: gain {abs(g):.3f}, phase "
                      f"{math.degrees(math.atan2(g.imag, g.real)):.1f} deg")
+        if fit.form != "paper":
+            lines.append(f"   delays: {delays_used(ident)}")
     if ident.plant is not None:
         lines.append(f"the simulated plant's true constants: T_A = {ident.plant['T_A_s']:.4f} s,"
                      f" K_A = {ident.plant['K_A']:.2f} 1/s")
