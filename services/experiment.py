@@ -22,6 +22,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
+from analysis.predictive import Predictor
 from protocol.codec import DecodeError, decode, encode
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
@@ -54,8 +55,8 @@ from services.plans import OpenSession, PlanStep, run_of, run_plan
 from services.run_result import RunError as RunError
 from services.run_result import RunResult as RunResult
 from services.run_result import analyze_session as analyze_session
+from services.run_result import head_law, run_law, summarize_streams
 from services.run_result import report as report
-from services.run_result import summarize_streams
 from services.sessions import SessionError as SessionError
 from services.sessions import SessionStreams as SessionStreams
 from services.sessions import Stream
@@ -311,6 +312,7 @@ class LiveEngine:
         self.session, self.keys, self.watcher, self.collector = session, keys, watcher, collector
         self.client, self.progress, self.limits = client, progress, limits
         self.model, self.model_source = _model(session, keys)
+        self.law: str | None = None  # the law the run asked the head for
         self.recording: str | None = None
         self.started = 0.0
         self.timing: SessionTiming | None = None  # what the motion's timing was, once over
@@ -320,6 +322,7 @@ class LiveEngine:
         if not answers or answers[0].ok is None:
             raise RunError(f"law refused: {error_text(answers[0].error if answers else None)}",
                            2, refused=True)
+        self.law = law
 
     def set_zoom(self, focal_mm: float) -> None:
         _check_lab_ready(self.session, self.keys, self.collector, focal_mm, self.limits)
@@ -368,9 +371,10 @@ class LiveEngine:
             self.recording = None  # nothing can be told: the recorder times it out
             raise
         over = time.monotonic()
+        law = self._head_law()
         with collector.lock:
             result = summarize_streams(plan, started, collector.truth, collector.record,
-                                       self.model, self.model_source, focal_mm)
+                                       self.model, self.model_source, focal_mm, law=law)
         began = started + plan.motion_start_s
         world = collector.window(collector.world_status, began, over, limits.status_max_age_s)
         timing = WorldTiming.between(*world) if world is not None else None
@@ -389,6 +393,14 @@ class LiveEngine:
                                            recorder_alive="recorder" in self.watcher.alive)
         return plans.Followed(dataclasses.replace(result, world=timing, timing=had), ended,
                               observed)
+
+    def _head_law(self) -> tuple[str, Predictor | None]:
+        """The law the run ran under and its parameters, from the head's config record
+        (the P law's when the head does not answer)."""
+        for answer in query(self.session, self.keys.config("head-controller"), timeout_s=1.0):
+            if answer.ok is not None:
+                return head_law(answer.ok, self.law)
+        return run_law(self.law or "p", ServiceConfig().head)
 
     def close_session(self, outcome: str, reason: str) -> SessionInfo | str | None:
         name, self.recording = self.recording, None

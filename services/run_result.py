@@ -12,10 +12,12 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
+from analysis import predictive
 from analysis.bounds import limit_deg, ramp_error_deg
-from analysis.model import closed_loop_response, ramp_error_per_velocity_s
+from analysis.model import closed_loop_response, model_loop, ramp_error_per_velocity_s
+from analysis.predictive import Predictor
 from analysis.summary import RunSummary, summarize_run
-from protocol.config import ServiceConfig
+from protocol.config import HeadConfig, ServiceConfig
 from protocol.messages import (
     CHANGING_KINDS,
     FixationModel,
@@ -24,7 +26,14 @@ from protocol.messages import (
     SessionTiming,
 )
 from services.outcome import Problem, WorldTiming, timing_notes
-from services.sessions import Stream, recorded_config, session_streams, summary_path
+from services.sessions import (
+    Stream,
+    record_config,
+    record_details,
+    recorded_config,
+    session_streams,
+    summary_path,
+)
 from services.timing import describe_timing
 
 
@@ -65,6 +74,8 @@ class RunResult:
     reason: str = ""
     problems: tuple[Problem, ...] = ()
     notes: tuple[str, ...] = ()  # what became of the session, said after the reason
+    law: str = "p"  # the control law the run ran under, whose model the summary compares with
+    predictor: Predictor | None = None  # the predictive law's parameters (law "predictive")
 
     @property
     def lost(self) -> bool:
@@ -77,11 +88,27 @@ class RunResult:
         return self.summary.max_visual_error_deg
 
 
+def run_law(law: str, head: HeadConfig) -> tuple[str, Predictor | None]:
+    """(law, its parameters) for a RunResult: a run under `law`, the head configured with
+    `head` (the predictive law's estimator and gains; the P law's K_C is the model's)."""
+    return law, Predictor.from_head(head) if law == "predictive" else None
+
+
+def head_law(record_json: str | bytes, asked: str | None = None
+             ) -> tuple[str, Predictor | None]:
+    """run_law from the head controller's config record (its config/head-controller
+    answer): the law `asked` of the run, else the one the head says it runs now."""
+    running = record_details(record_json).get("law")
+    head = record_config(record_json).head
+    return run_law(asked or (running if isinstance(running, str) else head.law), head)
+
+
 def summarize_streams(plan: MotionPlan, started: float, truth: Stream, record: Stream,
-                      model: FixationModel, model_source: str, focal_mm: float) -> RunResult:
-    """The run's summary from the ground truth and the head's record. `started` is when the
-    motion began on the clock the streams' receive times are on (this client's live, the
-    recorder's offline)."""
+                      model: FixationModel, model_source: str, focal_mm: float, *,
+                      law: tuple[str, Predictor | None] = ("p", None)) -> RunResult:
+    """The run's summary from the ground truth and the head's record, under `law`
+    (run_law). `started` is when the motion began on the clock the streams' receive times
+    are on (this client's live, the recorder's offline)."""
     if not truth.values or not record.values:
         raise RunError("run failed: no ground truth or head record arrived", 1)
     truth_t, target, truth_pan = (np.array(truth.stamps), *truth.columns())
@@ -99,18 +126,25 @@ def summarize_streams(plan: MotionPlan, started: float, truth: Stream, record: S
                                  for a, b in plan.cruise_s])
     optics = ServiceConfig().optics
     return RunResult(plan=plan, summary=summary, model=model, model_source=model_source,
-                     focal_mm=focal_mm, fov_limit_deg=limit_deg(focal_mm, optics, 1.0))
+                     focal_mm=focal_mm, fov_limit_deg=limit_deg(focal_mm, optics, 1.0),
+                     law=law[0], predictor=law[1])
 
 
 def analyze_session(path: Path) -> RunResult:
-    """What `fixlab run` printed, from a recorded session alone."""
+    """What `fixlab run` printed, from a recorded session alone: compared with the model of
+    the law the session's run ran under (session_analysis.session_law)."""
+    from services.session_analysis import law_predictor, session_law  # (it imports plans)
+
     streams = session_streams(path)
     config = recorded_config(streams.recorded, "analysis")
     model, source = ServiceConfig().model, "the paper's model"
     if config is not None:
         model, source = config.model, "the analysis service's model when the session was recorded"
-    result = summarize_streams(streams.plan, streams.started_s, streams.truth, streams.record,
-                               model, source, streams.focal_mm)
+    law = session_law(streams.recorded)
+    result = summarize_streams(
+        streams.plan, streams.started_s, streams.truth, streams.record, model, source,
+        streams.focal_mm,
+        law=(law, law_predictor(streams.recorded) if law == "predictive" else None))
     result = dataclasses.replace(result, timing=streams.recorded.timing)
     summary = summary_path(path)
     if summary.exists():
@@ -140,9 +174,38 @@ def changing_motion(plan: MotionPlan) -> str:
             f"{p.reference_s or 0:.2f} s, at {_listed(frequencies)} Hz")
 
 
+def predicted_response(result: RunResult, freq_hz: float) -> tuple[complex, str]:
+    """The camera's response at `freq_hz` the model of the run's law predicts, and whose
+    prediction it is: the paper's G(s), or the predictive law's sampled-data loop (in the
+    model's own loop timing, analysis.model.model_loop, as the bounds are)."""
+    m = result.model
+    if result.predictor is not None:
+        return (complex(predictive.closed_loop_response(m, result.predictor, freq_hz,
+                                                        model_loop(m))),
+                "the predictive law's model")
+    return complex(closed_loop_response(m, freq_hz)), "G(s)"
+
+
+def predicted_ramp(result: RunResult, velocity_dps: float) -> str:
+    """What the model of the run's law predicts of a ramp's error, as report() says it."""
+    m = result.model
+    if result.predictor is not None:
+        loop = model_loop(m)
+        steady_s = predictive.ramp_error_per_velocity_s(m, result.predictor, loop)
+        turn_deg = predictive.ramp_error_deg(m, result.predictor, velocity_dps, loop)
+        return (f"the predictive law's model: {steady_s:.4f} s steady, {turn_deg:.3f} deg "
+                "at the turn")
+    return (f"the paper's v T/K: {ramp_error_per_velocity_s(m):.4f} s, "
+            f"{ramp_error_deg(m, velocity_dps):.3f} deg")
+
+
+def _under(result: RunResult) -> str:
+    return "" if result.law == "p" else f", {result.law} law"
+
+
 def report(result: RunResult) -> str:
     """The summary as a user reads it."""
-    p, s, m = result.plan, result.summary, result.model
+    p, s = result.plan, result.summary
     lines = []
     if p.kind in CHANGING_KINDS:
         lines += [f"{changing_motion(p)}, at {result.focal_mm:g} mm and {p.radius_m:g} m",
@@ -152,12 +215,12 @@ def report(result: RunResult) -> str:
                      "phase (the ground truth gives none)")
     elif p.kind == "sinusoid":
         assert p.period_s and s.gain is not None and s.phase_deg is not None
-        g = complex(closed_loop_response(m, 1.0 / p.period_s))
+        g, by = predicted_response(result, 1.0 / p.period_s)
         lines += [
             f"sinusoid {p.amplitude_deg:g} deg, period {p.period_s:g} s, {p.cycles} cycles, at "
-            f"{result.focal_mm:g} mm and {p.radius_m:g} m",
-            f"  camera gain against the target   {s.gain:.3f}   (G(s) predicts {abs(g):.3f})",
-            f"  camera phase against the target  {s.phase_deg:.1f} deg   (G(s) predicts "
+            f"{result.focal_mm:g} mm and {p.radius_m:g} m{_under(result)}",
+            f"  camera gain against the target   {s.gain:.3f}   ({by} predicts {abs(g):.3f})",
+            f"  camera phase against the target  {s.phase_deg:.1f} deg   ({by} predicts "
             f"{math.degrees(math.atan2(g.imag, g.real)):.1f} deg)",
         ]
     else:
@@ -165,13 +228,11 @@ def report(result: RunResult) -> str:
         steady = ", ".join(f"{e:+.3f}" for e in s.steady_errors_deg) or "none found"
         lines += [
             f"ramp {p.velocity_dps:g} deg/s over {p.arc_deg:g} deg, forward and back, at "
-            f"{result.focal_mm:g} mm and {p.radius_m:g} m",
+            f"{result.focal_mm:g} mm and {p.radius_m:g} m{_under(result)}",
             f"  steady-state visual error        {steady} deg (forward, back)",
             "  per unit velocity                "
             + (f"{s.steady_error_per_velocity_s:.4f} s" if s.steady_error_per_velocity_s
-               else "-")
-            + f"   (the paper's v T/K: {ramp_error_per_velocity_s(m):.4f} s, "
-              f"{ramp_error_deg(m, p.velocity_dps):.3f} deg)",
+               else "-") + f"   ({predicted_ramp(result, p.velocity_dps)})",
         ]
     if not s.acquired:
         lines.append("  THE TARGET WAS NEVER ACQUIRED: nothing here measures tracking")

@@ -25,6 +25,7 @@ import base64
 import collections
 import json
 import os
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,9 +33,9 @@ from typing import Any
 
 import msgspec
 import numpy as np
+import zstandard
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap.records import Message
+from mcap.reader import McapReader, make_reader
 
 from protocol import PROTOCOL_VERSION
 from protocol.codec import DecodeError, decode
@@ -209,9 +210,7 @@ def read_session(path: Path) -> SessionFile:
             if form not in {str(v) for v in READABLE_FORMATS}:
                 raise SessionError(f"{path} is in session format {form}; this fixlab reads "
                                    f"formats {', '.join(map(str, READABLE_FORMATS))}")
-            return SessionFile(path, metadata, _pair(
-                (channel.topic, schema is not None and schema.name == RAW_IMAGE_SCHEMA, message)
-                for schema, channel, message in reader.iter_messages(log_time_order=False)))
+            return SessionFile(path, metadata, _pair(_messages_in_file_order(reader, stream)))
     except (McapError, OSError, ValueError, KeyError, AssertionError) as exc:
         if isinstance(exc, SessionError):
             raise
@@ -219,23 +218,74 @@ def read_session(path: Path) -> SessionFile:
                            "`fixlab repair`)") from exc
 
 
-def _pair(stream: Iterator[tuple[str, bool, Message]]) -> list[Recorded]:
+# MCAP's record framing (opcode u8, length u64) and a Message record's fixed fields (channel
+# u16, sequence u32, log_time u64, publish_time u64): https://mcap.dev/spec
+_RECORD = struct.Struct("<BQ")
+_MESSAGE = struct.Struct("<HIQQ")
+_OP_MESSAGE, _OP_CHUNK = 0x05, 0x06
+
+
+def _messages_in_file_order(reader: McapReader, stream: Any
+                            ) -> Iterator[tuple[str, bool, int, bytes]]:
+    """(topic, is a RawImage, log_time_ns, data) of every message, in file order. The
+    recorder's sessions (zstd chunks, a summary) are parsed chunk by chunk here: mcap's
+    reader makes a Python object of every record, ~30 us a message, 7 s a Table 1 session
+    (the report and identification read every session whole). Other files, or one without
+    a summary (a repaired one has it), go through mcap's reader."""
+    summary = reader.get_summary()
+    if summary is None or not summary.chunk_indexes or any(
+            c.compression not in ("zstd", "") for c in summary.chunk_indexes):
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            yield (channel.topic, schema is not None and schema.name == RAW_IMAGE_SCHEMA,
+                   message.log_time, bytes(message.data))
+        return
+    channels = {i: (c.topic, c.schema_id in summary.schemas
+                    and summary.schemas[c.schema_id].name == RAW_IMAGE_SCHEMA)
+                for i, c in summary.channels.items()}
+    decompressor = zstandard.ZstdDecompressor()
+    for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        stream.seek(index.chunk_start_offset)
+        chunk = stream.read(index.chunk_length)
+        opcode, _ = _RECORD.unpack_from(chunk, 0)
+        if opcode != _OP_CHUNK:
+            raise McapError(f"no chunk at offset {index.chunk_start_offset}")
+        # Chunk: start u64, end u64, uncompressed size u64, crc u32, compression, records.
+        size, = struct.unpack_from("<Q", chunk, 9 + 16)
+        name_len, = struct.unpack_from("<I", chunk, 9 + 28)
+        at = 9 + 32 + name_len
+        records_len, = struct.unpack_from("<Q", chunk, at)
+        records = chunk[at + 8:at + 8 + records_len]
+        if index.compression == "zstd":
+            records = decompressor.decompress(records, max_output_size=size)
+        view = memoryview(records)
+        offset, end = 0, len(records)
+        while offset < end:
+            opcode, length = _RECORD.unpack_from(records, offset)
+            body = offset + 9
+            if opcode == _OP_MESSAGE:
+                channel_id, _, log_time, _ = _MESSAGE.unpack_from(records, body)
+                topic, image = channels[channel_id]
+                yield topic, image, log_time, bytes(view[body + 22:body + length])
+            offset = body + length
+
+
+def _pair(stream: Iterator[tuple[str, bool, int, bytes]]) -> list[Recorded]:
     """Messages matched with their envelopes (a batch follows the messages it describes)."""
     pending: dict[str, collections.deque[tuple[bytes, int]]] = {}
     out = []
-    for topic, image, message in stream:
+    for topic, image, log_time, data in stream:
         if topic.startswith(ENVELOPE_PREFIX):
             key = topic[len(ENVELOPE_PREFIX):]
             queue = pending.get(key, collections.deque())
-            batch = msgspec.json.decode(message.data, type=EnvelopeBatch)
+            batch = msgspec.json.decode(data, type=EnvelopeBatch)
             for envelope in batch.envelopes:
                 if not queue:
                     break  # its message was lost with a truncated chunk
                 payload, log_ns = queue.popleft()
                 out.append(Recorded(key, payload, log_ns, envelope))
         else:
-            data = raw_image_data(message.data) if image else bytes(message.data)
-            pending.setdefault(topic, collections.deque()).append((data, message.log_time))
+            payload = raw_image_data(data) if image else data
+            pending.setdefault(topic, collections.deque()).append((payload, log_time))
     out.sort(key=lambda m: m.log_time_ns)
     return out
 
@@ -360,9 +410,19 @@ def session_streams(path: Path) -> SessionStreams:
 def recorded_config(recorded: SessionFile, service: str) -> ServiceConfig | None:
     """A service's configuration as the session recorded it."""
     entry = recorded.metadata.get(f"{CONFIG_METADATA}{service}")
-    if entry is None:
-        return None
-    return msgspec.convert(json.loads(entry["json"])["config"], ServiceConfig)
+    return None if entry is None else record_config(entry["json"])
+
+
+def record_config(record_json: str | bytes) -> ServiceConfig:
+    """The configuration in a service's config record (its `config/<service>` answer, which
+    a session keeps)."""
+    return msgspec.convert(json.loads(record_json)["config"], ServiceConfig)
+
+
+def record_details(record_json: str | bytes) -> dict[str, Any]:
+    """What a service said of itself in its config record, beside its configuration."""
+    details = json.loads(record_json).get("details", {})
+    return details if isinstance(details, dict) else {}
 
 
 def recorded_details(metadata: dict[str, dict[str, str]], service: str) -> dict[str, Any]:
@@ -370,8 +430,7 @@ def recorded_details(metadata: dict[str, dict[str, str]], service: str) -> dict[
     config record's `details`: the renderer, the virtual timing, the head's law; empty when
     the session did not record it)."""
     entry = metadata.get(f"{CONFIG_METADATA}{service}")
-    details = json.loads(entry["json"]).get("details", {}) if entry else {}
-    return details if isinstance(details, dict) else {}
+    return record_details(entry["json"]) if entry else {}
 
 
 def recorded_prefix(recorded: SessionFile) -> str:

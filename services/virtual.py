@@ -55,7 +55,7 @@ from services.outcome import recording_problems
 from services.params import QueryError
 from services.plans import SETTLE_S, Followed, OpenSession, PlanStep, RunStep, run_plan
 from services.recorder.recording import Recording, SessionRecorder
-from services.run_result import RunError, RunResult, summarize_streams
+from services.run_result import RunError, RunResult, run_law, summarize_streams
 from services.runner import answer_config
 from services.sessions import Stream
 from services.target_robot.core import CONTROL_RATE_HZ, MotionRefused, RobotCore, RobotLoop
@@ -432,7 +432,8 @@ class VirtualLab:
         assert self._streams is not None
         truth, record = self._streams
         result = summarize_streams(plan, began_s, truth, record, self.config.model,
-                                   "the lab's configuration", focal_mm)
+                                   "the lab's configuration", focal_mm,
+                                   law=run_law(self.head_loop.details["law"], self.config.head))
         assert self._timing_began is not None
         (h0, v0, w0), (h1, v1, w1) = self._timing_began, self._statuses()
         self._timing = session_timing("virtual", head=(h0, h1), vision=(v0, v1),
