@@ -38,8 +38,10 @@ class TargetRobot:
     def __init__(self, context: ServiceContext) -> None:
         self.context = context
         scene = FixationScene()  # the robot's own kinematic model, for its IK
+        # The arm the world carries (world.arm_limit_scale), as the virtual lab's robot has.
         self.core = RobotCore(lambda arc, radius, q0: scene.solve_arc(arc, radius,
-                                                                      initial_q=q0))
+                                                                      initial_q=q0),
+                              limit_scale=context.config.world.arm_limit_scale)
         self.loop = RobotLoop(context, context.keys, self.core, context.clock.now_s,
                               said=self._log, lock=threading.Lock())
         self._thread = threading.Thread(target=self._loop, name="control", daemon=True)

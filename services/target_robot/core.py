@@ -360,8 +360,10 @@ def _parse_motion(params: Mapping[str, str]) -> MotionSpec:
     radius = number("radius_m", 0.0, 5.0) if "radius_m" in params else default_radius
     arc_deg = number("arc_deg", 0.0, 40.0) if "arc_deg" in params else 20.0
     if kind == "sinusoid":
+        # Up to 45 deg: what the arm can do of it is check_motion's to say (an idealized
+        # arm's 1 Hz reaches ~37 deg, beyond the predictive law's boundary at 24.5 mm).
         return MotionSpec(kind=kind, radius_m=radius,
-                          amplitude_deg=number("amplitude_deg", 0.0, 20.0),
+                          amplitude_deg=number("amplitude_deg", 0.0, 45.0),
                           period_s=number("period_s", 0.0, 60.0), cycles=cycles())
     if kind == "ramp":
         return MotionSpec(kind=kind, radius_m=radius,
