@@ -36,6 +36,7 @@ from analysis.bounds import RampBound, SinusoidBound, limit_deg
 from analysis.identify import LawModel, ModelFit, SinusoidPoint, fit_g_of_s
 from analysis.model import PADE_ORDER, SampledLoop, _hold, model_loop, pade_delay
 from analysis.optics import fov_deg
+from analysis.saturation import SinusoidMotorBound
 from protocol.config import HeadConfig
 from protocol.messages import FixationModel, Optics
 
@@ -357,6 +358,38 @@ def sinusoid_error_deg(model: FixationModel, predictor: Predictor, freq_hz: floa
                        amplitude_deg: float, loop: SampledLoop | None = None) -> float:
     return abs(amplitude_deg) * error_per_amplitude(model, predictor, freq_hz,
                                                     loop or model_loop(model))
+
+
+# --- the motor's limits ---------------------------------------------------------------------
+
+
+def sinusoid_motor_bound(model: FixationModel, predictor: Predictor, freq_hz: float,
+                         loop: SampledLoop | None = None) -> SinusoidMotorBound:
+    """The largest sinusoid amplitude at `freq_hz` at which the pan motor stays within its
+    limits under this law (analysis.saturation's bound, for the predictive law): from the
+    loop's fundamental, the velocity commanded at the motor, pan s (T_A s + 1) / (the
+    command's hold and delay), and the acceleration the lag asks for, that less the pan's
+    velocity over T_A. The law's rate is smooth but for its once-a-field hold, whose steps
+    (the fundamental leaves them out) make the lag ask for a little more acceleration: a
+    bound from above, which the simulated onset meets at low frequencies (the velocity
+    binds) and undercuts where the acceleration binds."""
+    if not (math.isfinite(freq_hz) and freq_hz > 0):
+        raise ValueError(f"freq_hz must be a positive number, not {freq_hz!r}")
+    loop = loop or model_loop(model)
+    g = closed_loop_response(model, predictor, freq_hz, loop)
+    s = 2j * np.pi * freq_hz
+    control_s = 1.0 / loop.control_rate_hz
+    hold = _hold(np.asarray([s]), control_s)[0] * np.exp(-s * loop.plant_delay_s / 2)
+    commanded = complex(g * s * (model.T_A_s * s + 1.0) / hold)
+    acceleration = complex((commanded - s * g) / model.T_A_s)
+    by_velocity = model.pan_max_velocity_dps / abs(commanded)
+    by_acceleration = model.pan_max_acceleration_dps2 / abs(acceleration)
+    amplitude_deg = min(by_velocity, by_acceleration)
+    return SinusoidMotorBound(
+        freq_hz=freq_hz, velocity_per_amplitude_per_s=abs(commanded),
+        acceleration_per_amplitude_per_s2=abs(acceleration), max_amplitude_deg=amplitude_deg,
+        binding="velocity" if by_velocity <= by_acceleration else "acceleration",
+        share=0.0, first_limit_deg=amplitude_deg)
 
 
 # --- identification -------------------------------------------------------------------------

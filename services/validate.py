@@ -8,11 +8,26 @@ largest kept and the smallest lost probe, found by stepping across the predicted
 and then bisecting. The predicted boundary is the paper's: E(w, A) or v T/K reaching half
 the field of view.
 
-Where the pan motor's limits bind before the field of view (the proportional law, at short
-focal lengths), a saturation line sweeps the sinusoid's amplitude across the motor's bound
-(analysis.saturation): a probe saturates when a motor limit held the pan back for at least
-ONSET_SHARE (1 %) of the motion, as the world counts its steps, and the simulated onset is
-the midpoint between the largest probe within the limits and the smallest saturated one.
+Where the pan motor's limits bind before the field of view (at short focal lengths), a
+saturation line sweeps the sinusoid's amplitude across the motor's bound (the proportional
+law's: analysis.saturation; the predictive law's: analysis.predictive.sinusoid_motor_bound):
+a probe saturates when a motor limit held the pan back for at least ONSET_SHARE (1 %) of the
+motion, as the world counts its steps, and the simulated onset is the midpoint between the
+largest probe within the limits and the smallest saturated one. Where a field-of-view line
+loses the target early because the motor was at a limit, its reason says so, with the share.
+
+The simulated lab is the defaults' unless `--config FILE.toml` (the services' schema,
+protocol/config.py) says otherwise; the pan motor's limits, for example, raised so that
+the field of view binds for either law at 24.5 mm:
+
+    [world]                             # the simulated motor
+    pan_max_velocity_dps = 250.0
+    pan_max_acceleration_dps2 = 10000.0
+    [model]                             # what the predictions take it to be
+    pan_max_velocity_dps = 250.0
+    pan_max_acceleration_dps2 = 10000.0
+
+The same file is a live lab's world's `--config` (`fixlab service world --config FILE`).
 
 A line's search is sequential (each probe decides the next), but the lines are independent:
 their probes run side by side on a WorkPool (services.workpool: worker processes or a Dask
@@ -32,7 +47,7 @@ from typing import Any
 from analysis.bounds import NotTrackable, ramp_bound, sinusoid_bound
 from analysis.model import SampledLoop, model_loop
 from analysis.optics import fov_deg
-from analysis.saturation import ONSET_SHARE, sinusoid_motor_bound
+from analysis.saturation import ONSET_SHARE, SinusoidMotorBound, sinusoid_motor_bound
 from protocol.config import ServiceConfig
 from protocol.messages import FixationModel
 from services.plans import ramp, sinusoid
@@ -167,6 +182,8 @@ class VirtualProbe:
             run = lab.run(step.params, focal_mm=self.focal_mm, folder=None, name=step.name)
         except MotionRefused as exc:
             return Probe(value, False, 0.0, refused=str(exc))
+        if math.isnan(motion_s):  # a ramp: its motion, there and back, as planned
+            motion_s = run.plan.motion_end_s - run.plan.motion_start_s
         saturated_s = run.timing.pan_saturated_s if run.timing is not None else None
         share = (saturated_s / motion_s if saturated_s is not None and motion_s > 0
                  else 0.0)
@@ -297,6 +314,8 @@ def explain(line: Line, lab: ServiceConfig) -> str:
     against = (f"{difference:+.0%} against {bound}"
                f"{' (within 10 %)' if abs(difference) <= 0.10 else ''}, {in_image:+.0%} against "
                "K_V E = FOV/2")
+    if difference < -0.10 and (motor := _motor_reason(line, lab)):
+        return f"{against}: {motor}"
     if line.kind == "sinusoid" and abs(in_image) <= 0.10:
         return (f"{against}: lost where the error in the image reaches FOV/2 (the largest kept "
                 f"was {peak:.2f} of {half_fov_deg:.2f} deg). The image shows the angle about "
@@ -335,15 +354,45 @@ def explain(line: Line, lab: ServiceConfig) -> str:
             "describes")
 
 
+def motor_limits(lab: ServiceConfig) -> str:
+    """The simulated pan motor's limits, as the tables say them."""
+    return (f"{lab.world.pan_max_velocity_dps:g} deg/s, {lab.world.pan_max_acceleration_dps2:g}"
+            " deg/s^2")
+
+
+def _motor_reason(line: Line, lab: ServiceConfig) -> str | None:
+    """Where the motor's limits, not the field of view, decided a line's boundary: the
+    probes on either side of it held back by a limit for ONSET_SHARE of the motion or more
+    (measured: the world counts the steps a limit held the pan back)."""
+    assert line.simulated is not None
+    below = [p for p in line.probes if not p.lost and not p.refused and not p.failed
+             and p.value < line.simulated]
+    above = [p for p in line.probes if p.lost and p.value > line.simulated]
+    if not below or not above:
+        return None
+    kept, lost = max(below, key=lambda p: p.value), min(above, key=lambda p: p.value)
+    if min(kept.saturated_share, lost.saturated_share) < ONSET_SHARE:
+        return None
+    return (f"the pan motor's limits bind ({motor_limits(lab)} in the simulated world): the "
+            f"largest kept probe ({kept.value:.3g} {line.unit}) was at a motor limit "
+            f"{kept.saturated_share:.0%} of the motion, the smallest lost ({lost.value:.3g}) "
+            f"{lost.saturated_share:.0%}; held back, the pan lags more than the linear model "
+            "says, until the error reaches FOV/2 (raise the limits with --config to see the "
+            "field of view's bound)")
+
+
 def _saturation_reason(line: Line, lab: ServiceConfig, difference: float) -> str:
     """A saturation line's simulated onset against the motor's predicted bound."""
     within = (f" (within {'5' if abs(difference) <= 0.05 else '10'} %)"
               if abs(difference) <= 0.10 else "")
     text = (f"{difference:+.0%} against the motor's bound{within}: the {line.binding} limit "
-            f"binds first ({lab.world.pan_max_velocity_dps:g} deg/s, "
-            f"{lab.world.pan_max_acceleration_dps2:g} deg/s^2 in the simulated world), before "
-            "the field of view")
-    if difference < -0.05:
+            f"binds first ({motor_limits(lab)} in the simulated world), before the field of "
+            "view")
+    if lab.head.law == "predictive" and difference < -0.10:
+        text += (". The predictive law's bound is its loop's fundamental: the rate it holds "
+                 "for each field steps at each field, and the lag asks for more acceleration "
+                 "at each step than the fundamental says")
+    elif difference < -0.05:
         text += (". The vision places a motion-blurred target to within about a tenth of its"
                  " blur, and each field's scatter is a step of the command the linear bound "
                  "leaves out: the acceleration reaches its limit earlier")
@@ -384,6 +433,8 @@ class Validation:
     def to_json(self) -> dict[str, Any]:
         return {"focal_mm": self.focal_mm, "half_fov_deg": self.half_fov_deg,
                 "model": self.model_source, "law": self.lab.head.law,
+                "motor": {"pan_max_velocity_dps": self.lab.world.pan_max_velocity_dps,
+                          "pan_max_acceleration_dps2": self.lab.world.pan_max_acceleration_dps2},
                 "execution": self.execution,
                 "saturation_boundary": SATURATION_BOUNDARY,
                 "lines": [{**asdict(line), "predicted_in_image": line.predicted_in_image,
@@ -395,7 +446,8 @@ class Validation:
 
     def table(self) -> str:
         rows = [f"bound validation at {self.focal_mm:g} mm (FOV/2 = {self.half_fov_deg:.2f} deg;"
-                f" law {self.lab.head.law}; predictions from {self.model_source})",
+                f" law {self.lab.head.law}; pan motor {motor_limits(self.lab)}; predictions "
+                f"from {self.model_source})",
                 "   line         paper's bound   K_V E = FOV/2   simulated   difference"
                 if self.lab.head.law == "p" else
                 "   line         model's bound   K_V E = FOV/2   simulated   difference"]
@@ -436,14 +488,25 @@ def lab_loop(config: ServiceConfig) -> SampledLoop:
                        plant_delay_s=timing.plant_delay_s)
 
 
+def motor_bound(model: FixationModel, config: ServiceConfig, freq_hz: float
+                ) -> SinusoidMotorBound:
+    """`model`'s motor bound for a sinusoid at freq_hz under the lab's law, in the lab's
+    loop (lab_loop)."""
+    if config.head.law == "predictive":
+        from analysis import predictive
+
+        return predictive.sinusoid_motor_bound(
+            model, predictive.Predictor.from_head(config.head), freq_hz, lab_loop(config))
+    return sinusoid_motor_bound(model, freq_hz, lab_loop(config))
+
+
 def saturation_line(model: FixationModel, config: ServiceConfig, view: Line) -> Line | None:
     """The motor's line at the frequency of `view` (a sinusoid's field-of-view line), where
-    the motor binds first: `model`'s motor bound in the lab's loop (lab_loop) below the
-    field of view's. None where the field of view binds first, or for a law other than the
-    proportional one (the motor bound is the P law's)."""
-    if config.head.law != "p" or view.freq_hz is None or math.isnan(view.predicted):
+    the motor binds first: `model`'s motor bound (motor_bound) below the field of view's.
+    None where the field of view binds first."""
+    if view.freq_hz is None or math.isnan(view.predicted):
         return None
-    motor = sinusoid_motor_bound(model, view.freq_hz, lab_loop(config))
+    motor = motor_bound(model, config, view.freq_hz)
     if motor.max_amplitude_deg >= view.predicted:
         return None
     return Line("saturation", view.freq_hz, motor.max_amplitude_deg, view.half_fov_deg,
@@ -508,7 +571,8 @@ def grid_table(found: list[Validation]) -> str:
     """One table for a grid: each line's predicted and simulated boundary, and why they
     differ where they do."""
     law = found[0].lab.head.law if found else "p"
-    rows = [f"bound validation grid (law {law}; predictions from "
+    motor = f"; pan motor {motor_limits(found[0].lab)}" if found else ""
+    rows = [f"bound validation grid (law {law}{motor}; predictions from "
             f"{found[0].model_source if found else '-'})",
             "   focal mm  line        predicted         simulated  difference"]
     for validation in found:
@@ -530,17 +594,19 @@ def figure(validation: Validation, model: FixationModel, stem: Path) -> list[Pat
     predictive law, its boundary with the P law's beside it."""
     from analysis.figures import validation_figure  # matplotlib only when drawing
 
-    head = validation.lab.head
+    lab, head = validation.lab, validation.lab.head
+    limits = motor_limits(lab)
     if head.law == "p":
-        loop = lab_loop(validation.lab)
         return validation_figure(
             validation, model, stem,
-            motor=lambda freq_hz: sinusoid_motor_bound(model, freq_hz, loop).max_amplitude_deg,
-            motor_label=(f"predicted: the motor's onset (a limit holds the pan back for "
-                         f"{ONSET_SHARE:.0%} of the motion)"))
+            motor=lambda freq_hz: motor_bound(model, lab, freq_hz).max_amplitude_deg,
+            motor_label=(f"predicted: the motor's onset (a limit, {limits}, holds the pan "
+                         f"back for {ONSET_SHARE:.0%} of the motion)"))
     from analysis import predictive
 
     law, loop = predictive.Predictor.from_head(head), model_loop(model)
     return validation_figure(
         validation, model, stem, law_name=head.law,
-        law=lambda freq_hz: predictive.error_per_amplitude(model, law, freq_hz, loop))
+        law=lambda freq_hz: predictive.error_per_amplitude(model, law, freq_hz, loop),
+        motor=lambda freq_hz: motor_bound(model, lab, freq_hz).max_amplitude_deg,
+        motor_label=f"predicted: the motor reaches a limit ({limits}; the loop's fundamental)")

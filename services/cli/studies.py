@@ -10,7 +10,7 @@ from pathlib import Path
 
 import msgspec
 
-from protocol.config import ServiceConfig
+from protocol.config import ConfigError, ServiceConfig, load_config
 from protocol.keys import Keys
 from protocol.paper import PAPER
 from services import campaign as campaigns
@@ -32,7 +32,7 @@ def _carry_out_campaign(campaign: campaigns.Campaign, args: argparse.Namespace) 
 
     t0 = time.monotonic()
     if args.virtual:
-        task, _ = virtual_executor(args.seed, args.renderer, with_law(args.law))
+        task, _ = virtual_executor(args.seed, args.renderer, lab_config(args))
         with open_pool(args.jobs, args.cluster) as pool:
             campaign.sittings.append({**pool.execution(), "seed": args.seed,
                                       "renderer": args.renderer, "law": args.law})
@@ -77,6 +77,15 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     if problem := pool_problem(args):
         print(f"fixlab campaign: {problem}", file=sys.stderr)
         return 2
+    if args.config and not args.virtual:
+        print("fixlab campaign: --config is for --virtual runs (the live lab's configuration "
+              "is its services' --config)", file=sys.stderr)
+        return 2
+    try:
+        lab_config(args)
+    except ConfigError as exc:
+        print(f"fixlab campaign: {exc}", file=sys.stderr)
+        return 2
     stem = Path(args.plan).stem if args.plan.endswith(".toml") else args.plan
     out = Path(args.out) if args.out else lab.fixlab_home() / "campaigns" / (
         f"{stem}-{'virtual' if args.virtual else 'live'}")
@@ -110,7 +119,11 @@ def cmd_validate(args: argparse.Namespace) -> int:
     from services.plans import TABLE2
     from services.validate import GRID_FREQS_HZ, figure, grid_table, validations, virtual_probe
 
-    config = with_law(args.law)  # the simulated lab's: its optics, field rate, matcher, law
+    try:  # the simulated lab's: its optics, field rate, matcher, motor, law
+        config = lab_config(args)
+    except ConfigError as exc:
+        print(f"fixlab validate: {exc}", file=sys.stderr)
+        return 2
     model = config.model
     if args.model:
         path = Path(args.model)
@@ -205,6 +218,7 @@ def add_commands(sub: Subcommands) -> None:
     renderer_flag(campaign)
     law_flag(campaign, "the head's control law in --virtual runs (the live lab's is its "
                        "[head] law)")
+    config_flag(campaign, "the simulated lab's configuration in --virtual runs")
     serve_flags(campaign)
     campaign.set_defaults(run=cmd_campaign)
 
@@ -225,7 +239,7 @@ def add_commands(sub: Subcommands) -> None:
     check.add_argument("--no-ramps", action="store_true", help="no constant-velocity line")
     check.add_argument("--no-saturation", action="store_true",
                        help="no motor line (by default, at each frequency where the pan "
-                            "motor's limits bind before the field of view, the P law only)")
+                            "motor's limits bind before the field of view)")
     check.add_argument("--model", metavar="MODEL_JSON", help="predict with an identified model "
                        "(a model.json or its folder; default: the paper's)")
     check.add_argument("--seed", type=int, default=0, help="the virtual world's seed (default 0)")
@@ -235,6 +249,7 @@ def add_commands(sub: Subcommands) -> None:
     pool_flags(check, "probes")
     renderer_flag(check)
     law_flag(check, "the head's control law whose boundary is predicted and driven across")
+    config_flag(check, "the simulated lab's configuration, whose [model] predicts")
     check.add_argument("--arm-limit-scale", type=float, default=4.0,
                        help="how many times as fast as the Puma the idealized arm that carries "
                             "the target is (default 4, services.validate.ARM_LIMIT_SCALE; the "
@@ -242,10 +257,25 @@ def add_commands(sub: Subcommands) -> None:
     check.set_defaults(run=cmd_validate)
 
 
-def with_law(law: str) -> ServiceConfig:
-    """The lab's default configuration with the head running `law`."""
-    config = ServiceConfig()
+def with_law(law: str, config: ServiceConfig | None = None) -> ServiceConfig:
+    """`config` (None: the lab's defaults) with the head running `law`."""
+    config = config or ServiceConfig()
     return msgspec.structs.replace(config, head=msgspec.structs.replace(config.head, law=law))
+
+
+def lab_config(args: argparse.Namespace) -> ServiceConfig:
+    """The simulated lab's configuration: the --config file's (the services' schema,
+    protocol/config.py; none: the defaults), the head running --law. Raises ConfigError."""
+    return with_law(args.law, load_config(args.config))
+
+
+def config_flag(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--config", type=Path, metavar="FILE.toml",
+                        help=f"{what}: a configuration TOML in the services' schema "
+                             "(protocol/config.py), e.g. [world] and [model] "
+                             "pan_max_velocity_dps / pan_max_acceleration_dps2 for a faster "
+                             "pan motor (default: the lab's defaults; --law overrides its "
+                             "[head] law)")
 
 
 def pool_flags(parser: argparse.ArgumentParser, what: str) -> None:

@@ -17,6 +17,7 @@ from services.validate import (
     SATURATION_BOUNDARY,
     figure,
     line_for,
+    motor_bound,
     saturation_line,
     validations,
     virtual_probe,
@@ -34,9 +35,12 @@ def test_a_saturation_line_only_where_the_motor_binds_first() -> None:
     assert at_short.binding == "acceleration" and at_short.predicted < 4.449
     # At 100.8 mm the field of view is the narrower bound at 2 Hz.
     assert saturation_line(MODEL, CONFIG, line_for(MODEL, CONFIG, 100.8, 2.0)) is None
+    # The predictive law's line is its own motor bound (analysis.predictive's).
     predictive = msgspec.structs.replace(
         CONFIG, head=msgspec.structs.replace(CONFIG.head, law="predictive"))
-    assert saturation_line(MODEL, predictive, line_for(MODEL, predictive, 24.5, 2.0)) is None
+    line = saturation_line(MODEL, predictive, line_for(MODEL, predictive, 24.5, 2.0))
+    assert line is not None and line.predicted == motor_bound(
+        MODEL, predictive, 2.0).max_amplitude_deg
 
 
 # About 30 s of virtual runs (12 probes at about 2.6 s each).
