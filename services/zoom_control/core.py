@@ -4,7 +4,10 @@
 assuring that the motion is always safely contained in the resulting field of view."
 
 From the head's record it reconstructs the target as the paper does (the target at t is
-the pan at t plus the visual error reported T_V later, over K_V), and over a sliding window
+the pan at t plus the visual error reported T_V later, over K_V; the error looked up in the
+whole 565 Hz record, so that it is the one that had arrived by t + T_V, and only where it was
+fresh: a record still holding an error vision did not replace in time, a field skipped or
+late, says nothing of the target then), and over a sliding window
 fits it with a sinusoid plus a constant velocity (least squares over a grid of frequencies
 whose periods the window holds). The amplitude and velocity are then fitted again at that
 frequency over the newest period only (the motion now, not the window's average). Under the
@@ -53,11 +56,23 @@ from services.params import QueryError, number, only
 
 WINDOW_S = 3.0  # the motion is estimated over this much of the record
 MIN_WINDOW_S = 1.0  # ... and not before this much of it has come
+MIN_SAMPLES = 30  # ... with at least this many fresh samples (half a second's)
 # The amplitude, velocity and seen error are those of the newest period (at least this
 # long): short enough that a step up or down shows within a second, long enough to hold a
 # sinusoid's two peaks at 1 Hz.
 MIN_RECENT_S = 1.0
-SAMPLE_EVERY_S = 1.0 / 60.0  # the record is thinned to about the field rate
+# The fits and the error's envelope take the record thinned to about the field rate; the
+# reconstruction looks each error up in the whole record (thinned first, an error was taken up
+# to a sample older than t + T_V: the amplitude came out 8 % high in virtual time, 15 % live
+# at 1.25 Hz, where the live error arrives a few ms later and less evenly).
+SAMPLE_EVERY_S = 1.0 / 60.0
+# A record whose visual error is older than this many field periods holds an error vision did
+# not replace in time (a field skipped or late, the head's intake stalled: about 2 % of a
+# loaded live lab's records, none in virtual time). It is left out of the reconstruction, the
+# error seen and its envelope: the pan moved on while the error stood still, and when fields
+# came again the error caught up in one step, which the envelope took for growth (a live
+# 4 deg, 0.5 Hz run zoomed out from 94 to 37 mm at a 94 ms stall, the motion unchanged).
+STALE_FIELDS = 1.5
 # The sinusoid fit's grid: a period the window holds at least once (a slower sinusoid is,
 # within the window, a ramp: fitting one with both is ill-posed: huge opposite terms).
 FREQUENCIES_HZ = np.geomspace(1.0 / WINDOW_S, 5.0, 60)
@@ -128,6 +143,69 @@ def estimate_motion(t_s: np.ndarray, target_deg: np.ndarray, seen_error_deg: flo
     return MotionEstimate(amplitude_deg=best[1], freq_hz=best[2], velocity_dps=best[3],
                           seen_error_deg=seen_error_deg,
                           explained=1.0 - best[0] / spread if spread > 0 else 1.0)
+
+
+@dataclass(frozen=True, slots=True)
+class RecordView:
+    """What the estimate reads of the record's window: the reconstructed target on the
+    thinned grid (its exposure times), and the fresh visual errors over K_V there, each at
+    when it arrived (the record's time less the error's age: held over a field, an error
+    dated by the records that held it rippled its envelope by +-8 % at 1.25 Hz)."""
+
+    target_t_s: np.ndarray
+    target_deg: np.ndarray
+    error_t_s: np.ndarray
+    error_deg: np.ndarray
+
+
+class RecordWindow:
+    """The head's record over the newest WINDOW_S, as the estimate takes it: every tracking
+    record (its stamps increasing), each marked fresh or stale (STALE_FIELDS) and whether it
+    is on the thinned grid (SAMPLE_EVERY_S apart)."""
+
+    def __init__(self, field_rate_hz: float) -> None:
+        self.stale_after_s = STALE_FIELDS / field_rate_hz
+        # (t, pan, error, when the error arrived, kept)
+        self._rows: deque[tuple[float, float, float, float, bool]] = deque()
+        self._kept_s = -math.inf  # the newest thinned record's stamp
+
+    def clear(self) -> None:
+        self._rows.clear()
+        self._kept_s = -math.inf
+
+    def add(self, record: HeadRecord) -> None:
+        """One record (left out when not tracking, or not after the newest)."""
+        if not record.tracking or (self._rows and record.stamp_s <= self._rows[-1][0]):
+            return
+        kept = record.stamp_s - self._kept_s >= SAMPLE_EVERY_S
+        if kept:
+            self._kept_s = record.stamp_s
+        fresh = record.visual_error_age_s <= self.stale_after_s
+        self._rows.append((record.stamp_s, record.pan_deg,
+                           record.visual_error_deg if fresh else math.nan,
+                           record.stamp_s - record.visual_error_age_s, kept))
+        # (on the head's clock, which the record is stamped on: not this service's)
+        while self._rows[0][0] < record.stamp_s - WINDOW_S:
+            self._rows.popleft()
+
+    @property
+    def span_s(self) -> float:
+        return self._rows[-1][0] - self._rows[0][0] if self._rows else 0.0
+
+    def view(self, model: FixationModel) -> RecordView:
+        """The paper's reconstruction (analysis.identify, as the identification makes it,
+        over the whole record), then the thinned grid; stale errors left out."""
+        t, pan, error, arrived, kept = (np.array(column)
+                                        for column in zip(*self._rows, strict=True))
+        kept = kept.astype(bool)
+        # (a stale error is NaN, and so is the target it would have reconstructed)
+        exposure_t, target = reconstruct_target(t, pan, error, model.T_V_s, model.K_V)
+        use = kept[:len(exposure_t)] & np.isfinite(target)  # (its times are t's first ones)
+        seen = np.flatnonzero(kept & np.isfinite(error))
+        # (each error once: two thinned records can hold the same one)
+        seen = seen[np.r_[True, np.diff(arrived[seen]) > 0]] if len(seen) else seen
+        return RecordView(exposure_t[use], target[use], arrived[seen],
+                          error[seen] / model.K_V)
 
 
 def predicted_error_deg(model: FixationModel, motion: MotionEstimate) -> float:
@@ -237,7 +315,7 @@ class ZoomLoop:
         # The head's record (565 Hz) is taken from the first time a run asks on: a lab
         # that never zooms automatically pays nothing for the controller.
         self._records: Inbox[HeadRecord] | None = None
-        self._samples: deque[tuple[float, float, float]] = deque()  # (t, pan, error)
+        self._window = RecordWindow(model.field_rate_hz)
         self.policy: ZoomPolicy | None = None  # None: idle
         self._last_cycle_s: float | None = None
         self.zooms = 0
@@ -277,7 +355,7 @@ class ZoomLoop:
             self.policy = ZoomPolicy(self.optics, margin)
             if self._records is None:
                 self._records = self.bus.take(self.keys.head_record, HeadRecord)
-            self._samples.clear()
+            self._window.clear()
             self.estimate = None
             self._newest_s = self._tracking_s = None
         return self.status(self._last_cycle_s or 0.0)
@@ -301,25 +379,19 @@ class ZoomLoop:
     def _cycle(self, now_s: float) -> None:
         elapsed_s = CYCLE_S if self._last_cycle_s is None else now_s - self._last_cycle_s
         self._last_cycle_s = now_s
-        last_t = self._samples[-1][0] if self._samples else -math.inf
         if self._records is None:
             return
         for record in messages(self._records.all()):
             self._newest_s = record.stamp_s
             if record.tracking:
                 self._tracking_s = record.stamp_s
-            if record.tracking and record.stamp_s - last_t >= SAMPLE_EVERY_S:
-                self._samples.append((record.stamp_s, record.pan_deg, record.visual_error_deg))
-                last_t = record.stamp_s
-        # (on the head's clock, which the record is stamped on: not this service's)
-        while self._samples and self._samples[0][0] < self._samples[-1][0] - WINDOW_S:
-            self._samples.popleft()
+            self._window.add(record)
         if self.policy is None:
             return
         if self._hold_until_s is None:
             self._hold_until_s = now_s + self._hold_s
         if now_s < self._hold_until_s:
-            self._samples.clear()
+            self._window.clear()
             self._newest_s = self._tracking_s = None
             self.bus.publish(self.keys.zoom_status, self.status(now_s))
             return
@@ -328,7 +400,7 @@ class ZoomLoop:
                 and self._newest_s - self._tracking_s > LOST_AFTER_S)
         goal = self.optics.focal_min_mm if lost else self._goal(now_s)
         if lost:
-            self._samples.clear()  # (what comes after is a new motion to estimate)
+            self._window.clear()  # (what comes after is a new motion to estimate)
         if goal is not None:
             focal = self.policy.next_focal_mm(goal, self.focal_mm, now_s, elapsed_s)
             if focal is not None:
@@ -341,13 +413,13 @@ class ZoomLoop:
         """The focal length the motion allows (None: too little record): the model's
         prediction for the newest period's motion, floored by the error seen in it and by
         the error's envelope extrapolated over the lead (module docstring)."""
-        if not self._samples or self._samples[-1][0] - self._samples[0][0] < MIN_WINDOW_S:
+        if self._window.span_s < MIN_WINDOW_S:
             return None
-        t, pan, error = (np.array(column) for column in zip(*self._samples, strict=True))
-        # The paper's reconstruction (analysis.identify, as the identification makes it).
-        exposure_t, target = reconstruct_target(t, pan, error, self.model.T_V_s,
-                                                self.model.K_V)
-        error = error / self.model.K_V
+        record = self._window.view(self.model)
+        exposure_t, target = record.target_t_s, record.target_deg
+        t, error = record.error_t_s, record.error_deg
+        if len(exposure_t) < MIN_SAMPLES or len(t) < MIN_SAMPLES:
+            return None  # (the record's errors stale for most of the window: nothing to fit)
         window = estimate_motion(exposure_t, target, 0.0)
         recent_s = max(MIN_RECENT_S, 1.0 / window.freq_hz)
         newest = exposure_t >= exposure_t[-1] - recent_s

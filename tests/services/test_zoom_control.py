@@ -5,6 +5,7 @@ changed, and the settled focal length the one `analysis/zoom` recommends."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,8 @@ import pytest
 
 from analysis.bounds import ramp_error_deg, recommend_zoom, sinusoid_error_deg
 from protocol.codec import decode
-from protocol.messages import FixationModel, Optics, ZoomControlStatus
+from protocol.keys import Keys
+from protocol.messages import FixationModel, HeadRecord, Optics, ZoomControlStatus
 from services.params import QueryError
 from services.virtual import VirtualLab
 from services.zoom_control.core import (
@@ -194,46 +196,102 @@ def test_the_shipped_plan_zooms_every_run_and_bad_zoom_keys_are_refused(tmp_path
 def test_the_estimate_from_a_recorded_session(tmp_path: Path, params: dict[str, str],
                                              focal_mm: float) -> None:
     """The controller's estimator on a session the recorder wrote: the head's record, taken
-    as the controller takes it (tracking samples at about the field rate, a WINDOW_S
-    window), reconstructed the paper's way, gives the motion the robot made."""
-    from analysis.identify import reconstruct_target
-    from services.sessions import session_streams
-    from services.zoom_control.core import SAMPLE_EVERY_S, WINDOW_S
+    into the controller's own RecordWindow (the newest WINDOW_S of the motion), reconstructed
+    the paper's way, gives the motion the robot made."""
+    from services.sessions import recorded_prefix, session_streams
+    from services.zoom_control.core import RecordWindow
 
     lab = VirtualLab.started()
     result = lab.run(params, focal_mm=focal_mm, folder=tmp_path, name="estimated")
     assert result.session is not None
     streams = session_streams(Path(result.session.path))
-    plan, record = streams.plan, streams.record
-    stamps, received = np.array(record.stamps), np.array(record.received)
-    pan, error, tracking = record.columns()
+    plan = streams.plan
     if plan.kind == "ramp":  # the window inside the first stretch at constant velocity
         start_s, end_s = plan.cruise_s[0]
     else:
         start_s, end_s = plan.motion_start_s + 1.0, plan.motion_end_s
     start_s, end_s = streams.started_s + start_s, streams.started_s + end_s
-    chosen = np.flatnonzero((received >= max(start_s, end_s - WINDOW_S)) & (received <= end_s)
-                            & tracking.astype(bool))
-    thinned = [chosen[0]]
-    for i in chosen[1:]:
-        if stamps[i] - stamps[thinned[-1]] >= SAMPLE_EVERY_S:
-            thinned.append(i)
-    t, target = reconstruct_target(stamps[thinned], pan[thinned], error[thinned],
-                                   MODEL.T_V_s, MODEL.K_V)
-    estimate = estimate_motion(t, target, 0.0)
+    window = RecordWindow(MODEL.field_rate_hz)
+    first_s = last_s = math.nan
+    for m in streams.recorded.on(Keys(recorded_prefix(streams.recorded)).head_record):
+        if start_s <= m.envelope.received_s <= end_s:
+            window.add(decode(m.payload, HeadRecord))
+            first_s = m.envelope.received_s if math.isnan(first_s) else first_s
+            last_s = m.envelope.received_s
+    view = window.view(MODEL)
+    estimate = estimate_motion(view.target_t_s, view.target_deg, 0.0)
     # The world's ground truth over the same window, fitted alike.
     truth_received = np.array(streams.truth.received)
     truth_t = np.array(streams.truth.stamps)
     true_target, _ = streams.truth.columns()
-    within = (truth_received >= received[thinned[0]]) & (truth_received <= received[thinned[-1]])
+    within = (truth_received >= max(first_s, last_s - window.span_s)) & (
+        truth_received <= last_s)
     truth = estimate_motion(truth_t[within], true_target[within], 0.0)
     if plan.kind == "ramp":
         assert estimate.velocity_dps == pytest.approx(truth.velocity_dps, rel=0.03)
         assert abs(truth.velocity_dps) == pytest.approx(6.0, rel=0.05)
     else:
-        # 3.5 % high here (2.074 against 2.003 deg): each error reaches the record a few ms
-        # after T_V (transport, the head's cycle), which the paper's reconstruction does not
-        # know, and at 0.8 Hz the error is 0.6 of the amplitude.
-        assert estimate.amplitude_deg == pytest.approx(truth.amplitude_deg, rel=0.05)
+        # Within 2 %: the error is looked up in the whole record (thinned first, it was
+        # taken up to a sample older than t + T_V, and the amplitude came out 3.5 % high at
+        # 0.8 Hz, 8 % at 1.25 Hz).
+        assert estimate.amplitude_deg == pytest.approx(truth.amplitude_deg, rel=0.02)
         assert estimate.freq_hz == pytest.approx(0.8, rel=0.03)
         assert abs(estimate.velocity_dps) < 0.1
+
+
+def _record(target_deg: Callable[[np.ndarray], np.ndarray],
+            pan_deg: Callable[[np.ndarray], np.ndarray], stall_s: tuple[float, float]
+            ) -> list[HeadRecord]:
+    """A 565 Hz head record of a tracked target: each field's error, K_V (target - pan) at
+    its exposure's middle, arrives T_V after its exposure began; none arrives during
+    `stall_s` (vision late: the record holds the last one, its age growing), and then those
+    held back arrive at once."""
+    field_s, record_s = 1.0 / MODEL.field_rate_hz, 1.0 / 565.0
+    exposures = np.arange(0.0, 4.0, field_s)
+    arrivals = exposures + MODEL.T_V_s
+    arrivals[(arrivals > stall_s[0]) & (arrivals < stall_s[1])] = stall_s[1]
+    middle = exposures + field_s / 2
+    errors = MODEL.K_V * (target_deg(middle) - pan_deg(middle))
+    stamps = np.arange(MODEL.T_V_s, 4.0, record_s)
+    latest = np.searchsorted(arrivals, stamps, side="right") - 1  # (the error each holds)
+    return [HeadRecord(stamp_s=float(t), seq=i, pan_deg=float(pan),
+                       visual_error_deg=float(errors[k]),
+                       visual_error_age_s=float(t - arrivals[k]),
+                       increment_deg=0.0, tracking=True)
+            for i, (t, pan, k) in enumerate(zip(stamps, pan_deg(stamps), latest, strict=True))]
+
+
+def test_a_stale_error_is_neither_the_target_nor_growth() -> None:
+    """A record holding an error vision did not replace in time (90 ms here) is left out:
+    the target's amplitude and the error's envelope are those of the motion, where the held
+    error and its catch-up (the pan moved on meanwhile) gave a target 0.3 deg off and an
+    envelope past the threshold of a change."""
+    from services.zoom_control.core import RecordWindow
+
+    w = 2 * math.pi * 0.5
+
+    def target(t: np.ndarray) -> np.ndarray:
+        return 4.0 * np.sin(w * t)
+
+    def pan(t: np.ndarray) -> np.ndarray:  # (the loop's response at 0.5 Hz, roughly)
+        return 4.1 * np.sin(w * t - 0.35)
+
+    error_amplitude_deg = abs(4.0 - 4.1 * np.exp(-0.35j))  # of target - pan
+    window = RecordWindow(MODEL.field_rate_hz)
+    stall = (3.7, 3.79)
+    envelopes = []
+    for record in _record(target, pan, stall):
+        window.add(record)
+        if stall[1] <= record.stamp_s <= stall[1] + 0.2 and record.seq % 5 == 0:
+            view = window.view(MODEL)  # (the envelope as each decision after the stall saw it)
+            envelopes.append(envelope_trend(view.error_t_s, view.error_deg, 0.5)[0])
+    view = window.view(MODEL)
+    held = (view.error_t_s > stall[0] + 1.5 / MODEL.field_rate_hz) & (view.error_t_s < stall[1])
+    assert not held.any()  # (the stale records left out)
+    estimate = estimate_motion(view.target_t_s, view.target_deg, 0.0)
+    assert estimate.amplitude_deg == pytest.approx(4.0, rel=0.02)
+    assert np.max(np.abs(view.target_deg - target(view.target_t_s))) < 0.1  # (held: 0.34)
+    # Below a change's threshold at any margin (0.85 / 0.7 = 1.21 of the error at 0.7; with
+    # the held error the envelope reached 1.63 of it 0.1 s after the stall).
+    assert max(envelopes) < 1.15 * error_amplitude_deg
+    assert min(envelopes) > 0.85 * error_amplitude_deg
