@@ -24,7 +24,14 @@ from services.campaign import campaign_sessions
 from services.recorder.store import SessionWriter
 from services.replay import plan_replay
 from services.run_result import analyze_session
-from services.sessions import hlc_epoch_ns, openable_path, raw_image_data, read_session
+from services.sessions import (
+    RAW_IMAGE_SCHEMA,
+    _messages_in_file_order,
+    hlc_epoch_ns,
+    openable_path,
+    raw_image_data,
+    read_session,
+)
 
 KEYS = Keys()
 # Recorded by the recorder of the fixlab before the session format 2 (a virtual run: a 1 deg
@@ -84,6 +91,34 @@ def test_fields_are_foxglove_raw_images_as_foxglove_sdk_writes_them(tmp_path: Pa
     recorded = read_session(path).on(KEYS.world_field)[0]
     assert recorded.payload == pixels and recorded.log_time_ns == log_ns
     assert recorded.attachment is not None and json.loads(recorded.attachment)["width_px"] == 8
+
+
+def test_sessions_are_read_chunk_by_chunk_as_mcaps_reader_reads_them(tmp_path: Path) -> None:
+    """The fast reader of the recorder's zstd chunks gives what mcap's own reader gives:
+    every message, its topic, RawImage or not, log time and bytes, in file order."""
+    path = tmp_path / "s.mcap"
+    writer = SessionWriter(path, KEYS, _info(path))
+    pixels, meta = _field(160, 120)
+    for i in range(3000):  # several 4 MB chunks, fields among the records
+        record = HeadRecord(stamp_s=i / 565, seq=i, pan_deg=0.01 * i, visual_error_deg=0,
+                            visual_error_age_s=0, increment_deg=0, tracking=True)
+        writer.write(KEYS.head_record, encode(record),
+                     RecordEnvelope(received_s=i / 565, sender_stamp_s=i / 565, sender_seq=i))
+        if i % 10 == 0:
+            writer.write(KEYS.world_field, pixels, RecordEnvelope(
+                received_s=i / 565, sender_seq=i // 10, attachment_b64=meta))
+    writer.close(_info(path, "completed"))
+    for session in (path, OLD_SESSION):
+        with open(session, "rb") as stream:
+            reader = make_reader(stream)
+            summary = reader.get_summary()
+            assert summary is not None and len(summary.chunk_indexes) > (1 if session == path
+                                                                         else 0)
+            theirs = [(c.topic, s is not None and s.name == RAW_IMAGE_SCHEMA, m.log_time,
+                       bytes(m.data)) for s, c, m in reader.iter_messages(log_time_order=False)]
+            ours = list(_messages_in_file_order(reader, stream))
+        assert ours == theirs
+    assert len(read_session(path).on(KEYS.world_field)) == 300
 
 
 def test_a_field_whose_metadata_does_not_fit_is_kept_byte_for_byte(tmp_path: Path) -> None:
