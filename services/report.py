@@ -33,9 +33,12 @@ from analysis.zoom_run import ZoomSummary, summarize, zoom_trace
 from protocol.codec import DecodeError, decode
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
-from protocol.messages import SessionInfo, ZoomControlStatus
+from protocol.messages import SessionInfo, SessionTiming, Spread, ZoomControlStatus
+from services.outcome import DEFAULT_LIMITS, timing_notes
 from services.sessions import (
     SessionError,
+    SessionFile,
+    openable_path,
     recorded_config,
     recorded_prefix,
     session_streams,
@@ -411,19 +414,166 @@ def zoom_runs(sessions: Iterable[Path], report_dir: Path) -> list[ZoomRun]:
     return found
 
 
+# --- the timing each run had -----------------------------------------------------------
+
+HOPS = ("world_to_vision", "vision_to_head", "head_to_world")
+
+
+@dataclass(frozen=True, slots=True)
+class RunTiming:
+    """One run's timing as its session recorded it (fixlab.timing), as the page shows it."""
+
+    number: int
+    name: str
+    engine: str  # "live", "virtual", or "not recorded"
+    head_period: str  # "p50 / p99 / max" ms
+    missed: str
+    hops: list[str]  # HOPS' latencies, "p50 / p99" ms, or why none
+    dropped: str  # "n of m"
+    real_time_factor: str
+    delays: str  # the delays the sampled-data fit took for this run
+    notes: list[str]  # where the timing left what the model assumes (outcome.timing_notes)
+    timing: SessionTiming | None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"run": self.number, "name": self.name, "delays_in_fit": self.delays,
+                "notes": self.notes, "timing": (msgspec.to_builtins(self.timing)
+                                                if self.timing is not None else None)}
+
+
+@dataclass(frozen=True, slots=True)
+class CampaignTiming:
+    runs: list[RunTiming]
+    summary: list[str]  # the campaign's worst, in sentences
+    virtual: bool  # any run's timing is the virtual runner's time line
+
+    @property
+    def flagged(self) -> int:
+        return sum(bool(r.notes) for r in self.runs)
+
+    @property
+    def recorded(self) -> int:
+        """How many runs' sessions recorded their timing."""
+        return sum(r.timing is not None for r in self.runs)
+
+
+def _ms(value: float) -> str:
+    return f"{value:.2f}"
+
+
+def _spread(spread: Spread | None, *, maximum: bool = False) -> str:
+    if spread is None:
+        return "-"
+    text = f"{_ms(spread.p50_ms)} / {_ms(spread.p99_ms)}"
+    return text + f" / {_ms(spread.max_ms)}" if maximum else text
+
+
+def _hop_text(timing: SessionTiming, name: str) -> str:
+    hop = timing.hops.get(name)
+    if hop is None:
+        return "-"
+    if hop.latency is not None:
+        return _spread(hop.latency)
+    return "clocks differ" if not hop.comparable else "none in the motion"
+
+
+def run_timing(number: int, name: str, timing: SessionTiming | None, delays: str
+               ) -> RunTiming:
+    if timing is None:
+        return RunTiming(number, name, "not recorded", "-", "-", ["-"] * len(HOPS), "-", "-",
+                         delays, [], None)
+    total = (timing.fields or 0) + (timing.fields_dropped or 0)
+    return RunTiming(
+        number, name, timing.engine, _spread(timing.head_period, maximum=True),
+        "-" if timing.head_missed is None else str(timing.head_missed),
+        [_hop_text(timing, hop) for hop in HOPS],
+        "-" if timing.fields_dropped is None else f"{timing.fields_dropped} of {total}",
+        "-" if timing.real_time_factor is None else f"{timing.real_time_factor:.4f}",
+        delays, timing_notes(timing), timing)
+
+
+def _fit_delays(results: dict[str, Any]) -> dict[str, str]:
+    """Each sinusoid run's delays in the sampled-data fit (results.json), by session name."""
+    found = {}
+    for point in results.get("sinusoids", []):
+        timing = point.get("timing")
+        if timing:
+            left = " (run left out)" if point["problems"] else ""
+            found[point["session"]] = (f"{timing['source']}: plant "
+                                       f"{timing['plant_delay_s'] * 1e3:.2f} ms{left}")
+    return found
+
+
+def campaign_timing(campaign: Campaign, results: dict[str, Any]) -> CampaignTiming:
+    """Every run's recorded timing (the runs whose session this machine can open), the
+    delays the fit took for it, and the campaign's worst in a few sentences."""
+    from services.campaign import local_sessions
+
+    delays = _fit_delays(results)
+    rows = []
+    for record in campaign.runs:
+        if not record.session:
+            continue
+        path = Path(openable_path(record.session, campaign.folder / "sessions",
+                                  local_sessions()))
+        timing = _metadata_file(path).timing
+        rows.append(run_timing(record.index + 1, record.name, timing,
+                               delays.get(path.stem, "not in the sampled-data fit")))
+    return CampaignTiming(rows, _timing_summary(rows),
+                          any(r.engine == "virtual" for r in rows))
+
+
+def _timing_summary(rows: Sequence[RunTiming]) -> list[str]:
+    timed = [(r, r.timing) for r in rows if r.timing is not None]
+    if not timed:
+        return ["No run's session recorded its timing (sessions from before fixlab.timing)."]
+    lines = []
+    periods = [(t.head_period.p99_ms, r) for r, t in timed if t.head_period is not None]
+    if periods:
+        worst, run = max(periods, key=lambda x: x[0])
+        missed = sum(t.head_missed or 0 for _, t in timed)
+        lines.append(f"head loop period p99 at worst {_ms(worst)} ms (run {run.number}), "
+                     f"{missed} cycles missed in all")
+    for hop in HOPS:
+        p99 = [(h.latency.p99_ms, r) for r, t in timed
+               if (h := t.hops.get(hop)) is not None and h.latency is not None]
+        label = hop.replace("_to_", " -> ")
+        if p99:
+            worst, run = max(p99, key=lambda x: x[0])
+            lines.append(f"{label} p99 at worst {_ms(worst)} ms (run {run.number})")
+        elif any(hop in t.hops for _, t in timed):
+            lines.append(f"{label}: no latency (the clocks differ in every run)")
+    dropped = sum(t.fields_dropped or 0 for _, t in timed)
+    fields = sum((t.fields or 0) + (t.fields_dropped or 0) for _, t in timed)
+    factors = [t.real_time_factor for _, t in timed if t.real_time_factor is not None]
+    lines.append(f"{dropped} of {fields} camera fields dropped"
+                 + (f"; real-time factor {min(factors):.4f} at the lowest" if factors else ""))
+    flagged = sum(bool(r.notes) for r, _ in timed)
+    lines.append(f"{flagged} of {len(timed)} runs left the timing the model assumes"
+                 if flagged else f"every one of the {len(timed)} runs kept the timing the "
+                 "model assumes")
+    return lines
+
+
 # --- how it was run --------------------------------------------------------------------
+
+
+def _metadata_file(path: Path) -> SessionFile:
+    """A session's metadata alone (not its messages): empty for one that cannot be read."""
+    try:
+        with open(path, "rb") as stream:
+            records = {m.name: dict(m.metadata) for m in make_reader(stream).iter_metadata()}
+    except (OSError, McapError, ValueError, KeyError, AssertionError):
+        records = {}
+    return SessionFile(path, records, [])
 
 
 def session_configs(path: Path) -> dict[str, dict[str, Any]]:
     """Each service's recorded configuration record (config, mode, details), read from the
     session's metadata alone (not its messages); empty for a session that cannot be read."""
-    try:
-        with open(path, "rb") as stream:
-            records = {m.name: dict(m.metadata) for m in make_reader(stream).iter_metadata()}
-    except (OSError, McapError, ValueError, KeyError, AssertionError):
-        return {}
     return {name[len(CONFIG_METADATA):]: json.loads(entry["json"])
-            for name, entry in records.items() if name.startswith(CONFIG_METADATA)}
+            for name, entry in _metadata_file(path).metadata.items()
+            if name.startswith(CONFIG_METADATA)}
 
 
 def _values(found: Iterable[Any]) -> str:
@@ -544,7 +694,7 @@ def reproduce_command(campaign: Campaign, seeds: list[int]) -> str:
 
 def render_report(results: dict[str, Any], figures: Iterable[str], campaign: Campaign,
                   *, settings: RunSettings, made_with: Software, page_dir: Path,
-                  zoomed: Sequence[ZoomRun] = ()) -> str:
+                  zoomed: Sequence[ZoomRun] = (), timing: CampaignTiming | None = None) -> str:
     """The report page as HTML (every value escaped)."""
     timings = [(f"time: {name[:-2]} (s)", f"{value:.1f}") if name.endswith("_s") else
                (name, f"{value:,.0f}") for name, value in campaign.timings.items()]
@@ -560,7 +710,9 @@ def render_report(results: dict[str, Any], figures: Iterable[str], campaign: Cam
         figures=figure_entries(figures, results),
         warnings=results.get("warnings", []), settings=settings, timings=timings,
         software=made_with, reproduce=reproduce_command(campaign, settings.seeds), runs=runs,
-        zoomed=zoomed,
+        zoomed=zoomed, timing=timing, limits=DEFAULT_LIMITS,
+        hops=[h.replace("_to_", " -> ") for h in HOPS],
+        delays=(results.get("loop") or {}).get("delays"),
         written_at=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()))
 
 
@@ -591,12 +743,16 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
                             extra={**about, **({"other_laws": other_laws} if others else {})})
     zoomed = zoom_runs(sessions, campaign.report_dir)
     results = json.loads(written[0].read_text(encoding="utf-8"))
-    if zoomed:  # (results.json says them too)
+    timing = campaign_timing(campaign, results)
+    # (results.json says them too)
+    results["run_timing"] = {"runs": [r.to_json() for r in timing.runs],
+                             "summary": timing.summary}
+    if zoomed:
         results["zoom_runs"] = [z.to_json() for z in zoomed]
-        written[0].write_text(json.dumps(results, indent=2), encoding="utf-8")
+    written[0].write_text(json.dumps(results, indent=2), encoding="utf-8")
     page = campaign.report_dir / "report.html"
     page.write_text(render_report(results, [p.name for p in written], campaign,
                                   settings=settings, made_with=made_with,
-                                  page_dir=campaign.report_dir, zoomed=zoomed),
+                                  page_dir=campaign.report_dir, zoomed=zoomed, timing=timing),
                     encoding="utf-8")
     return page, "\n".join(summary_table(i) for i in (ident, *others))

@@ -572,11 +572,11 @@ def delays_used(ident: Identification) -> str:
     measured = [t for t in used if t.source == "measured"]
     plant_ms = [t.loop.plant_delay_s * 1e3 for t in used]
     spread = (f"{min(plant_ms):.2f} ms" if max(plant_ms) - min(plant_ms) < 0.005 else
-              f"{min(plant_ms):.2f}-{max(plant_ms):.2f} ms")
+              f"{min(plant_ms):.2f}-{max(plant_ms):.2f} ms, median "
+              f"{ident.loop.plant_delay_s * 1e3:.2f} ms")
     whose = "each run's own" if ident.law == "p" else "the runs' median"
     return (f"{whose}: measured in {len(measured)} of {len(used)} runs, modelled in "
-            f"{len(used) - len(measured)} (plant delay {spread}, median "
-            f"{ident.loop.plant_delay_s * 1e3:.2f} ms)")
+            f"{len(used) - len(measured)} (plant delay {spread})")
 
 
 def summary_table(ident: Identification) -> str:
