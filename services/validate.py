@@ -322,7 +322,7 @@ def explain(line: Line, lab: ServiceConfig) -> str:
                 f"the lens's nodal point, K_V = {line.K_V:g} times the angle about the pan axis "
                 "that E(w, A) is, so the paper's bound, E < FOV/2, is "
                 f"{1 / line.K_V - 1:.0%} conservative")
-    if line.kind == "ramp" and difference < -0.10:
+    if line.kind == "ramp" and difference < -0.10 and lab.head.law == "p":
         best = max(kept, key=lambda p: p.value)
         steady_deg = best.value * ramp_error_per_velocity_s_of(line)
         return (f"lost {abs(difference):.0%} before the prediction: at {best.value:.3g} deg/s the"
@@ -406,18 +406,20 @@ def _predictive_reason(line: Line, lab: ServiceConfig, difference: float, in_ima
         return ("kept beyond the prediction, which takes the ramp's turn back as a velocity "
                 "step of 2 v from steady tracking (its largest error): the arm decelerates "
                 "over several fields, a softer turn, so the model's bound is conservative")
-    if line.kind == "sinusoid" and line.freq_hz is not None and in_image < -0.10:
-        # The image moves at up to 2 pi f times the error's amplitude; over one exposure
-        # that smears the target across pixels and the NCC's peak falls.
-        speed_dps = 2 * math.pi * line.freq_hz * peak_deg
+    if (line.kind == "sinusoid" and line.freq_hz is not None and line.simulated is not None
+            and in_image < -0.10):
+        # This law keeps the error small, so the pan turns nearly as fast as the target:
+        # over one exposure the scene around the plate smears across the template and the
+        # NCC's peak falls where the pan is fastest (not where the error changes fastest).
+        speed_dps = 2 * math.pi * line.freq_hz * line.simulated
         blur_deg = speed_dps * min(lab.world.exposure_s, 1.0 / lab.world.field_rate_hz)
         px_per_deg = lab.optics.width_px / (2 * line.half_fov_deg)
         return (f"lost with the error in the image at {peak_deg:.2f} of {line.half_fov_deg:.2f}"
-                f" deg: the target then moves up to {speed_dps:.0f} deg/s in the image, "
-                f"{blur_deg:.2f} deg (~{blur_deg * px_per_deg:.0f} px) within one exposure, and "
-                f"the blurred match scores under the vision's threshold "
-                f"({lab.vision.score_threshold:g}): a limit of the vision, not of the loop the "
-                "model describes")
+                f" deg: at the boundary the target, and the pan with it, turn at up to "
+                f"{speed_dps:.0f} deg/s, the scene smears {blur_deg:.1f} deg (~"
+                f"{blur_deg * px_per_deg:.0f} px) within one exposure, and the match scores "
+                f"under the vision's threshold ({lab.vision.score_threshold:g}) in single "
+                "fields: a limit of the vision, not of the loop the model describes")
     return None
 
 
