@@ -1,5 +1,6 @@
 """Real-time scheduling for the loops that are the plant (the world's physics, the head's
-control loop), as ros2_control does: SCHED_FIFO for the calling thread and locked memory
+control loop, vision's publication, and Zenoh's threads that carry their messages), as
+ros2_control does: SCHED_FIFO for the calling thread and locked memory
 where the process is allowed them, else the plain policy and a log line that says why; and a
 sleep that ends in a short spin, since a sleeping thread wakes up late by the kernel's timer
 slack and its wake-up latency.
@@ -61,6 +62,39 @@ RENDER_PRIORITY_BELOW = 10
 def render_priority(realtime_priority: int) -> int:
     """The render thread's SCHED_FIFO priority for the loops' (0: the plain policy)."""
     return max(1, realtime_priority - RENDER_PRIORITY_BELOW) if realtime_priority > 0 else 0
+
+
+# Zenoh's threads that carry the loop's messages (its rx and tx runtimes' workers). On the
+# plain policy they wait on 2 cores behind the loops' spins and the renderer's fields: a
+# visual error took 1.2-1.9 ms more than its cycle to reach the head, a pan command as long
+# to reach the world. Below the loops (a burst of messages must not delay a cycle), above the
+# renderer.
+TRANSPORT_PRIORITY_BELOW = 5
+TRANSPORT_THREADS = ("rx-", "tx-")
+
+
+def transport_priority(realtime_priority: int) -> int:
+    """The transport threads' SCHED_FIFO priority for the loops' (0: the plain policy)."""
+    return (max(1, realtime_priority - TRANSPORT_PRIORITY_BELOW) if realtime_priority > 0
+            else 0)
+
+
+def make_transport_threads_realtime(priority: int) -> list[str]:
+    """Put this process's Zenoh rx and tx threads that are not yet there on SCHED_FIFO at
+    `priority` (Zenoh starts them as links open, so call again later); the names of those
+    moved. PermissionError where SCHED_FIFO is not permitted."""
+    moved = []
+    for task in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{task}/comm", encoding="ascii") as comm:
+                name = comm.read().strip()
+            tid = int(task)
+            if name.startswith(TRANSPORT_THREADS) and os.sched_getscheduler(tid) != os.SCHED_FIFO:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+                moved.append(name)
+        except (FileNotFoundError, ProcessLookupError):  # the thread ended meanwhile
+            continue
+    return moved
 
 
 def make_current_thread_realtime(priority: int, what: str, log: logging.Logger) -> bool:

@@ -31,7 +31,7 @@ from protocol.codec import DecodeError, decode, encode
 from protocol.config import ConfigError, ServiceConfig, load_config
 from protocol.keys import Keys
 from protocol.messages import ErrorReply
-from services import security
+from services import realtime, security
 from services.bus import Answer, Bus, Declared, Inbox, Received, Sample, newest_of, reply_payload
 from services.params import QueryError, only
 from services.reporting import Throttle, shorten
@@ -41,6 +41,8 @@ Mode = Literal["client", "peer", "router"]
 
 # How long a service keeps trying to reach the router at start-up (compose may start it first).
 CONNECT_TIMEOUT_MS = 15_000
+# How often a loop service puts Zenoh's new transport threads on SCHED_FIFO.
+TRANSPORT_RECHECK_S = 1.0
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
@@ -152,6 +154,32 @@ class ServiceContext:
         for what, held, span_s in summaries:
             self.log.warning("%d more refused on %s in the last %.1f s (not each logged)",
                              held, what, span_s)
+
+    def keep_transport_realtime(self) -> None:
+        """Keep Zenoh's rx and tx threads of this process on SCHED_FIFO under the loops'
+        priority (services.realtime.transport_priority), rechecked once a second as links
+        open, until the service stops; with realtime_priority 0, or where not permitted, a
+        log line and the plain policy."""
+        priority = realtime.transport_priority(self.config.realtime_priority)
+        if priority <= 0:
+            self.log.info("Zenoh transport threads: plain scheduling (realtime_priority = 0)")
+            return
+
+        def keep() -> None:
+            while True:
+                try:
+                    moved = realtime.make_transport_threads_realtime(priority)
+                except PermissionError:
+                    self.log.warning("Zenoh transport threads: plain scheduling (SCHED_FIFO "
+                                     "not permitted)")
+                    return
+                if moved:  # (rare: Zenoh starts them as links open)
+                    self.log.info("Zenoh transport threads %s: SCHED_FIFO priority %d",
+                                  ", ".join(sorted(moved)), priority)
+                if self.stop.wait(TRANSPORT_RECHECK_S):
+                    return
+
+        threading.Thread(target=keep, name="transport-rt", daemon=True).start()
 
     def at_stop(self, stop_work: Callable[[], None]) -> None:
         """Run `stop_work` once the service is told to stop, before anything is undeclared

@@ -90,6 +90,7 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
 
     def setup(context: ServiceContext) -> None:
         service = HeadService(context)
+        context.keep_transport_realtime()
         context.at_stop(service.join)
         service.start()
         log.info("K_C %.3g, %.0f Hz, holding after %.0f ms without a visual error",

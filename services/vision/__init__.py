@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from protocol.config import ServiceConfig
 from protocol.messages import VisionError
 from services.bus import Received
+from services.realtime import make_current_thread_realtime, sleep_until
 from services.reporting import Throttle, shorten
 from services.runner import ServiceContext, run_service, service_main, service_parser
 from services.timing import STATUS_PERIOD_S, clock_setting
@@ -32,6 +33,9 @@ from sim.assets import TARGET_PLATE_M
 from sim.render import load_texture
 
 NAME = "vision"
+# How long before a visual error is due the publisher stops waiting on the queue and sleeps
+# to its time (services.realtime.sleep_until).
+PUBLISH_WAKE_EARLY_S = 0.001
 
 
 class VisionServer:
@@ -119,6 +123,11 @@ class VisionServer:
             stop.set()
 
     def _publish(self) -> None:
+        # The publication is part of the plant (its time is the loop's T_V): on SCHED_FIFO,
+        # and its last millisecond slept and spun (a condition's timed wait woke 0.2-0.4 ms
+        # late at the median, 5-10 ms at worst, on this loaded 2-core machine).
+        make_current_thread_realtime(self.context.config.realtime_priority, "publisher",
+                                     self.context.log)
         stop, clock = self.context.stop, self.context.clock
         try:
             while not stop.is_set():
@@ -127,9 +136,11 @@ class VisionServer:
                         self._due_changed.wait(0.1)
                         continue
                     wait_s = self._due[0][0] - clock.now_s()
-                    if wait_s > 0:
-                        self._due_changed.wait(wait_s)
+                    if wait_s > PUBLISH_WAKE_EARLY_S:
+                        self._due_changed.wait(wait_s - PUBLISH_WAKE_EARLY_S)
                         continue
+                sleep_until(time.monotonic() + wait_s)
+                with self._due_changed:
                     _, _, message = heapq.heappop(self._due)
                 self.loop.publish(message, clock.now_s())
         except Exception:
@@ -147,6 +158,7 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
 
     def setup(context: ServiceContext) -> None:
         server = VisionServer(context, tracker)
+        context.keep_transport_realtime()
         context.at_stop(server.join)
         server.start()
         log.info("latency %.1f ms from the start of exposure; NCC threshold %.2f",

@@ -286,6 +286,7 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
                                focal_mm=world.focal_mm)
         runner = WorldRunner(context, world, choice)
         runners.append(runner)
+        context.keep_transport_realtime()
         context.at_stop(runner.join)
         runner.start()
 

@@ -19,10 +19,12 @@ from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
 from protocol.codec import decode
+from protocol.config import ServiceConfig
 from protocol.keys import REPLAY_PREFIX, Keys
 from protocol.messages import SessionInfo
 from services import lab
 from services.client import alive_services, error_text, open_client, query
+from services.realtime import transport_priority
 from services.sessions import CONFIG_METADATA, ENVELOPE_PREFIX, RAW_IMAGE_SCHEMA, read_session
 from tests.conftest import StartService, fixlab, free_port, live_run
 
@@ -263,3 +265,28 @@ def test_the_loop_ran_on_direct_links_and_the_session_says_so(
              for name in ("world", "vision", "head-controller", "target-robot", "recorder")}
     assert modes == {name: "peer" if name in lab.PEER_LINKED else "client" for name in modes}
     assert set(lab.PEER_LINKED) <= set(modes)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root (or CAP_SYS_NICE)")
+def test_the_loops_messages_travel_on_realtime_threads(running_lab: tuple[Path, str]) -> None:
+    """World, vision and the head controller keep Zenoh's rx and tx threads on SCHED_FIFO
+    under their loops (services.realtime.transport_priority); vision's publisher is there
+    too."""
+    state = lab.LabState.load(running_lab[0])
+    assert state is not None
+    by_name = {s.name: s.process() for s in state.services}
+    for name in ("world", "vision", "head-controller"):
+        proc = by_name[name]
+        assert proc is not None, name
+        policies: dict[str, set[tuple[int, int]]] = {}
+        for thread in proc.threads():
+            comm = Path(f"/proc/{proc.pid}/task/{thread.id}/comm").read_text().strip()
+            policy = os.sched_getscheduler(thread.id)
+            policies.setdefault(comm, set()).add((policy, os.sched_getparam(thread.id)
+                                                  .sched_priority))
+        transport = {comm: p for comm, p in policies.items() if comm.startswith(("rx-", "tx-"))}
+        assert transport, (name, sorted(policies))
+        loops = ServiceConfig().realtime_priority
+        assert all(p == {(os.SCHED_FIFO, transport_priority(loops))}
+                   for p in transport.values()), (name, transport)
+        assert (os.SCHED_FIFO, loops) in set().union(*policies.values()), name
