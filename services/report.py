@@ -124,7 +124,8 @@ def result_rows(results: dict[str, Any]) -> list[Row]:
                 "-", with_sigma(plant.get("T_A_s"))),
             Row("plant path: K_A (1/s)", with_sigma(path["K_A"]), "-", "-",
                 with_sigma(plant.get("K_A"))),
-            Row("plant path: delay (ms)", with_sigma(path["delay_s"] * 1e3),
+            Row("plant path: delay (ms); beside it the sampled-data fit's (the runs' median, "
+                "see the timing below)", with_sigma(path["delay_s"] * 1e3),
                 with_sigma(results["loop"]["plant_delay_s"] * 1e3), "-", "-"),
         ]
     return rows + _ramp_rows(results)
