@@ -61,11 +61,14 @@ MIN_SAMPLES = 30  # ... with at least this many fresh samples (half a second's)
 # long): short enough that a step up or down shows within a second, long enough to hold a
 # sinusoid's two peaks at 1 Hz.
 MIN_RECENT_S = 1.0
-# The fits and the error's envelope take the record thinned to about the field rate; the
-# reconstruction looks each error up in the whole record (thinned first, an error was taken up
-# to a sample older than t + T_V: the amplitude came out 8 % high in virtual time, 15 % live
-# at 1.25 Hz, where the live error arrives a few ms later and less evenly).
-SAMPLE_EVERY_S = 1.0 / 60.0
+# The fits and the error's envelope take the record thinned to a grid a little finer than
+# the field period, so that each field's error is on it (at 1/60 s, the 565 Hz records put it
+# 17.7 ms apart, and it skipped a field in 16; a field's error held on two of its records is
+# taken once). The reconstruction looks each error up in the whole record (thinned first, an
+# error was taken up to a sample older than t + T_V: the amplitude came out 8 % high in
+# virtual time, 15 % live at 1.25 Hz, where the live error arrives a few ms later and less
+# evenly).
+SAMPLE_EVERY_S = 0.015
 # A record whose visual error is older than this many field periods holds an error vision did
 # not replace in time (a field skipped or late, the head's intake stalled: about 2 % of a
 # loaded live lab's records, none in virtual time). It is left out of the reconstruction, the
@@ -86,6 +89,7 @@ MIN_EXPLAINED = 0.98
 # one field's step is not a spike).
 TREND_S = 0.3
 DERIVATIVE_SAMPLES = 3
+UNEVEN = 0.5  # errors more than this far from their median spacing (relative) came unevenly
 # A change: the error's envelope past half the headroom the margin left at the zoom in use
 # (0.85 x FOV/2 for a 0.7 margin: the motion outgrew the prediction by more than a model's
 # error or the envelope's ripple, a few per cent, and more than a growth the lead met). The
@@ -226,7 +230,8 @@ def envelope_trend(t_s: np.ndarray, error_deg: np.ndarray, freq_hz: float | None
                    ) -> tuple[float, float]:
     """The error's envelope at the newest sample it can be taken at, and its slope (deg/s,
     a line through the newest TREND_S). The envelope is sqrt(e^2 + (de/dt / w)^2), a
-    sinusoid's amplitude at every sample; with no sinusoid (`freq_hz` None) it is |e|."""
+    sinusoid's amplitude at every sample where the errors came evenly (UNEVEN); with no
+    sinusoid (`freq_hz` None) it is |e|."""
     k = DERIVATIVE_SAMPLES
     if len(t_s) < 2 * k + 2:
         return (float(np.abs(error_deg[-1])) if len(error_deg) else 0.0), 0.0
@@ -237,6 +242,15 @@ def envelope_trend(t_s: np.ndarray, error_deg: np.ndarray, freq_hz: float | None
     else:
         rate = (error_deg[2 * k:] - error_deg[:-2 * k]) / (t_s[2 * k:] - t_s[:-2 * k])
         envelope = np.hypot(e, rate / (2.0 * math.pi * freq_hz))
+        # Only where the errors came evenly: a derivative across a gap (fields skipped or
+        # late) or a catch-up (the errors held back then arriving closer than a field apart)
+        # is not the error's own (after a 94 ms stall live, 1.2 of the amplitude).
+        spacing = np.diff(t_s)
+        uneven = np.abs(spacing / np.median(spacing) - 1.0) > UNEVEN
+        even = np.convolve(uneven, np.ones(2 * k), mode="valid") == 0
+        if not even.any():
+            return float(np.abs(error_deg[-1])), 0.0
+        t, envelope = t[even], envelope[even]
     newest = t >= t[-1] - (TREND_S if freq_hz is None else max(TREND_S, 0.5 / freq_hz))
     if np.count_nonzero(newest) < 4:
         return float(envelope[-1]), 0.0
