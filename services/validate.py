@@ -385,13 +385,14 @@ def _saturation_reason(line: Line, lab: ServiceConfig, difference: float) -> str
     """A saturation line's simulated onset against the motor's predicted bound."""
     within = (f" (within {'5' if abs(difference) <= 0.05 else '10'} %)"
               if abs(difference) <= 0.10 else "")
-    text = (f"{difference:+.0%} against the motor's bound{within}: the {line.binding} limit "
-            f"binds first ({motor_limits(lab)} in the simulated world), before the field of "
+    by = " by the loop's fundamental" if lab.head.law == "predictive" else ""
+    text = (f"{difference:+.0%} against the motor's bound{within}:{by} the {line.binding} limit"
+            f" binds first ({motor_limits(lab)} in the simulated world), before the field of "
             "view")
     if lab.head.law == "predictive" and difference < -0.10:
-        text += (". The predictive law's bound is its loop's fundamental: the rate it holds "
-                 "for each field steps at each field, and the lag asks for more acceleration "
-                 "at each step than the fundamental says")
+        text += (". The rate the law holds for each field steps at each field, and the lag "
+                 "asks for more acceleration at each step than the fundamental says: the "
+                 "acceleration limit is reached earlier")
     elif difference < -0.05:
         text += (". The vision places a motion-blurred target to within about a tenth of its"
                  " blur, and each field's scatter is a step of the command the linear bound "
