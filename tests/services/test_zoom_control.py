@@ -99,6 +99,21 @@ def test_the_envelope_is_a_sinusoids_amplitude_and_its_trend_its_growth() -> Non
     assert ramp == pytest.approx(0.6) and slope == pytest.approx(0.0, abs=1e-9)
 
 
+def test_the_envelope_is_not_taken_across_a_stall() -> None:
+    """Errors held back by a stall (60 ms of fields), then arriving 4 ms apart, as the head's
+    record dates them: the envelope is the amplitude still (taken across them it was 2.5 to
+    3 times the amplitude, and its slope a growth of 1.3-1.8 deg/s)."""
+    arrived = np.arange(0.0, 3.2, 1 / MODEL.field_rate_hz)
+    error = 0.8 * np.sin(2 * math.pi * arrived + 0.4)
+    held = (arrived > 2.80) & (arrived < 2.86)
+    arrived[held] = 2.855 + 0.004 * np.arange(np.count_nonzero(held))
+    assert np.all(np.diff(arrived) > 0)
+    for newest_s in (2.90, 2.92, 2.95, 3.0, 3.05):
+        taken = arrived <= newest_s
+        envelope, slope = envelope_trend(arrived[taken], error[taken], 1.0)
+        assert envelope == pytest.approx(0.8, rel=0.03) and abs(slope) < 0.1
+
+
 def _auto_run(lab: VirtualLab, params: dict[str, str], margin: float = 0.7
               ) -> tuple[bool, list[ZoomControlStatus]]:
     statuses = lab._client.take(lab.keys.zoom_status, ZoomControlStatus)
