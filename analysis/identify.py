@@ -207,11 +207,11 @@ class LoopTiming:
     detail: str
 
 
-def median_loop(timings: Sequence[LoopTiming], default: SampledLoop) -> SampledLoop:
-    """One loop for runs that each had their own: the median of each delay (`default`
-    without runs). What draws a fit's response and what another law's model takes."""
+def median_loop(timings: Sequence[LoopTiming]) -> SampledLoop:
+    """One loop for runs that each had their own (one at least): the median of each delay.
+    What draws a fit's response and what another law's model takes."""
     if not timings:
-        return default
+        raise ValueError("no runs' loop timing to take the median of")
     first = timings[0].loop
     return dataclasses.replace(first, **{
         name: float(np.median([getattr(t.loop, name) for t in timings]))

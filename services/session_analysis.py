@@ -340,8 +340,7 @@ def _identify_law(law: str, sessions: list[tuple[Path, SessionStreams]],
     config = config or ServiceConfig()
     known = config.model
     # The runs' loop in one (each run's own is in its point, for the sampled-data fit).
-    loop = (median_loop(timings, timings[0].loop) if timings
-            else session_loop(sessions[0][1]).loop)
+    loop = median_loop(timings) if timings else session_loop(sessions[0][1]).loop
     focals = {round(p.focal_mm, 3) for p in ramps}
     sine_focals = sorted({round(p.focal_mm, 3) for p in sinusoids})
     if len(sine_focals) > 1:

@@ -19,6 +19,8 @@ from services.virtual import CLOCKS, VirtualLab
 from services.virtual_timing import VirtualTiming
 
 OLD_SESSION = Path(__file__).parent.parent / "fixtures" / "session-v1.mcap"
+# The module's six virtual runs take 15-30 s here, several times that on a loaded machine.
+pytestmark = pytest.mark.timeout(300)
 STEP_S = 1.0 / PHYSICS_RATE_HZ
 SLOWER_S = 0.002  # lab B's every message takes this much longer than lab A's
 # Three frequencies (the fit needs 3), each run just long enough for its point.

@@ -26,6 +26,8 @@ from services.virtual import CLOCKS, VirtualLab
 from services.virtual_timing import VirtualTiming
 
 OLD_SESSION = Path(__file__).parent.parent / "fixtures" / "session-v1.mcap"
+# The module's three virtual runs take 15-30 s here, several times that on a loaded machine.
+pytestmark = pytest.mark.timeout(240)
 ALIKE = {service: (0.0, 150.0) for service in CLOCKS}  # clocks that relate: hops compare
 # Every message 6 ms on its way: each hop's p99 past the model's 5 ms.
 SLOW = dataclasses.replace(VirtualTiming(), transport_s=0.006)
