@@ -314,7 +314,10 @@ def explain(line: Line, lab: ServiceConfig) -> str:
     against = (f"{difference:+.0%} against {bound}"
                f"{' (within 10 %)' if abs(difference) <= 0.10 else ''}, {in_image:+.0%} against "
                "K_V E = FOV/2")
-    if difference < -0.10 and (motor := _motor_reason(line, lab)):
+    motor = _motor_reason(line, lab) if difference < -0.10 else None
+    # The P law's ramp is lost at its start whatever the motor: the steady state's text
+    # below says so, with the motor's share beside it.
+    if motor is not None and not (line.kind == "ramp" and lab.head.law == "p"):
         return f"{against}: {motor}"
     if line.kind == "sinusoid" and abs(in_image) <= 0.10:
         return (f"{against}: lost where the error in the image reaches FOV/2 (the largest kept "
@@ -330,7 +333,9 @@ def explain(line: Line, lab: ServiceConfig) -> str:
                 f"{best.max_visual_error_deg:.2f} deg: the ramp's start (a velocity step as fast"
                 f" as the arm accelerates) overshoots the steady state by "
                 f"{best.max_visual_error_deg / steady_deg - 1:.0%}, which the paper's bound "
-                "v T/K < FOV/2 leaves out (it holds for the steady state only)")
+                "v T/K < FOV/2 leaves out (it holds for the steady state only)"
+                + (f"; the motor was also at a limit ({motor_limits(lab)}) for "
+                   f"{best.saturated_share:.0%} of that probe's motion" if motor else ""))
     if line.kind == "sinusoid" and line.freq_hz is not None and in_image < -0.10:
         # The image moves fastest as the error crosses zero: 2 pi f times its amplitude.
         per_field_deg = 2 * math.pi * line.freq_hz * half_fov_deg / lab.world.field_rate_hz
