@@ -2,8 +2,8 @@
 
 A client of its own, in its own process: Zenoh callbacks only keep the newest samples
 (fields thinned as they arrive, ViewRates), and a display thread turns them into what is
-shown (services/view_core.py) ten times a second. Nothing the loop waits for passes through
-it. Two ways to show it:
+shown (services/view_core.py) and sends it as one batch per field shown (--field-hz).
+Nothing the loop waits for passes through it. Two ways to show it:
 
 - Rerun's web viewer (default): `rerun --serve-web`, bound to 127.0.0.1, from the rerun-sdk
   package (works offline); this process logs to it over gRPC. Open http://127.0.0.1:PORT.
@@ -59,9 +59,9 @@ from services.view_core import (
 )
 from sim.assets import TARGET_PLATE_M
 
-DISPLAY_HZ = 10.0
 LAB_SERVICES = ("world", "target-robot", "vision", "head-controller", "recorder", "analysis")
 FIELD_WAIT_S = 0.25  # how long a field waits for its match before it is shown without it
+PLOT_WINDOW_S = 20.0  # the span of time the viewer's plots show
 
 
 def _epoch_s(sample: zenoh.Sample) -> float:
@@ -120,7 +120,9 @@ class LabView:
         self.config = config
         self.feed = _Feed()
         self.history = HeadHistory(rates.window_s)
-        self._field_gate = Throttle(rates.field_hz)
+        # Twice the rate shown: a field kept always has a newer one behind it, so a field
+        # that arrives just before each tick (its match not yet in) cannot lock out the rest.
+        self._field_gate = Throttle(2 * rates.field_hz)
         self._plot_gate = Throttle(rates.plot_hz)
         self._target_gate = Throttle(rates.plot_hz)
         self._head_to_epoch_s = 0.0  # epoch minus the head's clock, from the newest record
@@ -280,10 +282,31 @@ def _stamped(image: npt.NDArray[np.uint8], exposure_end_epoch_s: float
 # --- Rerun ----------------------------------------------------------------------------------
 
 
+# RGB, Rerun's order (cv2 draws a colour tuple as given).
+_FRAME_RGB, _WINDOW_RGB, _TARGET_RGB = (230, 60, 60), (240, 200, 40), (40, 220, 90)
+
+
+def _with_overlay(image: npt.NDArray[np.uint8], overlay: FieldOverlay | None
+                  ) -> npt.NDArray[np.uint8]:
+    """The shown field as RGB with the overlay drawn in: red the +-FOV/2 frame, yellow the
+    matcher's window, green the target found."""
+    rgb = np.ascontiguousarray(np.repeat(image[:, :, None], 3, axis=2))
+    if overlay is None:
+        return rgb
+    boxes = [(overlay.frame, _FRAME_RGB), (overlay.window, _WINDOW_RGB),
+             (overlay.target, _TARGET_RGB)]
+    for box, color in boxes:
+        if box is not None:
+            corners = np.round(np.array(box.corners()[:4])).astype(np.int32)
+            cv2.polylines(rgb, [corners], isClosed=True, color=color, thickness=1)
+    return rgb
+
+
 class RerunSink:
-    """Rerun's web viewer, served on loopback by the `rerun` binary of rerun-sdk. Each tick's
-    samples go as one column per plot (a message per row is what makes the viewer, in a
-    software-rendered browser, fall minutes behind)."""
+    """Rerun's web viewer, served on loopback by the `rerun` binary of rerun-sdk. Each batch
+    is a few messages: a column per plot, the field and its overlay, the text. The viewer
+    takes in messages for ~10 ms per frame it draws; in a software-rendered browser on a
+    loaded CPU, a frame every few seconds, so every message counts (ViewRates)."""
 
     def __init__(self, web_port: int, grpc_port: int, rates: ViewRates) -> None:
         import rerun as rr
@@ -292,10 +315,15 @@ class RerunSink:
         self.rr = rr
         binary = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
         # Its own process group: the `rerun` script starts the viewer's binary as a child.
+        # The server keeps what was sent for viewers that connect later and replays it first,
+        # oldest first; 32 MiB (two minutes at the default rates; 256 MiB was a quarter of an
+        # hour) bounds what a browser that connects late must take in first.
+        # (`--newest-first` replayed the buffer newest first, then went back through it: the
+        # time cursor stopped at the moment the browser connected while the viewer spent
+        # minutes taking in older data.)
         self.server = subprocess.Popen(
             [binary, "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
-             "--web-viewer-port", str(web_port), "--server-memory-limit", "256MiB",
-             "--newest-first"],
+             "--web-viewer-port", str(web_port), "--server-memory-limit", "32MiB"],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         self.url = (f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A"
                     f"{grpc_port}%2Fproxy")
@@ -310,30 +338,34 @@ class RerunSink:
                     self.close()
                     raise
                 time.sleep(0.2)
+        # The plots show the last PLOT_WINDOW_S: drawing all of a long run would slow each
+        # software-rendered frame, and with it the viewer's intake.
+        recent = rrb.VisibleTimeRange("time", start=rrb.TimeRangeBoundary.cursor_relative(
+            seconds=-PLOT_WINDOW_S), end=rrb.TimeRangeBoundary.cursor_relative())
         rr.send_blueprint(rrb.Blueprint(
             rrb.Horizontal(
                 rrb.Vertical(
                     rrb.Spatial2DView(name="camera field", origin="camera"),
                     rrb.TextDocumentView(name="lab", origin="status"),
                     row_shares=[3, 2]),
-                rrb.Vertical(
-                    rrb.TimeSeriesView(name="pan and reconstructed target (deg)",
-                                       origin="plots/angle"),
-                    rrb.TimeSeriesView(name="visual error and ±FOV/2 (deg)",
-                                       origin="plots/error"),
-                    rrb.TimeSeriesView(name="focal length (mm)", origin="plots/focal")),
+                # One plot, all in degrees (the focal length is in the text): each view
+                # more is drawing time per frame, each entity more a message per batch.
+                rrb.TimeSeriesView(name="pan, reconstructed target, visual error, ±FOV/2 "
+                                   "(deg)", origin="plots", time_ranges=recent),
                 column_shares=[1, 1]),
             rrb.TimePanel(state="collapsed"), collapse_panels=True))
-        rr.log("plots/angle/pan", rr.SeriesLines(names="pan"), static=True)
-        rr.log("plots/angle/target", rr.SeriesLines(names="reconstructed target"),
-               static=True)
-        rr.log("plots/error/visual_error", rr.SeriesLines(names="visual error"), static=True)
-        for side in ("plus", "minus"):
-            rr.log(f"plots/error/fov_{side}", rr.SeriesLines(names=f"{side} FOV/2",
-                                                            colors=[200, 60, 60]), static=True)
-        self._fov_half: float | None = None
+        # pan, visual error and +-FOV/2 as four series of one entity (one message a batch);
+        # the target, reconstructed at other stamps, its own.
+        rr.log("plots/head", rr.SeriesLines(
+            names=["pan", "visual error", "+FOV/2", "-FOV/2"],
+            colors=[[40, 170, 160], [230, 200, 60], [200, 60, 60], [200, 60, 60]]),
+            static=True)
+        rr.log("plots/target", rr.SeriesLines(names="reconstructed target",
+                                              colors=[150, 190, 60]), static=True)
+        self._fov_half_deg: float | None = None
 
-    def _column(self, entity: str, times_s: list[float], values: list[float]) -> None:
+    def _column(self, entity: str, times_s: list[float],
+                values: list[float] | list[list[float]]) -> None:
         if times_s:
             rr = self.rr
             rr.send_columns(entity, indexes=[rr.TimeColumn("time", timestamp=times_s)],
@@ -341,36 +373,25 @@ class RerunSink:
 
     def show(self, frame: Frame) -> None:
         rr = self.rr
-        times = [t for t, _ in frame.records]
-        self._column("plots/angle/pan", times, [r.pan_deg for _, r in frame.records])
-        self._column("plots/error/visual_error", times,
-                     [r.visual_error_deg for _, r in frame.records])
-        self._column("plots/angle/target", [t for t, _ in frame.target],
+        if frame.overlay is not None:
+            self._fov_half_deg = frame.overlay.fov_half_deg
+        half = self._fov_half_deg
+        if half is not None:  # from the first field on
+            self._column("plots/head", [t for t, _ in frame.records],
+                         [[r.pan_deg, r.visual_error_deg, half, -half]
+                          for _, r in frame.records])
+        self._column("plots/target", [t for t, _ in frame.target],
                      [v for _, v in frame.target])
         if frame.field_image is not None and frame.field_epoch_s is not None:
             rr.set_time("time", timestamp=frame.field_epoch_s)
-            rr.log("camera/field", rr.Image(frame.field_image))
-            overlay = frame.overlay
-            if overlay is not None:
-                self._fov_half = overlay.fov_half_deg
-                # red: the +-FOV/2 frame; yellow: the matcher's window; green: the target
-                strips = [overlay.frame.corners()]
-                colors = [[230, 60, 60]]
-                if overlay.window is not None:
-                    strips.append(overlay.window.corners())
-                    colors.append([240, 200, 40])
-                if overlay.target is not None:
-                    strips.append(overlay.target.corners())
-                    colors.append([40, 220, 90])
-                rr.log("camera/overlay", rr.LineStrips2D(strips, colors=colors, radii=1.0))
-                self._column("plots/error/fov_plus", [frame.field_epoch_s], [self._fov_half])
-                self._column("plots/error/fov_minus", [frame.field_epoch_s],
-                             [-self._fov_half])
-            if frame.focal_mm is not None:
-                self._column("plots/focal/focal_mm", [frame.field_epoch_s], [frame.focal_mm])
-        rr.set_time("time", timestamp=frame.now_epoch_s)
+            # The overlay drawn into the image: one message a field, not two. Static, as the
+            # text: the viewer shows the newest it has taken in wherever its time cursor is
+            # (a software-rendered viewer's cursor, playing rather than following, lagged
+            # the data), and keeps only that one.
+            rr.log("camera/field", rr.Image(_with_overlay(frame.field_image, frame.overlay)),
+                   static=True)
         rr.log("status", rr.TextDocument(frame.status_markdown,
-                                         media_type=rr.MediaType.MARKDOWN))
+                                         media_type=rr.MediaType.MARKDOWN), static=True)
 
     def close(self) -> None:
         try:
@@ -478,7 +499,7 @@ def run_view(session: zenoh.Session, keys: Keys, sink: Sink, rates: ViewRates, *
                                 "exposure_end_epoch_s": frame.exposure_end_epoch_s,
                                 "field_epoch_s": frame.field_epoch_s}))
             shown += 1
-            stop.wait(max(0.0, 1.0 / DISPLAY_HZ - (time.monotonic() - tick)))
+            stop.wait(max(0.0, rates.send_period_s - (time.monotonic() - tick)))
     finally:
         view.close()
     return shown

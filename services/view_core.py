@@ -22,10 +22,15 @@ FloatArray = npt.NDArray[np.float64]
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ViewRates:
-    """How much of the lab the view shows: at most `field_hz` camera fields a second, each
-    shrunk by `field_scale` in both directions, and the 565 Hz head record at `plot_hz`."""
+    """How much of the lab the view shows: `field_hz` times a second it sends the viewer one
+    batch (the newest camera field, shrunk by `field_scale` in both directions, and the 565 Hz
+    head record thinned to `plot_hz` since the last batch). The batches are few on purpose:
+    Rerun's viewer takes in incoming messages for about 10 ms per frame it draws, and a
+    software-rendered browser on a loaded CPU draws a frame every few seconds, so each message
+    a second more is a queue that grows (measured: 65 messages a second kept the browser
+    minutes behind; see the README's `fixlab view`)."""
 
-    field_hz: float = 5.0
+    field_hz: float = 1.0
     field_scale: int = 2
     plot_hz: float = 25.0
     window_s: float = 3.0  # head record kept to reconstruct the target (>> T_V)
@@ -35,11 +40,19 @@ class ViewRates:
                 and self.window_s > 0):
             raise ValueError("view rates must be positive (field_scale >= 1)")
 
+    @property
+    def send_period_s(self) -> float:
+        """How often the view sends the viewer a batch: once per field shown."""
+        return 1.0 / self.field_hz
+
     def describe(self, field_rate_hz: float, width_px: int, height_px: int) -> str:
         """What the screen says about what it leaves out."""
         return (f"fields shown: at most {self.field_hz:g} of {field_rate_hz:g} a second, at "
                 f"{width_px // self.field_scale}x{height_px // self.field_scale} of "
-                f"{width_px}x{height_px}; head record plotted at {self.plot_hz:g} Hz of 565")
+                f"{width_px}x{height_px}; head record plotted at {self.plot_hz:g} Hz of 565; "
+                f"sent to the viewer {self.field_hz:g} times a second, the plots in between "
+                "arrive with the next field (a slow, software-rendered viewer falls behind "
+                "with more)")
 
 
 class Throttle:

@@ -151,7 +151,7 @@ def test_the_view_shows_the_live_camera_field_and_moving_plots_in_chromium(
         view = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "view", "--port", str(web), "--grpc-port",
              str(grpc), "--connect", endpoint, "--trace", "--duration-s", "600",
-             "--field-hz", "1"],  # light for a software-rendered viewer on a loaded CPU
+             "--field-hz", "1"],  # the default: four messages a second to the viewer
             cwd=REPO, env=env, stdout=open(tmp_path / "view.out", "wb"),  # noqa: SIM115
             stderr=open(tmp_path / "view.err", "wb"), start_new_session=True)  # noqa: SIM115
         browser = None

@@ -51,7 +51,13 @@ def test_a_field_is_shrunk_by_taking_every_nth_pixel() -> None:
     with pytest.raises(ValueError, match="bytes"):
         shrink(b"\x00" * 10, 640, 480, 2)
     assert ViewRates().describe(59.94, 640, 480).startswith(
-        "fields shown: at most 5 of 59.94 a second, at 320x240 of 640x480")
+        "fields shown: at most 1 of 59.94 a second, at 320x240 of 640x480")
+
+
+def test_the_view_sends_one_batch_per_field_shown_and_says_so() -> None:
+    rates = ViewRates(field_hz=2.0)
+    assert rates.send_period_s == 0.5
+    assert "sent to the viewer 2 times a second" in rates.describe(59.94, 640, 480)
 
 
 def test_the_overlay_is_the_matchers_window_the_target_and_the_fov_frame() -> None:
