@@ -40,7 +40,6 @@ from analysis.identify import (
     median_loop,
 )
 from analysis.model import (
-    SampledLoop,
     closed_loop_response,
     critical_gain,
     discrete_poles,
@@ -69,7 +68,7 @@ from services.sessions import (
     recorded_prefix,
     session_streams,
 )
-from services.virtual_timing import VirtualTiming
+from services.virtual_timing import VirtualTiming, modelled_loop
 
 
 def measure_session(path: Path) -> SinusoidPoint | RampPoint:
@@ -141,11 +140,9 @@ def session_loop(streams: SessionStreams) -> LoopTiming:
     world = recorded_config(recorded, "world") or config
     modelled_timing = recorded_details(recorded.metadata, "world").get("timing", {})
     default = VirtualTiming()
-    base = SampledLoop(
-        field_rate_hz=world.world.field_rate_hz, exposure_s=world.world.exposure_s,
-        latency_s=config.vision.latency_s,
-        vision_transport_s=float(modelled_timing.get("transport_s", default.transport_s)),
-        control_rate_hz=config.head.rate_hz,
+    base = modelled_loop(
+        config, world,
+        transport_s=float(modelled_timing.get("transport_s", default.transport_s)),
         plant_delay_s=float(modelled_timing.get("plant_delay_s", default.plant_delay_s)))
     modelled_from = ("the virtual runner's timing, as the session recorded it"
                      if modelled_timing else "fixlab's model of this machine's lab "

@@ -52,7 +52,7 @@ from protocol.config import ServiceConfig
 from protocol.messages import FixationModel
 from services.plans import ramp, sinusoid
 from services.target_robot.core import MotionRefused
-from services.virtual_timing import VirtualTiming
+from services.virtual_timing import VirtualTiming, modelled_loop
 from services.workpool import InProcessPool, WorkPool, describe_execution
 
 STEPS = (0.7, 0.85, 0.95, 1.05, 1.15, 1.3)
@@ -490,10 +490,8 @@ def lab_loop(config: ServiceConfig) -> SampledLoop:
     """How the simulated lab closes the loop: its field rate, exposure, vision latency and
     head rate, and the virtual runner's hops (services.virtual_timing)."""
     timing = VirtualTiming()
-    return SampledLoop(field_rate_hz=config.world.field_rate_hz,
-                       exposure_s=config.world.exposure_s, latency_s=config.vision.latency_s,
-                       vision_transport_s=timing.transport_s, control_rate_hz=config.head.rate_hz,
-                       plant_delay_s=timing.plant_delay_s)
+    return modelled_loop(config, config, transport_s=timing.transport_s,
+                         plant_delay_s=timing.plant_delay_s)
 
 
 def motor_bound(model: FixationModel, config: ServiceConfig, freq_hz: float

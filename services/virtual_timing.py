@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from protocol.config import PHYSICS_RATE_HZ
+from analysis.model import SampledLoop
+from protocol.config import PHYSICS_RATE_HZ, ServiceConfig
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -39,3 +40,14 @@ class VirtualTiming:
         drifts (CLOCKS), so the two loops' phases take every value in turn, and on average
         these add up to the two latencies."""
         return 2.0 * (self.transport_s + self.scheduling_s)
+
+
+def modelled_loop(analysis: ServiceConfig, world: ServiceConfig, *, transport_s: float,
+                  plant_delay_s: float) -> SampledLoop:
+    """How the lab closes the loop as configured: the world's field rate and exposure, the
+    vision latency and head rate of `analysis` (the lab's shared configuration), and the
+    given transports (a virtual runner's, or VirtualTiming's model of this machine's lab)."""
+    return SampledLoop(field_rate_hz=world.world.field_rate_hz,
+                       exposure_s=world.world.exposure_s,
+                       latency_s=analysis.vision.latency_s, vision_transport_s=transport_s,
+                       control_rate_hz=analysis.head.rate_hz, plant_delay_s=plant_delay_s)
