@@ -14,6 +14,7 @@ gaps). Every repetition's Table 1 fit (T_A, K_A) is printed too: each is a live 
 from __future__ import annotations
 
 import argparse
+import calendar
 import json
 import os
 import socket
@@ -64,12 +65,18 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
-def session_figures(path: Path, name: str, state: str, ended_s: float) -> RunFigures:
+def session_figures(path: Path, name: str, state: str, t0_epoch_s: float) -> RunFigures:
     """A run's timing and gaps from its session's metadata (the summary index: no messages
-    read)."""
-    run = RunFigures(ended_s=ended_s, name=name, state=state, gaps=0)
+    read); its time is its end, from the session's start and duration, since the soak began
+    (`t0_epoch_s`, on the Unix epoch)."""
     with open(path, "rb") as stream:
         metadata = {m.name: m.metadata for m in make_reader(stream).iter_metadata()}
+    started = metadata.get("fixlab.session", {}).get("started_at", "")
+    duration_s = float(metadata.get("fixlab.outcome", {}).get("duration_s", "0") or 0)
+    started_epoch_s = (calendar.timegm(time.strptime(started, "%Y-%m-%dT%H:%M:%SZ"))
+                       if started else t0_epoch_s)
+    run = RunFigures(ended_s=started_epoch_s + duration_s - t0_epoch_s, name=name,
+                     state=state, gaps=0)
     gaps = json.loads(metadata.get("fixlab.outcome", {}).get("gaps", "{}") or "{}")
     run.gaps = sum(int(n) for n in gaps.values()) if isinstance(gaps, dict) else 0
     entry = metadata.get(TIMING_METADATA)
@@ -179,7 +186,7 @@ def main() -> None:
                               env=env, text=True, capture_output=True, check=check)
 
     print(fixlab("up", "--router-endpoint", endpoint).stdout.strip().splitlines()[-1])
-    t0 = time.monotonic()
+    t0, t0_epoch_s = time.monotonic(), time.time()
     sampler = Sampler(home, t0)
     sampler.start()
     runs: list[RunFigures] = []
@@ -196,7 +203,7 @@ def main() -> None:
             for run in campaign["runs"]:
                 if run.get("session"):
                     runs.append(session_figures(Path(run["session"]), run["name"],
-                                                run["state"], ended_s))
+                                                run["state"], t0_epoch_s))
                 else:
                     runs.append(RunFigures(ended_s, run["name"], run["state"], 0))
             results = out / "report" / "results.json"
