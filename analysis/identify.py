@@ -18,8 +18,6 @@ from dataclasses import dataclass
 import msgspec
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import least_squares, minimize_scalar
-from scipy.signal import lfilter
 
 from analysis.model import (
     SampledLoop,
@@ -104,6 +102,10 @@ def fit_g_of_s(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.Array
     point's own from `point_loops` (the timing its run had), else `loop`'s. With
     `law` (its response as the reconstruction measures it, and the camera's), another
     control law's model, for the plant's T_A and K_A (form "law")."""
+    # (imported here, as each fit's: SciPy's import takes seconds, and a run's summary, the
+    # head's predictive law and the CLI import this module without fitting)
+    from scipy.optimize import least_squares
+
     f = np.asarray(freq_hz, dtype=np.float64)
     measured = np.asarray(gain, dtype=np.float64) * np.exp(
         1j * np.radians(np.asarray(phase_deg, dtype=np.float64)))
@@ -180,6 +182,8 @@ def fit_loop_delay(freq_hz: npt.ArrayLike, gain: npt.ArrayLike, phase_deg: npt.A
     f = np.asarray(freq_hz, dtype=np.float64)
     measured = np.asarray(gain, dtype=np.float64) * np.exp(
         1j * np.radians(np.asarray(phase_deg, dtype=np.float64)))
+
+    from scipy.optimize import least_squares
 
     def residual(p: FloatArray) -> FloatArray:
         diff = closed_loop_response(msgspec.structs.replace(known, T_V_s=float(p[0])), f) \
@@ -320,6 +324,7 @@ def measure_sinusoid(session: str, t_s: FloatArray, pan_deg: FloatArray, error_d
 def _clock_shift(t_a: FloatArray, y_a: FloatArray, t_b: FloatArray, y_b: FloatArray, *,
                  guess: float) -> float:
     """The offset d, near `guess`, for which y_b(t + d) best matches y_a(t)."""
+    from scipy.optimize import minimize_scalar
 
     def cost(d: float) -> float:
         return float(np.mean((np.interp(t_a + d, t_b, y_b) - y_a) ** 2))
@@ -429,6 +434,9 @@ def fit_plant_path(session: str, t_s: npt.ArrayLike, increment_deg: npt.ArrayLik
     """Least-squares (delay, T_A, K_A) of the pan's response to the commanded increments.
     The record is put on a uniform grid at its median period (each increment held, as the
     world holds the last one it received, across any missed cycles)."""
+    from scipy.optimize import least_squares
+    from scipy.signal import lfilter
+
     t = np.asarray(t_s, dtype=np.float64)
     u_rec = np.asarray(increment_deg, dtype=np.float64)
     pan_rec = np.asarray(pan_deg, dtype=np.float64)

@@ -10,7 +10,6 @@ import msgspec
 
 from protocol.codec import decode
 from protocol.keys import Keys
-from services import campaign as campaigns
 from services import lab
 from services.cli.common import (
     Subcommands,
@@ -133,6 +132,7 @@ def _fetch_session(endpoint: str, prefix: str, name: str, out: Path | None) -> i
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
+    from services.campaign import campaign_sessions
     from services.recorder.store import SessionError
     from services.run_result import RunError, analyze_session, report
     from services.session_analysis import (
@@ -155,7 +155,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             print(report(result))
             return 0
         if args.campaign is not None:
-            paths = campaigns.campaign_sessions(Path(args.campaign))
+            paths = campaign_sessions(Path(args.campaign))
             out = Path(args.out) if args.out else Path(args.campaign) / "report"
         elif args.sessions:
             paths = [session_path(name) for name in args.sessions]

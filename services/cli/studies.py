@@ -7,13 +7,13 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import msgspec
 
 from protocol.config import ConfigError, ServiceConfig, load_config
 from protocol.keys import Keys
 from protocol.paper import PAPER
-from services import campaign as campaigns
 from services import lab
 from services.cli.common import (
     Subcommands,
@@ -24,8 +24,11 @@ from services.cli.common import (
     serve_model,
 )
 
+if TYPE_CHECKING:
+    from services.campaign import Campaign
 
-def _carry_out_campaign(campaign: campaigns.Campaign, args: argparse.Namespace) -> int:
+
+def _carry_out_campaign(campaign: Campaign, args: argparse.Namespace) -> int:
     """Run what is left of a campaign (virtual or live); 2 when the lab is down."""
     from services.campaign import carry_out, live_executor, virtual_executor
     from services.workpool import InProcessPool, open_pool
