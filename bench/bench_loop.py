@@ -39,6 +39,14 @@ from sim.render import load_texture  # noqa: E402
 from sim.world import SimWorld  # noqa: E402
 
 
+def steal_ms() -> float:
+    """The time the host has taken this machine's virtual CPUs from it so far (steal, summed
+    over CPUs; 0 on bare metal): a guest's scheduling cannot keep a loop on time through it."""
+    fields = Path("/proc/stat").read_text().splitlines()[0].split()
+    ticks = int(fields[8]) if len(fields) > 8 else 0
+    return 1e3 * ticks / os.sysconf("SC_CLK_TCK")
+
+
 def stats_ms(seconds: list[float] | np.ndarray) -> str:
     ms = np.asarray(seconds) * 1e3
     return f"median {np.median(ms):.3f} ms, p99 {np.percentile(ms, 99):.3f} ms"
@@ -111,7 +119,9 @@ def bench_live(seconds: float, peer_links: bool) -> None:
             answers = query(session, keys.target_motion + "?kind=sinusoid;amplitude_deg=5;"
                             f"period_s=5;cycles={cycles}", timeout_s=5)
             assert answers and answers[0].ok, answers
+            steal_before_ms = steal_ms()
             time.sleep(seconds)
+            stolen_ms = steal_ms() - steal_before_ms
             for subscriber in subscribers:
                 subscriber.undeclare()
             session.close()
@@ -138,6 +148,7 @@ def bench_live(seconds: float, peer_links: bool) -> None:
     positive = [x for x in latencies if x >= 0]
     print(f"visual error publication -> first head record using it, {len(positive)} errors: "
           f"{stats_ms(positive)}")
+    print(f"host steal during the run: {stolen_ms:.0f} ms of the CPUs' time (10-ms ticks)")
     print("head's own account: " + next((line.split("INFO ")[1] for line in head_log.splitlines()
                                          if "control loop period" in line), "-"))
     print("world's own account: " + next((line.split("INFO ")[1] for line in
