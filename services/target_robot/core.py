@@ -66,6 +66,11 @@ MANOEUVRE_COMPONENTS = 3
 MANOEUVRE_BAND_HZ = (0.2, 1.5)
 MANOEUVRE_FADE_S = 1.5
 MOST_VALUES = 20  # the longest list of amplitudes or velocities a motion takes
+# How far past the rate grid's ends the arm's reach is looked for, and in what steps (the
+# Puma reaches ~22.3 deg of arc at 1.34 m: a motion past it had its setpoints refused by
+# the world mid-run, the arm held, then snapped back when they came into reach).
+REACH_SEARCH_DEG = 45.0
+REACH_STEP_DEG = 0.1
 # Which arc velocity, acceleration, jerk a refusal suggests lowering, per kind.
 _LOWER = {"sinusoid": "amplitude or frequency", "steps": "amplitudes or frequency",
           "chirp": "amplitude or the higher frequency", "manoeuvre": "amplitude",
@@ -275,7 +280,8 @@ def reference_needs(ref: Reference, dt_s: float) -> tuple[float, float, float]:
 
 class ArmKinematics:
     """How fast each joint turns per degree of arc, over the arc (from the arm's inverse
-    kinematics): dq_i/dtheta and d2q_i/dtheta2 on a grid."""
+    kinematics): dq_i/dtheta and d2q_i/dtheta2 on a grid; and how far along the arc the arm
+    reaches (`reach_deg`, low and high ends)."""
 
     def __init__(self, solve: Callable[[float, FloatArray | None], FloatArray],
                  radius_m: float, extent_deg: float = 20.0, step_deg: float = 0.5, *,
@@ -296,6 +302,8 @@ class ArmKinematics:
             while 0 <= i < len(self.grid_deg):
                 q[i] = solve(float(self.grid_deg[i]), q[i - direction])
                 i += direction
+        self.reach_deg = (_reach(solve, float(self.grid_deg[0]), q[0], -1),
+                          _reach(solve, float(self.grid_deg[-1]), q[-1], 1))
         q_deg = np.degrees(q)
         self.dq = np.gradient(q_deg, self.grid_deg, axis=0)  # deg per deg
         self.d2q = np.gradient(self.dq, self.grid_deg, axis=0)  # deg per deg^2
@@ -317,6 +325,21 @@ class ArmKinematics:
                 float(np.min(self.accel_limits_dps2 / worst)),
                 float(np.min(self.jerk_limits_dps3 / worst)))
 
+
+
+def _reach(solve: Callable[[float, FloatArray | None], FloatArray], end_deg: float,
+           q_end: FloatArray, direction: int) -> float:
+    """The last arc point, from the grid's end outward in REACH_STEP_DEG steps (up to
+    REACH_SEARCH_DEG), that the arm's inverse kinematics still solves (its ReachError is a
+    ValueError)."""
+    arc_deg, q = end_deg, q_end
+    while abs(arc_deg) < REACH_SEARCH_DEG:
+        try:
+            q = solve(arc_deg + direction * REACH_STEP_DEG, q)
+        except ValueError:
+            break
+        arc_deg += direction * REACH_STEP_DEG
+    return round(arc_deg, 6)
 
 
 def parse_motion(params: Mapping[str, str]) -> MotionSpec:
@@ -565,6 +588,12 @@ def check_motion(spec: MotionSpec, arm: ArmKinematics, *, start_deg: float = 0.0
                 f"{_LOWER[spec.kind]}")
     points = list(generator)
     arc = np.array([p.arc_deg for p in points])
+    low_deg, high_deg = arm.reach_deg
+    if arc.min() < low_deg or arc.max() > high_deg:
+        raise MotionRefused(
+            f"this {spec.kind} goes to {arc.min():.3g}..{arc.max():.3g} deg of arc; at "
+            f"{spec.radius_m:g} m the arm reaches {low_deg:.3g}..{high_deg:.3g} deg: "
+            + ("shorten the arc" if spec.kind in ("ramp", "ramps") else "lower the amplitude"))
     vel = np.array([p.velocity_dps for p in points])
     acc = np.array([p.acceleration_dps2 for p in points])
     joint_vel, joint_acc = arm.joint_rates(arc, vel, acc)

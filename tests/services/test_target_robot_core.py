@@ -91,6 +91,29 @@ def test_motions_beyond_the_arm_are_refused_by_how_much(
     assert words in str(refused.value)
 
 
+def test_a_motion_past_the_arms_reach_is_refused_before_it_starts() -> None:
+    """The world refuses each arc setpoint its inverse kinematics cannot solve; a motion
+    that asked for them held the arm mid-run and then snapped it back (the plate swung
+    70 mm and rolled 10 deg within one field). The check refuses it first, whatever the
+    joints' speed (an idealized arm twelve times the Puma's rates), and takes what the arm
+    does reach."""
+    scene = FixationScene()
+    arm = ArmKinematics(lambda arc, q0: scene.solve_arc(arc, 1.34, initial_q=q0), 1.34,
+                        limit_scale=12.0)
+    low_deg, high_deg = arm.reach_deg
+    assert 20.0 < high_deg < 45.0 and -45.0 < low_deg < -20.0
+    with pytest.raises(ValueError):  # one step on, the arm's inverse kinematics fails
+        scene.solve_arc(high_deg + 0.1, 1.34)
+    scene.solve_arc(high_deg, 1.34)
+    beyond = MotionSpec(kind="sinusoid", radius_m=1.34, amplitude_deg=high_deg + 0.3,
+                        period_s=1.0)
+    with pytest.raises(MotionRefused, match="the arm reaches") as refused:
+        check_motion(beyond, arm)
+    assert f"{high_deg:.3g} deg: lower the amplitude" in str(refused.value)
+    check_motion(MotionSpec(kind="sinusoid", radius_m=1.34, amplitude_deg=high_deg - 0.3,
+                            period_s=1.0), arm)
+
+
 def test_the_papers_tables_are_within_the_arm(arms: dict[float, ArmKinematics]) -> None:
     table1 = {5.0: (10, 9, 8, 7, 6, 5), 2.5: (4, 3, 2), 1.0: (1, 0.9, 0.8, 0.7, 0.6),
               0.5: (0.5, 0.4, 0.3)}
