@@ -425,7 +425,7 @@ def live_executor(session: Any, keys: Any, *, wait_s: float = 60.0, progress: bo
                 # The campaign's own step, whole (its name, law and zoom with it; the live
                 # lab waits for the target in view instead of settling).
                 return carry_out(session, keys, run_plan(step, settle_s=0.0),
-                                 progress=progress)
+                                 progress=progress, recording_required=True)
             except RunError as exc:
                 # A world that fell behind real time once (a loaded machine) is worth one
                 # more try; its failed session stays, marked so.

@@ -42,7 +42,7 @@ from protocol.messages import (
     WorldStatus,
 )
 from services import plans
-from services.client import AliveWatcher, error_reply, error_text, query
+from services.client import ZENOH_TIMEOUT, AliveWatcher, error_reply, error_text, query
 from services.outcome import (
     DEFAULT_LIMITS,
     RunLimits,
@@ -223,17 +223,23 @@ def _model(session: zenoh.Session, keys: Keys) -> tuple[FixationModel, str]:
     return ServiceConfig().model, "the paper's model (no analysis service answered)"
 
 
+# How long a running recorder has to open a run's session.
+START_RECORDING_S = 5.0
+
+
 def _start_recording(session: zenoh.Session, keys: Keys, step: OpenSession, client: str
-                     ) -> str | None:
+                     ) -> str:
     """Open a recorder session held by `client` (whose liveliness token the recorder
-    watches: it closes the session if this process dies); None (and a warning) when no
-    recorder runs."""
+    watches: it closes the session if this process dies). Called when a recorder runs: one
+    that does not answer refuses the run, which would otherwise go unrecorded in a lab that
+    records."""
     experiment = json.dumps(step.experiment, separators=(',', ':'))
     answers = query(session, f"{keys.recorder_start}?name={step.name};frames={step.frames};"
-                    f"client={client};experiment={experiment}", timeout_s=5.0)
-    if not answers:
-        print("fixlab run: no recorder answers: this run is not recorded", file=sys.stderr)
-        return None
+                    f"client={client};experiment={experiment}", timeout_s=START_RECORDING_S)
+    if not answers or answers[0].error == ZENOH_TIMEOUT:
+        raise RunError(f"the recorder runs but did not answer {keys.recorder_start} within "
+                       f"{START_RECORDING_S:g} s: the run would not be recorded", 2,
+                       refused=True)
     if answers[0].ok is None:
         raise RunError(f"the recorder refused: {error_text(answers[0].error)}", 2,
                        refused=True)
@@ -275,11 +281,14 @@ def run_experiment(session: zenoh.Session, keys: Keys, params: dict[str, str], *
 
 
 def carry_out(session: zenoh.Session, keys: Keys, steps: Iterable[PlanStep], *,
-              progress: bool = True, limits: RunLimits = DEFAULT_LIMITS) -> RunResult:
+              progress: bool = True, limits: RunLimits = DEFAULT_LIMITS,
+              recording_required: bool = False) -> RunResult:
     """Interpret a run's plan against the running lab (services.plans.carry_out). RunError
     says why it could not start (exit 2) or failed (exit 1): a run that did not measure
     what it claims (the target never acquired, the world behind real time, the recording
-    lost) fails, and its session is marked failed with the reason."""
+    lost) fails, and its session is marked failed with the reason. With
+    `recording_required` (a campaign's runs, measured from their sessions) a lab without a
+    recorder refuses the run instead of running it unrecorded."""
     watcher = AliveWatcher(session, keys)
     collector = _Collector(session, keys)
     client = f"run-{os.getpid()}-{secrets.token_hex(4)}"
@@ -290,7 +299,7 @@ def carry_out(session: zenoh.Session, keys: Keys, steps: Iterable[PlanStep], *,
             raise RunError(f"not running: {', '.join(sorted(missing))} (start the lab with "
                            "`fixlab up`)", 2)
         engine = LiveEngine(session, keys, watcher, collector, client, progress=progress,
-                            limits=limits)
+                            limits=limits, recording_required=recording_required)
         result = plans.carry_out(steps, engine)
     finally:
         collector.close()
@@ -308,9 +317,10 @@ class LiveEngine:
 
     def __init__(self, session: zenoh.Session, keys: Keys, watcher: AliveWatcher,
                  collector: _Collector, client: str, *, progress: bool,
-                 limits: RunLimits) -> None:
+                 limits: RunLimits, recording_required: bool = False) -> None:
         self.session, self.keys, self.watcher, self.collector = session, keys, watcher, collector
         self.client, self.progress, self.limits = client, progress, limits
+        self.recording_required = recording_required
         self.model, self.model_source = _model(session, keys)
         self.law: str | None = None  # the law the run asked the head for
         self.recording: str | None = None
@@ -347,6 +357,9 @@ class LiveEngine:
     def open_session(self, step: OpenSession) -> None:
         if "recorder" in self.watcher.alive:
             self.recording = _start_recording(self.session, self.keys, step, self.client)
+        elif self.recording_required:
+            raise RunError("the recorder is not running, and this run is measured from its "
+                           "session (start it: `fixlab up`)", 2, refused=True)
         else:
             print("fixlab run: the recorder is not running: this run is not recorded",
                   file=sys.stderr)

@@ -282,3 +282,54 @@ def test_a_full_disk_fails_the_session_and_repair_changes_nothing_until_there_is
         assert lab.recorder.stop() == 0
     finally:
         subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def test_a_recorder_that_runs_but_does_not_answer_refuses_the_run(lab: Lab) -> None:
+    """A hung recorder (stopped: its liveliness token stays until its lease ends) must not
+    let a run go on unrecorded in a lab that records: the run is refused, and says why."""
+    from services.experiment import START_RECORDING_S, RunError, _start_recording
+    from services.plans import OpenSession
+
+    lab.recorder.proc.send_signal(signal.SIGSTOP)
+    try:
+        assert "recorder" in alive_services(lab.client, KEYS)
+        t0 = time.monotonic()
+        with pytest.raises(RunError) as refused:
+            _start_recording(lab.client, KEYS, OpenSession("hung", {}), "run-hung")
+        assert time.monotonic() - t0 < START_RECORDING_S + 3
+        assert refused.value.refused
+        assert "did not answer" in str(refused.value) and "not be recorded" in str(refused.value)
+    finally:
+        lab.recorder.proc.send_signal(signal.SIGCONT)
+    # Awake again, it records the next run.
+    info = lab.start("after")
+    assert isinstance(info, SessionInfo), info
+
+
+def test_a_campaign_run_is_refused_where_no_recorder_runs(
+        start_service: StartService, endpoint: str) -> None:
+    """A campaign's runs are measured from their sessions: without a recorder, a run is
+    refused (to be resumed), not "completed" unrecorded; a single run goes on, said so."""
+    from services.client import AliveWatcher
+    from services.experiment import LiveEngine, RunError, _Collector
+    from services.outcome import DEFAULT_LIMITS
+    from services.plans import OpenSession
+
+    start_service("router", "--listen", endpoint)
+    client = open_client(endpoint, timeout_s=15)
+    watcher, collector = AliveWatcher(client, KEYS), _Collector(client, KEYS)
+    try:
+        def engine(required: bool) -> LiveEngine:
+            return LiveEngine(client, KEYS, watcher, collector, "run-x", progress=False,
+                              limits=DEFAULT_LIMITS, recording_required=required)
+
+        with pytest.raises(RunError) as refused:
+            engine(True).open_session(OpenSession("campaign-run", {}))
+        assert refused.value.refused and "recorder is not running" in str(refused.value)
+        single = engine(False)
+        single.open_session(OpenSession("single-run", {}))
+        assert single.recording is None
+    finally:
+        collector.close()
+        watcher.close()
+        client.close()
