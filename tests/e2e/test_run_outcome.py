@@ -23,7 +23,7 @@ import pytest
 
 from protocol.keys import Keys
 from services import lab
-from services.client import alive_services, open_client, query
+from services.client import AliveWatcher, alive_services, open_client, query
 from tests.conftest import (
     REPO,
     StartService,
@@ -98,6 +98,33 @@ def sessions(home: Path) -> list[dict[str, object]]:
     assert listed.returncode == 0, listed.stderr
     found: list[dict[str, object]] = json.loads(listed.stdout)
     return found
+
+
+# First in the module: this test starts services of its own, and runs before the shared
+# lab (running_lab) is up, so that a second world does not take half the CPU theirs need.
+def test_a_camera_that_sees_no_target_refuses_the_run(tmp_path: Path, endpoint: str,
+                                                      start_service: StartService) -> None:
+    # A vision server that finds nothing stands for the issue's untextured plate ("camera
+    # gain 0.000, target lost YES, 0.00 s ... (completed)").
+    blind = tmp_path / "blind.toml"
+    blind.write_text("[vision]\nscore_threshold = 0.999\n")
+    start_service("router", "--listen", endpoint)
+    for name in ("world", "target-robot", "head-controller"):
+        start_service(name, "--connect", endpoint)
+    start_service("vision", "--connect", endpoint, "--config", str(blind))
+    client = open_client(endpoint, timeout_s=60)  # services take seconds to import
+    watcher = AliveWatcher(client, Keys())
+    try:
+        missing = watcher.wait_for({"world", "target-robot", "head-controller", "vision"}, 60)
+        assert not missing, f"did not come up: {', '.join(sorted(missing))}"
+    finally:
+        watcher.close()
+        client.close()
+    run = subprocess.run([sys.executable, "-m", "services.cli", *RUN, "--connect", endpoint,
+                          "--no-record"], cwd=REPO, text=True, capture_output=True,
+                         timeout=120, env={**os.environ, "FIXLAB_HOME": str(tmp_path / "h")})
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert "the target is not in view" in run.stderr.splitlines()[0], run.stderr
 
 
 def test_a_good_run_completes(running_lab: tuple[Path, str]) -> None:
@@ -188,32 +215,6 @@ def test_a_killed_router_is_named_and_fails_the_run_quickly(own_lab: tuple[Path,
     assert "the router went away" in first, err
     assert "head-controller" not in first  # the router is named, not the services
     assert time.monotonic() - began < 60
-
-
-def test_a_camera_that_sees_no_target_refuses_the_run(tmp_path: Path, endpoint: str,
-                                                      start_service: StartService) -> None:
-    # A vision server that finds nothing stands for the issue's untextured plate ("camera
-    # gain 0.000, target lost YES, 0.00 s ... (completed)").
-    blind = tmp_path / "blind.toml"
-    blind.write_text("[vision]\nscore_threshold = 0.999\n")
-    start_service("router", "--listen", endpoint)
-    for name in ("world", "target-robot", "head-controller"):
-        start_service(name, "--connect", endpoint)
-    start_service("vision", "--connect", endpoint, "--config", str(blind))
-    client = open_client(endpoint, timeout_s=60)  # services take seconds to import
-    try:
-        deadline = time.monotonic() + 60
-        while not {"world", "target-robot", "head-controller", "vision"} <= alive_services(
-                client, Keys()):
-            assert time.monotonic() < deadline, "the services did not come up"
-            time.sleep(0.2)
-    finally:
-        client.close()
-    run = subprocess.run([sys.executable, "-m", "services.cli", *RUN, "--connect", endpoint,
-                          "--no-record"], cwd=REPO, text=True, capture_output=True,
-                         timeout=120, env={**os.environ, "FIXLAB_HOME": str(tmp_path / "h")})
-    assert run.returncode == 2, run.stdout + run.stderr
-    assert "the target is not in view" in run.stderr.splitlines()[0], run.stderr
 
 
 @pytest.mark.slow  # every camera field recorded: more than a slow machine's recorder keeps up with
