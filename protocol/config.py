@@ -114,7 +114,12 @@ class HeadConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     law: str = "p"  # "p": the paper's u = K_C e; "predictive": services/head/laws.py
     K_C: float = PAPER.K_C  # the proportional gain
     rate_hz: float = PAPER.encoder_rate_hz
-    hold_after_s: float = 0.2  # no fresh visual error for this long: stop commanding
+    # No fresh visual error for this long: stop commanding. Three fields (50 ms): the loop's
+    # model takes a new error each field, and the head adds K_C x the error it holds every
+    # cycle, so an error kept longer acts as a larger gain. With 200 ms, a vision stalled on
+    # a loaded machine let a -1.4 deg error drive the pan from -1.7 to -8.4 deg, the
+    # errors after it to +18.4 deg, and the target was lost for good (soak, 2026-12-18).
+    hold_after_s: float = 0.05
     # The predictive law (services/head/laws.py; its loop in analysis/predictive.py).
     # An alpha-beta estimator on the reconstructed target, once per field. What limits the
     # prediction is the estimator's lag, not noise (the NCC's sub-pixel noise is ~0.001 deg,
