@@ -94,3 +94,33 @@ def test_a_blank_field_is_lost() -> None:
     blank = np.full((480, 640), 120, np.uint8)
     blank += np.random.default_rng(0).integers(0, 3, blank.shape, dtype=np.uint8)
     assert tracker().find(blank, 24.5).lost
+
+
+@pytest.mark.parametrize("focal_mm", [19.9, 24.5, 39.8, 60.6, 80.5, 100.8])
+def test_a_target_blurred_as_at_the_predictive_laws_boundary_is_found(
+        world: SimWorld, focal_mm: float) -> None:
+    """At the predictive law's 1 Hz boundary the error in the image swings up to FOV/2, so
+    the target crosses the image at up to 2 pi f FOV/2 (47 deg/s at 24.5 mm): over one
+    exposure it smears ~33 px at every focal length. The matcher still finds it, with room
+    above the 0.5 threshold (0.65-0.83 measured), near the middle of its smear: the NCC's
+    peak is flat along the smear, and where on it the texture puts the peak is up to 0.14
+    of the blur off (measured), hence 0.2. The exposure's sub-steps are the world's physics
+    steps, as in SimWorld."""
+    k = intrinsics(OPTICS, focal_mm)
+    config = WorldConfig()
+    exposure_s = min(config.exposure_s, 1 / config.field_rate_hz)
+    half_fov_deg = float(np.degrees(np.arctan(k.cx_px / k.fx_px)))
+    pan_dps = 2 * np.pi * 1.0 * half_fov_deg / 0.9  # the image moves K_V = 0.9 deg per pan deg
+    steps = round(exposure_s * 565.0) + 1
+    samples = []
+    for i in range(steps):
+        world.scene.set_pan(pan_dps * exposure_s * (i / (steps - 1) - 0.5))
+        samples.append((world.scene.camera_pose(), world.scene.target_pose()))
+    world.scene.set_pan(0.0)
+    image = expose(world.renderer, samples, k, noise_dn=2.0, noise=world.noise)
+    first, last = (target_centre_px(t, c, k)[0] for c, t in (samples[0], samples[-1]))
+    blur_px = abs(last - first)
+    assert 30.0 < blur_px < 36.0
+    found = tracker().find(image, focal_mm)
+    assert not found.lost and found.score > 0.6, found.score
+    assert found.u_px == pytest.approx((first + last) / 2, abs=0.2 * blur_px)
