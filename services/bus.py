@@ -22,6 +22,8 @@ from protocol.codec import encode
 T = TypeVar("T")
 T_co = TypeVar("T_co", covariant=True)
 
+# How long `ask` waits for a reply unless told.
+ASK_TIMEOUT_S = 2.0
 # A reply: a message (encoded as JSON on the wire) or JSON text already made.
 Reply = msgspec.Struct | str | bytes
 Answer = Callable[[Mapping[str, str]], Reply]
@@ -106,9 +108,10 @@ class Bus(Protocol):
 
     # --- what a service that commands another needs -----------------------------------------
 
-    def ask(self, key: str, params: Mapping[str, str]) -> bytes:
+    def ask(self, key: str, params: Mapping[str, str], *, timeout_s: float = ASK_TIMEOUT_S
+            ) -> bytes:
         """The reply of the service answering `key` to `params`; QueryError with what it
-        said when it refuses, or when nobody answers."""
+        said when it refuses, or when nobody answers within `timeout_s`."""
 
 
 def key_matches(key_expr: str, key: str) -> bool:

@@ -32,7 +32,17 @@ from protocol.config import ConfigError, ServiceConfig, load_config
 from protocol.keys import Keys
 from protocol.messages import ErrorReply
 from services import realtime, security
-from services.bus import Answer, Bus, Declared, Inbox, Received, Sample, newest_of, reply_payload
+from services.bus import (
+    ASK_TIMEOUT_S,
+    Answer,
+    Bus,
+    Declared,
+    Inbox,
+    Received,
+    Sample,
+    newest_of,
+    reply_payload,
+)
 from services.params import QueryError, only
 from services.reporting import Throttle, shorten
 
@@ -43,6 +53,13 @@ Mode = Literal["client", "peer", "router"]
 CONNECT_TIMEOUT_MS = 15_000
 # How often a loop service puts Zenoh's new transport threads on SCHED_FIFO.
 TRANSPORT_RECHECK_S = 1.0
+# What a polled inbox holds until taken: a ring, its oldest samples dropped when full. Zenoh's
+# default channel (a 256-sample FIFO) blocks the session's receiving thread when full, and
+# with it everything else that session hears: a zoom controller whose decision took longer
+# than 256 of the head's 565 Hz records (0.45 s) asked head/zoom with the reply queued behind
+# records it could not take while it waited, timed out after 2 s, and did so at every cycle
+# after (issue 17). This holds 14 s of a 565 Hz stream.
+POLLED_CAPACITY = 8192
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
@@ -200,12 +217,14 @@ class ServiceContext:
 
     def take(self, key: str, message_type: type[T], *,
              on_arrival: Callable[[], None] | None = None) -> Inbox[T]:
-        """An inbox on `key`. Without `on_arrival` it is polled: samples wait in Zenoh's
-        queue until taken, so no callback thread of Zenoh's takes the interpreter from a
-        real-time loop (arrival is stamped when taken). With it, a callback stamps each
-        arrival on this service's clock and calls `on_arrival`."""
+        """An inbox on `key`. Without `on_arrival` it is polled: samples wait in a ring of
+        POLLED_CAPACITY until taken (a taker that falls behind loses the oldest, said in
+        the log, and never holds up the session), so no callback thread of Zenoh's takes
+        the interpreter from a real-time loop (arrival is stamped when taken). With it, a
+        callback stamps each arrival on this service's clock and calls `on_arrival`."""
         if on_arrival is None:
-            subscriber = self.session.declare_subscriber(key)
+            subscriber = self.session.declare_subscriber(
+                key, zenoh.handlers.RingChannel(POLLED_CAPACITY))
             self._declared.append(subscriber)
             return _PolledInbox(self, key, message_type, subscriber)
         inbox: _PushedInbox[T] = _PushedInbox()
@@ -276,22 +295,27 @@ class ServiceContext:
                                               timeout=2.0)
                 if reply.ok is not None]
 
-    def ask(self, key: str, params: Mapping[str, str]) -> bytes:
-        """The first reply within 2 s (values may hold no ';' or '=': plain numbers do)."""
+    def ask(self, key: str, params: Mapping[str, str], *, timeout_s: float = ASK_TIMEOUT_S
+            ) -> bytes:
+        """The first reply within `timeout_s` (values may hold no ';' or '=': plain numbers
+        do)."""
         selector = key + ("?" + ";".join(f"{k}={v}" for k, v in params.items())
                           if params else "")
-        for reply in self.session.get(selector, timeout=2.0):
+        for reply in self.session.get(selector, timeout=timeout_s):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
             if reply.err is not None:
                 payload = reply.err.payload.to_bytes()
+                if payload == b"Timeout":  # Zenoh's own when none came in time (a service's
+                    # refusal is an ErrorReply)
+                    raise QueryError(f"nobody answered {key} within {timeout_s:g} s")
                 try:
                     refused = decode(payload, ErrorReply)
                 except DecodeError:
                     refused = ErrorReply(error=payload.decode(errors="replace"))
                 raise QueryError(refused.error, parameter=refused.parameter,
                                  allowed=refused.allowed, kind=refused.kind)
-        raise QueryError(f"nobody answered {key}")
+        raise QueryError(f"nobody answered {key} within {timeout_s:g} s")
 
     # --- Zenoh itself (for this module and the analysis service) -------------------------
 
@@ -359,10 +383,16 @@ class _PolledInbox(Generic[T]):
 
     def all(self) -> list[Received[T]]:
         taken = []
+        count = 0
         while (sample := self._subscriber.try_recv()) is not None:
+            count += 1
             received = self._context._received(sample, self._key, self._type)
             if received is not None:
                 taken.append(received)
+        if count >= POLLED_CAPACITY:  # the ring was full: what came before it was dropped
+            self._context.refusal(f"{self._key} overflow", (
+                f"{self._key}: {count} samples waited to be taken, the inbox's capacity: "
+                "older ones were dropped"))
         return taken
 
     def newest(self) -> Received[T] | None:

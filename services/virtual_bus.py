@@ -17,6 +17,7 @@ import msgspec
 from protocol.clock import ServiceClock
 from protocol.codec import decode, encode
 from services.bus import (
+    ASK_TIMEOUT_S,
     Answer,
     Declared,
     Inbox,
@@ -209,7 +210,9 @@ class VirtualBus:
     def is_alive(self, key: str) -> bool:
         return key in self.network.alive
 
-    def ask(self, key: str, params: Mapping[str, str]) -> bytes:
+    def ask(self, key: str, params: Mapping[str, str], *, timeout_s: float = ASK_TIMEOUT_S
+            ) -> bytes:
+        # (answered at once on the time line: `timeout_s` never runs out)
         handler = self.network.answers.get(key)
         if handler is None:
             raise QueryError(f"nobody answered {key}")
