@@ -412,7 +412,9 @@ class ZoomReply(Message, frozen=True, kw_only=True, omit_defaults=True):
 class ZoomControlStatus(Message, frozen=True, kw_only=True, omit_defaults=True):
     """The zoom controller's decision (zoom/status, ten times a second while active; also
     the reply to zoom/auto): the motion it estimated over its window, the focal length that
-    motion allows (`goal_focal_mm`), the one in use, and how many zooms it commanded."""
+    motion allows (`goal_focal_mm`), the one in use, how many zooms it commanded, and how
+    many the head refused or did not answer since the run asked (`failed`; `failure`: the
+    newest one's reason)."""
 
     active: bool
     margin: float
@@ -423,6 +425,8 @@ class ZoomControlStatus(Message, frozen=True, kw_only=True, omit_defaults=True):
     freq_hz: float | None = None
     velocity_dps: float | None = None
     seen_error_deg: float | None = None
+    failed: int = 0
+    failure: str | None = None
 
 
 class RecordEnvelope(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):

@@ -40,6 +40,7 @@ from protocol.messages import (
     VisionError,
     VisionStatus,
     WorldStatus,
+    ZoomControlStatus,
 )
 from services import plans
 from services.client import ZENOH_TIMEOUT, AliveWatcher, error_reply, error_text, query
@@ -50,6 +51,7 @@ from services.outcome import (
     recording_problems,
     world_ready_problems,
     world_run_problems,
+    zoom_problems,
 )
 from services.plans import OpenSession, PlanStep, run_of, run_plan
 from services.run_result import RunError as RunError
@@ -108,6 +110,7 @@ class _Collector:
         self.world_status: list[tuple[float, WorldStatus]] = []
         self.head_status: list[tuple[float, HeadStatus]] = []
         self.vision_status: list[tuple[float, VisionStatus]] = []
+        self.zoom_status: list[tuple[float, ZoomControlStatus]] = []  # its decisions
         self.sessions_ended: dict[str, SessionInfo] = {}  # recorder/status, by session
         self.malformed = 0
         self._subscribers = [
@@ -120,6 +123,7 @@ class _Collector:
             session.declare_subscriber(keys.head_status, self._on_head_status),
             session.declare_subscriber(keys.vision_status, self._on_vision_status),
             session.declare_subscriber(keys.recorder_status, self._on_recorder_status),
+            session.declare_subscriber(keys.zoom_status, self._on_zoom_status),
         ]
 
     def _decode(self, sample: zenoh.Sample, kind: type[Any]) -> Any:
@@ -177,6 +181,12 @@ class _Collector:
         if m is not None:
             with self.lock:
                 self.vision_status.append((time.monotonic(), m))
+
+    def _on_zoom_status(self, sample: zenoh.Sample) -> None:
+        m = self._decode(sample, ZoomControlStatus)
+        if m is not None:
+            with self.lock:
+                self.zoom_status.append((time.monotonic(), m))
 
     def _on_recorder_status(self, sample: zenoh.Sample) -> None:
         m = self._decode(sample, SessionInfo)
@@ -323,6 +333,7 @@ class LiveEngine:
         self.recording_required = recording_required
         self.model, self.model_source = _model(session, keys)
         self.law: str | None = None  # the law the run asked the head for
+        self.zooming = False  # the zoom controller zooms the run (its decisions are judged)
         self.recording: str | None = None
         self.started = 0.0
         self.timing: SessionTiming | None = None  # what the motion's timing was, once over
@@ -346,6 +357,7 @@ class LiveEngine:
                     f"hold_s={hold_s:.6f}")
         answers = query(self.session, selector, timeout_s=5.0)
         if margin is None:
+            self.zooming = False
             return  # (stopping: whatever it answers, the run's outcome stands)
         if not answers:
             raise RunError("no zoom controller answers zoom/auto: is it running "
@@ -353,6 +365,7 @@ class LiveEngine:
         if answers[0].ok is None:
             raise RunError(f"auto zoom refused: {error_text(answers[0].error)}", 2,
                            refused=True)
+        self.zooming = True
 
     def open_session(self, step: OpenSession) -> None:
         if "recorder" in self.watcher.alive:
@@ -399,6 +412,10 @@ class LiveEngine:
                                      limits.status_max_age_s))
         self.timing = had
         observed = world_run_problems(timing, limits)
+        if self.zooming:
+            with collector.lock:
+                decisions = list(collector.zoom_status)
+            observed += zoom_problems(decisions, began, over, limits)
         if self.recording is not None:
             with collector.lock:
                 early = collector.sessions_ended.get(self.recording)

@@ -2,16 +2,25 @@
 
 fixlab is a measuring instrument, so a run whose loop did not do what the run claims (the
 target never acquired, the world behind real time or dropping fields, the recording lost or
-closed by someone else, the router gone) ends failed with its reason, never "completed".
+closed by someone else, the router gone, the zoom controller it ran with not zooming) ends
+failed with its reason, never "completed".
 Pure: each check takes what was observed and returns the problems it found, as sentences
 for the user (an empty list: nothing wrong).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import pairwise
 
-from protocol.messages import MotionStatus, SessionInfo, SessionTiming, WorldStatus
+from protocol.messages import (
+    MotionStatus,
+    SessionInfo,
+    SessionTiming,
+    WorldStatus,
+    ZoomControlStatus,
+)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -38,6 +47,9 @@ class RunLimits:
     # cycle (1.77 ms) after it came: a hop's p99 past 5 ms puts one error in a hundred
     # a few ms later than the model's delay (the same bound for the command and the field).
     max_hop_p99_s: float = 0.005
+    # The zoom controller decides ten times a second: a run zoomed by it whose decisions
+    # stopped for longer than this (ten of them) ran at a focal length nobody chose.
+    max_zoom_silence_s: float = 1.0
 
 
 DEFAULT_LIMITS = RunLimits()
@@ -47,7 +59,7 @@ DEFAULT_LIMITS = RunLimits()
 class Problem:
     """One reason a run did not measure what it claims. `kind` says what failed: "timing"
     (the world behind real time: worth one retry on a loaded machine), "acquisition",
-    "recording"."""
+    "recording", "motion", "zoom"."""
 
     kind: str
     text: str
@@ -163,6 +175,38 @@ def motion_problems(ended: MotionStatus | None) -> list[Problem]:
     if ended.state == "aborted":
         return [Problem("motion", f"the motion was aborted: {ended.detail}")]
     return []
+
+
+def zoom_problems(decisions: Sequence[tuple[float, ZoomControlStatus]], began_s: float,
+                  over_s: float, limits: RunLimits = DEFAULT_LIMITS) -> list[Problem]:
+    """Whether the zoom controller a run asked for zoomed through its motion, from
+    `began_s` to `over_s`: its decisions (zoom/status) with their arrival times on the same
+    clock. It must have decided all along (no silence over limits.max_zoom_silence_s, the
+    motion's ends included) and every zoom it decided must have been carried out."""
+    during = [(t, d) for t, d in decisions if began_s <= t <= over_s and d.active]
+    if not during:
+        return [Problem("zoom", "the zoom controller decided nothing during the motion (no "
+                        "active zoom/status): the run did not zoom as it claims")]
+    problems = []
+    # Between decisions, the controller's own stamps (a late arrival here is not a silence
+    # there); at the motion's ends, arrivals. Times are said from the motion's start.
+    first_s, last_s = during[0][0], during[-1][0]
+    to_arrival_s = first_s - during[0][1].stamp_s
+    silences = [(first_s - began_s, began_s), (over_s - last_s, last_s)] + [
+        (b.stamp_s - a.stamp_s, a.stamp_s + to_arrival_s)
+        for a, b in pairwise(d for _, d in during)]
+    silence_s, after_s = max(silences)
+    if silence_s > limits.max_zoom_silence_s:
+        problems.append(Problem("zoom", f"the zoom controller decided nothing for "
+                                f"{silence_s:.1f} s from {after_s - began_s:.1f} s into the "
+                                f"motion (it decides every 0.1 s; at most "
+                                f"{limits.max_zoom_silence_s:g} s allowed)"))
+    last = during[-1][1]
+    if last.failed:
+        problems.append(Problem("zoom", f"{last.failed} of the zoom controller's zooms were "
+                                f"not carried out ({last.failure}): the focal length was not "
+                                "the one it decided"))
+    return problems
 
 
 def judge(acquired: bool, ended: MotionStatus | None, observed: list[Problem]

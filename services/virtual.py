@@ -47,11 +47,12 @@ from protocol.messages import (
     VisionError,
     VisionStatus,
     WorldStatus,
+    ZoomControlStatus,
 )
 from services import plans
 from services.bus import Reply, Sample
 from services.head.core import HeadController, HeadLoop
-from services.outcome import recording_problems
+from services.outcome import recording_problems, zoom_problems
 from services.params import QueryError
 from services.plans import SETTLE_S, Followed, OpenSession, PlanStep, RunStep, run_plan
 from services.recorder.recording import Recording, SessionRecorder
@@ -158,6 +159,8 @@ class VirtualLab:
                                               on_arrival=self._on_vision)
         self._status = self._client.take(keys.target_status, MotionStatus,
                                          on_arrival=self._on_status)
+        self._zoom_decisions = self._client.take(keys.zoom_status, ZoomControlStatus)
+        self._zooming = False  # the zoom controller zooms the run (its decisions are judged)
         self._streams: tuple[Stream, Stream] | None = None  # (truth, record) while followed
         self._record_key, self._truth_key = keys.head_record, keys.world_truth
         self.network.taps.append(self._follow)
@@ -402,9 +405,11 @@ class VirtualLab:
         self.advance(duration_s)
 
     def auto_zoom(self, margin: float | None, focal_mm: float, hold_s: float = 0.0) -> None:
+        self._zooming = False
         self._ask(self.keys.zoom_auto, {"off": "1"} if margin is None else
                   {"margin": repr(margin), "focal_mm": repr(focal_mm), "hold_s": f"{hold_s:.6f}"},
                   "auto zoom")
+        self._zooming = margin is not None
 
     def open_session(self, step: OpenSession) -> None:
         self._timing = None  # this run's, once its motion is followed
@@ -423,6 +428,7 @@ class VirtualLab:
         self._streams = (Stream(), Stream())
         self._began_s = self.scheduler.now_s
         self._timing_began = self._statuses()
+        self._zoom_decisions.all()  # (an earlier run's)
         return plan
 
     def follow(self, plan: MotionPlan, focal_mm: float) -> Followed:
@@ -442,6 +448,10 @@ class VirtualLab:
         # (virtual time never falls behind: the recording is all the engine checks)
         observed = [] if self._session is None else recording_problems(
             self._session, self._ended_early(self._session), recorder_alive=True)
+        if self._zooming:  # (the client's clock is the time line's)
+            observed += zoom_problems(
+                [(r.received_s, r.message) for r in self._zoom_decisions.all()],
+                began_s + plan.motion_start_s, self.scheduler.now_s)
         return Followed(result, self._ended, observed)
 
     def _on_recorder_status(self) -> None:

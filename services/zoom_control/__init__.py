@@ -35,7 +35,8 @@ class ZoomController:
         config = context.config
         self.loop = ZoomLoop(context, context.keys, config.model, config.optics,
                              config.world.focal_mm, lock=threading.Lock(),
-                             zoom_range_s=config.world.zoom_range_s)
+                             zoom_range_s=config.world.zoom_range_s,
+                             said=lambda problem: context.refusal("head/zoom", problem))
         self._thread = threading.Thread(target=self._run, name="zoom", daemon=True)
         self._model_asked_s = -MODEL_EVERY_S
 
@@ -63,10 +64,7 @@ class ZoomController:
             while not context.stop.is_set():
                 if time.monotonic() - self._model_asked_s > MODEL_EVERY_S:
                     self._refresh_model()
-                try:
-                    self.loop.cycle(context.clock.now_s())
-                except QueryError as exc:  # the head refused a zoom: said, and on we go
-                    context.log.warning("zoom refused by the head: %s", exc)
+                self.loop.cycle(context.clock.now_s())  # (a zoom the head refused: said)
                 next_s += CYCLE_S
                 if context.stop.wait(max(0.0, next_s - time.monotonic())):
                     return

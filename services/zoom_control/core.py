@@ -37,7 +37,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any
@@ -108,6 +108,10 @@ ZOOM_IN_LOG_PER_S = 0.5
 MIN_CHANGE = 0.01  # a goal within 1 % of the focal length in use changes nothing
 DEFAULT_MARGIN = 0.7
 CYCLE_S = 0.1  # the controller decides ten times a second
+# How long a zoom command waits for the head's answer: a head answers in milliseconds; one
+# that has not in five decisions is not carrying them out (the decisions go on meanwhile:
+# the controller's lock is not held while it waits).
+ZOOM_ANSWER_S = 0.5
 LOST_AFTER_S = 0.1  # the head's record not tracking for this long: the target is lost
 # The lens's time across its whole range when the configuration does not say (the world's
 # default, [world] zoom_range_s).
@@ -315,15 +319,19 @@ class ZoomLoop:
     """The zoom controller over a Bus, the same in both engines: it takes the head's
     record, and while a run has asked for it (`zoom/auto?margin=M`, `zoom/auto?off=1`)
     `cycle(now_s)` every CYCLE_S estimates the motion and zooms through head/zoom. It
-    publishes what it decided on zoom/status."""
+    publishes what it decided on zoom/status, with the zooms the head refused or did not
+    answer (`failed`, and the newest's reason), which `said` also hears."""
 
     def __init__(self, bus: Bus, keys: Keys, model: FixationModel, optics: Optics,
                  focal_mm: float, *, lock: AbstractContextManager[Any] | None = None,
-                 zoom_range_s: float = DEFAULT_ZOOM_RANGE_S) -> None:
+                 zoom_range_s: float = DEFAULT_ZOOM_RANGE_S,
+                 said: Callable[[str], None] | None = None) -> None:
         self.bus, self.keys, self.model, self.optics = bus, keys, model, optics
         self.zoom_range_s = zoom_range_s  # the lens's time across its range (its slew)
-        # (live: queries come on Zenoh's threads while the loop's thread cycles)
+        # (live: queries come on Zenoh's threads while the loop's thread cycles; the lock is
+        # not held while a zoom waits for the head)
         self._lock = lock or nullcontext()
+        self._said = said
         self.focal_mm = focal_mm  # what it last commanded (or the lab's start)
         self._seq = Sequences()
         # The head's record (565 Hz) is taken from the first time a run asks on: a lab
@@ -333,6 +341,9 @@ class ZoomLoop:
         self.policy: ZoomPolicy | None = None  # None: idle
         self._last_cycle_s: float | None = None
         self.zooms = 0
+        self.failed = 0  # zooms the head refused or did not answer, since zoom/auto
+        self.failure: str | None = None  # the newest one's reason
+        self._asked = 0  # zoom/auto queries so far: a zoom answered after one is not this run's
         # The newest record's stamp, and the newest tracking one's (None: none since asked).
         self._newest_s: float | None = None
         self._tracking_s: float | None = None
@@ -347,6 +358,7 @@ class ZoomLoop:
 
     def _auto(self, params: Mapping[str, str]) -> ZoomControlStatus:
         only(params, ("margin", "off", "focal_mm", "hold_s"))
+        self._asked += 1
         if "off" in params:
             self.policy = None
         else:
@@ -372,6 +384,7 @@ class ZoomLoop:
             self._window.clear()
             self.estimate = None
             self._newest_s = self._tracking_s = None
+            self.failed, self.failure = 0, None
         return self.status(self._last_cycle_s or 0.0)
 
     def status(self, now_s: float, goal_mm: float | None = None) -> ZoomControlStatus:
@@ -383,32 +396,58 @@ class ZoomLoop:
             focal_mm=self.focal_mm, goal_focal_mm=goal_mm, zooms=self.zooms,
             amplitude_deg=e.amplitude_deg if e else None, freq_hz=e.freq_hz if e else None,
             velocity_dps=e.velocity_dps if e else None,
-            seen_error_deg=e.seen_error_deg if e else None)
+            seen_error_deg=e.seen_error_deg if e else None, failed=self.failed,
+            failure=self.failure)
 
     def cycle(self, now_s: float) -> None:
-        """Take the record that came, and (when active) decide and zoom."""
+        """Take the record that came, and (when active) decide and zoom: the decision under
+        the lock, the zoom's wait for the head outside it (zoom/auto is answered meanwhile)."""
         with self._lock:
-            self._cycle(now_s)
+            decided = self._cycle(now_s)
+            asked = self._asked
+        if decided is None:
+            return
+        goal, focal = decided
+        problem = None
+        try:
+            self.bus.ask(self.keys.head_zoom, {"focal_mm": repr(focal)},
+                         timeout_s=ZOOM_ANSWER_S)
+        except QueryError as exc:  # refused, or not answered in time: said, and on we go
+            problem = f"the head did not zoom to {focal:g} mm: {exc}"
+        with self._lock:
+            if asked != self._asked:  # a run started or stopped it meanwhile
+                return
+            if problem is None:
+                self.focal_mm = focal
+                self.zooms += 1
+            else:
+                self.failed += 1
+                self.failure = problem
+            self.bus.publish(self.keys.zoom_status, self.status(now_s, goal))
+        if problem is not None and self._said is not None:
+            self._said(problem)
 
-    def _cycle(self, now_s: float) -> None:
+    def _cycle(self, now_s: float) -> tuple[float, float] | None:
+        """The goal and the focal length to command now, if one is to be (else the status
+        is published here)."""
         elapsed_s = CYCLE_S if self._last_cycle_s is None else now_s - self._last_cycle_s
         self._last_cycle_s = now_s
         if self._records is None:
-            return
+            return None
         for record in messages(self._records.all()):
             self._newest_s = record.stamp_s
             if record.tracking:
                 self._tracking_s = record.stamp_s
             self._window.add(record)
         if self.policy is None:
-            return
+            return None
         if self._hold_until_s is None:
             self._hold_until_s = now_s + self._hold_s
         if now_s < self._hold_until_s:
             self._window.clear()
             self._newest_s = self._tracking_s = None
             self.bus.publish(self.keys.zoom_status, self.status(now_s))
-            return
+            return None
         # A target the head has lost is looked for at the widest focal length, at once.
         lost = (self._newest_s is not None and self._tracking_s is not None
                 and self._newest_s - self._tracking_s > LOST_AFTER_S)
@@ -418,10 +457,9 @@ class ZoomLoop:
         if goal is not None:
             focal = self.policy.next_focal_mm(goal, self.focal_mm, now_s, elapsed_s)
             if focal is not None:
-                self.bus.ask(self.keys.head_zoom, {"focal_mm": repr(round(focal, 3))})
-                self.focal_mm = round(focal, 3)
-                self.zooms += 1
+                return goal, round(focal, 3)
         self.bus.publish(self.keys.zoom_status, self.status(now_s, goal))
+        return None
 
     def _goal(self, now_s: float) -> float | None:
         """The focal length the motion allows (None: too little record): the model's

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from protocol.messages import SessionInfo, WorldStatus
+from protocol.messages import SessionInfo, WorldStatus, ZoomControlStatus
 from services.experiment import status_window
 from services.outcome import (
     WorldTiming,
@@ -12,6 +12,7 @@ from services.outcome import (
     recording_problems,
     world_ready_problems,
     world_run_problems,
+    zoom_problems,
 )
 
 DT_S = 1 / 565
@@ -120,3 +121,34 @@ def test_a_virtual_run_whose_camera_never_finds_the_target_fails(tmp_path: Path)
     assert "never acquired" in done.reason
     assert done.session is not None and done.session.state == "failed"
     assert "never acquired" in done.session.reason
+
+
+def _decided(stamp_s: float, *, failed: int = 0, active: bool = True) -> ZoomControlStatus:
+    return ZoomControlStatus(stamp_s=stamp_s, seq=0, active=active, margin=0.7, focal_mm=40.0,
+                             zooms=3, failed=failed,
+                             failure="the head did not zoom to 40 mm: nobody answered "
+                                     "fixlab/head/zoom within 0.5 s" if failed else None)
+
+
+def test_a_zoom_controller_that_decided_all_along_passes() -> None:
+    decisions = [(10.0 + 0.1 * i, _decided(0.1 * i)) for i in range(101)]
+    assert zoom_problems(decisions, 10.0, 20.05) == []
+    # Decisions the run heard 1.5 s late, in a bunch, were still made every 0.1 s.
+    late = [(max(t, 15.0) if 13.5 < t < 15.0 else t, d) for t, d in decisions]
+    assert zoom_problems(late, 10.0, 20.05) == []
+
+
+def test_a_zoom_controller_that_stopped_deciding_or_whose_zooms_failed_fails() -> None:
+    """Issue 17's run: 8.6 s into the motion the head stopped answering head/zoom and the
+    controller's decisions stopped; the run ended "completed"."""
+    decisions = [(10.0 + 0.1 * i, _decided(0.1 * i)) for i in range(87)]
+    (problem,) = zoom_problems(decisions, 10.0, 25.0)
+    assert problem.kind == "zoom" and "decided nothing for 6.4 s from 8.6 s" in problem.text
+    decisions.append((18.7, _decided(8.7, failed=2)))
+    texts = [p.text for p in zoom_problems(decisions, 10.0, 18.8)]
+    assert texts == ["2 of the zoom controller's zooms were not carried out (the head did not "
+                     "zoom to 40 mm: nobody answered fixlab/head/zoom within 0.5 s): the focal "
+                     "length was not the one it decided"]
+    (silent,) = zoom_problems([(5.0, _decided(0.0)), (11.0, _decided(1.0, active=False))],
+                              10.0, 20.0)
+    assert "decided nothing during the motion" in silent.text

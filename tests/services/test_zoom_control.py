@@ -5,7 +5,8 @@ changed, and the settled focal length the one `analysis/zoom` recommends."""
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from analysis.bounds import ramp_error_deg, recommend_zoom, sinusoid_error_deg
 from protocol.codec import decode
 from protocol.keys import Keys
 from protocol.messages import FixationModel, HeadRecord, Optics, ZoomControlStatus
+from services.bus import Reply
 from services.params import QueryError
 from services.virtual import VirtualLab
 from services.zoom_control.core import (
@@ -173,6 +175,39 @@ def test_bad_margins_get_clear_errors() -> None:
     assert refused.value.parameter == "hold_s"
     reply = lab._client.ask(lab.keys.zoom_auto, {"off": "1"})
     assert decode(reply, ZoomControlStatus).active is False
+
+
+def test_a_zoom_waits_for_the_head_unlocked_and_a_head_that_stops_answering_fails_the_run(
+        ) -> None:
+    """Issue 17: mid-run the head's answers to head/zoom stopped coming; the controller held
+    its lock through each zoom's 2 s wait (zoom/auto queries timed out behind it), logged
+    each zoom that timed out, said nothing of them on zoom/status, and the run ended
+    "completed"."""
+    lab = VirtualLab.started()
+    statuses = lab._client.take(lab.keys.zoom_status, ZoomControlStatus)
+    lock = threading.Lock()
+    lab.zoom_loop._lock = lock  # (the live service's; the virtual lab needs none)
+    zoom = lab.network.answers[lab.keys.head_zoom]
+    free: list[bool] = []  # whether the controller's lock was free at each zoom
+
+    def head_zoom(params: Mapping[str, str]) -> Reply:
+        free.append(lock.acquire(blocking=False))
+        if free[-1]:
+            lock.release()
+        if lab.zoom_loop.zooms == 1:  # the head stops answering after the controller's 2nd
+            del lab.network.answers[lab.keys.head_zoom]
+        return zoom(params)
+
+    lab.network.answers[lab.keys.head_zoom] = head_zoom
+    result = lab.run({"kind": "sinusoid", "amplitude_deg": "0.5", "period_s": "1.0",
+                      "cycles": "4"}, focal_mm=24.5, folder=None, name="auto", zoom_margin=0.7)
+    assert len(free) == 3 and all(free), free  # (the run's own zoom, and the controller's two)
+    decided = [m.message for m in statuses.all()]
+    assert lab.zoom_loop.zooms == 2 and decided[-1].failed > 1, decided[-1]
+    assert decided[-1].failure is not None and "nobody answered" in decided[-1].failure
+    assert result.outcome == "failed" and not result.summary.lost
+    assert [p.kind for p in result.problems] == ["zoom"], result.problems
+    assert "zooms were not carried out (the head did not zoom to" in result.reason
 
 
 def test_the_zoom_is_held_until_the_motion_proper_begins() -> None:
