@@ -120,6 +120,10 @@ class HeadConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     # a loaded machine let a -1.4 deg error drive the pan from -1.7 to -8.4 deg, the
     # errors after it to +18.4 deg, and the target was lost for good (soak, 2026-12-18).
     hold_after_s: float = 0.05
+    # Holding this long with the target lost: turn the pan back home (0 deg, where the target
+    # robot parks between motions), where vision finds the target again (0: never). Without
+    # it a lab that lost the target stayed lost, and every later run was refused.
+    home_after_s: float = 2.0
     # The predictive law (services/head/laws.py; its loop in analysis/predictive.py).
     # An alpha-beta estimator on the reconstructed target, once per field. What limits the
     # prediction is the estimator's lag, not noise (the NCC's sub-pixel noise is ~0.001 deg,
@@ -151,8 +155,10 @@ class HeadConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
         if not 2 * self.alpha + self.beta < 4:
             raise ValueError("head: the alpha-beta estimator is stable only for "
                              "2 alpha + beta < 4")
-        if not (math.isfinite(self.lead_s) and self.lead_s >= 0):
-            raise ValueError(f"head.lead_s must be >= 0, not {self.lead_s!r}")
+        for name in ("lead_s", "home_after_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"head.{name} must be >= 0, not {value!r}")
 
 
 class RecorderConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):

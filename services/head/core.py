@@ -4,7 +4,9 @@ Each cycle (565 Hz) it takes the latest encoder reading and the latest visual er
 commands a position increment of K_C x visual error (the pan motor turns it into a
 velocity, see protocol.messages.PanCommand). K_V is not a controller gain: it is what the
 optics do to the error before the controller sees it. With no fresh visual error for
-`hold_after_s`, or the target reported lost, it commands nothing (0) and says so.
+`hold_after_s`, or the target reported lost, it commands nothing (0) and says so; held
+for `home_after_s` with the target lost, it turns the pan back home (0 deg, where the
+target robot parks) until vision finds the target again.
 
 It ignores, and says so, readings that cannot be real (forged, or corrupted on the way):
 an encoder reading that is not a number, beyond the pan axis's stops, or farther from the
@@ -70,16 +72,26 @@ class Command:
     tracking: bool
     visual_error_deg: float
     visual_error_age_s: float
-    event: tuple[str, str] | None  # ("holding" | "tracking", why), when the state changes
+    # ("holding" | "tracking" | "homing", why), when the state changes
+    event: tuple[str, str] | None
+
+
+# Homing: each cycle a share of the pan angle, at most a cap: with the motor's K_A of about
+# 55/s the pan comes home with a time constant of about 0.45 s, at most about 11 deg/s.
+HOME_SHARE_PER_CYCLE = 0.04
+HOME_MAX_INCREMENT_DEG = 0.2
 
 
 class HeadController:
-    def __init__(self, *, K_C: float, hold_after_s: float,
+    def __init__(self, *, K_C: float, hold_after_s: float, home_after_s: float = 0.0,
                  plausible: Plausible | None = None, law: ControlLaw | None = None) -> None:
         self.K_C = K_C
         self.law: ControlLaw = law or ProportionalLaw(K_C)
         self.laws: dict[str, ControlLaw] = {self.law.name: self.law}  # what head/law may choose
         self.hold_after_s = hold_after_s
+        self.home_after_s = home_after_s
+        self._lost_since_s: float | None = None  # holding with the target lost, since
+        self._homing = False
         self.plausible = plausible or Plausible()
         self.pan_deg = 0.0
         self._encoder_s: float | None = None  # when the last reading was taken
@@ -91,6 +103,7 @@ class HeadController:
     def from_config(cls, config: ServiceConfig) -> HeadController:
         laws = {name: law_from_config(config, name) for name in HEAD_LAWS}
         controller = cls(K_C=config.head.K_C, hold_after_s=config.head.hold_after_s,
+                         home_after_s=config.head.home_after_s,
                          plausible=Plausible.from_config(config), law=laws[config.head.law])
         controller.laws = laws
         return controller
@@ -156,9 +169,36 @@ class HeadController:
         increment_deg = (self.law.command(now_s, self.pan_deg, value, self._error_received_s,
                                           error.stamp_s if error is not None else None)
                          if tracking else 0.0)
+        homing_event = self._home(now_s, lost=error is not None and error.lost)
+        if homing_event is not None:
+            event = event or homing_event
+        if self._homing:
+            increment_deg = -max(-HOME_MAX_INCREMENT_DEG, min(
+                HOME_MAX_INCREMENT_DEG, HOME_SHARE_PER_CYCLE * self.pan_deg))
         return Command(increment_deg=increment_deg, tracking=tracking,
                        visual_error_deg=value, visual_error_age_s=age_s if error else 0.0,
                        event=event)
+
+
+    def _home(self, now_s: float, *, lost: bool) -> tuple[str, str] | None:
+        """Start homing once the target has been lost for home_after_s (while holding),
+        stop when tracking resumes; the event when that changes."""
+        if self._tracking or not lost:
+            self._lost_since_s = None
+            if self._homing:
+                self._homing = False
+                if not self._tracking:  # (tracking says so itself)
+                    return ("holding", "homing ended: the target is no longer reported lost")
+            return None
+        if self._lost_since_s is None:
+            self._lost_since_s = now_s
+        if (not self._homing and self.home_after_s > 0
+                and now_s - self._lost_since_s >= self.home_after_s):
+            self._homing = True
+            return ("homing", f"the target lost for {now_s - self._lost_since_s:.1f} s: turning "
+                              f"the pan from {self.pan_deg:.1f} deg back home (0 deg), where "
+                              "the target robot parks")
+        return None
 
 
 def head_record(command: Command, pan_deg: float, stamp_s: float, seq: int) -> HeadRecord:
