@@ -10,7 +10,8 @@ for the user (an empty list: nothing wrong).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from itertools import pairwise
 
@@ -82,6 +83,7 @@ class WorldTiming:
     slips: int
     fields: int  # published
     fields_dropped: int
+    refused: dict[str, int] = dataclasses.field(default_factory=dict)  # commands, by kind
 
     @classmethod
     def between(cls, first: WorldStatus, last: WorldStatus) -> WorldTiming:
@@ -90,7 +92,8 @@ class WorldTiming:
                    real_time_factor=(last.sim_time_s - first.sim_time_s) / wall_s
                    if wall_s > 0 else 0.0,
                    slips=last.slips - first.slips, fields=last.fields - first.fields,
-                   fields_dropped=last.fields_dropped - first.fields_dropped)
+                   fields_dropped=last.fields_dropped - first.fields_dropped,
+                   refused=commands_refused(first, last))
 
     def __str__(self) -> str:
         return (f"renderer {self.renderer} ({self.renderer_reason}), real-time factor "
@@ -155,7 +158,29 @@ def world_run_problems(timing: WorldTiming | None, limits: RunLimits = DEFAULT_L
                                 f"{total} camera fields during the run "
                                 f"({100 * timing.fields_dropped / total:.1f} %, at most "
                                 f"{100 * limits.max_fields_dropped_fraction:g} % allowed)"))
-    return problems
+    return problems + refusal_problems(timing.refused)
+
+
+def commands_refused(first: WorldStatus, last: WorldStatus) -> dict[str, int]:
+    """The commands the world refused between two of its status messages, by kind."""
+    return {kind: n - first.refused.get(kind, 0) for kind, n in last.refused.items()
+            if n > first.refused.get(kind, 0)}
+
+
+# What a refused command of each kind leaves undone.
+REFUSED_MEANS = {"arc": "of the target robot's arc setpoints: the target did not move as "
+                        "planned",
+                 "pan": "of the head's pan commands: the pan did not do what the loop asked",
+                 "zoom": "zoom commands: the lens did not do what the run asked"}
+
+
+def refusal_problems(refused: Mapping[str, int]) -> list[Problem]:
+    """A run in which the world refused commands (beyond the arm's reach or rates, the
+    lens, the motor; a flood or a second sender) did not carry out what it planned, in
+    either engine (`refused`: by kind, during the motion; commands_refused)."""
+    return [Problem("refused", f"the world refused {n} {REFUSED_MEANS.get(kind, kind)} "
+                               "(world/events says why)")
+            for kind, n in sorted(refused.items()) if n > 0]
 
 
 def acquisition_problems(acquired: bool) -> list[Problem]:
@@ -204,8 +229,9 @@ def zoom_problems(decisions: Sequence[tuple[float, ZoomControlStatus]], began_s:
     last = during[-1][1]
     if last.failed:
         problems.append(Problem("zoom", f"{last.failed} of the zoom controller's zooms were "
-                                f"not carried out ({last.failure}): the focal length was not "
-                                "the one it decided"))
+                                f"refused or not answered in time by the head (the last: "
+                                f"{last.failure}): the focal length was not known to be the "
+                                "one it decided"))
     return problems
 
 

@@ -4,12 +4,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from msgspec.structs import replace as msgspec_replace
+
 from protocol.messages import SessionInfo, WorldStatus, ZoomControlStatus
 from services.experiment import status_window
 from services.outcome import (
     WorldTiming,
     acquisition_problems,
+    commands_refused,
     recording_problems,
+    refusal_problems,
     world_ready_problems,
     world_run_problems,
     zoom_problems,
@@ -146,9 +150,44 @@ def test_a_zoom_controller_that_stopped_deciding_or_whose_zooms_failed_fails() -
     assert problem.kind == "zoom" and "decided nothing for 6.4 s from 8.6 s" in problem.text
     decisions.append((18.7, _decided(8.7, failed=2)))
     texts = [p.text for p in zoom_problems(decisions, 10.0, 18.8)]
-    assert texts == ["2 of the zoom controller's zooms were not carried out (the head did not "
-                     "zoom to 40 mm: nobody answered fixlab/head/zoom within 0.5 s): the focal "
-                     "length was not the one it decided"]
+    assert texts == ["2 of the zoom controller's zooms were refused or not answered in time "
+                     "by the head (the last: the head did not zoom to 40 mm: nobody answered "
+                     "fixlab/head/zoom within 0.5 s): the focal length was not known to be the "
+                     "one it decided"]
     (silent,) = zoom_problems([(5.0, _decided(0.0)), (11.0, _decided(1.0, active=False))],
                               10.0, 20.0)
     assert "decided nothing during the motion" in silent.text
+
+
+def test_commands_the_world_refused_during_the_motion_fail_the_run() -> None:
+    first = status(0.0, steps=0)
+    refused = msgspec_replace(status(10.0, steps=5650, fields=600),
+                              refused={"arc": 20, "pan": 3})
+    assert commands_refused(first, refused) == {"arc": 20, "pan": 3}
+    texts = [p.text for p in world_run_problems(WorldTiming.between(first, refused))]
+    assert texts == [
+        "the world refused 20 of the target robot's arc setpoints: the target did not move "
+        "as planned (world/events says why)",
+        "the world refused 3 of the head's pan commands: the pan did not do what the loop "
+        "asked (world/events says why)"]
+    # Refusals before the run (counted since the world started) are not the run's.
+    assert commands_refused(refused, refused) == {}
+    assert refusal_problems({}) == []
+
+
+def test_a_virtual_run_whose_world_refuses_the_robots_setpoints_fails(tmp_path: Path) -> None:
+    # A world whose arm turns slower than the robot plans for (two hosts configured apart):
+    # the robot's motion passes its own check, the world refuses its setpoints mid-motion,
+    # and the run must not say "completed".
+    from protocol.config import ServiceConfig
+    from services.virtual import VirtualLab
+
+    lab = VirtualLab(ServiceConfig())
+    world = lab.world_loop.world
+    world._speed_rad_s = world._speed_rad_s * 0.2  # type: ignore[attr-defined]
+    lab.advance(1.0)
+    done = lab.run({"kind": "sinusoid", "amplitude_deg": "5.0", "period_s": "1.0",
+                    "cycles": "2"}, focal_mm=24.5, folder=tmp_path, name="refused")
+    assert done.outcome == "failed"
+    assert "refused" in done.reason and "arc setpoints" in done.reason
+    assert done.session is not None and done.session.state == "failed"

@@ -207,7 +207,8 @@ def test_a_zoom_waits_for_the_head_unlocked_and_a_head_that_stops_answering_fail
     assert decided[-1].failure is not None and "nobody answered" in decided[-1].failure
     assert result.outcome == "failed" and not result.summary.lost
     assert [p.kind for p in result.problems] == ["zoom"], result.problems
-    assert "zooms were not carried out (the head did not zoom to" in result.reason
+    assert "zooms were refused or not answered in time by the head (the last: the head did " \
+           "not zoom to" in result.reason
 
 
 def test_the_zoom_is_held_until_the_motion_proper_begins() -> None:
