@@ -59,8 +59,8 @@ DEFAULT_LIMITS = RunLimits()
 @dataclass(frozen=True, slots=True)
 class Problem:
     """One reason a run did not measure what it claims. `kind` says what failed: "timing"
-    (the world behind real time: worth one retry on a loaded machine), "acquisition",
-    "recording", "motion", "zoom"."""
+    (the world behind real time, the zoom controller's decisions stalled: worth one retry on
+    a loaded machine), "acquisition", "recording", "motion", "zoom"."""
 
     kind: str
     text: str
@@ -213,16 +213,13 @@ def zoom_problems(decisions: Sequence[tuple[float, ZoomControlStatus]], began_s:
         return [Problem("zoom", "the zoom controller decided nothing during the motion (no "
                         "active zoom/status): the run did not zoom as it claims")]
     problems = []
-    # Between decisions, the controller's own stamps (a late arrival here is not a silence
-    # there); at the motion's ends, arrivals. Times are said from the motion's start.
-    first_s, last_s = during[0][0], during[-1][0]
-    to_arrival_s = first_s - during[0][1].stamp_s
-    silences = [(first_s - began_s, began_s), (over_s - last_s, last_s)] + [
-        (b.stamp_s - a.stamp_s, a.stamp_s + to_arrival_s)
-        for a, b in pairwise(d for _, d in during)]
-    silence_s, after_s = max(silences)
-    if silence_s > limits.max_zoom_silence_s:
-        problems.append(Problem("zoom", f"the zoom controller decided nothing for "
+    # When it decided, on its own clock (a decision heard late was not made late), put on
+    # the arrivals' clock by the least delayed of them.
+    to_arrival_s = min(t - d.stamp_s for t, d in during)
+    decided_s = [began_s, *(d.stamp_s + to_arrival_s for _, d in during), over_s]
+    silence_s, after_s = max((b - a, a) for a, b in pairwise(decided_s))
+    if silence_s > limits.max_zoom_silence_s:  # (load starving it: worth a retry)
+        problems.append(Problem("timing", f"the zoom controller decided nothing for "
                                 f"{silence_s:.1f} s from {after_s - began_s:.1f} s into the "
                                 f"motion (it decides every 0.1 s; at most "
                                 f"{limits.max_zoom_silence_s:g} s allowed)"))

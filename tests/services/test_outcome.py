@@ -147,13 +147,14 @@ def test_a_zoom_controller_that_stopped_deciding_or_whose_zooms_failed_fails() -
     controller's decisions stopped; the run ended "completed"."""
     decisions = [(10.0 + 0.1 * i, _decided(0.1 * i)) for i in range(87)]
     (problem,) = zoom_problems(decisions, 10.0, 25.0)
-    assert problem.kind == "zoom" and "decided nothing for 6.4 s from 8.6 s" in problem.text
+    assert problem.kind == "timing" and "decided nothing for 6.4 s from 8.6 s" in problem.text
     decisions.append((18.7, _decided(8.7, failed=2)))
-    texts = [p.text for p in zoom_problems(decisions, 10.0, 18.8)]
-    assert texts == ["2 of the zoom controller's zooms were refused or not answered in time "
-                     "by the head (the last: the head did not zoom to 40 mm: nobody answered "
-                     "fixlab/head/zoom within 0.5 s): the focal length was not known to be the "
-                     "one it decided"]
+    problems = zoom_problems(decisions, 10.0, 18.8)
+    assert [p.kind for p in problems] == ["zoom"]
+    assert [p.text for p in problems] == [
+        "2 of the zoom controller's zooms were refused or not answered in time by the head "
+        "(the last: the head did not zoom to 40 mm: nobody answered fixlab/head/zoom within "
+        "0.5 s): the focal length was not known to be the one it decided"]
     (silent,) = zoom_problems([(5.0, _decided(0.0)), (11.0, _decided(1.0, active=False))],
                               10.0, 20.0)
     assert "decided nothing during the motion" in silent.text
