@@ -220,7 +220,7 @@ def zoom_problems(decisions: Sequence[tuple[float, ZoomControlStatus]], began_s:
     silence_s, after_s = max((b - a, a) for a, b in pairwise(decided_s))
     if silence_s > limits.max_zoom_silence_s:  # (load starving it: worth a retry)
         problems.append(Problem("timing", f"the zoom controller decided nothing for "
-                                f"{silence_s:.1f} s from {after_s - began_s:.1f} s into the "
+                                f"{silence_s:.2f} s from {after_s - began_s:.1f} s into the "
                                 f"motion (it decides every 0.1 s; at most "
                                 f"{limits.max_zoom_silence_s:g} s allowed)"))
     last = during[-1][1]

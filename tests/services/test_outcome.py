@@ -147,7 +147,7 @@ def test_a_zoom_controller_that_stopped_deciding_or_whose_zooms_failed_fails() -
     controller's decisions stopped; the run ended "completed"."""
     decisions = [(10.0 + 0.1 * i, _decided(0.1 * i)) for i in range(87)]
     (problem,) = zoom_problems(decisions, 10.0, 25.0)
-    assert problem.kind == "timing" and "decided nothing for 6.4 s from 8.6 s" in problem.text
+    assert problem.kind == "timing" and "decided nothing for 6.40 s from 8.6 s" in problem.text
     decisions.append((18.7, _decided(8.7, failed=2)))
     problems = zoom_problems(decisions, 10.0, 18.8)
     assert [p.kind for p in problems] == ["zoom"]
