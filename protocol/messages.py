@@ -154,6 +154,9 @@ class WorldStatus(Message, frozen=True, kw_only=True):
     step_late: Durations = msgspec.field(default_factory=Durations)
     head_to_world: Durations = msgspec.field(default_factory=Durations)
     clock: ClockSetting = msgspec.field(default_factory=ClockSetting)
+    # Since start: the commands the world refused, by kind (arc, pan, zoom; WorldEvent says
+    # each): a run in which it refused any did not carry out what it planned.
+    refused: dict[str, int] = msgspec.field(default_factory=dict)
 
 
 class HeadStatus(Message, frozen=True, kw_only=True):

@@ -52,7 +52,12 @@ from protocol.messages import (
 from services import plans
 from services.bus import Reply, Sample
 from services.head.core import HeadController, HeadLoop
-from services.outcome import recording_problems, zoom_problems
+from services.outcome import (
+    commands_refused,
+    recording_problems,
+    refusal_problems,
+    zoom_problems,
+)
 from services.params import QueryError
 from services.plans import SETTLE_S, Followed, OpenSession, PlanStep, RunStep, run_plan
 from services.recorder.recording import Recording, SessionRecorder
@@ -310,7 +315,7 @@ class VirtualLab:
             wall_s=now_s, steps=loop.steps, slips=0, fields=loop.fields, fields_dropped=0,
             late_s=late_s, render_s=[], stamp_s=world_clock.now_s(), seq=0,
             head_to_world=loop.head_to_world.snapshot(), clock=clock_setting(world_clock),
-            pan_saturated_steps=loop.pan_saturated_steps)
+            pan_saturated_steps=loop.pan_saturated_steps, refused=loop.intake.refused)
         head_clock, vision_clock = self.clocks["head-controller"], self.clocks["vision"]
         return (self.head_loop.status(head_clock.now_s(), clock_setting(head_clock)),
                 self.vision_loop.status(vision_clock.now_s(), clock_setting(vision_clock)),
@@ -445,9 +450,12 @@ class VirtualLab:
         self._timing = session_timing("virtual", head=(h0, h1), vision=(v0, v1),
                                       world=(w0, w1))
         result = dataclasses.replace(result, timing=self._timing)
-        # (virtual time never falls behind: the recording is all the engine checks)
-        observed = [] if self._session is None else recording_problems(
-            self._session, self._ended_early(self._session), recorder_alive=True)
+        # (virtual time never falls behind: the world's refusals and the recording are what
+        # the engine checks)
+        observed = refusal_problems(commands_refused(w0, w1))
+        if self._session is not None:
+            observed += recording_problems(self._session, self._ended_early(self._session),
+                                           recorder_alive=True)
         if self._zooming:  # (the client's clock is the time line's)
             observed += zoom_problems(
                 [(r.received_s, r.message) for r in self._zoom_decisions.all()],

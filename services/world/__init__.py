@@ -246,7 +246,8 @@ class WorldRunner:
                     late_s=_drain(stats.window_late_s), render_s=_drain(stats.window_render_s),
                     stamp_s=stamp_s, seq=seq, head_to_world=self.loop.head_to_world.snapshot(),
                     clock=clock_setting(self.context.clock),
-                    pan_saturated_steps=self.loop.pan_saturated_steps)
+                    pan_saturated_steps=self.loop.pan_saturated_steps,
+                    refused=self.loop.intake.refused)
                 self.context.publish(keys.world_status, status)
                 # Said when it starts and when it ends, not every second.
                 now_behind = status.window_real_time_factor < 0.95

@@ -5,8 +5,8 @@ by the real-time world service and the virtual-time runner so both say the same 
 from __future__ import annotations
 
 import math
-from collections import deque
-from collections.abc import Callable, Sequence
+from collections import Counter, deque
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
 
@@ -201,7 +201,7 @@ class CommandIntake:
 
     def __init__(self, world: SteppedBackend) -> None:
         self.world = world
-        self.refused = 0  # every refused command, reported or not
+        self.refused: Counter[str] = Counter()  # every refused command by kind, reported or not
         self._gates = {"pan": _RateGate(world.dt_s), "arc": _RateGate(world.dt_s)}
         self._throttle = Throttle(first=3, interval_s=1.0)
         self._events: list[tuple[str, str]] = []
@@ -246,13 +246,13 @@ class CommandIntake:
             if was:
                 self._events.append(("resumed", f"{kind} commands back to one sender"))
             if gate.over_rate and commands:  # refused, the last valid one held
-                self.refused += len(commands)
+                self.refused[kind] += len(commands)
                 self._refusal(kind, f"{len(commands)} {kind} commands refused: more than one "
                                     f"a physics step ({1 / self.world.dt_s:.0f} Hz) on average, "
                                     f"beyond a {FLOOD_BURST_S:g} s burst")
                 return "excess"
             return ""
-        self.refused += len(commands)
+        self.refused[kind] += len(commands)
         if not was:
             held = " and holding the pan at rest" if kind == "pan" else ""
             self._events.append(("refused", f"{kind} commands arriving from more than one "
@@ -267,7 +267,7 @@ class CommandIntake:
             check_fields(message)
             command()
         except CommandRefused as exc:
-            self.refused += 1
+            self.refused[kind] += 1
             self._refusal(kind, str(exc))
 
     def _refusal(self, kind: str, detail: str) -> None:
@@ -383,8 +383,8 @@ class WorldHealth:
     def report(self, *, wall_s: float, steps: int, slips: int, fields: int,
                fields_dropped: int, late_s: Sequence[float], render_s: Sequence[float],
                stamp_s: float, seq: int, head_to_world: Durations | None = None,
-               clock: ClockSetting | None = None, pan_saturated_steps: int = 0
-               ) -> WorldStatus:
+               clock: ClockSetting | None = None, pan_saturated_steps: int = 0,
+               refused: Mapping[str, int] | None = None) -> WorldStatus:
         for late in late_s:
             self._step_late.add(late)
         window_s = wall_s - self._last_s
@@ -404,4 +404,4 @@ class WorldHealth:
             fields_dropped=fields_dropped, pan_saturated_steps=pan_saturated_steps,
             step_late_ms_p99=percentile(late_s, 0.99) * 1000.0 if late_s else 0.0,
             step_late=self._step_late.snapshot(), head_to_world=head_to_world or Durations(),
-            clock=clock or ClockSetting())
+            clock=clock or ClockSetting(), refused=dict(refused or {}))

@@ -13,7 +13,14 @@ import zenoh
 
 from protocol.codec import decode, encode
 from protocol.keys import Keys
-from protocol.messages import ArcSetpoint, EncoderSample, PanCommand, TruthSample, WorldEvent
+from protocol.messages import (
+    ArcSetpoint,
+    EncoderSample,
+    PanCommand,
+    TruthSample,
+    WorldEvent,
+    WorldStatus,
+)
 from services.client import alive_services, open_client
 from tests.conftest import StartService
 
@@ -29,6 +36,7 @@ class Watch:
         self.truth: list[TruthSample] = []
         self.pan_deg: list[float] = []
         self.events: list[WorldEvent] = []
+        self.status: list[WorldStatus] = []
         self._subscribers = [
             session.declare_subscriber(KEYS.world_truth, lambda s: self._add(
                 self.truth, decode(s.payload.to_bytes(), TruthSample))),
@@ -36,6 +44,8 @@ class Watch:
                 self.pan_deg, decode(s.payload.to_bytes(), EncoderSample).pan_deg)),
             session.declare_subscriber(KEYS.world_events, lambda s: self._add(
                 self.events, decode(s.payload.to_bytes(), WorldEvent))),
+            session.declare_subscriber(KEYS.world_status, lambda s: self._add(
+                self.status, decode(s.payload.to_bytes(), WorldStatus))),
         ]
 
     def _add(self, into: list, item: object) -> None:  # type: ignore[type-arg]
@@ -128,6 +138,9 @@ def test_arc_jumps_and_absurd_velocities_do_not_move_the_arm(
     assert any("15 deg" in r and "50 ms" in r for r in refusals), refusals
     assert any("|velocity| <= 1000" in r for r in refusals), refusals
     assert any("speed limit" in r for r in refusals), refusals
+    # ...and counted on world/status, where a run sees them and fails (services.outcome).
+    watch.wait_for("the count on world/status", lambda: bool(watch.status) and (
+        watch.status[-1].refused.get("arc", 0) >= 3))
     with watch.lock:
         start = len(watch.truth)
     time.sleep(1.0)

@@ -174,7 +174,8 @@ def test_one_sender_beyond_one_command_a_step_has_the_excess_refused(world: SimW
     said = steps(world, intake, round(1.0 / world.dt_s), pans=[pan(0.01)] * 3)
     refusals = [detail for kind, detail in said if kind == "refused"]
     assert refusals and "more than one a physics step" in refusals[0]
-    assert intake.refused > 1000  # of the 1695 sent beyond one a step, after the 0.5 s burst
+    # of the 1695 sent beyond one a step, after the 0.5 s burst
+    assert intake.refused["pan"] > 1000 and set(intake.refused) == {"pan"}
     assert not any("more than one sender" in detail for detail in refusals)
 
 
