@@ -37,6 +37,7 @@ from services.world.core import (
     RendererRefused,
     WorldHealth,
     WorldLoop,
+    WorldTimeStamps,
     choose_renderer,
 )
 from sim.render import SapienRenderer
@@ -135,7 +136,7 @@ class WorldRunner:
         # started 16-27 ms late in the full lab; without, 3.6-5 ms).
         self.loop = WorldLoop(context, context.keys, world, context.clock.now_s,
                               said=self._log)
-        self._epoch_s = 0.0
+        self._stamps = WorldTimeStamps(0.0, context.clock.elapsed)
         self._threads = [threading.Thread(target=self._physics, name="physics", daemon=True),
                          threading.Thread(target=self._render, name="render", daemon=True),
                          threading.Thread(target=self._report, name="status", daemon=True)]
@@ -150,7 +151,7 @@ class WorldRunner:
 
     def stamp(self, world_time_s: float) -> float:
         """The world clock's reading at a moment of world (simulation) time."""
-        return self._epoch_s + self.context.clock.elapsed(world_time_s)
+        return self._stamps.stamp(world_time_s)
 
     def _log(self, kind: str, detail: str) -> None:
         log = self.context.log.warning if kind in ("refused", "field_dropped") else (
@@ -164,7 +165,8 @@ class WorldRunner:
         dt = world.dt_s
         start = time.monotonic()
         self.stats.started_s = start
-        self._epoch_s = self.context.clock.now_s() - world.time_s
+        self._stamps = WorldTimeStamps(self.context.clock.now_s() - world.time_s,
+                                       self.context.clock.elapsed)
         next_s = start
         try:
             while not stop.is_set():
@@ -184,7 +186,7 @@ class WorldRunner:
                 if lag > MAX_LAG_S:  # fell too far behind: resume from now, world time slips
                     self.stats.slips += 1
                     next_s = time.monotonic()
-                    self._epoch_s = self.context.clock.now_s() - world.time_s
+                    self._stamps.resumed(world.time_s, self.context.clock.now_s() - world.time_s)
                 elif lag < 0:
                     sleep_until(next_s)
         except Exception:

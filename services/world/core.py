@@ -185,6 +185,27 @@ def check_fields(message: Message) -> None:
         raise CommandRefused(f"seq {shorten(message.seq)} refused: need 0 <= seq < 2^53")
 
 
+class WorldTimeStamps:
+    """The world clock's reading at a moment of world (simulation) time: an epoch, reset
+    when the physics loop slips (world time resumes from now). A moment is stamped with the
+    epoch it was simulated in: a field exposed before a slip and rendered after it keeps
+    its own time (stamped with the new epoch it lay in the future, after its own readout)."""
+
+    def __init__(self, epoch_s: float, elapsed: Callable[[float], float]) -> None:
+        self._elapsed = elapsed  # the world clock's advance for an advance of world time
+        self._epochs: deque[tuple[float, float]] = deque([(-math.inf, epoch_s)], maxlen=64)
+
+    def resumed(self, world_time_s: float, epoch_s: float) -> None:
+        """World time after `world_time_s` is stamped from `epoch_s` on."""
+        self._epochs.append((world_time_s, epoch_s))
+
+    def stamp(self, world_time_s: float) -> float:
+        for since_s, epoch_s in reversed(self._epochs):
+            if world_time_s > since_s:
+                return epoch_s + self._elapsed(world_time_s)
+        return self._epochs[0][1] + self._elapsed(world_time_s)  # older than kept: the oldest
+
+
 class CommandIntake:
     """Takes the commands that arrived since the last physics step and applies what the
     world can carry out, before the next step; both runners call `apply` once per step and

@@ -108,3 +108,20 @@ def test_health_reports_real_time_slips_and_the_window() -> None:
     assert (second.slips, second.fields_dropped, second.fields) == (3, 12, 70)
     assert second.step_late_ms_p99 == pytest.approx(60.0)
     assert second.render_ms_p50 == pytest.approx(7.0)
+
+
+def test_a_field_exposed_before_a_slip_keeps_its_time_after_it() -> None:
+    """The physics loop slipped at world time 10 s (it resumed 0.3 s late): a field exposed
+    at 9.99 s and rendered after the slip is stamped with the epoch it was simulated in, so
+    its readout stays positive (stamped with the new one it lay 0.3 s in the future, and
+    vision refused it as absurd)."""
+    from services.world.core import WorldTimeStamps
+
+    stamps = WorldTimeStamps(100.0, lambda s: s)
+    assert stamps.stamp(9.99) == pytest.approx(109.99)
+    stamps.resumed(10.0, 100.3)  # now 110.3 on the world clock, world time 10 s
+    assert stamps.stamp(9.99) == pytest.approx(109.99)  # before the slip: its own epoch
+    assert stamps.stamp(10.0) == pytest.approx(110.0)
+    assert stamps.stamp(10.01) == pytest.approx(110.31)  # after: the new one
+    rendered_at_s = 110.305
+    assert rendered_at_s - stamps.stamp(9.99) > 0  # the readout
