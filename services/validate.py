@@ -414,18 +414,15 @@ def _predictive_reason(line: Line, lab: ServiceConfig, difference: float, in_ima
                 "over several fields, a softer turn, so the model's bound is conservative")
     if (line.kind == "sinusoid" and line.freq_hz is not None and line.simulated is not None
             and in_image < -0.10):
-        # This law keeps the error small, so the pan turns nearly as fast as the target:
-        # over one exposure the scene around the plate smears across the template and the
-        # NCC's peak falls where the pan is fastest (not where the error changes fastest).
-        speed_dps = 2 * math.pi * line.freq_hz * line.simulated
-        blur_deg = speed_dps * min(lab.world.exposure_s, 1.0 / lab.world.field_rate_hz)
-        px_per_deg = lab.optics.width_px / (2 * line.half_fov_deg)
+        # Not the pan's blur: a target smeared as at this law's 1 Hz boundary (~33 px an
+        # exposure) still scores above 0.6 at every focal length (tests/services/
+        # test_vision_core.py); the 1 Hz loss once read so was the arm's reach (the world
+        # refused setpoints past it, the plate swung), which the robot now refuses upfront.
         return (f"lost with the error in the image at {peak_deg:.2f} of {line.half_fov_deg:.2f}"
-                f" deg: at the boundary the target, and the pan with it, turn at up to "
-                f"{speed_dps:.0f} deg/s, the scene smears {blur_deg:.1f} deg (~"
-                f"{blur_deg * px_per_deg:.0f} px) within one exposure, and the match scores "
-                f"under the vision's threshold ({lab.vision.score_threshold:g}) in single "
-                "fields: a limit of the vision, not of the loop the model describes")
+                f" deg, short of the field of view: the match scored under the vision's "
+                f"threshold ({lab.vision.score_threshold:g}) in single fields, which the loop "
+                "the model describes does not do (the probe's session says what the field "
+                "held: world/events, the vision's scores)")
     return None
 
 
