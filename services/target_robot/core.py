@@ -367,8 +367,8 @@ def _parse_motion(params: Mapping[str, str]) -> MotionSpec:
         return tuple(query_number({name: piece}, name, allowed=allowed, within=(low, high))
                      for piece in pieces)
 
-    def cycles() -> int:
-        return whole(params, "cycles", within=(1, 100)) if "cycles" in params else 4
+    def cycles(least: int = 1) -> int:
+        return whole(params, "cycles", within=(least, 100)) if "cycles" in params else 4
 
     arc = {"arc_deg", "radius_m"}
     allowed = {"sinusoid": {"kind", "amplitude_deg", "period_s", "cycles", "radius_m"},
@@ -387,7 +387,9 @@ def _parse_motion(params: Mapping[str, str]) -> MotionSpec:
         # arm's 1 Hz reaches ~37 deg, beyond the predictive law's boundary at 24.5 mm).
         return MotionSpec(kind=kind, radius_m=radius,
                           amplitude_deg=number("amplitude_deg", 0.0, 45.0),
-                          period_s=number("period_s", 0.0, 60.0), cycles=cycles())
+                          # Two at least: the first is the transient, and gain and phase are
+                          # fitted to the ones after it (analysis.summary).
+                          period_s=number("period_s", 0.0, 60.0), cycles=cycles(least=2))
     if kind == "ramp":
         return MotionSpec(kind=kind, radius_m=radius,
                           velocity_dps=number("velocity_dps", 0.0, 200.0), arc_deg=arc_deg)

@@ -153,6 +153,8 @@ def test_brake_comes_to_rest(arms: dict[float, ArmKinematics]) -> None:
     ({"kind": "sinusoid", "amplitude_deg": "nan", "period_s": "1"}, "not a number"),
     ({"kind": "sinusoid", "amplitude_deg": "1", "period_s": "1", "cycles": "2.5"},
      "whole number"),
+    ({"kind": "sinusoid", "amplitude_deg": "1", "period_s": "1", "cycles": "1"},
+     "cycles"),  # (the first cycle is left out of the fit: one leaves nothing to measure)
     ({"kind": "ramp", "velocity_dps": "10", "amplitude_deg": "1"}, "unknown parameter"),
 ])
 def test_bad_requests(params: dict[str, str], words: str) -> None:
