@@ -118,13 +118,16 @@ def bench_live(seconds: float, peer_links: bool) -> None:
             cycles = max(2, int(seconds / 5))
             answers = query(session, keys.target_motion + "?kind=sinusoid;amplitude_deg=5;"
                             f"period_s=5;cycles={cycles}", timeout_s=5)
-            assert answers and answers[0].ok, answers
-            steal_before_ms = steal_ms()
-            time.sleep(seconds)
-            stolen_ms = steal_ms() - steal_before_ms
-            for subscriber in subscribers:
-                subscriber.undeclare()
-            session.close()
+            try:
+                if not (answers and answers[0].ok):
+                    raise SystemExit(f"the target robot refused the motion: {answers}")
+                steal_before_ms = steal_ms()
+                time.sleep(seconds)
+                stolen_ms = steal_ms() - steal_before_ms
+            finally:  # (an open session keeps Zenoh's callback threads, and the process, up)
+                for subscriber in subscribers:
+                    subscriber.undeclare()
+                session.close()
         finally:
             fixlab("down")
         head_log = (Path(home) / "logs" / "head-controller.log").read_text()
