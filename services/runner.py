@@ -53,12 +53,14 @@ Mode = Literal["client", "peer", "router"]
 CONNECT_TIMEOUT_MS = 15_000
 # How often a loop service puts Zenoh's new transport threads on SCHED_FIFO.
 TRANSPORT_RECHECK_S = 1.0
-# What a polled inbox holds until taken: a ring, its oldest samples dropped when full. Zenoh's
-# default channel (a 256-sample FIFO) blocks the session's receiving thread when full, and
-# with it everything else that session hears: a zoom controller whose decision took longer
-# than 256 of the head's 565 Hz records (0.45 s) asked head/zoom with the reply queued behind
-# records it could not take while it waited, timed out after 2 s, and did so at every cycle
-# after (issue 17). This holds 14 s of a 565 Hz stream.
+# What a polled inbox holds until taken. Zenoh's channel blocks the session's receiving thread
+# when full, and with it everything else that session hears: with the default 256 samples, a
+# zoom controller whose decision took longer than 256 of the head's 565 Hz records (0.45 s)
+# asked head/zoom with the reply queued behind records it could not take while it waited,
+# timed out after 2 s, and did so at every cycle after (issue 17). This holds 14 s of a
+# 565 Hz stream. (A ring that drops its oldest never blocks, but with one the live zoom
+# controller's decisions came up to 0.5-0.7 s apart at a load of 8-12 and an amplitude step
+# lost the target in 4 runs of 4; with the FIFO, 0.12 s and none of 2 at a load of 11-13.)
 POLLED_CAPACITY = 8192
 
 
@@ -217,14 +219,14 @@ class ServiceContext:
 
     def take(self, key: str, message_type: type[T], *,
              on_arrival: Callable[[], None] | None = None) -> Inbox[T]:
-        """An inbox on `key`. Without `on_arrival` it is polled: samples wait in a ring of
-        POLLED_CAPACITY until taken (a taker that falls behind loses the oldest, said in
-        the log, and never holds up the session), so no callback thread of Zenoh's takes
-        the interpreter from a real-time loop (arrival is stamped when taken). With it, a
+        """An inbox on `key`. Without `on_arrival` it is polled: samples wait in Zenoh's
+        FIFO of POLLED_CAPACITY until taken (a taker that falls that far behind holds up
+        its session, said in the log), so no callback thread of Zenoh's takes the
+        interpreter from a real-time loop (arrival is stamped when taken). With it, a
         callback stamps each arrival on this service's clock and calls `on_arrival`."""
         if on_arrival is None:
             subscriber = self.session.declare_subscriber(
-                key, zenoh.handlers.RingChannel(POLLED_CAPACITY))
+                key, zenoh.handlers.FifoChannel(POLLED_CAPACITY))
             self._declared.append(subscriber)
             return _PolledInbox(self, key, message_type, subscriber)
         inbox: _PushedInbox[T] = _PushedInbox()
@@ -389,10 +391,10 @@ class _PolledInbox(Generic[T]):
             received = self._context._received(sample, self._key, self._type)
             if received is not None:
                 taken.append(received)
-        if count >= POLLED_CAPACITY:  # the ring was full: what came before it was dropped
-            self._context.refusal(f"{self._key} overflow", (
+        if count >= POLLED_CAPACITY:  # it was full: the session heard nothing meanwhile
+            self._context.refusal(f"{self._key} full", (
                 f"{self._key}: {count} samples waited to be taken, the inbox's capacity: "
-                "older ones were dropped"))
+                "this service's session heard nothing more until they were"))
         return taken
 
     def newest(self) -> Received[T] | None:
