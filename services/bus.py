@@ -24,6 +24,9 @@ T_co = TypeVar("T_co", covariant=True)
 
 # How long `ask` waits for a reply unless told.
 ASK_TIMEOUT_S = 2.0
+# The error payload Zenoh itself replies with when no reply came within the timeout (a
+# service's own refusals are ErrorReply JSON).
+ZENOH_TIMEOUT = b"Timeout"
 # A reply: a message (encoded as JSON on the wire) or JSON text already made.
 Reply = msgspec.Struct | str | bytes
 Answer = Callable[[Mapping[str, str]], Reply]

@@ -78,11 +78,6 @@ def error_text(payload: bytes | None) -> str:
     return error_reply(payload).error
 
 
-# The error payload Zenoh itself replies with when no reply came within the timeout (a
-# service's own refusals are ErrorReply JSON).
-ZENOH_TIMEOUT = b"Timeout"
-
-
 def query(session: zenoh.Session, selector: str, *, timeout_s: float = 2.0) -> list[Answer]:
     """All replies to `selector` within timeout_s (an empty list: nobody answered)."""
     answers = []

@@ -43,7 +43,8 @@ from protocol.messages import (
     ZoomControlStatus,
 )
 from services import plans
-from services.client import ZENOH_TIMEOUT, AliveWatcher, error_reply, error_text, query
+from services.bus import ZENOH_TIMEOUT
+from services.client import AliveWatcher, error_reply, error_text, query
 from services.outcome import (
     DEFAULT_LIMITS,
     RunLimits,

@@ -34,6 +34,7 @@ from protocol.messages import ErrorReply
 from services import realtime, security
 from services.bus import (
     ASK_TIMEOUT_S,
+    ZENOH_TIMEOUT,
     Answer,
     Bus,
     Declared,
@@ -308,8 +309,7 @@ class ServiceContext:
                 return reply.ok.payload.to_bytes()
             if reply.err is not None:
                 payload = reply.err.payload.to_bytes()
-                if payload == b"Timeout":  # Zenoh's own when none came in time (a service's
-                    # refusal is an ErrorReply)
+                if payload == ZENOH_TIMEOUT:
                     raise QueryError(f"nobody answered {key} within {timeout_s:g} s")
                 try:
                     refused = decode(payload, ErrorReply)
