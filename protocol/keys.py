@@ -107,7 +107,9 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
             "last second), `real_time_factor` (since start) and `window_real_time_factor` "
             "over `window_s`, `sim_time_s`, `steps`, `slips`, `fields`, `fields_dropped` "
             "(since start), `step_late_ms_p99` (last second), `step_late` and each pan "
-            "command's age when taken (`head_to_world`, since start), its `clock`: WorldStatus",
+            "command's age when taken (`head_to_world`, since start), the commands it refused "
+            "by kind (`refused`, since start: a run during which any were fails), its "
+            "`clock`: WorldStatus",
             "world", ("recorder", *RUN)),
     KeySpec("head_status", "head/status", "pub",
             "the head's timing once a second (head clock), since start: its loop's `period` "
