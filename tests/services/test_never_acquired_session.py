@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import msgspec
 import pytest
 
 from protocol.config import load_config
@@ -20,8 +21,11 @@ def sessions(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path
     """(home, a session that never saw the target, one that tracked it)."""
     home = tmp_path_factory.mktemp("home")
     folder = home / "sessions"
-    blind = VirtualLab(load_config(None))
-    blind.world.motor.pan_deg = 40.0  # the target is 40 deg off a 15 deg field of view
+    # The target 40 deg off a 15 deg field of view, and a head that does not turn home.
+    base = load_config(None)
+    blind = VirtualLab(msgspec.structs.replace(
+        base, head=msgspec.structs.replace(base.head, home_after_s=0.0)))
+    blind.world.motor.pan_deg = 40.0
     blind.advance(1.0)
     never = blind.run(SINE, focal_mm=24.5, folder=folder, name="never")
     seeing = VirtualLab.started(seed=1).run(SINE, focal_mm=24.5, folder=folder, name="seen")
@@ -48,3 +52,15 @@ def test_identification_leaves_it_out_with_a_warning_naming_it(
     warning = next(w for w in ident.warnings if never.stem in w)
     assert "never acquired" in warning
     assert [p.session for p in ident.sinusoids] == [seen.stem]
+
+
+def test_a_run_begun_out_of_view_that_the_head_found_by_turning_home_fails(
+        tmp_path: Path) -> None:
+    """With the head's homing (the default), the 40 deg run finds the target during the
+    motion: it must not say "completed" with a gain measured across the homing."""
+    lab = VirtualLab(load_config(None))
+    lab.world.motor.pan_deg = 40.0
+    lab.advance(1.0)
+    done = lab.run(SINE, focal_mm=24.5, folder=tmp_path, name="homed")
+    assert done.outcome == "failed", done.reason
+    assert "not tracking the target when the motion began" in done.reason
