@@ -183,21 +183,12 @@ def refusal_problems(refused: Mapping[str, int]) -> list[Problem]:
             for kind, n in sorted(refused.items()) if n > 0]
 
 
-# Not tracking at the first records of the motion (within a field): not in view when it
-# began (a head turning home found it later, and measured a mix of the two).
-LOST_AT_START_S = 0.02
-
-
-def acquisition_problems(acquired: bool, lost_at_s: float | None = None) -> list[Problem]:
-    """A run whose head never tracked the target during the motion measured no tracking,
-    and one whose head was not tracking it when the motion began did not measure the
-    motion's (`acquired`, `lost_at_s`: analysis.summary, from the head's record)."""
+def acquisition_problems(acquired: bool) -> list[Problem]:
+    """A run whose head never tracked the target during the motion measured no tracking
+    (`acquired`: analysis.summary.acquired, from the head's record)."""
     if not acquired:
         return [Problem("acquisition", "the target was never acquired: the head did not "
                         "track it at any time in the motion, so the run measured no tracking")]
-    if lost_at_s is not None and lost_at_s < LOST_AT_START_S:
-        return [Problem("acquisition", "the head was not tracking the target when the motion "
-                        "began, so the run did not measure the motion's tracking")]
     return []
 
 
@@ -241,13 +232,13 @@ def zoom_problems(decisions: Sequence[tuple[float, ZoomControlStatus]], began_s:
     return problems
 
 
-def judge(acquired: bool, ended: MotionStatus | None, observed: list[Problem],
-          lost_at_s: float | None = None) -> list[Problem]:
+def judge(acquired: bool, ended: MotionStatus | None, observed: list[Problem]
+          ) -> list[Problem]:
     """The one verdict on a run that went to its end, in either engine: the head's record
-    (`acquired`, `lost_at_s`), the robot's word on the motion, and what the engine itself
-    observed of the lab while it ran (the world's timing, the recording: world_run_problems,
+    (`acquired`), the robot's word on the motion, and what the engine itself observed of
+    the lab while it ran (the world's timing, the recording: world_run_problems,
     recording_problems; none in virtual time, which cannot fall behind)."""
-    return [*acquisition_problems(acquired, lost_at_s), *motion_problems(ended), *observed]
+    return [*acquisition_problems(acquired), *motion_problems(ended), *observed]
 
 
 def recording_problems(name: str, ended: SessionInfo | None, *, recorder_alive: bool

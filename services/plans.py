@@ -299,9 +299,8 @@ def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
             elif isinstance(step, AwaitMotionEnd):
                 assert motion is not None, "a plan starts its motion before following it"
                 followed = engine.follow(motion, focal_mm)
-                summary = followed.result.summary
-                problems = judge(summary.acquired, followed.ended, followed.observed,
-                                 summary.lost_at_s)
+                problems = judge(followed.result.summary.acquired, followed.ended,
+                                 followed.observed)
                 outcome, reason = (("failed", describe(problems)) if problems
                                    else ("completed", ""))
                 result = dataclasses.replace(followed.result, outcome=outcome, reason=reason,

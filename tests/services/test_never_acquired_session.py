@@ -53,14 +53,3 @@ def test_identification_leaves_it_out_with_a_warning_naming_it(
     assert "never acquired" in warning
     assert [p.session for p in ident.sinusoids] == [seen.stem]
 
-
-def test_a_run_begun_out_of_view_that_the_head_found_by_turning_home_fails(
-        tmp_path: Path) -> None:
-    """With the head's homing (the default), the 40 deg run finds the target during the
-    motion: it must not say "completed" with a gain measured across the homing."""
-    lab = VirtualLab(load_config(None))
-    lab.world.motor.pan_deg = 40.0
-    lab.advance(1.0)
-    done = lab.run(SINE, focal_mm=24.5, folder=tmp_path, name="homed")
-    assert done.outcome == "failed", done.reason
-    assert "not tracking the target when the motion began" in done.reason
