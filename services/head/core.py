@@ -179,7 +179,6 @@ class HeadController:
                        visual_error_deg=value, visual_error_age_s=age_s if error else 0.0,
                        event=event)
 
-
     def _home(self, now_s: float, *, lost: bool) -> tuple[str, str] | None:
         """Start homing once the target has been lost for home_after_s (while holding),
         stop when tracking resumes; the event when that changes."""
