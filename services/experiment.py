@@ -349,6 +349,18 @@ class LiveEngine:
     def set_zoom(self, focal_mm: float) -> None:
         _check_lab_ready(self.session, self.keys, self.collector, focal_mm, self.limits)
 
+    def target_in_view(self, within_s: float) -> str | None:
+        collector = self.collector
+        deadline = time.monotonic() + within_s
+        while not collector.target_in_view:
+            if time.monotonic() > deadline:
+                with collector.lock:
+                    return (f" (pan at {collector.truth.values[-1][1]:.1f} deg, target at "
+                            f"{collector.truth.values[-1][0]:.1f} deg)"
+                            if collector.truth.values else "")
+            time.sleep(0.02)
+        return None
+
     def settle(self, duration_s: float) -> None:
         time.sleep(duration_s)
 
@@ -446,7 +458,7 @@ class LiveEngine:
 
 def _check_lab_ready(session: zenoh.Session, keys: Keys, collector: _Collector,
                      focal_mm: float, limits: RunLimits) -> None:
-    """Before a run: the world holds real time, the zoom is set, the target is in view."""
+    """Before a run: the world holds real time, and the zoom is set."""
     # A world a moment behind (a burst of load) gets a few seconds to catch up.
     deadline = time.monotonic() + limits.catch_up_s
     since = time.monotonic() - limits.status_max_age_s
@@ -467,17 +479,6 @@ def _check_lab_ready(session: zenoh.Session, keys: Keys, collector: _Collector,
     while collector.focal_seen != focal_mm:  # wait until the fields have the new zoom
         if time.monotonic() > deadline:
             raise RunError(f"the vision server never reported a {focal_mm:g} mm field", 1)
-        time.sleep(0.02)
-    deadline = time.monotonic() + 2.0
-    while not collector.target_in_view:
-        if time.monotonic() > deadline:
-            with collector.lock:
-                where = (f" (pan at {collector.truth.values[-1][1]:.1f} deg, target at "
-                         f"{collector.truth.values[-1][0]:.1f} deg)"
-                         if collector.truth.values else "")
-            raise RunError(f"refused: the target is not in view{where}: the vision server "
-                           "reports it lost, so the run would measure no tracking", 2,
-                           refused=True)
         time.sleep(0.02)
 
 

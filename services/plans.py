@@ -155,6 +155,14 @@ class SetZoom:
 
 
 @dataclass(frozen=True, slots=True)
+class RequireInView:
+    """Refuse the run unless vision sees the target within `within_s`: a run begun out of
+    view measures no tracking, or tracking found mid-motion (a head turning home)."""
+
+    within_s: float = 2.0
+
+
+@dataclass(frozen=True, slots=True)
 class AutoZoom:
     """Have the zoom controller zoom from `focal_mm` with `margin` once the motion proper
     begins (the robot's move to its start point is not the motion to estimate), or stop
@@ -198,17 +206,19 @@ class CloseSession:
     session this way whatever happened, marked failed, refused or aborted)."""
 
 
-PlanStep = (SetLaw | SetZoom | AutoZoom | Settle | OpenSession | StartMotion | AwaitMotionEnd
-            | CloseSession)
+PlanStep = (SetLaw | SetZoom | RequireInView | AutoZoom | Settle | OpenSession | StartMotion
+            | AwaitMotionEnd | CloseSession)
 SETTLE_S = 0.5
 
 
 def run_plan(run: RunStep, *, record: bool = True, frames: int = 0,
              settle_s: float = SETTLE_S) -> Iterator[PlanStep]:
-    """One run, start to finish: (law,) zoom, settle, record, move, follow, close."""
+    """One run, start to finish: (law,) zoom, target in view, settle, record, move,
+    follow, close."""
     if run.law is not None:
         yield SetLaw(run.law)
     yield SetZoom(run.focal_mm)
+    yield RequireInView()
     yield Settle(settle_s)
     if record:
         yield OpenSession(run.name, run.experiment, frames)
@@ -243,6 +253,10 @@ class Engine(Protocol):
 
     def set_zoom(self, focal_mm: float) -> None:
         """Zoom, and wait for a field at the new focal length."""
+
+    def target_in_view(self, within_s: float) -> str | None:
+        """Wait up to `within_s` for vision to see the target: None once it does, else
+        where the pan and the target are (" (pan at …)", or "" when not known)."""
 
     def settle(self, duration_s: float) -> None:
         """Let the loop run this long."""
@@ -285,6 +299,12 @@ def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
             elif isinstance(step, SetZoom):
                 engine.set_zoom(step.focal_mm)
                 focal_mm = step.focal_mm
+            elif isinstance(step, RequireInView):
+                where = engine.target_in_view(step.within_s)
+                if where is not None:
+                    raise RunError(f"refused: the target is not in view{where}: the vision "
+                                   "server reports it lost, so the run would measure no "
+                                   "tracking", 2, refused=True)
             elif isinstance(step, Settle):
                 engine.settle(step.duration_s)
             elif isinstance(step, AutoZoom):

@@ -155,6 +155,7 @@ class VirtualLab:
                                                   on_arrival=self._on_recorder_status)
         self._session: str | None = None  # the run's session while it records
         self._focal_seen: float | None = None
+        self._target_in_view = False  # from the newest visual error
         self._ended: MotionStatus | None = None
         self._began_s = 0.0  # when the motion was asked for, on the time line
         self._timing_began: tuple[HeadStatus, VisionStatus, WorldStatus] | None = None
@@ -327,6 +328,7 @@ class VirtualLab:
         seen = self._vision_seen.newest()
         if seen is not None:
             self._focal_seen = seen.message.focal_mm
+            self._target_in_view = not seen.message.lost
 
     def _on_status(self) -> None:
         for received in self._status.all():
@@ -405,6 +407,12 @@ class VirtualLab:
         self._ask(self.keys.head_zoom, {"focal_mm": repr(focal_mm)}, "zoom")
         if not self._run(lambda: self._focal_seen == focal_mm, self.scheduler.now_s + 3.0):
             raise RunError(f"the vision server never reported a {focal_mm:g} mm field", 1)
+
+    def target_in_view(self, within_s: float) -> str | None:
+        if self._run(lambda: self._target_in_view, self.scheduler.now_s + within_s):
+            return None
+        target_deg, _, pan_deg = self.world.truth()
+        return f" (pan at {pan_deg:.1f} deg, target at {target_deg:.1f} deg)"
 
     def settle(self, duration_s: float) -> None:
         self.advance(duration_s)

@@ -1,5 +1,7 @@
-"""A recorded run that never saw the target (a virtual run whose camera points 40 deg away):
-`fixlab analyze` says so and exits 1, and identification leaves the run out by name."""
+"""A recorded run that never saw the target (a virtual run whose camera points 40 deg away,
+carried out without the plan's in-view check, which refuses such a run): `fixlab analyze`
+says so and exits 1, and identification leaves the run out by name. With the check, the run
+is refused."""
 
 from __future__ import annotations
 
@@ -9,7 +11,9 @@ import msgspec
 import pytest
 
 from protocol.config import load_config
+from services.plans import RequireInView, RunStep, run_plan
 from services.session_analysis import identify_sessions
+from services.target_robot.core import MotionRefused
 from services.virtual import VirtualLab
 from tests.conftest import fixlab
 
@@ -27,7 +31,9 @@ def sessions(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path
         base, head=msgspec.structs.replace(base.head, home_after_s=0.0)))
     blind.world.motor.pan_deg = 40.0
     blind.advance(1.0)
-    never = blind.run(SINE, focal_mm=24.5, folder=folder, name="never")
+    unchecked = (step for step in run_plan(RunStep("never", dict(SINE), 24.5))
+                 if not isinstance(step, RequireInView))
+    never = blind.carry_out(unchecked, folder=folder)
     seeing = VirtualLab.started(seed=1).run(SINE, focal_mm=24.5, folder=folder, name="seen")
     assert never.session is not None and seeing.session is not None
     return home, Path(never.session.path), Path(seeing.session.path)
@@ -53,3 +59,14 @@ def test_identification_leaves_it_out_with_a_warning_naming_it(
     assert "never acquired" in warning
     assert [p.session for p in ident.sinusoids] == [seen.stem]
 
+
+
+def test_a_virtual_run_begun_out_of_view_is_refused(tmp_path: Path) -> None:
+    # With the head turning home, a run begun 40 deg off would find the target mid-motion
+    # and measure its gain across the homing; the plan's in-view check refuses it first.
+    lab = VirtualLab.started(seed=2)
+    lab.world.motor.pan_deg = 40.0
+    lab.advance(0.5)
+    with pytest.raises(MotionRefused, match=r"not in view \(pan at \d+\.\d deg, target at"):
+        lab.run(SINE, focal_mm=24.5, folder=tmp_path, name="off")
+    assert not list(tmp_path.glob("*.mcap"))  # refused before anything was recorded

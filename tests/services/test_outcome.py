@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from msgspec.structs import replace as msgspec_replace
 
 from protocol.messages import SessionInfo, WorldStatus, ZoomControlStatus
@@ -117,10 +118,18 @@ def test_a_virtual_run_whose_camera_never_finds_the_target_fails(tmp_path: Path)
     base = ServiceConfig()
     blind = msgspec.structs.replace(base, vision=msgspec.structs.replace(
         base.vision, score_threshold=0.999))
+    from services.plans import RequireInView, RunStep, run_plan
+    from services.target_robot.core import MotionRefused
+
     lab = VirtualLab(blind)
     lab.advance(1.0)
-    done = lab.run({"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0",
-                    "cycles": "2"}, focal_mm=24.5, folder=tmp_path, name="blind")
+    sine = {"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0", "cycles": "2"}
+    with pytest.raises(MotionRefused, match="the target is not in view"):
+        lab.run(sine, focal_mm=24.5, folder=tmp_path, name="refused")
+    # Carried out without the plan's in-view check, it runs, and the judgement fails it.
+    unchecked = (step for step in run_plan(RunStep("blind", sine, 24.5))
+                 if not isinstance(step, RequireInView))
+    done = lab.carry_out(unchecked, folder=tmp_path)
     assert done.outcome == "failed"
     assert "never acquired" in done.reason
     assert done.session is not None and done.session.state == "failed"

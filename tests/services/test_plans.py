@@ -14,6 +14,7 @@ from services.plans import (
     CloseSession,
     OpenSession,
     PlanError,
+    RequireInView,
     Settle,
     SetZoom,
     StartMotion,
@@ -28,10 +29,10 @@ from services.plans import (
 from services.target_robot.core import MotionRefused, parse_motion
 
 
-def test_a_recorded_run_zooms_settles_records_moves_follows_and_closes() -> None:
+def test_a_recorded_run_zooms_checks_the_view_settles_records_moves_follows_and_closes() -> None:
     run = sinusoid(1.0, 0.8)
     assert list(run_plan(run, frames=4)) == [
-        SetZoom(24.5), Settle(0.5),
+        SetZoom(24.5), RequireInView(), Settle(0.5),
         OpenSession("sinusoid-1deg-0.8s-24.5mm",
                     {**run.params, "focal_mm": "24.5"}, frames=4),
         StartMotion({"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "0.8",
@@ -41,7 +42,7 @@ def test_a_recorded_run_zooms_settles_records_moves_follows_and_closes() -> None
 
 def test_an_unrecorded_run_opens_and_closes_no_session() -> None:
     plan = list(run_plan(ramp(10.0, 39.8), record=False, settle_s=0.0))
-    assert plan == [SetZoom(39.8), Settle(0.0),
+    assert plan == [SetZoom(39.8), RequireInView(), Settle(0.0),
                     StartMotion({"kind": "ramp", "velocity_dps": "10.0", "arc_deg": "20.0"}),
                     AwaitMotionEnd()]
 
