@@ -3,10 +3,12 @@
 A client of its own, in its own process: Zenoh callbacks only keep the newest samples
 (fields thinned as they arrive, ViewRates), and a display thread turns them into what is
 shown (services/view_core.py) and sends it as one batch per field shown (--field-hz).
-Nothing the loop waits for passes through it. Two ways to show it:
+Nothing the loop waits for passes through it. Three ways to show it:
 
-- Rerun's web viewer (default): `rerun --serve-web`, bound to 127.0.0.1, from the rerun-sdk
-  package (works offline); this process logs to it over gRPC. Open http://127.0.0.1:PORT.
+- its own page (default, services/view_web.py): http://127.0.0.1:PORT, drawn with canvas 2D
+  from a Server-Sent-Events stream; it keeps up in a software-rendered browser.
+- `--rerun`: Rerun's web viewer, `rerun --serve-web`, bound to 127.0.0.1, from the rerun-sdk
+  package (works offline); this process logs to it over gRPC. WebGL: for a machine with a GPU.
 - `--foxglove`: Foxglove's WebSocket protocol (foxglove-sdk), for Foxglove's app to connect
   to at ws://127.0.0.1:PORT: the field as foxglove.RawImage, the rest as JSON.
 """
@@ -48,7 +50,11 @@ from protocol.messages import (
 from services.client import AliveWatcher, query
 from services.sessions import hlc_epoch_ns
 from services.view_core import (
+    PLOT_WINDOW_S,
+    STATUS_OVERLAY,
+    STATUS_SHOWN,
     FieldOverlay,
+    Frame,
     HeadHistory,
     Throttle,
     ViewRates,
@@ -61,7 +67,6 @@ from sim.assets import TARGET_PLATE_M
 
 LAB_SERVICES = ("world", "target-robot", "vision", "head-controller", "recorder", "analysis")
 FIELD_WAIT_S = 0.25  # how long a field waits for its match before it is shown without it
-PLOT_WINDOW_S = 20.0  # the span of time the viewer's plots show
 
 
 def _epoch_s(sample: zenoh.Sample) -> float:
@@ -87,21 +92,6 @@ class _Feed:
     records: deque[tuple[float, HeadRecord]] = field(default_factory=lambda: deque(maxlen=5000))
     world: WorldStatus | None = None
     malformed: int = 0
-
-
-@dataclass(frozen=True, slots=True)
-class Frame:
-    """One display tick: what the sinks show."""
-
-    now_epoch_s: float
-    field_image: npt.NDArray[np.uint8] | None
-    field_epoch_s: float | None
-    exposure_end_epoch_s: float | None
-    overlay: FieldOverlay | None
-    records: list[tuple[float, HeadRecord]]  # thinned to plot_hz (epoch s, record)
-    target: list[tuple[float, float]]  # reconstructed (epoch s, deg), thinned
-    status_markdown: str
-    focal_mm: float | None
 
 
 class Sink(Protocol):
@@ -202,6 +192,7 @@ class LabView:
         image = overlay = None
         field_epoch = exposure = None
         focal = None
+        rates_line = ""
         fresh = got is not None and got.meta.seq != self._shown_seq
         if got is not None and fresh and (
                 match is not None or time.monotonic() - got.arrived_s > FIELD_WAIT_S):
@@ -220,12 +211,15 @@ class LabView:
             field_epoch = got.epoch_s
             exposure = exposure_end_epoch_s(got.epoch_s, got.meta)
             focal = got.meta.focal_mm
+            rates_line = self.rates.brief(self.config.world.field_rate_hz,
+                                          got.meta.width_px, got.meta.height_px)
             if image is not None:
                 image = _stamped(image, exposure)
         status = self._status(world, got, match)
         return Frame(now_epoch_s=time.time(), field_image=image, field_epoch_s=field_epoch,
                      exposure_end_epoch_s=exposure, overlay=overlay, records=shown,
-                     target=targets, status_markdown=status, focal_mm=focal)
+                     target=targets, status_markdown=status, focal_mm=focal,
+                     rates_line=rates_line)
 
     def _status(self, world: WorldStatus | None, got: _Field | None,
                 match: VisionError | None) -> str:
@@ -240,10 +234,10 @@ class LabView:
                          f"{fov / 2:.2f}°) · renderer {k.renderer}")
             lines.append(f"**delay** exposure end → this view sent it: {age_ms:.0f} ms "
                          "(the field's stamp is its exposure end, epoch)")
-            lines.append(self.rates.describe(self.config.world.field_rate_hz, k.width_px,
-                                             k.height_px))
-            lines.append("on the field: red the ±FOV/2 frame, yellow the matcher's window "
-                         "(around its last match), green the target found")
+            lines.append(f"**{STATUS_SHOWN}** " + self.rates.describe(
+                self.config.world.field_rate_hz, k.width_px, k.height_px))
+            lines.append(f"**{STATUS_OVERLAY}** red the ±FOV/2 frame, yellow the matcher's "
+                         "window (around its last match), green the target found")
         if match is not None:
             lines.append(f"**match** score {match.score:.2f}, visual error "
                          f"{match.visual_error_deg:+.3f}° {'LOST' if match.lost else ''}")
@@ -255,7 +249,7 @@ class LabView:
             lines.append(f"**world** real time x{world.window_real_time_factor:.2f}, field "
                          f"render {world.render_ms_p50:.1f} ms, slips {world.slips}, fields "
                          f"dropped {world.fields_dropped}")
-        lines.append(f"target reconstructed as pan + error(t+T_V)/K_V, T_V "
+        lines.append(f"**target** reconstructed as pan + error(t+T_V)/K_V, T_V "
                      f"{self.model.T_V_s * 1e3:.0f} ms, K_V {self.model.K_V:g} "
                      f"({self.model_source}) · prefix {self.keys.prefix}")
         return "\n\n".join(lines)
@@ -286,7 +280,7 @@ def _stamped(image: npt.NDArray[np.uint8], exposure_end_epoch_s: float
 _FRAME_RGB, _WINDOW_RGB, _TARGET_RGB = (230, 60, 60), (240, 200, 40), (40, 220, 90)
 
 
-def _with_overlay(image: npt.NDArray[np.uint8], overlay: FieldOverlay | None
+def with_overlay(image: npt.NDArray[np.uint8], overlay: FieldOverlay | None
                   ) -> npt.NDArray[np.uint8]:
     """The shown field as RGB with the overlay drawn in: red the +-FOV/2 frame, yellow the
     matcher's window, green the target found."""
@@ -388,7 +382,7 @@ class RerunSink:
             # text: the viewer shows the newest it has taken in wherever its time cursor is
             # (a software-rendered viewer's cursor, playing rather than following, lagged
             # the data), and keeps only that one.
-            rr.log("camera/field", rr.Image(_with_overlay(frame.field_image, frame.overlay)),
+            rr.log("camera/field", rr.Image(with_overlay(frame.field_image, frame.overlay)),
                    static=True)
         rr.log("status", rr.TextDocument(frame.status_markdown,
                                          media_type=rr.MediaType.MARKDOWN), static=True)
@@ -505,10 +499,22 @@ def run_view(session: zenoh.Session, keys: Keys, sink: Sink, rates: ViewRates, *
     return shown
 
 
-def open_sink(*, foxglove: bool, port: int, grpc_port: int, rates: ViewRates) -> Sink:
-    if foxglove:
+VIEWERS = ("page", "rerun", "foxglove")
+
+
+def open_sink(viewer: str, *, port: int, grpc_port: int, rates: ViewRates,
+              prefix: str) -> Sink:
+    """`viewer` one of VIEWERS: the view's own page (services/view_web.py), Rerun's web
+    viewer, or Foxglove's WebSocket protocol."""
+    if viewer == "foxglove":
         return FoxgloveSink(port)
-    return RerunSink(port, grpc_port, rates)
+    if viewer == "rerun":
+        return RerunSink(port, grpc_port, rates)
+    if viewer == "page":
+        from services.view_web import WebSink  # it imports this module
+
+        return WebSink(port, prefix=prefix)
+    raise ValueError(f"viewer {viewer!r} is not one of {', '.join(VIEWERS)}")
 
 
 def sink_url(sink: Sink) -> str:
@@ -516,13 +522,19 @@ def sink_url(sink: Sink) -> str:
     return url
 
 
-def view_main(session: zenoh.Session, keys: Keys, *, foxglove: bool, port: int,
+def view_main(session: zenoh.Session, keys: Keys, *, viewer: str, port: int,
               grpc_port: int, rates: ViewRates, config: ServiceConfig,
               duration_s: float = math.inf, trace: bool = False) -> int:
     """`fixlab view`: serve until interrupted (Ctrl-C) or duration_s has passed; with
     `trace`, one JSON line per shown field on stdout (when it was exposed and shown)."""
-    sink = open_sink(foxglove=foxglove, port=port, grpc_port=grpc_port, rates=rates)
-    what = "Foxglove (open connection: Foxglove WebSocket)" if foxglove else "Rerun's viewer"
+    try:
+        sink = open_sink(viewer, port=port, grpc_port=grpc_port, rates=rates,
+                         prefix=keys.prefix)
+    except OSError as exc:
+        print(f"fixlab view: cannot serve on 127.0.0.1:{port}: {exc}", file=sys.stderr)
+        return 2
+    what = {"page": "the lab's page", "rerun": "Rerun's viewer",
+            "foxglove": "Foxglove (open connection: Foxglove WebSocket)"}[viewer]
     print(f"fixlab view: {what} at {sink_url(sink)} (lab prefix {keys.prefix}); Ctrl-C ends",
           file=sys.stderr, flush=True)
     stop = threading.Event()

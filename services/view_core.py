@@ -1,15 +1,19 @@
 """What `fixlab view` computes, apart from how it shows it (services/view.py): which samples it
 shows (it shows fewer than the lab sends, so that it never holds the loop back), the field
 shrunk for display with the matcher's window, the found target and the +-FOV/2 frame on it,
-the target reconstructed from the head's record, the head loop's timing, and the delay from
-a field's exposure. Pure: times are passed in, nothing is sent or drawn here.
+the target reconstructed from the head's record, the head loop's timing, the delay from
+a field's exposure, and what the view's own page is sent (PageFeed: each event whole). Pure:
+times are passed in, nothing is sent or drawn here.
 """
 
 from __future__ import annotations
 
+import base64
 import math
+import re
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -18,6 +22,8 @@ from analysis.optics import fov_deg
 from protocol.messages import CameraField, HeadRecord, Optics, VisionError
 
 FloatArray = npt.NDArray[np.float64]
+PLOT_WINDOW_S = 20.0  # the span of time the viewers' plots show
+HEAD_RATE_HZ = 565  # the head loop's rate, as the screen says what it leaves out
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -49,10 +55,17 @@ class ViewRates:
         """What the screen says about what it leaves out."""
         return (f"fields shown: at most {self.field_hz:g} of {field_rate_hz:g} a second, at "
                 f"{width_px // self.field_scale}x{height_px // self.field_scale} of "
-                f"{width_px}x{height_px}; head record plotted at {self.plot_hz:g} Hz of 565; "
+                f"{width_px}x{height_px}; head record plotted at {self.plot_hz:g} Hz of "
+                f"{HEAD_RATE_HZ}; "
                 f"sent to the viewer {self.field_hz:g} times a second, the plots in between "
                 "arrive with the next field (a slow, software-rendered viewer falls behind "
                 "with more)")
+
+    def brief(self, field_rate_hz: float, width_px: int, height_px: int) -> str:
+        """The same in a line: "1 field/s of 59.94, 320x240 of 640x480; ..."."""
+        return (f"{self.field_hz:g} field/s of {field_rate_hz:g}, {width_px // self.field_scale}"
+                f"x{height_px // self.field_scale} of {width_px}x{height_px}; head record "
+                f"{self.plot_hz:g} Hz of {HEAD_RATE_HZ}")
 
 
 class Throttle:
@@ -180,3 +193,111 @@ class HeadHistory:
             return None
         periods_ms = np.diff(t) * 1e3
         return float(np.median(periods_ms)), float(np.percentile(periods_ms, 99))
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One display tick: what the sinks show (services/view.py makes it)."""
+
+    now_epoch_s: float
+    field_image: npt.NDArray[np.uint8] | None
+    field_epoch_s: float | None
+    exposure_end_epoch_s: float | None
+    overlay: FieldOverlay | None
+    records: list[tuple[float, HeadRecord]]  # thinned to plot_hz (epoch s, record)
+    target: list[tuple[float, float]]  # reconstructed (epoch s, deg), thinned
+    status_markdown: str
+    focal_mm: float | None
+    rates_line: str = ""  # ViewRates.brief of the field shown
+
+
+# Labels of status lines the page shows in its own way (its footer, its legend).
+STATUS_SHOWN, STATUS_OVERLAY = "view", "on the field"
+_LABELLED = re.compile(r"^\*\*(.+?)\*\*\s*(.*)$", re.DOTALL)
+
+
+def status_parts(markdown: str) -> list[tuple[str, str]]:
+    """The status text as (label, text) lines: "**head loop** period ..." is ("head loop",
+    "period ..."); a line without a bold label has the label ""."""
+    parts = []
+    for line in markdown.split("\n\n"):
+        if not line.strip():
+            continue
+        labelled = _LABELLED.match(line.strip())
+        parts.append((labelled[1], labelled[2]) if labelled else ("", line.strip()))
+    return parts
+
+
+def _ms(t_s: float) -> float:
+    return round(t_s, 3)
+
+
+def _value(v: float | None) -> float | None:
+    return None if v is None or not math.isfinite(v) else round(v, 4)
+
+
+class PageFeed:
+    """What the view's own page is sent, one event per Frame. Each event is whole: the newest
+    field and the last `window_s` of every plot, so that a browser that connects late, or that
+    is slow and gets only the newest event (the older one dropped), loses nothing but time.
+    The ±FOV/2 of a head record is the one of the field shown before it (as Rerun's plot)."""
+
+    def __init__(self, window_s: float = PLOT_WINDOW_S) -> None:
+        self.window_s = window_s
+        self._head: deque[tuple[float, float, float, float | None]] = deque()
+        self._target: deque[tuple[float, float]] = deque()
+        self._focal: deque[tuple[float, float]] = deque()
+        self._fov_half_deg: float | None = None
+        self._field: dict[str, Any] | None = None
+        self._rates = ""
+        self._seq = 0
+
+    def event(self, frame: Frame, image: bytes | None) -> dict[str, Any]:
+        """The event for `frame`; `image` is its field encoded (JPEG or PNG), None when the
+        frame has no new field (the page keeps showing the last one, and says how old)."""
+        self._seq += 1
+        new_field = False
+        if frame.overlay is not None:
+            self._fov_half_deg = frame.overlay.fov_half_deg
+        if image is not None and frame.exposure_end_epoch_s is not None:
+            new_field = True
+            kind = "png" if image[:4] == b"\x89PNG" else "jpeg"
+            self._field = {
+                "image": f"data:image/{kind};base64," + base64.b64encode(image).decode(),
+                "exposure_end_epoch_s": frame.exposure_end_epoch_s,
+                "field_epoch_s": frame.field_epoch_s,
+                "focal_mm": frame.focal_mm,
+                "fov_half_deg": self._fov_half_deg,
+                "sent_delay_ms": round((frame.now_epoch_s - frame.exposure_end_epoch_s) * 1e3),
+            }
+            if frame.focal_mm is not None:
+                self._focal.append((frame.exposure_end_epoch_s, frame.focal_mm))
+        if frame.rates_line:
+            self._rates = frame.rates_line
+        for t, record in frame.records:
+            self._head.append((t, record.pan_deg, record.visual_error_deg, self._fov_half_deg))
+        self._target.extend(frame.target)
+        oldest = frame.now_epoch_s - self.window_s
+        for rows in (self._head, self._target, self._focal):
+            while rows and rows[0][0] < oldest:
+                rows.popleft()
+        return {
+            "seq": self._seq,
+            "now_epoch_s": frame.now_epoch_s,
+            "window_s": self.window_s,
+            "new_field": new_field,
+            "field": self._field,
+            "rates": self._rates,
+            "status": [list(part) for part in status_parts(frame.status_markdown)
+                       if part[0] not in (STATUS_SHOWN, STATUS_OVERLAY)],
+            "plots": {
+                "head": {"t": [_ms(r[0]) for r in self._head],
+                         "pan_deg": [_value(r[1]) for r in self._head],
+                         "visual_error_deg": [_value(r[2]) for r in self._head],
+                         "fov_half_deg": [_value(r[3]) for r in self._head]},
+                "target": {"t": [_ms(t) for t, _ in self._target],
+                           "target_deg": [_value(v) for _, v in self._target]},
+                "focal": {"t": [_ms(t) for t, _ in self._focal],
+                          "focal_mm": [_value(v) for _, v in self._focal]},
+            },
+        }

@@ -85,9 +85,10 @@ def cmd_view(args: argparse.Namespace) -> int:
         print(f"fixlab view: the lab is down (no router at {endpoint}); start it with "
               "`fixlab up`", file=sys.stderr)
         return 2
+    viewer = "foxglove" if args.foxglove else "rerun" if args.rerun else "page"
     port = args.port or (8765 if args.foxglove else 9090)
     try:
-        return view_main(session, Keys(prefix), foxglove=args.foxglove, port=port,
+        return view_main(session, Keys(prefix), viewer=viewer, port=port,
                          grpc_port=args.grpc_port, rates=rates, config=ServiceConfig(),
                          duration_s=args.duration_s, trace=args.trace)
     finally:
@@ -291,27 +292,36 @@ def add_commands(sub: Subcommands) -> None:
     keys.set_defaults(run=cmd_keys)
 
     view = command(sub, "view", "watch the running lab (or a replay) live in the browser",
-                   "fixlab view", "fixlab view --prefix fixlab-replay",
+                   "fixlab view", "fixlab view --prefix fixlab-replay", "fixlab view --rerun",
                    "fixlab view --foxglove --port 8765",
-                   details="Rerun's web viewer, served on 127.0.0.1 (open the URL it prints): "
+                   details="A page of its own, served on 127.0.0.1 (open the URL it prints): "
                    "the camera field\nwith the matcher's window, the target found and the "
                    "+-FOV/2 frame; pan, reconstructed\ntarget and visual error against time; "
-                   "focal length, loop timing, services alive.\nIt subscribes as a client of "
-                   "its own and shows fewer fields than the lab sends\n(it says how many): it "
-                   "never holds the loop back. --foxglove serves the same over\nFoxglove's "
-                   "WebSocket protocol instead.")
-    view.add_argument("--foxglove", action="store_true",
-                      help="serve Foxglove's WebSocket protocol instead of Rerun's viewer")
+                   "focal length, loop timing, services alive;\nthe delay from the field's "
+                   "exposure to the browser. It subscribes as a client of\nits own and shows "
+                   "fewer fields than the lab sends (it says how many): it never\nholds the "
+                   "loop back. The page draws with canvas 2D, so a browser without a GPU\n"
+                   "keeps up; --rerun shows the same in Rerun's web viewer (WebGL: for a "
+                   "machine\nwith a GPU), --foxglove over Foxglove's WebSocket protocol.")
+    viewer = view.add_mutually_exclusive_group()
+    viewer.add_argument("--rerun", action="store_true",
+                        help="Rerun's web viewer instead of the page (WebGL: on a machine "
+                             "without a GPU it falls minutes behind)")
+    viewer.add_argument("--foxglove", action="store_true",
+                        help="serve Foxglove's WebSocket protocol instead of the page")
     view.add_argument("--port", type=int, default=0,
-                      help="the viewer's port on 127.0.0.1 (default 9090, --foxglove 8765)")
+                      help="the TCP port on 127.0.0.1 of the page (default 9090), of Rerun's "
+                           "viewer with --rerun (9090), of the WebSocket with --foxglove "
+                           "(8765)")
     view.add_argument("--grpc-port", type=int, default=9876,
-                      help="the Rerun gRPC server's port on 127.0.0.1 (default 9876)")
+                      help="with --rerun: the TCP port on 127.0.0.1 of Rerun's gRPC server "
+                           "(default 9876)")
     view.add_argument("--field-hz", type=float, default=ViewRates().field_hz,
                       help="camera fields shown a second, in Hz (default "
                            f"{ViewRates().field_hz:g}, of 59.94)")
     view.add_argument("--field-scale", type=int, default=ViewRates().field_scale,
-                      help="fields shown this many times smaller each way (default "
-                           f"{ViewRates().field_scale})")
+                      help="fields shown this many times smaller each way, a factor "
+                           f"(default {ViewRates().field_scale})")
     view.add_argument("--duration-s", type=float, default=float("inf"),
                       help="end after this long, in s (default: at Ctrl-C)")
     view.add_argument("--trace", action="store_true",

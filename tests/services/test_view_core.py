@@ -1,8 +1,10 @@
 """What `fixlab view` computes: thinning, the shrunk field and its overlay, the target
-reconstructed from the head record, the head loop's period."""
+reconstructed from the head record, the head loop's period, and the events of its own page."""
 
 from __future__ import annotations
 
+import base64
+import json
 import math
 
 import numpy as np
@@ -11,12 +13,17 @@ import pytest
 from analysis.optics import fov_deg
 from protocol.messages import CameraField, HeadRecord, Optics, VisionError
 from services.view_core import (
+    STATUS_OVERLAY,
+    STATUS_SHOWN,
+    Frame,
     HeadHistory,
+    PageFeed,
     Throttle,
     ViewRates,
     exposure_end_epoch_s,
     field_overlay,
     shrink,
+    status_parts,
     template_px,
 )
 
@@ -114,3 +121,84 @@ def test_the_target_is_reconstructed_once_per_stamp_from_the_head_record() -> No
     assert np.max(np.abs(np.array(got) - target(np.array(got_t)))) < 0.02
     p50, p99 = history.period_ms() or (0.0, 0.0)
     assert p50 == pytest.approx(1000 / 565, rel=1e-6) and p99 == pytest.approx(p50)
+
+
+def _record(t_s: float, pan_deg: float, error_deg: float) -> tuple[float, HeadRecord]:
+    return t_s, HeadRecord(stamp_s=t_s - 100.0, seq=0, pan_deg=pan_deg,
+                           visual_error_deg=error_deg, visual_error_age_s=0.0,
+                           increment_deg=0.0, tracking=True)
+
+
+STATUS = ("**services** ● world · ○ DOWN vision\n\n**view** fields shown: at most 1 of "
+          "59.94\n\n**on the field** red the ±FOV/2 frame\n\n**head loop** period p50 "
+          "1.77 ms\n\nno label here")
+
+
+def _frame(now_s: float, *, records: list[tuple[float, HeadRecord]], field: bool,
+           target: list[tuple[float, float]] | None = None) -> Frame:
+    meta = _meta()
+    overlay = (field_overlay(meta, _match(400.0), 380.0, OPTICS, search_margin_deg=2.0,
+                             template_px=20.0, scale=2) if field else None)
+    return Frame(now_epoch_s=now_s,
+                 field_image=np.zeros((240, 320), np.uint8) if field else None,
+                 field_epoch_s=now_s - 0.2 if field else None,
+                 exposure_end_epoch_s=now_s - 0.25 if field else None, overlay=overlay,
+                 records=records, target=target or [], status_markdown=STATUS,
+                 focal_mm=24.5 if field else None,
+                 rates_line=ViewRates().brief(59.94, 640, 480) if field else "")
+
+
+def test_a_page_event_holds_the_field_its_exposure_and_the_plots_as_json() -> None:
+    feed = PageFeed(window_s=20.0)
+    t = 1_800_000_000.0
+    before = feed.event(_frame(t, records=[_record(t - 1.0, 0.5, 0.1)], field=False), None)
+    assert before["field"] is None and not before["new_field"]
+    # No field shown yet: its +-FOV/2 is not known, and not made up.
+    assert before["plots"]["head"]["fov_half_deg"] == [None]
+    jpeg = b"\xff\xd8\xff fake jpeg bytes"
+    event = feed.event(_frame(t + 1.0, records=[_record(t + 0.5, 1.25, -0.2)], field=True,
+                              target=[(t + 0.4, 1.3)]), jpeg)
+    assert event["seq"] == 2 and event["new_field"]
+    field = event["field"]
+    assert field["image"].startswith("data:image/jpeg;base64,")
+    assert base64.b64decode(field["image"].split(",", 1)[1]) == jpeg
+    assert field["exposure_end_epoch_s"] == t + 1.0 - 0.25
+    assert field["sent_delay_ms"] == 250
+    half = fov_deg(24.5, OPTICS.sensor_width_mm) / 2
+    assert field["fov_half_deg"] == pytest.approx(half)
+    head = event["plots"]["head"]
+    assert head["t"] == [t - 1.0, t + 0.5]  # the whole window, not only what is new
+    assert head["pan_deg"] == [0.5, 1.25] and head["visual_error_deg"] == [0.1, -0.2]
+    assert head["fov_half_deg"] == [None, round(half, 4)]
+    assert event["plots"]["target"] == {"t": [t + 0.4], "target_deg": [1.3]}
+    assert event["plots"]["focal"] == {"t": [t + 0.75], "focal_mm": [24.5]}
+    assert event["rates"] == "1 field/s of 59.94, 320x240 of 640x480; head record 25 Hz of 565"
+    # What the page shows elsewhere (its footer, its legend) is not in its status list.
+    assert event["status"] == [["services", "● world · ○ DOWN vision"],
+                               ["head loop", "period p50 1.77 ms"], ["", "no label here"]]
+    json.dumps(event, allow_nan=False)  # strict JSON: the browser's JSON.parse takes it
+
+
+def test_a_page_event_keeps_the_last_field_and_only_the_window() -> None:
+    feed = PageFeed(window_s=20.0)
+    t = 1_800_000_000.0
+    feed.event(_frame(t, records=[_record(t - 0.1, 0.0, 0.0)], field=True), b"\x89PNG...")
+    later = feed.event(_frame(t + 15.0, records=[_record(t + 14.9, 2.0, 0.0)], field=False),
+                       None)
+    assert not later["new_field"]
+    assert later["field"]["exposure_end_epoch_s"] == t - 0.25  # still shown, and how old
+    assert later["field"]["image"].startswith("data:image/png;base64,")
+    assert later["plots"]["head"]["t"] == [t - 0.1, t + 14.9]
+    last = feed.event(_frame(t + 21.0, records=[], field=False), None)
+    assert last["plots"]["head"]["t"] == [t + 14.9]  # older than 20 s: gone
+    assert last["plots"]["focal"]["t"] == []
+    assert last["rates"] == ViewRates().brief(59.94, 640, 480)  # the last field's
+
+
+def test_the_status_text_is_read_as_labelled_lines() -> None:
+    parts = status_parts(STATUS)
+    assert parts[0] == ("services", "● world · ○ DOWN vision")
+    assert (STATUS_SHOWN, "fields shown: at most 1 of 59.94") in parts
+    assert (STATUS_OVERLAY, "red the ±FOV/2 frame") in parts
+    assert parts[-1] == ("", "no label here")
+    assert status_parts("") == []
