@@ -9,10 +9,7 @@ private FIXLAB_HOME, and prints its figures; it asserts nothing.
 from __future__ import annotations
 
 import argparse
-import os
 import re
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -23,20 +20,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench.lab import fixlab, free_endpoint  # noqa: E402
 from protocol.keys import Keys  # noqa: E402
 from services.client import open_client, query  # noqa: E402
-
-
-def free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
-def fixlab(*args: str, home: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO, text=True,
-                          capture_output=True, env={**os.environ, "FIXLAB_HOME": home},
-                          check=True)
 
 
 def main() -> None:

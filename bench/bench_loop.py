@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -29,6 +27,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench import lab  # noqa: E402
+from bench.lab import free_endpoint, head_periods  # noqa: E402
 from protocol.codec import decode  # noqa: E402
 from protocol.keys import Keys  # noqa: E402
 from protocol.messages import HeadRecord, Optics, VisionError  # noqa: E402
@@ -85,16 +85,12 @@ def bench_ncc() -> None:
 
 
 def bench_live(seconds: float, peer_links: bool) -> None:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+    endpoint = free_endpoint()
     keys = Keys()
     with tempfile.TemporaryDirectory() as home:
-        env = {**os.environ, "FIXLAB_HOME": home}
 
         def fixlab(*args: str) -> str:
-            return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO,
-                                  env=env, text=True, capture_output=True, check=True).stdout
+            return lab.fixlab(*args, home=home).stdout
 
         fixlab("up", "--router-endpoint", endpoint, *(() if peer_links else ("--no-peer-links",)))
         try:
@@ -132,16 +128,10 @@ def bench_live(seconds: float, peer_links: bool) -> None:
             fixlab("down")
         head_log = (Path(home) / "logs" / "head-controller.log").read_text()
         world_log = (Path(home) / "logs" / "world.log").read_text()
-    stamps = np.array([s for s, _ in records])
-    periods = np.diff(stamps)
-    nominal = 1 / 565
-    missed = int(np.sum(np.maximum(np.round(periods / nominal) - 1, 0)))
     print("links: " + ("vision, head and world linked directly (Zenoh peers)" if peer_links
                        else "every link through the router"))
     print(f"head loop over {seconds:g} s, all services up and a 5 deg / 5 s sinusoid running: "
-          f"{len(stamps)} records; period p50 {np.median(periods) * 1e3:.3f} ms, p99 "
-          f"{np.percentile(periods, 99) * 1e3:.3f} ms, max {periods.max() * 1e3:.2f} ms; "
-          f"{missed} cycles missed ({100 * missed / (len(stamps) + missed):.2f} %)")
+          + head_periods([s for s, _ in records]))
     latencies = []
     previous = None
     for stamp, value in records:

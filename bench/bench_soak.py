@@ -23,8 +23,6 @@ import argparse
 import calendar
 import csv
 import json
-import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -42,6 +40,8 @@ from mcap.reader import make_reader
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench import lab  # noqa: E402
+from bench.lab import free_endpoint  # noqa: E402
 from protocol.codec import decode  # noqa: E402
 from protocol.messages import SessionTiming  # noqa: E402
 from services.lab import LabState  # noqa: E402
@@ -65,12 +65,6 @@ class RunFigures:
     head_missed: int | None = None
     fields_dropped: int | None = None
     hops_ms: dict[str, tuple[float, float]] = field(default_factory=dict)  # hop: (p50, p99)
-
-
-def free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
 def session_figures(path: Path, name: str, state: str, t0_epoch_s: float) -> RunFigures:
@@ -252,12 +246,10 @@ def main() -> None:
     args = parser.parse_args()
     home = args.keep or Path(tempfile.mkdtemp(prefix="fixlab-soak-"))
     home.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "FIXLAB_HOME": str(home)}
     endpoint = free_endpoint()
 
     def fixlab(*argv: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=REPO,
-                              env=env, text=True, capture_output=True, check=check)
+        return lab.fixlab(*argv, home=home, check=check)
 
     print(fixlab("up", "--router-endpoint", endpoint).stdout.strip().splitlines()[-1])
     t0, t0_epoch_s = time.monotonic(), time.time()
