@@ -51,6 +51,7 @@ from services.client import AliveWatcher, query
 from services.sessions import hlc_epoch_ns
 from services.view_core import (
     PLOT_WINDOW_S,
+    STATUS_DELAY,
     STATUS_OVERLAY,
     STATUS_SHOWN,
     FieldOverlay,
@@ -232,7 +233,7 @@ class LabView:
             age_ms = (time.time() - exposure_end_epoch_s(got.epoch_s, k)) * 1e3
             lines.append(f"**focal length** {k.focal_mm:.1f} mm (FOV {fov:.2f}°, ±FOV/2 "
                          f"{fov / 2:.2f}°) · renderer {k.renderer}")
-            lines.append(f"**delay** exposure end → this view sent it: {age_ms:.0f} ms "
+            lines.append(f"**{STATUS_DELAY}** exposure end → this view sent it: {age_ms:.0f} ms "
                          "(the field's stamp is its exposure end, epoch)")
             lines.append(f"**{STATUS_SHOWN}** " + self.rates.describe(
                 self.config.world.field_rate_hz, k.width_px, k.height_px))

@@ -211,8 +211,8 @@ class Frame:
     rates_line: str = ""  # ViewRates.brief of the field shown
 
 
-# Labels of status lines the page shows in its own way (its footer, its legend).
-STATUS_SHOWN, STATUS_OVERLAY = "view", "on the field"
+# Labels of status lines the page shows in its own way (its footer, its legend, its header).
+STATUS_SHOWN, STATUS_OVERLAY, STATUS_DELAY = "view", "on the field", "delay"
 _LABELLED = re.compile(r"^\*\*(.+?)\*\*\s*(.*)$", re.DOTALL)
 
 
@@ -289,7 +289,7 @@ class PageFeed:
             "field": self._field,
             "rates": self._rates,
             "status": [list(part) for part in status_parts(frame.status_markdown)
-                       if part[0] not in (STATUS_SHOWN, STATUS_OVERLAY)],
+                       if part[0] not in (STATUS_SHOWN, STATUS_OVERLAY, STATUS_DELAY)],
             "plots": {
                 "head": {"t": [_ms(r[0]) for r in self._head],
                          "pan_deg": [_value(r[1]) for r in self._head],

@@ -1,14 +1,18 @@
-"""`fixlab view` in a real browser: a lab, the view of it, and headless Chromium on Rerun's web
-viewer. From two screenshots: the camera field is shown (not blank) and the plots move. The
-screenshots stay in the test's tmp_path (their paths are printed). Then `fixlab view
+"""`fixlab view` in a real browser: a lab with the target moving, the view of it, and headless
+Chromium on the view's own page (the default). From two screenshots: the camera field is shown
+(not blank) and the plots move; the page's own figure of the delay from exposure to the
+browser is read off it. The screenshots stay in the test's tmp_path (their paths are printed,
+with the page's text and the wall time of each in screenshots.json). Then `fixlab view
 --foxglove` on the same lab, connected to as Foxglove's app connects: the camera topic is a
-foxglove.RawImage holding a field."""
+foxglove.RawImage holding a field. `fixlab view --rerun` (Rerun's web viewer, WebGL) has its
+own, slow test: in software it takes minutes to show anything."""
 
 from __future__ import annotations
 
 import base64
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -30,27 +34,35 @@ pytestmark = [pytest.mark.e2e,
                                  "installs Debian's where it can)")]
 
 WIDTH, HEIGHT = 1120, 720  # fewer pixels for the software rasterizer to fill
-# Where the view's layout (services/view.py's blueprint) puts the camera field and the plots,
-# as fractions of the page: (rows, columns).
-CAMERA = ((0.13, 0.49), (0.06, 0.44))
-PLOTS = ((0.07, 0.86), (0.52, 0.99))
+Where = tuple[tuple[float, float], tuple[float, float]]  # fractions of the page: rows, columns
+# Where Rerun's layout (services/view.py's blueprint) puts the camera field and the plots.
+RERUN_CAMERA: Where = ((0.13, 0.49), (0.06, 0.44))
+RERUN_PLOTS: Where = ((0.07, 0.86), (0.52, 0.99))
+PAGE_DELAY_LIMIT_MS = 10_000  # a live view; Rerun's viewer in software was 55-143 s behind
 
 
-def _region(image: np.ndarray, where: tuple[tuple[float, float], tuple[float, float]]
-            ) -> np.ndarray:
+def _region(image: np.ndarray, where: Where) -> np.ndarray:
     (r0, r1), (c0, c1) = where
     h, w = image.shape
     return image[int(r0 * h):int(r1 * h), int(c0 * w):int(c1 * w)]
+
+
+def _on_page(browser: Browser, element: str) -> Where:
+    """Where an element of the page is, as fractions of the page (as the screenshot has it)."""
+    box = browser.evaluate(f"(() => {{ const r = document.getElementById('{element}')"
+                           ".getBoundingClientRect(); return [r.top / innerHeight, r.bottom / "
+                           "innerHeight, r.left / innerWidth, r.right / innerWidth]; })()")
+    return (box[0], box[1]), (box[2], box[3])
 
 
 def _gray(path: Path) -> np.ndarray:
     return np.asarray(Image.open(path).convert("L"), dtype=np.float64)
 
 
-def _camera_shown(image: np.ndarray) -> bool:
+def _camera_shown(image: np.ndarray, where: Where) -> bool:
     """A mono8 field of the textured scene: mid-grey with noise and texture, not the
     viewer's flat background."""
-    region = _region(image, CAMERA)
+    region = _region(image, where)
     return bool(region.std() > 6.0 and 40 < region.mean() < 215)
 
 
@@ -141,19 +153,128 @@ def _wait_http(url: str, timeout_s: float) -> None:
             time.sleep(0.5)
 
 
-@pytest.mark.slow  # a live lab, the Rerun viewer and Chromium: minutes
+def _view(args: list[str], endpoint: str, env: dict[str, str], out: Path
+          ) -> subprocess.Popen[bytes]:
+    with open(out.with_suffix(".out"), "wb") as stdout, \
+            open(out.with_suffix(".err"), "wb") as stderr:  # the child keeps its own copies
+        return subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "view", *args, "--connect", endpoint],
+            cwd=REPO, env=env, stdout=stdout, stderr=stderr, start_new_session=True)
+
+
+def _end(*procs: subprocess.Popen[bytes]) -> None:
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    for proc in procs:
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+
+
+def _sent_ms(out: Path) -> list[float]:
+    traces = [json.loads(line) for line in out.read_text().splitlines()
+              if line.startswith("{")]
+    return [1e3 * (t["shown_epoch_s"] - t["exposure_end_epoch_s"]) for t in traces]
+
+
+@pytest.mark.timeout(600)
+def test_the_page_shows_the_live_camera_field_and_moving_plots_in_chromium(
+        tmp_path: Path) -> None:
+    port = free_port()
+    with lab_up(tmp_path / "home") as (home, endpoint):
+        env = {**os.environ, "FIXLAB_HOME": str(home)}
+        # The target moves (the plots have something to show), unrecorded.
+        with open(tmp_path / "motion.err", "wb") as stderr:
+            motion = subprocess.Popen(
+                [sys.executable, "-m", "services.cli", "run", "sinusoid", "--amplitude-deg",
+                 "3", "--period-s", "2", "--cycles", "40", "--no-record", "--quiet",
+                 "--connect", endpoint], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                stderr=stderr, start_new_session=True)
+        view = _view(["--port", str(port), "--trace", "--duration-s", "500"], endpoint, env,
+                     tmp_path / "view")
+        browser = None
+        try:
+            _wait_http(f"http://127.0.0.1:{port}/", 180)  # imports, on a loaded CPU
+            browser = page = Browser(width=WIDTH, height=HEIGHT)
+            page.open(f"http://127.0.0.1:{port}/")
+            shots: list[tuple[Path, float, str]] = []
+
+            def shot(name: str) -> tuple[Path, float, str]:
+                path = page.screenshot(tmp_path / f"{name}.png")
+                taken = time.time()
+                text = page.evaluate("document.getElementById('clock').textContent + ' | ' + "
+                                     "document.getElementById('rates').textContent")
+                shots.append((path, taken, str(text)))
+                return shots[-1]
+
+            first = None
+            deadline = time.monotonic() + 120
+            while first is None and time.monotonic() < deadline:
+                time.sleep(2)
+                got = shot(f"page-wait-{len(shots)}")
+                if _camera_shown(_gray(got[0]), _on_page(page, "field")):
+                    first = got
+            print(f"\nscreenshots: {', '.join(str(p) for p, _, _ in shots)}")
+            assert first is not None, f"the camera field never showed (see {shots[-1][0]})"
+            time.sleep(3)
+            second = shot("page-second")
+            print(f"screenshots compared: {first[0]} and {second[0]}")
+            (tmp_path / "screenshots.json").write_text(json.dumps(
+                [{"png": str(p), "taken_epoch_s": t, "page": text} for p, t, text in shots],
+                indent=1))
+            a, b = _gray(first[0]), _gray(second[0])
+            assert _camera_shown(b, _on_page(page, "field")), \
+                f"the camera field went blank: {second[0]}"
+            plots = _on_page(page, "plots")
+            changed = float(np.mean(np.abs(_region(a, plots) - _region(b, plots)) > 16))
+            assert changed > 0.005, f"the plots did not move ({changed:.2%} of their pixels)"
+            # The page's own figure: exposure -> this browser, when it drew the field.
+            delays_ms = [float(m[1]) for _, _, text in shots[shots.index(first):]
+                         if (m := re.search(r"exposure → this browser (\d+) ms", text))]
+            assert delays_ms, f"the page shows no delay: {second[2]!r}"
+            print(f"page: exposure -> this browser {delays_ms} ms; {second[2]}")
+            # Judged once it runs (the first field drawn also waited for the page to load).
+            assert delays_ms[-1] < PAGE_DELAY_LIMIT_MS, f"the page is not live: {second[2]}"
+            sent_ms = _sent_ms(tmp_path / "view.out")
+            assert sent_ms, "the view showed no field"
+            print(f"view: {len(sent_ms)} fields shown; exposure end -> sent to the browser "
+                  f"p50 {np.median(sent_ms):.0f} ms, p99 {np.percentile(sent_ms, 99):.0f} ms")
+            page.close()
+            browser = None
+            _end(view)
+            # The same lab over Foxglove's WebSocket protocol, as Foxglove's app connects.
+            fox_port = free_port()
+            fox = _view(["--foxglove", "--port", str(fox_port), "--duration-s", "300"],
+                        endpoint, env, tmp_path / "foxglove")
+            try:
+                status, schemas, payload = _foxglove_field(fox_port, 180)
+            finally:
+                _end(fox)
+            assert status.startswith("HTTP/1.1 101"), status
+            assert schemas["/camera"] == "foxglove.RawImage"
+            assert schemas["/head"] == "fixlab.view.Head"
+            pixels = np.frombuffer(raw_image_data(payload), dtype=np.uint8)
+            assert pixels.size == 320 * 240 and pixels.std() > 3  # a field, shrunk
+        finally:
+            if browser is not None:
+                browser.close()
+            _end(view, motion)
+            fixlab("down", home=home)
+
+
+@pytest.mark.slow  # a live lab, Rerun's viewer in software WebGL and Chromium: minutes
 @pytest.mark.timeout(900)
-def test_the_view_shows_the_live_camera_field_and_moving_plots_in_chromium(
+def test_rerun_shows_the_live_camera_field_and_moving_plots_in_chromium(
         tmp_path: Path) -> None:
     web, grpc = free_port(), free_port()
     with lab_up(tmp_path / "home") as (home, endpoint):
         env = {**os.environ, "FIXLAB_HOME": str(home)}
-        view = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "view", "--port", str(web), "--grpc-port",
-             str(grpc), "--connect", endpoint, "--trace", "--duration-s", "600",
-             "--field-hz", "1"],  # the default: four messages a second to the viewer
-            cwd=REPO, env=env, stdout=open(tmp_path / "view.out", "wb"),  # noqa: SIM115
-            stderr=open(tmp_path / "view.err", "wb"), start_new_session=True)  # noqa: SIM115
+        view = _view(["--rerun", "--port", str(web), "--grpc-port", str(grpc), "--trace",
+                      "--duration-s", "600", "--field-hz", "1"], endpoint, env,
+                     tmp_path / "view")
         browser = None
         try:
             _wait_http(f"http://127.0.0.1:{web}/", 90)
@@ -168,7 +289,7 @@ def test_the_view_shows_the_live_camera_field_and_moving_plots_in_chromium(
                 time.sleep(10)  # the viewer loads (wasm) and renders in software
                 path = browser.screenshot(tmp_path / f"view-wait-{len(shots)}.png")
                 shots.append((path, time.time()))
-                if _camera_shown(_gray(path)):
+                if _camera_shown(_gray(path), RERUN_CAMERA):
                     first = shots[-1]
             print(f"\nscreenshots: {', '.join(str(p) for p, _ in shots)}")
             assert first is not None, f"the camera field never showed (see {shots[-1][0]})"
@@ -178,46 +299,16 @@ def test_the_view_shows_the_live_camera_field_and_moving_plots_in_chromium(
             (tmp_path / "screenshots.json").write_text(json.dumps(
                 {str(p): taken for p, taken in [*shots, second]}, indent=1))
             a, b = _gray(first[0]), _gray(second[0])
-            assert _camera_shown(b), f"the camera field went blank: {second[0]}"
-            changed = float(np.mean(np.abs(_region(a, PLOTS) - _region(b, PLOTS)) > 16))
+            assert _camera_shown(b, RERUN_CAMERA), f"the camera field went blank: {second[0]}"
+            changed = float(np.mean(np.abs(_region(a, RERUN_PLOTS) - _region(b, RERUN_PLOTS))
+                                    > 16))
             assert changed > 0.005, f"the plots did not move ({changed:.2%} of their pixels)"
-            traces = [json.loads(line) for line in
-                      (tmp_path / "view.out").read_text().splitlines() if line.startswith("{")]
-            assert traces, "the view showed no field"
-            sent_ms = [1e3 * (t["shown_epoch_s"] - t["exposure_end_epoch_s"]) for t in traces]
-            print(f"view: {len(traces)} fields shown; exposure end -> sent to the viewer "
+            sent_ms = _sent_ms(tmp_path / "view.out")
+            assert sent_ms, "the view showed no field"
+            print(f"view: {len(sent_ms)} fields shown; exposure end -> sent to the viewer "
                   f"p50 {np.median(sent_ms):.0f} ms, p99 {np.percentile(sent_ms, 99):.0f} ms")
-            browser.close()
-            browser = None
-            view.send_signal(signal.SIGTERM)
-            view.wait(30)
-            # The same lab over Foxglove's WebSocket protocol, as Foxglove's app connects.
-            fox_port = free_port()
-            fox = subprocess.Popen(
-                [sys.executable, "-m", "services.cli", "view", "--foxglove", "--port",
-                 str(fox_port), "--connect", endpoint, "--duration-s", "300"], cwd=REPO,
-                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                start_new_session=True)
-            try:
-                status, schemas, payload = _foxglove_field(fox_port, 180)
-            finally:
-                fox.send_signal(signal.SIGTERM)
-                fox.wait(30)
-            assert status.startswith("HTTP/1.1 101"), status
-            assert schemas["/camera"] == "foxglove.RawImage"
-            assert schemas["/head"] == "fixlab.view.Head"
-            pixels = np.frombuffer(raw_image_data(payload), dtype=np.uint8)
-            assert pixels.size == 320 * 240 and pixels.std() > 3  # a field, shrunk
         finally:
             if browser is not None:
                 browser.close()
-            for proc in (view,):
-                if proc.poll() is None:
-                    proc.send_signal(signal.SIGTERM)
-            for proc in (view,):
-                try:
-                    proc.wait(15)
-                except subprocess.TimeoutExpired:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                    proc.wait(5)
+            _end(view)
             fixlab("down", home=home)

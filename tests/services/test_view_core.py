@@ -129,7 +129,8 @@ def _record(t_s: float, pan_deg: float, error_deg: float) -> tuple[float, HeadRe
                            increment_deg=0.0, tracking=True)
 
 
-STATUS = ("**services** ● world · ○ DOWN vision\n\n**view** fields shown: at most 1 of "
+STATUS = ("**services** ● world · ○ DOWN vision\n\n**delay** exposure end → sent: 5 ms\n\n"
+          "**view** fields shown: at most 1 of "
           "59.94\n\n**on the field** red the ±FOV/2 frame\n\n**head loop** period p50 "
           "1.77 ms\n\nno label here")
 

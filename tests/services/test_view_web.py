@@ -48,14 +48,26 @@ def test_a_mailbox_keeps_only_the_newest_event_and_counts_the_rest_dropped() -> 
         box.put(b"event %d" % n)
     assert box.take(0.01) == b"event 4" and box.dropped == 4
     assert box.take(0.01) is None  # taken: nothing is sent twice
+    box.put(b"event 5")
+    assert box.take(0.05) is None  # the browser has not acknowledged event 4: it waits
     got: list[bytes | None] = []
     waiter = threading.Thread(target=lambda: got.append(box.take(5.0)))
     waiter.start()
-    box.put(b"event 5")  # wakes the browser's thread at once
+    box.ack()  # wakes the browser's thread at once
     waiter.join(5.0)
     assert got == [b"event 5"]
     box.close()
     assert box.take(5.0) is None  # a closed mailbox does not wait
+
+
+def test_a_browser_that_never_acknowledges_gets_an_event_per_ack_timeout() -> None:
+    box = Mailbox(ack_timeout_s=0.2)
+    box.put(b"a")
+    assert box.take(0.01) == b"a"
+    box.put(b"b")
+    started = time.monotonic()
+    assert box.take(5.0) == b"b"
+    assert 0.15 < time.monotonic() - started < 2.0
 
 
 def test_the_field_is_sent_as_a_jpeg_with_the_overlay_drawn_in() -> None:
@@ -67,29 +79,48 @@ def test_the_field_is_sent_as_a_jpeg_with_the_overlay_drawn_in() -> None:
     assert image[120, 0, 2] > 150 and image[120, 0, 1] < 120
 
 
-def _read_events(sock: socket.socket, until_seq: int, timeout_s: float) -> list[dict[str, Any]]:
-    sock.settimeout(timeout_s)
-    buffer, events = b"", list[dict[str, Any]]()
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        buffer += sock.recv(1 << 16)
-        while b"\n\n" in buffer:
-            block, buffer = buffer.split(b"\n\n", 1)
-            for line in block.split(b"\n"):
-                if line.startswith(b"data: "):
-                    events.append(json.loads(line[6:]))
-        if events and events[-1]["seq"] >= until_seq:
-            return events
-    raise TimeoutError(f"no event {until_seq} in {timeout_s:g} s ({len(events)} read)")
+class _Stream:
+    """The page's event stream as the browser reads it, over a plain socket."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+        self.sock.sendall(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        self.buffer = b""
+        self.stream: int | None = None
+
+    def events(self, timeout_s: float) -> list[dict[str, Any]]:
+        """The events that arrive within timeout_s (at least one, unless none came)."""
+        got: list[dict[str, Any]] = []
+        self.sock.settimeout(timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while not got and time.monotonic() < deadline:
+            try:
+                self.buffer += self.sock.recv(1 << 16)
+            except TimeoutError:
+                break
+            while b"\n\n" in self.buffer:
+                block, self.buffer = self.buffer.split(b"\n\n", 1)
+                lines = block.split(b"\n")
+                data = [line[6:] for line in lines if line.startswith(b"data: ")]
+                if b"event: stream" in lines:
+                    self.stream = int(data[0])
+                elif data:
+                    got.append(json.loads(data[0]))
+        return got
+
+    def ack(self) -> None:
+        request = urllib.request.Request(
+            f"http://127.0.0.1:{self.port}/ack?stream={self.stream}", method="POST")
+        with urllib.request.urlopen(request, timeout=10) as answer:
+            assert answer.status == 204
+
+    def close(self) -> None:
+        self.sock.close()
 
 
-def _connect(port: int, rcvbuf: int | None = None) -> socket.socket:
-    sock = socket.socket()
-    if rcvbuf is not None:  # set before connecting: the window is agreed then
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
-    sock.connect(("127.0.0.1", port))
-    sock.sendall(b"GET /events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
-    return sock
+def _port(sink: WebSink) -> int:
+    return int(sink.url.rsplit(":", 1)[1].strip("/"))
 
 
 def _wait_browsers(sink: WebSink, n: int) -> None:
@@ -109,39 +140,52 @@ def test_the_page_and_its_event_stream_over_loopback() -> None:
         assert 'new EventSource("events")' in page and "https://" not in page  # offline
         with pytest.raises(urllib.error.HTTPError, match="404"):
             urllib.request.urlopen(sink.url + "nothing", timeout=10)
+        with pytest.raises(urllib.error.HTTPError, match="404"):  # no such stream
+            urllib.request.urlopen(urllib.request.Request(sink.url + "ack?stream=99",
+                                                          method="POST"), timeout=10)
         t = time.time()
         sink.show(_frame(t))  # before any browser: kept for the first one
-        sock = _connect(int(sink.url.rsplit(":", 1)[1].strip("/")))
+        browser = _Stream(_port(sink))
         try:
-            first = _read_events(sock, 1, 10)
-            assert first[-1]["field"]["exposure_end_epoch_s"] == t - 0.104
+            first = browser.events(10)
+            assert [e["seq"] for e in first] == [1] and browser.stream is not None
+            assert first[0]["field"]["exposure_end_epoch_s"] == t - 0.104
             _wait_browsers(sink, 1)
             sink.show(_frame(t + 1))
-            second = _read_events(sock, 2, 10)
-            assert second[-1]["seq"] == 2 and len(second[-1]["plots"]["head"]["t"]) == 50
+            browser.ack()
+            second = browser.events(10)
+            assert [e["seq"] for e in second] == [2]
+            assert len(second[0]["plots"]["head"]["t"]) == 50  # both frames' records
         finally:
-            sock.close()
+            browser.close()
+        deadline = time.monotonic() + 10
+        while sink.browsers:  # the browser gone, its stream ends
+            sink.show(_frame(t + 2))
+            assert time.monotonic() < deadline, "the stream outlived its browser"
+            time.sleep(0.05)
     finally:
         sink.close()
 
 
 def test_a_slow_browser_gets_the_newest_event_and_show_never_waits_for_it() -> None:
     sink = WebSink(free_port(), prefix="fixlab")
-    port = int(sink.url.rsplit(":", 1)[1].strip("/"))
-    slow = _connect(port, rcvbuf=4096)  # reads nothing until the end: its buffers fill
+    slow = _Stream(_port(sink))
     try:
         _wait_browsers(sink, 1)
         t = time.time()
+        sink.show(_frame(t))
+        assert [e["seq"] for e in slow.events(10)] == [1]
         shows_s = []
-        for n in range(60):
+        for n in range(1, 11):  # the browser is still drawing event 1
             started = time.perf_counter()
-            sink.show(_frame(t + n, n_records=200))
+            sink.show(_frame(t + n))
             shows_s.append(time.perf_counter() - started)
-        # Each event is ~40 kB: 60 would be 2.4 MB queued; the socket holds far less.
         assert max(shows_s) < 0.5, f"show waited for the browser ({max(shows_s):.2f} s)"
-        events = _read_events(slow, 60, 30)
-        assert events[-1]["seq"] == 60  # the newest reaches it
-        assert len(events) < 60  # the ones it was too slow for were dropped, not queued
+        assert slow.events(0.3) == []  # nothing more until it has taken in event 1
+        slow.ack()
+        newest = slow.events(10)
+        assert [e["seq"] for e in newest] == [11]  # the newest; 2-10 dropped, not queued
+        assert newest[0]["now_epoch_s"] == t + 10
     finally:
         slow.close()
         sink.close()
