@@ -11,13 +11,19 @@ sees a zenoh.Query or zenoh.Sample.
 from __future__ import annotations
 
 import itertools
+import logging
+import threading
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Generic, Protocol, TypeVar
+from typing import TYPE_CHECKING, Generic, Protocol, TypeVar
 
 import msgspec
 
 from protocol.codec import encode
+
+if TYPE_CHECKING:
+    import zenoh
 
 T = TypeVar("T")
 T_co = TypeVar("T_co", covariant=True)
@@ -27,6 +33,12 @@ ASK_TIMEOUT_S = 2.0
 # The error payload Zenoh itself replies with when no reply came within the timeout (a
 # service's own refusals are ErrorReply JSON).
 ZENOH_TIMEOUT = b"Timeout"
+# A subscriber's own FIFO between Zenoh's receiving thread and the thread of ours that drains
+# it (Drain): 58 s of the head's 565 Hz record. Held in Rust, it fills without the GIL, and
+# memory is taken only by what waits in it.
+DRAIN_CAPACITY = 32_768
+# Camera fields are 300 kB: 17 s of them at 59.94 Hz (300 MB at most).
+FIELDS_DRAIN_CAPACITY = 1024
 # A reply: a message (encoded as JSON on the wire) or JSON text already made.
 Reply = msgspec.Struct | str | bytes
 Answer = Callable[[Mapping[str, str]], Reply]
@@ -158,3 +170,95 @@ class Sequences:
         if counter is None:
             counter = self._next[key] = itertools.count()
         return next(counter)
+
+
+class Channel(Protocol[T_co]):
+    """A subscriber's channel (a zenoh FifoChannel's handler): `recv` waits for the next
+    item; both raise once the subscriber is undeclared and the channel is empty."""
+
+    def recv(self) -> T_co: ...
+
+    def try_recv(self) -> T_co | None: ...
+
+
+class Subscription(Protocol[T_co]):
+    """A subscriber on a channel (zenoh.Subscriber[Handler[Sample]])."""
+
+    @property
+    def handler(self) -> Channel[T_co]: ...
+
+    def undeclare(self) -> None: ...
+
+
+class Drain(Generic[T]):
+    """What a subscriber receives, handed to `consume` on a thread of ours, in order.
+
+    Zenoh's own callback subscriber runs a Python callback behind a FIFO of 256 samples:
+    when the callback is held up (the interpreter busy elsewhere, a slow write), the FIFO
+    fills, the session's receiving thread waits on it, and the router, unable to push to
+    this link, stalls what it routes to everyone for up to 5 s and then closes the link
+    (tests/e2e/test_held_up_subscribers.py). Here the subscriber's channel is its own FIFO
+    of `capacity` (Rust, filled without the GIL), and a thread of ours takes from it.
+
+    Nothing is dropped (a FIFO holds up instead): `capacity` samples taken in a row
+    without the channel going empty mean it may have filled, and the receiving thread
+    waited: counted in `full`, and told to `on_full` (with `capacity`) as it happens.
+    `undeclare` stops the subscriber and returns once what it received is consumed."""
+
+    def __init__(self, name: str, subscription: Subscription[T], consume: Callable[[T], None],
+                 *, capacity: int, on_full: Callable[[int], None]) -> None:
+        self.name, self.capacity = name, capacity
+        self.full = 0
+        self._subscription = subscription
+        self._channel = subscription.handler  # (kept: an undeclared subscriber hides it)
+        self._consume, self._on_full = consume, on_full
+        self._thread = threading.Thread(target=self._run, name=f"drain {name}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        item: T | None
+        while True:
+            try:
+                item = self._channel.recv()
+            except Exception:  # (zenoh.ZError) undeclared, and nothing left in it
+                return
+            taken = 0
+            while item is not None:
+                taken += 1
+                if taken == self.capacity:
+                    self.full += 1
+                    self._on_full(taken)
+                try:
+                    self._consume(item)
+                except Exception:  # one bad sample never ends the drain
+                    logging.getLogger(__name__).exception("%s: a sample failed", self.name)
+                try:
+                    item = self._channel.try_recv()
+                except Exception:
+                    return
+
+    def undeclare(self) -> None:
+        self._subscription.undeclare()
+        if threading.current_thread() is not self._thread:
+            self._thread.join()
+
+
+def utc_clock(epoch_s: float | None = None) -> str:
+    """A time of day as said to a user, UTC to the millisecond (now, unless given)."""
+    epoch_s = time.time() if epoch_s is None else epoch_s
+    return time.strftime("%H:%M:%S", time.gmtime(epoch_s)) + f".{int(epoch_s % 1 * 1000):03d}Z"
+
+
+def watch_router_links(session: zenoh.Session, on_lost: Callable[[str], None]) -> Declared:
+    """Call `on_lost` with the time (utc_clock) whenever this session's link to a router
+    closes: the router went away, or closed the link because it could not push to it (this
+    process held up). Its samples meanwhile are lost, and every token it knew of seems to
+    vanish at once: only this tells that from the lab itself going away."""
+    import zenoh  # (here: the virtual engine imports this module without Zenoh)
+
+    def event(change: zenoh.TransportEvent) -> None:
+        if (change.kind == zenoh.SampleKind.DELETE
+                and change.transport.whatami == zenoh.WhatAmI.ROUTER):
+            on_lost(utc_clock())
+
+    return session.info.declare_transport_events_listener(event)

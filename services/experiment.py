@@ -17,7 +17,7 @@ import secrets
 import sys
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any, TypeVar
 
 import zenoh
@@ -43,10 +43,11 @@ from protocol.messages import (
     ZoomControlStatus,
 )
 from services import plans
-from services.bus import ZENOH_TIMEOUT
+from services.bus import DRAIN_CAPACITY, ZENOH_TIMEOUT, Drain, watch_router_links
 from services.client import AliveWatcher, error_reply, error_text, query
 from services.outcome import (
     DEFAULT_LIMITS,
+    Problem,
     RunLimits,
     WorldTiming,
     recording_problems,
@@ -99,6 +100,12 @@ def status_window(received: Sequence[tuple[float, StatusT]], began_s: float, ove
 
 
 class _Collector:
+    """What the run client hears of the lab while it runs. Each subscriber is drained on a
+    thread of ours (services.bus.Drain): a run client held up (a loaded machine, a lock)
+    never holds up its session's receiving thread, which made the router stall the lab and
+    close this client's link. What it could not hear is a problem of the run (`problems`):
+    an inbox that may have filled, or this client's own link to the router lost."""
+
     def __init__(self, session: zenoh.Session, keys: Keys) -> None:
         self.lock = threading.Lock()
         self.truth = _Stream()
@@ -114,18 +121,55 @@ class _Collector:
         self.zoom_status: list[tuple[float, ZoomControlStatus]] = []  # its decisions
         self.sessions_ended: dict[str, SessionInfo] = {}  # recorder/status, by session
         self.malformed = 0
-        self._subscribers = [
-            session.declare_subscriber(keys.world_truth, self._on_truth),
-            session.declare_subscriber(keys.head_record, self._on_record),
-            session.declare_subscriber(keys.vision_error, self._on_vision),
-            session.declare_subscriber(keys.target_status, self._on_status),
-            session.declare_subscriber(keys.head_events, self._on_head_event),
-            session.declare_subscriber(keys.world_status, self._on_world_status),
-            session.declare_subscriber(keys.head_status, self._on_head_status),
-            session.declare_subscriber(keys.vision_status, self._on_vision_status),
-            session.declare_subscriber(keys.recorder_status, self._on_recorder_status),
-            session.declare_subscriber(keys.zoom_status, self._on_zoom_status),
+        self.links_lost: list[str] = []  # when this client's link to a router closed (UTC)
+        self.full: dict[str, int] = {}  # inboxes that may have filled, by key
+
+        def drained(key: str, consume: Callable[[zenoh.Sample], None]) -> Drain[zenoh.Sample]:
+            return Drain(key, session.declare_subscriber(
+                key, zenoh.handlers.FifoChannel(DRAIN_CAPACITY)), consume,
+                capacity=DRAIN_CAPACITY, on_full=lambda n: self._on_full(key, n))
+
+        self._drains = [
+            drained(keys.world_truth, self._on_truth),
+            drained(keys.head_record, self._on_record),
+            drained(keys.vision_error, self._on_vision),
+            drained(keys.target_status, self._on_status),
+            drained(keys.head_events, self._on_head_event),
+            drained(keys.world_status, self._on_world_status),
+            drained(keys.head_status, self._on_head_status),
+            drained(keys.vision_status, self._on_vision_status),
+            drained(keys.recorder_status, self._on_recorder_status),
+            drained(keys.zoom_status, self._on_zoom_status),
         ]
+        self._links = watch_router_links(session, self._on_link_lost)
+
+    def _on_full(self, key: str, samples: int) -> None:
+        with self.lock:
+            self.full[key] = self.full.get(key, 0) + 1
+        print(f"fixlab run: {samples} samples of {key} waited in a row to be taken (the "
+              "inbox's capacity): this client was held up", file=sys.stderr)
+
+    def _on_link_lost(self, at_utc: str) -> None:
+        with self.lock:
+            self.links_lost.append(at_utc)
+
+    def problems(self) -> list[Problem]:
+        """What this client could not hear of the run: its link to the router closed (what
+        was sent meanwhile is lost), or an inbox that may have filled (the session's
+        receiving thread waited: what it heard, it heard late)."""
+        with self.lock:
+            lost, full = list(self.links_lost), dict(self.full)
+        found = []
+        if lost:
+            found.append(Problem("timing", f"this client lost its link to the router at "
+                                 f"{', '.join(lost)} (the router went away, or closed the "
+                                 "link because this process did not take what it sent): "
+                                 "what the lab sent meanwhile is missing from the run"))
+        if full:
+            found.append(Problem("timing", "this client fell behind: its inbox of "
+                                 f"{DRAIN_CAPACITY} samples filled on {', '.join(sorted(full))}"
+                                 ", so it heard the lab late"))
+        return found
 
     def _decode(self, sample: zenoh.Sample, kind: type[Any]) -> Any:
         try:
@@ -223,8 +267,9 @@ class _Collector:
             return status_window(received, began_s, over_s)
 
     def close(self) -> None:
-        for subscriber in self._subscribers:
-            subscriber.undeclare()
+        self._links.undeclare()
+        for drain in self._drains:
+            drain.undeclare()
 
 
 def _model(session: zenoh.Session, keys: Keys) -> tuple[FixationModel, str]:
@@ -424,7 +469,7 @@ class LiveEngine:
             vision=collector.window(collector.vision_status, began, over,
                                      limits.status_max_age_s))
         self.timing = had
-        observed = world_run_problems(timing, limits)
+        observed = world_run_problems(timing, limits) + collector.problems()
         if self.zooming:
             with collector.lock:
                 decisions = list(collector.zoom_status)

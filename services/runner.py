@@ -34,10 +34,13 @@ from protocol.messages import ErrorReply
 from services import realtime, security
 from services.bus import (
     ASK_TIMEOUT_S,
+    DRAIN_CAPACITY,
+    FIELDS_DRAIN_CAPACITY,
     ZENOH_TIMEOUT,
     Answer,
     Bus,
     Declared,
+    Drain,
     Inbox,
     Received,
     Sample,
@@ -255,7 +258,8 @@ class ServiceContext:
 
     def tap(self, key_expr: str, on_sample: Callable[[Sample], None]) -> Declared:
         """A subscriber on `key_expr` handing each sample over raw, with its HLC timestamp
-        and its arrival on this service's clock (undeclared by the caller, or at stop)."""
+        and its arrival on this service's clock (undeclared by the caller, or at stop), on
+        a thread of ours (services.bus.Drain: a tap held up never holds up the session)."""
 
         def arrived(sample: zenoh.Sample) -> None:
             on_sample(Sample(
@@ -264,7 +268,16 @@ class ServiceContext:
                 None if sample.timestamp is None else str(sample.timestamp),
                 self.clock.now_s()))
 
-        return self._held(self.session.declare_subscriber(key_expr, arrived))
+        def full(samples: int) -> None:
+            self.log.warning("tap %s: %d samples waited in a row to be taken (its capacity): "
+                             "this service's session heard nothing more until they were",
+                             key_expr, samples)
+
+        capacity = (FIELDS_DRAIN_CAPACITY if key_expr == self.keys.world_field
+                    else DRAIN_CAPACITY)
+        return self._held(Drain(key_expr, self.session.declare_subscriber(
+            key_expr, zenoh.handlers.FifoChannel(capacity)), arrived, capacity=capacity,
+            on_full=full))
 
     def watch_liveliness(self, key_expr: str, on_change: Callable[[str, bool], None]
                          ) -> Declared:

@@ -9,9 +9,16 @@ sample (its payload, attachment, Zenoh HLC timestamp and receive time) to a writ
 (services/recorder/store.py).
 
 A session never stays open by accident: a watchdog ends it as failed, with the reason, when
-a write fails (the disk is full), when nothing arrives under the prefix for
-`[recorder] idle_close_s` (the router or the lab went away), or when the client that
-started it with `client=ID` lets go of its `recorder/client/ID` liveliness token (it died).
+a write fails (the disk is full), when the recorder's own link to the router closes (Zenoh's
+transport event: the router went away, or closed the link to a recorder held up), when the
+writer fell behind and samples were dropped (counted), when nothing arrives under the prefix
+for `[recorder] idle_close_s`, or when the client that started it with `client=ID` lets go
+of its `recorder/client/ID` liveliness token (it died).
+
+The taps are drained on threads of the recorder's own (services.bus.Drain) and hand each
+sample to the writer's queue without waiting: a recorder held up (a slow disk, a loaded
+machine) never holds up its session's receiving thread, which made the router stall the
+whole lab and then close the recorder's link.
 Every opening and ending is published on `<prefix>/recorder/status` (SessionInfo). The
 recorder goes on serving.
 """
@@ -30,7 +37,7 @@ import zenoh
 
 from protocol.codec import encode
 from protocol.config import ServiceConfig
-from services.bus import Sample
+from services.bus import Sample, watch_router_links
 from services.home import fixlab_home
 from services.recorder.core import sender_stamp
 from services.recorder.recording import Recording, SessionRecorder
@@ -48,6 +55,7 @@ NAME = "recorder"
 FLUSH_EVERY_S = 0.5  # a SIGKILL loses at most this much (and the chunk in progress)
 QUEUE_MESSAGES = 200_000
 WATCH_EVERY_S = 0.25
+HELD_UP_S = 1.0  # a watchdog that woke this late: the recorder itself was held up
 
 
 class Recorder(SessionRecorder):
@@ -63,6 +71,7 @@ class Recorder(SessionRecorder):
         self._writers: dict[int, threading.Thread] = {}
         self._checksums = Checksums()
         context.declare_queryable(context.keys.recorder_fetch, self._on_fetch)
+        self._links = watch_router_links(context.session, self._on_link_lost)
         self._watchdog = threading.Thread(target=self._watch, name="watchdog", daemon=True)
         self._watchdog.start()
         context.at_stop(self._shutdown)
@@ -76,13 +85,20 @@ class Recorder(SessionRecorder):
         writer.start()
 
     def accept(self, session: Recording, sample: Sample) -> None:
-        try:  # back-pressure: a slow disk makes reliable publishers wait, not drop
-            self._queues[id(session)].put(sample, timeout=1.0)
-        except queue.Full:  # lost here: a gap (one with a sequence number shows as one)
-            if sender_stamp(sample.payload)[1] is None:
+        # Never waits: a tap that waited would hold up this session's receiving thread,
+        # and the router the lab. A full queue drops, counted: the session fails with it.
+        try:
+            self._queues[id(session)].put_nowait(sample)
+        except queue.Full:
+            session.dropped += 1
+            if sender_stamp(sample.payload)[1] is None:  # (with one, it shows as a gap)
                 session.book.gaps[sample.key] += 1
         except KeyError:
             pass  # (closed between the tap's call and here)
+
+    def _on_link_lost(self, at_utc: str) -> None:
+        self.log.error("the link to the router closed at %s", at_utc)
+        self.link_lost(at_utc)
 
     def drain(self, session: Recording) -> None:
         samples = self._queues.pop(id(session))
@@ -117,7 +133,13 @@ class Recorder(SessionRecorder):
                 last_flush = time.monotonic()
 
     def _watch(self) -> None:
+        woke_s = time.monotonic()
         while not self.context.stop.wait(WATCH_EVERY_S):
+            now_s = time.monotonic()
+            held_s, woke_s = now_s - woke_s - WATCH_EVERY_S, now_s
+            if held_s > HELD_UP_S:  # (its link's fate, if the router closed it, comes next)
+                self.log.warning("the recorder was held up for %.1f s", held_s)
+                self.held_up(held_s)
             self.check()
 
     def _on_fetch(self, query: zenoh.Query) -> None:
@@ -128,6 +150,7 @@ class Recorder(SessionRecorder):
 
     def _shutdown(self) -> None:
         self._watchdog.join()  # context.stop is set: it ends within WATCH_EVERY_S
+        self._links.undeclare()
         if self.session is not None:
             self.close("aborted", "the recorder was stopped")
         self.undeclare()

@@ -112,14 +112,31 @@ def session_name(requested: str, started_utc: str) -> str:
 CLIENT_ID = re.compile(r"[A-Za-z0-9._-]{1,80}")
 
 
+# How long a client's token stays gone before its session is failed for it: when this
+# recorder's own link to the router closes, every token it knew of vanishes at once, and the
+# link's own event (on another thread) may come a moment later.
+CLIENT_GONE_GRACE_S = 2.0
+
+
 def why_close(*, now_s: float, last_data_s: float, idle_close_s: float, failure: str | None,
-              client_gone: bool) -> str | None:
+              link_lost_at: str | None = None, dropped: int = 0,
+              client_gone_s: float | None = None) -> str | None:
     """Why an open session must end now without being told (None: it goes on): its file
-    failed, nothing arrived under the prefix for idle_close_s (the router or the whole lab
-    went away), or the client that started it is gone."""
+    failed, the recorder's own link to the router closed at `link_lost_at` (what the lab
+    sent meanwhile never came), the recorder dropped samples it could not keep up with,
+    the client that started it is gone (its token gone since `client_gone_s`, for
+    CLIENT_GONE_GRACE_S), or nothing arrived under the prefix for idle_close_s (the
+    router or the whole lab went away)."""
     if failure is not None:
         return failure
-    if client_gone:
+    if link_lost_at is not None:
+        return (f"the recorder lost its link to the router at {link_lost_at} (the router "
+                "went away, or closed the link because the recorder did not take what it "
+                "sent): what the lab sent meanwhile is missing")
+    if dropped:
+        return (f"the recorder fell behind and dropped {dropped} samples (its writer's "
+                "queue was full: the disk or the machine too slow)")
+    if client_gone_s is not None and now_s - client_gone_s >= CLIENT_GONE_GRACE_S:
         return "the client that started it went away (its recorder/client token is gone)"
     if now_s - last_data_s > idle_close_s:
         return f"no data for {idle_close_s:g} s (the router or the lab went away)"

@@ -45,7 +45,9 @@ class Recording:
         self.started_s = started_s
         self.last_data_s = started_s  # when the last sample of the lab arrived
         self.client = client
-        self.client_gone = False
+        self.client_gone_s: float | None = None  # since when its token is gone
+        self.link_lost_at: str | None = None  # when the recorder's link to the router closed
+        self.dropped = 0  # samples the recorder could not keep up with
         self.failure: str | None = None  # the first write that failed: the session ends
 
     def write(self, sample: Sample, log: logging.Logger) -> None:
@@ -134,19 +136,38 @@ class SessionRecorder:
 
     def _on_client(self, key: str, alive: bool) -> None:
         session = self.session
-        if (not alive and session is not None and session.client is not None
+        if (session is not None and session.client is not None
                 and key == self.keys.recorder_client(session.client)):
-            session.client_gone = True
+            if alive:  # (back: it was this recorder's link that went, not the client)
+                session.client_gone_s = None
+            elif session.client_gone_s is None:
+                session.client_gone_s = self.now_s()
+
+    def link_lost(self, at_utc: str) -> None:
+        """This recorder's link to the router closed at `at_utc`: the open session lost
+        what was sent meanwhile (and every token seemed to go at once)."""
+        session = self.session
+        if session is not None and session.link_lost_at is None:
+            session.link_lost_at = at_utc
+
+    def held_up(self, held_s: float) -> None:
+        """The recorder itself was held up for `held_s` (stopped, or starved of the CPU): a
+        silence meanwhile is not the lab's, and is not counted as one."""
+        session = self.session
+        if session is not None:
+            session.last_data_s = min(session.last_data_s + held_s, self.now_s())
 
     def check(self) -> None:
-        """End the open session if it must end now (a write failed, the lab went quiet,
-        its client is gone), as failed with the reason."""
+        """End the open session if it must end now (a write failed, the recorder's link
+        went, it dropped samples, the lab went quiet, its client is gone), as failed with
+        the reason."""
         session = self.session
         if session is None:
             return
         reason = why_close(now_s=self.now_s(), last_data_s=session.last_data_s,
                            idle_close_s=self.idle_close_s, failure=session.failure,
-                           client_gone=session.client_gone)
+                           link_lost_at=session.link_lost_at, dropped=session.dropped,
+                           client_gone_s=session.client_gone_s)
         if reason is not None:
             self.log.error("closing session %s: %s", session.info.name, reason)
             self.close("failed", reason, only=session)

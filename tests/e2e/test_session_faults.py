@@ -221,8 +221,9 @@ def test_a_killed_router_leaves_no_session_open(lab: Lab) -> None:
     finally:
         loop.close()
     ended = lab.summary(info.name)
-    assert ended.state == "failed" and f"no data for {IDLE_S:g} s" in ended.reason
-    assert ended.duration_s < 1.0 + IDLE_S + 5  # not 55 s of nothing
+    # The recorder's link to the router closed: said so (Zenoh's transport event), at once.
+    assert ended.state == "failed" and "lost its link to the router at" in ended.reason
+    assert ended.duration_s < 1.0 + 5  # not 55 s of nothing
     assert ended.message_counts[KEYS.head_record] > 100
     assert lab.recorder.proc.poll() is None  # the recorder goes on
 
