@@ -54,6 +54,8 @@ from services.session_fetch import Checksums, answer_fetch
 NAME = "recorder"
 FLUSH_EVERY_S = 0.5  # a SIGKILL loses at most this much (and the chunk in progress)
 QUEUE_MESSAGES = 200_000
+# ... and bytes: 28 s of camera fields (18 MB/s) behind, at most.
+QUEUE_BYTES = 512 * 2**20
 WATCH_EVERY_S = 0.25
 HELD_UP_S = 1.0  # a watchdog that woke this late: the recorder itself was held up
 
@@ -68,6 +70,8 @@ class Recorder(SessionRecorder):
                          log=context.log, idle_close_s=idle_close_s)
         self.context = context
         self._queues: dict[int, queue.Queue[Sample | None]] = {}
+        self._queued_bytes: dict[int, int] = {}  # per session, waiting for its writer
+        self._bytes_lock = threading.Lock()
         self._writers: dict[int, threading.Thread] = {}
         self._checksums = Checksums()
         context.declare_queryable(context.keys.recorder_fetch, self._on_fetch)
@@ -79,6 +83,7 @@ class Recorder(SessionRecorder):
     def began(self, session: Recording) -> None:
         samples: queue.Queue[Sample | None] = queue.Queue(maxsize=QUEUE_MESSAGES)
         self._queues[id(session)] = samples
+        self._queued_bytes[id(session)] = 0
         writer = threading.Thread(target=self._write, args=(session, samples), name="writer",
                                   daemon=True)
         self._writers[id(session)] = writer
@@ -87,8 +92,13 @@ class Recorder(SessionRecorder):
     def accept(self, session: Recording, sample: Sample) -> None:
         # Never waits: a tap that waited would hold up this session's receiving thread,
         # and the router the lab. A full queue drops, counted: the session fails with it.
+        size = len(sample.payload)
         try:
-            self._queues[id(session)].put_nowait(sample)
+            with self._bytes_lock:
+                if self._queued_bytes[id(session)] + size > QUEUE_BYTES:
+                    raise queue.Full
+                self._queues[id(session)].put_nowait(sample)
+                self._queued_bytes[id(session)] += size
         except queue.Full:
             session.dropped += 1
             if sender_stamp(sample.payload)[1] is None:  # (with one, it shows as a gap)
@@ -104,6 +114,8 @@ class Recorder(SessionRecorder):
         samples = self._queues.pop(id(session))
         samples.put(None)
         self._writers.pop(id(session)).join()
+        with self._bytes_lock:
+            del self._queued_bytes[id(session)]
 
     def token_seen(self, key: str, wait_s: float = 2.0) -> bool:
         """Waiting up to wait_s for the token: a client declares it just before it asks,
@@ -127,6 +139,8 @@ class Recorder(SessionRecorder):
             else:
                 if item is None:
                     return
+                with self._bytes_lock:
+                    self._queued_bytes[id(session)] -= len(item.payload)
                 session.write(item, self.log)
             if time.monotonic() - last_flush > FLUSH_EVERY_S:
                 session.flush(self.log)
