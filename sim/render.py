@@ -48,9 +48,12 @@ class Renderer(Protocol):
 
     name: str
     blur_step_px: float  # sub-steps this far apart in the image at most (see exposure_plan)
+    background_level: float  # the grey level of the uniform backdrop
 
     def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
-                    k: Intrinsics) -> None:
+                    k: Intrinsics, *, background: bool = True) -> None:
+        """Without `background`, add only the image's difference from background_level
+        (an exposure adds the backdrop once, not once a sub-step)."""
         ...
 
     def settings(self) -> dict[str, object]:
@@ -95,14 +98,18 @@ class ProjectionRenderer:
         self._pyramid: list[Any] = [texture]
         while min(self._pyramid[-1].shape) > 8:
             self._pyramid.append(cv2.pyrDown(self._pyramid[-1]))
-        self._pyramid = [level.astype(np.float32) for level in self._pyramid]
+        # Each level less the background: a warp draws the plate's difference from it
+        # straight into a patch of zeros (what a sub-step adds is only where the plate is).
+        self._pyramid = [level.astype(np.float32) - np.float32(background_level)
+                         for level in self._pyramid]
 
     def settings(self) -> dict[str, object]:
         return {"renderer": self.name, "blur_step_px": self.blur_step_px}
 
     def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
-                    k: Intrinsics) -> None:
-        total += self.background_level
+                    k: Intrinsics, *, background: bool = True) -> None:
+        if background:
+            total += self.background_level
         corners = plate_corners(target_pose, self.plate_size_m)
         in_camera = (corners - camera_pose[:3, 3]) @ camera_pose[:3, :3]
         facing = float(np.dot(camera_pose[:3, 3] - target_pose[:3, 3], target_pose[:3, 2]))
@@ -126,10 +133,10 @@ class ProjectionRenderer:
         lo, hi = -0.5 / scale, (n - 0.5) / scale
         src = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float32)
         h = cv2.getPerspectiveTransform(src, (dst - [x0, y0]).astype(np.float32))
-        patch = np.full((y1 - y0, x1 - x0), self.background_level, np.float32)
+        patch = np.zeros((y1 - y0, x1 - x0), np.float32)
         cv2.warpPerspective(texture, h, (x1 - x0, y1 - y0), dst=patch,
                             flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
-        total[y0:y1, x0:x1] += patch - self.background_level
+        total[y0:y1, x0:x1] += patch
 
     def _level(self, dst: FloatArray) -> int:
         """The coarsest pyramid level that still has a texel for every image pixel (so the
@@ -272,7 +279,7 @@ class SapienRenderer:
         return x0, y0, width, height
 
     def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
-                    k: Intrinsics) -> None:
+                    k: Intrinsics, *, background: bool = True) -> None:
         pose = self._sapien.Pose
         self._plate.set_pose(pose(target_pose @ self._plate_to_plane))
         behind = np.eye(4)
@@ -294,9 +301,10 @@ class SapienRenderer:
         linear = np.power(np.clip(rgb, 0.0, 1.0), SAPIEN_GAMMA)
         grey = (linear @ self._luma) * 255.0
         if (width, height) == (k.width_px, k.height_px):
-            total += grey
+            total += grey if background else grey - self.background_level
         else:
-            total += self.background_level
+            if background:
+                total += self.background_level
             total[y0:y0 + height, x0:x0 + width] += grey - self.background_level
 
 
@@ -401,16 +409,18 @@ def expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
     total = np.zeros((k.height_px, k.width_px), np.float32)
     plan = exposure_plan(samples, k, renderer.blur_step_px)
     swept = np.empty_like(total) if any(s.sweep is not None for s in plan) else None
+    # The sub-steps add their difference from the uniform backdrop, which is added once.
     for step in plan:
         camera_pose, target_pose = samples[step.index]
         if step.sweep is None or swept is None:
-            renderer.render_into(total, camera_pose, target_pose, k)
+            renderer.render_into(total, camera_pose, target_pose, k, background=False)
             continue
         swept.fill(0.0)
-        renderer.render_into(swept, camera_pose, target_pose, k)
+        renderer.render_into(swept, camera_pose, target_pose, k, background=False)
         total += cv2.filter2D(swept, -1, step.sweep, anchor=step.anchor,
                               borderType=cv2.BORDER_REPLICATE) * (step.weight * len(plan))
     total /= len(plan)
+    total += renderer.background_level
     if noise_dn > 0 and noise is not None:
         noise.add_to(total, noise_dn)
     # OpenCV rounds to nearest and saturates at 255 in one pass, 15x faster than numpy's
