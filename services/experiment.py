@@ -69,6 +69,9 @@ from services.sessions import session_streams as session_streams
 from services.timing import session_timing
 
 LOOP_SERVICES = ("world", "target-robot", "vision", "head-controller")
+# Tokens gone for this long before a run concludes anything: a link that closed and
+# reconnected at once (the router closed it) shows every token gone for a moment.
+GONE_GRACE_S = 1.0
 StatusT = TypeVar("StatusT", WorldStatus, HeadStatus, VisionStatus)
 
 
@@ -527,6 +530,29 @@ def _check_lab_ready(session: zenoh.Session, keys: Keys, collector: _Collector,
         time.sleep(0.02)
 
 
+def lab_gone(alive: set[str], *, router_token: bool) -> set[str] | None:
+    """What of the lab a run needs is gone: {"router"} when the router is (a router of
+    fixlab's own has a token; a zenohd has none, and then every token going at once is the
+    router going), else the loop's services that are; None when all are there."""
+    if "router" not in alive if router_token else not alive:
+        return {"router"}
+    return (set(LOOP_SERVICES) - alive) or None
+
+
+def gone_failure(gone: set[str], links_lost: Sequence[str], into_s: float) -> RunError:
+    """Why a run failed when `gone` stayed gone: this client's own link to the router, if it
+    closed (`links_lost`, UTC), rather than the lab; else the router, or the services."""
+    into = f"{into_s:.1f} s into the run"
+    if links_lost:
+        return RouterGone(f"run failed: this client lost its link to the router at "
+                          f"{links_lost[-1]}, {into}, and did not get it back (the router "
+                          "closed it, or went away)", 1)
+    if gone == {"router"}:
+        return RouterGone(f"run failed: the router went away {into} (every service became "
+                          "unreachable)", 1)
+    return RunError(f"run failed: {', '.join(sorted(gone))} stopped {into}", 1)
+
+
 def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: _Collector,
             session: zenoh.Session, keys: Keys, progress: bool) -> MotionStatus | None:
     """Follow the motion until the robot says it ended: its word (None when it is overdue);
@@ -535,6 +561,7 @@ def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: 
     last_line = 0.0
     tty = progress and sys.stderr.isatty()
     router_token = "router" in watcher.alive
+    missing_since: float | None = None  # since when a token the run needs has been gone
     try:
         while True:
             now = time.monotonic()
@@ -542,17 +569,20 @@ def _follow(plan: MotionPlan, started: float, watcher: AliveWatcher, collector: 
                 ended = [s for s in collector.status if s.state in ("finished", "aborted")]
             if ended:
                 return ended[-1]
-            alive = watcher.alive
-            # A router of fixlab's own has a token; a zenohd (compose) has none, and then
-            # every token going at once is the router going.
-            if ("router" not in alive if router_token else not alive):
-                raise RouterGone(f"run failed: the router went away {now - started:.1f} s "
-                                 "into the run (every service became unreachable)", 1)
-            gone = set(LOOP_SERVICES) - alive
-            if gone:
-                query(session, keys.target_stop, timeout_s=1.0)
-                raise RunError(f"run failed: {', '.join(sorted(gone))} stopped "
-                               f"{now - started:.1f} s into the run", 1)
+            gone = lab_gone(watcher.alive, router_token=router_token)
+            if gone is None:
+                missing_since = None
+            else:
+                missing_since = now if missing_since is None else missing_since
+                if now - missing_since >= GONE_GRACE_S:
+                    with collector.lock:
+                        links_lost = list(collector.links_lost)
+                    failure = gone_failure(gone, links_lost, now - started)
+                    if not isinstance(failure, RouterGone):
+                        query(session, keys.target_stop, timeout_s=1.0)
+                    raise failure
+                time.sleep(0.1)
+                continue
             if now > deadline:
                 return None
             if progress and (tty or now - last_line > 2.0):

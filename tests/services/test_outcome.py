@@ -201,3 +201,24 @@ def test_a_virtual_run_whose_world_refuses_the_robots_setpoints_fails(tmp_path: 
     assert done.outcome == "failed"
     assert "refused" in done.reason and "arc setpoints" in done.reason
     assert done.session is not None and done.session.state == "failed"
+
+
+def test_a_run_whose_own_link_closed_says_so_rather_than_that_the_lab_went() -> None:
+    from services.experiment import LOOP_SERVICES, RouterGone, gone_failure, lab_gone
+
+    everyone = {"router", *LOOP_SERVICES}
+    assert lab_gone(everyone, router_token=True) is None
+    assert lab_gone(set(), router_token=True) == {"router"}
+    assert lab_gone(set(LOOP_SERVICES), router_token=False) is None  # (a zenohd: no token)
+    assert lab_gone(set(), router_token=False) == {"router"}
+    assert lab_gone(everyone - {"vision"}, router_token=True) == {"vision"}
+    # The router closed this client's link: every token seemed to go at once.
+    own = gone_failure({"router"}, ["02:03:04.005Z"], 3.24)
+    assert isinstance(own, RouterGone)
+    assert str(own).startswith("run failed: this client lost its link to the router at "
+                               "02:03:04.005Z, 3.2 s into the run")
+    router = gone_failure({"router"}, [], 3.24)
+    assert isinstance(router, RouterGone) and "the router went away 3.2 s" in str(router)
+    world = gone_failure({"world"}, [], 3.24)
+    assert not isinstance(world, RouterGone)
+    assert str(world) == "run failed: world stopped 3.2 s into the run"
