@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from protocol.config import ServiceConfig
 from protocol.messages import VisionError
 from services.bus import Received
-from services.realtime import make_current_thread_realtime, render_priority, sleep_until
+from services.realtime import make_current_thread_realtime, sleep_until
 from services.reporting import Throttle, shorten
 from services.runner import ServiceContext, run_service, service_main, service_parser
 from services.timing import STATUS_PERIOD_S, clock_setting
@@ -85,12 +85,6 @@ class VisionServer:
 
     def _match(self) -> None:
         stop = self.context.stop
-        # The matcher is the camera's processing, part of the plant as the readout is (its
-        # time is within T_V): the render thread's tier, below the loops, above the lab's
-        # plain threads. On the plain policy, with the lab's 2 cores saturated by a zoomed
-        # run, it fell behind: 5-8 % of the fields skipped, errors 50-200 ms apart.
-        make_current_thread_realtime(render_priority(self.context.config.realtime_priority),
-                                     "matcher", self.context.log)
         # Fields that arrive while the matcher is behind wait in a short queue; beyond it
         # the oldest is skipped and counted.
         pending: deque[Received[bytes]] = deque()
