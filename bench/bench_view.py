@@ -91,7 +91,7 @@ def main() -> None:
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             url = f"http://127.0.0.1:{port}/"
             wait_for_page(url, 30.0)
-            browser = Browser()
+            browser = Browser(webgl=False)  # (software compositing, as without a GPU)
             browser.open(url)
             time.sleep(5.0)  # the page's first fields
             with lock:

@@ -17,8 +17,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-# Software WebGL (SwiftShader through ANGLE): headless Chromium has no GPU here.
+# Software WebGL (SwiftShader through ANGLE), for a page that needs WebGL (Rerun's viewer):
+# headless Chromium has no GPU here. Without it, Chromium composites in software, as a
+# browser does on a machine without a GPU: with fixlab's own page open (4 frames a second),
+# Chromium took 9.5 % of a core so, 49 % through SwiftShader (38 % in its GPU process).
 GL_FLAGS = ("--use-angle=swiftshader", "--enable-unsafe-swiftshader")
+NO_GL_FLAGS = ("--disable-gpu",)
 
 
 def chromium() -> str | None:
@@ -32,7 +36,7 @@ def chromium() -> str | None:
 class Browser:
     """One headless Chromium with one page."""
 
-    def __init__(self, *, width: int = 1400, height: int = 900) -> None:
+    def __init__(self, *, width: int = 1400, height: int = 900, webgl: bool = True) -> None:
         binary = chromium()
         if binary is None:
             raise FileNotFoundError("no chromium (Debian: apt-get install chromium)")
@@ -52,7 +56,7 @@ class Browser:
         self.process = subprocess.Popen(
             [binary, "--headless", "--no-sandbox", "--remote-debugging-pipe",
              f"--window-size={width},{height}", "--no-first-run", "--mute-audio",
-             *GL_FLAGS, "about:blank"],
+             *(GL_FLAGS if webgl else NO_GL_FLAGS), "about:blank"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             pass_fds=(3, 4), preexec_fn=place)
         os.close(child_r)

@@ -198,7 +198,7 @@ def test_the_page_shows_the_live_camera_field_and_moving_plots_in_chromium(
         browser = None
         try:
             _wait_http(f"http://127.0.0.1:{port}/", 180)  # imports, on a loaded CPU
-            browser = page = Browser(width=WIDTH, height=HEIGHT)
+            browser = page = Browser(width=WIDTH, height=HEIGHT, webgl=False)
             page.open(f"http://127.0.0.1:{port}/")
             shots: list[tuple[Path, float, str]] = []
 
