@@ -17,7 +17,6 @@ import sys
 import tempfile
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -30,19 +29,7 @@ from protocol.codec import decode  # noqa: E402
 from protocol.keys import Keys  # noqa: E402
 from protocol.messages import HeadRecord  # noqa: E402
 from services.client import open_client, query  # noqa: E402
-from tests.e2e.browser import Browser  # noqa: E402
-
-
-def wait_for_page(url: str, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            with urllib.request.urlopen(url, timeout=2):
-                return
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.3)
+from tests.e2e.browser import Browser, wait_for_http  # noqa: E402
 
 
 def main() -> None:
@@ -90,7 +77,7 @@ def main() -> None:
                 cwd=REPO, env={**os.environ, "FIXLAB_HOME": home},
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             url = f"http://127.0.0.1:{port}/"
-            wait_for_page(url, 30.0)
+            wait_for_http(url, 30.0)
             browser = Browser(webgl=False)  # (software compositing, as without a GPU)
             browser.open(url)
             time.sleep(5.0)  # the page's first fields

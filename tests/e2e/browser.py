@@ -14,6 +14,7 @@ import select
 import shutil
 import subprocess
 import time
+import urllib.request
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,19 @@ from typing import Any
 # Chromium took 9.5 % of a core so, 49 % through SwiftShader (38 % in its GPU process).
 GL_FLAGS = ("--use-angle=swiftshader", "--enable-unsafe-swiftshader")
 NO_GL_FLAGS = ("--disable-gpu",)
+
+
+def wait_for_http(url: str, timeout_s: float) -> None:
+    """Wait until `url` answers (a server that takes a while to start)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with urllib.request.urlopen(url, timeout=2):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
 
 
 def chromium() -> str | None:

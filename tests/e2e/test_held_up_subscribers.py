@@ -157,6 +157,9 @@ def _held_up_run(endpoint: str, router_log: str, way: str, hold: str) -> Outcome
     return Outcome(sent, worst_put_s, healthy, held, Path(router_log).read_text())
 
 
+# A guard on Zenoh's own behaviour (the reason for Drain), and the second way of holding up:
+# slow (19 s each), so the default suite keeps the fix's two tests.
+@pytest.mark.slow
 def test_zenohs_callback_subscriber_held_up_stalls_the_lab_and_loses_its_link(
         router: str, endpoint: str) -> None:
     """What happens without Drain: the reason for it (and a guard that Zenoh still does
@@ -170,7 +173,7 @@ def test_zenohs_callback_subscriber_held_up_stalls_the_lab_and_loses_its_link(
     assert outcome.worst_put_s > 3.0
 
 
-@pytest.mark.parametrize("hold", ["consumer", "gil"])
+@pytest.mark.parametrize("hold", ["consumer", pytest.param("gil", marks=pytest.mark.slow)])
 def test_a_drained_subscriber_held_up_holds_up_nothing(router: str, endpoint: str,
                                                        hold: str) -> None:
     outcome = _held_up_run(endpoint, router, "drain", hold)

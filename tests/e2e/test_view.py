@@ -18,7 +18,6 @@ import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,7 @@ from PIL import Image
 
 from services.sessions import raw_image_data
 from tests.conftest import REPO, fixlab, free_port, lab_up
-from tests.e2e.browser import Browser, chromium
+from tests.e2e.browser import Browser, chromium, wait_for_http
 
 pytestmark = [pytest.mark.e2e,
               pytest.mark.skipif(chromium() is None, reason="no chromium (scripts/setup "
@@ -141,18 +140,6 @@ def _foxglove_field(port: int, timeout_s: float) -> tuple[str, dict[str, str], b
     raise TimeoutError(f"no camera message from Foxglove's server in {timeout_s:g} s")
 
 
-def _wait_http(url: str, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            with urllib.request.urlopen(url, timeout=2):
-                return
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.5)
-
-
 def _view(args: list[str], endpoint: str, env: dict[str, str], out: Path
           ) -> subprocess.Popen[bytes]:
     with open(out.with_suffix(".out"), "wb") as stdout, \
@@ -197,7 +184,7 @@ def test_the_page_shows_the_live_camera_field_and_moving_plots_in_chromium(
                      tmp_path / "view")
         browser = None
         try:
-            _wait_http(f"http://127.0.0.1:{port}/", 180)  # imports, on a loaded CPU
+            wait_for_http(f"http://127.0.0.1:{port}/", 180)  # imports, on a loaded CPU
             browser = page = Browser(width=WIDTH, height=HEIGHT, webgl=False)
             page.open(f"http://127.0.0.1:{port}/")
             shots: list[tuple[Path, float, str]] = []
@@ -277,7 +264,7 @@ def test_rerun_shows_the_live_camera_field_and_moving_plots_in_chromium(
                      tmp_path / "view")
         browser = None
         try:
-            _wait_http(f"http://127.0.0.1:{web}/", 90)
+            wait_for_http(f"http://127.0.0.1:{web}/", 90)
             url = (f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}"
                    "%2Fproxy")
             browser = Browser(width=WIDTH, height=HEIGHT)
