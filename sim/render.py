@@ -42,6 +42,10 @@ BACKGROUND_LEVEL = 120.0
 RENDERERS = ("projection", "sapien")  # what a virtual world's fields can be drawn with
 
 
+# A part of the field: (x0, y0, x1, y1), x1 and y1 past its last column and row.
+Box = tuple[int, int, int, int]
+
+
 class Renderer(Protocol):
     """Renders the scene as the camera at `camera_pose` sees it, in grey levels (0-255),
     adding the image into `total` (so an exposure sums its sub-steps without copies)."""
@@ -51,9 +55,10 @@ class Renderer(Protocol):
     background_level: float  # the grey level of the uniform backdrop
 
     def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
-                    k: Intrinsics, *, background: bool = True) -> None:
+                    k: Intrinsics, *, background: bool = True) -> Box | None:
         """Without `background`, add only the image's difference from background_level
-        (an exposure adds the backdrop once, not once a sub-step)."""
+        (an exposure adds the backdrop once, not once a sub-step). Returns the box outside
+        which that difference is zero (None: zero everywhere)."""
         ...
 
     def settings(self) -> dict[str, object]:
@@ -107,21 +112,21 @@ class ProjectionRenderer:
         return {"renderer": self.name, "blur_step_px": self.blur_step_px}
 
     def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
-                    k: Intrinsics, *, background: bool = True) -> None:
+                    k: Intrinsics, *, background: bool = True) -> Box | None:
         if background:
             total += self.background_level
         corners = plate_corners(target_pose, self.plate_size_m)
         in_camera = (corners - camera_pose[:3, 3]) @ camera_pose[:3, :3]
         facing = float(np.dot(camera_pose[:3, 3] - target_pose[:3, 3], target_pose[:3, 2]))
         if np.any(in_camera[:, 0] <= 1e-3) or facing <= 0:
-            return  # behind the camera, or seen from the back
+            return None  # behind the camera, or seen from the back
         dst = project(corners, camera_pose, k)
         x0, y0 = np.floor(dst.min(axis=0)).astype(int) - 1
         x1, y1 = np.ceil(dst.max(axis=0)).astype(int) + 2
         x0, y0 = max(x0, 0), max(y0, 0)
         x1, y1 = min(x1, k.width_px), min(y1, k.height_px)
         if x1 <= x0 or y1 <= y0:
-            return  # outside the field of view
+            return None  # outside the field of view
         level = self._level(dst)
         texture = self._pyramid[level]
         # pyrDown centres a level's pixel j on pixel 2j of the level above, so the plate's
@@ -137,6 +142,7 @@ class ProjectionRenderer:
         cv2.warpPerspective(texture, h, (x1 - x0, y1 - y0), dst=patch,
                             flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
         total[y0:y1, x0:x1] += patch
+        return x0, y0, x1, y1
 
     def _level(self, dst: FloatArray) -> int:
         """The coarsest pyramid level that still has a texel for every image pixel (so the
@@ -279,7 +285,7 @@ class SapienRenderer:
         return x0, y0, width, height
 
     def render_into(self, total: Image, camera_pose: FloatArray, target_pose: FloatArray,
-                    k: Intrinsics, *, background: bool = True) -> None:
+                    k: Intrinsics, *, background: bool = True) -> Box | None:
         pose = self._sapien.Pose
         self._plate.set_pose(pose(target_pose @ self._plate_to_plane))
         behind = np.eye(4)
@@ -306,6 +312,7 @@ class SapienRenderer:
             if background:
                 total += self.background_level
             total[y0:y0 + height, x0:x0 + width] += grey - self.background_level
+        return x0, y0, x0 + width, y0 + height
 
 
 class SensorNoise:
@@ -408,17 +415,27 @@ def expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
         raise ValueError("an exposure needs at least one sub-step")
     total = np.zeros((k.height_px, k.width_px), np.float32)
     plan = exposure_plan(samples, k, renderer.blur_step_px)
-    swept = np.empty_like(total) if any(s.sweep is not None for s in plan) else None
+    swept = np.zeros_like(total) if any(s.sweep is not None for s in plan) else None
     # The sub-steps add their difference from the uniform backdrop, which is added once.
     for step in plan:
         camera_pose, target_pose = samples[step.index]
         if step.sweep is None or swept is None:
             renderer.render_into(total, camera_pose, target_pose, k, background=False)
             continue
-        swept.fill(0.0)
-        renderer.render_into(swept, camera_pose, target_pose, k, background=False)
-        total += cv2.filter2D(swept, -1, step.sweep, anchor=step.anchor,
-                              borderType=cv2.BORDER_REPLICATE) * (step.weight * len(plan))
+        box = renderer.render_into(swept, camera_pose, target_pose, k, background=False)
+        if box is None:
+            continue
+        # Swept only about what was drawn (zero elsewhere), by the kernel's reach: the same
+        # as sweeping the whole field, at the plate's cost.
+        x0, y0, x1, y1 = box
+        reach_y, reach_x = step.sweep.shape
+        x0, y0 = max(x0 - reach_x, 0), max(y0 - reach_y, 0)
+        x1, y1 = min(x1 + reach_x, k.width_px), min(y1 + reach_y, k.height_px)
+        drawn = swept[y0:y1, x0:x1]
+        total[y0:y1, x0:x1] += cv2.filter2D(
+            drawn, -1, step.sweep, anchor=step.anchor,
+            borderType=cv2.BORDER_REPLICATE) * (step.weight * len(plan))
+        drawn.fill(0.0)
     total /= len(plan)
     total += renderer.background_level
     if noise_dn > 0 and noise is not None:
