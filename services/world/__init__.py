@@ -221,6 +221,12 @@ class WorldRunner:
                 t0 = time.perf_counter()
                 frame = self.world.render(exposure)
                 self.stats.window_render_s.append(time.perf_counter() - t0)
+                # Read out only once the exposure has ended on the world's clock: a step's
+                # end is computed up to a step ahead of it, and a field can render faster
+                # (vision refuses a field whose readout came before its exposure's end).
+                early_s = self.stamp(frame.exposure_end_s) - self.context.clock.now_s()
+                if early_s > 0:
+                    sleep_until(time.monotonic() + early_s)
                 self.loop.publish_field(frame, self.stamp)
                 self.stats.fields += 1
         except Exception:
