@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ import pytest
 import zenoh
 
 from protocol.keys import Keys
+from services.client import alive_services
 from services.experiment import RunError, RunResult, run_experiment
 
 REPO = Path(__file__).resolve().parents[1]
@@ -120,6 +122,13 @@ class ServiceProcess:
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
+
+    def wait_alive(self, session: zenoh.Session, keys: Keys, timeout_s: float) -> None:
+        """Wait for this service's liveliness token (its log in the failure)."""
+        deadline = time.monotonic() + timeout_s
+        while self.name not in alive_services(session, keys):
+            assert time.monotonic() < deadline, self.log()
+            time.sleep(0.05)
 
 
 StartService = Callable[..., ServiceProcess]

@@ -16,7 +16,7 @@ import zenoh
 from protocol.codec import decode
 from protocol.keys import Keys
 from protocol.messages import ErrorReply, FixationModel, ModelReply
-from services.client import alive_services, open_client, query
+from services.client import open_client, query
 from tests.conftest import ServiceProcess, StartService
 
 pytestmark = pytest.mark.e2e
@@ -26,10 +26,7 @@ KEYS = Keys()
 def _start_analysis(start_service: StartService, client: zenoh.Session, endpoint: str
                     ) -> ServiceProcess:
     analysis = start_service("analysis", "--connect", endpoint)
-    deadline = time.monotonic() + 20
-    while "analysis" not in alive_services(client, KEYS):
-        assert time.monotonic() < deadline, analysis.log()
-        time.sleep(0.05)
+    analysis.wait_alive(client, KEYS, 20)
     return analysis
 
 

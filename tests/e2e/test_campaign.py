@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +20,7 @@ from analysis.model import (
 from protocol.codec import decode
 from protocol.keys import Keys
 from protocol.messages import BoundsReply, ErrorReply, FixationModel, ModelReply
-from services.client import alive_services, open_client, query
+from services.client import open_client, query
 from tests.conftest import StartService, fixlab
 
 # Whole campaigns: minutes, not the default 120 s per test.
@@ -198,11 +197,7 @@ def test_the_analysis_service_serves_the_identified_model(
     start_service("router", "--listen", endpoint)
     client = open_client(endpoint, timeout_s=15)
     try:
-        start_service("analysis", "--connect", endpoint)
-        deadline = time.monotonic() + 15
-        while "analysis" not in alive_services(client, keys):
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+        start_service("analysis", "--connect", endpoint).wait_alive(client, keys, 15)
 
         def model() -> FixationModel:
             answers = query(client, keys.analysis_model)

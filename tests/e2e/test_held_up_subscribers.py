@@ -29,7 +29,7 @@ import zenoh
 from protocol.codec import decode
 from protocol.keys import Keys
 from protocol.messages import SessionInfo
-from services.client import alive_services, error_text, open_client, query
+from services.client import error_text, open_client, query
 from tests.conftest import REPO, StartService
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(120)]
@@ -197,10 +197,7 @@ def test_the_recorder_says_its_own_link_went_not_its_client(
     recorder = start_service("recorder", "--connect", endpoint)
     client = open_client(endpoint, timeout_s=30.0)
     try:
-        deadline = time.monotonic() + 30
-        while "recorder" not in alive_services(client, KEYS):
-            assert time.monotonic() < deadline, recorder.log()
-            time.sleep(0.1)
+        recorder.wait_alive(client, KEYS, 30)
         statuses: list[SessionInfo] = []
         client.declare_subscriber(KEYS.recorder_status, lambda sample: statuses.append(
             decode(sample.payload.to_bytes(), SessionInfo)))

@@ -223,10 +223,7 @@ def test_a_full_disk_fails_the_session_not_the_recorder(
         keys = Keys("full")
         session = open_client(endpoint, timeout_s=15)
         try:
-            deadline = time.monotonic() + 20
-            while "recorder" not in alive_services(session, keys):
-                assert time.monotonic() < deadline, recorder.log()
-                time.sleep(0.1)
+            recorder.wait_alive(session, keys, 20)
             answers = query(session, keys.recorder_start + "?name=big;experiment={}")
             assert answers and answers[0].ok is not None
             name = decode(answers[0].ok, SessionInfo).name
