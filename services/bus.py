@@ -243,6 +243,16 @@ class Drain(Generic[T]):
             self._thread.join()
 
 
+def drained(session: zenoh.Session, key: str, consume: Callable[[zenoh.Sample], None], *,
+            capacity: int, on_full: Callable[[int], None]) -> Drain[zenoh.Sample]:
+    """A subscriber on `key` with its own FIFO of `capacity`, drained to `consume` (Drain,
+    which takes `capacity` samples in a row as the FIFO having filled)."""
+    import zenoh  # (here: the virtual engine imports this module without Zenoh)
+
+    return Drain(key, session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity)),
+                 consume, capacity=capacity, on_full=on_full)
+
+
 def utc_clock(epoch_s: float | None = None) -> str:
     """A time of day as said to a user, UTC to the millisecond (now, unless given)."""
     epoch_s = time.time() if epoch_s is None else epoch_s

@@ -11,13 +11,14 @@ agree.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import secrets
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any, TypeVar
 
 import zenoh
@@ -43,7 +44,7 @@ from protocol.messages import (
     ZoomControlStatus,
 )
 from services import plans
-from services.bus import DRAIN_CAPACITY, ZENOH_TIMEOUT, Drain, watch_router_links
+from services.bus import DRAIN_CAPACITY, ZENOH_TIMEOUT, drained, watch_router_links
 from services.client import AliveWatcher, error_reply, error_text, query
 from services.outcome import (
     DEFAULT_LIMITS,
@@ -127,23 +128,19 @@ class _Collector:
         self.links_lost: list[str] = []  # when this client's link to a router closed (UTC)
         self.full: dict[str, int] = {}  # inboxes that may have filled, by key
 
-        def drained(key: str, consume: Callable[[zenoh.Sample], None]) -> Drain[zenoh.Sample]:
-            return Drain(key, session.declare_subscriber(
-                key, zenoh.handlers.FifoChannel(DRAIN_CAPACITY)), consume,
-                capacity=DRAIN_CAPACITY, on_full=lambda n: self._on_full(key, n))
-
         self._drains = [
-            drained(keys.world_truth, self._on_truth),
-            drained(keys.head_record, self._on_record),
-            drained(keys.vision_error, self._on_vision),
-            drained(keys.target_status, self._on_status),
-            drained(keys.head_events, self._on_head_event),
-            drained(keys.world_status, self._on_world_status),
-            drained(keys.head_status, self._on_head_status),
-            drained(keys.vision_status, self._on_vision_status),
-            drained(keys.recorder_status, self._on_recorder_status),
-            drained(keys.zoom_status, self._on_zoom_status),
-        ]
+            drained(session, key, consume, capacity=DRAIN_CAPACITY,
+                    on_full=functools.partial(self._on_full, key))
+            for key, consume in ((keys.world_truth, self._on_truth),
+                                 (keys.head_record, self._on_record),
+                                 (keys.vision_error, self._on_vision),
+                                 (keys.target_status, self._on_status),
+                                 (keys.head_events, self._on_head_event),
+                                 (keys.world_status, self._on_world_status),
+                                 (keys.head_status, self._on_head_status),
+                                 (keys.vision_status, self._on_vision_status),
+                                 (keys.recorder_status, self._on_recorder_status),
+                                 (keys.zoom_status, self._on_zoom_status))]
         self._links = watch_router_links(session, self._on_link_lost)
 
     def _on_full(self, key: str, samples: int) -> None:
@@ -397,17 +394,18 @@ class LiveEngine:
     def set_zoom(self, focal_mm: float) -> None:
         _check_lab_ready(self.session, self.keys, self.collector, focal_mm, self.limits)
 
-    def target_in_view(self, within_s: float) -> str | None:
-        collector = self.collector
+    def target_in_view(self, within_s: float) -> bool:
         deadline = time.monotonic() + within_s
-        while not collector.target_in_view:
+        while not self.collector.target_in_view:
             if time.monotonic() > deadline:
-                with collector.lock:
-                    return (f" (pan at {collector.truth.values[-1][1]:.1f} deg, target at "
-                            f"{collector.truth.values[-1][0]:.1f} deg)"
-                            if collector.truth.values else "")
+                return False
             time.sleep(0.02)
-        return None
+        return True
+
+    def pan_and_target(self) -> tuple[float, float] | None:
+        with self.collector.lock:
+            truth = self.collector.truth.values
+            return (truth[-1][1], truth[-1][0]) if truth else None
 
     def settle(self, duration_s: float) -> None:
         time.sleep(duration_s)

@@ -254,9 +254,12 @@ class Engine(Protocol):
     def set_zoom(self, focal_mm: float) -> None:
         """Zoom, and wait for a field at the new focal length."""
 
-    def target_in_view(self, within_s: float) -> str | None:
-        """Wait up to `within_s` for vision to see the target: None once it does, else
-        where the pan and the target are (" (pan at …)", or "" when not known)."""
+    def target_in_view(self, within_s: float) -> bool:
+        """Wait up to `within_s` for vision to see the target: whether it does."""
+
+    def pan_and_target(self) -> tuple[float, float] | None:
+        """Where the pan and the target are now, in deg, by the world's truth (None: not
+        known)."""
 
     def settle(self, duration_s: float) -> None:
         """Let the loop run this long."""
@@ -300,8 +303,10 @@ def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
                 engine.set_zoom(step.focal_mm)
                 focal_mm = step.focal_mm
             elif isinstance(step, RequireInView):
-                where = engine.target_in_view(step.within_s)
-                if where is not None:
+                if not engine.target_in_view(step.within_s):
+                    pointing = engine.pan_and_target()
+                    where = "" if pointing is None else (
+                        f" (pan at {pointing[0]:.1f} deg, target at {pointing[1]:.1f} deg)")
                     raise RunError(f"refused: the target is not in view{where}: the vision "
                                    "server reports it lost, so the run would measure no "
                                    "tracking", 2, refused=True)

@@ -40,10 +40,10 @@ from services.bus import (
     Answer,
     Bus,
     Declared,
-    Drain,
     Inbox,
     Received,
     Sample,
+    drained,
     newest_of,
     reply_payload,
 )
@@ -275,9 +275,8 @@ class ServiceContext:
 
         capacity = (FIELDS_DRAIN_CAPACITY if key_expr == self.keys.world_field
                     else DRAIN_CAPACITY)
-        return self._held(Drain(key_expr, self.session.declare_subscriber(
-            key_expr, zenoh.handlers.FifoChannel(capacity)), arrived, capacity=capacity,
-            on_full=full))
+        return self._held(drained(self.session, key_expr, arrived, capacity=capacity,
+                                  on_full=full))
 
     def watch_liveliness(self, key_expr: str, on_change: Callable[[str, bool], None]
                          ) -> Declared:

@@ -47,6 +47,7 @@ from protocol.messages import (
     VisionError,
     WorldStatus,
 )
+from services.bus import utc_clock
 from services.client import AliveWatcher, query
 from services.sessions import hlc_epoch_ns
 from services.view_core import (
@@ -266,8 +267,7 @@ def _stamped(image: npt.NDArray[np.uint8], exposure_end_epoch_s: float
     """The image with its exposure time written in (read off a screenshot, against the time
     it was taken: the delay from exposure to the browser)."""
     out = image.copy()
-    ms = int(exposure_end_epoch_s * 1000) % 1000
-    text = time.strftime("%H:%M:%S", time.gmtime(exposure_end_epoch_s)) + f".{ms:03d}Z"
+    text = utc_clock(exposure_end_epoch_s)
     cv2.rectangle(out, (0, 0), (min(out.shape[1] - 1, 150), 14), 0, -1)
     cv2.putText(out, "exp " + text, (2, 11), cv2.FONT_HERSHEY_SIMPLEX, 0.38, 255, 1,
                 cv2.LINE_AA)

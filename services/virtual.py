@@ -408,11 +408,12 @@ class VirtualLab:
         if not self._run(lambda: self._focal_seen == focal_mm, self.scheduler.now_s + 3.0):
             raise RunError(f"the vision server never reported a {focal_mm:g} mm field", 1)
 
-    def target_in_view(self, within_s: float) -> str | None:
-        if self._run(lambda: self._target_in_view, self.scheduler.now_s + within_s):
-            return None
+    def target_in_view(self, within_s: float) -> bool:
+        return self._run(lambda: self._target_in_view, self.scheduler.now_s + within_s)
+
+    def pan_and_target(self) -> tuple[float, float] | None:
         target_deg, _, pan_deg = self.world.truth()
-        return f" (pan at {pan_deg:.1f} deg, target at {target_deg:.1f} deg)"
+        return pan_deg, target_deg
 
     def settle(self, duration_s: float) -> None:
         self.advance(duration_s)
