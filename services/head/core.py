@@ -213,6 +213,7 @@ def take_newest(controller: HeadController, encoder: list[EncoderSample],
                 ) -> list[tuple[str, str]]:
     """Hand the controller the newest plausible encoder reading and visual error that
     arrived since the last cycle (the error counts as received now), and empty both lists.
+    Every implausible one among them is said, older or newer than the one taken.
     Returns the ("ignored", why) events to say, a few a second of each kind and then a
     count (`throttle`, on the head's clock)."""
     said: list[tuple[str, str]] = []
@@ -221,18 +222,26 @@ def take_newest(controller: HeadController, encoder: list[EncoderSample],
         if throttle.admit(kind, now_s):
             said.append(("ignored", why))
 
+    # Every reading is judged, not only those newer than the one taken: a forged reading
+    # followed by a real one within a cycle is still said.
+    newest_pan_deg: float | None = None
     for sample in reversed(encoder):
         problem = controller.encoder_problem(sample.pan_deg, now_s)
-        if problem is None:
-            controller.on_encoder(sample.pan_deg, now_s)
-            break
-        ignored("encoder", problem)
+        if problem is not None:
+            ignored("encoder", problem)
+        elif newest_pan_deg is None:
+            newest_pan_deg = sample.pan_deg
+    if newest_pan_deg is not None:
+        controller.on_encoder(newest_pan_deg, now_s)
+    newest_error: VisionError | None = None
     for message in reversed(errors):
         problem = controller.error_problem(message)
-        if problem is None:
-            controller.on_visual_error(message, now_s)
-            break
-        ignored("visual error", problem)
+        if problem is not None:
+            ignored("visual error", problem)
+        elif newest_error is None:
+            newest_error = message
+    if newest_error is not None:
+        controller.on_visual_error(newest_error, now_s)
     for kind, held, span_s in throttle.summaries(now_s):
         said.append(("ignored", f"{held} more {kind} readings ignored in the last "
                                 f"{span_s:.1f} s (not each said)"))

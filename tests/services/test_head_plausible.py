@@ -32,6 +32,21 @@ def test_encoder_readings_that_cannot_be_real_are_ignored(forged: float, words: 
     assert len(said) == 1 and said[0][0] == "ignored" and words in said[0][1]
 
 
+def test_a_forged_reading_followed_by_a_real_one_in_the_same_cycle_is_still_said() -> None:
+    """Before: only readings newer than the one taken were judged, so a forged encoder
+    reading that a real one followed before the head's next cycle went unsaid."""
+    head = HeadController(K_C=0.2, hold_after_s=0.2)
+    throttle = Throttle()
+    take_newest(head, [encoder(1.0)], [], 0.0, throttle)
+    said = take_newest(head, [encoder(1e300), encoder(1.1)], [error(25.0), error(0.5)],
+                       0.0018, throttle)
+    assert head.pan_deg == 1.1
+    assert [words for _, words in said] == [
+        "encoder reading 1e+300 deg ignored: beyond the pan axis's +-90 deg stops",
+        "visual error 25 deg ignored: beyond half the field of view (7.44 deg at 24.5 mm)"]
+    assert head.step(0.002).increment_deg == pytest.approx(0.1)  # the real 0.5 deg
+
+
 def test_a_real_move_is_taken_even_after_a_long_gap() -> None:
     head = HeadController(K_C=0.2, hold_after_s=0.2)
     throttle = Throttle()
