@@ -35,6 +35,18 @@ def sleep_until(deadline_s: float, spin_s: float = SPIN_S) -> None:
         pass
 
 
+def opencv_on_one_thread() -> None:
+    """Keep OpenCV's work (rendering a field, matching it) on the calling thread. Its pool
+    splits a warp or a match across the cores, and its workers, on the plain policy behind
+    the lab's real-time loops, spin in sched_yield waiting for work. Measured live on this
+    2-core machine, a 1 deg, 1 s run zoomed to 125 mm: the world 78 -> 60 % of a core, vision
+    19 -> 10.5 %, the lab 185 -> 150 %; the head missed 5-8 cycles with the pool, 0 without.
+    (A field's pixels are each computed alone: the same images either way.)"""
+    import cv2  # (here: the services that draw or match no field do not load OpenCV)
+
+    cv2.setNumThreads(1)
+
+
 def lock_memory(what: str, log: logging.Logger) -> bool:
     """Lock the process's pages in RAM (mlockall, current and future), so that a loop never
     waits for a page to come back from swap or be faulted in; True if they are."""

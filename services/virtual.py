@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import msgspec
 
 from protocol.backend import Exposure
@@ -60,6 +59,7 @@ from services.outcome import (
 )
 from services.params import QueryError
 from services.plans import SETTLE_S, Followed, OpenSession, PlanStep, RunStep, run_plan
+from services.realtime import opencv_on_one_thread
 from services.recorder.recording import Recording, SessionRecorder
 from services.run_result import RunError, RunResult, run_law, summarize_streams
 from services.runner import answer_config
@@ -128,9 +128,8 @@ class VirtualLab:
                  clocks: Mapping[str, tuple[float, float]] = CLOCKS,
                  arm_limit_scale: float = 1.0, renderer: str = "projection") -> None:
         # One core: OpenCV's worker threads (render, NCC) gained ~7 % of wall time here for
-        # ~25 % more CPU time, which parallel runs on the other cores need (results are the
-        # same bit for bit: each pixel is computed alone).
-        cv2.setNumThreads(1)
+        # ~25 % more CPU time, which parallel runs on the other cores need.
+        opencv_on_one_thread()
         self.config = config
         self.timing = timing = timing or VirtualTiming()
         self.keys = keys = Keys(config.prefix)

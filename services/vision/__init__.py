@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from protocol.config import ServiceConfig
 from protocol.messages import VisionError
 from services.bus import Received
-from services.realtime import make_current_thread_realtime, sleep_until
+from services.realtime import make_current_thread_realtime, opencv_on_one_thread, sleep_until
 from services.reporting import Throttle, shorten
 from services.runner import ServiceContext, run_service, service_main, service_parser
 from services.timing import STATUS_PERIOD_S, clock_setting
@@ -151,6 +151,7 @@ class VisionServer:
 def main(config: ServiceConfig, log: logging.Logger) -> int:
     """Serve visual errors until SIGTERM/SIGINT."""
     v = config.vision
+    opencv_on_one_thread()
     tracker = TargetTracker(load_texture(), TARGET_PLATE_M, config.optics,
                             target_distance_m=v.target_distance_m,
                             score_threshold=v.score_threshold,

@@ -26,6 +26,7 @@ from protocol.config import ServiceConfig
 from services.realtime import (
     lock_memory,
     make_current_thread_realtime,
+    opencv_on_one_thread,
     render_priority,
     sleep_until,
 )
@@ -288,6 +289,7 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
         return 2
     if config.lock_memory:
         lock_memory("world", log)
+    opencv_on_one_thread()
     runners: list[WorldRunner] = []
 
     def setup(context: ServiceContext) -> None:

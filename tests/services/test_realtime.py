@@ -1,4 +1,5 @@
-"""services/realtime.py: the sleep that ends in a spin, and locked memory."""
+"""services/realtime.py: the sleep that ends in a spin, locked memory, and OpenCV on one
+thread."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ import os
 import subprocess
 import sys
 import time
+
+import pytest
 
 from services.realtime import render_priority, sleep_until
 from tests.conftest import REPO
@@ -49,3 +52,38 @@ def test_the_render_thread_runs_below_the_loops_and_only_when_they_are_realtime(
     assert render_priority(50) == 40
     assert render_priority(5) == 1  # still above the plain threads
     assert render_priority(0) == 0  # the plain policy, as the loops
+
+
+OPENCV_THREADS = """
+import os, sys
+import cv2
+import numpy as np
+sys.path.insert(0, {repo!r})
+from services.realtime import opencv_on_one_thread
+if {one}:
+    opencv_on_one_thread()
+before = len(os.listdir("/proc/self/task"))
+image = np.zeros((960, 1280), np.float32)
+shift = np.eye(3)
+shift[0, 2] = 0.3
+for _ in range(3):
+    cv2.warpPerspective(image, shift, (1280, 960))
+    cv2.matchTemplate(image, image[:64, :64].copy(), cv2.TM_CCOEFF_NORMED)
+print(len(os.listdir("/proc/self/task")) - before)
+"""
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task") or (os.cpu_count() or 1) < 2,
+                    reason="needs Linux's /proc and two cores (OpenCV's pool)")
+def test_opencv_draws_and_matches_on_the_calling_thread() -> None:
+    """The world and vision call opencv_on_one_thread: OpenCV's pool workers spun in
+    sched_yield on the plain policy (the world 78 -> 60 % of a core without them)."""
+    repo = str(REPO)
+
+    def threads_added(one: bool) -> int:
+        done = subprocess.run([sys.executable, "-c", OPENCV_THREADS.format(repo=repo, one=one)],
+                              capture_output=True, text=True, check=True, timeout=60)
+        return int(done.stdout)
+
+    assert threads_added(False) >= 1  # (the pool this guards against exists here)
+    assert threads_added(True) == 0
