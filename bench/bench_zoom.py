@@ -24,11 +24,11 @@ sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 
-from analysis.bounds import ramp_error_deg, recommend_zoom, sinusoid_error_deg  # noqa: E402
 from analysis.figures import zoom_run_figure  # noqa: E402
 from analysis.zoom_run import ZoomSummary, ZoomTrace, summarize, zoom_trace  # noqa: E402
 from protocol.config import load_config  # noqa: E402
-from protocol.messages import HeadRecord, ZoomControlStatus  # noqa: E402
+from protocol.messages import HeadRecord, MotionPlan, ZoomControlStatus  # noqa: E402
+from services.analysis_service.core import AnalysisCore  # noqa: E402
 from services.plans import RunStep, plan_named, run_plan  # noqa: E402
 from services.virtual import VirtualLab  # noqa: E402
 
@@ -40,6 +40,7 @@ class Measured:
     summary: ZoomSummary
     trace: ZoomTrace
     zooms: int
+    plan: MotionPlan  # as the target robot accepted it
 
 
 def measure(step: RunStep, *, auto: bool, focal_mm: float) -> Measured:
@@ -74,20 +75,14 @@ def measure(step: RunStep, *, auto: bool, focal_mm: float) -> Measured:
     summary = summarize(trace, lab.config.optics)
     if result.summary.lost and not summary.losses:
         summary = dataclasses.replace(summary, losses=1)  # (the run's own word)
-    return Measured(summary, trace, lab.zoom_loop.zooms)
+    return Measured(summary, trace, lab.zoom_loop.zooms, plan)
 
 
-def recommended_mm(lab_step: RunStep, margin: float) -> float | None:
+def recommended_mm(plan: MotionPlan, margin: float) -> float | None:
     """What analysis/zoom recommends for a constant motion (None for a changing one)."""
     config = load_config(None)
-    model, optics, p = config.model, config.optics, lab_step.params
-    if p["kind"] == "sinusoid":
-        error = sinusoid_error_deg(model, 1 / float(p["period_s"]), float(p["amplitude_deg"]))
-    elif p["kind"] == "ramp":
-        error = ramp_error_deg(model, float(p["velocity_dps"]))
-    else:
-        return None
-    return recommend_zoom(optics, predicted_error_deg=error, margin=margin).focal_mm
+    reply = AnalysisCore(config.model, config.optics).zoom_for_run(plan, margin)
+    return reply.focal_mm if reply is not None else None
 
 
 def figure(step: RunStep, m: Measured, out: Path) -> None:
@@ -110,7 +105,7 @@ def main() -> None:
         best_fixed = fixed.summary.fixed_best_mm
         auto = measure(step, auto=True, focal_mm=step.focal_mm)
         figure(step, auto, args.out)
-        rows.append((step, best_fixed, auto, recommended_mm(step, step.zoom_margin)))
+        rows.append((step, best_fixed, auto, recommended_mm(auto.plan, step.zoom_margin)))
         print(f"{step.name}: done ({time.perf_counter() - t0:.0f} s)", flush=True)
     print("\n| motion | longest safe fixed (mm) | auto mean (mm) | auto settled (mm) | "
           "analysis/zoom (mm) | losses | largest error / (FOV/2) | zooms |")

@@ -29,12 +29,22 @@ from mcap.reader import make_reader
 
 from analysis.figures import with_sigma, zoom_run_figure
 from analysis.optics import fov_deg
+from analysis.predictive import Predictor
 from analysis.zoom_run import ZoomSummary, summarize, zoom_trace
 from protocol.codec import DecodeError, decode
 from protocol.config import ServiceConfig
 from protocol.keys import Keys
-from protocol.messages import SessionInfo, SessionTiming, Spread, ZoomControlStatus
+from protocol.messages import (
+    CHANGING_KINDS,
+    MotionPlan,
+    SessionInfo,
+    SessionTiming,
+    Spread,
+    ZoomControlStatus,
+)
+from services.analysis_service.core import AnalysisCore
 from services.outcome import DEFAULT_LIMITS, timing_notes
+from services.params import QueryError
 from services.sessions import (
     SessionError,
     SessionFile,
@@ -343,6 +353,17 @@ class ZoomRun:
     margin: float
     summary: ZoomSummary
     figure: FigureEntry
+    changing: bool  # its motion changed during the run (steps, chirp, ramps, manoeuvre)
+    # What analysis/zoom recommends for its motion (a constant one; None for a changing one,
+    # or one the lens cannot hold), from the recorded analysis service's model and lens.
+    recommended_mm: float | None
+
+    @property
+    def settled_vs_recommended(self) -> float | None:
+        """The settled focal length's difference from the recommendation, as a fraction."""
+        if self.recommended_mm is None:
+            return None
+        return self.summary.settled_focal_mm / self.recommended_mm - 1.0
 
     def to_json(self) -> dict[str, Any]:
         s = self.summary
@@ -350,7 +371,49 @@ class ZoomRun:
                 "settled_focal_mm": s.settled_focal_mm, "losses": s.losses,
                 "largest_error_deg": s.largest_error_deg,
                 "largest_error_fraction": s.largest_error_fraction,
-                "fixed_best_mm": s.fixed_best_mm}
+                "fixed_best_mm": s.fixed_best_mm, "changing": self.changing,
+                "recommended_mm": self.recommended_mm,
+                "settled_vs_recommended": self.settled_vs_recommended}
+
+
+@dataclass(frozen=True, slots=True)
+class ChangingZoom:
+    """The issue's figure for the runs whose motion changed: the longest fixed focal length
+    that keeps the target in view in every one of them, and each one's auto mean against it."""
+
+    fixed_mm: float
+    mean_focal_mm: list[float]
+
+    @property
+    def ratios(self) -> list[float]:
+        return [mean / self.fixed_mm for mean in self.mean_focal_mm]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"fixed_mm": self.fixed_mm, "mean_focal_mm": self.mean_focal_mm,
+                "ratios": self.ratios}
+
+
+def changing_zoom(zoomed: Sequence[ZoomRun]) -> ChangingZoom | None:
+    """The changing motions' figure (None: no changing motion, or one lost: its largest
+    error is then the search's, not the motion's)."""
+    changing = [z for z in zoomed if z.changing]
+    if not changing or any(z.summary.losses for z in changing):
+        return None
+    return ChangingZoom(min(z.summary.fixed_best_mm for z in changing),
+                        [z.summary.mean_focal_mm for z in changing])
+
+
+def recommended_focal_mm(recorded: SessionFile, plan: MotionPlan, margin: float
+                         ) -> float | None:
+    """What analysis/zoom answers for the run's constant motion, from the analysis service's
+    recorded configuration (its model and lens; the defaults if it was not recorded)."""
+    config = recorded_config(recorded, "analysis") or ServiceConfig()
+    core = AnalysisCore(config.model, config.optics, Predictor.from_head(config.head))
+    try:
+        reply = core.zoom_for_run(plan, margin, recorded.experiment.get("law", "p"))
+    except QueryError:
+        return None
+    return reply.focal_mm if reply is not None else None
 
 
 def _may_be_auto_zoomed(path: Path) -> bool:
@@ -411,7 +474,9 @@ def zoom_runs(sessions: Iterable[Path], report_dir: Path) -> list[ZoomRun]:
             f"{summary.losses} losses, largest error {summary.largest_error_fraction:.2f} of "
             "FOV/2.")
         found.append(ZoomRun(name, margin, summary,
-                             FigureEntry(f"{stem}.png", f"{stem}.svg", caption)))
+                             FigureEntry(f"{stem}.png", f"{stem}.svg", caption),
+                             changing=plan.kind in CHANGING_KINDS,
+                             recommended_mm=recommended_focal_mm(recorded, plan, margin)))
     return found
 
 
@@ -695,7 +760,8 @@ def reproduce_command(campaign: Campaign, seeds: list[int]) -> str:
 
 def render_report(results: dict[str, Any], figures: Iterable[str], campaign: Campaign,
                   *, settings: RunSettings, made_with: Software, page_dir: Path,
-                  zoomed: Sequence[ZoomRun] = (), timing: CampaignTiming | None = None) -> str:
+                  zoomed: Sequence[ZoomRun] = (), changing: ChangingZoom | None = None,
+                  timing: CampaignTiming | None = None) -> str:
     """The report page as HTML (every value escaped)."""
     timings = [(f"time: {name[:-2]} (s)", f"{value:.1f}") if name.endswith("_s") else
                (name, f"{value:,.0f}") for name, value in campaign.timings.items()]
@@ -711,7 +777,7 @@ def render_report(results: dict[str, Any], figures: Iterable[str], campaign: Cam
         figures=figure_entries(figures, results),
         warnings=results.get("warnings", []), settings=settings, timings=timings,
         software=made_with, reproduce=reproduce_command(campaign, settings.seeds), runs=runs,
-        zoomed=zoomed, timing=timing, limits=DEFAULT_LIMITS,
+        zoomed=zoomed, changing=changing, timing=timing, limits=DEFAULT_LIMITS,
         hops=[h.replace("_to_", " -> ") for h in HOPS],
         delays=(results.get("loop") or {}).get("delays"),
         written_at=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()))
@@ -748,12 +814,16 @@ def write_report(campaign: Campaign) -> tuple[Path, str]:
     # (results.json says them too)
     results["run_timing"] = {"runs": [r.to_json() for r in timing.runs],
                              "summary": timing.summary}
+    changing = changing_zoom(zoomed)
     if zoomed:
         results["zoom_runs"] = [z.to_json() for z in zoomed]
+    if changing is not None:
+        results["zoom_changing"] = changing.to_json()
     written[0].write_text(json.dumps(results, indent=2), encoding="utf-8")
     page = campaign.report_dir / "report.html"
     page.write_text(render_report(results, [p.name for p in written], campaign,
                                   settings=settings, made_with=made_with,
-                                  page_dir=campaign.report_dir, zoomed=zoomed, timing=timing),
+                                  page_dir=campaign.report_dir, zoomed=zoomed,
+                                  changing=changing, timing=timing),
                     encoding="utf-8")
     return page, "\n".join(summary_table(i) for i in (ident, *others))

@@ -24,7 +24,14 @@ from analysis.bounds import (
 from analysis.model import critical_gain, loop_gain, low_frequency_delay_s, stability_gain
 from analysis.saturation import SinusoidMotorBound, ramp_motor_bound_dps, sinusoid_motor_bound
 from protocol.config import HEAD_LAWS, HeadConfig
-from protocol.messages import BoundsReply, FixationModel, ModelReply, Optics, ZoomReply
+from protocol.messages import (
+    BoundsReply,
+    FixationModel,
+    ModelReply,
+    MotionPlan,
+    Optics,
+    ZoomReply,
+)
 from protocol.model_file import IdentifiedModel as IdentifiedModel
 from services.params import QueryError as QueryError  # (where the other modules found it)
 from services.params import choice, number, only
@@ -256,6 +263,20 @@ class AnalysisCore:
                          motor_max_velocity_dps=motor_dps,
                          binding="" if law != "p" else "motor" if beyond else
                          "lens" if choice.lens_limited else "field of view")
+
+    def zoom_for_run(self, plan: MotionPlan, margin: float, law: str = "p"
+                     ) -> ZoomReply | None:
+        """What `zoom` answers for the constant motion a run made (a sinusoid or a ramp, as
+        the target robot accepted it); None for a motion that changes during the run.
+        QueryError where `zoom` refuses it."""
+        if plan.kind == "sinusoid" and plan.amplitude_deg is not None and plan.period_s:
+            motion = {"amplitude_deg": repr(plan.amplitude_deg),
+                      "freq_hz": repr(1.0 / plan.period_s)}
+        elif plan.kind == "ramp" and plan.velocity_dps is not None:
+            motion = {"velocity_dps": repr(plan.velocity_dps)}
+        else:
+            return None
+        return self.zoom({**motion, "margin": repr(margin), "law": law}, stamp_s=0.0, seq=0)
 
     def model_info(self, params: Mapping[str, str], *, stamp_s: float, seq: int) -> ModelReply:
         """The model in use, where it came from, and the figures derived from it."""

@@ -1,7 +1,8 @@
+import msgspec
 import pytest
 
 from analysis.bounds import ramp_error_deg, sinusoid_error_deg
-from protocol.messages import FixationModel, Optics
+from protocol.messages import FixationModel, MotionPlan, Optics
 from services.analysis_service.core import AnalysisCore, QueryError
 
 CORE = AnalysisCore(FixationModel(), Optics())
@@ -34,6 +35,25 @@ def test_zoom_sinusoid_and_ramp() -> None:
     ramp = CORE.zoom({"velocity_dps": "10"}, stamp_s=0.0, seq=1)
     assert ramp.predicted_error_deg == pytest.approx(ramp_error_deg(CORE.model, 10.0))
     assert ramp.lens_limited and ramp.focal_mm == 125.0
+
+
+def test_the_zoom_for_a_run_is_the_zoom_query_for_its_motion() -> None:
+    """What a campaign report sets a constant motion's settled focal length against."""
+    plan = MotionPlan(stamp_s=0.0, seq=0, kind="sinusoid", radius_m=1.34, duration_s=20.0,
+                      motion_start_s=2.0, motion_end_s=18.0, peak_velocity_dps=10.0,
+                      peak_acceleration_dps2=50.0)
+    sine = msgspec.structs.replace(plan, amplitude_deg=2.0, period_s=0.8, cycles=6)
+    ramp = msgspec.structs.replace(plan, kind="ramp", velocity_dps=8.0, arc_deg=40.0)
+    chirp = msgspec.structs.replace(plan, kind="chirp", amplitude_deg=1.5, f0_hz=0.2,
+                                    f1_hz=1.2)
+    asked = CORE.zoom({"amplitude_deg": "2", "freq_hz": "1.25", "margin": "0.7"},
+                      stamp_s=0.0, seq=0)
+    assert CORE.zoom_for_run(sine, 0.7) == asked
+    assert CORE.zoom_for_run(ramp, 0.7) == CORE.zoom(
+        {"velocity_dps": "8", "margin": "0.7"}, stamp_s=0.0, seq=0)
+    assert CORE.zoom_for_run(chirp, 0.7) is None  # (no one answer for a changing motion)
+    with pytest.raises(QueryError, match="margin"):
+        CORE.zoom_for_run(sine, 1.5)
 
 
 def test_model_info() -> None:

@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 
 from analysis.zoom_run import count_losses
+from protocol.config import load_config
+from services.analysis_service.core import AnalysisCore
 from services.campaign import Campaign, RunRecord
 from services.plans import RunStep
-from services.report import render_report, run_settings, software, zoom_runs
+from services.report import changing_zoom, render_report, run_settings, software, zoom_runs
 from services.session_analysis import write_results
 from services.virtual import VirtualLab
 from tests.analysis.test_figures import small_identification
@@ -52,22 +54,33 @@ def test_losses_are_stretches_not_tracking_longer_than_the_limit() -> None:
 def zoomed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     folder = tmp_path_factory.mktemp("campaign")
     lab = VirtualLab.started()
-    result = lab.run({"kind": "steps", "amplitudes_deg": "0.5,2.5,0.5", "period_s": "1.0",
-                      "cycles": "2"}, focal_mm=24.5, folder=folder / "sessions",
-                     name="steps-autozoom", zoom_margin=0.7)
-    assert result.session is not None
-    session = Path(result.session.path)
-    runs = [RunRecord(0, RunStep("steps-autozoom", {"kind": "steps"}, 24.5, zoom_margin=0.7),
-                      "completed", str(session), "", 20.0)]
+    motions = [("steps-autozoom", {"kind": "steps", "amplitudes_deg": "0.5,2.5,0.5",
+                                   "period_s": "1.0", "cycles": "2"}),
+               ("sinusoid-autozoom", {"kind": "sinusoid", "amplitude_deg": "2.0",
+                                      "period_s": "0.8", "cycles": "6"})]
+    sessions, runs = [], []
+    for i, (name, params) in enumerate(motions):
+        result = lab.run(params, focal_mm=24.5, folder=folder / "sessions", name=name,
+                         zoom_margin=0.7)
+        assert result.session is not None
+        sessions.append(Path(result.session.path))
+        runs.append(RunRecord(i, RunStep(name, params, 24.5, zoom_margin=0.7), "completed",
+                              str(sessions[-1]), "", 20.0))
     about = Campaign(folder, "zoom.toml", runs, "virtual", {"wall_s": 20.0})
     written = write_results(small_identification(), about.report_dir)
     results = json.loads(written[0].read_text(encoding="utf-8"))
-    found = zoom_runs([session], about.report_dir)
+    found = zoom_runs(sessions, about.report_dir)
     page = render_report(results, [p.name for p in written], about,
-                         settings=run_settings([session]), made_with=software(),
-                         page_dir=about.report_dir, zoomed=found)
-    assert len(found) == 1
+                         settings=run_settings(sessions), made_with=software(),
+                         page_dir=about.report_dir, zoomed=found, changing=changing_zoom(found))
+    assert len(found) == 2
     return about.report_dir, page
+
+
+def row_of(cells: list[str], name: str) -> list[str]:
+    start = next(i for i, c in enumerate(cells)  # (the zoom table's row: name, then margin)
+                 if name in c and cells[i + 1] == "0.7")
+    return cells[start + 2:start + 10]
 
 
 def test_the_page_has_the_runs_figure_and_summary_row(zoomed: tuple[Path, str]) -> None:
@@ -75,15 +88,36 @@ def test_the_page_has_the_runs_figure_and_summary_row(zoomed: tuple[Path, str]) 
     parsed = Cells()
     parsed.feed(page)
     assert "zoom-1.png" in parsed.images and (report_dir / "zoom-1.png").stat().st_size > 0
-    cells = parsed.cells
-    start = next(i for i, c in enumerate(cells)  # (the zoom table's row: name, then margin)
-                 if "steps-autozoom" in c and cells[i + 1] == "0.7")
-    row = cells[start:start + 8]
-    fixed, mean, ratio, settled, losses, fraction = (float(x) for x in row[2:8])
-    assert 12.5 <= mean <= 125.0 and 12.5 <= settled <= 125.0 and 12.5 <= fixed <= 125.0
-    assert ratio == pytest.approx(mean / fixed, abs=0.01)
-    assert losses == 0  # (the virtual run said it was not lost)
-    assert 0 < fraction < 1
+    fixed, mean, ratio, settled, recommended, against, losses, fraction = row_of(
+        parsed.cells, "steps-autozoom")
+    assert (recommended, against) == ("-", "-")  # (a changing motion has no one answer)
+    fixed_mm, mean_mm, settled_mm = float(fixed), float(mean), float(settled)
+    assert 12.5 <= mean_mm <= 125.0 and 12.5 <= settled_mm <= 125.0 and 12.5 <= fixed_mm <= 125
+    assert float(ratio) == pytest.approx(mean_mm / fixed_mm, abs=0.01)
+    assert float(losses) == 0  # (the virtual run said it was not lost)
+    assert 0 < float(fraction) < 1
+    # The changing motions' figure: auto's mean against the one fixed focal length that holds
+    # them all (here the one changing run's own).
+    assert (f"keeps the target in view in every one of them is {fixed_mm:.1f} mm" in
+            " ".join(page.split()))
+    assert f"{mean_mm / fixed_mm:.2f}" in page
+
+
+def test_a_constant_motion_is_set_against_what_analysis_zoom_recommends(
+        zoomed: tuple[Path, str]) -> None:
+    """The issue's figure: the settled focal length within 10 % of analysis/zoom's answer."""
+    _, page = zoomed
+    parsed = Cells()
+    parsed.feed(page)
+    _, _, _, settled, recommended, against, _, _ = row_of(parsed.cells, "sinusoid-autozoom")
+    config = load_config(None)
+    answer = AnalysisCore(config.model, config.optics).zoom(
+        {"amplitude_deg": "2", "freq_hz": "1.25", "margin": "0.7"}, stamp_s=0.0, seq=0)
+    assert float(recommended) == pytest.approx(answer.focal_mm, abs=0.05)
+    assert 60 < answer.focal_mm < 80  # (not the lens's end: the motion sets it)
+    assert float(against.rstrip(" %")) == pytest.approx(
+        100 * (float(settled) / answer.focal_mm - 1), abs=0.2)
+    assert abs(float(against.rstrip(" %"))) <= 10
 
 
 def test_a_session_without_auto_zoom_gives_no_row(tmp_path: Path) -> None:
