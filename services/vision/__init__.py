@@ -24,7 +24,12 @@ from collections.abc import Sequence
 from protocol.config import ServiceConfig
 from protocol.messages import VisionError
 from services.bus import Received
-from services.realtime import make_current_thread_realtime, opencv_on_one_thread, sleep_until
+from services.realtime import (
+    make_current_thread_realtime,
+    opencv_on_one_thread,
+    render_priority,
+    sleep_until,
+)
 from services.reporting import Throttle, shorten
 from services.runner import ServiceContext, run_service, service_main, service_parser
 from services.timing import STATUS_PERIOD_S, clock_setting
@@ -85,6 +90,13 @@ class VisionServer:
 
     def _match(self) -> None:
         stop = self.context.stop
+        # The matcher is the camera's processing, part of the plant as the world's readout
+        # is (its time is within T_V): the render thread's tier, below the loops, above the
+        # lab's plain threads. Four live zoom campaigns on this 2-core machine: on the plain
+        # policy, processing p99 19-21 ms and 203-233 fields skipped a campaign; here, p99
+        # 2.2-2.3 ms and 28-77 skipped (it costs issue 14's error->head path ~0.1 ms).
+        make_current_thread_realtime(render_priority(self.context.config.realtime_priority),
+                                     "matcher", self.context.log)
         # Fields that arrive while the matcher is behind wait in a short queue; beyond it
         # the oldest is skipped and counted.
         pending: deque[Received[bytes]] = deque()
