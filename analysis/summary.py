@@ -92,6 +92,26 @@ def lost_at_s(t_s: FloatArray, tracking: npt.NDArray[np.bool_],
     return float(t_s[inside][holding[0]] - window_s[0]) if holding.size else None
 
 
+def not_tracking_stretches_s(t_s: FloatArray, tracking: npt.NDArray[np.bool_]) -> list[float]:
+    """How long each stretch of records not tracking lasted: from its first record to its
+    last (a single record: 0 s)."""
+    stretches: list[float] = []
+    since: float | None = None  # when this stretch began
+    last = 0.0
+    for t, on in zip(t_s, tracking, strict=True):
+        if on:
+            if since is not None:
+                stretches.append(last - since)
+            since = None
+            continue
+        if since is None:
+            since = float(t)
+        last = float(t)
+    if since is not None:
+        stretches.append(last - since)
+    return stretches
+
+
 def acquired(t_s: FloatArray, tracking: npt.NDArray[np.bool_],
              window_s: tuple[float, float]) -> bool:
     """Whether the head tracked the target at any time within the window (False: the run
@@ -108,6 +128,9 @@ class RunSummary:
     max_visual_error_deg: float
     lost: bool
     lost_at_s: float | None  # from the start of the experiment motion
+    # The longest the head went without tracking in the motion: a hold for a late visual
+    # error lasts tens of ms, a loss lasts (the zoom table counts 0.1 s and more).
+    longest_not_tracking_s: float = 0.0
     gain: float | None = None
     phase_deg: float | None = None
     target_amplitude_deg: float | None = None
@@ -137,9 +160,11 @@ def summarize_run(*, kind: str, freq_hz: float | None, velocity_dps: float | Non
     max_error = float(np.max(np.abs(errors))) if errors.size else math.nan
     lost_at = lost_at_s(record_t_s, record_tracking, motion_window_record_s)
     seen = acquired(record_t_s, record_tracking, motion_window_record_s)
+    longest = max(not_tracking_stretches_s(record_t_s[in_record], record_tracking[in_record]),
+                  default=0.0)
     if kind in CHANGING_KINDS:  # no one frequency or velocity to fit against
         return RunSummary(kind=kind, max_visual_error_deg=max_error, lost=lost_at is not None,
-                          lost_at_s=lost_at, acquired=seen)
+                          lost_at_s=lost_at, longest_not_tracking_s=longest, acquired=seen)
     if kind == "sinusoid":
         assert freq_hz is not None
         # Skip the first cycle: the steady state is what the frequency response describes.
@@ -155,7 +180,8 @@ def summarize_run(*, kind: str, freq_hz: float | None, velocity_dps: float | Non
                 raise
             fit = None  # a run that never saw the target: said by `acquired`
         return RunSummary(kind=kind, max_visual_error_deg=max_error, lost=lost_at is not None,
-                          lost_at_s=lost_at, gain=fit.gain if fit else None,
+                          lost_at_s=lost_at, longest_not_tracking_s=longest,
+                          gain=fit.gain if fit else None,
                           phase_deg=fit.phase_deg if fit else None,
                           target_amplitude_deg=fit.target_amplitude_deg if fit else None,
                           acquired=seen)
@@ -163,5 +189,5 @@ def summarize_run(*, kind: str, freq_hz: float | None, velocity_dps: float | Non
     steady = tuple(steady_errors(record_t_s, record_error_deg, cruise_windows_record_s or []))
     per_velocity = (float(np.mean(np.abs(steady))) / velocity_dps) if steady else None
     return RunSummary(kind=kind, max_visual_error_deg=max_error, lost=lost_at is not None,
-                      lost_at_s=lost_at, steady_errors_deg=steady,
+                      lost_at_s=lost_at, longest_not_tracking_s=longest, steady_errors_deg=steady,
                       steady_error_per_velocity_s=per_velocity, acquired=seen)

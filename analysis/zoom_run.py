@@ -16,6 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from analysis.optics import focal_for_half_fov_mm, fov_deg
+from analysis.summary import not_tracking_stretches_s
 from protocol.messages import Optics
 
 FloatArray = npt.NDArray[np.float64]
@@ -66,16 +67,7 @@ def zoom_trace(record_t_s: FloatArray, error_deg: FloatArray, tracking: npt.Arra
 def count_losses(t_s: FloatArray, tracking: npt.NDArray[np.bool_],
                  after_s: float = LOST_AFTER_S) -> int:
     """Stretches where tracking is False for longer than `after_s`."""
-    losses, since, counted = 0, None, False  # since: when this stretch of not tracking began
-    for t, on in zip(t_s, tracking, strict=True):
-        if on:
-            since, counted = None, False
-            continue
-        if since is None:
-            since = float(t)
-        if not counted and t - since > after_s:
-            losses, counted = losses + 1, True
-    return losses
+    return sum(span_s > after_s for span_s in not_tracking_stretches_s(t_s, tracking))
 
 
 def summarize(trace: ZoomTrace, optics: Optics, settled_s: float = SETTLED_S) -> ZoomSummary:

@@ -240,7 +240,8 @@ def report(result: RunResult) -> str:
         f"  largest visual error             {s.max_visual_error_deg:.3f} deg   (FOV/2 at "
         f"{result.focal_mm:g} mm: {result.fov_limit_deg:.3f} deg)",
         "  target lost                      "
-        + (f"YES, {s.lost_at_s:.2f} s into the motion" if s.lost else "no"),
+        + (f"YES, {s.lost_at_s:.2f} s into the motion; the longest stretch not tracking "
+           f"{s.longest_not_tracking_s:.2f} s" if s.lost else "no"),
         f"  (predictions from {result.model_source})",
     ]
     if result.world is not None:
