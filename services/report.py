@@ -428,7 +428,8 @@ def _may_be_auto_zoomed(path: Path) -> bool:
 
 def zoom_runs(sessions: Iterable[Path], report_dir: Path) -> list[ZoomRun]:
     """Each session of a run with `zoom = auto`: its focal length (zoom/status) and visual
-    error (the head's record) over the motion, both on the recorder's clock; the figure
+    error (the head's record) over the motion, both on the recorder's clock (the record by
+    its stamps, offset); the figure
     drawn into report_dir as zoom-N.png/.svg. A session that cannot be read is left out."""
     found: list[ZoomRun] = []
     for path in sessions:
@@ -454,7 +455,11 @@ def zoom_runs(sessions: Iterable[Path], report_dir: Path) -> list[ZoomRun]:
         config = recorded_config(recorded, "zoom-controller") or ServiceConfig()
         plan, start = streams.plan, streams.started_s
         _, error, tracking = streams.record.columns()
-        trace = zoom_trace(np.array(streams.record.received), error, tracking,
+        # The head's own stamps, brought onto the recorder's clock by their least-delayed
+        # offset: the receive times bunch when the recorder falls behind, and a 27 ms stretch
+        # not tracking measured on them lasted 128 ms (a loss that was not).
+        record_t_s = np.array(streams.record.stamps) - streams.record.clock_offset_s()
+        trace = zoom_trace(record_t_s, error, tracking,
                            np.array(focal_t), np.array(focal),
                            (start + plan.motion_start_s, start + plan.motion_end_s),
                            config.optics)

@@ -8,14 +8,26 @@ import json
 from html.parser import HTMLParser
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
 from analysis.zoom_run import count_losses
+from protocol.codec import encode
 from protocol.config import load_config
+from protocol.keys import Keys
+from protocol.messages import (
+    HeadRecord,
+    MotionPlan,
+    MotionStatus,
+    RecordEnvelope,
+    SessionInfo,
+    ZoomControlStatus,
+)
 from services.analysis_service.core import AnalysisCore
 from services.campaign import Campaign, RunRecord
 from services.plans import RunStep
+from services.recorder.store import SessionWriter
 from services.report import changing_zoom, render_report, run_settings, software, zoom_runs
 from services.session_analysis import write_results
 from services.virtual import VirtualLab
@@ -126,3 +138,40 @@ def test_a_session_without_auto_zoom_gives_no_row(tmp_path: Path) -> None:
                       "cycles": "2"}, focal_mm=24.5, folder=tmp_path, name="fixed")
     assert result.session is not None
     assert zoom_runs([Path(result.session.path)], tmp_path) == []
+
+
+def test_a_stretch_not_tracking_is_timed_on_the_heads_clock_not_on_arrival(
+        tmp_path: Path) -> None:
+    """Live, the recorder fell behind and received a 27 ms stretch of the head's records not
+    tracking over 128 ms: the table counted a loss that was not one."""
+    keys = Keys()
+    path = tmp_path / "burst-autozoom.mcap"
+    info = SessionInfo(name=path.stem, path=str(path), started_at="2026-12-18T00:00:00Z",
+                       state="recording", experiment={"kind": "chirp", "zoom": "auto",
+                                                      "zoom_margin": "0.7"})
+    writer = SessionWriter(path, keys, info)
+    plan = MotionPlan(stamp_s=0.0, seq=0, kind="chirp", radius_m=1.34, duration_s=6.0,
+                      motion_start_s=1.0, motion_end_s=5.0, peak_velocity_dps=5.0,
+                      peak_acceleration_dps2=20.0, amplitude_deg=1.0, f0_hz=0.2, f1_hz=1.0)
+    started = MotionStatus(stamp_s=0.0, seq=0, state="started", kind="chirp", detail="",
+                           plan=plan)
+    writer.write(keys.target_status, encode(started), RecordEnvelope(received_s=100.0))
+    for i in range(10):  # the zoom controller's focal length, ten times a second
+        status = ZoomControlStatus(stamp_s=i * 0.1, seq=i, active=True, margin=0.7,
+                                   focal_mm=60.0, zooms=0)
+        writer.write(keys.zoom_status, encode(status),
+                     RecordEnvelope(received_s=101.0 + i * 0.1, sender_seq=i))
+    for i in range(6 * 565):
+        stamp_s = 50.0 + i / 565  # the head's clock
+        tracking = not 3.0 <= i / 565 < 3.027
+        received_s = 100.0 + i / 565 + 0.001
+        if 3.002 <= i / 565 < 3.128:  # (the stretch's first record came on time)
+            received_s = 103.128 + 0.001  # held up, then taken in a burst
+        record = HeadRecord(stamp_s=stamp_s, seq=i, pan_deg=0.0, visual_error_deg=0.1,
+                            visual_error_age_s=0.005, increment_deg=0.0, tracking=tracking)
+        writer.write(keys.head_record, encode(record), RecordEnvelope(
+            received_s=received_s, sender_stamp_s=stamp_s, sender_seq=i))
+    writer.close(msgspec.structs.replace(info, state="completed"))
+    found = zoom_runs([path], tmp_path)
+    assert len(found) == 1 and found[0].summary.losses == 0
+    assert found[0].changing and found[0].recommended_mm is None
