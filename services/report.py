@@ -378,8 +378,8 @@ class ZoomRun:
 
 @dataclass(frozen=True, slots=True)
 class ChangingZoom:
-    """The issue's figure for the runs whose motion changed: the longest fixed focal length
-    that keeps the target in view in every one of them, and each one's auto mean against it."""
+    """The runs whose motion changed, together: the longest fixed focal length that keeps
+    the target in view in every one of them, and each one's auto mean against it."""
 
     fixed_mm: float
     mean_focal_mm: list[float]
@@ -429,8 +429,8 @@ def _may_be_auto_zoomed(path: Path) -> bool:
 def zoom_runs(sessions: Iterable[Path], report_dir: Path) -> list[ZoomRun]:
     """Each session of a run with `zoom = auto`: its focal length (zoom/status) and visual
     error (the head's record) over the motion, both on the recorder's clock (the record by
-    its stamps, offset); the figure
-    drawn into report_dir as zoom-N.png/.svg. A session that cannot be read is left out."""
+    its own stamps, offset); the figure drawn into report_dir as zoom-N.png/.svg. A session
+    that cannot be read is left out."""
     found: list[ZoomRun] = []
     for path in sessions:
         if not _may_be_auto_zoomed(path):
