@@ -39,8 +39,9 @@ def opencv_on_one_thread() -> None:
     """Keep OpenCV's work (rendering a field, matching it) on the calling thread. Its pool
     splits a warp or a match across the cores, and its workers, on the plain policy behind
     the lab's real-time loops, spin in sched_yield waiting for work. Measured live on this
-    2-core machine, a 1 deg, 1 s run zoomed to 125 mm: the world 78 -> 60 % of a core, vision
-    19 -> 10.5 %, the lab 185 -> 150 %; the head missed 5-8 cycles with the pool, 0 without.
+    2-core machine, a 1 deg, 1 s run zoomed to 125 mm (two runs each): the world 77-80 ->
+    57-58 % of a core, vision 19 -> 10 %, the lab 177-185 -> 147 %; the head missed 5-8
+    cycles with the pool, 0 without.
     (A field's pixels are each computed alone: the same images either way.)"""
     import cv2  # (here: the services that draw or match no field do not load OpenCV)
 

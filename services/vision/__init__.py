@@ -92,9 +92,9 @@ class VisionServer:
         stop = self.context.stop
         # The matcher is the camera's processing, part of the plant as the world's readout
         # is (its time is within T_V): the render thread's tier, below the loops, above the
-        # lab's plain threads. Four live zoom campaigns on this 2-core machine: on the plain
-        # policy, processing p99 19-21 ms and 203-233 fields skipped a campaign; here, p99
-        # 2.2-2.3 ms and 28-77 skipped (it costs issue 14's error->head path ~0.1 ms).
+        # lab's plain threads. Live zoom campaigns on this 2-core machine: on the plain
+        # policy (two), processing p99 19-21 ms and 203-233 fields skipped a campaign; here
+        # (eight), p99 1.6-2.5 ms and 0-77 skipped.
         make_current_thread_realtime(render_priority(self.context.config.realtime_priority),
                                      "matcher", self.context.log)
         # Fields that arrive while the matcher is behind wait in a short queue; beyond it
