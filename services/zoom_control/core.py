@@ -95,10 +95,12 @@ UNEVEN = 0.5  # errors more than this far from their median spacing (relative) c
 # error or the envelope's ripple, a few per cent, and more than a growth the lead met). The
 # margin is then multiplied by VIGILANT_FACTOR for VIGILANT_S:
 # 0.6 x 0.7 = 0.42 covers a motion that grows 2.4x at once (a ramp's velocity doubling at a
-# turn, with the loop's overshoot), one that was just seen changing. 5 s: a few of a plan's
-# legs or steps.
+# turn, with the loop's overshoot), one that was just seen changing. 10 s: two legs of a
+# ramp that turns every 30 deg at the speeds where the lens is not at its end (6.5 deg/s and
+# up); with 5 s, a live ramp turning from 8.5 to -6.5 deg/s about 6 s after its last growth found
+# the lens back at 123.7 mm and lost the target (0.91 x FOV/2, then out of view).
 VIGILANT_FACTOR = 0.6
-VIGILANT_S = 5.0
+VIGILANT_S = 10.0
 # In slowly: the goal must stay above the focal length in use for HOLD_IN_S (five decisions:
 # one cycle's high goal is noise), then the lens narrows by at most ZOOM_IN_LOG_PER_S of log
 # focal length a second: within the lead (~0.3 s at the default lens and margin) the field
