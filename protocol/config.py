@@ -35,6 +35,9 @@ from protocol.messages import (
 from protocol.paper import PAPER
 
 PHYSICS_RATE_HZ = PAPER.encoder_rate_hz  # the world's physics step rate
+# At most this many world ticks per PhysX step (14 ms at 565 Hz): the arm stays within
+# ~0.11 deg of the 565 Hz arm on the fastest ramp there; at 20 (35 ms), 1.5 deg off.
+MAX_ARM_PHYSICS_TICKS = 8
 HEAD_LAWS = ("p", "predictive")  # the head controller's control laws (head.law)
 
 
@@ -71,6 +74,14 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     # are refused. 1 is the Puma's; more only for an idealized arm (a validation sweep's).
     arm_limit_scale: float = 1.0
     nodal_offset_m: float = -0.1489  # lens nodal point along the optical axis from the pan axis
+    # World ticks (1/565 s: the motor, the exposures' sub-samples, the encoder) per PhysX
+    # step of the target arm, the only body PhysX moves; the plate's pose in between is
+    # interpolated (sim/scene.py). 4 (141 Hz, 7.1 ms steps): a quarter of PhysX's cost
+    # (~31 ms of CPU per lab-second saved), its drives' 50 ms time constant still 7 steps,
+    # the plate within 0.55 mm and 0.024 deg of arc of the 565 Hz arm on the paper's fastest
+    # sinusoid, 1.2 mm and 0.05 deg on its fastest ramp (tests/sim/test_arm_physics.py), and
+    # the Table 1 fits and Table 2 slopes within 0.03 % of it. 1: PhysX at every tick.
+    arm_physics_ticks: int = 4
 
     def __post_init__(self) -> None:
         if self.renderer not in ("auto", "projection", "sapien"):
@@ -84,6 +95,9 @@ class WorldConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
                 raise ValueError(f"world.{name} must be a positive number, not {value!r}")
         if not (math.isfinite(self.noise_dn) and self.noise_dn >= 0):
             raise ValueError("world.noise_dn must be >= 0")
+        if not 1 <= self.arm_physics_ticks <= MAX_ARM_PHYSICS_TICKS:
+            raise ValueError(f"world.arm_physics_ticks must be 1 to {MAX_ARM_PHYSICS_TICKS} "
+                             f"(world ticks per PhysX step), not {self.arm_physics_ticks!r}")
 
 
 class VisionConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):

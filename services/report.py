@@ -686,6 +686,7 @@ def run_settings(sessions: list[Path]) -> RunSettings:
          + f" (in {len(configs)} sessions)"),
         ("renderer", _values(of("world", "details", "renderer"))),
         ("physics rate (Hz)", _values(of("world", "details", "physics_rate_hz"))),
+        ("target arm PhysX rate (Hz)", _values(of("world", "details", "arm_physics_rate_hz"))),
         ("field rate (Hz)", _values(of("world", "config", "world", "field_rate_hz"))),
         ("head controller rate (Hz)", _values(of("head-controller", "config", "head",
                                                  "rate_hz"))),

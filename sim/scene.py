@@ -5,6 +5,16 @@ about the head's pan axis, at a commanded radius (134 cm for sinusoids, 137 cm f
 with the plate facing the pan axis. Physics runs on SAPIEN's CPU PhysX; the pan axis
 follows the paper's actuation model (sim/motor.py), which sets the pan joint each step.
 
+The scene is stepped at the world's tick (565 Hz); PhysX, which only moves the target arm,
+steps every `arm_ticks`-th tick by that many ticks' time. Each PhysX step is taken at the
+start of its interval (its drive targets are known then: the world sends the drives what
+they would get at the interval's last tick), so the state at the interval's end exists
+before the ticks inside it, and the plate's pose at those ticks is interpolated between
+the interval's two states: position linearly, rotation by normalized quaternion lerp. That
+is causal (nothing a tick shows depends on a command given after the interval began) and,
+unlike extrapolating from the newest state, continuous, with a quarter of the error
+(a h^2 / 8 against a h^2 / 2 for an acceleration a over a step h).
+
 World frame: z up; at pan 0 the camera looks along +x. Arc angles and pan angles are about
 the pan axis, counter-clockwise seen from above, 0 along +x.
 
@@ -87,17 +97,27 @@ def _load_urdf(loader: Any, path: Path, keep_visuals: bool) -> Any:
 
 
 class FixationScene:
-    """The two arms, the head and the target in a SAPIEN scene, stepped at `rate_hz`."""
+    """The two arms, the head and the target in a SAPIEN scene, stepped at `rate_hz`, its
+    PhysX every `arm_ticks`-th step (module docstring)."""
 
     def __init__(self, layout: SceneLayout | None = None, *, rate_hz: float = PHYSICS_RATE_HZ,
-                 render_system: Any = None) -> None:
+                 arm_ticks: int = 1, render_system: Any = None) -> None:
+        if arm_ticks < 1:
+            raise ValueError(f"arm_ticks must be at least 1, not {arm_ticks!r}")
         self.layout = layout or SceneLayout()
         self.dt_s = 1.0 / rate_hz
+        self.arm_ticks = arm_ticks
+        self.physics_dt_s = arm_ticks / rate_hz
         systems = [sapien.physx.PhysxCpuSystem()]
         if render_system is not None:
             systems.append(render_system)
         self.scene = sapien.Scene(systems)
-        self.scene.set_timestep(self.dt_s)
+        self.scene.set_timestep(self.physics_dt_s)
+        # Ticks since the last PhysX step (at arm_ticks the next tick steps it), and the
+        # plate's pose (position, wxyz quaternion) where that step began: None after a
+        # placement (at rest: nothing to interpolate).
+        self._ticks_in = arm_ticks
+        self._pose_then: tuple[list[float], list[float]] | None = None
         loader = self.scene.create_urdf_loader()
         loader.fix_root_link = True
         keep = render_system is not None
@@ -212,6 +232,7 @@ class FixationScene:
             arm.set_qpos(q)
             arm.set_qvel(np.zeros(6))
             self._target_pose = None
+            self._pose_then = None
         q = np.asarray(q, dtype=np.float64)
         joints = self._arms.target_joints
         for joint, angle in zip(joints, q.tolist(), strict=True):
@@ -248,11 +269,24 @@ class FixationScene:
 
     # --- stepping and reading -----------------------------------------------------------------
 
+    @property
+    def physics_due(self) -> bool:
+        """Whether the next `step` steps PhysX (the time to set the target arm's drives)."""
+        return self._ticks_in >= self.arm_ticks
+
     def step(self) -> None:
+        """One tick: a PhysX step of `physics_dt_s` every `arm_ticks`-th."""
+        self._target_pose = None
+        if self._ticks_in < self.arm_ticks:
+            self._ticks_in += 1
+            return
+        if self.arm_ticks > 1:
+            pose = self._arms.target_link.entity_pose
+            self._pose_then = (pose.p.tolist(), pose.q.tolist())
         target = self._arms.target
         target.set_qf(target.compute_passive_force(gravity=True, coriolis_and_centrifugal=True))
         self.scene.step()
-        self._target_pose = None
+        self._ticks_in = 1
 
     def camera_pose(self) -> FloatArray:
         """The camera frame at the lens's nodal point (x forward, y left, z up): the pan link
@@ -271,8 +305,12 @@ class FixationScene:
     def target_pose(self) -> FloatArray:
         """The target plate's centre and orientation (x right, y up, z toward the head)."""
         if self._target_pose is None:  # read once per step (the exposure and the truth)
-            self._target_pose = np.asarray(
-                self._arms.target_link.entity_pose.to_transformation_matrix())
+            now = self._arms.target_link.entity_pose
+            if self._ticks_in >= self.arm_ticks or self._pose_then is None:
+                self._target_pose = np.asarray(now.to_transformation_matrix())
+            else:
+                self._target_pose = _between(self._pose_then, (now.p.tolist(), now.q.tolist()),
+                                             self._ticks_in / self.arm_ticks)
         return self._target_pose
 
     def target_entity(self) -> Any:
@@ -283,6 +321,25 @@ class FixationScene:
         """The plate centre's true arc angle (deg) and radius (m) about the pan axis."""
         p = self.target_pose()[:3, 3] - self.pan_axis_m
         return math.degrees(math.atan2(p[1], p[0])), math.hypot(p[0], p[1])
+
+
+def _between(then: tuple[list[float], list[float]], now: tuple[list[float], list[float]],
+             fraction: float) -> FloatArray:
+    """The pose `fraction` of the way from `then` to `now` (positions, wxyz quaternions):
+    position linearly, rotation by normalized lerp (within one PhysX step the plate turns
+    well under a degree, where it differs from slerp by ~1e-7 of the angle). Plain floats:
+    this runs at every tick."""
+    (p0, q0), (p1, q1) = then, now
+    x, y, z = (a + fraction * (b - a) for a, b in zip(p0, p1, strict=True))
+    if sum(a * b for a, b in zip(q0, q1, strict=True)) < 0.0:  # the nearer of q1 and -q1
+        q1 = [-b for b in q1]
+    w, i, j, k = (a + fraction * (b - a) for a, b in zip(q0, q1, strict=True))
+    scale = 2.0 / (w * w + i * i + j * j + k * k)  # (normalizes the quaternion)
+    return np.array([
+        [1.0 - scale * (j * j + k * k), scale * (i * j - w * k), scale * (i * k + w * j), x],
+        [scale * (i * j + w * k), 1.0 - scale * (i * i + k * k), scale * (j * k - w * i), y],
+        [scale * (i * k - w * j), scale * (j * k + w * i), 1.0 - scale * (i * i + j * j), z],
+        [0.0, 0.0, 0.0, 1.0]])
 
 
 def _rot_z(angle_rad: float) -> FloatArray:

@@ -38,6 +38,11 @@ MAX_ARC_DEG = 180.0
 MAX_ARC_VELOCITY_DPS = 1000.0  # beyond this a setpoint's velocity is absurd, whatever the arm
 VELOCITY_TOLERANCE = 1.02  # the setpoint's joint velocities may exceed the limits by 2 %
 SATURATION_QUIET_S = 0.1  # a saturation has ended when no limit held the pan for this long
+# Following a target that moves at its velocity feed-forward, the target arm ends a PhysX
+# step of h this far behind the drive target it had for the step, times h: PhysX's TGS
+# solver applies the drive over its 10 position iterations, (10 + 1) / (2 x 10) = 0.55 of
+# the way; measured 0.555-0.575 on the Puma's joints at 1 to 12 ticks a step.
+DRIVE_LAG_FRACTION = 0.565
 
 
 class SimWorld:
@@ -50,7 +55,8 @@ class SimWorld:
         self.settings = s = settings or WorldConfig()
         self.optics = optics or Optics()
         self.scene = FixationScene(SceneLayout(nodal_offset_m=s.nodal_offset_m),
-                                   rate_hz=PHYSICS_RATE_HZ, render_system=render_system)
+                                   rate_hz=PHYSICS_RATE_HZ, arm_ticks=s.arm_physics_ticks,
+                                   render_system=render_system)
         self._render_system = render_system
         self.dt_s = self.scene.dt_s
         self.renderer: Renderer = (
@@ -159,9 +165,10 @@ class SimWorld:
         return ArcGoal(arc_deg, radius_m, velocity_dps, q, dq_per_deg * velocity_dps,
                        dq_per_deg)
 
-    def drive_target(self) -> tuple[FloatArray, FloatArray]:
-        """The target arm's drive target now: joint angles (rad) and velocities (rad/s)."""
-        elapsed_s = self.time_s - self._arc_set_s
+    def drive_target(self, at_s: float | None = None) -> tuple[FloatArray, FloatArray]:
+        """The target arm's drive target now (or at `at_s`, from the setpoints so far): joint
+        angles (rad) and velocities (rad/s)."""
+        elapsed_s = (self.time_s if at_s is None else at_s) - self._arc_set_s
         moving = elapsed_s <= EXTRAPOLATE_S
         return (self._arc_q + self._arc_qd * min(elapsed_s, EXTRAPOLATE_S),
                 self._arc_qd if moving else np.zeros(6))
@@ -270,19 +277,8 @@ class SimWorld:
         self.scene.set_pan(self.motor.pan_deg)
         if self._render_system is not None:
             self.scene.sync_head()
-        # Move on from the newest setpoint at its velocity until the next one comes (for at
-        # most EXTRAPOLATE_S: a stream that stops leaves the arm where it was sent).
-        moving = self.time_s - self._arc_set_s <= EXTRAPOLATE_S
-        q_drive, qd_drive = self.drive_target()
-        # The drives slew at most at the joints' speed limits, whatever they were sent (a
-        # stream taken up again after a stall catches up within the arm's rates).
-        reach = self._speed_rad_s * self.dt_s
-        # (np.minimum/np.maximum: np.clip's Python wrapper cost more than the clipping)
-        q_slewed = self._q_drive + np.minimum(np.maximum(q_drive - self._q_drive, -reach), reach)
-        if not (q_slewed == q_drive).all():  # (np.array_equal, without its checks' cost)
-            qd_drive, moving = (q_slewed - self._q_drive) / self.dt_s, True
-        self._q_drive = q_slewed
-        self.scene.drive_target_arm(q_slewed, qd_drive if moving else None)
+        if self.scene.physics_due:
+            self._drive_arm()
         self.scene.step()
         self.tick += 1
         now = self.time_s
@@ -300,6 +296,28 @@ class SimWorld:
             self._field_index += 1
             self._move_zoom()  # (between exposures: each field at one focal length)
         return result
+
+    def _drive_arm(self) -> None:
+        """Set the target arm's drives for the PhysX step that starts now, from the
+        setpoints so far: to where they would be DRIVE_LAG_FRACTION of the way to its last
+        tick, which leaves the arm where it is at one tick a step (today's 565 Hz arm) at
+        the step's end, whatever the step's length."""
+        step_s = self.scene.physics_dt_s
+        # (+0.0 at one tick a step: the tick's own target, as before)
+        at_s = self.time_s + (self.scene.arm_ticks - 1) * DRIVE_LAG_FRACTION * self.dt_s
+        # Move on from the newest setpoint at its velocity until the next one comes (for at
+        # most EXTRAPOLATE_S: a stream that stops leaves the arm where it was sent).
+        moving = at_s - self._arc_set_s <= EXTRAPOLATE_S
+        q_drive, qd_drive = self.drive_target(at_s)
+        # The drives slew at most at the joints' speed limits, whatever they were sent (a
+        # stream taken up again after a stall catches up within the arm's rates).
+        reach = self._speed_rad_s * step_s
+        # (np.minimum/np.maximum: np.clip's Python wrapper cost more than the clipping)
+        q_slewed = self._q_drive + np.minimum(np.maximum(q_drive - self._q_drive, -reach), reach)
+        if not (q_slewed == q_drive).all():  # (np.array_equal, without its checks' cost)
+            qd_drive, moving = (q_slewed - self._q_drive) / step_s, True
+        self._q_drive = q_slewed
+        self.scene.drive_target_arm(q_slewed, qd_drive if moving else None)
 
     def render(self, exposure: Exposure) -> Field:
         """The field an exposure produced (thread-safe apart from the noise generator, which

@@ -111,8 +111,9 @@ def build_world(config: ServiceConfig, log: logging.Logger) -> tuple[SimWorld, R
                              scene, config.optics.width_px, config.optics.height_px,
                              shader=LIVE_SHADER))
     log.info("renderer: %s (%s); a field costs p50 %.2f ms, p90 %.2f ms; focal length %g mm; "
-             "physics at %.0f Hz", choice.renderer, choice.reason, choice.render_ms_p50,
-             choice.render_ms_p90, world.focal_mm, 1 / world.dt_s)
+             "world at %.0f Hz, the target arm's PhysX at %.1f Hz", choice.renderer,
+             choice.reason, choice.render_ms_p50, choice.render_ms_p90, world.focal_mm,
+             1 / world.dt_s, 1 / world.scene.physics_dt_s)
     if choice.render_ms_p90 > choice.budget_ms:
         log.warning("the %s renderer itself takes p90 %.1f ms per field here, over the %.1f ms "
                     "budget: expect dropped fields (world/status counts them)", choice.renderer,
@@ -294,6 +295,7 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
 
     def setup(context: ServiceContext) -> None:
         context.details.update(choice.details(), physics_rate_hz=1 / world.dt_s,
+                               arm_physics_rate_hz=1 / world.scene.physics_dt_s,
                                focal_mm=world.focal_mm)
         runner = WorldRunner(context, world, choice)
         runners.append(runner)
