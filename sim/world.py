@@ -1,4 +1,5 @@
-"""The simulated world: the scene, the pan motor and the camera, stepped at 565 Hz.
+"""The simulated world: the scene, the pan motor and the camera, stepped at 565 Hz (the
+target arm's PhysX every `world.arm_physics_ticks`-th tick: sim/scene.py).
 
 `SimWorld` is the core the world service runs (and the virtual-time runner will): it never
 reads a clock; its time is the count of physics steps. It implements protocol.backend.SteppedBackend
@@ -47,7 +48,7 @@ DRIVE_LAG_FRACTION = 0.565
 
 class SimWorld:
     """Backend of the simulated lab. Commands are validated when given; `step` advances
-    the physics by one 1/565 s step."""
+    the world by one 1/565 s tick."""
 
     def __init__(self, settings: WorldConfig | None = None, optics: Optics | None = None, *,
                  renderer_factory: Callable[[FixationScene], Renderer] | None = None,
