@@ -90,17 +90,24 @@ MIN_EXPLAINED = 0.98
 TREND_S = 0.3
 DERIVATIVE_SAMPLES = 3
 UNEVEN = 0.5  # errors more than this far from their median spacing (relative) came unevenly
-# A change: the error's envelope past half the headroom the margin left at the zoom in use
-# (0.85 x FOV/2 for a 0.7 margin: the motion outgrew the prediction by more than a model's
-# error or the envelope's ripple, a few per cent, and more than a growth the lead met). The
-# margin is then multiplied by VIGILANT_FACTOR for VIGILANT_S:
+# A change: the motion outgrew what was predicted by half the headroom the margin leaves,
+# (1 + margin) / (2 margin) (1.21x for 0.7: more than a model's error or the envelope's
+# ripple, a few per cent, and more than a growth the lead met): the error's envelope past
+# that share of margin x FOV/2 (0.85 x FOV/2), or the error seen in the newest period past
+# that share of the last decision's prediction. The second is what shows a change while the
+# lens is at its longest, far inside the margin (a ramp turning faster at 125 mm: 0.6 deg,
+# then 1.06 deg); it counts only past CHANGE_FLOOR of margin x FOV/2 (a motion that grows
+# from next to nothing, at a run's start, is not one the zoom is at risk from). The error
+# seen, not the envelope: the envelope of a slow sinusoid whose frequency is moving (a
+# chirp's) jumps by 20 % from one decision to the next. The margin is then multiplied by
+# VIGILANT_FACTOR for VIGILANT_S:
 # 0.6 x 0.7 = 0.42 covers a motion that grows 2.4x at once (a ramp's velocity doubling at a
-# turn, with the loop's overshoot), one that was just seen changing. 10 s: two legs of a
-# ramp that turns every 30 deg at the speeds where the lens is not at its end (6.5 deg/s and
-# up); with 5 s, a live ramp turning from 8.5 to -6.5 deg/s about 6 s after its last growth found
-# the lens back at 123.7 mm and lost the target (0.91 x FOV/2, then out of view).
+# turn, with the loop's overshoot), one that was just seen changing. 5 s: a few of a plan's
+# legs or steps (10 s cost the steps motion 5 % of its mean focal length, and the ramps 4 %,
+# for nothing: each of the ramps' turns at the speeds that matter is now a change).
+CHANGE_FLOOR = 0.5
 VIGILANT_FACTOR = 0.6
-VIGILANT_S = 10.0
+VIGILANT_S = 5.0
 # In slowly: the goal must stay above the focal length in use for HOLD_IN_S (five decisions:
 # one cycle's high goal is noise), then the lens narrows by at most ZOOM_IN_LOG_PER_S of log
 # focal length a second: within the lead (~0.3 s at the default lens and margin) the field
@@ -350,6 +357,7 @@ class ZoomLoop:
         self._newest_s: float | None = None
         self._tracking_s: float | None = None
         self.estimate: MotionEstimate | None = None
+        self._predicted_deg: float | None = None  # the last decision's prediction
         self._hold_s = 0.0  # asked for with zoom/auto: counted from the next cycle
         self._hold_until_s: float | None = None  # on this service's clock
         bus.answer(keys.zoom_auto, self._auto_query)
@@ -384,7 +392,7 @@ class ZoomLoop:
             if self._records is None:
                 self._records = self.bus.take(self.keys.head_record, HeadRecord)
             self._window.clear()
-            self.estimate = None
+            self.estimate = self._predicted_deg = None
             self._newest_s = self._tracking_s = None
             self.failed, self.failure = 0, None
         return self.status(self._last_cycle_s or 0.0)
@@ -456,6 +464,7 @@ class ZoomLoop:
         goal = self.optics.focal_min_mm if lost else self._goal(now_s)
         if lost:
             self._window.clear()  # (what comes after is a new motion to estimate)
+            self._predicted_deg = None
         if goal is not None:
             focal = self.policy.next_focal_mm(goal, self.focal_mm, now_s, elapsed_s)
             if focal is not None:
@@ -493,8 +502,12 @@ class ZoomLoop:
         assert self.policy is not None
         ahead_s = lead_s(self.model, self.optics, self.policy.margin, self.zoom_range_s)
         anticipated = envelope + max(0.0, slope) * ahead_s
-        if envelope > (1.0 + self.policy.margin) / 2 * fov_deg(
-                self.focal_mm, self.optics.sensor_width_mm) / 2:
+        margin = self.policy.margin
+        share_deg = margin * fov_deg(self.focal_mm, self.optics.sensor_width_mm) / 2
+        past = (1.0 + margin) / (2.0 * margin)
+        if (envelope > past * share_deg
+                or (self._predicted_deg is not None and seen > CHANGE_FLOOR * share_deg
+                    and seen > past * self._predicted_deg)):
             self.policy.changed(now_s)
-        return goal_focal_mm(self.optics, max(predicted, anticipated),
-                             self.policy.margin_at(now_s))
+        self._predicted_deg = max(predicted, anticipated)
+        return goal_focal_mm(self.optics, self._predicted_deg, self.policy.margin_at(now_s))

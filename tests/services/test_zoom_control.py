@@ -147,6 +147,34 @@ def test_an_amplitude_step_zooms_out_at_once_and_never_loses_the_target() -> Non
     assert lab.zoom_loop.zooms >= 2
 
 
+def test_a_ramp_turning_faster_at_the_longest_focal_length_is_a_change(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """At 125 mm a 5 deg/s ramp's error is a third of FOV/2, far inside the margin; turning
+    back at 8 deg/s it grows 2.5x at once. That is a change (the margin tightens), found
+    against the prediction, not only when the error nears FOV/2; the leg before is not one."""
+    lab = VirtualLab.started()
+    changes: list[float] = []
+    real_changed = ZoomPolicy.changed
+
+    def changed(policy: ZoomPolicy, now_s: float) -> None:
+        changes.append(now_s)
+        real_changed(policy, now_s)
+
+    monkeypatch.setattr(ZoomPolicy, "changed", changed)
+    statuses = lab._client.take(lab.keys.zoom_status, ZoomControlStatus)
+    result = lab.run({"kind": "ramps", "velocities_dps": "5,8", "arc_deg": "30"},
+                     focal_mm=24.5, folder=None, name="auto", zoom_margin=0.7)
+    assert not result.summary.lost
+    assert max(m.message.focal_mm for m in statuses.all()) == OPTICS.focal_max_mm
+    # The turn (the first leg's 30 deg at 5 deg/s, with the robot's accelerating to it), on
+    # the controller's clock.
+    clock = lab.clocks["zoom-controller"]
+    turn_s = clock.reading_at(lab.motion_asked_s + result.plan.motion_start_s + 30.0 / 5.0)
+    assert changes, "the faster turn was not taken for a change"
+    assert min(changes) > turn_s - 0.5, (changes, turn_s)
+    assert min(changes) < turn_s + 1.0, (changes, turn_s)
+
+
 def test_plans_start_and_stop_the_zoom_controller() -> None:
     from services.plans import AutoZoom, AwaitMotionEnd, StartMotion, run_of, run_plan
 
