@@ -90,22 +90,25 @@ MIN_EXPLAINED = 0.98
 TREND_S = 0.3
 DERIVATIVE_SAMPLES = 3
 UNEVEN = 0.5  # errors more than this far from their median spacing (relative) came unevenly
-# A change: the motion outgrew what was predicted by half the headroom the margin leaves,
-# (1 + margin) / (2 margin) (1.21x for 0.7: more than a model's error or the envelope's
-# ripple, a few per cent, and more than a growth the lead met): the error's envelope past
-# that share of margin x FOV/2 (0.85 x FOV/2), or the error seen in the newest period past
-# that share of the last decision's prediction. The second is what shows a change while the
-# lens is at its longest, far inside the margin (a ramp turning faster at 125 mm: 0.6 deg,
-# then 1.06 deg); it counts only past CHANGE_FLOOR of margin x FOV/2 (a motion that grows
-# from next to nothing, at a run's start, is not one the zoom is at risk from). The error
-# seen, not the envelope: the envelope of a slow sinusoid whose frequency is moving (a
-# chirp's) jumps by 20 % from one decision to the next. The margin is then multiplied by
-# VIGILANT_FACTOR for VIGILANT_S:
-# 0.6 x 0.7 = 0.42 covers a motion that grows 2.4x at once (a ramp's velocity doubling at a
-# turn, with the loop's overshoot), one that was just seen changing. 5 s: a few of a plan's
-# legs or steps (10 s cost the steps motion 5 % of its mean focal length, and the ramps 4 %,
-# for nothing: each of the ramps' turns at the speeds that matter is now a change).
-CHANGE_FLOOR = 0.5
+# A change: the motion outgrew what was predicted. Either the error's envelope is past half
+# the headroom the margin left at the zoom in use (0.85 x FOV/2 for a 0.7 margin: more than a
+# model's error or the envelope's ripple, a few per cent, and more than a growth the lead
+# met), or the error seen in the newest period is SEEN_GROWTH times the smallest prediction
+# of the last GROWTH_SPAN_S (longer than a turn's transient, 0.25 s: a growth is taken whole,
+# not decision by decision) and past CHANGE_FLOOR of margin x FOV/2 at the lens's longest
+# focal length (a growth to less is safe at any focal length: a manoeuvre's wandering, a slow
+# ramp's turns). The second shows a change while the lens is at its longest, far inside the
+# margin: live, a ramp turning 1.25-1.3x faster showed 1.70-1.77x the error it had before
+# the turn, one turning at the same speed 1.33x (virtual 1.28x: the loop's overshoot), one
+# turning slower 1.09-1.16x; 1.5x tells the first from the others. The error seen, not the
+# envelope: the envelope of a slow sinusoid whose frequency is moving (a chirp's) jumps by
+# 20 % from one decision to the next. The margin is then multiplied by VIGILANT_FACTOR for
+# VIGILANT_S: 0.6 x 0.7 = 0.42 covers a motion that grows 2.4x at once (a ramp's velocity
+# doubling at a turn, with the loop's overshoot), one that was just seen changing. 5 s: a few
+# of a plan's legs or steps.
+SEEN_GROWTH = 1.5
+GROWTH_SPAN_S = 0.5
+CHANGE_FLOOR = 0.75
 VIGILANT_FACTOR = 0.6
 VIGILANT_S = 5.0
 # In slowly: the goal must stay above the focal length in use for HOLD_IN_S (five decisions:
@@ -347,6 +350,7 @@ class ZoomLoop:
         # that never zooms automatically pays nothing for the controller.
         self._records: Inbox[HeadRecord] | None = None
         self._window = RecordWindow(model.field_rate_hz)
+        self._longest_half_fov_deg = fov_deg(optics.focal_max_mm, optics.sensor_width_mm) / 2
         self.policy: ZoomPolicy | None = None  # None: idle
         self._last_cycle_s: float | None = None
         self.zooms = 0
@@ -357,7 +361,8 @@ class ZoomLoop:
         self._newest_s: float | None = None
         self._tracking_s: float | None = None
         self.estimate: MotionEstimate | None = None
-        self._predicted_deg: float | None = None  # the last decision's prediction
+        # The decisions' predictions over the newest GROWTH_SPAN_S: (when, error predicted).
+        self._predictions: deque[tuple[float, float]] = deque()
         self._hold_s = 0.0  # asked for with zoom/auto: counted from the next cycle
         self._hold_until_s: float | None = None  # on this service's clock
         bus.answer(keys.zoom_auto, self._auto_query)
@@ -392,7 +397,8 @@ class ZoomLoop:
             if self._records is None:
                 self._records = self.bus.take(self.keys.head_record, HeadRecord)
             self._window.clear()
-            self.estimate = self._predicted_deg = None
+            self.estimate = None
+            self._predictions.clear()
             self._newest_s = self._tracking_s = None
             self.failed, self.failure = 0, None
         return self.status(self._last_cycle_s or 0.0)
@@ -464,7 +470,7 @@ class ZoomLoop:
         goal = self.optics.focal_min_mm if lost else self._goal(now_s)
         if lost:
             self._window.clear()  # (what comes after is a new motion to estimate)
-            self._predicted_deg = None
+            self._predictions.clear()
         if goal is not None:
             focal = self.policy.next_focal_mm(goal, self.focal_mm, now_s, elapsed_s)
             if focal is not None:
@@ -504,10 +510,13 @@ class ZoomLoop:
         anticipated = envelope + max(0.0, slope) * ahead_s
         margin = self.policy.margin
         share_deg = margin * fov_deg(self.focal_mm, self.optics.sensor_width_mm) / 2
-        past = (1.0 + margin) / (2.0 * margin)
-        if (envelope > past * share_deg
-                or (self._predicted_deg is not None and seen > CHANGE_FLOOR * share_deg
-                    and seen > past * self._predicted_deg)):
+        while self._predictions and self._predictions[0][0] < now_s - GROWTH_SPAN_S:
+            self._predictions.popleft()
+        before_deg = min((p for _, p in self._predictions), default=math.inf)
+        if (envelope > (1.0 + margin) / (2.0 * margin) * share_deg
+                or (seen > CHANGE_FLOOR * margin * self._longest_half_fov_deg
+                    and seen > SEEN_GROWTH * before_deg)):
             self.policy.changed(now_s)
-        self._predicted_deg = max(predicted, anticipated)
-        return goal_focal_mm(self.optics, self._predicted_deg, self.policy.margin_at(now_s))
+        prediction = max(predicted, anticipated)
+        self._predictions.append((now_s, prediction))
+        return goal_focal_mm(self.optics, prediction, self.policy.margin_at(now_s))

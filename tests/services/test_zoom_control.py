@@ -150,7 +150,7 @@ def test_an_amplitude_step_zooms_out_at_once_and_never_loses_the_target() -> Non
 def test_a_ramp_turning_faster_at_the_longest_focal_length_is_a_change(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """At 125 mm a 5 deg/s ramp's error is a third of FOV/2, far inside the margin; turning
-    back at 8 deg/s it grows 2.5x at once. That is a change (the margin tightens), found
+    back at 8 deg/s it about doubles at once. That is a change (the margin tightens), found
     against the prediction, not only when the error nears FOV/2; the leg before is not one."""
     lab = VirtualLab.started()
     changes: list[float] = []
