@@ -39,18 +39,24 @@ def bench_core() -> None:
     scene_steps, world_steps, exposures = [], [], []
     for _ in range(565):  # warm up
         world.step(render_inline=False)
+    scene = world.scene
+    physx_steps = []  # the ticks on which PhysX steps (one of every arm_ticks)
     for _ in range(5650):
+        due = scene.physics_due
         t0 = time.perf_counter()
-        world.scene.step()
+        scene.step()
         scene_steps.append(time.perf_counter() - t0)
+        if due:
+            physx_steps.append(scene_steps[-1])
     for _ in range(5650):
         t0 = time.perf_counter()
         result = world.step(render_inline=False)
         world_steps.append(time.perf_counter() - t0)
         if result.exposure is not None:
             exposures.append(result.exposure)
-    print(f"physics, SAPIEN scene.step (two arms, dt 1/565 s), 5650 steps: "
-          f"{percentiles_ms(scene_steps)}")
+    print(f"physics, SAPIEN's PhysX step (the target arm, dt {scene.arm_ticks}/565 s, one "
+          f"tick in {scene.arm_ticks}), {len(physx_steps)} steps: "
+          f"{percentiles_ms(physx_steps)}; {1e3 * sum(scene_steps) / 10:.1f} ms per lab-second")
     print(f"world step (motor, drives, gravity compensation, physics, exposure poses), 5650 "
           f"steps: {percentiles_ms(world_steps)}")
     renders = []
