@@ -34,7 +34,7 @@ from protocol.messages import (
 )
 from protocol.paper import PAPER
 
-PHYSICS_RATE_HZ = PAPER.encoder_rate_hz  # the world's physics step rate
+PHYSICS_RATE_HZ = PAPER.encoder_rate_hz  # the world's tick: the pan motor, encoder, exposures
 # At most this many world ticks per PhysX step (14 ms at 565 Hz): the arm stays within
 # ~0.11 deg of the 565 Hz arm on the fastest ramp there; at 20 (35 ms), 1.5 deg off.
 MAX_ARM_PHYSICS_TICKS = 8
