@@ -54,9 +54,10 @@ def bench_core() -> None:
         world_steps.append(time.perf_counter() - t0)
         if result.exposure is not None:
             exposures.append(result.exposure)
+    lab_s = len(scene_steps) * world.dt_s
     print(f"physics, SAPIEN's PhysX step (the target arm, dt {scene.arm_ticks}/565 s, one "
           f"tick in {scene.arm_ticks}), {len(physx_steps)} steps: "
-          f"{percentiles_ms(physx_steps)}; {1e3 * sum(scene_steps) / 10:.1f} ms per lab-second")
+          f"{percentiles_ms(physx_steps)}; {1e3 * sum(scene_steps) / lab_s:.1f} ms per lab-second")
     print(f"world step (motor, drives, gravity compensation, physics, exposure poses), 5650 "
           f"steps: {percentiles_ms(world_steps)}")
     renders = []

@@ -297,10 +297,7 @@ class VirtualLab:
                 details.update(timing)
             if service == "world":
                 details.update(renderer=world.renderer.name,
-                               renderer_settings=world.renderer.settings(),
-                               physics_rate_hz=1 / world.dt_s,
-                               arm_physics_rate_hz=1 / world.scene.physics_dt_s,
-                               focal_mm=world.focal_mm)
+                               renderer_settings=world.renderer.settings(), **world.details())
             answer_config(self.network.endpoint(service_clock), self.keys, service, "virtual",
                           config, details)
         answer_config(self._client, self.keys, "analysis", "virtual", self.config,

@@ -330,6 +330,12 @@ class SimWorld:
                      exposure_end_s=exposure.end_s, focal_mm=exposure.focal_mm,
                      sub_steps=len(exposure.samples))
 
+    def details(self) -> dict[str, float]:
+        """What the world says of itself beside its configuration (config/world, in both
+        engines): its tick and its target arm's PhysX rate, and the focal length now."""
+        return {"physics_rate_hz": 1 / self.dt_s,
+                "arm_physics_rate_hz": 1 / self.scene.physics_dt_s, "focal_mm": self.focal_mm}
+
     def truth(self) -> tuple[float, float, float]:
         """True target angle (deg), its radius (m), and the pan angle (deg)."""
         arc_deg, radius_m = self.scene.target_arc()

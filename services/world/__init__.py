@@ -294,9 +294,7 @@ def main(config: ServiceConfig, log: logging.Logger) -> int:
     runners: list[WorldRunner] = []
 
     def setup(context: ServiceContext) -> None:
-        context.details.update(choice.details(), physics_rate_hz=1 / world.dt_s,
-                               arm_physics_rate_hz=1 / world.scene.physics_dt_s,
-                               focal_mm=world.focal_mm)
+        context.details.update(choice.details(), **world.details())
         runner = WorldRunner(context, world, choice)
         runners.append(runner)
         context.keep_transport_realtime()

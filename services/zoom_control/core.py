@@ -509,11 +509,11 @@ class ZoomLoop:
         ahead_s = lead_s(self.model, self.optics, self.policy.margin, self.zoom_range_s)
         anticipated = envelope + max(0.0, slope) * ahead_s
         margin = self.policy.margin
-        share_deg = margin * fov_deg(self.focal_mm, self.optics.sensor_width_mm) / 2
+        half_fov_deg = fov_deg(self.focal_mm, self.optics.sensor_width_mm) / 2
         while self._predictions and self._predictions[0][0] < now_s - GROWTH_SPAN_S:
             self._predictions.popleft()
         before_deg = min((p for _, p in self._predictions), default=math.inf)
-        if (envelope > (1.0 + margin) / (2.0 * margin) * share_deg
+        if (envelope > (1.0 + margin) / 2 * half_fov_deg
                 or (seen > CHANGE_FLOOR * margin * self._longest_half_fov_deg
                     and seen > SEEN_GROWTH * before_deg)):
             self.policy.changed(now_s)
