@@ -8,7 +8,7 @@ from __future__ import annotations
 import functools
 import heapq
 import itertools
-from collections import defaultdict
+from collections import defaultdict, deque
 from collections.abc import Callable, Mapping
 from typing import Generic, TypeVar, cast
 
@@ -118,11 +118,13 @@ class VirtualNetwork:
         decoded: dict[type, object] = {}  # a message to several inboxes is decoded once
         for deliver in self._subscribers.get(key, ()):
             inbox = getattr(deliver, "__self__", None)
-            if isinstance(inbox, _VirtualInbox):
+            if not isinstance(inbox, _VirtualInbox):
+                scheduler.at(taken_s, functools.partial(deliver, payload, attachment))
+            elif inbox.polled:  # taken when its service polls: no event needed to arrive
+                inbox.due.append((taken_s, inbox.decoded(payload, decoded), attachment))
+            else:
                 scheduler.at(taken_s, functools.partial(
                     inbox.receive, inbox.decoded(payload, decoded), attachment))
-            else:
-                scheduler.at(taken_s, functools.partial(deliver, payload, attachment))
         for tap in self.taps:  # the recorder: written as it arrives, no event needed
             tap(key, payload, attachment, arrives_s)
 
@@ -132,10 +134,17 @@ class VirtualNetwork:
 
 
 class _VirtualInbox(Generic[T]):
+    """What arrived on one key for one service. An inbox without `on_arrival` is only
+    polled: its messages wait in `due` with their arrival times, and a poll takes those
+    that have arrived by then (the same as an event at each arrival, for far less)."""
+
     def __init__(self, message_type: type[T], clock: ServiceClock,
-                 on_arrival: Callable[[], None] | None) -> None:
+                 on_arrival: Callable[[], None] | None, scheduler: Scheduler) -> None:
         self._type, self._clock, self._on_arrival = message_type, clock, on_arrival
         self._queue: list[Received[T]] = []
+        self.polled = on_arrival is None
+        self.due: deque[tuple[float, T, bytes | None]] = deque()  # (arrives_s, ...) in order
+        self._scheduler = scheduler
 
     def deliver(self, payload: bytes, attachment: bytes | None) -> None:
         self.receive(self.decoded(payload, {}), attachment)
@@ -155,6 +164,10 @@ class _VirtualInbox(Generic[T]):
             self._on_arrival()
 
     def all(self) -> list[Received[T]]:
+        due, now_s, reading_at = self.due, self._scheduler.now_s, self._clock.reading_at
+        while due and due[0][0] <= now_s:
+            arrives_s, message, attachment = due.popleft()
+            self._queue.append(Received(message, reading_at(arrives_s), attachment))
         taken, self._queue = self._queue, []
         return taken
 
@@ -175,7 +188,7 @@ class VirtualBus:
 
     def take(self, key: str, message_type: type[T], *,
              on_arrival: Callable[[], None] | None = None) -> Inbox[T]:
-        inbox = _VirtualInbox(message_type, self.clock, on_arrival)
+        inbox = _VirtualInbox(message_type, self.clock, on_arrival, self.network.scheduler)
         self.network.subscribe(key, inbox.deliver)
         return inbox
 
