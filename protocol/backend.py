@@ -4,6 +4,7 @@ small runtime-checkable protocols)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -59,7 +60,7 @@ class Exposure:
     start_s: float
     end_s: float
     focal_mm: float
-    samples: list[tuple[FloatArray, FloatArray]]
+    samples: Sequence[tuple[FloatArray, FloatArray]]
 
 
 @dataclass(frozen=True, slots=True)

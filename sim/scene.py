@@ -291,9 +291,12 @@ class FixationScene:
     def camera_pose(self) -> FloatArray:
         """The camera frame at the lens's nodal point (x forward, y left, z up): the pan link
         at pan 0, turned by the pan angle about its (vertical) z axis."""
-        # (in plain floats: called at every physics step of an exposure, where numpy's
-        # small-matrix calls cost four times the arithmetic)
-        c, s = math.cos(math.radians(self.pan_deg)), math.sin(math.radians(self.pan_deg))
+        return self.camera_pose_at(self.pan_deg)
+
+    def camera_pose_at(self, pan_deg: float) -> FloatArray:
+        """The camera frame (as `camera_pose`) with the head at `pan_deg`."""
+        # (in plain floats: numpy's small-matrix calls cost four times the arithmetic)
+        c, s = math.cos(math.radians(pan_deg)), math.sin(math.radians(pan_deg))
         (a0, a1, a2), (b0, b1, b2), (g0, g1, g2), (tx, ty) = self._pan_zero_rows
         x0, x1, x2 = a0 * c + a1 * s, b0 * c + b1 * s, g0 * c + g1 * s  # the new x axis
         nodal = self.layout.nodal_offset_m
@@ -305,13 +308,16 @@ class FixationScene:
     def target_pose(self) -> FloatArray:
         """The target plate's centre and orientation (x right, y up, z toward the head)."""
         if self._target_pose is None:  # read once per step (the exposure and the truth)
-            now = self._arms.target_link.entity_pose
-            if self._ticks_in >= self.arm_ticks or self._pose_then is None:
-                self._target_pose = np.asarray(now.to_transformation_matrix())
-            else:
-                self._target_pose = _between(self._pose_then, (now.p.tolist(), now.q.tolist()),
-                                             self._ticks_in / self.arm_ticks)
+            self._target_pose = target_pose_of(self.target_state())
         return self._target_pose
+
+    def target_state(self) -> TargetState:
+        """What the target's pose at this tick is made from (`target_pose_of` makes it):
+        kept for each tick of an exposure, and made only for the ticks rendered."""
+        now = self._arms.target_link.entity_pose
+        if self._ticks_in >= self.arm_ticks or self._pose_then is None:
+            return None, now, 1.0
+        return self._pose_then, now, self._ticks_in / self.arm_ticks
 
     def target_entity(self) -> Any:
         """The plate link's SAPIEN entity (its visual, where a renderer exists)."""
@@ -321,6 +327,19 @@ class FixationScene:
         """The plate centre's true arc angle (deg) and radius (m) about the pan axis."""
         p = self.target_pose()[:3, 3] - self.pan_axis_m
         return math.degrees(math.atan2(p[1], p[0])), math.hypot(p[0], p[1])
+
+
+# The target's pose at a tick: (the pose at the start of its PhysX step as (position, wxyz
+# quaternion) lists, or None at the step's end; the pose at the step's end; how far along).
+TargetState = tuple[tuple[list[float], list[float]] | None, Any, float]
+
+
+def target_pose_of(state: TargetState) -> FloatArray:
+    """The target's pose (4x4) at the tick `state` was taken (FixationScene.target_state)."""
+    then, now, fraction = state
+    if then is None:
+        return np.asarray(now.to_transformation_matrix())
+    return _between(then, (now.p.tolist(), now.q.tolist()), fraction)
 
 
 def _between(then: tuple[list[float], list[float]], now: tuple[list[float], list[float]],

@@ -9,7 +9,8 @@ reads a clock; its time is the count of physics steps. It implements protocol.ba
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import overload
 
 import numpy as np
 
@@ -20,7 +21,14 @@ from sim.camera import Intrinsics, intrinsics
 from sim.motor import MotorParams, PanMotor
 from sim.puma560 import JOINT_ACCEL_LIMITS_DPS2, JOINT_SPEED_LIMITS_DPS
 from sim.render import ProjectionRenderer, Renderer, SensorNoise, expose, load_texture
-from sim.scene import PHYSICS_RATE_HZ, FixationScene, ReachError, SceneLayout
+from sim.scene import (
+    PHYSICS_RATE_HZ,
+    FixationScene,
+    ReachError,
+    SceneLayout,
+    TargetState,
+    target_pose_of,
+)
 
 EXTRAPOLATE_S = 0.02  # 5 setpoints of a 250 Hz stream
 # An arc setpoint may ask each joint to go at most as far as it turns in this time at its
@@ -44,6 +52,37 @@ SATURATION_QUIET_S = 0.1  # a saturation has ended when no limit held the pan fo
 # solver applies the drive over its 10 position iterations, (10 + 1) / (2 x 10) = 0.55 of
 # the way; measured 0.555-0.575 on the Puma's joints at 1 to 12 ticks a step.
 DRIVE_LAG_FRACTION = 0.565
+
+
+class ExposureSamples(Sequence[tuple[FloatArray, FloatArray]]):
+    """An exposure's (camera pose, target pose) at each of its ticks, each made when first
+    read: a field renders a few of its ~9 sub-steps (sim.render.blur_samples), and making
+    the poses of all of them cost more than rendering."""
+
+    def __init__(self, scene: FixationScene, ticks: list[tuple[float, TargetState]]) -> None:
+        self._scene, self._ticks = scene, ticks
+        self._made: dict[int, tuple[FloatArray, FloatArray]] = {}
+
+    def __len__(self) -> int:
+        return len(self._ticks)
+
+    @overload
+    def __getitem__(self, index: int) -> tuple[FloatArray, FloatArray]: ...
+    @overload
+    def __getitem__(self, index: slice) -> list[tuple[FloatArray, FloatArray]]: ...
+
+    def __getitem__(self, index: int | slice
+                    ) -> tuple[FloatArray, FloatArray] | list[tuple[FloatArray, FloatArray]]:
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(len(self)))]
+        if index < 0:
+            index += len(self._ticks)
+        made = self._made.get(index)
+        if made is None:
+            pan_deg, target = self._ticks[index]  # (IndexError past the end, as a list)
+            made = self._made[index] = (self._scene.camera_pose_at(pan_deg),
+                                        target_pose_of(target))
+        return made
 
 
 class SimWorld:
@@ -83,7 +122,7 @@ class SimWorld:
         self._field_period_s = 1.0 / s.field_rate_hz
         self._exposure_s = min(s.exposure_s, self._field_period_s)
         self._field_index = 0
-        self._samples: list[tuple[FloatArray, FloatArray]] = []
+        self._samples: list[tuple[float, TargetState]] = []  # (pan_deg, target) a tick
         self._arc_q = self.scene.solve_arc(0.0, s.radius_m)
         self.scene.place_target(self._arc_q)
         self._arc_qd = np.zeros(6)
@@ -286,11 +325,12 @@ class SimWorld:
         result.time_s, result.pan_deg = now, self.motor.pan_deg
         start = self._field_index * self._field_period_s
         if start <= now <= start + self._exposure_s:
-            self._samples.append((self.scene.camera_pose(), self.scene.target_pose()))
+            self._samples.append((self.motor.pan_deg, self.scene.target_state()))
         elif now > start + self._exposure_s:
             if self._samples:
                 result.exposure = Exposure(self._field_index, start, start + self._exposure_s,
-                                           self.focal_mm, self._samples)
+                                           self.focal_mm, ExposureSamples(self.scene,
+                                                                          self._samples))
                 if render_inline:
                     self._pending_field = self.render(result.exposure)
             self._samples = []
