@@ -235,8 +235,8 @@ class SimWorld:
         )
         for asked, limit, what, unit, beyond in checks:
             over = asked / limit
-            joint = int(np.argmax(over))
-            if over[joint] > 1.0:  # (the message only then: this runs at 250 Hz)
+            if over.max() > 1.0:  # (the message only then: this runs at 250 Hz)
+                joint = int(over.argmax())
                 raise CommandRefused(
                     f"arc setpoint {goal.arc_deg:.6g} deg at {goal.radius_m:.6g} m refused: "
                     f"joint {joint + 1} would need {what} "
