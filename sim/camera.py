@@ -10,6 +10,7 @@ and the principal point at the centre of the grid, ((W - 1) / 2, (H - 1) / 2).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,3 +61,12 @@ def project(points_world: npt.ArrayLike, camera_pose: FloatArray, k: Intrinsics)
     cv = in_camera @ CAMERA_TO_CV.T
     uv = cv[:, :2] / cv[:, 2:3]
     return np.asarray(uv * [k.fx_px, k.fy_px] + [k.cx_px, k.cy_px])
+
+
+def project_camera_floats(in_camera: Iterable[Iterable[float]], k: Intrinsics
+                          ) -> list[tuple[float, float]]:
+    """What `project` makes of points already in the camera's frame (its first product),
+    in plain floats, for a few points (numpy's per-call cost is most of theirs): the same
+    numbers to the bit, as its change of axes is a signed permutation (exact), and
+    cx - (y / x) fx is (-y / x) fx + cx in the same IEEE operations."""
+    return [(k.cx_px - y / x * k.fx_px, k.cy_px - z / x * k.fy_px) for x, y, z in in_camera]

@@ -13,6 +13,8 @@
 a real CCD, then adds seeded sensor noise and quantizes to mono8. A renderer whose sub-steps
 are costly (SAPIEN's on a CPU) may render them further apart (`blur_step_px`): each then
 stands for its share of the exposure, swept in the image along the target's motion over it.
+It computes only where the sub-steps drew: elsewhere a field is the backdrop plus its noise,
+which the noise bank keeps quantized (the same bytes as the full-field sums).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import functools
 import math
 import subprocess
 import sys
+import threading
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -29,7 +32,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from sim.camera import Intrinsics, project
+from sim.camera import Intrinsics, project, project_camera_floats
 from sim.urdf import ASSETS
 
 if TYPE_CHECKING:
@@ -61,6 +64,13 @@ class Renderer(Protocol):
         which that difference is zero (None: zero everywhere)."""
         ...
 
+    def render_sum_into(self, total: Image, poses: Sequence[tuple[FloatArray, FloatArray]],
+                        k: Intrinsics) -> Box | None:
+        """Into `total`, zero on entry, the sum of the differences from background_level of
+        the instants at these (camera, target) poses: the numbers render_into without the
+        background gives, one after the other. Returns the box outside which it is zero."""
+        ...
+
     def settings(self) -> dict[str, object]:
         """What draws the fields (its name first), for a session's metadata."""
         ...
@@ -81,13 +91,20 @@ def load_texture() -> Mono8:
     return np.asarray(texture, dtype=np.uint8)
 
 
-def plate_corners(target_pose: FloatArray, plate_size_m: float) -> FloatArray:
-    """World points of the plate's corners, in the texture's order: top-left, top-right,
-    bottom-right, bottom-left as the camera sees the plate (plate x right, y up)."""
+@functools.cache
+def _plate_local(plate_size_m: float) -> FloatArray:
+    """The plate's corners in its own frame (made once: a field draws them a few times)."""
     half = plate_size_m / 2.0
     local = np.array([[-half, half, 0.0], [half, half, 0.0], [half, -half, 0.0],
                       [-half, -half, 0.0]])
-    return np.asarray(local @ target_pose[:3, :3].T + target_pose[:3, 3])
+    local.flags.writeable = False
+    return local
+
+
+def plate_corners(target_pose: FloatArray, plate_size_m: float) -> FloatArray:
+    """World points of the plate's corners, in the texture's order: top-left, top-right,
+    bottom-right, bottom-left as the camera sees the plate (plate x right, y up)."""
+    return np.asarray(_plate_local(plate_size_m) @ target_pose[:3, :3].T + target_pose[:3, 3])
 
 
 class ProjectionRenderer:
@@ -107,6 +124,15 @@ class ProjectionRenderer:
         # straight into a patch of zeros (what a sub-step adds is only where the plate is).
         self._pyramid = [level.astype(np.float32) - np.float32(background_level)
                          for level in self._pyramid]
+        # pyrDown centres a level's pixel j on pixel 2j of the level above, so the plate's
+        # edges (-0.5 and n - 0.5 in the full texture's pixels) lie at (-0.5) / 2^level and
+        # (n - 0.5) / 2^level in this level's (taking -0.5 and n_level - 0.5 drew a coarse
+        # level a fraction of a texel right of and below where SAPIEN's mipmaps put it).
+        n = self._pyramid[0].shape[0]
+        self._edges: list[npt.NDArray[np.float32]] = []
+        for level in range(len(self._pyramid)):
+            lo, hi = -0.5 / 2.0**level, (n - 0.5) / 2.0**level
+            self._edges.append(np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float32))
 
     def settings(self) -> dict[str, object]:
         return {"renderer": self.name, "blur_step_px": self.blur_step_px}
@@ -116,39 +142,64 @@ class ProjectionRenderer:
         if background:
             total += self.background_level
         corners = plate_corners(target_pose, self.plate_size_m)
-        in_camera = (corners - camera_pose[:3, 3]) @ camera_pose[:3, :3]
-        facing = float(np.dot(camera_pose[:3, 3] - target_pose[:3, 3], target_pose[:3, 2]))
-        if np.any(in_camera[:, 0] <= 1e-3) or facing <= 0:
+        camera_at = camera_pose[:3, 3]
+        in_camera = ((corners - camera_at) @ camera_pose[:3, :3]).tolist()
+        facing = float(np.dot(camera_at - target_pose[:3, 3], target_pose[:3, 2]))
+        return self._warp_into(total, in_camera, facing, k, blank=False)
+
+    def render_sum_into(self, total: Image, poses: Sequence[tuple[FloatArray, FloatArray]],
+                        k: Intrinsics) -> Box | None:
+        if not poses:
+            return None
+        # render_into's products for all the instants at once: numpy's stacked products are
+        # its 2-D ones slice by slice (the same BLAS call on the same strides), for the cost
+        # of one call.
+        cameras = np.array([camera for camera, _ in poses])
+        targets = np.array([target for _, target in poses])
+        corners = (_plate_local(self.plate_size_m) @ targets[:, :3, :3].transpose(0, 2, 1)
+                   + targets[:, None, :3, 3])
+        in_camera = ((corners - cameras[:, None, :3, 3]) @ cameras[:, :3, :3]).tolist()
+        facing = ((cameras[:, None, :3, 3] - targets[:, None, :3, 3])
+                  @ targets[:, :3, 2:3]).ravel().tolist()
+        drawn: Box | None = None
+        for corners_in_camera, facing_i in zip(in_camera, facing, strict=True):
+            # (the first drawn is drawn straight into the zeros: 0 + x is x)
+            drawn = _union(drawn, self._warp_into(total, corners_in_camera, facing_i, k,
+                                                  blank=drawn is None))
+        return drawn
+
+    def _warp_into(self, total: Image, in_camera: list[list[float]], facing: float,
+                   k: Intrinsics, *, blank: bool) -> Box | None:
+        """Add the plate whose corners are at `in_camera` (the camera's frame; `facing` > 0
+        if it faces the camera) into `total`, or warp it straight in where `blank` (total
+        zero there)."""
+        if any(x <= 1e-3 for x, _, _ in in_camera) or facing <= 0:
             return None  # behind the camera, or seen from the back
-        dst = project(corners, camera_pose, k)
-        x0, y0 = np.floor(dst.min(axis=0)).astype(int) - 1
-        x1, y1 = np.ceil(dst.max(axis=0)).astype(int) + 2
-        x0, y0 = max(x0, 0), max(y0, 0)
-        x1, y1 = min(x1, k.width_px), min(y1, k.height_px)
+        # project(corners, ...) from its first product, in plain floats (a sub-step's few
+        # numbers cost numpy more in calls than in arithmetic).
+        dst = project_camera_floats(in_camera, k)
+        us, vs = [u for u, _ in dst], [v for _, v in dst]
+        x0, y0 = max(math.floor(min(us)) - 1, 0), max(math.floor(min(vs)) - 1, 0)
+        x1 = min(math.ceil(max(us)) + 2, k.width_px)
+        y1 = min(math.ceil(max(vs)) + 2, k.height_px)
         if x1 <= x0 or y1 <= y0:
             return None  # outside the field of view
         level = self._level(dst)
         texture = self._pyramid[level]
-        # pyrDown centres a level's pixel j on pixel 2j of the level above, so the plate's
-        # edges (-0.5 and n - 0.5 in the full texture's pixels) lie at (-0.5) / 2^level and
-        # (n - 0.5) / 2^level in this level's (taking -0.5 and n_level - 0.5 drew a coarse
-        # level a fraction of a texel right of and below where SAPIEN's mipmaps put it).
-        scale = 2.0**level
-        n = self._pyramid[0].shape[0]
-        lo, hi = -0.5 / scale, (n - 0.5) / scale
-        src = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float32)
-        h = cv2.getPerspectiveTransform(src, (dst - [x0, y0]).astype(np.float32))
-        patch = np.zeros((y1 - y0, x1 - x0), np.float32)
+        h = cv2.getPerspectiveTransform(
+            self._edges[level], np.array([(u - x0, v - y0) for u, v in dst], np.float32))
+        drawn = total[y0:y1, x0:x1]
+        patch = drawn if blank else np.zeros((y1 - y0, x1 - x0), np.float32)
         cv2.warpPerspective(texture, h, (x1 - x0, y1 - y0), dst=patch,
                             flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
-        total[y0:y1, x0:x1] += patch
+        if not blank:
+            cv2.add(drawn, patch, dst=drawn)  # (numpy's += on a window: 3x the time)
         return x0, y0, x1, y1
 
-    def _level(self, dst: FloatArray) -> int:
+    def _level(self, corners: list[tuple[float, float]]) -> int:
         """The coarsest pyramid level that still has a texel for every image pixel (so the
         bilinear warp minifies by less than 2, and never magnifies a coarse level)."""
         # (in plain floats: as numpy's norm sums the squares, for a quarter of its cost)
-        corners = dst.tolist()
         edge_px = max(math.sqrt((x1 - x0) * (x1 - x0) + (y1 - y0) * (y1 - y0))
                       for (x0, y0), (x1, y1) in zip(corners, corners[1:] + corners[:1],
                                                     strict=True))
@@ -314,11 +365,23 @@ class SapienRenderer:
             total[y0:y0 + height, x0:x0 + width] += grey - self.background_level
         return x0, y0, x0 + width, y0 + height
 
+    def render_sum_into(self, total: Image, poses: Sequence[tuple[FloatArray, FloatArray]],
+                        k: Intrinsics) -> Box | None:
+        drawn: Box | None = None
+        for camera_pose, target_pose in poses:
+            drawn = _union(drawn, self.render_into(total, camera_pose, target_pose, k,
+                                                   background=False))
+        return drawn
+
 
 class SensorNoise:
     """Gaussian read noise, drawn from a seeded bank: a few frames of unit normal noise,
     larger than the image, of which each field takes a window at a random frame and offset.
-    Drawing 300,000 normals per field would cost 3 ms, a fifth of the field period."""
+    Drawing 300,000 normals per field would cost 3 ms, a fifth of the field period.
+
+    Most of a field is the uniform backdrop plus noise, the same for every field drawn from
+    the same window: the bank is also kept quantized over the backdrop's level, so that a
+    field starts as a copy of its window's bytes and only the plate's part is computed."""
 
     FRAMES = 8
     PAD_PX = 64
@@ -328,17 +391,51 @@ class SensorNoise:
         self.shape = (height_px, width_px)
         self._bank = rng.standard_normal(
             (self.FRAMES, height_px + self.PAD_PX, width_px + self.PAD_PX), dtype=np.float32)
-        # The bank times the noise level, made once per level: a field then adds its window
-        # in one pass (the same float32 products as scaling each window).
-        self._scaled: tuple[float, Image] | None = None
+        # The bank times the noise level (the same float32 products as scaling each window),
+        # and that over a backdrop level quantized (mono8), made once per noise and level.
+        self._scaled: tuple[tuple[float, float], Image, Mono8] | None = None
 
-    def add_to(self, total: Image, noise_dn: float) -> None:
+    def draw(self, noise_dn: float, background_level: float) -> tuple[Mono8, Image]:
+        """A field's noise window, at a random frame and offset: the uniform backdrop plus
+        that noise as mono8 (the field's own copy, `quantize`d), and the noise itself."""
         frame = int(self.rng.integers(self.FRAMES))
         dy, dx = (int(v) for v in self.rng.integers(self.PAD_PX + 1, size=2))
         h, w = self.shape
-        if self._scaled is None or self._scaled[0] != noise_dn:
-            self._scaled = (noise_dn, np.multiply(self._bank, noise_dn, dtype=np.float32))
-        total += self._scaled[1][frame, dy:dy + h, dx:dx + w]
+        key = (noise_dn, background_level)
+        if self._scaled is None or self._scaled[0] != key:
+            scaled = np.multiply(self._bank, noise_dn, dtype=np.float32)
+            quantized = np.stack([
+                quantize(np.zeros(frame_noise.shape, np.float32), 1, background_level,
+                         frame_noise) for frame_noise in scaled])
+            self._scaled = (key, scaled, quantized)
+        _, scaled, quantized = self._scaled
+        return (quantized[frame, dy:dy + h, dx:dx + w].copy(),
+                scaled[frame, dy:dy + h, dx:dx + w])
+
+
+def quantize(total: Image, renders: int, background_level: float, noise: Image | None,
+             out: Mono8 | None = None) -> Mono8:
+    """A field's grey levels from the sum of its `renders` sub-steps' differences from the
+    backdrop (`total`, overwritten): their mean, plus the backdrop and the noise, rounded to
+    the nearest (ties to even) and saturated to 0-255.
+
+    In OpenCV's float32 arithmetic (IEEE's, as numpy's: the same numbers, at a third of
+    numpy's time on a window of the field); the last sum rounds and saturates to mono8 in
+    the same pass, as convertScaleAbs of the sum clipped at 0 did. Into `out` if given
+    (a part of the field)."""
+    if total.size > 1:
+        if renders != 1:
+            cv2.divide(total, renders, dst=total)  # type: ignore[call-overload]  # (a number)
+        cv2.add(total, background_level, dst=total)
+    else:  # (OpenCV's binding takes a 1 x 1 array with a scalar for two scalars)
+        total /= renders
+        total += background_level
+    if noise is None:
+        noise = np.zeros_like(total)
+    if out is None:
+        return np.asarray(cv2.add(total, noise, dtype=cv2.CV_8U), dtype=np.uint8)
+    cv2.add(total, noise, dst=out, dtype=cv2.CV_8U)
+    return out
 
 
 # The sub-steps of an exposure are rendered at least this close together in the image (in
@@ -351,13 +448,41 @@ def blur_samples(samples: Sequence[tuple[FloatArray, FloatArray]], k: Intrinsics
     """The indices of the sub-steps worth rendering: evenly spaced ones, one per `step_px`
     the target moves in the image over the exposure (all of them at most); a still target is
     rendered once."""
-    first, last = samples[0], samples[-1]
-    moved_px = float(np.linalg.norm(target_centre_px(last[1], last[0], k)
-                                    - target_centre_px(first[1], first[0], k)))
+    return list(_picks(samples, k, step_px))
+
+
+def _picks(samples: Sequence[tuple[FloatArray, FloatArray]], k: Intrinsics, step_px: float
+           ) -> tuple[int, ...]:
+    [(first_u, first_v)] = _centres_px(samples[0][1], samples[0][0], k)
+    [(last_u, last_v)] = _centres_px(samples[-1][1], samples[-1][0], k)
+    # (np.linalg.norm's own sum: the dot product, then its square root)
+    moved = np.array([last_u - first_u, last_v - first_v])
+    moved_px = math.sqrt(float(moved.dot(moved)))
     count = min(len(samples), max(1, math.ceil(moved_px / step_px) + 1))
-    if count == len(samples):
-        return list(range(len(samples)))
-    return [int(i) for i in np.rint(np.linspace(0, len(samples) - 1, count))]
+    return _evenly_spaced(len(samples), count)
+
+
+@functools.lru_cache(maxsize=256)
+def _evenly_spaced(samples: int, count: int) -> tuple[int, ...]:
+    """`count` indices of `samples` evenly spaced from the first to the last (an exposure's
+    few sample counts and sub-step counts recur field after field)."""
+    if count == samples:
+        return tuple(range(samples))
+    return tuple(int(i) for i in np.rint(np.linspace(0, samples - 1, count)))
+
+
+@functools.lru_cache(maxsize=256)
+def _averaged(picks: tuple[int, ...]) -> tuple[SubStep, ...]:
+    """The plan that averages these sub-steps as they are (made once for each)."""
+    return tuple(SubStep(i, 1.0 / len(picks)) for i in picks)
+
+
+def _centres_px(target_pose: FloatArray, camera_pose: FloatArray, k: Intrinsics
+                ) -> list[tuple[float, float]]:
+    """target_centre_px as floats, to the bit (its product as project makes it, then
+    project_camera_floats)."""
+    offset = target_pose[None, :3, 3] - camera_pose[:3, 3]
+    return project_camera_floats((offset @ camera_pose[:3, :3]).tolist(), k)
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -378,9 +503,9 @@ def exposure_plan(samples: Sequence[tuple[FloatArray, FloatArray]], k: Intrinsic
     its middle sample and swept (a kernel of the shifts, bilinear) to where the target is in
     the image at each of its samples: exact where the run's motion in the image is a shift
     (the head's pan, the target's arc over a few pixels)."""
-    picks = blur_samples(samples, k, max(step_px, BLUR_STEP_PX))
+    picks = _picks(samples, k, max(step_px, BLUR_STEP_PX))
     if step_px <= BLUR_STEP_PX or len(picks) == len(samples):
-        return [SubStep(i, 1.0 / len(picks)) for i in picks]
+        return list(_averaged(picks))
     centres = np.array([target_centre_px(t, c, k) for c, t in samples])
     plan = []
     for run in np.array_split(np.arange(len(samples)), len(picks)):
@@ -406,6 +531,31 @@ def exposure_plan(samples: Sequence[tuple[FloatArray, FloatArray]], k: Intrinsic
     return plan
 
 
+class _Scratch(threading.local):
+    """Full-field float images that `expose` sums into, kept zero between fields (zeroed
+    only where a field drew), one set per thread (a world renders on one thread, tests and
+    benchmarks on others)."""
+
+    def __init__(self) -> None:
+        self.images: dict[tuple[str, int, int], Image] = {}
+
+    def zeros(self, name: str, height_px: int, width_px: int) -> Image:
+        image = self.images.get((name, height_px, width_px))
+        if image is None:
+            image = self.images[(name, height_px, width_px)] = np.zeros(
+                (height_px, width_px), np.float32)
+        return image
+
+
+_SCRATCH = _Scratch()
+
+
+def _union(a: Box | None, b: Box | None) -> Box | None:
+    if a is None or b is None:
+        return a if b is None else b
+    return min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])
+
+
 def expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
            k: Intrinsics, *, noise_dn: float, noise: SensorNoise | None) -> Mono8:
     """One field: the mean of the sub-step renders over the exposure (as many as the motion
@@ -413,15 +563,56 @@ def expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
     `noise_dn` grey levels (seeded, so a seed gives the same frames)."""
     if not samples:
         raise ValueError("an exposure needs at least one sub-step")
-    total = np.zeros((k.height_px, k.width_px), np.float32)
     plan = exposure_plan(samples, k, renderer.blur_step_px)
-    swept = np.zeros_like(total) if any(s.sweep is not None for s in plan) else None
+    try:
+        return _expose(renderer, samples, k, plan, noise_dn, noise)
+    except BaseException:
+        _SCRATCH.images.clear()  # (a render that failed may have left some of them drawn)
+        raise
+
+
+def _expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
+            k: Intrinsics, plan: list[SubStep], noise_dn: float, noise: SensorNoise | None
+            ) -> Mono8:
+    total, drawn = _draw(renderer, samples, k, plan)
+    # Outside what the sub-steps drew, the total is zero: there the field is the backdrop
+    # plus the noise, quantized, which the noise bank keeps ready (SensorNoise.draw: the
+    # same float32 operations); the rest is computed only where something was drawn.
+    if noise_dn > 0 and noise is not None:
+        field, noise_window = noise.draw(noise_dn, renderer.background_level)
+    else:
+        backdrop = quantize(np.zeros((1, 1), np.float32), len(plan),
+                            renderer.background_level, None)
+        field = np.full((k.height_px, k.width_px), backdrop[0, 0], np.uint8)
+        noise_window = None
+    if drawn is not None:
+        x0, y0 = max(drawn[0], 0), max(drawn[1], 0)
+        x1, y1 = min(drawn[2], k.width_px), min(drawn[3], k.height_px)
+        if x1 > x0 and y1 > y0:
+            part = total[y0:y1, x0:x1]
+            quantize(part, len(plan), renderer.background_level,
+                     None if noise_window is None else noise_window[y0:y1, x0:x1],
+                     out=field[y0:y1, x0:x1])
+            part.fill(0.0)
+    return field
+
+
+def _draw(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
+          k: Intrinsics, plan: list[SubStep]) -> tuple[Image, Box | None]:
+    """The sum of the plan's sub-steps' differences from the backdrop (a full-field scratch
+    image, zero outside the box returned; None: zero everywhere)."""
+    total = _SCRATCH.zeros("total", k.height_px, k.width_px)
     # The sub-steps add their difference from the uniform backdrop, which is added once.
+    if all(step.sweep is None for step in plan):
+        return total, renderer.render_sum_into(total, [samples[s.index] for s in plan], k)
+    drawn: Box | None = None
     for step in plan:
         camera_pose, target_pose = samples[step.index]
-        if step.sweep is None or swept is None:
-            renderer.render_into(total, camera_pose, target_pose, k, background=False)
+        if step.sweep is None:
+            drawn = _union(drawn, renderer.render_into(total, camera_pose, target_pose, k,
+                                                       background=False))
             continue
+        swept = _SCRATCH.zeros("swept", k.height_px, k.width_px)
         box = renderer.render_into(swept, camera_pose, target_pose, k, background=False)
         if box is None:
             continue
@@ -431,19 +622,13 @@ def expose(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
         reach_y, reach_x = step.sweep.shape
         x0, y0 = max(x0 - reach_x, 0), max(y0 - reach_y, 0)
         x1, y1 = min(x1 + reach_x, k.width_px), min(y1 + reach_y, k.height_px)
-        drawn = swept[y0:y1, x0:x1]
+        region = swept[y0:y1, x0:x1]
         total[y0:y1, x0:x1] += cv2.filter2D(
-            drawn, -1, step.sweep, anchor=step.anchor,
+            region, -1, step.sweep, anchor=step.anchor,
             borderType=cv2.BORDER_REPLICATE) * (step.weight * len(plan))
-        drawn.fill(0.0)
-    total /= len(plan)
-    total += renderer.background_level
-    if noise_dn > 0 and noise is not None:
-        noise.add_to(total, noise_dn)
-    # OpenCV rounds to nearest and saturates at 255 in one pass, 15x faster than numpy's
-    # rint+cast; it takes absolute values, so negatives are clipped to 0 first.
-    np.maximum(total, 0.0, out=total)
-    return np.asarray(cv2.convertScaleAbs(total), dtype=np.uint8)
+        region.fill(0.0)
+        drawn = _union(drawn, (x0, y0, x1, y1))
+    return total, drawn
 
 
 def target_centre_px(target_pose: FloatArray, camera_pose: FloatArray, k: Intrinsics
