@@ -92,12 +92,48 @@ def _subpixel(scores: CvImage, x: int, y: int) -> tuple[float, float]:
 
 
 def _median_level(levels: Mono8) -> int:
-    """int(np.median(levels)), by a sort (np.median's machinery cost twice the sort)."""
-    ordered = np.sort(levels)
-    n = len(ordered)
+    """int(np.median(levels)), by a partial sort about the middle (np.median's machinery
+    cost twice a sort, a sort twice this)."""
+    n = len(levels)
+    middle = [n // 2] if n % 2 else [n // 2 - 1, n // 2]
+    ordered = np.partition(levels, middle)
     if n % 2:
         return int(ordered[n // 2])
     return int((float(ordered[n // 2 - 1]) + float(ordered[n // 2])) / 2)
+
+
+class PaddedField:
+    """A field extended by `pad` pixels on every side with the background's level (its top
+    and bottom rows' median), as cv2.copyMakeBorder would make it, without the copy: a part
+    of it is a view of the field where it lies inside, and is padded on its own where not
+    (the background's median then taken once)."""
+
+    def __init__(self, image: Mono8, pad: int) -> None:
+        self.image, self.pad = image, pad
+        self.shape = (image.shape[0] + 2 * pad, image.shape[1] + 2 * pad)
+        self._background: int | None = None
+
+    def background(self) -> int:
+        if self._background is None:
+            self._background = _median_level(np.concatenate([self.image[0], self.image[-1]]))
+        return self._background
+
+    def region(self, y0: int, y1: int, x0: int, x1: int) -> CvImage:
+        """padded[y0:y1, x0:x1] (0 <= y0 <= y1 <= its height, and so for x)."""
+        pad, (height, width) = self.pad, self.image.shape
+        # The field's rows and columns in it, and the padding's on each side.
+        iy0, iy1 = min(max(y0 - pad, 0), height), min(max(y1 - pad, 0), height)
+        ix0, ix1 = min(max(x0 - pad, 0), width), min(max(x1 - pad, 0), width)
+        if iy1 <= iy0 or ix1 <= ix0:  # (all of it padding)
+            return np.full((y1 - y0, x1 - x0), self.background(), np.uint8)
+        top, left = iy0 + pad - y0, ix0 + pad - x0
+        bottom, right = y1 - y0 - top - (iy1 - iy0), x1 - x0 - left - (ix1 - ix0)
+        inside = self.image[iy0:iy1, ix0:ix1]
+        if not (top or bottom or left or right):
+            return inside
+        return cv2.copyMakeBorder(inside, top, bottom, left, right, cv2.BORDER_CONSTANT,
+                                  value=self.background())
+
 
 class TargetTracker:
     """Finds one known planar target, field after field."""
@@ -111,11 +147,13 @@ class TargetTracker:
         self.target_distance_m = target_distance_m
         self.score_threshold = score_threshold
         self.search_margin_deg = search_margin_deg
-        self._templates: dict[float, tuple[CvImage, list[CvImage], int]] = {}
+        self._templates: dict[float, tuple[Intrinsics, CvImage, list[CvImage], int]] = {}
         self.last: tuple[float, float] | None = None  # where the target was last found
 
-    def _template(self, focal_mm: float) -> tuple[CvImage, list[CvImage], int]:
-        """The template as the target appears at this focal length, and its pyramid."""
+    def _template(self, focal_mm: float
+                  ) -> tuple[Intrinsics, CvImage, list[CvImage], int]:
+        """The camera at this focal length, the template as the target appears at it, and
+        the template's pyramid."""
         if focal_mm not in self._templates:
             if len(self._templates) >= TEMPLATE_CACHE:
                 del self._templates[next(iter(self._templates))]  # the oldest
@@ -132,21 +170,17 @@ class TargetTracker:
             pyramid = [full]
             for _ in range(levels):
                 pyramid.append(cv2.pyrDown(pyramid[-1]))
-            self._templates[focal_mm] = (full, pyramid, levels)
+            self._templates[focal_mm] = (k, full, pyramid, levels)
         return self._templates[focal_mm]
 
     def find(self, image: Mono8, focal_mm: float) -> Detection:
-        k = intrinsics(self.optics, focal_mm)
-        template, pyramid, levels = self._template(focal_mm)
+        k, template, pyramid, levels = self._template(focal_mm)
         size = template.shape[0]
         # A target partly out of the field is still found: the field is extended by half a
         # template on every side with the background's level (its border's median), so the
         # template fits as long as the target's centre is in the field.
         pad = size // 2
-        background = _median_level(np.concatenate([image[0], image[-1]]))
-        padded = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_CONSTANT,
-                                    value=background)
-        detection = self._find(padded, k, template, pyramid, levels)
+        detection = self._find(PaddedField(image, pad), k, template, pyramid, levels)
         if detection.lost:
             return detection
         u, v = detection.u_px - pad, detection.v_px - pad
@@ -156,8 +190,8 @@ class TargetTracker:
         return Detection(u_px=u, v_px=v, score=detection.score, lost=False,
                          visual_error_deg=k.horizontal_angle_deg(u))
 
-    def _find(self, image: CvImage, k: Intrinsics, template: CvImage, pyramid: list[CvImage],
-              levels: int) -> Detection:
+    def _find(self, image: PaddedField, k: Intrinsics, template: CvImage,
+              pyramid: list[CvImage], levels: int) -> Detection:
         """The match in a padded field (coordinates in it, not yet the camera's)."""
         size = template.shape[0]
         height, width = image.shape
@@ -177,7 +211,8 @@ class TargetTracker:
         step = 2**levels
         # Coarse: the search region (plus the template) at the coarse level.
         rx0, ry0 = (x0 // step) * step, (y0 // step) * step
-        region = image[ry0:min(height, y1 + size + step), rx0:min(width, x1 + size + step)]
+        region = image.region(ry0, min(height, y1 + size + step), rx0,
+                              min(width, x1 + size + step))
         levels_of_region: list[CvImage] = [region]
         for _ in range(levels):
             levels_of_region.append(cv2.pyrDown(levels_of_region[-1]))
