@@ -126,6 +126,11 @@ class FixationScene:
         self._target_pose: FloatArray | None = None  # read since the last step
         self._velocity_targets: list[float] = []  # the target arm's drives', as last set
         self._arms = self._place(camera, target)
+        if render_system is None:
+            # Nothing reads the head's links without a renderer (the camera's pose comes from
+            # the pan angle: camera_pose), and PhysX would step its undriven arm as it falls
+            # under gravity, at half the cost of each step.
+            self.scene.remove_articulation(camera)
         self.target_q = self._initial_target_q()
         self._set_target_joints(self.target_q, hard=True)
         self.pan_deg = 0.0
