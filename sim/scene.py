@@ -98,10 +98,12 @@ def _load_urdf(loader: Any, path: Path, keep_visuals: bool) -> Any:
 
 class FixationScene:
     """The two arms, the head and the target in a SAPIEN scene, stepped at `rate_hz`, its
-    PhysX every `arm_ticks`-th step (module docstring)."""
+    PhysX every `arm_ticks`-th step (module docstring). The head's arm stays in PhysX with a
+    renderer (None), or as `head_in_physx` says."""
 
     def __init__(self, layout: SceneLayout | None = None, *, rate_hz: float = PHYSICS_RATE_HZ,
-                 arm_ticks: int = 1, render_system: Any = None) -> None:
+                 arm_ticks: int = 1, render_system: Any = None,
+                 head_in_physx: bool | None = None) -> None:
         if arm_ticks < 1:
             raise ValueError(f"arm_ticks must be at least 1, not {arm_ticks!r}")
         self.layout = layout or SceneLayout()
@@ -126,7 +128,7 @@ class FixationScene:
         self._target_pose: FloatArray | None = None  # read since the last step
         self._velocity_targets: list[float] = []  # the target arm's drives', as last set
         self._arms = self._place(camera, target)
-        if render_system is None:
+        if not (head_in_physx if head_in_physx is not None else render_system is not None):
             # Nothing reads the head's links without a renderer (the camera's pose comes from
             # the pan angle: camera_pose), and PhysX would step its undriven arm as it falls
             # under gravity, at half the cost of each step.

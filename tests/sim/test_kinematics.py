@@ -33,7 +33,7 @@ def test_shipped_assets_are_what_the_generator_writes() -> None:
 
 @pytest.fixture(scope="module")
 def scene() -> FixationScene:
-    return FixationScene()
+    return FixationScene(head_in_physx=True)  # (the head's links, to check camera_pose by)
 
 
 def test_sapien_kinematics_match_the_dh_table(scene: FixationScene) -> None:
