@@ -69,9 +69,13 @@ class SessionBook:
         """Whether to record this message; counts it, and the gaps in the sender's sequence
         (a message that arrives late, out of order, fills its gap again)."""
         if seq is not None:
-            self.count_sequence(key, seq)
-        if self.is_field(key) and not (self.frames and seq is not None and
-                                       seq % self.frames == 0):
+            last = self._last_seq.get(key)
+            if last is not None and seq == last + 1:  # nearly every message: no gap to count
+                self._last_seq[key] = seq  # (nor one to fill: those are all below `last`)
+            else:
+                self.count_sequence(key, seq)
+        if key == self._field_key and not (self.frames and seq is not None and
+                                           seq % self.frames == 0):
             self.frames_skipped += 1
             return False
         self.counts[key] += 1

@@ -43,6 +43,7 @@ from protocol.messages import (
     SessionTiming,
 )
 from services.recorder.core import SessionBook, sender_stamp, session_name
+from services.recorder.mcap_writer import McapWriter
 from services.sessions import (
     CONFIG_METADATA,
     ENVELOPE_PREFIX,
@@ -93,8 +94,8 @@ class SessionWriter:
             self._file.close()
             path.unlink(missing_ok=True)
             raise
-        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
-                              compression=CompressionType.ZSTD)
+        # mcap's Writer's file, byte for byte, at a fraction of its cost per message.
+        self._writer = McapWriter(self._file, CHUNK_BYTES)
         self._writer.start(profile=PROFILE, library="fixlab")
         self._add_message = self._writer.add_message
         self._channels: dict[str, tuple[int, int]] = {}  # key -> (channel, envelope channel)
@@ -110,7 +111,9 @@ class SessionWriter:
         envelope = json.dumps(json_schema(EnvelopeBatch)).encode()
         self._envelope_schema = self._writer.register_schema(
             "fixlab.EnvelopeBatch", "jsonschema", envelope)
-        self._pending: dict[str, list[tuple[int, int, int, RecordEnvelope]]] = {}
+        # Per key, the envelopes not yet written, and their first message's log time and
+        # sequence number (the batch's own).
+        self._pending: dict[str, tuple[int, int, list[RecordEnvelope]]] = {}
 
     def add_config(self, service: str, config: dict[str, Any]) -> None:
         self._writer.add_metadata(f"{CONFIG_METADATA}{service}",
@@ -144,29 +147,32 @@ class SessionWriter:
             self._channels[key] = (channel, envelope)
         return self._channels[key]
 
-    def _log_ns(self, envelope: RecordEnvelope) -> int:
-        """The message's time on the epoch: its HLC timestamp, else the recorder's clock
-        from the session's start (never before the epoch)."""
+    def write(self, key: str, payload: bytes, envelope: RecordEnvelope) -> None:
+        channels = self._channels.get(key) or self._channel(key, payload)
+        # The log time, on the epoch: the HLC timestamp, else the recorder's clock from the
+        # session's start (never before the epoch). (Here, not in a method: it is per message.)
         hlc = hlc_epoch_ns(envelope.hlc) if envelope.hlc else None
         if hlc is not None:
-            return hlc
-        if self._clock_start_s is None:
-            self._clock_start_s = envelope.received_s
-        since_s = envelope.received_s - self._clock_start_s
-        return max(0, self._epoch_start_ns + round(since_s * 1e9))
-
-    def write(self, key: str, payload: bytes, envelope: RecordEnvelope) -> None:
-        channel, _ = self._channel(key, payload)
-        log_ns = self._log_ns(envelope)
+            log_ns = hlc
+        else:
+            start_s = self._clock_start_s
+            if start_s is None:
+                start_s = self._clock_start_s = envelope.received_s
+            log_ns = self._epoch_start_ns + round((envelope.received_s - start_s) * 1e9)
+            if log_ns < 0:
+                log_ns = 0
         if key == self._field_key:
             payload = _raw_image(payload, envelope, log_ns)
         sequence = (envelope.sender_seq or 0) & 0xFFFFFFFF
         # publish_time: the senders' own stamps are on their own clocks (kept in the payload
         # and the envelope); MCAP asks for the log time where no other is known.
-        self._add_message(channel, log_ns, payload, log_ns, sequence)
-        pending = self._pending.setdefault(key, [])
-        pending.append((log_ns, log_ns, sequence, envelope))
-        if len(pending) >= MAX_BATCH:
+        self._add_message(channels[0], log_ns, payload, log_ns, sequence)
+        pending = self._pending.get(key)
+        if pending is None:
+            pending = self._pending[key] = (log_ns, sequence, [])
+        envelopes = pending[2]
+        envelopes.append(envelope)
+        if len(envelopes) >= MAX_BATCH:
             self._write_envelopes(key)
 
     def record(self, book: SessionBook, key: str, payload: bytes, attachment: bytes | None,
@@ -182,12 +188,11 @@ class SessionWriter:
                             if attachment is not None else None)))
 
     def _write_envelopes(self, key: str) -> None:
-        pending = self._pending.pop(key, [])
-        if pending:
-            log_ns, publish_ns, sequence, _ = pending[0]
-            batch = EnvelopeBatch(envelopes=[envelope for *_, envelope in pending])
-            self._add_message(self._channels[key][1], log_ns, encode(batch), publish_ns,
-                              sequence)
+        pending = self._pending.pop(key, None)
+        if pending is not None:
+            log_ns, sequence, envelopes = pending
+            self._add_message(self._channels[key][1], log_ns,
+                              encode(EnvelopeBatch(envelopes=envelopes)), log_ns, sequence)
 
     def flush(self) -> None:
         """Finish the chunk in progress, envelopes included, and hand it to the OS (it
