@@ -1,7 +1,7 @@
-"""Benchmark the recorder's per-message write path: a SessionWriter fed the lab's streams at
-their nominal rates (the payloads as the services encode them), CPU time per message of
-SessionWriter.record (the session's book included) and of closing the file. Prints figures;
-asserts nothing.
+"""Benchmark the recorder's per-message write path: a session (Recording: its SessionWriter
+and book) fed the lab's streams at their nominal rates (the payloads as the services encode
+them), CPU time per message of Recording.write, as both engines' recorders call it, and of
+closing the session. Prints figures; asserts nothing.
 
     .venv/bin/python bench/bench_record_path.py [--lab-s 30] [--hlc] [--repeat 3]
 
@@ -12,6 +12,7 @@ runner's have none).
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import tempfile
 import time
@@ -20,21 +21,22 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import msgspec  # noqa: E402
-
 from protocol.codec import encode  # noqa: E402
 from protocol.keys import Keys  # noqa: E402
 from protocol.messages import (  # noqa: E402
     ArcSetpoint,
     EncoderSample,
     HeadRecord,
+    Message,
     PanCommand,
     SessionInfo,
     TargetPose,
     TruthSample,
     VisionError,
 )
+from services.bus import Sample  # noqa: E402
 from services.recorder.core import SessionBook  # noqa: E402
+from services.recorder.recording import Recording  # noqa: E402
 from services.recorder.store import SessionWriter  # noqa: E402
 
 # (stream, rate in Hz) as the lab publishes them.
@@ -46,7 +48,7 @@ RATES_HZ = {"world/encoder": 565.0, "head/record": 565.0, "world/cmd/pan": 565.0
 def payload(stream: str, seq: int, t_s: float) -> bytes:
     """One message of `stream` as its service encodes it (values that vary like the lab's)."""
     x = 0.01 * seq + 1e-7 * seq * seq
-    message: msgspec.Struct
+    message: Message
     if stream == "world/encoder":
         message = EncoderSample(stamp_s=t_s, seq=seq, pan_deg=x)
     elif stream == "head/record":
@@ -70,7 +72,7 @@ def payload(stream: str, seq: int, t_s: float) -> bytes:
     return encode(message)
 
 
-def samples(keys: Keys, lab_s: float, hlc: bool) -> list[tuple[str, bytes, float, str | None]]:
+def samples(keys: Keys, lab_s: float, hlc: bool) -> list[Sample]:
     """Every stream's messages over `lab_s`, in the order they are published."""
     out: list[tuple[float, str, bytes]] = []
     for stream, rate_hz in RATES_HZ.items():
@@ -79,24 +81,24 @@ def samples(keys: Keys, lab_s: float, hlc: bool) -> list[tuple[str, bytes, float
             out.append((t_s, f"{keys.prefix}/{stream}", payload(stream, seq, t_s)))
     out.sort(key=lambda s: s[0])
     epoch_ntp64 = 1_700_000_000 << 32
-    return [(key, data, 7.0 + t_s,
-             f"{epoch_ntp64 + int(t_s * 2**32)}/7c3a9e01d2f54b6c8a1e3f5d7b9c0a2e" if hlc
-             else None) for t_s, key, data in out]
+    return [Sample(key, data, None,
+                   f"{epoch_ntp64 + int(t_s * 2**32)}/7c3a9e01d2f54b6c8a1e3f5d7b9c0a2e" if hlc
+                   else None, 7.0 + t_s) for t_s, key, data in out]
 
 
-def run(folder: Path, keys: Keys, stream: list[tuple[str, bytes, float, str | None]],
-        name: str) -> tuple[float, float]:
+def run(folder: Path, keys: Keys, stream: list[Sample], name: str) -> tuple[float, float]:
     """CPU seconds of recording `stream` into a new session, and of closing it."""
     info = SessionInfo(name=name, path=str(folder / f"{name}.mcap"), experiment={},
                        started_at="2026-01-01T00:00:00Z", state="recording")
-    writer = SessionWriter(folder / f"{name}.mcap", keys, info)
-    book = SessionBook(keys)
-    record = writer.record
+    session = Recording(SessionWriter(folder / f"{name}.mcap", keys, info), info,
+                        SessionBook(keys), 0.0, None)
+    log = logging.getLogger("bench")
+    write = session.write
     t0 = time.process_time()
-    for key, data, received_s, hlc in stream:
-        record(book, key, data, None, received_s, hlc)
+    for sample in stream:
+        write(sample, log)
     t1 = time.process_time()
-    writer.close(msgspec.structs.replace(info, state="completed"))
+    session.close("completed", "", 30.0, None, log)
     return t1 - t0, time.process_time() - t1
 
 

@@ -118,6 +118,11 @@ class _TimedRecorder(SessionRecorder):
         super().accept(session, sample)
         self.timings.recording_s += time.perf_counter() - t0
 
+    def drain(self, session: Recording) -> None:  # (the samples still held, written)
+        t0 = time.perf_counter()
+        super().drain(session)
+        self.timings.recording_s += time.perf_counter() - t0
+
 
 class VirtualLab:
     """The whole lab in one process: each service's loop (its core's step, over a

@@ -138,6 +138,7 @@ class Recorder(SessionRecorder):
                 pass
             else:
                 if item is None:
+                    session.write_held(self.log)  # (drain's promise)
                     return
                 with self._bytes_lock:
                     self._queued_bytes[id(session)] -= len(item.payload)

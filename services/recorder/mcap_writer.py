@@ -16,9 +16,9 @@ from __future__ import annotations
 import struct
 import zlib
 from collections.abc import Sequence
-from itertools import chain
 from typing import IO
 
+import numpy as np
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
@@ -42,6 +42,7 @@ from mcap.writer import MCAP0_MAGIC
 _MESSAGE = struct.Struct("<BQHIQQ")
 _MESSAGE_FIELDS_BYTES = 2 + 4 + 8 + 8
 _MESSAGE_INDEX = struct.Struct("<BQHI")  # opcode, length, channel id, entries' length
+_INDEX_ENTRY = struct.Struct("<QQ")  # a message's log time and offset in its chunk
 
 
 class McapWriter:
@@ -55,8 +56,9 @@ class McapWriter:
         self._chunk_size = chunk_size
         self._records = RecordBuilder()  # records outside chunks, on their way to the stream
         self._chunk = bytearray()  # the chunk in progress: its schemas, channels, messages
-        # Per channel, in the order of its first message in the chunk: (log time, offset).
-        self._index: dict[int, list[tuple[int, int]]] = {}
+        # Per channel, in the order of its first message in the chunk, its message index's
+        # entries as the file has them (16 bytes a message, not two ints and a tuple).
+        self._index: dict[int, bytearray] = {}
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
         self._chunk_indexes: list[ChunkIndex] = []
@@ -93,8 +95,8 @@ class McapWriter:
         chunk = self._chunk
         index = self._index.get(channel_id)
         if index is None:
-            index = self._index[channel_id] = []
-        index.append((log_time, len(chunk)))
+            index = self._index[channel_id] = bytearray()
+        index += _INDEX_ENTRY.pack(log_time, len(chunk))
         chunk += _MESSAGE.pack(Opcode.MESSAGE, _MESSAGE_FIELDS_BYTES + len(data), channel_id,
                                sequence, log_time, publish_time)
         chunk += data
@@ -173,8 +175,9 @@ class McapWriter:
         if not index:
             return
         chunk = self._chunk
-        start_ns = min(t for entries in index.values() for t, _ in entries)
-        end_ns = max(t for entries in index.values() for t, _ in entries)
+        times = [np.frombuffer(entries, dtype="<u8")[0::2] for entries in index.values()]
+        start_ns = int(min(t.min() for t in times))
+        end_ns = int(max(t.max() for t in times))
         compressed = zstandard.compress(chunk)
         record = Chunk(compression="zstd", data=compressed, message_start_time=start_ns,
                        message_end_time=end_ns, uncompressed_crc=zlib.crc32(chunk),
@@ -186,15 +189,14 @@ class McapWriter:
         self._write_records()
         index_offset = self._stream.tell()
         offsets: dict[int, int] = {}
-        parts: list[bytes] = []
+        parts: list[bytes | bytearray] = []
         at = index_offset
         for channel_id, entries in index.items():
             offsets[channel_id] = at
-            n = 2 * len(entries)  # a log time and an offset each
-            parts.append(_MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 2 + 4 + 8 * n, channel_id,
-                                             8 * n))
-            parts.append(struct.pack(f"<{n}Q", *chain.from_iterable(entries)))
-            at += _MESSAGE_INDEX.size + 8 * n
+            parts.append(_MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(entries),
+                                             channel_id, len(entries)))
+            parts.append(entries)
+            at += _MESSAGE_INDEX.size + len(entries)
         indexes = b"".join(parts)
         self._stream.write(indexes)
         self._chunk_indexes.append(ChunkIndex(
@@ -206,8 +208,8 @@ class McapWriter:
         self._start_ns = start_ns if not self._message_count else min(self._start_ns, start_ns)
         self._end_ns = max(self._end_ns, end_ns)
         for channel_id, entries in index.items():
-            self._message_counts[channel_id] = (self._message_counts.get(channel_id, 0)
-                                                + len(entries))
-            self._message_count += len(entries)
+            n = len(entries) // _INDEX_ENTRY.size
+            self._message_counts[channel_id] = self._message_counts.get(channel_id, 0) + n
+            self._message_count += n
         self._chunk = bytearray()
         self._index = {}

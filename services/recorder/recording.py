@@ -32,10 +32,20 @@ from services.recorder.store import (
 )
 
 ENDED_KEPT = 200  # ended sessions remembered for `recorder/stop?name=`
+# Samples a session holds before it writes them (Recording.write), and the size of one
+# written at once with those before it (a camera field is ~300 kB): at most ~16 MB held.
+HELD_SAMPLES = 1000
+LARGE_SAMPLE_BYTES = 16 * 1024
 
 
 class Recording:
-    """One open session: its file, its book, who holds it, and how it is going."""
+    """One open session: its file, its book, who holds it, and how it is going.
+
+    Samples are held and written HELD_SAMPLES at a time (write_held): a write per sample
+    ran with the CPU's caches cold between two of the lab's steps, at twice the cost. No
+    byte reaches the disk later for it (a chunk goes to the OS only when it is finished, and
+    flush() writes what is held first); the book counts a sample when it is written, so a
+    listing of the open session (`recorder/sessions`) may not count the last ones yet."""
 
     def __init__(self, writer: SessionWriter, info: SessionInfo, book: SessionBook,
                  started_s: float, client: str | None) -> None:
@@ -49,17 +59,28 @@ class Recording:
         self.link_lost_at: str | None = None  # when the recorder's link to the router closed
         self.dropped = 0  # samples the recorder could not keep up with
         self.failure: str | None = None  # the first write that failed: the session ends
+        self._held: list[Sample] = []
 
     def write(self, sample: Sample, log: logging.Logger) -> None:
         if self.failure is not None:
             return  # drain after a failure
+        held = self._held
+        held.append(sample)
+        if len(held) >= HELD_SAMPLES or len(sample.payload) >= LARGE_SAMPLE_BYTES:
+            self.write_held(log)
+
+    def write_held(self, log: logging.Logger) -> None:
+        """Record the samples held, in their order (after a failed write, none more)."""
+        held, self._held = self._held, []
+        if not held or self.failure is not None:
+            return
         try:
-            self.writer.record(self.book, sample.key, sample.payload, sample.attachment,
-                               sample.received_s, sample.hlc)
+            self.writer.record_all(self.book, held)
         except OSError as exc:
             self.fail(f"writing {self.writer.path.name} failed: {describe_os_error(exc)}", log)
 
     def flush(self, log: logging.Logger) -> None:
+        self.write_held(log)
         try:
             self.writer.flush()
         except OSError as exc:
@@ -74,6 +95,7 @@ class Recording:
               log: logging.Logger) -> SessionInfo:
         """Write the file's end (with the run's `timing`, when its client gave it) and
         summary: what the session says of itself."""
+        self.write_held(log)  # (counted in the book before it says its tallies)
         info = session_end(self.info, self.book, outcome=outcome, reason=reason,
                            duration_s=now_s - self.started_s, failure=self.failure)
         try:
@@ -119,6 +141,7 @@ class SessionRecorder:
 
     def drain(self, session: Recording) -> None:
         """Every sample accepted before the session closed is written when this returns."""
+        session.write_held(self.log)
 
     def token_seen(self, key: str) -> bool:
         """Whether the client's liveliness token `key` is here."""

@@ -17,6 +17,7 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -30,7 +31,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from protocol import PROTOCOL_VERSION
-from protocol.codec import encode, json_schema
+from protocol.codec import encoder_into, json_schema
 from protocol.keys import Keys
 from protocol.messages import (
     REPLY_TYPES,
@@ -42,6 +43,7 @@ from protocol.messages import (
     SessionInfo,
     SessionTiming,
 )
+from services.bus import Sample
 from services.recorder.core import SessionBook, sender_stamp, session_name
 from services.recorder.mcap_writer import McapWriter
 from services.sessions import (
@@ -111,9 +113,8 @@ class SessionWriter:
         envelope = json.dumps(json_schema(EnvelopeBatch)).encode()
         self._envelope_schema = self._writer.register_schema(
             "fixlab.EnvelopeBatch", "jsonschema", envelope)
-        # Per key, the envelopes not yet written, and their first message's log time and
-        # sequence number (the batch's own).
-        self._pending: dict[str, tuple[int, int, list[RecordEnvelope]]] = {}
+        self._pending: dict[str, _Batch] = {}  # per key, the envelopes not yet written
+        self._encode_into = encoder_into()
 
     def add_config(self, service: str, config: dict[str, Any]) -> None:
         self._writer.add_metadata(f"{CONFIG_METADATA}{service}",
@@ -167,32 +168,39 @@ class SessionWriter:
         # publish_time: the senders' own stamps are on their own clocks (kept in the payload
         # and the envelope); MCAP asks for the log time where no other is known.
         self._add_message(channels[0], log_ns, payload, log_ns, sequence)
-        pending = self._pending.get(key)
-        if pending is None:
-            pending = self._pending[key] = (log_ns, sequence, [])
-        envelopes = pending[2]
-        envelopes.append(envelope)
-        if len(envelopes) >= MAX_BATCH:
+        batch = self._pending.get(key)
+        if batch is None:
+            batch = self._pending[key] = _Batch(log_ns, sequence)
+        self._encode_into(envelope, batch.envelopes, -1)
+        batch.envelopes += b","
+        batch.count += 1
+        if batch.count >= MAX_BATCH:
             self._write_envelopes(key)
 
     def record(self, book: SessionBook, key: str, payload: bytes, attachment: bytes | None,
                received_s: float, hlc: str | None) -> None:
         """Record one message as it arrived, if the session keeps it (see SessionBook)."""
-        # A camera field's stamp and sequence number are in its attachment.
-        stamp, seq = sender_stamp((attachment or b"") if book.is_field(key) else payload)
-        if not book.admit(key, seq):
-            return
-        self.write(key, payload, RecordEnvelope(
-            received_s=received_s, hlc=hlc, sender_stamp_s=stamp, sender_seq=seq,
-            attachment_b64=(base64.b64encode(attachment).decode()
-                            if attachment is not None else None)))
+        self.record_all(book, (Sample(key, payload, attachment, hlc, received_s),))
+
+    def record_all(self, book: SessionBook, samples: Iterable[Sample]) -> None:
+        """Record each sample in turn, as record() does (one call for many: the recorder's
+        cost is per message). After an OSError the rest are not recorded, nor counted."""
+        write, is_field, admit = self.write, book.is_field, book.admit
+        for sample in samples:
+            key, attachment = sample.key, sample.attachment
+            # A camera field's stamp and sequence number are in its attachment.
+            stamp, seq = sender_stamp((attachment or b"") if is_field(key) else sample.payload)
+            if admit(key, seq):
+                write(key, sample.payload, RecordEnvelope(
+                    received_s=sample.received_s, hlc=sample.hlc, sender_stamp_s=stamp,
+                    sender_seq=seq, attachment_b64=(base64.b64encode(attachment).decode()
+                                                    if attachment is not None else None)))
 
     def _write_envelopes(self, key: str) -> None:
-        pending = self._pending.pop(key, None)
-        if pending is not None:
-            log_ns, sequence, envelopes = pending
-            self._add_message(self._channels[key][1], log_ns,
-                              encode(EnvelopeBatch(envelopes=envelopes)), log_ns, sequence)
+        batch = self._pending.pop(key, None)
+        if batch is not None:
+            self._add_message(self._channels[key][1], batch.log_ns, batch.encoded(),
+                              batch.log_ns, batch.sequence)
 
     def flush(self) -> None:
         """Finish the chunk in progress, envelopes included, and hand it to the OS (it
@@ -226,6 +234,22 @@ class SessionWriter:
             info = msgspec.structs.replace(info, state="failed", reason=reason)
         write_summary(self.path, info)
         return info
+
+
+class _Batch:
+    """A key's envelopes not yet written, encoded as they come (bytes, not an object each),
+    and its first message's log time and sequence number (the batch record's own)."""
+
+    __slots__ = ("count", "envelopes", "log_ns", "sequence")
+
+    def __init__(self, log_ns: int, sequence: int) -> None:
+        self.log_ns, self.sequence = log_ns, sequence
+        self.envelopes = bytearray()  # each envelope's JSON, then a comma
+        self.count = 0
+
+    def encoded(self) -> bytes:
+        """The EnvelopeBatch's JSON, as encode(EnvelopeBatch(envelopes=[...])) has it."""
+        return b'{"envelopes":[' + self.envelopes[:-1] + b"]}"
 
 
 def _raw_image(pixels: bytes, envelope: RecordEnvelope, log_ns: int) -> bytes:
