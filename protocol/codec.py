@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from typing import Any, TypeVar, cast
 
 import msgspec
@@ -22,14 +21,6 @@ class DecodeError(ValueError):
 def encode(message: msgspec.Struct) -> bytes:
     """Serialize a message to its JSON bytes."""
     return _ENCODER.encode(message)
-
-
-def encoder_into() -> Callable[[msgspec.Struct, bytearray, int], None]:
-    """encode(), appending: `into(message, buffer, -1)` appends the message's JSON bytes to
-    `buffer` (at an offset: from there). The encoder's own method, for a caller that
-    appends a message at a time and cannot afford a Python call more for each."""
-    into: Callable[[msgspec.Struct, bytearray, int], None] = _ENCODER.encode_into
-    return into
 
 
 def decode(payload: bytes | bytearray | memoryview, message_type: type[T]) -> T:

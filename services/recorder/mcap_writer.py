@@ -49,11 +49,14 @@ class McapWriter:
     """Writes one MCAP file to `stream` (not closed here), as
     `mcap.writer.Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)`
     does, with the same methods for what the recorder uses. A chunk is finished when it
-    grows past `chunk_size` bytes, on flush() and on finish()."""
+    grows past `chunk_size` bytes, on flush() and on finish(). Chunks are compressed at
+    zstd's `zstd_level` (mcap's is zstd's default, 3: the same bytes; another level gives
+    the same records in other compressed bytes)."""
 
-    def __init__(self, stream: IO[bytes], chunk_size: int) -> None:
+    def __init__(self, stream: IO[bytes], chunk_size: int, zstd_level: int = 3) -> None:
         self._stream = stream
         self._chunk_size = chunk_size
+        self._zstd = zstandard.ZstdCompressor(level=zstd_level)
         self._records = RecordBuilder()  # records outside chunks, on their way to the stream
         self._chunk = bytearray()  # the chunk in progress: its schemas, channels, messages
         # Per channel, in the order of its first message in the chunk, its message index's
@@ -178,7 +181,7 @@ class McapWriter:
         times = [np.frombuffer(entries, dtype="<u8")[0::2] for entries in index.values()]
         start_ns = int(min(t.min() for t in times))
         end_ns = int(max(t.max() for t in times))
-        compressed = zstandard.compress(chunk)
+        compressed = self._zstd.compress(chunk)
         record = Chunk(compression="zstd", data=compressed, message_start_time=start_ns,
                        message_end_time=end_ns, uncompressed_crc=zlib.crc32(chunk),
                        uncompressed_size=len(chunk))

@@ -31,7 +31,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from protocol import PROTOCOL_VERSION
-from protocol.codec import encoder_into, json_schema
+from protocol.codec import encode, json_schema
 from protocol.keys import Keys
 from protocol.messages import (
     REPLY_TYPES,
@@ -69,6 +69,9 @@ from services.sessions import sessions_dir as sessions_dir
 from services.sessions import summary_path as summary_path
 
 CHUNK_BYTES = 4 * 1024 * 1024
+# zstd's level 1, not mcap's 3: on a virtual run's messages a chunk takes 0.58 us a message
+# to finish, not 0.91, and the file is 4 % smaller. The records are the same.
+ZSTD_LEVEL = 1
 MAX_BATCH = 2000  # envelopes held before a batch is written anyway
 SUMMARY_RESERVE_BYTES = 16 * 1024  # a SessionInfo is a few kB
 CAMERA_FRAME = "camera"  # the frame_id of the camera fields' RawImage
@@ -96,8 +99,9 @@ class SessionWriter:
             self._file.close()
             path.unlink(missing_ok=True)
             raise
-        # mcap's Writer's file, byte for byte, at a fraction of its cost per message.
-        self._writer = McapWriter(self._file, CHUNK_BYTES)
+        # mcap's Writer's records (at its zstd level, its file byte for byte), at a fraction
+        # of its cost per message.
+        self._writer = McapWriter(self._file, CHUNK_BYTES, ZSTD_LEVEL)
         self._writer.start(profile=PROFILE, library="fixlab")
         self._add_message = self._writer.add_message
         self._channels: dict[str, tuple[int, int]] = {}  # key -> (channel, envelope channel)
@@ -114,7 +118,6 @@ class SessionWriter:
         self._envelope_schema = self._writer.register_schema(
             "fixlab.EnvelopeBatch", "jsonschema", envelope)
         self._pending: dict[str, _Batch] = {}  # per key, the envelopes not yet written
-        self._encode_into = encoder_into()
 
     def add_config(self, service: str, config: dict[str, Any]) -> None:
         self._writer.add_metadata(f"{CONFIG_METADATA}{service}",
@@ -171,10 +174,9 @@ class SessionWriter:
         batch = self._pending.get(key)
         if batch is None:
             batch = self._pending[key] = _Batch(log_ns, sequence)
-        self._encode_into(envelope, batch.envelopes, -1)
-        batch.envelopes += b","
-        batch.count += 1
-        if batch.count >= MAX_BATCH:
+        envelopes = batch.envelopes
+        envelopes.append(envelope)
+        if len(envelopes) >= MAX_BATCH:
             self._write_envelopes(key)
 
     def record(self, book: SessionBook, key: str, payload: bytes, attachment: bytes | None,
@@ -199,8 +201,9 @@ class SessionWriter:
     def _write_envelopes(self, key: str) -> None:
         batch = self._pending.pop(key, None)
         if batch is not None:
-            self._add_message(self._channels[key][1], batch.log_ns, batch.encoded(),
-                              batch.log_ns, batch.sequence)
+            self._add_message(self._channels[key][1], batch.log_ns,
+                              encode(EnvelopeBatch(envelopes=batch.envelopes)), batch.log_ns,
+                              batch.sequence)
 
     def flush(self) -> None:
         """Finish the chunk in progress, envelopes included, and hand it to the OS (it
@@ -237,19 +240,14 @@ class SessionWriter:
 
 
 class _Batch:
-    """A key's envelopes not yet written, encoded as they come (bytes, not an object each),
-    and its first message's log time and sequence number (the batch record's own)."""
+    """A key's envelopes not yet written, and its first message's log time and sequence
+    number (the batch record's own)."""
 
-    __slots__ = ("count", "envelopes", "log_ns", "sequence")
+    __slots__ = ("envelopes", "log_ns", "sequence")
 
     def __init__(self, log_ns: int, sequence: int) -> None:
         self.log_ns, self.sequence = log_ns, sequence
-        self.envelopes = bytearray()  # each envelope's JSON, then a comma
-        self.count = 0
-
-    def encoded(self) -> bytes:
-        """The EnvelopeBatch's JSON, as encode(EnvelopeBatch(envelopes=[...])) has it."""
-        return b'{"envelopes":[' + self.envelopes[:-1] + b"]}"
+        self.envelopes: list[RecordEnvelope] = []
 
 
 def _raw_image(pixels: bytes, envelope: RecordEnvelope, log_ns: int) -> bytes:

@@ -1,18 +1,27 @@
 """The recorder's MCAP writer (services/recorder/mcap_writer.py) against mcap's own Writer:
-the same calls give the same file, byte for byte, and a session recorded through it reads
-back message for message as one recorded through mcap's Writer.add_message."""
+the same calls give the same file, byte for byte; a session recorded as the recorder records
+it (samples held, chunks at zstd's level 1) reads back, record for record, as one recorded
+through mcap's Writer.add_message a sample at a time, and at mcap's zstd level is the same
+file."""
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import io
+import logging
 import random
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol
+from typing import IO, Any, Protocol
 
 import msgspec
 import pytest
+from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
+from mcap.records import ChunkIndex, Footer, Message, MetadataIndex, SummaryOffset
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from protocol.codec import encode
@@ -25,7 +34,8 @@ from protocol.messages import (
     TruthSample,
     VisionError,
 )
-from services.recorder import store
+from services.bus import Sample
+from services.recorder import recording, store
 from services.recorder.core import SessionBook
 from services.recorder.mcap_writer import McapWriter
 from services.sessions import read_session
@@ -149,24 +159,40 @@ def _lab_messages(n: int) -> list[tuple[str, bytes, bytes | None, float, str | N
     return out
 
 
-def _record(folder: Path, chunk_bytes: int, monkeypatch: pytest.MonkeyPatch,
-            writer_class: Any) -> tuple[Path, SessionInfo]:
+def _record(folder: Path, monkeypatch: pytest.MonkeyPatch, writer_class: Any, *,
+            chunk_bytes: int, held: int) -> tuple[Path, SessionInfo]:
+    """The lab's messages recorded as the recorder records them (Recording.write, a flush
+    halfway as the live recorder makes them), through `writer_class`, `held` at a time."""
     monkeypatch.setattr(store, "CHUNK_BYTES", chunk_bytes)
     monkeypatch.setattr(store, "McapWriter", writer_class)
+    monkeypatch.setattr(recording, "HELD_SAMPLES", held)
     monkeypatch.setattr(time, "time_ns", lambda: 1_797_000_000_000_000_000)
     path = folder / "s.mcap"
     info = SessionInfo(name="s", path=str(path), experiment={"kind": "test"},
                        started_at="2026-12-17T00:00:00Z", state="recording", frames=2)
     writer = store.SessionWriter(path, KEYS, info)
     writer.add_config("world", {"renderer": "projection"})
-    book = SessionBook(KEYS, frames=2)
+    session = recording.Recording(writer, info, SessionBook(KEYS, frames=2), 0.0, None)
+    log = logging.getLogger("test")
     messages = _lab_messages(3000)
     for i, (key, payload, attachment, received_s, hlc) in enumerate(messages):
-        writer.record(book, key, payload, attachment, received_s, hlc)
+        session.write(Sample(key, payload, attachment, hlc, received_s), log)
         if i == len(messages) // 2:
-            writer.flush()  # as the live recorder does every half second
-    ended = msgspec.structs.replace(info, state="completed", **book.tallies())
-    return path, writer.close(ended)
+            session.flush(log)
+    return path, session.close("completed", "", 10.0, None, log)
+
+
+def _mcaps_writer(stream: IO[bytes], chunk_size: int, zstd_level: int = 3) -> Writer:
+    """mcap's own Writer, as SessionWriter makes its writer (at mcap's zstd level)."""
+    return Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+
+
+def _records(path: Path) -> list[object]:
+    """Every record of a file, chunks opened, but those that say where things are in the
+    file or how large a compressed chunk is (which the zstd level changes)."""
+    with open(path, "rb") as stream:
+        return [r for r in StreamReader(stream).records
+                if not isinstance(r, ChunkIndex | MetadataIndex | SummaryOffset | Footer)]
 
 
 @pytest.mark.parametrize("chunk_bytes", [4096, 4 * 2**20])
@@ -174,16 +200,15 @@ def test_a_session_reads_back_as_one_written_through_mcaps_writer(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, chunk_bytes: int) -> None:
     (tmp_path / "ours").mkdir()
     (tmp_path / "mcap").mkdir()
-    with monkeypatch.context() as patch:
-        ours, ours_info = _record(tmp_path / "ours", chunk_bytes, patch, McapWriter)
-    with monkeypatch.context() as patch:  # mcap's Writer, each message by its add_message
-        theirs, theirs_info = _record(tmp_path / "mcap", chunk_bytes, patch,
-                                      lambda stream, chunk_size: Writer(
-                                          stream, chunk_size=chunk_size,
-                                          compression=CompressionType.ZSTD))
+    with monkeypatch.context() as patch:  # as the recorder writes, samples held
+        ours, ours_info = _record(tmp_path / "ours", patch, McapWriter,
+                                  chunk_bytes=chunk_bytes, held=recording.HELD_SAMPLES)
+    with monkeypatch.context() as patch:  # mcap's Writer.add_message, each sample at once
+        theirs, theirs_info = _record(tmp_path / "mcap", patch, _mcaps_writer,
+                                      chunk_bytes=chunk_bytes, held=1)
     read = _read(ours.read_bytes())
     assert read == _read(theirs.read_bytes())
-    assert ours.read_bytes() == theirs.read_bytes()
+    assert _records(ours) == _records(theirs)  # schemas, channels, chunks' records, summary
     topics = {topic for topic, *_ in read}
     assert {KEYS.head_record, KEYS.world_field, "fixlab-recorder/envelope/" + KEYS.head_record,
             "fixlab/not-a-protocol-key"} <= topics
@@ -198,3 +223,69 @@ def test_a_session_reads_back_as_one_written_through_mcaps_writer(
     fields = [msgspec.json.decode(m.attachment or b"", type=CameraField) for m in
               mine.on(KEYS.world_field)]
     assert [f.seq for f in fields] == list(range(0, 3000 // 9 + 1, 2))  # frames=2: even ones
+
+
+def test_at_mcaps_zstd_level_a_session_is_mcaps_file_byte_for_byte(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "ours").mkdir()
+    (tmp_path / "mcap").mkdir()
+    with monkeypatch.context() as patch:
+        patch.setattr(store, "ZSTD_LEVEL", 3)
+        ours, _ = _record(tmp_path / "ours", patch, McapWriter, chunk_bytes=4096,
+                          held=recording.HELD_SAMPLES)
+    with monkeypatch.context() as patch:
+        theirs, _ = _record(tmp_path / "mcap", patch, _mcaps_writer, chunk_bytes=4096, held=1)
+    assert ours.read_bytes() == theirs.read_bytes()
+
+
+def test_a_flush_hands_the_held_samples_to_the_os(tmp_path: Path) -> None:
+    path = tmp_path / "s.mcap"
+    info = SessionInfo(name="s", path=str(path), experiment={}, started_at="",
+                       state="recording")
+    session = recording.Recording(store.SessionWriter(path, KEYS, info), info,
+                                  SessionBook(KEYS), 0.0, None)
+    log = logging.getLogger("test")
+    head = [m for m in _lab_messages(200) if m[0] == KEYS.head_record][:50]
+    assert len(head) < recording.HELD_SAMPLES  # all of them held
+    for key, payload, attachment, received_s, hlc in head:
+        session.write(Sample(key, payload, attachment, hlc, received_s), log)
+    session.flush(log)
+    assert session.book.counts[KEYS.head_record] == 50
+    messages: list[Message] = []
+    # The file as a recorder killed now would leave it (it ends there: no summary, footer).
+    with open(path, "rb") as stream, contextlib.suppress(EndOfFile):
+        for record in StreamReader(stream).records:
+            if isinstance(record, Message):
+                messages.append(record)
+    assert [m.data for m in messages[:50]] == [payload for _, payload, *_ in head]
+    assert len(messages) == 51  # and their envelopes' batch
+
+
+def _disk_full_at_chunk(n: int) -> Callable[[McapWriter], None]:
+    """McapWriter._finish_chunk, failing as a full disk does at the n-th chunk (with
+    messages) to finish."""
+    finish, chunks = McapWriter._finish_chunk, [0]
+
+    def finish_chunk(writer: McapWriter) -> None:
+        chunks[0] += bool(writer._index)
+        if chunks[0] == n and writer._index:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        finish(writer)
+
+    return finish_chunk
+
+
+def test_a_failed_write_ends_the_session_as_a_write_at_a_time_would(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    infos = []
+    for held in (recording.HELD_SAMPLES, 1):
+        (tmp_path / str(held)).mkdir()
+        with monkeypatch.context() as patch:
+            patch.setattr(McapWriter, "_finish_chunk", _disk_full_at_chunk(3))
+            infos.append(_record(tmp_path / str(held), patch, McapWriter, chunk_bytes=8192,
+                                 held=held)[1])
+    ours, one_at_a_time = infos
+    assert ours.state == "failed" and "disk full" in ours.reason
+    # The same samples counted (none after the failed one), the same reason.
+    assert msgspec.structs.replace(ours, path=one_at_a_time.path) == one_at_a_time
+    assert 0 < sum(ours.message_counts.values()) < len(_lab_messages(3000))
