@@ -122,7 +122,7 @@ def main() -> None:
     assert best is not None
     record_s, close_s = best
     total_us = (record_s + close_s) / len(stream) * 1e6
-    print(f"record {record_s / len(stream) * 1e6:.2f} us/message, close "
+    print(f"write {record_s / len(stream) * 1e6:.2f} us/message, close "
           f"{close_s / len(stream) * 1e6:.2f} us/message, total {total_us:.2f} us/message "
           f"({total_us * per_lab_s / 1e3:.1f} ms per lab-s at this mix; best of "
           f"{args.repeat})")
