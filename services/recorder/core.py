@@ -26,7 +26,7 @@ MAX_TRACKED_GAP = 10_000  # longer gaps are counted, but not waited for
 MAX_PLAUSIBLE_JUMP = 10_000
 
 
-class _Stamped(msgspec.Struct, gc=False):
+class _Stamped(msgspec.Struct, gc=False):  # (two numbers, no cycles: not the GC's to track)
     """The two fields every fixlab message has, read without decoding the rest."""
 
     stamp_s: float | None = None

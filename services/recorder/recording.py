@@ -42,7 +42,8 @@ class Recording:
     """One open session: its file, its book, who holds it, and how it is going.
 
     Samples are held and written HELD_SAMPLES at a time (write_held): a write per sample
-    ran with the CPU's caches cold between two of the lab's steps, at twice the cost. No
+    ran with the CPU's caches cold between two of the lab's steps (a virtual run: 16 ms per
+    lab-second, against 11 in batches). No
     byte reaches the disk later for it (a chunk goes to the OS only when it is finished, and
     flush() writes what is held first); the book counts a sample when it is written, so a
     listing of the open session (`recorder/sessions`) may not count the last ones yet."""
