@@ -180,7 +180,7 @@ class TargetTracker:
         # template on every side with the background's level (its border's median), so the
         # template fits as long as the target's centre is in the field.
         pad = size // 2
-        detection = self._find(PaddedField(image, pad), k, template, pyramid, levels)
+        detection = self._find(self._padded(image, pad), k, template, pyramid, levels)
         if detection.lost:
             return detection
         u, v = detection.u_px - pad, detection.v_px - pad
@@ -189,6 +189,9 @@ class TargetTracker:
         self.last = (u, v)
         return Detection(u_px=u, v_px=v, score=detection.score, lost=False,
                          visual_error_deg=k.horizontal_angle_deg(u))
+
+    def _padded(self, image: Mono8, pad: int) -> PaddedField:
+        return PaddedField(image, pad)
 
     def _find(self, image: PaddedField, k: Intrinsics, template: CvImage,
               pyramid: list[CvImage], levels: int) -> Detection:

@@ -11,7 +11,7 @@ import pytest
 
 from protocol.config import WorldConfig
 from protocol.messages import Optics
-from services.vision.core import Detection, PaddedField, TargetTracker
+from services.vision.core import PaddedField, TargetTracker
 from sim.assets import TARGET_PLATE_M
 from sim.camera import intrinsics
 from sim.render import expose, load_texture
@@ -36,21 +36,10 @@ class CopiedPadding(PaddedField):
 
 
 class ReferenceTracker(TargetTracker):
-    """find as it was first written: the whole field padded, then searched."""
+    """The tracker as it was first written: the whole field padded, then searched."""
 
-    def find(self, image: Mono8, focal_mm: float) -> Detection:
-        k = intrinsics(self.optics, focal_mm)
-        _, template, pyramid, levels = self._template(focal_mm)
-        pad = template.shape[0] // 2
-        detection = self._find(CopiedPadding(image, pad), k, template, pyramid, levels)
-        if detection.lost:
-            return detection
-        u, v = detection.u_px - pad, detection.v_px - pad
-        if not (0.0 <= u < k.width_px and 0.0 <= v < k.height_px):
-            return self._lost(k, detection.score)
-        self.last = (u, v)
-        return Detection(u_px=u, v_px=v, score=detection.score, lost=False,
-                         visual_error_deg=k.horizontal_angle_deg(u))
+    def _padded(self, image: Mono8, pad: int) -> PaddedField:
+        return CopiedPadding(image, pad)
 
 
 def trackers() -> tuple[TargetTracker, TargetTracker]:
