@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from sim.camera import Intrinsics, project, project_camera_floats
+from sim.camera import Intrinsics, project_camera_floats
 from sim.urdf import ASSETS
 
 if TYPE_CHECKING:
@@ -141,19 +141,25 @@ class ProjectionRenderer:
                     k: Intrinsics, *, background: bool = True) -> Box | None:
         if background:
             total += self.background_level
-        corners = plate_corners(target_pose, self.plate_size_m)
-        camera_at = camera_pose[:3, 3]
-        in_camera = ((corners - camera_at) @ camera_pose[:3, :3]).tolist()
-        facing = float(np.dot(camera_at - target_pose[:3, 3], target_pose[:3, 2]))
+        [(in_camera, facing)] = self._seen([(camera_pose, target_pose)])
         return self._warp_into(total, in_camera, facing, k, blank=False)
 
     def render_sum_into(self, total: Image, poses: Sequence[tuple[FloatArray, FloatArray]],
                         k: Intrinsics) -> Box | None:
+        drawn: Box | None = None
+        for in_camera, facing in self._seen(poses):
+            # (the first drawn is drawn straight into the zeros: 0 + x is x)
+            drawn = _union(drawn, self._warp_into(total, in_camera, facing, k,
+                                                  blank=drawn is None))
+        return drawn
+
+    def _seen(self, poses: Sequence[tuple[FloatArray, FloatArray]]
+              ) -> list[tuple[list[list[float]], float]]:
+        """At each (camera, target) pose, the plate's corners in the camera's frame and
+        whether it faces the camera (> 0), for all the poses in one call: numpy's stacked
+        products are its 2-D ones slice by slice (the same BLAS call on the same strides)."""
         if not poses:
-            return None
-        # render_into's products for all the instants at once: numpy's stacked products are
-        # its 2-D ones slice by slice (the same BLAS call on the same strides), for the cost
-        # of one call.
+            return []
         cameras = np.array([camera for camera, _ in poses])
         targets = np.array([target for _, target in poses])
         corners = (_plate_local(self.plate_size_m) @ targets[:, :3, :3].transpose(0, 2, 1)
@@ -161,12 +167,7 @@ class ProjectionRenderer:
         in_camera = ((corners - cameras[:, None, :3, 3]) @ cameras[:, :3, :3]).tolist()
         facing = ((cameras[:, None, :3, 3] - targets[:, None, :3, 3])
                   @ targets[:, :3, 2:3]).ravel().tolist()
-        drawn: Box | None = None
-        for corners_in_camera, facing_i in zip(in_camera, facing, strict=True):
-            # (the first drawn is drawn straight into the zeros: 0 + x is x)
-            drawn = _union(drawn, self._warp_into(total, corners_in_camera, facing_i, k,
-                                                  blank=drawn is None))
-        return drawn
+        return list(zip(in_camera, facing, strict=True))
 
     def _warp_into(self, total: Image, in_camera: list[list[float]], facing: float,
                    k: Intrinsics, *, blank: bool) -> Box | None:
@@ -479,8 +480,8 @@ def _averaged(picks: tuple[int, ...]) -> tuple[SubStep, ...]:
 
 def _centres_px(target_pose: FloatArray, camera_pose: FloatArray, k: Intrinsics
                 ) -> list[tuple[float, float]]:
-    """target_centre_px as floats, to the bit (its product as project makes it, then
-    project_camera_floats)."""
+    """Where the pinhole model puts the plate's centre, as floats: `project`'s first product,
+    then project_camera_floats (the same numbers to the bit)."""
     offset = target_pose[None, :3, 3] - camera_pose[:3, 3]
     return project_camera_floats((offset @ camera_pose[:3, :3]).tolist(), k)
 
@@ -634,5 +635,5 @@ def _draw(renderer: Renderer, samples: Sequence[tuple[FloatArray, FloatArray]],
 def target_centre_px(target_pose: FloatArray, camera_pose: FloatArray, k: Intrinsics
                      ) -> FloatArray:
     """Where the pinhole model puts the plate's centre in the image."""
-    return np.asarray(project(target_pose[:3, 3], camera_pose, k)[0])
+    return np.asarray(_centres_px(target_pose, camera_pose, k)[0])
 

@@ -25,7 +25,6 @@ from sim.render import (
     exposure_plan,
     load_texture,
     plate_corners,
-    target_centre_px,
 )
 from sim.world import SimWorld
 
@@ -65,8 +64,8 @@ def reference_render_into(renderer: ProjectionRenderer, total: np.ndarray, camer
 
 def reference_blur_samples(samples: Poses, k: Intrinsics, step_px: float) -> list[int]:
     first, last = samples[0], samples[-1]
-    moved_px = float(np.linalg.norm(target_centre_px(last[1], last[0], k)
-                                    - target_centre_px(first[1], first[0], k)))
+    moved_px = float(np.linalg.norm(project(last[1][:3, 3], last[0], k)[0]
+                                    - project(first[1][:3, 3], first[0], k)[0]))
     count = min(len(samples), max(1, math.ceil(moved_px / step_px) + 1))
     if count == len(samples):
         return list(range(len(samples)))
