@@ -69,13 +69,9 @@ class SessionBook:
         """Whether to record this message; counts it, and the gaps in the sender's sequence
         (a message that arrives late, out of order, fills its gap again)."""
         if seq is not None:
-            last = self._last_seq.get(key)
-            if last is not None and seq == last + 1:  # nearly every message: no gap to count
-                self._last_seq[key] = seq  # (nor one to fill: those are all below `last`)
-            else:
-                self.count_sequence(key, seq)
-        if key == self._field_key and not (self.frames and seq is not None and
-                                           seq % self.frames == 0):
+            self.count_sequence(key, seq)
+        if self.is_field(key) and not (self.frames and seq is not None and
+                                       seq % self.frames == 0):
             self.frames_skipped += 1
             return False
         self.counts[key] += 1
@@ -84,6 +80,9 @@ class SessionBook:
     def count_sequence(self, key: str, seq: int) -> None:
         """Count the gaps (or a reset) that this sequence number shows on its channel."""
         last = self._last_seq.get(key)
+        if last is not None and seq == last + 1:  # nearly every message: no gap to count
+            self._last_seq[key] = seq  # (nor one to fill: the missing are all below `last`)
+            return
         missing = self._missing.setdefault(key, set())
         if last is not None and abs(seq - last) > MAX_PLAUSIBLE_JUMP:
             self.resets[key] += 1  # not lost messages: count on from here
