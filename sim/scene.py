@@ -128,7 +128,9 @@ class FixationScene:
         self._target_pose: FloatArray | None = None  # read since the last step
         self._velocity_targets: list[float] = []  # the target arm's drives', as last set
         self._arms = self._place(camera, target)
-        if not (head_in_physx if head_in_physx is not None else render_system is not None):
+        if head_in_physx is None:
+            head_in_physx = render_system is not None
+        if not head_in_physx:
             # Nothing reads the head's links without a renderer (the camera's pose comes from
             # the pan angle: camera_pose), and PhysX would step its undriven arm as it falls
             # under gravity, at half the cost of each step.

@@ -191,6 +191,7 @@ class TargetTracker:
                          visual_error_deg=k.horizontal_angle_deg(u))
 
     def _padded(self, image: Mono8, pad: int) -> PaddedField:
+        """The field extended by `pad` on every side, as the search reads it."""
         return PaddedField(image, pad)
 
     def _find(self, image: PaddedField, k: Intrinsics, template: CvImage,
