@@ -51,6 +51,7 @@ from services.outcome import (
     Problem,
     RunLimits,
     WorldTiming,
+    lens_and_law_problems,
     recording_problems,
     world_ready_problems,
     world_run_problems,
@@ -117,7 +118,10 @@ class _Collector:
         self.focal_seen: float | None = None  # the focal length of the newest visual error
         self.target_in_view: bool | None = None  # from the newest visual error
         self.status: list[MotionStatus] = []
-        self.head_events: list[HeadEvent] = []
+        # The head's events and each visual error's focal length, with this client's receive
+        # times (monotonic): the lens and the law the motion was seen under.
+        self.head_events: list[tuple[float, HeadEvent]] = []
+        self.fields_mm: list[tuple[float, float]] = []
         # The world's status messages with this client's receive times (monotonic).
         self.world_status: list[tuple[float, WorldStatus]] = []
         self.head_status: list[tuple[float, HeadStatus]] = []
@@ -196,6 +200,7 @@ class _Collector:
             with self.lock:
                 self.focal_seen = m.focal_mm
                 self.target_in_view = not m.lost
+                self.fields_mm.append((time.monotonic(), m.focal_mm))
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         m = self._decode(sample, MotionStatus)
@@ -207,7 +212,7 @@ class _Collector:
         m = self._decode(sample, HeadEvent)
         if m is not None:
             with self.lock:
-                self.head_events.append(m)
+                self.head_events.append((time.monotonic(), m))
 
     def _on_world_status(self, sample: zenoh.Sample) -> None:
         m = self._decode(sample, WorldStatus)
@@ -471,10 +476,13 @@ class LiveEngine:
                                      limits.status_max_age_s))
         self.timing = had
         observed = world_run_problems(timing, limits) + collector.problems()
+        with collector.lock:
+            decisions, fields_mm = list(collector.zoom_status), list(collector.fields_mm)
+            head_events = list(collector.head_events)
         if self.zooming:
-            with collector.lock:
-                decisions = list(collector.zoom_status)
             observed += zoom_problems(decisions, began, over, limits)
+        observed += lens_and_law_problems(fields_mm, head_events, began, over, focal_mm,
+                                          zoomed=self.zooming)
         if self.recording is not None:
             with collector.lock:
                 early = collector.sessions_ended.get(self.recording)

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from itertools import pairwise
 
 from protocol.messages import (
+    HeadEvent,
     MotionStatus,
     SessionInfo,
     SessionTiming,
@@ -60,7 +61,7 @@ DEFAULT_LIMITS = RunLimits()
 class Problem:
     """One reason a run did not measure what it claims. `kind` says what failed: "timing"
     (the world behind real time, the zoom controller's decisions stalled: worth one retry on
-    a loaded machine), "acquisition", "recording", "motion", "zoom"."""
+    a loaded machine), "acquisition", "recording", "motion", "zoom", "law"."""
 
     kind: str
     text: str
@@ -229,6 +230,31 @@ def zoom_problems(decisions: Sequence[tuple[float, ZoomControlStatus]], began_s:
                                 f"refused or not answered in time by the head (the last: "
                                 f"{last.failure}): the focal length was not known to be the "
                                 "one it decided"))
+    return problems
+
+
+def lens_and_law_problems(fields_mm: Sequence[tuple[float, float]],
+                          head_events: Sequence[tuple[float, HeadEvent]], began_s: float,
+                          over_s: float, focal_mm: float, *, zoomed: bool) -> list[Problem]:
+    """Whether the run's motion was seen at the focal length and under the law the run
+    claims: `fields_mm` is each visual error's focal length and `head_events` the head's
+    events, with their arrival times on the clock of `began_s` and `over_s` (the motion).
+    A fixed-zoom run (not `zoomed`) whose fields came at another focal length (a zoom
+    controller left running, another client's zoom) measured another lens; a law changed
+    during the motion measured two loops."""
+    problems = []
+    if not zoomed:
+        other = [f for t, f in fields_mm if began_s <= t <= over_s and f != focal_mm]
+        if other:
+            problems.append(Problem("zoom", f"{len(other)} of the motion's camera fields "
+                                    f"came at another focal length than the run's {focal_mm:g}"
+                                    f" mm ({min(other):.4g}-{max(other):.4g} mm: a zoom "
+                                    "controller or another client zoomed the lens)"))
+    changed = [e.detail for t, e in head_events if began_s <= t <= over_s and e.kind == "law"]
+    if changed:
+        problems.append(Problem("law", f"the head's control law changed during the motion "
+                                f"({'; '.join(changed)}): the run measured more than one "
+                                "loop"))
     return problems
 
 

@@ -36,6 +36,7 @@ from protocol.codec import decode, encode
 from protocol.config import ServiceConfig, load_config
 from protocol.keys import Keys
 from protocol.messages import (
+    HeadEvent,
     HeadRecord,
     HeadStatus,
     MotionPlan,
@@ -53,6 +54,7 @@ from services.bus import Reply, Sample
 from services.head.core import HeadController, HeadLoop
 from services.outcome import (
     commands_refused,
+    lens_and_law_problems,
     recording_problems,
     refusal_problems,
     zoom_problems,
@@ -170,6 +172,8 @@ class VirtualLab:
         self._status = self._client.take(keys.target_status, MotionStatus,
                                          on_arrival=self._on_status)
         self._zoom_decisions = self._client.take(keys.zoom_status, ZoomControlStatus)
+        self._head_events = self._client.take(keys.head_events, HeadEvent)
+        self._fields_mm: list[tuple[float, float]] = []  # the followed motion's visual errors'
         self._zooming = False  # the zoom controller zooms the run (its decisions are judged)
         self._streams: tuple[Stream, Stream] | None = None  # (truth, record) while followed
         self._record_key, self._truth_key = keys.head_record, keys.world_truth
@@ -328,10 +332,11 @@ class VirtualLab:
     # --- what the engine watches ------------------------------------------------------------
 
     def _on_vision(self) -> None:
-        seen = self._vision_seen.newest()
-        if seen is not None:
+        for seen in self._vision_seen.all():
             self._focal_seen = seen.message.focal_mm
             self._target_in_view = not seen.message.lost
+            if self._streams is not None:  # (a motion followed: the lens it was seen at)
+                self._fields_mm.append((seen.received_s, seen.message.focal_mm))
 
     def _on_status(self) -> None:
         for received in self._status.all():
@@ -446,6 +451,8 @@ class VirtualLab:
         self._began_s = self.scheduler.now_s
         self._timing_began = self._statuses()
         self._zoom_decisions.all()  # (an earlier run's)
+        self._head_events.all()
+        self._fields_mm = []
         return plan
 
     def follow(self, plan: MotionPlan, focal_mm: float) -> Followed:
@@ -468,10 +475,13 @@ class VirtualLab:
         if self._session is not None:
             observed += recording_problems(self._session, self._ended_early(self._session),
                                            recorder_alive=True)
+        motion_s = (began_s + plan.motion_start_s, self.scheduler.now_s)
         if self._zooming:  # (the client's clock is the time line's)
             observed += zoom_problems(
-                [(r.received_s, r.message) for r in self._zoom_decisions.all()],
-                began_s + plan.motion_start_s, self.scheduler.now_s)
+                [(r.received_s, r.message) for r in self._zoom_decisions.all()], *motion_s)
+        observed += lens_and_law_problems(
+            self._fields_mm, [(r.received_s, r.message) for r in self._head_events.all()],
+            *motion_s, focal_mm, zoomed=self._zooming)
         return Followed(result, self._ended, observed)
 
     def _on_recorder_status(self) -> None:

@@ -7,12 +7,13 @@ from pathlib import Path
 import pytest
 from msgspec.structs import replace as msgspec_replace
 
-from protocol.messages import SessionInfo, WorldStatus, ZoomControlStatus
+from protocol.messages import HeadEvent, SessionInfo, WorldStatus, ZoomControlStatus
 from services.experiment import status_window
 from services.outcome import (
     WorldTiming,
     acquisition_problems,
     commands_refused,
+    lens_and_law_problems,
     recording_problems,
     refusal_problems,
     world_ready_problems,
@@ -222,3 +223,55 @@ def test_a_run_whose_own_link_closed_says_so_rather_than_that_the_lab_went() -> 
     world = gone_failure({"world"}, [], 3.24)
     assert not isinstance(world, RouterGone)
     assert str(world) == "run failed: world stopped 3.2 s into the run"
+
+
+def _law_event(detail: str) -> HeadEvent:
+    return HeadEvent(stamp_s=0.0, seq=0, kind="law", detail=detail)
+
+
+def test_fields_at_another_focal_length_or_a_law_changed_in_the_motion_fail() -> None:
+    fields = [(t / 60, 60.6) for t in range(600)]  # ten seconds of fields at 60.6 mm
+    assert lens_and_law_problems(fields, [], 1.0, 9.0, 60.6, zoomed=False) == []
+    zoomed_in = [*fields[:300], *((t / 60, 80.5) for t in range(300, 600))]
+    [problem] = lens_and_law_problems(zoomed_in, [], 1.0, 9.0, 60.6, zoomed=False)
+    assert problem.kind == "zoom" and "241 of the motion's camera fields" in problem.text
+    assert "80.5 mm" in problem.text
+    # A run zoomed by its own zoom controller changes focal length, as it claims.
+    assert lens_and_law_problems(zoomed_in, [], 1.0, 9.0, 60.6, zoomed=True) == []
+    # Outside the motion (set-up, the tail) the lens and the law are the run's business.
+    assert lens_and_law_problems(zoomed_in, [], 1.0, 4.9, 60.6, zoomed=False) == []
+    before = [(0.5, _law_event("control law set to predictive"))]
+    assert lens_and_law_problems(fields, before, 1.0, 9.0, 60.6, zoomed=False) == []
+    during = [(5.0, _law_event("control law set to predictive"))]
+    [problem] = lens_and_law_problems(fields, during, 1.0, 9.0, 60.6, zoomed=True)
+    assert problem.kind == "law" and "control law set to predictive" in problem.text
+
+
+def test_a_virtual_run_zoomed_by_another_clients_controller_fails() -> None:
+    # A zoom controller another client left running (its client died) zooms the lens
+    # through a fixed-zoom run: the run must not say it measured at 60.6 mm.
+    from services.plans import ramp, run_plan
+    from services.virtual import VirtualLab
+
+    lab = VirtualLab.started()
+    lab.network.query(lab.keys.zoom_auto, {"margin": "0.7", "focal_mm": "24.5",
+                                           "hold_s": "0"})
+    done = lab.carry_out(run_plan(ramp(4.0, 60.6)), folder=None)
+    assert done.outcome == "failed"
+    assert "came at another focal length than the run's 60.6 mm" in done.reason
+
+
+def test_a_virtual_run_whose_law_is_changed_mid_motion_fails(tmp_path: Path) -> None:
+    from services.virtual import VirtualLab
+
+    lab = VirtualLab.started()
+    # Another client switches the head's law two seconds into the motion.
+    def switch_law() -> None:
+        lab.network.query(lab.keys.head_law, {"law": "predictive"})
+
+    lab.scheduler.at(lab.scheduler.now_s + 3.0, switch_law)
+    done = lab.run({"kind": "sinusoid", "amplitude_deg": "5.0", "period_s": "2.0",
+                    "cycles": "2"}, focal_mm=24.5, folder=tmp_path, name="law-changed")
+    assert done.outcome == "failed"
+    assert "control law changed during the motion (control law set to predictive)" in done.reason
+    assert done.session is not None and done.session.state == "failed"
