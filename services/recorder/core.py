@@ -4,9 +4,10 @@ Every message is kept byte for byte, except camera fields, which are large (abou
 per minute raw): a session keeps none, all (frames=1) or every n-th (frames=n, by the
 field's sequence number). Per channel it counts the messages and the gaps in the senders'
 sequence numbers: a gap is a message that was published but never arrived. A jump by more
-than MAX_PLAUSIBLE_JUMP (forward or back) is not a run of lost messages but a reset (a
-sender that restarted, or a forged sequence number): it is counted apart, and the channel's
-count goes on from the new number, so one bad number cannot claim a billion gaps.
+than MAX_PLAUSIBLE_JUMP (forward or back), or back to a number already seen that fills no
+gap, is not a run of lost messages but a reset (a sender that restarted, a second sender,
+or a forged sequence number): it is counted apart, and the channel's count goes on from
+the new number, so one bad number cannot claim a billion gaps.
 """
 
 from __future__ import annotations
@@ -84,8 +85,12 @@ class SessionBook:
             self._last_seq[key] = seq  # (nor one to fill: the missing are all below `last`)
             return
         missing = self._missing.setdefault(key, set())
-        if last is not None and abs(seq - last) > MAX_PLAUSIBLE_JUMP:
-            self.resets[key] += 1  # not lost messages: count on from here
+        # A jump too far to be lost messages, or a number already seen that fills no gap
+        # (a sender that restarted, or a second one interleaving): not lost messages, but
+        # a stream that starts again; counted on from here.
+        if last is not None and (abs(seq - last) > MAX_PLAUSIBLE_JUMP
+                                 or (seq <= last and seq not in missing)):
+            self.resets[key] += 1
             missing.clear()
             self._last_seq[key] = seq
             return

@@ -115,3 +115,13 @@ def test_a_model_that_cannot_be_real_is_refused(changes: dict[str, float], probl
     assert problem in str(refused.value)
     assert refused.value.parameter == "path" and refused.value.allowed
     assert model_problems(FixationModel()) == []
+
+
+def test_a_sender_that_restarts_soon_is_a_reset_not_nothing() -> None:
+    # A head restarted after 5000 records counts from 0 again: every number it sends was
+    # seen before, and none fills a gap. One reset, no gaps (not silence).
+    book = SessionBook(KEYS)
+    for seq in [*range(5000), *range(6000)]:
+        book.admit(KEYS.head_record, seq)
+    assert book.tallies()["seq_resets"] == {KEYS.head_record: 1}
+    assert book.tallies()["gaps"] == {}
