@@ -180,6 +180,10 @@ class VisionStatus(Message, frozen=True, kw_only=True):
     fields: int
     world_to_vision: Durations
     clock: ClockSetting
+    # Fields that came but gave no visual error (the matcher behind its queue, or a field
+    # it could not use), and visual errors published more than vision.core.LATE_S late.
+    skipped: int = 0
+    late: int = 0
 
 
 class Spread(msgspec.Struct, frozen=True, kw_only=True):
@@ -218,6 +222,11 @@ class SessionTiming(msgspec.Struct, frozen=True, kw_only=True):
     # How long a pan motor limit held the pan back in the motion (the linear model, and
     # the bounds from it, describe a motor that never saturates).
     pan_saturated_s: float | None = None
+    # Camera fields that reached vision in the motion, those it skipped (no visual error
+    # from them) and its visual errors published late.
+    vision_fields: int | None = None
+    vision_skipped: int | None = None
+    vision_late: int | None = None
     hops: dict[str, HopTiming] = msgspec.field(default_factory=dict)
 
 

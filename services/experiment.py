@@ -53,6 +53,7 @@ from services.outcome import (
     WorldTiming,
     lens_and_law_problems,
     recording_problems,
+    vision_run_problems,
     world_ready_problems,
     world_run_problems,
     zoom_problems,
@@ -475,7 +476,8 @@ class LiveEngine:
             vision=collector.window(collector.vision_status, began, over,
                                      limits.status_max_age_s))
         self.timing = had
-        observed = world_run_problems(timing, limits) + collector.problems()
+        observed = (world_run_problems(timing, limits) + vision_run_problems(had, limits)
+                    + collector.problems())
         with collector.lock:
             decisions, fields_mm = list(collector.zoom_status), list(collector.fields_mm)
             head_events = list(collector.head_events)

@@ -112,6 +112,9 @@ def timing_notes(timing: SessionTiming, limits: RunLimits = DEFAULT_LIMITS) -> l
                      f"model assumes at most {limits.max_head_period_p99_s * 1e3:.2f} ms)")
     if timing.head_missed:
         notes.append(f"the head missed {timing.head_missed} control cycles")
+    if timing.vision_late:
+        notes.append(f"vision published {timing.vision_late} visual errors late (past the "
+                     "pipeline delay the model assumes)")
     if timing.pan_saturated_s:
         notes.append(f"the pan motor was at its velocity or acceleration limit for "
                      f"{timing.pan_saturated_s * 1e3:.0f} ms of the motion (the linear model "
@@ -121,6 +124,21 @@ def timing_notes(timing: SessionTiming, limits: RunLimits = DEFAULT_LIMITS) -> l
             notes.append(f"{name.replace('_', ' ')} took {hop.latency.p99_ms:.1f} ms at p99 "
                          f"(the model assumes at most {limits.max_hop_p99_s * 1e3:g} ms)")
     return notes
+
+
+def vision_run_problems(timing: SessionTiming, limits: RunLimits = DEFAULT_LIMITS
+                        ) -> list[Problem]:
+    """Whether vision turned the motion's fields into visual errors: a field it skipped
+    (its matcher behind, or a field it could not use) is a visual error the head never
+    got, held to the bound of the world's dropped fields."""
+    skipped, fields = timing.vision_skipped or 0, timing.vision_fields or 0
+    total = fields + skipped
+    if total > 0 and skipped / total > limits.max_fields_dropped_fraction:
+        return [Problem("timing", f"vision skipped {skipped} of the {total} camera fields "
+                        f"that reached it during the run ({100 * skipped / total:.1f} %, at "
+                        f"most {100 * limits.max_fields_dropped_fraction:g} % allowed): its "
+                        "matcher fell behind, or fields came it could not use")]
+    return []
 
 
 def world_ready_problems(status: WorldStatus | None, limits: RunLimits = DEFAULT_LIMITS

@@ -125,6 +125,11 @@ def session_timing(engine: str, *,
             fields=w1.fields - w0.fields, fields_dropped=w1.fields_dropped - w0.fields_dropped,
             pan_saturated_s=(w1.pan_saturated_steps - w0.pan_saturated_steps)
             * (w1.sim_time_s / w1.steps if w1.steps else 0.0))
+    if vision is not None:
+        v0, v1 = vision
+        timing = msgspec.structs.replace(
+            timing, vision_fields=v1.fields - v0.fields, vision_skipped=v1.skipped - v0.skipped,
+            vision_late=v1.late - v0.late)
     if world is not None and vision is not None:
         hops["world_to_vision"] = hop("world", "vision", world[1].clock, vision[1].clock,
                                       difference(vision[0].world_to_vision,

@@ -57,6 +57,7 @@ from services.outcome import (
     lens_and_law_problems,
     recording_problems,
     refusal_problems,
+    vision_run_problems,
     zoom_problems,
 )
 from services.params import QueryError
@@ -471,7 +472,7 @@ class VirtualLab:
         result = dataclasses.replace(result, timing=self._timing)
         # (virtual time never falls behind: the world's refusals and the recording are what
         # the engine checks)
-        observed = refusal_problems(commands_refused(w0, w1))
+        observed = refusal_problems(commands_refused(w0, w1)) + vision_run_problems(self._timing)
         if self._session is not None:
             observed += recording_problems(self._session, self._ended_early(self._session),
                                            recorder_alive=True)

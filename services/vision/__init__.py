@@ -49,7 +49,6 @@ class VisionServer:
     def __init__(self, context: ServiceContext, tracker: TargetTracker) -> None:
         self.context = context
         self.config = context.config.vision
-        self.skipped = 0
         self._throttle = Throttle()
         self._bad_lock = threading.Lock()
         self._arrived = threading.Event()
@@ -64,6 +63,7 @@ class VisionServer:
     def bad_field(self, why: str) -> None:
         """Count a field vision could not use, and say so a few times a second."""
         key = self.context.keys.world_field
+        self.loop.skip()
         with self._bad_lock:
             self.context.bad_input[key] += 1
             count = self.context.bad_input[key]
@@ -86,7 +86,7 @@ class VisionServer:
         for thread in self._threads:
             thread.join(5.0)
         self.context.log.info("vision processed %d fields, skipped %d, published %d late",
-                              self.loop.processed, self.skipped, self.loop.late)
+                              self.loop.processed, self.loop.skipped, self.loop.late)
 
     def _match(self) -> None:
         stop = self.context.stop
@@ -110,7 +110,7 @@ class VisionServer:
                 pending.extend(self.loop.fields.all())
                 while len(pending) > self.config.queue_fields:
                     pending.popleft()
-                    self.skipped += 1
+                    self.loop.skip()
                 if not pending:
                     self._arrived.wait(0.1)
                     self._arrived.clear()

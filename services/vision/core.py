@@ -300,6 +300,7 @@ class VisionLoop:
         self._seq = Sequences()
         self.processed = 0
         self.late = 0
+        self.skipped = 0  # fields that came and gave no visual error (`skip`)
         # Each field's age at arrival (services/timing.py; `publish_status` says it).
         self.world_to_vision = DurationCounter()
         self.arrived = 0
@@ -313,6 +314,11 @@ class VisionLoop:
         self.processed += 1
         return Found(meta, detection, received.received_s)
 
+    def skip(self) -> None:
+        """Count a field that came but gives no visual error (the matcher behind, or a field
+        vision cannot use): a visual error the head never gets, judged as a dropped field."""
+        self.skipped += 1
+
     def message(self, found: Found, processing_s: float) -> VisionError:
         return visual_error(found.detection, found.meta, found.arrived_s, processing_s,
                             self.latency_s)
@@ -321,7 +327,8 @@ class VisionLoop:
         """Vision's timing since it started (the next VisionStatus of vision/status)."""
         return VisionStatus(stamp_s=now_s, seq=self._seq.next(self.keys.vision_status),
                             fields=self.arrived,
-                            world_to_vision=self.world_to_vision.snapshot(), clock=clock)
+                            world_to_vision=self.world_to_vision.snapshot(), clock=clock,
+                            skipped=self.skipped, late=self.late)
 
     def publish_status(self, now_s: float, clock: ClockSetting) -> None:
         self.bus.publish(self.keys.vision_status, self.status(now_s, clock))

@@ -17,9 +17,10 @@ from protocol.messages import (
     HeadStatus,
     SessionTiming,
     VisionError,
+    VisionStatus,
 )
 from services.head.core import HeadController, HeadLoop
-from services.outcome import timing_notes
+from services.outcome import timing_notes, vision_run_problems
 from services.timing import (
     BIN_RATIO,
     DurationCounter,
@@ -155,3 +156,27 @@ def test_a_runs_timing_and_the_notes_it_gets() -> None:
     assert timing_notes(slow) == ["vision to head took 9.0 ms at p99 (the model assumes at "
                                   "most 5 ms)"]
     assert timing_notes(SessionTiming(engine="live")) == []
+
+
+def _vision_status(seq: int, fields: int, skipped: int, late: int) -> VisionStatus:
+    return VisionStatus(stamp_s=float(seq), seq=seq, fields=fields,
+                        world_to_vision=counted([0.001] * fields), clock=SAME,
+                        skipped=skipped, late=late)
+
+
+def test_fields_vision_skipped_in_the_motion_fail_the_run_beyond_the_dropped_bound() -> None:
+    # 600 fields reached vision in the motion; it skipped 5 of them (under 2 %): the run
+    # stands, with a note of its late visual errors. 30 skipped (its matcher behind) fail it.
+    first = _vision_status(1, fields=100, skipped=1, late=0)
+    fine = session_timing("live", head=None, vision=(first, _vision_status(
+        2, fields=695, skipped=6, late=3)), world=None)
+    assert (fine.vision_fields, fine.vision_skipped, fine.vision_late) == (595, 5, 3)
+    assert vision_run_problems(fine) == []
+    assert "vision published 3 visual errors late" in " ".join(timing_notes(fine))
+    behind = session_timing("live", head=None, vision=(first, _vision_status(
+        2, fields=670, skipped=31, late=0)), world=None)
+    [problem] = vision_run_problems(behind)
+    assert problem.kind == "timing"
+    assert "vision skipped 30 of the 600 camera fields" in problem.text
+    # A session recorded before vision said what it skipped judges nothing it cannot know.
+    assert vision_run_problems(SessionTiming(engine="live")) == []
