@@ -283,6 +283,9 @@ class MotionStatus(Message, frozen=True, kw_only=True, omit_defaults=True):
     kind: str
     detail: str
     plan: MotionPlan | None = None
+    # At its end: how long the robot's control loop fell behind real time in the motion
+    # and gave up catching up (its trajectory, stepped a cycle at a time, ran that late).
+    stalled_s: float = 0.0
 
 
 class HeadEvent(Message, frozen=True, kw_only=True):

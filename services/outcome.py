@@ -218,6 +218,10 @@ def motion_problems(ended: MotionStatus | None) -> list[Problem]:
         return [Problem("motion", "the target robot never said the motion ended")]
     if ended.state == "aborted":
         return [Problem("motion", f"the motion was aborted: {ended.detail}")]
+    if ended.stalled_s > 0:  # (a loaded machine: worth a retry)
+        return [Problem("timing", f"the target robot's control loop fell "
+                        f"{ended.stalled_s * 1e3:.0f} ms behind real time in the motion: the "
+                        "target moved that much later than planned")]
     return []
 
 

@@ -19,6 +19,7 @@ from collections.abc import Sequence
 
 from protocol.config import ServiceConfig
 from protocol.messages import MotionStatus
+from services.realtime import make_current_thread_realtime, render_priority
 from services.runner import ServiceContext, run_service, service_main, service_parser
 from services.target_robot.core import (
     CONTROL_RATE_HZ,
@@ -30,6 +31,9 @@ from services.target_robot.core import (
 from sim.scene import FixationScene
 
 NAME = "target-robot"
+# Behind real time by more than this, the control loop stops catching up (a burst of
+# setpoints the world would refuse) and the running motion is that late.
+STALL_GIVE_UP_S = 0.1
 
 
 class TargetRobot:
@@ -57,6 +61,10 @@ class TargetRobot:
 
     def _loop(self) -> None:
         context = self.context
+        # The setpoints drive the world's arm: the plant's tier, below the loops, as the
+        # world's render thread (a stall here stretches the motion).
+        make_current_thread_realtime(render_priority(context.config.realtime_priority),
+                                     "control loop", context.log)
         dt = 1.0 / CONTROL_RATE_HZ
         next_s = time.monotonic()
         try:
@@ -66,7 +74,8 @@ class TargetRobot:
                 lag = next_s - time.monotonic()
                 if lag > 0:
                     time.sleep(lag)
-                elif lag < -0.1:
+                elif lag < -STALL_GIVE_UP_S:  # (the trajectory runs late: the run fails)
+                    self.loop.fell_behind(-lag)
                     next_s = time.monotonic()
         except Exception:
             context.log.exception("control loop failed; stopping")

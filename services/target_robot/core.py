@@ -744,6 +744,7 @@ class RobotLoop:
         self._seq = Sequences()
         self._log_every = round(CONTROL_RATE_HZ / POSE_LOG_RATE_HZ)
         self.cycles = 0
+        self._stalled_s = 0.0  # the running motion's (fell_behind), said at its end
         bus.answer(keys.target_motion, self.start_motion)
         bus.answer(keys.target_stop, self._stop)
 
@@ -753,7 +754,8 @@ class RobotLoop:
             point, said = self.core.step()
             position = self.core.position
         for state, kind, detail in said:
-            self.say(state, kind, detail, now_s)
+            ended = state in ("finished", "aborted")
+            self.say(state, kind, detail, now_s, stalled_s=self._stalled_s if ended else 0.0)
         if point is not None:
             self.bus.publish(keys.world_cmd_arc, ArcSetpoint(
                 stamp_s=now_s, seq=self._seq.next(keys.world_cmd_arc), arc_deg=point.arc_deg,
@@ -764,11 +766,19 @@ class RobotLoop:
                 target_deg=position.arc_deg, radius_m=position.radius_m))
         self.cycles += 1
 
+    def fell_behind(self, dropped_s: float) -> None:
+        """The runner's loop fell `dropped_s` behind real time and gave up catching up: the
+        running motion's trajectory is that late (said when it ends: the run fails)."""
+        with self._lock:
+            if self.core.running:
+                self._stalled_s += dropped_s
+
     def start_motion(self, params: Mapping[str, str]) -> MotionPlan:
         """Check and begin a motion: its plan (announced on target/status), or
         MotionRefused (busy when another motion runs)."""
         with self._lock:
             checked = self.core.start(params)
+            self._stalled_s = 0.0
         now_s = self.now_s()
         plan = motion_plan(checked, now_s, self._seq.next(self.keys.target_motion))
         self.say("started", plan.kind, f"{json.dumps(dict(params))}; {checked.duration_s:.2f} "
@@ -784,9 +794,10 @@ class RobotLoop:
         return json.dumps({"stopped": running, "detail": detail})
 
     def say(self, state: str, kind: str, detail: str, now_s: float,
-            plan: MotionPlan | None = None) -> None:
+            plan: MotionPlan | None = None, stalled_s: float = 0.0) -> None:
         status = MotionStatus(stamp_s=now_s, seq=self._seq.next(self.keys.target_status),
-                              state=state, kind=kind, detail=detail, plan=plan)
+                              state=state, kind=kind, detail=detail, plan=plan,
+                              stalled_s=stalled_s)
         if self._said is not None:
             self._said(status)
         self.bus.publish(self.keys.target_status, status)

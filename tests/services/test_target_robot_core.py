@@ -317,3 +317,43 @@ def test_good_changing_requests() -> None:
                                                                       1.37)
     assert parse_motion({"kind": "manoeuvre", "seed": "0", "duration_s": "6",
                          "amplitude_deg": "2"}).seed == 0
+
+
+def test_a_motion_whose_control_loop_fell_behind_ends_saying_how_late_and_fails() -> None:
+    # The live loop gives up catching up past STALL_GIVE_UP_S: the trajectory, stepped a
+    # cycle at a time, then runs late. The robot says so at the motion's end, and the run
+    # is not "completed" (a stall before or after the motion is no one's business).
+    from protocol.clock import ServiceClock
+    from protocol.keys import Keys
+    from protocol.messages import MotionStatus
+    from services.outcome import motion_problems
+    from services.target_robot.core import CONTROL_RATE_HZ, RobotCore, RobotLoop
+    from services.virtual_bus import Scheduler, VirtualNetwork
+
+    scene, keys, scheduler = FixationScene(), Keys(), Scheduler()
+    network = VirtualNetwork(scheduler, 0.0)
+    core = RobotCore(lambda arc, radius, q0: scene.solve_arc(arc, radius, initial_q=q0))
+    loop = RobotLoop(network.endpoint(ServiceClock()), keys, core, lambda: scheduler.now_s)
+    said = network.endpoint(ServiceClock()).take(keys.target_status, MotionStatus)
+    loop.fell_behind(0.5)  # at rest: nothing runs late
+    loop.start_motion({"kind": "ramp", "velocity_dps": "10.0", "arc_deg": "4.0"})
+    cycles = 0
+    while core.running:
+        if cycles == 100:
+            loop.fell_behind(0.25)
+        loop.cycle(cycles / CONTROL_RATE_HZ)
+        scheduler.run_until(lambda: False, cycles / CONTROL_RATE_HZ)
+        cycles += 1
+    scheduler.run_until(lambda: False, cycles / CONTROL_RATE_HZ + 1.0)
+    ended = [r.message for r in said.all() if r.message.state == "finished"]
+    assert [e.stalled_s for e in ended] == [0.25]
+    [problem] = motion_problems(ended[0])
+    assert problem.kind == "timing" and "fell 250 ms behind real time" in problem.text
+    # The next motion starts on time again.
+    loop.start_motion({"kind": "ramp", "velocity_dps": "10.0", "arc_deg": "4.0"})
+    while core.running:
+        loop.cycle(cycles / CONTROL_RATE_HZ)
+        cycles += 1
+    scheduler.run_until(lambda: False, cycles / CONTROL_RATE_HZ + 1.0)
+    [again] = [r.message for r in said.all() if r.message.state == "finished"]
+    assert again.stalled_s == 0.0 and motion_problems(again) == []
