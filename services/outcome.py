@@ -23,6 +23,7 @@ from protocol.messages import (
     WorldStatus,
     ZoomControlStatus,
 )
+from services.timing import world_window
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -88,13 +89,10 @@ class WorldTiming:
 
     @classmethod
     def between(cls, first: WorldStatus, last: WorldStatus) -> WorldTiming:
-        wall_s = last.stamp_s - first.stamp_s
+        real_time_factor, slips, fields, dropped = world_window(first, last)
         return cls(renderer=last.renderer, renderer_reason=last.renderer_reason,
-                   real_time_factor=(last.sim_time_s - first.sim_time_s) / wall_s
-                   if wall_s > 0 else 0.0,
-                   slips=last.slips - first.slips, fields=last.fields - first.fields,
-                   fields_dropped=last.fields_dropped - first.fields_dropped,
-                   refused=commands_refused(first, last))
+                   real_time_factor=real_time_factor, slips=slips, fields=fields,
+                   fields_dropped=dropped, refused=commands_refused(first, last))
 
     def __str__(self) -> str:
         return (f"renderer {self.renderer} ({self.renderer_reason}), real-time factor "

@@ -102,6 +102,15 @@ def hop(sender: str, receiver: str, sender_clock: ClockSetting, receiver_clock: 
                      latency=spread(counts) if comparable else None)
 
 
+def world_window(first: WorldStatus, last: WorldStatus) -> tuple[float, int, int, int]:
+    """What the world did between two of its status messages: its real-time factor, its
+    slips, the fields it published and those it dropped."""
+    wall_s = last.stamp_s - first.stamp_s
+    return ((last.sim_time_s - first.sim_time_s) / wall_s if wall_s > 0 else 0.0,
+            last.slips - first.slips, last.fields - first.fields,
+            last.fields_dropped - first.fields_dropped)
+
+
 def session_timing(engine: str, *,
                    head: tuple[HeadStatus, HeadStatus] | None,
                    vision: tuple[VisionStatus, VisionStatus] | None,
@@ -117,12 +126,11 @@ def session_timing(engine: str, *,
             head_missed=h1.missed - h0.missed)
     if world is not None:
         w0, w1 = world
-        wall_s = w1.stamp_s - w0.stamp_s
+        real_time_factor, slips, fields, dropped = world_window(w0, w1)
         timing = msgspec.structs.replace(
             timing, world_step_late=spread(difference(w0.step_late, w1.step_late)),
-            world_slips=w1.slips - w0.slips,
-            real_time_factor=(w1.sim_time_s - w0.sim_time_s) / wall_s if wall_s > 0 else 0.0,
-            fields=w1.fields - w0.fields, fields_dropped=w1.fields_dropped - w0.fields_dropped,
+            world_slips=slips, real_time_factor=real_time_factor, fields=fields,
+            fields_dropped=dropped,
             pan_saturated_s=(w1.pan_saturated_steps - w0.pan_saturated_steps)
             * (w1.sim_time_s / w1.steps if w1.steps else 0.0))
     if vision is not None:
