@@ -51,6 +51,7 @@ from services.outcome import (
     Problem,
     RunLimits,
     WorldTiming,
+    commands_refused,
     lens_and_law_problems,
     recording_problems,
     vision_run_problems,
@@ -469,6 +470,11 @@ class LiveEngine:
         began = started + plan.motion_start_s
         world = collector.window(collector.world_status, began, over, limits.status_max_age_s)
         timing = WorldTiming.between(*world) if world is not None else None
+        # Refusals count from the motion's request, as in virtual time: a setpoint refused
+        # on the way to the start point leaves the motion proper starting elsewhere.
+        asked = collector.window(collector.world_status, started, over, limits.status_max_age_s)
+        if timing is not None and asked is not None:
+            timing = dataclasses.replace(timing, refused=commands_refused(*asked))
         # The statuses come once a second: the last of them has come by now.
         had = session_timing(
             "live", world=world,
