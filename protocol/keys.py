@@ -76,9 +76,10 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
             "that session; an error says how it ended if it has): end it -> SessionInfo",
             "recorder", (*RUN, "fixlab sessions --close")),
     KeySpec("recorder_client", "recorder/client/<id>", "liveliness",
-            "held by the client that started a session with `client=<id>`: when it goes, "
-            "the recorder closes the session as failed",
-            ADMIN, ("recorder",)),
+            "held by the client that started a session or the zoom controller with "
+            "`client=<id>`: when it goes, the recorder closes the session as failed and the "
+            "zoom controller stops",
+            ADMIN, ("recorder", "zoom-controller")),
     KeySpec("recorder_status", "recorder/status", "pub",
             "a session opened or ended (and how: completed, failed with its reason, closed "
             "by timeout): SessionInfo",
@@ -143,8 +144,9 @@ KEY_TABLE: Final[tuple[KeySpec, ...]] = (
             "head's [head] configuration)",
             "head-controller", RUN),
     KeySpec("zoom_auto", "zoom/auto", "queryable",
-            "`margin` (0, 1] [`focal_mm` to start from]: the zoom controller zooms from now "
-            "on (`off=1`: it stops) -> ZoomControlStatus JSON",
+            "`margin` (0, 1] [`focal_mm` to start from] [`hold_s`] [`client`: the id of a "
+            "recorder/client token the caller holds, which it stops with]: the zoom "
+            "controller zooms from now on (`off=1`: it stops) -> ZoomControlStatus JSON",
             "zoom-controller", RUN),
     KeySpec("zoom_status", "zoom/status", "pub",
             "the zoom controller's estimate and decision, 10 Hz while active: "

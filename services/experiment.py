@@ -420,7 +420,7 @@ class LiveEngine:
     def auto_zoom(self, margin: float | None, focal_mm: float, hold_s: float = 0.0) -> None:
         selector = (f"{self.keys.zoom_auto}?off=1" if margin is None else
                     f"{self.keys.zoom_auto}?margin={margin!r};focal_mm={focal_mm!r};"
-                    f"hold_s={hold_s:.6f}")
+                    f"hold_s={hold_s:.6f};client={self.client}")
         answers = query(self.session, selector, timeout_s=5.0)
         if margin is None:
             self.zooming = False

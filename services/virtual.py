@@ -430,7 +430,8 @@ class VirtualLab:
     def auto_zoom(self, margin: float | None, focal_mm: float, hold_s: float = 0.0) -> None:
         self._zooming = False
         self._ask(self.keys.zoom_auto, {"off": "1"} if margin is None else
-                  {"margin": repr(margin), "focal_mm": repr(focal_mm), "hold_s": f"{hold_s:.6f}"},
+                  {"margin": repr(margin), "focal_mm": repr(focal_mm), "hold_s": f"{hold_s:.6f}",
+                   "client": CLIENT},
                   "auto zoom")
         self._zooming = margin is not None
 

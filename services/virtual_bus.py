@@ -128,6 +128,13 @@ class VirtualNetwork:
         for tap in self.taps:  # the recorder: written as it arrives, no event needed
             tap(key, payload, attachment, arrives_s)
 
+    def token_gone(self, key: str) -> None:
+        """A liveliness token goes (its holder died), as Zenoh tells the watchers."""
+        self.alive.discard(key)
+        for key_expr, on_change in self.watchers:
+            if key_matches(key_expr, key):
+                on_change(key, False)
+
     def query(self, key: str, params: Mapping[str, str]) -> Reply:
         """Ask the service answering `key` (QueryError as it raises it)."""
         return self.answers[key](params)

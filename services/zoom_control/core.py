@@ -53,6 +53,7 @@ from protocol.keys import Keys
 from protocol.messages import FixationModel, HeadRecord, Optics, ZoomControlStatus
 from services.bus import Bus, Inbox, Sequences, messages
 from services.params import QueryError, number, only
+from services.recorder.core import CLIENT_GONE_GRACE_S, CLIENT_ID
 
 WINDOW_S = 3.0  # the motion is estimated over this much of the record
 MIN_WINDOW_S = 1.0  # ... and not before this much of it has come
@@ -365,18 +366,39 @@ class ZoomLoop:
         self._predictions: deque[tuple[float, float]] = deque()
         self._hold_s = 0.0  # asked for with zoom/auto: counted from the next cycle
         self._hold_until_s: float | None = None  # on this service's clock
+        # The client that asked (its recorder/client token): when it goes, so does the
+        # policy, so a run killed mid-way leaves no controller zooming the next run's lens.
+        self._client: str | None = None
+        self._client_here = True  # its token, as the liveliness watch last said
+        self._client_gone_s: float | None = None  # since when (the cycles' clock)
         bus.answer(keys.zoom_auto, self._auto_query)
+        bus.watch_liveliness(keys.recorder_client_all, self._on_client)
+
+    def _on_client(self, key: str, alive: bool) -> None:
+        with self._lock:
+            if self._client is not None and key == self.keys.recorder_client(self._client):
+                self._client_here = alive  # (back: it was a link that went, not the client)
 
     def _auto_query(self, params: Mapping[str, str]) -> ZoomControlStatus:
         with self._lock:
             return self._auto(params)
 
     def _auto(self, params: Mapping[str, str]) -> ZoomControlStatus:
-        only(params, ("margin", "off", "focal_mm", "hold_s"))
+        only(params, ("margin", "off", "focal_mm", "hold_s", "client"))
         self._asked += 1
         if "off" in params:
             self.policy = None
+            self._client = None
         else:
+            client = params.get("client")
+            if client is not None:
+                if not CLIENT_ID.fullmatch(client):
+                    raise QueryError("client must be 1-80 of A-Z a-z 0-9 . _ -",
+                                     parameter="client")
+                if not self.bus.is_alive(self.keys.recorder_client(client)):
+                    raise QueryError(f"client={client}: declare the liveliness token "
+                                     f"{self.keys.recorder_client(client)} first",
+                                     parameter="client")
             margin = (number(params, "margin", allowed="(0, 1]", within=(0.0, 1.0))
                       if "margin" in params else DEFAULT_MARGIN)
             if "focal_mm" in params:  # the focal length the run starts at
@@ -394,6 +416,7 @@ class ZoomLoop:
                             if "hold_s" in params else 0.0)
             self._hold_until_s = None
             self.policy = ZoomPolicy(self.optics, margin)
+            self._client, self._client_here, self._client_gone_s = client, True, None
             if self._records is None:
                 self._records = self.bus.take(self.keys.head_record, HeadRecord)
             self._window.clear()
@@ -455,6 +478,17 @@ class ZoomLoop:
             if record.tracking:
                 self._tracking_s = record.stamp_s
             self._window.add(record)
+        if self._client_here:
+            self._client_gone_s = None
+        elif self._client_gone_s is None:
+            self._client_gone_s = now_s
+        if (self.policy is not None and self._client_gone_s is not None
+                and now_s - self._client_gone_s > CLIENT_GONE_GRACE_S):
+            self.policy = None
+            gone, self._client = self._client, None
+            self.bus.publish(self.keys.zoom_status, self.status(now_s))
+            if self._said is not None:
+                self._said(f"stopped zooming: client {gone}, which asked for it, is gone")
         if self.policy is None:
             return None
         if self._hold_until_s is None:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from analysis.bounds import ramp_error_deg, recommend_zoom, sinusoid_error_deg
+from protocol.clock import ServiceClock
 from protocol.codec import decode
 from protocol.keys import Keys
 from protocol.messages import FixationModel, HeadRecord, Optics, ZoomControlStatus
@@ -374,3 +375,24 @@ def test_a_stale_error_is_neither_the_target_nor_growth() -> None:
     # the held error the envelope reached 1.63 of it 0.1 s after the stall).
     assert max(envelopes) < 1.15 * error_amplitude_deg
     assert min(envelopes) > 0.85 * error_amplitude_deg
+
+
+def test_the_controller_stops_when_the_client_that_asked_for_it_is_gone() -> None:
+    # A run with --zoom auto whose process is killed must not leave the controller zooming
+    # the next run's lens: it holds the client's recorder/client token, and stops soon
+    # after the token goes (not at once: a link that closes and comes back is no death).
+    lab = VirtualLab.started()
+    token = lab.keys.recorder_client("killed-run")
+    with pytest.raises(QueryError, match="declare the liveliness token"):
+        lab.network.query(lab.keys.zoom_auto, {"margin": "0.7", "client": "killed-run"})
+    lab.network.endpoint(ServiceClock()).declare_liveliness(token)
+    lab.network.query(lab.keys.zoom_auto, {"margin": "0.7", "client": "killed-run"})
+    lab.advance(1.0)
+    assert lab.zoom_loop.policy is not None
+    lab.network.token_gone(token)
+    lab.advance(1.0)
+    assert lab.zoom_loop.policy is not None  # within the grace
+    lab.advance(2.0)
+    assert lab.zoom_loop.policy is None
+    status = decode(lab._client.ask(lab.keys.zoom_auto, {"off": "1"}), ZoomControlStatus)
+    assert status.active is False
