@@ -15,6 +15,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from itertools import pairwise
 
+from protocol.keys import Keys
 from protocol.messages import (
     MotionStatus,
     SessionInfo,
@@ -244,7 +245,8 @@ def judge(acquired: bool, ended: MotionStatus | None, observed: list[Problem]
 def recording_problems(name: str, ended: SessionInfo | None, *, recorder_alive: bool
                        ) -> list[Problem]:
     """Whether the run's session `name` was still recording when the run ended: `ended` is
-    the recorder's word that it ended (recorder/status), if one came."""
+    the recorder's word that it ended (recorder/status), if one came (session_problems
+    judges the session as it was closed)."""
     if ended is not None:
         why = f": {ended.reason}" if ended.reason else ""
         return [Problem("recording", f"the recording ended before the run did: session "
@@ -253,3 +255,37 @@ def recording_problems(name: str, ended: SessionInfo | None, *, recorder_alive: 
         return [Problem("recording", f"the recorder stopped during the run: session {name} "
                         "is lost or unclosed (`fixlab repair` may recover it)")]
     return []
+
+
+def data_keys(keys: Keys) -> dict[str, str]:
+    """The streams a run is measured by, by what they are: the head controller's record
+    (the paper's data) and the world's ground truth (what `fixlab run`, validate and the
+    tests compare it with). Only these must be whole: a camera field stream is recorded
+    sparse by design (every n-th field, or none), and the fields the world dropped are
+    judged by world_run_problems."""
+    return {keys.head_record: "the head's record", keys.world_truth: "the world's truth"}
+
+
+def session_problems(info: SessionInfo, keys: Keys, *, closed_as: str = "completed"
+                     ) -> list[Problem]:
+    """Whether the run's session recorded what the run claims, by the recorder's word as
+    it closed it (`info`, the SessionInfo it answered, or read back from the session): it
+    ended as the run closed it (`closed_as`; a recorder that ended it failed itself, a
+    write that failed, lost the rest), and its data streams (data_keys) have no gaps (a
+    message sent that never arrived) and no sequence resets (a sender that restarted, or
+    another sender, in the stream)."""
+    problems = []
+    if info.state != closed_as:
+        why = f": {info.reason}" if info.reason else ""
+        problems.append(Problem("recording", f"the recording failed: session {info.name} "
+                                f"was closed {info.state}{why}"))
+    for key, what in data_keys(keys).items():
+        gaps, resets = info.gaps.get(key, 0), info.seq_resets.get(key, 0)
+        if gaps > 0:
+            problems.append(Problem("recording", f"{what} has gaps: session {info.name} "
+                                    f"misses {gaps} messages of {key}"))
+        if resets > 0:
+            problems.append(Problem("recording", f"{what} is not one stream: session "
+                                    f"{info.name} counted {resets} sequence resets on {key} "
+                                    "(a sender that restarted, or a second sender)"))
+    return problems

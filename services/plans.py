@@ -59,8 +59,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from protocol.keys import Keys
 from protocol.messages import MotionPlan, MotionStatus, SessionInfo
-from services.outcome import Problem, describe, judge
+from services.outcome import Problem, describe, judge, session_problems
 from services.run_result import RunError, RunResult
 
 SINUSOID_FOCAL_MM = 24.5  # the paper's sinusoid runs (section 4)
@@ -248,6 +249,10 @@ class Engine(Protocol):
     (services.experiment), the virtual one on its time line (services.virtual). A step the
     lab refuses raises RunError(refused=True); one that fails, RunError."""
 
+    @property
+    def keys(self) -> Keys:
+        """The lab's keys (a session counts its messages and gaps by key)."""
+
     def set_law(self, law: str) -> None:
         """Have the head run this control law."""
 
@@ -286,10 +291,11 @@ class Engine(Protocol):
 def carry_out(plan: Iterable[PlanStep], engine: Engine) -> RunResult:
     """Interpret a run's plan with an engine, and judge the run at AwaitMotionEnd
     (services.outcome.judge): the run that went to its end, completed or failed. A session
-    still open is closed whatever happened, with the run's outcome; what became of it is
-    noted after the reason. RunError when the run could not start or failed on the way
-    (`refused` when the lab refused it), KeyboardInterrupt when interrupted (then
-    "aborted")."""
+    still open is closed whatever happened, with the run's outcome; a run whose session did
+    not end as it was closed, or whose data streams have gaps (services.outcome
+    .session_problems), failed; what became of the session is noted after the reason.
+    RunError when the run could not start or failed on the way (`refused` when the lab
+    refused it), KeyboardInterrupt when interrupted (then "aborted")."""
     outcome, reason = "failed", ""
     result: RunResult | None = None
     failure: RunError | None = None
@@ -350,7 +356,8 @@ def _close(engine: Engine, outcome: str, reason: str, result: RunResult | None,
            failure: RunError | None) -> RunResult | None:
     # A refused run's session is kept, marked failed with the refusal (the recorder ends a
     # session completed, failed or aborted).
-    closed = engine.close_session("failed" if outcome == "refused" else outcome, reason)
+    closed_as = "failed" if outcome == "refused" else outcome
+    closed = engine.close_session(closed_as, reason)
     if closed is None:
         return result
     if isinstance(closed, str):
@@ -359,7 +366,7 @@ def _close(engine: Engine, outcome: str, reason: str, result: RunResult | None,
         note: str | None = closed
     else:
         if result is not None:
-            result = dataclasses.replace(result, session=closed)
+            result = _judge_session(result, closed, engine.keys, closed_as)
         if failure is not None and failure.result is not None:
             failure.result = dataclasses.replace(failure.result, session=closed)
         note = f"session {closed.name} marked {closed.state}" if outcome != "completed" else None
@@ -368,6 +375,21 @@ def _close(engine: Engine, outcome: str, reason: str, result: RunResult | None,
     elif note is not None and result is not None:
         result = dataclasses.replace(result, notes=(*result.notes, note))
     return result
+
+
+def _judge_session(result: RunResult, closed: SessionInfo, keys: Keys, closed_as: str
+                   ) -> RunResult:
+    """The run with its session as the recorder closed it: failed, with the session's
+    problems after its own, when the session did not record what the run claims (the
+    recorder may end a session failed itself, a write that failed, after the motion was
+    judged; its gaps are known only once it is closed)."""
+    result = dataclasses.replace(result, session=closed)
+    problems = session_problems(closed, keys, closed_as=closed_as)
+    if not problems:
+        return result
+    every = [*result.problems, *problems]
+    return dataclasses.replace(result, outcome="failed", reason=describe(every),
+                               problems=tuple(every))
 
 
 def sinusoid_cycles(period_s: float) -> int:
