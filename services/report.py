@@ -43,7 +43,7 @@ from protocol.messages import (
     ZoomControlStatus,
 )
 from services.analysis_service.core import AnalysisCore
-from services.outcome import DEFAULT_LIMITS, timing_notes
+from services.outcome import DEFAULT_LIMITS, session_problems, timing_notes
 from services.params import QueryError
 from services.sessions import (
     SessionError,
@@ -430,7 +430,8 @@ def zoom_runs(sessions: Iterable[Path], report_dir: Path) -> list[ZoomRun]:
     """Each session of a run with `zoom = auto`: its focal length (zoom/status) and visual
     error (the head's record) over the motion, both on the recorder's clock (the record by
     its own stamps, offset); the figure drawn into report_dir as zoom-N.png/.svg. A session
-    that cannot be read is left out."""
+    that cannot be read is left out, and so is one that did not record what its run claims
+    (services.outcome.session_problems: not completed, its data streams with gaps)."""
     found: list[ZoomRun] = []
     for path in sessions:
         if not _may_be_auto_zoomed(path):
@@ -443,6 +444,8 @@ def zoom_runs(sessions: Iterable[Path], report_dir: Path) -> list[ZoomRun]:
         if recorded.experiment.get("zoom") != "auto":
             continue
         keys = Keys(recorded_prefix(recorded))
+        if session_problems(recorded.outcome, keys):
+            continue
         focal_t, focal = [], []
         for m in recorded.on(keys.zoom_status):
             try:
@@ -496,6 +499,8 @@ class RunTiming:
 
     number: int
     name: str
+    state: str  # how the run ended (campaign.json's): its timing is a failed run's too
+    reason: str
     engine: str  # "live", "virtual", or "not recorded"
     head_period: str  # "p50 / p99 / max" ms
     missed: str
@@ -507,7 +512,8 @@ class RunTiming:
     timing: SessionTiming | None
 
     def to_json(self) -> dict[str, Any]:
-        return {"run": self.number, "name": self.name, "delays_in_fit": self.delays,
+        return {"run": self.number, "name": self.name, "state": self.state,
+                "reason": self.reason, "delays_in_fit": self.delays,
                 "notes": self.notes, "timing": (msgspec.to_builtins(self.timing)
                                                 if self.timing is not None else None)}
 
@@ -548,14 +554,15 @@ def _hop_text(timing: SessionTiming, name: str) -> str:
     return "clocks differ" if not hop.comparable else "none in the motion"
 
 
-def run_timing(number: int, name: str, timing: SessionTiming | None, delays: str
-               ) -> RunTiming:
+def run_timing(number: int, name: str, timing: SessionTiming | None, delays: str, *,
+               state: str, reason: str) -> RunTiming:
+    """One run's row: its timing, beside how the run ended (`state`, `reason`)."""
     if timing is None:
-        return RunTiming(number, name, "not recorded", "-", "-", ["-"] * len(HOPS), "-", "-",
-                         delays, [], None)
+        return RunTiming(number, name, state, reason, "not recorded", "-", "-",
+                         ["-"] * len(HOPS), "-", "-", delays, [], None)
     total = (timing.fields or 0) + (timing.fields_dropped or 0)
     return RunTiming(
-        number, name, timing.engine, _spread(timing.head_period, maximum=True),
+        number, name, state, reason, timing.engine, _spread(timing.head_period, maximum=True),
         "-" if timing.head_missed is None else str(timing.head_missed),
         [_hop_text(timing, hop) for hop in HOPS],
         "-" if timing.fields_dropped is None else f"{timing.fields_dropped} of {total}",
@@ -589,7 +596,8 @@ def campaign_timing(campaign: Campaign, results: dict[str, Any]) -> CampaignTimi
                                   local_sessions()))
         timing = _metadata_file(path).timing
         rows.append(run_timing(record.index + 1, record.name, timing,
-                               delays.get(path.stem, "not in the sampled-data fit")))
+                               delays.get(path.stem, "not in the sampled-data fit"),
+                               state=record.state, reason=record.reason))
     return CampaignTiming(rows, _timing_summary(rows),
                           any(r.engine == "virtual" for r in rows))
 
@@ -623,6 +631,12 @@ def _timing_summary(rows: Sequence[RunTiming]) -> list[str]:
     lines.append(f"{flagged} of {len(timed)} runs left the timing the model assumes"
                  if flagged else f"every one of the {len(timed)} runs kept the timing the "
                  "model assumes")
+    unfinished = [r for r, _ in timed if r.state != "completed"]
+    if unfinished:  # (their timing is what they had; their numbers are in no result)
+        lines.append(f"{len(unfinished)} of the {len(timed)} runs did not complete ("
+                     + ", ".join(f"run {r.number} {r.state}" for r in unfinished)
+                     + "): their timing is counted above, their numbers are not in the "
+                     "results")
     return lines
 
 

@@ -79,11 +79,11 @@ def measure_session(path: Path) -> SinusoidPoint | RampPoint:
 def _measure(streams: SessionStreams, name: str) -> SinusoidPoint | RampPoint:
     plan, recorded = streams.plan, streams.recorded
     keys = Keys(recorded.messages[0].key.split("/", 1)[0])
-    gaps = _recorded_gaps(recorded.metadata, keys.head_record)
+    ended = recorded.outcome
+    gaps = ended.gaps.get(keys.head_record, 0)
     record_window, truth_window, cruise = streams.windows()
     t = np.array(streams.record.stamps)
     pan, error, tracking = streams.record.columns()
-    state = recorded.metadata.get("fixlab.outcome", {}).get("state", "unclosed")
     config = recorded_config(recorded, "analysis") or ServiceConfig()
     if plan.kind in CHANGING_KINDS:
         raise ValueError(f"a {plan.kind} changes during the run: no frequency response or "
@@ -104,19 +104,14 @@ def _measure(streams: SessionStreams, name: str) -> SinusoidPoint | RampPoint:
         assert plan.velocity_dps is not None
         point = measure_ramp(name, t, error, tracking.astype(bool), record_window, cruise,
                              focal_mm=streams.focal_mm, velocity_dps=plan.velocity_dps, gaps=gaps)
-    if state != "completed":
-        point = _with_problem(point, f"the session is {state}")
+    if ended.state != "completed":
+        point = _with_problem(point, f"the session is {ended.state}")
     return point
 
 
 def _with_problem(point: SinusoidPoint | RampPoint, problem: str
                   ) -> SinusoidPoint | RampPoint:
     return dataclasses.replace(point, problems=(*point.problems, problem))
-
-
-def _recorded_gaps(metadata: dict[str, dict[str, str]], key: str) -> int:
-    gaps = json.loads(metadata.get("fixlab.outcome", {}).get("gaps", "{}"))
-    return int(gaps.get(key, 0))
 
 
 def session_loop(streams: SessionStreams) -> LoopTiming:

@@ -187,6 +187,24 @@ class SessionFile:
         except DecodeError:
             return None
 
+    @property
+    def outcome(self) -> SessionInfo:
+        """How the session says it ended (its fixlab.outcome record, written as the
+        recorder closed it): "unclosed" when it has none (its recorder never closed it)."""
+        session = self.metadata.get(SESSION_METADATA, {})
+        ended = self.metadata.get(OUTCOME_METADATA, {})
+
+        def tally(name: str) -> dict[str, int]:
+            return {str(k): int(v) for k, v in json.loads(ended.get(name, "{}")).items()}
+
+        return SessionInfo(name=session.get("name", self.path.stem), path=str(self.path),
+                           experiment=self.experiment, started_at=session.get("started_at", ""),
+                           state=ended.get("state", "unclosed"), reason=ended.get("reason", ""),
+                           duration_s=float(ended.get("duration_s", "0")),
+                           message_counts=tally("message_counts"), gaps=tally("gaps"),
+                           seq_resets=tally("seq_resets"),
+                           frames=int(session.get("frames", "0")))
+
     def on(self, key: str) -> list[Recorded]:
         return [m for m in self.messages if m.key == key]
 

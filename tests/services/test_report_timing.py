@@ -20,7 +20,7 @@ from protocol.config import ServiceConfig
 from services.campaign import Campaign, RunRecord
 from services.outcome import DEFAULT_LIMITS
 from services.plans import run_of
-from services.report import write_report
+from services.report import campaign_timing, write_report
 from services.sessions import SessionFile, read_session
 from services.virtual import CLOCKS, VirtualLab
 from services.virtual_timing import VirtualTiming
@@ -170,3 +170,22 @@ def test_the_page_says_which_delays_the_fit_took_for_each_run(
     assert results["sinusoids"][3]["problems"]
     assert "measured in 2 of 3 runs, modelled in 1" in results["loop"]["delays"]
     assert "measured in 2 of 3 runs" in page
+
+
+def test_a_failed_runs_timing_says_how_the_run_ended(
+        report: tuple[str, dict[str, Any], list[SessionFile]], tmp_path: Path) -> None:
+    """results.json's run_timing listed a failed run's timing as any other's, without its
+    state: read as a completed run's."""
+    _, _, sessions = report
+    reason = "the recording failed: session s was closed failed: Input/output error"
+    runs = [RunRecord(0, run_of({"kind": "sinusoid", "amplitude_deg": "1", "period_s": "1"},
+                                24.5), "completed", str(sessions[0].path), "", 10.0),
+            RunRecord(1, run_of({"kind": "sinusoid", "amplitude_deg": "1", "period_s": "0.8"},
+                                24.5), "failed", str(sessions[1].path), reason, 10.0)]
+    timing = campaign_timing(Campaign(tmp_path, "plan.toml", runs, "virtual"), {})
+    saved = [row.to_json() for row in timing.runs]
+    assert [(r["state"], r["reason"]) for r in saved] == [("completed", ""), ("failed", reason)]
+    assert saved[1]["timing"] is not None  # (the timing it had, still shown)
+    assert timing.summary[-1] == ("1 of the 2 runs did not complete (run 2 failed): their "
+                                  "timing is counted above, their numbers are not in the "
+                                  "results")

@@ -140,12 +140,11 @@ def test_a_session_without_auto_zoom_gives_no_row(tmp_path: Path) -> None:
     assert zoom_runs([Path(result.session.path)], tmp_path) == []
 
 
-def test_a_stretch_not_tracking_is_timed_on_the_heads_clock_not_on_arrival(
-        tmp_path: Path) -> None:
-    """Live, the recorder fell behind and received a 27 ms stretch of the head's records not
-    tracking over 128 ms: the table counted a loss that was not one."""
+def _burst_session(path: Path, *, state: str = "completed", reason: str = "",
+                   gaps: dict[str, int] | None = None) -> Path:
+    """An auto-zoomed chirp's session whose head record holds a 27 ms stretch not tracking,
+    received in a burst over 128 ms (the recorder held up), closed `state` with `gaps`."""
     keys = Keys()
-    path = tmp_path / "burst-autozoom.mcap"
     info = SessionInfo(name=path.stem, path=str(path), started_at="2026-12-18T00:00:00Z",
                        state="recording", experiment={"kind": "chirp", "zoom": "auto",
                                                       "zoom_margin": "0.7"})
@@ -171,7 +170,29 @@ def test_a_stretch_not_tracking_is_timed_on_the_heads_clock_not_on_arrival(
                             visual_error_age_s=0.005, increment_deg=0.0, tracking=tracking)
         writer.write(keys.head_record, encode(record), RecordEnvelope(
             received_s=received_s, sender_stamp_s=stamp_s, sender_seq=i))
-    writer.close(msgspec.structs.replace(info, state="completed"))
-    found = zoom_runs([path], tmp_path)
+    writer.close(msgspec.structs.replace(info, state=state, reason=reason, gaps=gaps or {}))
+    return path
+
+
+def test_a_stretch_not_tracking_is_timed_on_the_heads_clock_not_on_arrival(
+        tmp_path: Path) -> None:
+    """Live, the recorder fell behind and received a 27 ms stretch of the head's records not
+    tracking over 128 ms: the table counted a loss that was not one."""
+    found = zoom_runs([_burst_session(tmp_path / "burst-autozoom.mcap")], tmp_path)
     assert len(found) == 1 and found[0].summary.losses == 0
     assert found[0].changing and found[0].recommended_mm is None
+
+
+def test_a_session_that_did_not_record_what_its_run_claims_gives_no_row(
+        tmp_path: Path) -> None:
+    """A session the recorder closed failed (a write failed), or whose head record has
+    gaps, reached results.json's zoom_runs: its numbers are not the run's."""
+    keys = Keys()
+    failed = _burst_session(tmp_path / "failed-autozoom.mcap", state="failed",
+                            reason="writing failed-autozoom.mcap failed: Input/output error")
+    gapped = _burst_session(tmp_path / "gapped-autozoom.mcap", gaps={keys.head_record: 12})
+    assert zoom_runs([failed], tmp_path) == []
+    assert zoom_runs([gapped], tmp_path) == []
+    # Gaps in a stream the run is not measured by (the vision's errors) leave it in.
+    sparse = _burst_session(tmp_path / "sparse-autozoom.mcap", gaps={keys.vision_error: 3})
+    assert [z.name for z in zoom_runs([sparse], tmp_path)] == ["sparse-autozoom"]
