@@ -38,6 +38,7 @@ FREQ_RANGE_HZ = (0.07, 5.0)
 PerAmplitude = Callable[[float], float]  # a control law's |1 - G(i 2 pi f)| at f in Hz
 AmplitudeBound = Callable[[float], float]  # the largest amplitude (deg) at f in Hz
 MOTOR_COLOUR = "C1"  # the motor's bound and its probes
+FAILED_COLOUR = "C7"  # probes whose run failed: no observation of the boundary
 
 
 def _save(figure: Figure, stem: Path) -> list[Path]:
@@ -362,6 +363,8 @@ class SweepProbe(Protocol):
     @property
     def refused(self) -> str: ...
     @property
+    def failed(self) -> str: ...  # its run failed: no observation, drawn apart
+    @property
     def saturated_share(self) -> float: ...  # of the motion, at a motor limit
 
 
@@ -425,15 +428,19 @@ def draw_validation_figure(validation: Sweep, model: FixationModel, *,
               label="K_V E = FOV/2 (the error in the image)")
     for line in sines:
         f = line.freq_hz
-        kept = [p.value for p in line.probes if not p.lost and not p.refused]
-        lost = [p.value for p in line.probes if p.lost]
+        kept = [p.value for p in line.probes if not p.lost and not p.refused and not p.failed]
+        lost = [p.value for p in line.probes if p.lost and not p.failed]
+        failed = [p.value for p in line.probes if p.failed]
         axes.plot([f] * len(kept), kept, "o", mfc="none", color="k", ms=5)
         axes.plot([f] * len(lost), lost, "x", color=PAPER_COLOUR, ms=7)
+        axes.plot([f] * len(failed), failed, "+", color=FAILED_COLOUR, ms=8)
         if line.simulated is not None:
             axes.plot([f], [line.simulated], "D", color="C2", ms=7)
     axes.plot([], [], "o", mfc="none", color="k", label="probe: target kept")
     axes.plot([], [], "x", color=PAPER_COLOUR, label="probe: target lost")
     axes.plot([], [], "D", color="C2", label="simulated boundary")
+    if any(p.failed for line in [*sines, *motors] for p in line.probes):
+        axes.plot([], [], "+", color=FAILED_COLOUR, label="probe: run failed (left out)")
     if motor is not None:
         _motor_bound(axes, motors, motor, motor_label, float(freq[0]), float(freq[-1]), top)
     _log_frequency_axis(axes, float(freq[0]), float(freq[-1]))
@@ -451,8 +458,9 @@ def draw_validation_figure(validation: Sweep, model: FixationModel, *,
                          label=("predicted: v T/K = FOV/2" if law is None
                                 else "predicted: the turn's error = FOV/2") if i == 0 else None)
             for p in line.probes:
-                axes.plot(p.value, p.max_visual_error_deg, "x" if p.lost else "o",
-                          color=PAPER_COLOUR if p.lost else "k", mfc="none")
+                if not p.failed:  # (a failed run's error measures nothing it claims)
+                    axes.plot(p.value, p.max_visual_error_deg, "x" if p.lost else "o",
+                              color=PAPER_COLOUR if p.lost else "k", mfc="none")
             if line.simulated is not None:
                 axes.axvline(line.simulated, color="C2", ls="--",
                              label="simulated boundary" if i == 0 else None)
@@ -485,10 +493,13 @@ def _motor_bound(axes: Axes, motors: Sequence[SweepLine], motor: AmplitudeBound,
               label=label or "predicted: the motor's bound")
     for line in motors:
         f = line.freq_hz or math.nan
-        within = [p.value for p in line.probes if not line.crossed(p) and not p.refused]
-        beyond = [p.value for p in line.probes if line.crossed(p)]
+        within = [p.value for p in line.probes
+                  if not line.crossed(p) and not p.refused and not p.failed]
+        beyond = [p.value for p in line.probes if line.crossed(p) and not p.failed]
+        failed = [p.value for p in line.probes if p.failed]
         axes.plot([f] * len(within), within, "s", mfc="none", color=MOTOR_COLOUR, ms=6)
         axes.plot([f] * len(beyond), beyond, "s", color=MOTOR_COLOUR, ms=6)
+        axes.plot([f] * len(failed), failed, "+", color=FAILED_COLOUR, ms=8)
         if line.simulated is not None:
             axes.plot([f], [line.simulated], "*", color=MOTOR_COLOUR, mec="k", ms=13)
     if motors:

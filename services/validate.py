@@ -76,8 +76,16 @@ class Probe:
     lost: bool
     max_visual_error_deg: float
     refused: str = ""  # the arm could not make this motion
-    failed: str = ""  # the probe could not be run (its worker died): why
+    # The probe measured nothing it claims: its worker died, or its run failed (the run's
+    # reason, services.outcome): why.
+    failed: str = ""
     saturated_share: float = 0.0  # of the motion, a motor limit held the pan back
+
+    @property
+    def observed(self) -> bool:
+        """Whether the probe is an observation of the boundary (kept, lost or saturated):
+        a refused or failed one is none."""
+        return not self.refused and not self.failed
 
 
 @dataclass
@@ -182,6 +190,8 @@ class VirtualProbe:
             run = lab.run(step.params, focal_mm=self.focal_mm, folder=None, name=step.name)
         except MotionRefused as exc:
             return Probe(value, False, 0.0, refused=str(exc))
+        if run.outcome != "completed":  # (its target lost or kept, it is no observation)
+            return Probe(value, False, math.nan, failed=f"the run failed: {run.reason}")
         if math.isnan(motion_s):  # a ramp: its motion, there and back, as planned
             motion_s = run.plan.motion_end_s - run.plan.motion_start_s
         saturated_s = run.timing.pan_saturated_s if run.timing is not None else None
@@ -220,14 +230,15 @@ def search(line: Line, max_probes: int | None = None) -> Search:
     try:
         yield from _search(line, run)
     except _OutOfProbes:
-        kept = max((p.value for p in line.probes if not line.crossed(p) and not p.refused
-                    and not p.failed), default=None)
-        lost = min((p.value for p in line.probes if line.crossed(p)), default=None)
+        kept = max((p.value for p in line.probes if p.observed and not line.crossed(p)),
+                   default=None)
+        lost = min((p.value for p in line.probes if p.observed and line.crossed(p)),
+                   default=None)
         if kept is not None and lost is not None and kept < lost:
             line.simulated = (kept + lost) / 2
         line.note = (f"the probe budget ({max_probes} for this line) ran out"
                      + (f" between {kept:.3g} and {lost:.3g} {line.unit}"
-                        if line.simulated is not None else ""))
+                        if line.simulated is not None else "") + failed_probes(line))
 
 
 def _search(line: Line, run: Callable[[float], Generator[float, Probe, Probe]]) -> Search:
@@ -277,6 +288,18 @@ def _search(line: Line, run: Callable[[float], Generator[float, Probe, Probe]]) 
         line.note = f"kept up to {kept:.3g} {line.unit}, {STEPS[-1]:.0%} of the prediction"
 
 
+def failed_probes(line: Line) -> str:
+    """What a line says of its failed probes, after its explanation ("" when none
+    failed): they are left out of its boundary, kept and lost alike."""
+    failed = [p for p in line.probes if p.failed]
+    if not failed:
+        return ""
+    first = failed[0]
+    return (f"; {len(failed)} probe{'s' if len(failed) > 1 else ''} failed and "
+            f"{'were' if len(failed) > 1 else 'was'} left out (the first, at "
+            f"{first.value:.3g} {line.unit}: {first.failed})")
+
+
 def _probe_text(line: Line, p: Probe) -> str:
     where = line.name
     if p.failed:
@@ -298,16 +321,22 @@ def ramp_error_per_velocity_s_of(line: Line) -> float:
 
 def explain(line: Line, lab: ServiceConfig) -> str:
     """Why the simulated boundary differs from the linear model's, where it does (`lab`:
-    the simulated lab's configuration, its field rate and the matcher's search window)."""
-    half_fov_deg = line.half_fov_deg
+    the simulated lab's configuration, its field rate and the matcher's search window),
+    and which probes failed (failed_probes; a line with no boundary: its note says why)."""
     if line.simulated is None:
         return line.note
+    return _explain(line, lab) + failed_probes(line)
+
+
+def _explain(line: Line, lab: ServiceConfig) -> str:
+    half_fov_deg = line.half_fov_deg
+    assert line.simulated is not None
     difference = line.difference()
     assert difference is not None
     if line.kind == "saturation":
         return _saturation_reason(line, lab, difference)
-    lost = [p for p in line.probes if p.lost]
-    kept = [p for p in line.probes if not p.lost and not p.refused]
+    lost = [p for p in line.probes if p.observed and p.lost]
+    kept = [p for p in line.probes if p.observed and not p.lost]
     peak = max((p.max_visual_error_deg for p in kept), default=0.0)
     in_image = line.simulated / line.predicted_in_image - 1.0
     bound = "the paper's bound" if lab.head.law == "p" else "the predictive law's model"
@@ -370,9 +399,8 @@ def _motor_reason(line: Line, lab: ServiceConfig) -> str | None:
     probes on either side of it held back by a limit for ONSET_SHARE of the motion or more
     (measured: the world counts the steps a limit held the pan back)."""
     assert line.simulated is not None
-    below = [p for p in line.probes if not p.lost and not p.refused and not p.failed
-             and p.value < line.simulated]
-    above = [p for p in line.probes if p.lost and p.value > line.simulated]
+    below = [p for p in line.probes if p.observed and not p.lost and p.value < line.simulated]
+    above = [p for p in line.probes if p.observed and p.lost and p.value > line.simulated]
     if not below or not above:
         return None
     kept, lost = max(below, key=lambda p: p.value), min(above, key=lambda p: p.value)
