@@ -312,19 +312,10 @@ def data_keys(keys: Keys) -> dict[str, str]:
     return {keys.head_record: "the head's record", keys.world_truth: "the world's truth"}
 
 
-def session_problems(info: SessionInfo, keys: Keys, *, closed_as: str = "completed"
-                     ) -> list[Problem]:
-    """Whether the run's session recorded what the run claims, by the recorder's word as
-    it closed it (`info`, the SessionInfo it answered, or read back from the session): it
-    ended as the run closed it (`closed_as`; a recorder that ended it failed itself, a
-    write that failed, lost the rest), and its data streams (data_keys) have no gaps (a
-    message sent that never arrived) and no sequence resets (a sender that restarted, or
-    another sender, in the stream)."""
+def stream_problems(info: SessionInfo, keys: Keys) -> list[Problem]:
+    """Whether a session's data streams (data_keys) are whole: no gaps (a message sent that
+    never arrived), no sequence resets (a sender that restarted, or another sender)."""
     problems = []
-    if info.state != closed_as:
-        why = f": {info.reason}" if info.reason else ""
-        problems.append(Problem("recording", f"the recording failed: session {info.name} "
-                                f"was closed {info.state}{why}"))
     for key, what in data_keys(keys).items():
         gaps, resets = info.gaps.get(key, 0), info.seq_resets.get(key, 0)
         if gaps > 0:
@@ -335,3 +326,19 @@ def session_problems(info: SessionInfo, keys: Keys, *, closed_as: str = "complet
                                     f"{info.name} counted {resets} sequence resets on {key} "
                                     "(a sender that restarted, or a second sender)"))
     return problems
+
+
+def session_problems(info: SessionInfo, keys: Keys, *, closed_as: str = "completed"
+                     ) -> list[Problem]:
+    """Whether the run's session recorded what the run claims, by the recorder's word as
+    it closed it (`info`, the SessionInfo it answered, or read back from the session): it
+    ended as the run closed it (`closed_as`; a recorder that ended it failed itself, a
+    write that failed, lost the rest), and its data streams are whole (stream_problems;
+    the recorder closes a session it was told completed as failed for them, saying them)."""
+    streams = stream_problems(info, keys)
+    problems = []
+    if info.state != closed_as and not (streams and info.reason == describe(streams)):
+        why = f": {info.reason}" if info.reason else ""
+        problems.append(Problem("recording", f"the recording failed: session {info.name} "
+                                f"was closed {info.state}{why}"))
+    return problems + streams

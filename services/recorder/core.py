@@ -20,6 +20,7 @@ import msgspec
 
 from protocol.keys import Keys
 from protocol.messages import SessionInfo
+from services.outcome import describe, stream_problems
 
 MAX_TRACKED_GAP = 10_000  # longer gaps are counted, but not waited for
 # The largest jump counted as lost messages: 10,000 is 17 s of the fastest stream (565 Hz),
@@ -157,5 +158,11 @@ def session_end(info: SessionInfo, book: SessionBook, *, outcome: str, reason: s
     first reason is the true one), how long it lasted, and its book's tallies."""
     if failure is not None:
         outcome, reason = "failed", failure
-    return msgspec.structs.replace(info, state=outcome, reason=reason, duration_s=duration_s,
-                                   **book.tallies())
+    ended = msgspec.structs.replace(info, state=outcome, reason=reason, duration_s=duration_s,
+                                    **book.tallies())
+    # A run told completed whose data streams are not whole did not record what it claims:
+    # the session says so itself (as the run's verdict does: outcome.session_problems).
+    streams = stream_problems(ended, book.keys) if outcome == "completed" else []
+    if streams:
+        ended = msgspec.structs.replace(ended, state="failed", reason=describe(streams))
+    return ended

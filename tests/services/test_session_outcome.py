@@ -101,9 +101,11 @@ def test_a_run_whose_head_record_has_gaps_ends_failed_naming_the_key_and_count(
 
     lab.recorder.accept = lossy  # type: ignore[method-assign]
     result = lab.run(SHORT, focal_mm=24.5, folder=tmp_path, name="lossy")
-    assert result.session is not None and result.session.state == "completed"
+    assert result.session is not None
     assert result.session.gaps == {keys.head_record: 3, keys.vision_error: 3}
-    assert result.outcome == "failed"
-    assert result.reason == (f"the head's record has gaps: session {result.session.name} "
-                             f"misses 3 messages of {keys.head_record}")
+    said = (f"the head's record has gaps: session {result.session.name} misses 3 messages "
+            f"of {keys.head_record}")
+    assert result.outcome == "failed" and result.reason == said
     assert keys.vision_error not in result.reason
+    # The session says so itself, as the run does (read alone, it is not "completed").
+    assert result.session.state == "failed" and result.session.reason == said
