@@ -9,6 +9,8 @@ run, stops the study as it would in one process). A task whose worker died is di
 the local pool runs it once more in a new worker, then gives it up with the reason; a Dask
 scheduler reschedules it itself (its `distributed.scheduler.allowed-failures`) and then
 reports it lost. Either way the task comes back, as a value or as `lost`, never silently.
+A local worker that dies between tasks is replaced when it is next given one, no attempt
+counted.
 """
 
 from __future__ import annotations
@@ -233,12 +235,21 @@ class ProcessPool:
         return len(self._queue) + len(self._ready) + sum(s.task is not None for s in self._slots)
 
     def _start(self) -> None:
-        for slot in self._slots:
-            if slot.task is None and self._queue:
-                task = self._queue.popleft()
-                task.attempts += 1
-                slot.task, slot.future = task, slot.executor.submit(_run_task, task.fn,
-                                                                    task.args)
+        for index, slot in enumerate(self._slots):
+            if slot.task is not None or not self._queue:
+                continue
+            task = self._queue[0]
+            try:
+                future = slot.executor.submit(_run_task, task.fn, task.args)
+            except BrokenProcessPool:
+                # Its worker died while idle (killed, out of memory): no task of its was
+                # lost, so nothing counts against this one, which a new worker takes.
+                slot.executor.shutdown(wait=False, cancel_futures=True)
+                slot = self._slots[index] = self._slot()
+                future = slot.executor.submit(_run_task, task.fn, task.args)
+            self._queue.popleft()
+            task.attempts += 1
+            slot.task, slot.future = task, future
 
     def next_finished(self) -> Finished:
         while not self._ready:

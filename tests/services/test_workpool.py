@@ -100,10 +100,7 @@ def test_a_run_whose_worker_is_killed_is_run_again_then_failed_with_the_reason(
         carry_out(campaign, task, pool=pool, progress=False)
     finally:
         pool.close()
-        # The forkserver and resource tracker this process started for its workers would
-        # last as long as pytest does.
-        multiprocessing.forkserver._forkserver._stop()  # type: ignore[attr-defined]
-        multiprocessing.resource_tracker._resource_tracker._stop()  # type: ignore[attr-defined]
+        _stop_the_pools_helpers()
     states = [(r.state, r.reason) for r in campaign.runs]
     assert states[0] == ("completed", "")
     assert states[1] == ("completed", "")  # killed once, completed in a new worker
@@ -113,6 +110,56 @@ def test_a_run_whose_worker_is_killed_is_run_again_then_failed_with_the_reason(
     assert [r["state"] for r in saved["runs"]] == ["completed", "completed", "failed"]
     assert len(list(campaign.sessions_dir.glob("*.mcap"))) == 2  # the killed runs left none
     assert campaign.timings["lab_s"] > 0  # the runs' timings came back from the workers
+
+
+def notes_its_worker(step: RunStep, folder: str | None) -> Ended:
+    """A campaign's task that only writes the pid of the worker it ran in beside the
+    sessions (a study with no virtual lab to wait for)."""
+    assert folder is not None
+    (Path(folder) / f"{step.name}.pid").write_text(str(os.getpid()))
+    return Ended("completed", "", None)
+
+
+def _stop_the_pools_helpers() -> None:
+    # The forkserver and resource tracker this process started for its workers would
+    # last as long as pytest does.
+    multiprocessing.forkserver._forkserver._stop()  # type: ignore[attr-defined]
+    multiprocessing.resource_tracker._resource_tracker._stop()  # type: ignore[attr-defined]
+
+
+def test_a_worker_that_died_idle_is_replaced_and_the_study_goes_on(tmp_path: Path) -> None:
+    steps = [sinusoid(1.0, period, cycles=3) for period in (1.0, 0.8, 0.6)]
+    campaign = Campaign.open(tmp_path / "c", "idle-death", steps, "virtual")
+    pool = ProcessPool(2)
+
+    def kill_idle(index: int) -> int:
+        idle = pool._slots[index]
+        pid = idle.pid.result(timeout=60)
+        os.kill(pid, signal.SIGKILL)
+        deadline = time.monotonic() + 20
+        # Until the slot's executor has seen its worker die: its next submit would raise.
+        while not idle.executor._broken:
+            assert time.monotonic() < deadline, "the executor never saw its worker die"
+            time.sleep(0.05)
+        return pid
+
+    try:
+        dead = [kill_idle(1)]
+        carry_out(campaign, notes_its_worker, pool=pool, progress=False)
+        # Between tasks again: what the next one is given counts no attempt for the death.
+        dead.append(kill_idle(0))
+        pool.submit("after", os.getpid)
+        after = pool.next_finished()
+        alive = {s.pid.result(timeout=10) for s in pool._slots}
+    finally:
+        pool.close()
+        _stop_the_pools_helpers()
+    assert [(r.state, r.reason) for r in campaign.runs] == [("completed", "")] * 3
+    ran_in = {int((campaign.sessions_dir / f"{s.name}.pid").read_text()) for s in steps}
+    assert dead[0] not in ran_in and len(ran_in) == 2  # the first dead worker's slot: new
+    assert not set(dead) & alive and len(alive) == 2
+    assert (after.tag, after.lost, after.attempts) == ("after", "", 1)
+    assert after.value in alive
 
 
 LONG_PLAN = """
