@@ -276,7 +276,8 @@ def carry_out(campaign: Campaign, task: RunTask, *, pool: WorkPool | None = None
     progress have ended. The tasks record in `record_in` (default: the campaign's
     sessions/), or, `files_back`, in their workers' scratch folders, the files given back
     to sessions/."""
-    folder = None if files_back else str(record_in or campaign.sessions_dir)
+    # Absolute: a worker's working folder may not be this process's (a Dask worker's).
+    folder = None if files_back else str((record_in or campaign.sessions_dir).absolute())
     with PauseAtRunEnd() as pause:
         _carry_out(campaign, task, pool or InProcessPool(), progress, pause, folder)
 

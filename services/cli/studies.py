@@ -215,9 +215,10 @@ def add_commands(sub: Subcommands) -> None:
     campaign.add_argument("--quiet", action="store_true", help="no progress display")
     pool_flags(campaign, "--virtual runs")
     campaign.add_argument("--sessions-dir", metavar="DIR",
-                          help="with --cluster: a folder every worker and this machine see at "
-                               "the same path, where the workers record (default: each session "
-                               "comes back to the campaign's sessions/)")
+                          help="where the --virtual runs record (relative: to this folder; "
+                               "with --cluster, a folder every worker and this machine see at "
+                               "the same path); default: the campaign's sessions/, to which a "
+                               "cluster's workers send each session back")
     renderer_flag(campaign)
     law_flag(campaign, "the head's control law in --virtual runs (the live lab's is its "
                        "[head] law)")
@@ -292,11 +293,9 @@ def pool_flags(parser: argparse.ArgumentParser, what: str) -> None:
 
 
 def pool_problem(args: argparse.Namespace) -> str | None:
-    """What is wrong with --jobs/--cluster/--sessions-dir, if anything."""
+    """What is wrong with --jobs/--cluster, if anything."""
     if args.jobs is not None and args.jobs < 1:
         return f"--jobs must be at least 1, not {args.jobs}"
-    if getattr(args, "sessions_dir", None) and not args.cluster:
-        return "--sessions-dir is for --cluster (local workers record in the campaign folder)"
     if args.cluster:
         try:
             import distributed  # noqa: F401

@@ -113,11 +113,43 @@ def test_a_run_whose_worker_is_killed_is_run_again_then_failed_with_the_reason(
 
 
 def notes_its_worker(step: RunStep, folder: str | None) -> Ended:
-    """A campaign's task that only writes the pid of the worker it ran in beside the
-    sessions (a study with no virtual lab to wait for)."""
+    """A campaign's task that only writes, where it is to record, the pid of the worker it
+    ran in and the folder it was given (a study with no virtual lab to wait for)."""
     assert folder is not None
-    (Path(folder) / f"{step.name}.pid").write_text(str(os.getpid()))
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    (Path(folder) / f"{step.name}.pid").write_text(json.dumps([os.getpid(), folder]))
     return Ended("completed", "", None)
+
+
+def test_a_relative_sessions_dir_is_where_the_workers_record(tmp_path: Path) -> None:
+    plan = tmp_path / "plan.toml"
+    plan.write_text(PLAN)
+    code = str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")  # from another folder
+    done = subprocess.run(
+        [sys.executable, "-m", "services.cli", "campaign", "plan.toml", "--virtual", "--jobs",
+         "2", "--out", "c", "--sessions-dir", "recorded", "--quiet"], cwd=tmp_path,
+        env={**os.environ, "FIXLAB_HOME": str(tmp_path), "PYTHONPATH": code}, text=True,
+        capture_output=True, timeout=240)
+    assert done.returncode == 0, done.stderr
+    recorded = sorted((tmp_path / "recorded").glob("*.mcap"))
+    assert len(recorded) == 3
+    assert not list((tmp_path / "c" / "sessions").glob("*.mcap"))
+    runs = json.loads((tmp_path / "c" / "campaign.json").read_text())["runs"]
+    assert sorted(Path(r["session"]) for r in runs) == recorded  # absolute: opened anywhere
+    assert (tmp_path / "c" / "report" / "results.json").is_file()  # the report found them
+
+
+def test_the_tasks_are_given_the_sessions_folder_as_an_absolute_path(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A worker whose working folder is not this one (a Dask worker's) records where asked.
+    monkeypatch.chdir(tmp_path)
+    steps = [sinusoid(1.0, 1.0, cycles=3)]
+    for out, record_in, where in (("c1", Path("recorded"), tmp_path / "recorded"),
+                                  ("c2", None, tmp_path / "c2" / "sessions")):
+        campaign = Campaign.open(Path(out), "relative", steps, "virtual")
+        carry_out(campaign, notes_its_worker, progress=False, record_in=record_in)
+        _, folder = json.loads((where / f"{steps[0].name}.pid").read_text())
+        assert folder == str(where)
 
 
 def _stop_the_pools_helpers() -> None:
@@ -155,7 +187,8 @@ def test_a_worker_that_died_idle_is_replaced_and_the_study_goes_on(tmp_path: Pat
         pool.close()
         _stop_the_pools_helpers()
     assert [(r.state, r.reason) for r in campaign.runs] == [("completed", "")] * 3
-    ran_in = {int((campaign.sessions_dir / f"{s.name}.pid").read_text()) for s in steps}
+    ran_in = {json.loads((campaign.sessions_dir / f"{s.name}.pid").read_text())[0]
+              for s in steps}
     assert dead[0] not in ran_in and len(ran_in) == 2  # the first dead worker's slot: new
     assert not set(dead) & alive and len(alive) == 2
     assert (after.tag, after.lost, after.attempts) == ("after", "", 1)
