@@ -148,7 +148,9 @@ services:
     profiles: [cluster]
     command: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
     ports:
-      - "127.0.0.1:8786:8786"  # plain TCP: only on the host's loopback
+      # Plain TCP, unauthenticated: on the host's loopback only. Workers on other machines
+      # need it on an address they reach: the host's private-network one (README).
+      - "127.0.0.1:8786:8786"
     environment:
       DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES: "1"
     restart: unless-stopped
