@@ -4,7 +4,7 @@ through a local Dask cluster (a `dask scheduler` and N `dask worker` processes o
 one thread each), and whether both found the same boundaries. Prints figures; asserts
 nothing.
 
-    .venv/bin/python bench/bench_grid.py [--probes 80] [--jobs 2] [--port 18886]
+    .venv/bin/python bench/bench_grid.py [--probes 116] [--jobs 2] [--port 18886]
 """
 
 from __future__ import annotations
@@ -77,7 +77,9 @@ def _await_workers(address: str, workers: int, timeout_s: float = 60.0) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--probes", type=int, default=80, help="the grid's probe budget")
+    parser.add_argument("--probes", type=int, default=116,
+                        help="the grid's probe budget (default 116: the least the P law's "
+                             "grid takes, 2 for each of its 58 lines)")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes, and workers")
     parser.add_argument("--port", type=int, default=18886, help="the Dask scheduler's port")
     args = parser.parse_args()

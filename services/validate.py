@@ -205,6 +205,26 @@ class _OutOfProbes(Exception):
     """The line's share of the probe budget is spent."""
 
 
+LINE_MIN_PROBES = 2  # a boundary needs a probe on each side of it
+
+
+class ProbeBudgetError(ValueError):
+    """A probe budget too small to give every line LINE_MIN_PROBES."""
+
+
+def probe_shares(probes: int, lines: int) -> list[int]:
+    """`probes` split over `lines` lines, as evenly as they go (the first lines get one
+    more), summing to `probes`. ProbeBudgetError when a line would get fewer than
+    LINE_MIN_PROBES."""
+    least = LINE_MIN_PROBES * lines
+    if probes < least:
+        raise ProbeBudgetError(
+            f"--probes {probes} is too few for {lines} lines: each needs at least "
+            f"{LINE_MIN_PROBES} (a probe on each side of its boundary), so at least {least}; "
+            "or fewer lines (--freq-hz, --no-ramps, --no-saturation)")
+    return [probes // lines + (index < probes % lines) for index in range(lines)]
+
+
 def search(line: Line, max_probes: int | None = None) -> Search:
     """Step across the predicted boundary, then bisect between the last kept and the first
     lost probe, in at most `max_probes` probes; `line` gets the probes, the simulated
@@ -525,8 +545,9 @@ def validations(focals_mm: list[float], freqs_hz: list[float], *, ramps: bool,
     boundary (`model`'s, for `config`'s optics), with `probe_at(focal_mm)`'s probes; every
     line's probes run side by side on `pool` (default: one after the other in this process).
     `view`: the field of view's lines; `saturation`: the motor's, at the frequencies where
-    it binds first (saturation_line). `probes`: at most this many in all, shared evenly by
-    the lines (None: as many as each search takes)."""
+    it binds first (saturation_line). `probes`: at most this many in all, split as evenly
+    as the lines allow (probe_shares; None: as many as each search takes); ProbeBudgetError,
+    before any probe runs, when that leaves a line fewer than LINE_MIN_PROBES."""
     pool = pool or InProcessPool()
     found: list[Validation] = []
     searched: list[tuple[Line, Probing, str]] = []  # the line, its probe, its label
@@ -541,8 +562,10 @@ def validations(focals_mm: list[float], freqs_hz: list[float], *, ramps: bool,
         label = f"{focal_mm:g} mm " if len(focals_mm) > 1 else ""
         searched += [(line, probe_at(focal_mm), label) for line in lines
                      if not math.isnan(line.predicted)]
-    share = None if probes is None else max(2, probes // max(1, len(searched)))
-    searches = [search(line, share) for line, _, _ in searched]
+    shares: list[int | None] = ([None] * len(searched) if probes is None or not searched
+                                else list(probe_shares(probes, len(searched))))
+    searches = [search(line, share) for (line, _, _), share in zip(searched, shares,
+                                                                    strict=True)]
     asked: dict[str, tuple[int, float]] = {}  # by task tag: the search and the value
 
     def ask(index: int, value: float) -> None:
@@ -575,14 +598,18 @@ def grid_table(found: list[Validation]) -> str:
     differ where they do."""
     law = found[0].lab.head.law if found else "p"
     motor = f"; pan motor {motor_limits(found[0].lab)}" if found else ""
+    # The line column as wide as its longest name ("0.25 Hz motor"), every row aligned.
+    width = max([len("line"), *(len(line.name) for v in found for line in v.lines)])
     rows = [f"bound validation grid (law {law}{motor}; predictions from "
             f"{found[0].model_source if found else '-'})",
-            "   focal mm  line        predicted         simulated  difference"]
+            f"   focal mm  {'line':<{width}}  {'predicted':>9} {'':5}  {'simulated':>9} "
+            f"{'':5}  difference"]
     for validation in found:
         for line in validation.lines:
             where, simulated, diff_text = line.cells()
-            rows.append(f"   {validation.focal_mm:8g}  {where:<8} {line.predicted:8.3f} "
-                        f"{line.unit:<5}   {simulated} {line.unit:<5} {diff_text:>9}")
+            rows.append(f"   {validation.focal_mm:8g}  {where:<{width}}  {line.predicted:9.3f} "
+                        f"{line.unit:<5}  {simulated.strip():>9} {line.unit:<5}  "
+                        f"{diff_text:>10}")
             diff = line.difference()
             if diff is None or abs(diff) > 0.10:
                 rows.append(f"             {explain(line, validation.lab)}")

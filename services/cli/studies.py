@@ -120,7 +120,14 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 def cmd_validate(args: argparse.Namespace) -> int:
     from services.analysis_service.core import QueryError, parse_model_file
     from services.plans import TABLE2
-    from services.validate import GRID_FREQS_HZ, figure, grid_table, validations, virtual_probe
+    from services.validate import (
+        GRID_FREQS_HZ,
+        ProbeBudgetError,
+        figure,
+        grid_table,
+        validations,
+        virtual_probe,
+    )
 
     try:  # the simulated lab's: its optics, field rate, matcher, motor, law
         config = lab_config(args)
@@ -168,6 +175,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
                     arm_limit_scale=args.arm_limit_scale),
                 pool=pool, quiet=args.quiet, probes=args.probes,
                 saturation=not args.no_saturation)
+    except ProbeBudgetError as exc:  # raised before any probe ran
+        print(f"fixlab validate: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("fixlab validate: interrupted", file=sys.stderr)
         return 130
@@ -238,8 +248,9 @@ def add_commands(sub: Subcommands) -> None:
                        help="every focal length of Table 2 (19.9-100.8 mm), each with its "
                             "lines, one figure per focal length and one summary table")
     check.add_argument("--probes", type=int, metavar="N",
-                       help="at most N probes in all, shared evenly by the lines (default: "
-                            "as many as each line's search takes, about 8)")
+                       help="at most N probes in all, split as evenly as the lines allow; "
+                            "each line needs 2, so N below 2 x lines is refused (default: as "
+                            "many as each line's search takes, about 8)")
     check.add_argument("--no-ramps", action="store_true", help="no constant-velocity line")
     check.add_argument("--no-saturation", action="store_true",
                        help="no motor line (by default, at each frequency where the pan "

@@ -79,8 +79,9 @@ def test_validate_takes_the_simulated_lab_from_config(tmp_path: Path) -> None:
     config = tmp_path / "fast-motor.toml"
     config.write_text(FAST)
     out = tmp_path / "validation"
-    # One probe of the 2 Hz line: enough to see which lines there are and what ran.
-    done = fixlab("validate", "--law", "p", "--freq-hz", "2", "--no-ramps", "--probes", "1",
+    # Two probes of the 2 Hz line (the least a line takes): enough to see which lines there
+    # are and what ran.
+    done = fixlab("validate", "--law", "p", "--freq-hz", "2", "--no-ramps", "--probes", "2",
                   "--jobs", "1", "--config", str(config), "--out", str(out), "--quiet",
                   home=tmp_path, timeout_s=280)
     assert done.returncode == 0, done.stderr
