@@ -217,7 +217,9 @@ def add_commands(sub: Subcommands) -> None:
                        "then identifies the\nsystem and writes report/index.html.")
     campaign.add_argument("plan", help="table1, table2, all, or a plan .toml file")
     campaign.add_argument("--virtual", action="store_true",
-                          help="in virtual time, in this process (no lab needed)")
+                          help="in virtual time, no lab needed: each run in its own virtual "
+                               "lab, in worker processes here (--jobs N, default: the cores; "
+                               "--jobs 1: in this process) or on a Dask --cluster")
     campaign.add_argument("--out", metavar="DIR", help="the campaign folder (default: "
                           "$FIXLAB_HOME/campaigns/<plan>-<live|virtual>; resumes if it exists)")
     campaign.add_argument("--seed", type=int, default=0,
@@ -225,10 +227,10 @@ def add_commands(sub: Subcommands) -> None:
     campaign.add_argument("--quiet", action="store_true", help="no progress display")
     pool_flags(campaign, "--virtual runs")
     campaign.add_argument("--sessions-dir", metavar="DIR",
-                          help="where the --virtual runs record (relative: to this folder; "
-                               "with --cluster, a folder every worker and this machine see at "
-                               "the same path); default: the campaign's sessions/, to which a "
-                               "cluster's workers send each session back")
+                          help="where the --virtual runs record (relative to the current "
+                               "folder; with --cluster, a folder every worker and this machine "
+                               "see at the same path); default: the campaign's sessions/, to "
+                               "which a cluster's workers send each session back")
     renderer_flag(campaign)
     law_flag(campaign, "the head's control law in --virtual runs (the live lab's is its "
                        "[head] law)")
