@@ -22,6 +22,7 @@ import pytest
 import yaml
 
 from services import lab
+from services.recorder.store import read_session
 from tests.conftest import REPO, fixlab
 from tests.services.test_workpool import PLAN, numbers
 
@@ -38,15 +39,21 @@ class Cluster:
     scheduler: subprocess.Popen[bytes]
     workers: list[subprocess.Popen[bytes]]
     logs: Path
+    worker_addresses: list[str]
+    # Each worker's TMPDIR, where a run records before its files go back (a killed
+    # worker's run leaves its unfinished session there).
+    worker_tmp: list[Path]
 
 
-def _start(command: list[str], log: Path, home: Path) -> subprocess.Popen[bytes]:
+def _start(command: list[str], log: Path, home: Path,
+           tmp: Path | None = None) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         command, cwd=REPO, stdout=log.open("wb"), stderr=subprocess.STDOUT,
         start_new_session=True,  # its own group, killed whole
         # The local policy on the cluster: a task whose worker dies is run once more.
         env={**os.environ, "FIXLAB_HOME": str(home),
-             "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1"})
+             "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1",
+             **({"TMPDIR": str(tmp)} if tmp is not None else {})})
 
 
 def _kill(proc: subprocess.Popen[bytes]) -> None:
@@ -68,16 +75,19 @@ def cluster(tmp_path: Path) -> Iterator[Cluster]:
     logs, home = tmp_path / "dask-logs", tmp_path / "worker-home"
     logs.mkdir()
     scratch = tmp_path / "dask-scratch"
+    addresses = [f"tcp://127.0.0.1:{port}" for port in (18790, 18792)]
+    worker_tmp = [tmp_path / f"worker{n}-tmp" for n in (1, 2)]
     started: list[subprocess.Popen[bytes]] = []
     try:
         started.append(_start([DASK, "scheduler", "--host", "127.0.0.1", "--port", "18786",
                                "--no-dashboard"], logs / "scheduler.log", home))
-        for n, port in enumerate((18790, 18792), start=1):
+        for n, (address, tmp) in enumerate(zip(addresses, worker_tmp, strict=True), start=1):
+            tmp.mkdir()
             started.append(_start(
                 [DASK, "worker", SCHEDULER, "--nthreads", "1", "--no-nanny", "--no-dashboard",
-                 "--listen-address", f"tcp://127.0.0.1:{port}", "--name", f"w{n}",
+                 "--listen-address", address, "--name", f"w{n}",
                  "--memory-limit", "0", "--local-directory", str(scratch)],
-                logs / f"worker{n}.log", home))
+                logs / f"worker{n}.log", home, tmp))
         deadline = time.monotonic() + 60
         while True:
             try:
@@ -89,7 +99,7 @@ def cluster(tmp_path: Path) -> Iterator[Cluster]:
                 raise AssertionError("the Dask cluster never had 2 workers: " + "".join(
                     p.read_text() for p in logs.iterdir()))
             time.sleep(0.5)
-        yield Cluster(SCHEDULER, started[0], started[1:], logs)
+        yield Cluster(SCHEDULER, started[0], started[1:], logs, addresses, worker_tmp)
     finally:
         for proc in reversed(started):
             _kill(proc)
@@ -164,13 +174,37 @@ def test_a_validation_on_the_cluster_gives_the_local_boundary(
     assert execution["cluster"] == cluster.address and execution["seed"] == 0
 
 
+# Runs long enough (several seconds each) to be caught running.
 KILL_PLAN = """
 [[run]]
 kind = "sinusoid"
 amplitude_deg = 1.0
 period_s = [1.0, 0.8, 0.6, 0.5]
-cycles = 10
+cycles = 30
 """
+
+
+def _unfinished_sessions(tmp: Path) -> list[Path]:
+    """The sessions a worker's runs are recording (each run in its own scratch folder,
+    removed when the run ends)."""
+    return sorted(tmp.glob("fixlab-run-*/*.mcap"))
+
+
+def _await_a_run_on(cluster: Cluster, worker: int, timeout_s: float = 120.0) -> list[str]:
+    """The tasks the worker holds, once it holds one (Client.processing) and has started
+    recording its run."""
+    import distributed
+
+    dask: Any = distributed  # untyped where this uses it
+    address = cluster.worker_addresses[worker]
+    deadline = time.monotonic() + timeout_s
+    with dask.Client(cluster.address, timeout="10s") as client:
+        while True:
+            held: list[str] = client.processing([address]).get(address, [])
+            if held and _unfinished_sessions(cluster.worker_tmp[worker]):
+                return held
+            assert time.monotonic() < deadline, f"{address} never ran a task"
+            time.sleep(0.1)
 
 
 @pytest.mark.slow  # (minutes: `pytest -m slow`)
@@ -186,20 +220,27 @@ def test_a_worker_killed_mid_plan_leaves_every_run_completed_or_failed_with_a_re
         stderr=subprocess.PIPE)
     try:
         assert proc.stderr is not None
-        said: list[str] = []
-        while not any("[run 2 of 4" in line for line in said):
-            line = proc.stderr.readline()
-            assert line, "".join(said)
-            said.append(line)
-        time.sleep(3.0)  # both workers into a run
+        held = _await_a_run_on(cluster, 0)
         cluster.workers[0].send_signal(signal.SIGKILL)
         _, stderr = proc.communicate(timeout=240)
     finally:
         proc.kill()
-    assert proc.returncode == 0, "".join(said) + stderr
+    assert proc.returncode == 0, stderr
     assert cluster.workers[0].wait(timeout=10) == -signal.SIGKILL
+    # The run it was recording when it died (its scratch folder never cleaned up).
+    unfinished = _unfinished_sessions(cluster.worker_tmp[0])
+    assert len(unfinished) == 1, (held, unfinished)
     runs = json.loads((out / "campaign.json").read_text())["runs"]
     assert len(runs) == 4
     for run in runs:
         assert run["state"] == "completed" or (run["state"] == "failed" and run["reason"]), run
-    assert any(r["state"] == "completed" for r in runs)
+    killed = [r for r in runs if unfinished[0].stem.endswith(r["name"])]
+    assert len(killed) == 1, (unfinished, runs)
+    run = killed[0]
+    if run["state"] == "completed":  # run again, on the other worker: a second recording
+        again = Path(run["session"])
+        assert again.parent == out / "sessions"
+        assert read_session(again).metadata["fixlab.outcome"]["state"] == "completed"
+    else:
+        assert "the cluster lost it" in run["reason"], run
+    assert any(r["state"] == "completed" and r is not run for r in runs)
