@@ -120,7 +120,14 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 def cmd_validate(args: argparse.Namespace) -> int:
     from services.analysis_service.core import QueryError, parse_model_file
     from services.plans import TABLE2
-    from services.validate import GRID_FREQS_HZ, figure, grid_table, validations, virtual_probe
+    from services.validate import (
+        GRID_FREQS_HZ,
+        ProbeBudgetError,
+        figure,
+        grid_table,
+        validations,
+        virtual_probe,
+    )
 
     try:  # the simulated lab's: its optics, field rate, matcher, motor, law
         config = lab_config(args)
@@ -168,6 +175,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
                     arm_limit_scale=args.arm_limit_scale),
                 pool=pool, quiet=args.quiet, probes=args.probes,
                 saturation=not args.no_saturation)
+    except ProbeBudgetError as exc:  # raised before any probe ran
+        print(f"fixlab validate: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("fixlab validate: interrupted", file=sys.stderr)
         return 130
@@ -207,7 +217,9 @@ def add_commands(sub: Subcommands) -> None:
                        "then identifies the\nsystem and writes report/index.html.")
     campaign.add_argument("plan", help="table1, table2, all, or a plan .toml file")
     campaign.add_argument("--virtual", action="store_true",
-                          help="in virtual time, in this process (no lab needed)")
+                          help="in virtual time, no lab needed: each run in its own virtual "
+                               "lab, in worker processes here (--jobs N, default: the cores; "
+                               "--jobs 1: in this process) or on a Dask --cluster")
     campaign.add_argument("--out", metavar="DIR", help="the campaign folder (default: "
                           "$FIXLAB_HOME/campaigns/<plan>-<live|virtual>; resumes if it exists)")
     campaign.add_argument("--seed", type=int, default=0,
@@ -215,9 +227,10 @@ def add_commands(sub: Subcommands) -> None:
     campaign.add_argument("--quiet", action="store_true", help="no progress display")
     pool_flags(campaign, "--virtual runs")
     campaign.add_argument("--sessions-dir", metavar="DIR",
-                          help="with --cluster: a folder every worker and this machine see at "
-                               "the same path, where the workers record (default: each session "
-                               "comes back to the campaign's sessions/)")
+                          help="where the --virtual runs record (relative to the current "
+                               "folder; with --cluster, a folder every worker and this machine "
+                               "see at the same path); default: the campaign's sessions/, to "
+                               "which a cluster's workers send each session back")
     renderer_flag(campaign)
     law_flag(campaign, "the head's control law in --virtual runs (the live lab's is its "
                        "[head] law)")
@@ -237,8 +250,9 @@ def add_commands(sub: Subcommands) -> None:
                        help="every focal length of Table 2 (19.9-100.8 mm), each with its "
                             "lines, one figure per focal length and one summary table")
     check.add_argument("--probes", type=int, metavar="N",
-                       help="at most N probes in all, shared evenly by the lines (default: "
-                            "as many as each line's search takes, about 8)")
+                       help="at most N probes in all, split as evenly as the lines allow; "
+                            "each line needs 2, so N below 2 x lines is refused (default: as "
+                            "many as each line's search takes, about 8)")
     check.add_argument("--no-ramps", action="store_true", help="no constant-velocity line")
     check.add_argument("--no-saturation", action="store_true",
                        help="no motor line (by default, at each frequency where the pan "
@@ -292,11 +306,9 @@ def pool_flags(parser: argparse.ArgumentParser, what: str) -> None:
 
 
 def pool_problem(args: argparse.Namespace) -> str | None:
-    """What is wrong with --jobs/--cluster/--sessions-dir, if anything."""
+    """What is wrong with --jobs/--cluster, if anything."""
     if args.jobs is not None and args.jobs < 1:
         return f"--jobs must be at least 1, not {args.jobs}"
-    if getattr(args, "sessions_dir", None) and not args.cluster:
-        return "--sessions-dir is for --cluster (local workers record in the campaign folder)"
     if args.cluster:
         try:
             import distributed  # noqa: F401
