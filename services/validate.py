@@ -363,7 +363,10 @@ def _explain(line: Line, lab: ServiceConfig) -> str:
     against = (f"{difference:+.0%} against {bound}"
                f"{' (within 10 %)' if abs(difference) <= 0.10 else ''}, {in_image:+.0%} against "
                "K_V E = FOV/2")
-    motor = _motor_reason(line, lab) if difference < -0.10 else None
+    # (a sinusoid's bound in the image is the one it is lost at: short of it by more than
+    # 10 %, the motor may be why, even within 10 % of the paper's conservative bound)
+    short = difference < -0.10 or (line.kind == "sinusoid" and in_image < -0.10)
+    motor = _motor_reason(line, lab) if short else None
     # The P law's ramp is lost at its start whatever the motor: the steady state's text
     # below says so, with the motor's share beside it.
     if motor is not None and not (line.kind == "ramp" and lab.head.law == "p"):

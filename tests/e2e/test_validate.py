@@ -30,9 +30,13 @@ def test_the_sinusoid_bound_holds_within_10_percent_at_24_5_mm(tmp_path: Path) -
     # The target leaves the field where the error in the image, K_V E, reaches FOV/2; the
     # paper's bound compares E itself, and is 1/K_V - 1 = 11 % conservative (explained).
     assert line["predicted_in_image"] == pytest.approx(4.449 / 0.9, abs=1e-3)
-    assert line["simulated"] == pytest.approx(line["predicted_in_image"], rel=0.10)
-    assert line["simulated"] == pytest.approx(line["predicted"], rel=0.15)
-    assert "K_V" in line["explanation"] and "conservative" in line["explanation"]
+    # Here the motor is at its acceleration limit for most of the motion well before the
+    # field of view's bound: held back, the pan lags more than the linear model says, and
+    # the target is lost short of K_V E = FOV/2 (within 10 % of the paper's bound, which is
+    # conservative by 1/K_V - 1): the explanation says it is the motor.
+    assert line["simulated"] == pytest.approx(line["predicted"], rel=0.10)
+    assert line["simulated"] < 0.9 * line["predicted_in_image"]
+    assert "the pan motor's limits bind" in line["explanation"], line["explanation"]
     kept = [p for p in line["probes"] if not p["lost"]]
     lost = [p for p in line["probes"] if p["lost"]]
     assert max(p["value"] for p in kept) < min(p["value"] for p in lost)
