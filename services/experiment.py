@@ -52,12 +52,9 @@ from services.outcome import (
     RunLimits,
     WorldTiming,
     commands_refused,
-    lens_and_law_problems,
+    followed_problems,
     recording_problems,
-    vision_run_problems,
     world_ready_problems,
-    world_run_problems,
-    zoom_problems,
 )
 from services.plans import OpenSession, PlanStep, run_of, run_plan
 from services.run_result import RunError as RunError
@@ -482,15 +479,13 @@ class LiveEngine:
             vision=collector.window(collector.vision_status, began, over,
                                      limits.status_max_age_s))
         self.timing = had
-        observed = (world_run_problems(timing, limits) + vision_run_problems(had, limits)
-                    + collector.problems())
         with collector.lock:
             decisions, fields_mm = list(collector.zoom_status), list(collector.fields_mm)
             head_events = list(collector.head_events)
-        if self.zooming:
-            observed += zoom_problems(decisions, began, over, limits)
-        observed += lens_and_law_problems(fields_mm, head_events, began, over, focal_mm,
-                                          zoomed=self.zooming)
+        observed = followed_problems(
+            world=timing, timing=had, zoom_decisions=decisions if self.zooming else None,
+            fields_mm=fields_mm, head_events=head_events, began_s=began, over_s=over,
+            focal_mm=focal_mm, limits=limits) + collector.problems()
         if self.recording is not None:
             with collector.lock:
                 early = collector.sessions_ended.get(self.recording)

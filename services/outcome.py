@@ -279,6 +279,23 @@ def lens_and_law_problems(fields_mm: Sequence[tuple[float, float]],
     return problems
 
 
+def followed_problems(*, world: WorldTiming | None, timing: SessionTiming,
+                      zoom_decisions: Sequence[tuple[float, ZoomControlStatus]] | None,
+                      fields_mm: Sequence[tuple[float, float]],
+                      head_events: Sequence[tuple[float, HeadEvent]], began_s: float,
+                      over_s: float, focal_mm: float, limits: RunLimits = DEFAULT_LIMITS
+                      ) -> list[Problem]:
+    """What an engine saw of the lab in a motion it followed, judged the same in both: the
+    world's timing and refusals (world_run_problems), vision's skipped fields, the zoom
+    controller's decisions (`zoom_decisions`, None: the run did not zoom), and the lens and
+    the law the motion was seen under; arrivals on the clock of `began_s` and `over_s`."""
+    problems = world_run_problems(world, limits) + vision_run_problems(timing, limits)
+    if zoom_decisions is not None:
+        problems += zoom_problems(zoom_decisions, began_s, over_s, limits)
+    return problems + lens_and_law_problems(fields_mm, head_events, began_s, over_s, focal_mm,
+                                            zoomed=zoom_decisions is not None)
+
+
 def judge(acquired: bool, ended: MotionStatus | None, observed: list[Problem]
           ) -> list[Problem]:
     """The one verdict on a run that went to its end, in either engine: the head's record

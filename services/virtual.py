@@ -52,14 +52,7 @@ from protocol.messages import (
 from services import plans
 from services.bus import Reply, Sample
 from services.head.core import HeadController, HeadLoop
-from services.outcome import (
-    commands_refused,
-    lens_and_law_problems,
-    recording_problems,
-    refusal_problems,
-    vision_run_problems,
-    zoom_problems,
-)
+from services.outcome import WorldTiming, followed_problems, recording_problems
 from services.params import QueryError
 from services.plans import SETTLE_S, Followed, OpenSession, PlanStep, RunStep, run_plan
 from services.realtime import opencv_on_one_thread
@@ -471,19 +464,19 @@ class VirtualLab:
         self._timing = session_timing("virtual", head=(h0, h1), vision=(v0, v1),
                                       world=(w0, w1))
         result = dataclasses.replace(result, timing=self._timing)
-        # (virtual time never falls behind: the world's refusals and the recording are what
-        # the engine checks)
-        observed = refusal_problems(commands_refused(w0, w1)) + vision_run_problems(self._timing)
+        # (the client's clock is the time line's; the world's refusals count from the
+        # motion's request, as live)
+        observed = followed_problems(
+            world=WorldTiming.between(w0, w1), timing=self._timing,
+            zoom_decisions=[(r.received_s, r.message) for r in self._zoom_decisions.all()]
+            if self._zooming else None,
+            fields_mm=self._fields_mm,
+            head_events=[(r.received_s, r.message) for r in self._head_events.all()],
+            began_s=began_s + plan.motion_start_s, over_s=self.scheduler.now_s,
+            focal_mm=focal_mm)
         if self._session is not None:
             observed += recording_problems(self._session, self._ended_early(self._session),
                                            recorder_alive=True)
-        motion_s = (began_s + plan.motion_start_s, self.scheduler.now_s)
-        if self._zooming:  # (the client's clock is the time line's)
-            observed += zoom_problems(
-                [(r.received_s, r.message) for r in self._zoom_decisions.all()], *motion_s)
-        observed += lens_and_law_problems(
-            self._fields_mm, [(r.received_s, r.message) for r in self._head_events.all()],
-            *motion_s, focal_mm, zoomed=self._zooming)
         return Followed(result, self._ended, observed)
 
     def _on_recorder_status(self) -> None:
