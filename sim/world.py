@@ -31,17 +31,19 @@ from sim.scene import (
 )
 
 EXTRAPOLATE_S = 0.02  # 5 setpoints of a 250 Hz stream
-# An arc setpoint may ask each joint to go at most as far as it turns in this time at its
-# speed limit (and to change its velocity by its acceleration limit times this), from where
-# its drive is now. The drives' PD response takes ~50 ms (damping / stiffness), so a step
-# this size moves no joint faster than its limit; it also covers a 250 Hz stream arriving
-# bunched by up to the world loop's own catch-up bound (50 ms).
+# Each joint's arc setpoints may step from where its drive is now, and change its velocity
+# from the last setpoint's, by what its speed (acceleration) limit allows over the time since
+# the last accepted setpoint (on the runner's clock), with a burst of at most this much of it:
+# a budget per joint, refilled at the limit and spent by each accepted setpoint, so that a
+# stream cannot go beyond the limit by more than the burst however long it lasts. The
+# drives' PD response takes ~50 ms (damping / stiffness), so a burst this size moves no joint
+# faster than its limit; it also covers a 250 Hz stream arriving bunched by up to the world
+# loop's own catch-up bound (50 ms).
 ARC_SLACK_S = 0.05
-# A setpoint may be as far from the drive as the joints turn in ARC_SLACK_S plus the time
-# since the last accepted one (on the runner's clock), up to this: a stream the world fell
-# behind on (a stall, a loaded machine) is taken up again, and the drive's slew limit moves
-# the arm there within its rates. Beyond it the stream is taken as new, and must start where
-# the arm is.
+# A stream the world fell behind on (a stall, a loaded machine) has the time since its last
+# accepted setpoint, up to this, at its joints' limits on top of the burst: it is taken up
+# again, and the drive's slew limit moves the arm there within its rates. Beyond it the
+# stream is taken as new (the budgets full), and must start where the arm is.
 ARC_CATCH_UP_S = 5.0
 MAX_ARC_DEG = 180.0
 MAX_ARC_VELOCITY_DPS = 1000.0  # beyond this a setpoint's velocity is absurd, whatever the arm
@@ -135,6 +137,15 @@ class SimWorld:
         self._speed_rad_s = np.radians(JOINT_SPEED_LIMITS_DPS) * s.arm_limit_scale
         self._accel_rad_s2 = np.radians(JOINT_ACCEL_LIMITS_DPS2) * s.arm_limit_scale**2
         self._arc_set_s = 0.0
+        # The arc setpoints' budgets (check_arc_rates): each joint's step (rad), then each
+        # one's velocity change (rad/s), in one array (one numpy operation for both, at
+        # 250 Hz): refilled at these rates, at most the burst; what a setpoint that passed
+        # the check would leave of them.
+        self._arc_rates = np.concatenate((self._speed_rad_s, self._accel_rad_s2))
+        self._arc_burst = self._arc_rates * ARC_SLACK_S
+        self._arc_budget = self._arc_burst
+        self._arc_checked: tuple[ArcGoal, FloatArray] | None = None
+        self._speed_allowed_rad_s = self._speed_rad_s * VELOCITY_TOLERANCE
         self._q_drive = self._arc_q.copy()  # where the target arm's drives are sent now
         self._pending_field: Field | None = None
 
@@ -216,36 +227,52 @@ class SimWorld:
     def check_arc_rates(self, goal: ArcGoal, since_accepted_s: float = 0.0) -> None:
         """CommandRefused if the setpoint asks a joint for more than the arm's limits
         (sim/puma560.py, times arm_limit_scale): a velocity beyond its speed limit, or a step
-        from where the drive is now beyond what it turns in ARC_SLACK_S (at its speed limit;
-        its velocity, from the last setpoint's, by its acceleration limit), plus
-        `since_accepted_s` (the runner's time since the last setpoint it accepted, up to
-        ARC_CATCH_UP_S) at those limits."""
+        from where the drive is now (its velocity change from the last setpoint's) beyond the
+        joint's budget: its speed (acceleration) limit times `since_accepted_s` (the runner's
+        time since the last setpoint it accepted) on top of what the setpoints before left
+        of an ARC_SLACK_S burst, and at most the burst plus `since_accepted_s` (beyond
+        ARC_CATCH_UP_S: the burst alone). A setpoint that passes spends the budgets when it
+        is driven (drive_arc)."""
         q_now, _ = self.drive_target()
         qd_now = self._arc_qd  # the last setpoint's (a stream held back stops the drive)
-        slack_s = ARC_SLACK_S + (since_accepted_s if since_accepted_s <= ARC_CATCH_UP_S
-                                 else 0.0)
-        checks = (
-            (np.abs(goal.qd), self._speed_rad_s * VELOCITY_TOLERANCE, "a velocity of",
-             "deg/s", "its speed limit {limit:.4g} deg/s ({velocity:.6g} deg/s of arc asked)"),
-            (np.abs(goal.q - q_now), self._speed_rad_s * slack_s, "a step of", "deg",
-             "the {limit:.3g} deg it turns in {slack_ms:.0f} ms"),
-            (np.abs(goal.qd - qd_now), self._accel_rad_s2 * slack_s,
-             "a velocity change of", "deg/s",
-             "the {limit:.4g} deg/s its acceleration limit allows in {slack_ms:.0f} ms"),
-        )
-        for asked, limit, what, unit, beyond in checks:
-            over = asked / limit
-            if over.max() > 1.0:  # (the message only then: this runs at 250 Hz)
-                joint = int(over.argmax())
-                raise CommandRefused(
-                    f"arc setpoint {goal.arc_deg:.6g} deg at {goal.radius_m:.6g} m refused: "
-                    f"joint {joint + 1} would need {what} "
-                    f"{math.degrees(asked[joint]):.4g} {unit}, beyond "
-                    + beyond.format(limit=math.degrees(limit[joint]),
-                                    velocity=goal.velocity_dps, slack_ms=slack_s * 1e3))
+        asked = np.abs(np.concatenate((goal.q - q_now, goal.qd - qd_now)))
+        if since_accepted_s > ARC_CATCH_UP_S:
+            allowed = self._arc_burst
+        else:  # what is left, refilled since at the limits: at most the burst plus that
+            allowed = (np.minimum(self._arc_burst, self._arc_budget)
+                       + self._arc_rates * max(0.0, since_accepted_s))
+        velocity = np.abs(goal.qd)
+        if (velocity > self._speed_allowed_rad_s).any():  # (the message only then: 250 Hz)
+            joint = int((velocity / self._speed_allowed_rad_s).argmax())
+            raise CommandRefused(
+                f"{self._refused_arc(goal, joint)} a velocity of "
+                f"{math.degrees(abs(goal.qd[joint])):.4g} deg/s, beyond its speed limit "
+                f"{math.degrees(self._speed_rad_s[joint]):.4g} deg/s ({goal.velocity_dps:.6g} "
+                "deg/s of arc asked)")
+        if (asked > allowed).any():  # (a budget spent to the last bit is 0: no ratio)
+            i = int((asked - allowed).argmax() if (allowed <= 0).any() else
+                    (asked / allowed).argmax())
+            joint, step = i % 6, i < 6
+            what, unit, limit = (("a step of", "deg", "speed") if step
+                                 else ("a velocity change of", "deg/s", "acceleration"))
+            raise CommandRefused(
+                f"{self._refused_arc(goal, joint)} {what} {math.degrees(asked[i]):.4g} {unit}, "
+                f"beyond the {math.degrees(allowed[i]):.4g} {unit} its {limit} limit allows it "
+                f"now (with at most a {ARC_SLACK_S * 1e3:.0f} ms burst beyond the limit)")
+        self._arc_checked = (goal, allowed - asked)
+
+    @staticmethod
+    def _refused_arc(goal: ArcGoal, joint: int) -> str:
+        return (f"arc setpoint {goal.arc_deg:.6g} deg at {goal.radius_m:.6g} m refused: joint "
+                f"{joint + 1} would need")
 
     def drive_arc(self, goal: ArcGoal) -> None:
-        """Hold the target arm's drives on a solved setpoint, moving on at its velocity."""
+        """Hold the target arm's drives on a solved setpoint, moving on at its velocity
+        (one that check_arc_rates passed spends the joints' budgets)."""
+        checked = self._arc_checked
+        if checked is not None and checked[0] is goal:
+            self._arc_budget = checked[1]
+        self._arc_checked = None
         self._dq_per_deg = goal.dq_per_deg
         self._arc_qd = goal.qd
         self._arc_q, self._arc_deg, self._arc_radius_m = goal.q, goal.arc_deg, goal.radius_m

@@ -3,6 +3,7 @@ arc setpoints, pan and zoom commands, and how it reports refusals, stepped by ha
 
 import itertools
 import math
+from collections.abc import Callable
 
 import msgspec
 import pytest
@@ -219,3 +220,89 @@ def test_a_jump_after_the_stream_stopped_is_still_refused(world: SimWorld) -> No
     world.step(render_inline=False)
     said = intake.apply(zooms=[], arcs=[arc(15.0)], pans=[], now_s=100.0)
     assert any("15 deg" in d and "refused" in d for _, d in said), said
+
+
+def arc_limits(world: SimWorld) -> tuple[float, float]:
+    """The arc's speed (deg/s) and acceleration (deg/s^2) that no joint exceeds at 0 deg."""
+    per_deg = abs(world._dq_per_deg)
+    return (float(min(world._speed_rad_s / per_deg)),
+            float(min(world._accel_rad_s2 / per_deg)))
+
+
+def refusal_times(world: SimWorld, intake: CommandIntake,
+                  setpoint: Callable[[float], ArcSetpoint], duration_s: float) -> list[float]:
+    """Stream `setpoint(t)` at 250 Hz (each taken at the first physics step after it is
+    due); when the world refused one."""
+    refused_at, sent = [], 0
+    while world.time_s < duration_s:
+        due = [setpoint(i * 0.004) for i in range(sent, int(world.time_s / 0.004) + 1)]
+        sent += len(due)
+        before = intake.refused["arc"]
+        intake.apply(zooms=[], arcs=due, pans=[], now_s=world.time_s)
+        if intake.refused["arc"] > before:
+            refused_at.append(world.time_s)
+        world.step(render_inline=False)
+    return refused_at
+
+
+def triangle(t_s: float, peak: float, slope: float) -> tuple[float, float]:
+    """A triangle wave between +-peak at +-slope a second (starting at 0, rising): its
+    value and its integral."""
+    period_s = 4 * peak / slope
+    phase_s = t_s % period_s
+    value = (slope * phase_s if phase_s < period_s / 4
+             else 2 * peak - slope * phase_s if phase_s < 3 * period_s / 4
+             else slope * phase_s - 4 * peak)
+    # (the integral over whole periods is 0; within one, that of the linear pieces)
+    q1, q3 = period_s / 4, 3 * period_s / 4
+    if phase_s < q1:
+        area = slope * phase_s**2 / 2
+    elif phase_s < q3:
+        area = slope * q1**2 / 2 + (2 * peak * (phase_s - q1)
+                                    - slope * (phase_s**2 - q1**2) / 2)
+    else:
+        area = slope * (q1**2 + phase_s**2 - q3**2) / 2 - 4 * peak * (phase_s - q3)
+    return value, area
+
+
+@pytest.mark.parametrize("times_the_limit", [3.0, 0.9])
+def test_a_stream_asking_more_acceleration_than_the_arm_is_refused_after_its_burst(
+        world: SimWorld, times_the_limit: float) -> None:
+    """A 250 Hz stream whose arc velocity swings +-10 deg/s at 3x the joints' acceleration
+    limit: each setpoint's change is within the 50 ms burst (before: none was refused), but
+    the stream outruns the budget the limit refills within ~25 ms, and is refused from
+    then on but for the setpoints that come back to what the arm was last sent. At 0.9x,
+    none is."""
+    world, intake = fresh(world)
+    _, accel_dps2 = arc_limits(world)
+
+    def setpoint(t_s: float) -> ArcSetpoint:
+        velocity_dps, arc_deg = triangle(t_s, 10.0, times_the_limit * accel_dps2)
+        return arc(arc_deg, velocity_dps)
+
+    refused_at = refusal_times(world, intake, setpoint, 1.0)
+    if times_the_limit < 1.0:
+        assert refused_at == []
+    else:
+        assert 0.015 < refused_at[0] < 0.04  # the burst: 50 ms of the limit, spent at 2x
+        assert intake.refused["arc"] > 125  # of the 250
+
+
+@pytest.mark.parametrize("times_the_limit", [3.0, 0.9])
+def test_a_stream_of_steps_faster_than_the_arm_is_refused_after_its_burst(
+        world: SimWorld, times_the_limit: float) -> None:
+    """A 250 Hz stream that moves the arc +-2 deg at 3x the joints' speed limit with no
+    velocity said (each setpoint a step from where the drive is, within the 50 ms burst:
+    before, none was refused) is refused after ~25 ms; at 0.9x it is followed."""
+    world, intake = fresh(world)
+    speed_dps, _ = arc_limits(world)
+
+    def setpoint(t_s: float) -> ArcSetpoint:
+        return arc(triangle(t_s, 2.0, times_the_limit * speed_dps)[0], 0.0)
+
+    refused_at = refusal_times(world, intake, setpoint, 1.0)
+    if times_the_limit < 1.0:
+        assert refused_at == []
+    else:
+        assert 0.015 < refused_at[0] < 0.04
+        assert intake.refused["arc"] > 125
