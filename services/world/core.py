@@ -119,18 +119,23 @@ class WorldLoop:
             detail=detail))
 
 
-# The world takes one command of a kind per physics step (the head sends one pan command a
-# step, the robot one setpoint every 2.3 steps), from one sender:
+# The world takes one pan command and one arc setpoint per physics step (the head sends one
+# pan command a step, the robot one setpoint every 2.3 steps), and one zoom per field (the
+# lens moves toward its newest goal between fields, so more are never carried out; the lab's
+# zoom controller asks the head for at most one every 0.1 s, a run's plan one at its start),
+# each kind from one sender:
 # - a second sender is a flood (FLOOD_REGRESSIONS sequence numbers that go back within
 #   FLOOD_REGRESSION_S: one sender's stream arrives in order, a restarted one goes back
-#   once): its kind is refused, and the pan held at rest, until it has stopped;
-# - beyond one a step on average the excess is refused (the last valid command held): a
-#   token bucket on the runner's clock refills at FLOOD_RATE_SHARE x the physics rate (a
-#   margin for the senders' clocks) and holds FLOOD_BURST_S of steps, so a stream bunched
-#   by a stalled sender, router or world loop (stalls of 100-300 ms are seen on a loaded
-#   machine) is taken, and a world behind real time does not refuse the head's own stream.
+#   once): its kind is refused, and the pan held at rest (the lens where it is), until it
+#   has stopped;
+# - beyond that rate on average the excess is refused (the last valid command held): a
+#   token bucket on the runner's clock refills at FLOOD_RATE_SHARE x the rate (a margin for
+#   the senders' clocks) and holds FLOOD_BURST_S of it, so a stream bunched by a stalled
+#   sender, router or world loop (stalls of 100-300 ms are seen on a loaded machine) is
+#   taken, and a world behind real time does not refuse the head's own stream.
 FLOOD_RATE_SHARE = 1.1
 FLOOD_BURST_S = 0.5
+ZOOM_RATE_HZ = 60.0  # one a field at the paper's 59.94 Hz
 FLOOD_REGRESSIONS = 3
 FLOOD_REGRESSION_S = 1.0
 # Stamps are seconds on a service's clock; beyond this they are absurd (31,700 years).
@@ -139,11 +144,13 @@ MAX_SEQ = 2**53  # beyond this a sequence number no longer survives a JSON reade
 
 
 class _RateGate:
-    """Watches one kind of command as it arrives, and says when it is a flood."""
+    """Watches one kind of command as it arrives, and says when it is a flood: one a
+    `per` (`rate_hz`) is what the world takes."""
 
-    def __init__(self, step_s: float) -> None:
-        self.rate_hz = FLOOD_RATE_SHARE / step_s
-        self.burst = FLOOD_BURST_S / step_s
+    def __init__(self, rate_hz: float, per: str) -> None:
+        self.per = f"one a {per} ({rate_hz:.0f} Hz)"
+        self.rate_hz = FLOOD_RATE_SHARE * rate_hz
+        self.burst = FLOOD_BURST_S * rate_hz
         self.tokens = self.burst
         self.flooded = False
         self.why = ""
@@ -215,7 +222,8 @@ class CommandIntake:
     world holds it until the next), so only it is applied. A command is refused, and the
     last valid one held, when a field is absurd, when it is beyond the lens, the arm's joint
     rates (SimWorld.check_arc_rates) or the pan motor's speed, or when its kind comes faster
-    than the world takes it: a flood of pan commands holds the pan at rest while it lasts.
+    than the world takes it or from a second sender: a flood of pan (zoom) commands holds
+    the pan at rest (the lens where it is) while it lasts.
     Refusals are reported with a rate limit: the first few per second of each kind, then a
     count. `now_s` is the runner's clock (the monotonic clock live, the time line in the
     virtual runner): the rates are counted on it."""
@@ -223,7 +231,10 @@ class CommandIntake:
     def __init__(self, world: SteppedBackend) -> None:
         self.world = world
         self.refused: Counter[str] = Counter()  # every refused command by kind, reported or not
-        self._gates = {"pan": _RateGate(world.dt_s), "arc": _RateGate(world.dt_s)}
+        step_hz = 1 / world.dt_s
+        self._gates = {"pan": _RateGate(step_hz, "physics step"),
+                       "arc": _RateGate(step_hz, "physics step"),
+                       "zoom": _RateGate(ZOOM_RATE_HZ, "field")}
         self._throttle = Throttle(first=3, interval_s=1.0)
         self._events: list[tuple[str, str]] = []
         self._now_s = 0.0
@@ -234,10 +245,14 @@ class CommandIntake:
         """Apply this step's commands; (kind, detail) events to report."""
         world = self.world
         self._now_s = now_s
-        for zoom in zooms:
-            self._attempt("zoom", zoom, partial(world.set_zoom, zoom.focal_mm))
-        # (the flood gates count every step, so both are asked before either is used)
-        arcs_gate, pans_gate = self._gate("arc", arcs), self._gate("pan", pans)
+        # (the flood gates count every step, so all are asked before any is used)
+        zooms_gate, arcs_gate = self._gate("zoom", zooms), self._gate("arc", arcs)
+        pans_gate = self._gate("pan", pans)
+        if zooms_gate == "flood":
+            world.set_zoom(world.focal_mm)  # the lens held where it is
+        elif not zooms_gate:
+            for zoom in zooms:
+                self._attempt("zoom", zoom, partial(world.set_zoom, zoom.focal_mm))
         if arcs and not arcs_gate:
             arc = arcs[-1]
 
@@ -260,7 +275,8 @@ class CommandIntake:
 
     def _gate(self, kind: str, commands: Sequence[Message]) -> str:
         """"" to take the newest of these commands; "excess" (refused: more than the world
-        takes) or "flood" (refused: a second sender, the pan held at rest)."""
+        takes) or "flood" (refused: a second sender, the pan held at rest, the lens where
+        it is)."""
         gate = self._gates[kind]
         was = gate.flooded
         if not gate.offer(commands, self._now_s):
@@ -268,14 +284,15 @@ class CommandIntake:
                 self._events.append(("resumed", f"{kind} commands back to one sender"))
             if gate.over_rate and commands:  # refused, the last valid one held
                 self.refused[kind] += len(commands)
-                self._refusal(kind, f"{len(commands)} {kind} commands refused: more than one "
-                                    f"a physics step ({1 / self.world.dt_s:.0f} Hz) on average, "
-                                    f"beyond a {FLOOD_BURST_S:g} s burst")
+                self._refusal(kind, f"{len(commands)} {kind} commands refused: more than "
+                                    f"{gate.per} on average, beyond a {FLOOD_BURST_S:g} s "
+                                    "burst")
                 return "excess"
             return ""
         self.refused[kind] += len(commands)
         if not was:
-            held = " and holding the pan at rest" if kind == "pan" else ""
+            held = {"pan": " and holding the pan at rest",
+                    "zoom": " and holding the lens where it is"}.get(kind, "")
             self._events.append(("refused", f"{kind} commands arriving from more than one "
                                             "sender (their sequence numbers interleave): "
                                             f"refusing them{held} while it lasts"))

@@ -3,7 +3,7 @@ arc setpoints, pan and zoom commands, and how it reports refusals, stepped by ha
 
 import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import msgspec
 import pytest
@@ -306,3 +306,79 @@ def test_a_stream_of_steps_faster_than_the_arm_is_refused_after_its_burst(
     else:
         assert 0.015 < refused_at[0] < 0.04
         assert intake.refused["arc"] > 125
+
+
+def zoom_steps(world: SimWorld, intake: CommandIntake, duration_s: float,
+               zooms: Callable[[int], list[ZoomCommand]], *, real_time_factor: float = 1.0
+               ) -> list[tuple[str, str]]:
+    """Step for `duration_s` of world time with `zooms(step)` each step; the runner's clock
+    runs at world time over `real_time_factor`."""
+    said = []
+    for i in range(round(duration_s / world.dt_s)):
+        said += intake.apply(zooms=zooms(i), arcs=[], pans=[],
+                             now_s=world.time_s / real_time_factor)
+        world.step(render_inline=False)
+    return said
+
+
+def labs_zooms(seq: Iterator[int], every: int = 57, focal_mm: float = 40.0
+               ) -> Callable[[int], list[ZoomCommand]]:
+    """The zoom controller's through the head: one every `every` steps (57: its 0.1 s)."""
+    return lambda i: ([ZoomCommand(stamp_s=1.0, seq=next(seq), focal_mm=focal_mm)]
+                      if i % every == 0 else [])
+
+
+def test_the_labs_own_zooms_are_taken_bunched_restarted_or_on_a_slow_world(
+        world: SimWorld) -> None:
+    world, intake = fresh(world)
+    head = itertools.count()
+    said = zoom_steps(world, intake, 2.0, labs_zooms(head, focal_mm=30.0))
+    # a 300 ms stall of the head or the router: its three zooms and a plan's at once
+    said += zoom_steps(world, intake, 0.3, lambda i: [])
+    said += zoom_steps(world, intake, world.dt_s, lambda i: [
+        ZoomCommand(stamp_s=1.0, seq=next(head), focal_mm=30.0) for _ in range(4)])
+    # the head restarted (its sequence numbers from 0 again), on a world at half real time
+    said += zoom_steps(world, intake, 2.0, labs_zooms(itertools.count()),
+                       real_time_factor=0.5)
+    # a run's plan zooms at its start, with the zoom controller's first decision
+    plan = [ZoomCommand(stamp_s=1.0, seq=next(head), focal_mm=60.0)]
+    controller = labs_zooms(head, focal_mm=60.0)
+    said += zoom_steps(world, intake, 2.0, lambda i: (plan if i == 0 else []) + controller(i))
+    assert [s for s in said if s[0] == "refused"] == [] and intake.refused["zoom"] == 0
+    assert world.focal_mm == 60.0
+
+
+def test_a_second_senders_zooms_are_refused_and_the_lens_held_where_it_is(
+        world: SimWorld) -> None:
+    """The head's zooms (the zoom controller's, at 40 mm) and a forger's at 100 mm every
+    physics step, numbered its own way: the forger's excess is refused at once, the flood
+    within 0.3 s (three of the head's among them), and the lens stops where it was."""
+    world, intake = fresh(world)
+    head, forger = itertools.count(), itertools.count(10**6)
+    lab = labs_zooms(head)
+
+    def both(i: int) -> list[ZoomCommand]:
+        return [*lab(i), ZoomCommand(stamp_s=1.0, seq=next(forger), focal_mm=100.0)]
+
+    said = zoom_steps(world, intake, 0.5, both)
+    held_mm = world.focal_mm
+    said += zoom_steps(world, intake, 1.5, both)
+    refusals = [detail for kind, detail in said if kind == "refused"]
+    assert "more than one a field (60 Hz)" in refusals[0]
+    flood = [d for d in refusals if "more than one sender" in d]
+    assert len(flood) == 1 and "holding the lens where it is" in flood[0]
+    assert world.focal_mm == held_mm < 60.0  # the forger's 100 mm never reached
+    assert intake.refused["zoom"] > 1000  # of the 1130 forged and the 20 of the head
+    # When the flood ends the head's zooms are taken again.
+    said = zoom_steps(world, intake, 1.5, lab)
+    assert ("resumed", "zoom commands back to one sender") in said
+    assert world.focal_mm == 40.0
+
+
+def test_one_sender_beyond_one_zoom_a_field_has_the_excess_refused(world: SimWorld) -> None:
+    world, intake = fresh(world)
+    said = zoom_steps(world, intake, 1.0, labs_zooms(itertools.count(), every=1))
+    refusals = [detail for kind, detail in said if kind == "refused"]
+    assert refusals and "more than one a field" in refusals[0]
+    assert intake.refused["zoom"] > 400 and set(intake.refused) == {"zoom"}  # of 565
+    assert not any("more than one sender" in detail for detail in refusals)
