@@ -127,7 +127,8 @@ class _TimedRecorder(SessionRecorder):
 class VirtualLab:
     """The whole lab in one process: each service's loop (its core's step, over a
     VirtualBus) scheduled at its rate on its own clock. `carry_out` interprets a run's plan
-    (services.plans) as `fixlab run` does over Zenoh."""
+    (services.plans) as `fixlab run` does over Zenoh. `arm_limit_scale` multiplies the
+    configuration's world.arm_limit_scale, for the world and the robot alike."""
 
     def __init__(self, config: ServiceConfig, *, timing: VirtualTiming | None = None,
                  clocks: Mapping[str, tuple[float, float]] = CLOCKS,
@@ -148,7 +149,7 @@ class VirtualLab:
         self._build_world(arm_limit_scale, renderer)
         self._build_vision()
         self._build_head()
-        self._build_robot(arm_limit_scale)
+        self._build_robot()
         self._build_zoom_controller()
         # What the engine itself watches, as `fixlab run` does (on the time line's clock).
         self._client = self.network.endpoint(ServiceClock(source=lambda: sched.now_s))
@@ -260,11 +261,13 @@ class VirtualLab:
         self.scheduler.every(clock.source_elapsed(1.0 / self.config.head.rate_hz),
                              self.timing.head_phase_s, cycle)
 
-    def _build_robot(self, limit_scale: float) -> None:
+    def _build_robot(self) -> None:
         scene = FixationScene()  # the robot's own kinematic model, for its IK
         clock = self.clocks["target-robot"]
+        # The arm the world carries (world.arm_limit_scale, here times the lab's own
+        # arm_limit_scale), as the live robot plans with the one its world enforces.
         self.robot = RobotCore(lambda arc, radius, q0: scene.solve_arc(
-            arc, radius, initial_q=q0), limit_scale=limit_scale)
+            arc, radius, initial_q=q0), limit_scale=self.world.arm_limit_scale)
         self.robot_loop = loop = RobotLoop(self.network.endpoint(clock), self.keys,
                                            self.robot, clock.now_s)
         self.scheduler.every(clock.source_elapsed(1.0 / CONTROL_RATE_HZ),

@@ -4,16 +4,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
 from analysis.identify import fit_plant_path
 from protocol.codec import decode
+from protocol.config import load_config
 from protocol.messages import FixationModel, HeadRecord, VisionError
 from services.recorder.store import read_session
+from services.target_robot.core import MotionRefused, RobotCore
 from services.virtual import VirtualLab, VirtualTiming
 from services.virtual_bus import Scheduler
-from sim.scene import PHYSICS_RATE_HZ
+from sim.scene import PHYSICS_RATE_HZ, FixationScene
 
 SHORT = {"kind": "sinusoid", "amplitude_deg": "1.0", "period_s": "1.0", "cycles": "2"}
 
@@ -74,3 +77,23 @@ def test_the_plant_path_measured_from_the_head_record_is_the_modelled_one(tmp_pa
     assert fit.residual_rms_deg < 0.02 * fit.signal_rms_deg
     with pytest.raises(ValueError, match="too short"):
         fit_plant_path("short", t[:300], increments[:300], pan[:300], guess=FixationModel())
+
+
+def test_the_virtual_robot_plans_for_the_arm_the_world_enforces() -> None:
+    """The world checks setpoints against world.arm_limit_scale times the lab's
+    arm_limit_scale (here 0.25 x 2: an arm at half the Puma's rates); the robot plans for
+    the same arm (as the live one plans for the world's), so it refuses up front a motion
+    only the Puma can do. Before, it planned for the lab's 2x alone, and streamed what the
+    world refused."""
+    config = load_config(None)
+    config = msgspec.structs.replace(config, world=msgspec.structs.replace(
+        config.world, arm_limit_scale=0.25))
+    lab = VirtualLab(config, arm_limit_scale=2.0)
+    assert lab.robot.limit_scale == lab.world.arm_limit_scale == 0.5
+    # The paper's fastest sinusoid: within the Puma's joint rates, beyond half of them.
+    fastest = {"kind": "sinusoid", "amplitude_deg": "0.5", "period_s": "0.3"}
+    scene = FixationScene()
+    puma = RobotCore(lambda arc, radius, q0: scene.solve_arc(arc, radius, initial_q=q0))
+    puma.start(fastest)
+    with pytest.raises(MotionRefused, match="too much"):
+        lab.robot.start(fastest)
