@@ -139,13 +139,9 @@ class SimWorld:
         self._arc_set_s = 0.0
         # The arc setpoints' budgets (check_arc_rates): each joint's step (rad), then each
         # one's velocity change (rad/s), in one array (one numpy operation for both, at
-        # 250 Hz): refilled at these rates, at most the burst; what a setpoint that passed
-        # the check would leave of them.
-        self._arc_rates = np.concatenate((self._speed_rad_s, self._accel_rad_s2))
-        self._arc_burst = self._arc_rates * ARC_SLACK_S
-        self._arc_budget = self._arc_burst
+        # 250 Hz); and what a setpoint that passed the check would leave of them.
+        self._arc_budget = np.concatenate((self._speed_rad_s, self._accel_rad_s2)) * ARC_SLACK_S
         self._arc_checked: tuple[ArcGoal, FloatArray] | None = None
-        self._speed_allowed_rad_s = self._speed_rad_s * VELOCITY_TOLERANCE
         self._q_drive = self._arc_q.copy()  # where the target arm's drives are sent now
         self._pending_field: Field | None = None
 
@@ -236,14 +232,18 @@ class SimWorld:
         q_now, _ = self.drive_target()
         qd_now = self._arc_qd  # the last setpoint's (a stream held back stops the drive)
         asked = np.abs(np.concatenate((goal.q - q_now, goal.qd - qd_now)))
+        # (the limits read at each setpoint, as the drives' slew reads them: an arm whose
+        # limits change after the world is built is checked at the new ones)
+        rates = np.concatenate((self._speed_rad_s, self._accel_rad_s2))
+        burst = rates * ARC_SLACK_S
         if since_accepted_s > ARC_CATCH_UP_S:
-            allowed = self._arc_burst
+            allowed = burst
         else:  # what is left, refilled since at the limits: at most the burst plus that
-            allowed = (np.minimum(self._arc_burst, self._arc_budget)
-                       + self._arc_rates * max(0.0, since_accepted_s))
-        velocity = np.abs(goal.qd)
-        if (velocity > self._speed_allowed_rad_s).any():  # (the message only then: 250 Hz)
-            joint = int((velocity / self._speed_allowed_rad_s).argmax())
+            allowed = (np.minimum(burst, self._arc_budget)
+                       + rates * max(0.0, since_accepted_s))
+        velocity, speed_allowed = np.abs(goal.qd), self._speed_rad_s * VELOCITY_TOLERANCE
+        if (velocity > speed_allowed).any():  # (the message only then: this runs at 250 Hz)
+            joint = int((velocity / speed_allowed).argmax())
             raise CommandRefused(
                 f"{self._refused_arc(goal, joint)} a velocity of "
                 f"{math.degrees(abs(goal.qd[joint])):.4g} deg/s, beyond its speed limit "
