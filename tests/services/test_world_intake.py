@@ -3,6 +3,7 @@ arc setpoints, pan and zoom commands, and how it reports refusals, stepped by ha
 
 import itertools
 import math
+from collections.abc import Callable, Iterator
 
 import msgspec
 import pytest
@@ -219,3 +220,165 @@ def test_a_jump_after_the_stream_stopped_is_still_refused(world: SimWorld) -> No
     world.step(render_inline=False)
     said = intake.apply(zooms=[], arcs=[arc(15.0)], pans=[], now_s=100.0)
     assert any("15 deg" in d and "refused" in d for _, d in said), said
+
+
+def arc_limits(world: SimWorld) -> tuple[float, float]:
+    """The arc's speed (deg/s) and acceleration (deg/s^2) that no joint exceeds at 0 deg."""
+    per_deg = abs(world._dq_per_deg)
+    return (float(min(world._speed_rad_s / per_deg)),
+            float(min(world._accel_rad_s2 / per_deg)))
+
+
+def refusal_times(world: SimWorld, intake: CommandIntake,
+                  setpoint: Callable[[float], ArcSetpoint], duration_s: float) -> list[float]:
+    """Stream `setpoint(t)` at 250 Hz (each taken at the first physics step after it is
+    due); when the world refused one."""
+    refused_at, sent = [], 0
+    while world.time_s < duration_s:
+        due = [setpoint(i * 0.004) for i in range(sent, int(world.time_s / 0.004) + 1)]
+        sent += len(due)
+        before = intake.refused["arc"]
+        intake.apply(zooms=[], arcs=due, pans=[], now_s=world.time_s)
+        if intake.refused["arc"] > before:
+            refused_at.append(world.time_s)
+        world.step(render_inline=False)
+    return refused_at
+
+
+def triangle(t_s: float, peak: float, slope: float) -> tuple[float, float]:
+    """A triangle wave between +-peak at +-slope a second (starting at 0, rising): its
+    value and its integral."""
+    period_s = 4 * peak / slope
+    phase_s = t_s % period_s
+    value = (slope * phase_s if phase_s < period_s / 4
+             else 2 * peak - slope * phase_s if phase_s < 3 * period_s / 4
+             else slope * phase_s - 4 * peak)
+    # (the integral over whole periods is 0; within one, that of the linear pieces)
+    q1, q3 = period_s / 4, 3 * period_s / 4
+    if phase_s < q1:
+        area = slope * phase_s**2 / 2
+    elif phase_s < q3:
+        area = slope * q1**2 / 2 + (2 * peak * (phase_s - q1)
+                                    - slope * (phase_s**2 - q1**2) / 2)
+    else:
+        area = slope * (q1**2 + phase_s**2 - q3**2) / 2 - 4 * peak * (phase_s - q3)
+    return value, area
+
+
+@pytest.mark.parametrize("times_the_limit", [3.0, 0.9])
+def test_a_stream_asking_more_acceleration_than_the_arm_is_refused_after_its_burst(
+        world: SimWorld, times_the_limit: float) -> None:
+    """A 250 Hz stream whose arc velocity swings +-10 deg/s at 3x the joints' acceleration
+    limit: each setpoint's change is within the 50 ms burst (before: none was refused), but
+    the stream outruns the budget the limit refills within ~25 ms, and is refused from
+    then on but for the setpoints that come back to what the arm was last sent. At 0.9x,
+    none is."""
+    world, intake = fresh(world)
+    _, accel_dps2 = arc_limits(world)
+
+    def setpoint(t_s: float) -> ArcSetpoint:
+        velocity_dps, arc_deg = triangle(t_s, 10.0, times_the_limit * accel_dps2)
+        return arc(arc_deg, velocity_dps)
+
+    refused_at = refusal_times(world, intake, setpoint, 1.0)
+    if times_the_limit < 1.0:
+        assert refused_at == []
+    else:
+        assert 0.015 < refused_at[0] < 0.04  # the burst: 50 ms of the limit, spent at 2x
+        assert intake.refused["arc"] > 125  # of the 250
+
+
+@pytest.mark.parametrize("times_the_limit", [3.0, 0.9])
+def test_a_stream_of_steps_faster_than_the_arm_is_refused_after_its_burst(
+        world: SimWorld, times_the_limit: float) -> None:
+    """A 250 Hz stream that moves the arc +-2 deg at 3x the joints' speed limit with no
+    velocity said (each setpoint a step from where the drive is, within the 50 ms burst:
+    before, none was refused) is refused after ~25 ms; at 0.9x it is followed."""
+    world, intake = fresh(world)
+    speed_dps, _ = arc_limits(world)
+
+    def setpoint(t_s: float) -> ArcSetpoint:
+        return arc(triangle(t_s, 2.0, times_the_limit * speed_dps)[0], 0.0)
+
+    refused_at = refusal_times(world, intake, setpoint, 1.0)
+    if times_the_limit < 1.0:
+        assert refused_at == []
+    else:
+        assert 0.015 < refused_at[0] < 0.04
+        assert intake.refused["arc"] > 125
+
+
+def zoom_steps(world: SimWorld, intake: CommandIntake, duration_s: float,
+               zooms: Callable[[int], list[ZoomCommand]], *, real_time_factor: float = 1.0
+               ) -> list[tuple[str, str]]:
+    """Step for `duration_s` of world time with `zooms(step)` each step; the runner's clock
+    runs at world time over `real_time_factor`."""
+    said = []
+    for i in range(round(duration_s / world.dt_s)):
+        said += intake.apply(zooms=zooms(i), arcs=[], pans=[],
+                             now_s=world.time_s / real_time_factor)
+        world.step(render_inline=False)
+    return said
+
+
+def labs_zooms(seq: Iterator[int], every: int = 57, focal_mm: float = 40.0
+               ) -> Callable[[int], list[ZoomCommand]]:
+    """The zoom controller's through the head: one every `every` steps (57: its 0.1 s)."""
+    return lambda i: ([ZoomCommand(stamp_s=1.0, seq=next(seq), focal_mm=focal_mm)]
+                      if i % every == 0 else [])
+
+
+def test_the_labs_own_zooms_are_taken_bunched_restarted_or_on_a_slow_world(
+        world: SimWorld) -> None:
+    world, intake = fresh(world)
+    head = itertools.count()
+    said = zoom_steps(world, intake, 2.0, labs_zooms(head, focal_mm=30.0))
+    # a 300 ms stall of the head or the router: its three zooms and a plan's at once
+    said += zoom_steps(world, intake, 0.3, lambda i: [])
+    said += zoom_steps(world, intake, world.dt_s, lambda i: [
+        ZoomCommand(stamp_s=1.0, seq=next(head), focal_mm=30.0) for _ in range(4)])
+    # the head restarted (its sequence numbers from 0 again), on a world at half real time
+    said += zoom_steps(world, intake, 2.0, labs_zooms(itertools.count()),
+                       real_time_factor=0.5)
+    # a run's plan zooms at its start, with the zoom controller's first decision
+    plan = [ZoomCommand(stamp_s=1.0, seq=next(head), focal_mm=60.0)]
+    controller = labs_zooms(head, focal_mm=60.0)
+    said += zoom_steps(world, intake, 2.0, lambda i: (plan if i == 0 else []) + controller(i))
+    assert [s for s in said if s[0] == "refused"] == [] and intake.refused["zoom"] == 0
+    assert world.focal_mm == 60.0
+
+
+def test_a_second_senders_zooms_are_refused_and_the_lens_held_where_it_is(
+        world: SimWorld) -> None:
+    """The head's zooms (the zoom controller's, at 40 mm) and a forger's at 100 mm every
+    physics step, numbered its own way: the forger's excess is refused at once, the flood
+    within 0.3 s (three of the head's among them), and the lens stops where it was."""
+    world, intake = fresh(world)
+    head, forger = itertools.count(), itertools.count(10**6)
+    lab = labs_zooms(head)
+
+    def both(i: int) -> list[ZoomCommand]:
+        return [*lab(i), ZoomCommand(stamp_s=1.0, seq=next(forger), focal_mm=100.0)]
+
+    said = zoom_steps(world, intake, 0.5, both)
+    held_mm = world.focal_mm
+    said += zoom_steps(world, intake, 1.5, both)
+    refusals = [detail for kind, detail in said if kind == "refused"]
+    assert "more than one a field (60 Hz)" in refusals[0]
+    flood = [d for d in refusals if "more than one sender" in d]
+    assert len(flood) == 1 and "holding the lens where it is" in flood[0]
+    assert world.focal_mm == held_mm < 60.0  # the forger's 100 mm never reached
+    assert intake.refused["zoom"] > 1000  # of the 1130 forged and the 20 of the head
+    # When the flood ends the head's zooms are taken again.
+    said = zoom_steps(world, intake, 1.5, lab)
+    assert ("resumed", "zoom commands back to one sender") in said
+    assert world.focal_mm == 40.0
+
+
+def test_one_sender_beyond_one_zoom_a_field_has_the_excess_refused(world: SimWorld) -> None:
+    world, intake = fresh(world)
+    said = zoom_steps(world, intake, 1.0, labs_zooms(itertools.count(), every=1))
+    refusals = [detail for kind, detail in said if kind == "refused"]
+    assert refusals and "more than one a field" in refusals[0]
+    assert intake.refused["zoom"] > 400 and set(intake.refused) == {"zoom"}  # of 565
+    assert not any("more than one sender" in detail for detail in refusals)
