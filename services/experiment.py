@@ -553,9 +553,10 @@ def gone_failure(gone: set[str], links_lost: Sequence[str], into_s: float) -> Ru
     closed (`links_lost`, UTC), rather than the lab; else the router, or the services."""
     into = f"{into_s:.1f} s into the run"
     if links_lost:
+        # (a router killed closes every link too: from here the two look the same)
         return RouterGone(f"run failed: this client lost its link to the router at "
-                          f"{links_lost[-1]}, {into}, and did not get it back (the router "
-                          "closed it, or went away)", 1)
+                          f"{links_lost[-1]}, {into}, and did not get it back: the router "
+                          "went away, or closed this client's link", 1)
     if gone == {"router"}:
         return RouterGone(f"run failed: the router went away {into} (every service became "
                           "unreachable)", 1)
