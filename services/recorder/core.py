@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import re
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import msgspec
@@ -119,6 +120,18 @@ def session_name(requested: str, started_utc: str) -> str:
 
 
 CLIENT_ID = re.compile(r"[A-Za-z0-9._-]{1,80}")
+
+
+def client_problem(client: str, keys: Keys, token_seen: Callable[[str], bool]) -> str | None:
+    """What is wrong with a query's `client` (the id of the recorder/client token its
+    caller holds: the recorder's sessions and the zoom controller end when it goes), if
+    anything."""
+    if not CLIENT_ID.fullmatch(client):
+        return "client must be 1-80 of A-Z a-z 0-9 . _ -"
+    if not token_seen(keys.recorder_client(client)):
+        return (f"client={client}: declare the liveliness token {keys.recorder_client(client)}"
+                " first")
+    return None
 
 
 # How long a client's token stays gone before its session is failed for it: when this

@@ -23,7 +23,7 @@ from protocol.messages import SessionInfo, SessionTiming
 from services.bus import Bus, Declared, Sample
 from services.params import QueryError, whole
 from services.params import only as only_params
-from services.recorder.core import CLIENT_ID, SessionBook, session_end, why_close
+from services.recorder.core import SessionBook, client_problem, session_end, why_close
 from services.recorder.store import (
     SessionWriter,
     describe_os_error,
@@ -209,12 +209,10 @@ class SessionRecorder:
             raise QueryError("experiment must be a JSON object and frames a whole number >= 0 "
                              "(0 none, 1 all, n every n-th)") from None
         client = params.get("client")
-        if client is not None:
-            if not CLIENT_ID.fullmatch(client):
-                raise QueryError("client must be 1-80 of A-Z a-z 0-9 . _ -")
-            if not self.token_seen(self.keys.recorder_client(client)):
-                raise QueryError(f"client={client}: declare the liveliness token "
-                                 f"{self.keys.recorder_client(client)} first")
+        problem = None if client is None else client_problem(client, self.keys,
+                                                              self.token_seen)
+        if problem is not None:
+            raise QueryError(problem)
         with self.lock:
             current = self.session
             if current is not None:

@@ -53,7 +53,7 @@ from protocol.keys import Keys
 from protocol.messages import FixationModel, HeadRecord, Optics, ZoomControlStatus
 from services.bus import Bus, Inbox, Sequences, messages
 from services.params import QueryError, number, only
-from services.recorder.core import CLIENT_GONE_GRACE_S, CLIENT_ID
+from services.recorder.core import CLIENT_GONE_GRACE_S, client_problem
 
 WINDOW_S = 3.0  # the motion is estimated over this much of the record
 MIN_WINDOW_S = 1.0  # ... and not before this much of it has come
@@ -391,14 +391,10 @@ class ZoomLoop:
             self._client = None
         else:
             client = params.get("client")
-            if client is not None:
-                if not CLIENT_ID.fullmatch(client):
-                    raise QueryError("client must be 1-80 of A-Z a-z 0-9 . _ -",
-                                     parameter="client")
-                if not self.bus.is_alive(self.keys.recorder_client(client)):
-                    raise QueryError(f"client={client}: declare the liveliness token "
-                                     f"{self.keys.recorder_client(client)} first",
-                                     parameter="client")
+            problem = None if client is None else client_problem(client, self.keys,
+                                                                  self.bus.is_alive)
+            if problem is not None:
+                raise QueryError(problem, parameter="client")
             margin = (number(params, "margin", allowed="(0, 1]", within=(0.0, 1.0))
                       if "margin" in params else DEFAULT_MARGIN)
             if "focal_mm" in params:  # the focal length the run starts at
