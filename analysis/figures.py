@@ -365,6 +365,8 @@ class SweepProbe(Protocol):
     @property
     def failed(self) -> str: ...  # its run failed: no observation, drawn apart
     @property
+    def observed(self) -> bool: ...  # neither refused nor failed: an observation
+    @property
     def saturated_share(self) -> float: ...  # of the motion, at a motor limit
 
 
@@ -428,8 +430,8 @@ def draw_validation_figure(validation: Sweep, model: FixationModel, *,
               label="K_V E = FOV/2 (the error in the image)")
     for line in sines:
         f = line.freq_hz
-        kept = [p.value for p in line.probes if not p.lost and not p.refused and not p.failed]
-        lost = [p.value for p in line.probes if p.lost and not p.failed]
+        kept = [p.value for p in line.probes if p.observed and not p.lost]
+        lost = [p.value for p in line.probes if p.observed and p.lost]
         failed = [p.value for p in line.probes if p.failed]
         axes.plot([f] * len(kept), kept, "o", mfc="none", color="k", ms=5)
         axes.plot([f] * len(lost), lost, "x", color=PAPER_COLOUR, ms=7)
@@ -493,9 +495,8 @@ def _motor_bound(axes: Axes, motors: Sequence[SweepLine], motor: AmplitudeBound,
               label=label or "predicted: the motor's bound")
     for line in motors:
         f = line.freq_hz or math.nan
-        within = [p.value for p in line.probes
-                  if not line.crossed(p) and not p.refused and not p.failed]
-        beyond = [p.value for p in line.probes if line.crossed(p) and not p.failed]
+        within = [p.value for p in line.probes if p.observed and not line.crossed(p)]
+        beyond = [p.value for p in line.probes if p.observed and line.crossed(p)]
         failed = [p.value for p in line.probes if p.failed]
         axes.plot([f] * len(within), within, "s", mfc="none", color=MOTOR_COLOUR, ms=6)
         axes.plot([f] * len(beyond), beyond, "s", color=MOTOR_COLOUR, ms=6)
